@@ -1,0 +1,993 @@
+//! Sparse nonlinear least squares with Schur elimination of the point blocks.
+//!
+//! A [`Problem`] declares parameter blocks (each either *eliminated* — a 3-vector ground
+//! point — or *reduced* — image, mounting, IOP or BAL camera parameters) and residual blocks,
+//! each touching at most one eliminated block. Residuals are whitened by the problem (divided
+//! by their σ), so the solver minimises `½ Σ ρ(‖r_k‖²)` with `ρ` the identity or Huber.
+//!
+//! Each Levenberg–Marquardt iteration evaluates residuals and analytic Jacobians in parallel
+//! (rayon, one task per point), forms the reduced camera system
+//! `S = U + D_c − W (V + D_p)⁻¹ Wᵀ` point by point, factorises it with the sparse Cholesky of
+//! [`crate::sparse`] (symbolic analysis once), and back-substitutes the point updates.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+
+use crate::sparse::{CholeskyFactor, FactorError, SparseCholesky};
+
+/// Static structure of one residual block.
+#[derive(Clone, Debug)]
+pub struct ResidualBlock {
+    /// Number of scalar residuals.
+    pub dim: usize,
+    /// Parameter blocks it depends on; at most one of them eliminated.
+    pub params: Vec<usize>,
+    /// Whether the robust loss (when enabled) applies to it.
+    pub robust: bool,
+}
+
+/// A least-squares problem with analytic Jacobians.
+pub trait Problem: Sync {
+    /// Dimension of each parameter block.
+    fn param_dims(&self) -> &[usize];
+    /// Whether each parameter block is eliminated (must then have dimension 3).
+    fn eliminated(&self) -> &[bool];
+    fn residual_blocks(&self) -> &[ResidualBlock];
+    /// Writes the whitened residuals of block `k` to `r` and, when asked, its Jacobian: for each
+    /// of its parameter blocks in order, a `dim × param_dim` row-major matrix, concatenated.
+    fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>);
+}
+
+/// Parameter values, stored flat with block offsets.
+#[derive(Clone, Debug)]
+pub struct Params {
+    pub values: Vec<f64>,
+    pub offsets: Vec<usize>,
+}
+
+impl Params {
+    pub fn new(dims: &[usize]) -> Self {
+        let mut offsets = Vec::with_capacity(dims.len() + 1);
+        let mut o = 0;
+        for d in dims {
+            offsets.push(o);
+            o += d;
+        }
+        offsets.push(o);
+        Self { values: vec![0.0; o], offsets }
+    }
+    pub fn block(&self, b: usize) -> &[f64] {
+        &self.values[self.offsets[b]..self.offsets[b + 1]]
+    }
+    pub fn block_mut(&mut self, b: usize) -> &mut [f64] {
+        let (s, e) = (self.offsets[b], self.offsets[b + 1]);
+        &mut self.values[s..e]
+    }
+    pub fn vec3(&self, b: usize) -> Vector3<f64> {
+        let s = self.block(b);
+        Vector3::new(s[0], s[1], s[2])
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct SolverOptions {
+    pub max_iterations: usize,
+    /// Run exactly `max_iterations` iterations (benchmarks).
+    pub fixed_iterations: bool,
+    /// Stop when the relative cost decrease of an accepted step is below this.
+    pub function_tolerance: f64,
+    /// Stop when the max-norm of the gradient is below this.
+    pub gradient_tolerance: f64,
+    /// Stop when ‖δ‖ ≤ tol·(‖x‖ + tol).
+    pub parameter_tolerance: f64,
+    pub initial_trust_radius: f64,
+    /// Huber threshold on `‖r_k‖` of robust blocks (whitened units); `None` = plain LSQ.
+    pub huber: Option<f64>,
+    /// Print one line per iteration to stderr.
+    pub verbose: bool,
+}
+
+impl Default for SolverOptions {
+    fn default() -> Self {
+        Self {
+            max_iterations: 50,
+            fixed_iterations: false,
+            function_tolerance: 1e-10,
+            gradient_tolerance: 1e-10,
+            parameter_tolerance: 1e-10,
+            initial_trust_radius: 1e4,
+            huber: None,
+            verbose: false,
+        }
+    }
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct IterationSummary {
+    pub iteration: usize,
+    pub cost: f64,
+    pub cost_change: f64,
+    pub gradient_max_norm: f64,
+    pub step_norm: f64,
+    pub trust_radius: f64,
+    pub accepted: bool,
+    pub iter_ms: f64,
+    pub linear_solve_ms: f64,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SolveSummary {
+    pub initial_cost: f64,
+    pub final_cost: f64,
+    pub iterations: Vec<IterationSummary>,
+    pub termination: String,
+    pub converged: bool,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SolveError {
+    #[error("parameter block {block} (eliminated point) is not determined: its normal matrix is singular")]
+    SingularPoint { block: usize },
+    #[error("the reduced normal matrix is singular near reduced column {column:?}")]
+    SingularReduced { column: Option<usize> },
+    #[error("non-finite residual or Jacobian in residual block {block}")]
+    NonFinite { block: usize },
+    #[error("{0}")]
+    Factor(#[from] FactorError),
+}
+
+/// Per-point state kept between assembly and back-substitution.
+struct PointState {
+    /// Reduced blocks touched by this point's residual blocks, ascending.
+    reduced: Vec<usize>,
+    /// Local offsets of those blocks in the point's dense local system.
+    local_offsets: Vec<usize>,
+    local_dim: usize,
+    /// Pair index of every (i ≥ j) combination of `reduced`, row-major lower triangle.
+    pairs: Vec<usize>,
+    /// Residual blocks of the point.
+    residuals: Vec<usize>,
+    vinv: Matrix3<f64>,
+    /// `W` (local_dim × 3), row-major.
+    w: Vec<f64>,
+    gp: Vector3<f64>,
+    dp: Vector3<f64>,
+    step: Vector3<f64>,
+}
+
+/// Reduced-only residual blocks (no point): their local structure.
+struct FreeState {
+    residual: usize,
+    reduced: Vec<usize>,
+    local_offsets: Vec<usize>,
+    local_dim: usize,
+    pairs: Vec<usize>,
+}
+
+/// The solver: owns the structure, the symbolic factorisation and scratch state.
+pub struct Solver<'p, P: Problem> {
+    problem: &'p P,
+    /// Block → reduced index.
+    reduced_of_block: Vec<Option<usize>>,
+    /// Block → point index.
+    point_of_block: Vec<Option<usize>>,
+    reduced_blocks: Vec<usize>,
+    reduced_offsets: Vec<usize>,
+    reduced_dim: usize,
+    point_blocks: Vec<usize>,
+    jac_widths: Vec<usize>,
+    /// Per pair (A ≥ B): value index of (first row, column c) for every column c of B.
+    pair_col_starts: Vec<Vec<usize>>,
+    pair_blocks: Vec<(usize, usize)>,
+    diag_value_index: Vec<usize>,
+    points: Vec<PointState>,
+    frees: Vec<FreeState>,
+    chol: SparseCholesky,
+    nnz: usize,
+}
+
+struct Accumulator {
+    values: Vec<f64>,
+    rhs: Vec<f64>,
+    grad: Vec<f64>,
+    diag: Vec<f64>,
+    cost: f64,
+    bad_block: Option<usize>,
+    singular_point: Option<usize>,
+    r: Vec<f64>,
+    jac: Vec<f64>,
+    local: Vec<f64>,
+    local_g: Vec<f64>,
+}
+
+impl Accumulator {
+    fn new(nnz: usize, nr: usize) -> Self {
+        Self {
+            values: vec![0.0; nnz],
+            rhs: vec![0.0; nr],
+            grad: vec![0.0; nr],
+            diag: vec![0.0; nr],
+            cost: 0.0,
+            bad_block: None,
+            singular_point: None,
+            r: Vec::new(),
+            jac: Vec::new(),
+            local: Vec::new(),
+            local_g: Vec::new(),
+        }
+    }
+    fn merge(mut self, o: Accumulator) -> Self {
+        for (a, b) in self.values.iter_mut().zip(&o.values) {
+            *a += b;
+        }
+        for (a, b) in self.rhs.iter_mut().zip(&o.rhs) {
+            *a += b;
+        }
+        for (a, b) in self.grad.iter_mut().zip(&o.grad) {
+            *a += b;
+        }
+        for (a, b) in self.diag.iter_mut().zip(&o.diag) {
+            *a += b;
+        }
+        self.cost += o.cost;
+        self.bad_block = self.bad_block.or(o.bad_block);
+        self.singular_point = self.singular_point.or(o.singular_point);
+        self
+    }
+}
+
+/// Robust weight `√ρ'` and cost contribution `ρ(s)` for squared norm `s`.
+fn huber(s: f64, k: Option<f64>) -> (f64, f64) {
+    match k {
+        Some(k) if s > k * k => {
+            let n = s.sqrt();
+            ((k / n).sqrt(), 2.0 * k * n - k * k)
+        }
+        _ => (1.0, s),
+    }
+}
+
+const DIAG_MIN: f64 = 1e-6;
+const DIAG_MAX: f64 = 1e32;
+
+impl<'p, P: Problem> Solver<'p, P> {
+    /// Builds the block structure and runs the symbolic factorisation.
+    pub fn new(problem: &'p P) -> Result<Self, SolveError> {
+        let dims = problem.param_dims();
+        let elim = problem.eliminated();
+        let nb = dims.len();
+        let mut reduced_of_block = vec![None; nb];
+        let mut point_of_block = vec![None; nb];
+        let mut reduced_blocks = Vec::new();
+        let mut reduced_offsets = Vec::new();
+        let mut point_blocks = Vec::new();
+        let mut off = 0;
+        for b in 0..nb {
+            if elim[b] {
+                assert_eq!(dims[b], 3, "eliminated blocks must be 3-vectors");
+                point_of_block[b] = Some(point_blocks.len());
+                point_blocks.push(b);
+            } else {
+                reduced_of_block[b] = Some(reduced_blocks.len());
+                reduced_blocks.push(b);
+                reduced_offsets.push(off);
+                off += dims[b];
+            }
+        }
+        let reduced_dim = off;
+        let rbs = problem.residual_blocks();
+        let jac_widths: Vec<usize> =
+            rbs.iter().map(|rb| rb.params.iter().map(|&b| dims[b]).sum()).collect();
+
+        // Group residual blocks by point.
+        let mut point_res: Vec<Vec<usize>> = vec![Vec::new(); point_blocks.len()];
+        let mut free_res = Vec::new();
+        for (k, rb) in rbs.iter().enumerate() {
+            let pts: Vec<usize> = rb.params.iter().filter_map(|&b| point_of_block[b]).collect();
+            assert!(pts.len() <= 1, "residual block {k} touches more than one eliminated block");
+            match pts.first() {
+                Some(&p) => point_res[p].push(k),
+                None => free_res.push(k),
+            }
+        }
+
+        // Block pair pattern of S.
+        let mut pair_index: HashMap<(usize, usize), usize> = HashMap::new();
+        let mut pair_blocks = Vec::new();
+        let mut pair_of = |a: usize, b: usize, pair_blocks: &mut Vec<(usize, usize)>| -> usize {
+            let key = if a >= b { (a, b) } else { (b, a) };
+            *pair_index.entry(key).or_insert_with(|| {
+                pair_blocks.push(key);
+                pair_blocks.len() - 1
+            })
+        };
+        for r in 0..reduced_blocks.len() {
+            pair_of(r, r, &mut pair_blocks);
+        }
+        let local_struct = |reduced: &[usize]| -> (Vec<usize>, usize) {
+            let mut lo = Vec::with_capacity(reduced.len());
+            let mut o = 0;
+            for &r in reduced {
+                lo.push(o);
+                o += dims[reduced_blocks[r]];
+            }
+            (lo, o)
+        };
+        let mut points = Vec::with_capacity(point_blocks.len());
+        for (p, res) in point_res.into_iter().enumerate() {
+            let mut reduced: Vec<usize> = res
+                .iter()
+                .flat_map(|&k| rbs[k].params.iter().filter_map(|&b| reduced_of_block[b]))
+                .collect();
+            reduced.sort_unstable();
+            reduced.dedup();
+            let mut pairs = Vec::with_capacity(reduced.len() * (reduced.len() + 1) / 2);
+            for i in 0..reduced.len() {
+                for j in 0..=i {
+                    pairs.push(pair_of(reduced[i], reduced[j], &mut pair_blocks));
+                }
+            }
+            let (local_offsets, local_dim) = local_struct(&reduced);
+            if res.is_empty() {
+                return Err(SolveError::SingularPoint { block: point_blocks[p] });
+            }
+            points.push(PointState {
+                reduced,
+                local_offsets,
+                local_dim,
+                pairs,
+                residuals: res,
+                vinv: Matrix3::zeros(),
+                w: vec![0.0; local_dim * 3],
+                gp: Vector3::zeros(),
+                dp: Vector3::zeros(),
+                step: Vector3::zeros(),
+            });
+        }
+        let mut frees = Vec::with_capacity(free_res.len());
+        for k in free_res {
+            let mut reduced: Vec<usize> =
+                rbs[k].params.iter().filter_map(|&b| reduced_of_block[b]).collect();
+            reduced.sort_unstable();
+            reduced.dedup();
+            let mut pairs = Vec::new();
+            for i in 0..reduced.len() {
+                for j in 0..=i {
+                    pairs.push(pair_of(reduced[i], reduced[j], &mut pair_blocks));
+                }
+            }
+            let (local_offsets, local_dim) = local_struct(&reduced);
+            frees.push(FreeState { residual: k, reduced, local_offsets, local_dim, pairs });
+        }
+
+        // Scalar CSC of the lower triangle.
+        let nr = reduced_blocks.len();
+        let mut partners: Vec<Vec<(usize, usize)>> = vec![Vec::new(); nr];
+        for (pi, &(a, b)) in pair_blocks.iter().enumerate() {
+            partners[b].push((a, pi));
+        }
+        let mut pair_col_starts = vec![Vec::new(); pair_blocks.len()];
+        let mut col_ptr = Vec::with_capacity(reduced_dim + 1);
+        let mut row_idx = Vec::new();
+        let mut diag_value_index = vec![0; reduced_dim];
+        col_ptr.push(0);
+        for b in 0..nr {
+            partners[b].sort_unstable();
+            let db = dims[reduced_blocks[b]];
+            for &(_, pi) in &partners[b] {
+                pair_col_starts[pi] = vec![0; db];
+            }
+            for c in 0..db {
+                for &(a, pi) in &partners[b] {
+                    let da = dims[reduced_blocks[a]];
+                    let first = if a == b { c } else { 0 };
+                    pair_col_starts[pi][c] = row_idx.len();
+                    if a == b {
+                        diag_value_index[reduced_offsets[b] + c] = row_idx.len();
+                    }
+                    for i in first..da {
+                        row_idx.push(reduced_offsets[a] + i);
+                    }
+                }
+                col_ptr.push(row_idx.len());
+            }
+        }
+        let nnz = row_idx.len();
+        let chol = SparseCholesky::new(reduced_dim, col_ptr, row_idx)?;
+        Ok(Self {
+            problem,
+            reduced_of_block,
+            point_of_block,
+            reduced_blocks,
+            reduced_offsets,
+            reduced_dim,
+            point_blocks,
+            jac_widths,
+            pair_col_starts,
+            pair_blocks,
+            diag_value_index,
+            points,
+            frees,
+            chol,
+            nnz,
+        })
+    }
+
+    pub fn reduced_dim(&self) -> usize {
+        self.reduced_dim
+    }
+    pub fn reduced_offset_of_block(&self, b: usize) -> Option<usize> {
+        self.reduced_of_block[b].map(|r| self.reduced_offsets[r])
+    }
+    /// The parameter block and component of a reduced scalar column.
+    pub fn block_of_reduced_column(&self, col: usize) -> (usize, usize) {
+        let r = match self.reduced_offsets.binary_search(&col) {
+            Ok(r) => r,
+            Err(r) => r - 1,
+        };
+        (self.reduced_blocks[r], col - self.reduced_offsets[r])
+    }
+    pub fn nnz(&self) -> usize {
+        self.nnz
+    }
+
+    /// Adds a dense local symmetric block (lower part is read) to the global values.
+    #[inline]
+    fn scatter(
+        &self,
+        values: &mut [f64],
+        reduced: &[usize],
+        local_offsets: &[usize],
+        pairs: &[usize],
+        local: &[f64],
+        ld: usize,
+    ) {
+        let dims = self.problem.param_dims();
+        let mut pi = 0;
+        for i in 0..reduced.len() {
+            let di = dims[self.reduced_blocks[reduced[i]]];
+            for j in 0..=i {
+                let dj = dims[self.reduced_blocks[reduced[j]]];
+                let cs = &self.pair_col_starts[pairs[pi]];
+                let (oi, oj) = (local_offsets[i], local_offsets[j]);
+                if i == j {
+                    for c in 0..dj {
+                        let base = cs[c];
+                        for r in c..di {
+                            values[base + r - c] += local[(oi + r) * ld + oj + c];
+                        }
+                    }
+                } else {
+                    for c in 0..dj {
+                        let base = cs[c];
+                        for r in 0..di {
+                            values[base + r] += local[(oi + r) * ld + oj + c];
+                        }
+                    }
+                }
+                pi += 1;
+            }
+        }
+    }
+
+    /// Evaluates one residual block with Jacobian into `acc.r`/`acc.jac`, applying the robust
+    /// weight. Returns false when non-finite.
+    #[inline]
+    fn eval_block(&self, k: usize, x: &Params, huber_k: Option<f64>, acc: &mut Accumulator) -> bool {
+        let rb = &self.problem.residual_blocks()[k];
+        acc.r.clear();
+        acc.r.resize(rb.dim, 0.0);
+        acc.jac.clear();
+        acc.jac.resize(rb.dim * self.jac_widths[k], 0.0);
+        self.problem.evaluate(k, x, &mut acc.r, Some(&mut acc.jac));
+        let s: f64 = acc.r.iter().map(|v| v * v).sum();
+        if !s.is_finite() || acc.jac.iter().any(|v| !v.is_finite()) {
+            return false;
+        }
+        let (w, cost) = huber(s, if rb.robust { huber_k } else { None });
+        acc.cost += cost;
+        if w != 1.0 {
+            acc.r.iter_mut().for_each(|v| *v *= w);
+            acc.jac.iter_mut().for_each(|v| *v *= w);
+        }
+        true
+    }
+
+    /// Builds the damped reduced system at `x`. `radius = None` means no damping.
+    fn assemble(&mut self, x: &Params, radius: Option<f64>, huber_k: Option<f64>) -> Accumulator {
+        let nnz = self.nnz;
+        let nr = self.reduced_dim;
+        let dims = self.problem.param_dims();
+        let rbs = self.problem.residual_blocks();
+        let mut points = std::mem::take(&mut self.points);
+        let this = &*self;
+        let acc = points
+            .par_iter_mut()
+            .enumerate()
+            .fold(
+                || Accumulator::new(nnz, nr),
+                |mut acc, (p, st)| {
+                    let pblock = this.point_blocks[p];
+                    let ld = st.local_dim;
+                    acc.local.clear();
+                    acc.local.resize(ld * ld, 0.0);
+                    acc.local_g.clear();
+                    acc.local_g.resize(ld, 0.0);
+                    st.w.iter_mut().for_each(|v| *v = 0.0);
+                    let mut v = Matrix3::<f64>::zeros();
+                    let mut gp = Vector3::<f64>::zeros();
+                    for &k in &st.residuals {
+                        if !this.eval_block(k, x, huber_k, &mut acc) {
+                            acc.bad_block = Some(k);
+                            continue;
+                        }
+                        let rb = &rbs[k];
+                        let width = this.jac_widths[k];
+                        // Column ranges of the Jacobian: (local offset or None for the point, dim).
+                        let mut col = 0;
+                        let mut segs: [(usize, usize, usize); 8] = [(0, 0, 0); 8];
+                        let mut nseg = 0;
+                        let mut pcol = usize::MAX;
+                        for &b in &rb.params {
+                            let d = dims[b];
+                            if b == pblock {
+                                pcol = col;
+                            } else {
+                                let r = this.reduced_of_block[b].unwrap();
+                                let li = st.reduced.binary_search(&r).unwrap();
+                                segs[nseg] = (col, st.local_offsets[li], d);
+                                nseg += 1;
+                            }
+                            col += d;
+                        }
+                        for row in 0..rb.dim {
+                            let jr = &acc.jac[row * width..(row + 1) * width];
+                            let rv = acc.r[row];
+                            if pcol != usize::MAX {
+                                let jp = [jr[pcol], jr[pcol + 1], jr[pcol + 2]];
+                                for a in 0..3 {
+                                    gp[a] -= jp[a] * rv;
+                                    for b in 0..3 {
+                                        v[(a, b)] += jp[a] * jp[b];
+                                    }
+                                }
+                                for s in &segs[..nseg] {
+                                    for i in 0..s.2 {
+                                        let ji = jr[s.0 + i];
+                                        let wrow = &mut st.w[(s.1 + i) * 3..(s.1 + i) * 3 + 3];
+                                        wrow[0] += ji * jp[0];
+                                        wrow[1] += ji * jp[1];
+                                        wrow[2] += ji * jp[2];
+                                    }
+                                }
+                            }
+                            for s in &segs[..nseg] {
+                                for i in 0..s.2 {
+                                    let ji = jr[s.0 + i];
+                                    if ji == 0.0 {
+                                        continue;
+                                    }
+                                    let li = s.1 + i;
+                                    acc.local_g[li] -= ji * rv;
+                                    for t in &segs[..nseg] {
+                                        // Lower block triangle in local order only.
+                                        if t.1 > s.1 {
+                                            continue;
+                                        }
+                                        let lrow = &mut acc.local[li * ld..li * ld + ld];
+                                        for j in 0..t.2 {
+                                            lrow[t.1 + j] += ji * jr[t.0 + j];
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    // Gradient and undamped diagonal of the reduced part.
+                    for (li, &r) in st.reduced.iter().enumerate() {
+                        let o = this.reduced_offsets[r];
+                        let d = dims[this.reduced_blocks[r]];
+                        for c in 0..d {
+                            let l = st.local_offsets[li] + c;
+                            acc.grad[o + c] += acc.local_g[l];
+                            acc.rhs[o + c] += acc.local_g[l];
+                            acc.diag[o + c] += acc.local[l * ld + l];
+                        }
+                    }
+                    // Damp and invert V.
+                    let mut dp = Vector3::zeros();
+                    if let Some(rad) = radius {
+                        for a in 0..3 {
+                            dp[a] = v[(a, a)].clamp(DIAG_MIN, DIAG_MAX) / rad;
+                            v[(a, a)] += dp[a];
+                        }
+                    }
+                    let vinv = match v.try_inverse() {
+                        Some(m) if m.iter().all(|e| e.is_finite()) && v.determinant() > 0.0 => m,
+                        _ => {
+                            acc.singular_point = Some(pblock);
+                            Matrix3::zeros()
+                        }
+                    };
+                    // S_local = U − W V⁻¹ Wᵀ, rhs_local = g − W V⁻¹ gp.
+                    let vg = vinv * gp;
+                    for i in 0..ld {
+                        let wi = Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2]);
+                        let wv = vinv * wi; // symmetric V⁻¹
+                        acc.local_g[i] = -wi.dot(&vg);
+                        for j in 0..=i {
+                            let wj = Vector3::new(st.w[j * 3], st.w[j * 3 + 1], st.w[j * 3 + 2]);
+                            acc.local[i * ld + j] -= wv.dot(&wj);
+                        }
+                    }
+                    for (li, &r) in st.reduced.iter().enumerate() {
+                        let o = this.reduced_offsets[r];
+                        let d = dims[this.reduced_blocks[r]];
+                        for c in 0..d {
+                            acc.rhs[o + c] += acc.local_g[st.local_offsets[li] + c];
+                        }
+                    }
+                    let local = std::mem::take(&mut acc.local);
+                    this.scatter(&mut acc.values, &st.reduced, &st.local_offsets, &st.pairs, &local, ld);
+                    acc.local = local;
+                    st.vinv = vinv;
+                    st.gp = gp;
+                    st.dp = dp;
+                    acc
+                },
+            )
+            .reduce(|| Accumulator::new(nnz, nr), Accumulator::merge);
+        self.points = points;
+        let mut acc = acc;
+        // Residual blocks without a point.
+        for fi in 0..self.frees.len() {
+            let f = &self.frees[fi];
+            let k = f.residual;
+            if !self.eval_block(k, x, huber_k, &mut acc) {
+                acc.bad_block = Some(k);
+                continue;
+            }
+            let rb = &rbs[k];
+            let width = self.jac_widths[k];
+            let ld = f.local_dim;
+            let mut local = vec![0.0; ld * ld];
+            let mut lg = vec![0.0; ld];
+            let mut col = 0;
+            let mut segs = Vec::with_capacity(rb.params.len());
+            for &b in &rb.params {
+                let r = self.reduced_of_block[b].unwrap();
+                let li = f.reduced.binary_search(&r).unwrap();
+                segs.push((col, f.local_offsets[li], dims[b]));
+                col += dims[b];
+            }
+            for row in 0..rb.dim {
+                let jr = &acc.jac[row * width..(row + 1) * width];
+                for s in &segs {
+                    for i in 0..s.2 {
+                        lg[s.1 + i] -= jr[s.0 + i] * acc.r[row];
+                        for t in &segs {
+                            for j in 0..t.2 {
+                                local[(s.1 + i) * ld + t.1 + j] += jr[s.0 + i] * jr[t.0 + j];
+                            }
+                        }
+                    }
+                }
+            }
+            for (li, &r) in f.reduced.iter().enumerate() {
+                let o = self.reduced_offsets[r];
+                for c in 0..dims[self.reduced_blocks[r]] {
+                    let l = f.local_offsets[li] + c;
+                    acc.grad[o + c] += lg[l];
+                    acc.rhs[o + c] += lg[l];
+                    acc.diag[o + c] += local[l * ld + l];
+                }
+            }
+            let (reduced, lo, pairs) = (f.reduced.clone(), f.local_offsets.clone(), f.pairs.clone());
+            self.scatter(&mut acc.values, &reduced, &lo, &pairs, &local, ld);
+        }
+        if let Some(rad) = radius {
+            for c in 0..nr {
+                let d = acc.diag[c].clamp(DIAG_MIN, DIAG_MAX) / rad;
+                acc.values[self.diag_value_index[c]] += d;
+            }
+        }
+        acc
+    }
+
+    /// Cost `Σ ρ(‖r_k‖²)` (without the ½) at `x`; `None` when non-finite.
+    pub fn cost(&self, x: &Params, huber_k: Option<f64>) -> Option<f64> {
+        let rbs = self.problem.residual_blocks();
+        let c: f64 = (0..rbs.len())
+            .into_par_iter()
+            .fold(
+                || (0.0, Vec::new()),
+                |(mut c, mut r): (f64, Vec<f64>), k| {
+                    r.clear();
+                    r.resize(rbs[k].dim, 0.0);
+                    self.problem.evaluate(k, x, &mut r, None);
+                    let s: f64 = r.iter().map(|v| v * v).sum();
+                    c += huber(s, if rbs[k].robust { huber_k } else { None }).1;
+                    (c, r)
+                },
+            )
+            .map(|(c, _)| c)
+            .sum();
+        c.is_finite().then_some(c)
+    }
+
+    /// Applies the reduced step `dr` and back-substitutes point steps into `x_new`.
+    fn apply_step(&mut self, x: &Params, dr: &[f64], x_new: &mut Params) {
+        x_new.values.copy_from_slice(&x.values);
+        for (r, &b) in self.reduced_blocks.iter().enumerate() {
+            let o = self.reduced_offsets[r];
+            for (i, v) in x_new.block_mut(b).iter_mut().enumerate() {
+                *v += dr[o + i];
+            }
+        }
+        let dims = self.problem.param_dims();
+        let (reduced_blocks, reduced_offsets) = (&self.reduced_blocks, &self.reduced_offsets);
+        self.points.par_iter_mut().for_each(|st| {
+            // δp = V⁻¹ (gp − Wᵀ δr)
+            let mut rhs = st.gp;
+            for (li, &r) in st.reduced.iter().enumerate() {
+                let o = reduced_offsets[r];
+                for c in 0..dims[reduced_blocks[r]] {
+                    let l = st.local_offsets[li] + c;
+                    let d = dr[o + c];
+                    rhs[0] -= st.w[l * 3] * d;
+                    rhs[1] -= st.w[l * 3 + 1] * d;
+                    rhs[2] -= st.w[l * 3 + 2] * d;
+                }
+            }
+            st.step = st.vinv * rhs;
+        });
+        for (p, st) in self.points.iter().enumerate() {
+            let b = self.point_blocks[p];
+            let blk = x_new.block_mut(b);
+            for a in 0..3 {
+                blk[a] += st.step[a];
+            }
+        }
+    }
+
+    /// Levenberg–Marquardt from `x` (updated in place).
+    pub fn solve(&mut self, x: &mut Params, opts: &SolverOptions) -> Result<SolveSummary, SolveError> {
+        let huber_k = opts.huber;
+        let mut cost = self.cost(x, huber_k).ok_or(SolveError::NonFinite { block: 0 })?;
+        let initial_cost = 0.5 * cost;
+        let mut radius = opts.initial_trust_radius;
+        let mut decrease = 2.0;
+        let mut x_new = x.clone();
+        let mut iterations = Vec::new();
+        let mut termination = format!("maximum of {} iterations reached", opts.max_iterations);
+        let mut converged = false;
+        for it in 1..=opts.max_iterations {
+            let t0 = Instant::now();
+            let acc = self.assemble(x, Some(radius), huber_k);
+            if let Some(k) = acc.bad_block {
+                return Err(SolveError::NonFinite { block: k });
+            }
+            let gmax = acc
+                .grad
+                .iter()
+                .chain(self.points.iter().flat_map(|p| p.gp.iter()))
+                .fold(0.0f64, |m, v| m.max(v.abs()));
+            if !opts.fixed_iterations && gmax < opts.gradient_tolerance {
+                termination = format!("gradient max-norm {gmax:.3e} below tolerance");
+                converged = true;
+                break;
+            }
+            let ts = Instant::now();
+            let factor = match acc.singular_point {
+                Some(b) => Err(SolveError::SingularPoint { block: b }),
+                None => self.chol.factorize(&acc.values).map_err(|e| match e {
+                    FactorError::NotPositiveDefinite { index } => SolveError::SingularReduced { column: index },
+                    e => SolveError::Factor(e),
+                }),
+            };
+            let mut step_ok = true;
+            let mut dr = acc.rhs.clone();
+            match factor {
+                Ok(f) => f.solve_in_place(&mut dr),
+                Err(e) => {
+                    if iterations.is_empty() && radius == opts.initial_trust_radius && opts.initial_trust_radius > 1e8 {
+                        return Err(e);
+                    }
+                    step_ok = false;
+                }
+            }
+            let linear_solve_ms = ts.elapsed().as_secs_f64() * 1e3;
+            let mut accepted = false;
+            let mut change = 0.0;
+            let mut step_norm = 0.0;
+            if step_ok {
+                self.apply_step(x, &dr, &mut x_new);
+                step_norm = x_new
+                    .values
+                    .iter()
+                    .zip(&x.values)
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum::<f64>()
+                    .sqrt();
+                // Predicted decrease of ½‖r‖²: ½(δᵀg + δᵀDδ).
+                let mut pred = 0.0;
+                for c in 0..self.reduced_dim {
+                    let d = acc.diag[c].clamp(DIAG_MIN, DIAG_MAX) / radius;
+                    pred += dr[c] * acc.grad[c] + d * dr[c] * dr[c];
+                }
+                for st in &self.points {
+                    pred += st.step.dot(&st.gp) + st.step.component_mul(&st.dp).dot(&st.step);
+                }
+                pred *= 0.5;
+                let new_cost = self.cost(&x_new, huber_k);
+                if let Some(nc) = new_cost {
+                    change = 0.5 * (cost - nc);
+                    let rho = if pred > 0.0 { change / pred } else { -1.0 };
+                    if rho > 1e-3 {
+                        accepted = true;
+                        std::mem::swap(x, &mut x_new);
+                        let rel = change / (0.5 * cost).max(f64::MIN_POSITIVE);
+                        cost = nc;
+                        radius /= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
+                        radius = radius.min(1e16);
+                        decrease = 2.0;
+                        if !opts.fixed_iterations && rel < opts.function_tolerance {
+                            termination = format!("relative cost change {rel:.3e} below tolerance");
+                            converged = true;
+                        }
+                        let xn = x.values.iter().map(|v| v * v).sum::<f64>().sqrt();
+                        if !opts.fixed_iterations
+                            && step_norm <= opts.parameter_tolerance * (xn + opts.parameter_tolerance)
+                        {
+                            termination = format!("step norm {step_norm:.3e} below tolerance");
+                            converged = true;
+                        }
+                    }
+                }
+            }
+            if !accepted {
+                radius /= decrease;
+                decrease *= 2.0;
+                if radius < 1e-32 {
+                    termination = "trust region collapsed".into();
+                    break;
+                }
+            }
+            let s = IterationSummary {
+                iteration: it,
+                cost: 0.5 * cost,
+                cost_change: change,
+                gradient_max_norm: gmax,
+                step_norm,
+                trust_radius: radius,
+                accepted,
+                iter_ms: t0.elapsed().as_secs_f64() * 1e3,
+                linear_solve_ms,
+            };
+            if opts.verbose {
+                eprintln!(
+                    "iter {:3} cost={:.6e} change={:.3e} |g|={:.3e} |dx|={:.3e} radius={:.3e} {} iter_ms={:.3} solve_ms={:.3}",
+                    s.iteration, s.cost, s.cost_change, s.gradient_max_norm, s.step_norm, s.trust_radius,
+                    if accepted { "accept" } else { "reject" }, s.iter_ms, s.linear_solve_ms
+                );
+            }
+            iterations.push(s);
+            if converged {
+                break;
+            }
+        }
+        Ok(SolveSummary { initial_cost, final_cost: 0.5 * cost, iterations, termination, converged })
+    }
+
+    /// The undamped reduced normal matrix at `x`, factorised, with the per-point states set
+    /// for covariance recovery. Errors name the singular point or reduced column.
+    pub fn linearize(&mut self, x: &Params, huber_k: Option<f64>) -> Result<Linearization, SolveError> {
+        let acc = self.assemble(x, None, huber_k);
+        if let Some(k) = acc.bad_block {
+            return Err(SolveError::NonFinite { block: k });
+        }
+        if let Some(b) = acc.singular_point {
+            return Err(SolveError::SingularPoint { block: b });
+        }
+        let values = acc.values;
+        let factor = self.chol.factorize(&values).map_err(|e| match e {
+            FactorError::NotPositiveDefinite { index } => SolveError::SingularReduced { column: index },
+            e => SolveError::Factor(e),
+        })?;
+        Ok(Linearization { values, factor })
+    }
+
+    /// Dense copy of the reduced normal matrix (small problems: rank analysis).
+    pub fn dense_reduced(&self, values: &[f64]) -> nalgebra::DMatrix<f64> {
+        let n = self.reduced_dim;
+        let mut m = nalgebra::DMatrix::zeros(n, n);
+        let dims = self.problem.param_dims();
+        for (pi, &(a, b)) in self.pair_blocks.iter().enumerate() {
+            let (da, db) = (dims[self.reduced_blocks[a]], dims[self.reduced_blocks[b]]);
+            let (oa, ob) = (self.reduced_offsets[a], self.reduced_offsets[b]);
+            for c in 0..db {
+                let base = self.pair_col_starts[pi][c];
+                let first = if a == b { c } else { 0 };
+                for r in first..da {
+                    let v = values[base + r - first];
+                    m[(oa + r, ob + c)] = v;
+                    m[(ob + c, oa + r)] = v;
+                }
+            }
+        }
+        m
+    }
+
+    /// Undamped normal matrix assembled at `x` without factorising (rank analysis).
+    pub fn normal_values(&mut self, x: &Params) -> Result<Vec<f64>, SolveError> {
+        let acc = self.assemble(x, None, None);
+        if let Some(b) = acc.singular_point {
+            return Err(SolveError::SingularPoint { block: b });
+        }
+        Ok(acc.values)
+    }
+
+    /// Covariance (in units of the whitened residuals, i.e. σ0 = 1) of one point block,
+    /// `V⁻¹ + V⁻¹ Wᵀ Q_rr W V⁻¹`, given a function returning columns of `Q_rr = S⁻¹`.
+    /// Must follow [`Solver::linearize`].
+    pub fn point_covariance(&self, block: usize, qrr: &dyn Fn(usize) -> Vec<f64>) -> Matrix3<f64> {
+        let p = self.point_of_block[block].expect("not a point block");
+        let st = &self.points[p];
+        let dims = self.problem.param_dims();
+        // Global reduced columns touched by the point.
+        let mut cols = Vec::with_capacity(st.local_dim);
+        for &r in &st.reduced {
+            for c in 0..dims[self.reduced_blocks[r]] {
+                cols.push(self.reduced_offsets[r] + c);
+            }
+        }
+        // Z = W V⁻¹ (local_dim × 3)
+        let z: Vec<Vector3<f64>> = (0..st.local_dim)
+            .map(|i| st.vinv * Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2]))
+            .collect();
+        let mut q = st.vinv;
+        for (i, &ci) in cols.iter().enumerate() {
+            let col = qrr(ci);
+            for (j, &cj) in cols.iter().enumerate() {
+                q += z[j] * z[i].transpose() * col[cj];
+            }
+        }
+        q
+    }
+
+    /// `(V⁻¹)` of a point at the last linearisation: its covariance with the reduced
+    /// parameters held fixed (used for approximate redundancy numbers).
+    pub fn point_conditional_covariance(&self, block: usize) -> Matrix3<f64> {
+        self.points[self.point_of_block[block].expect("not a point block")].vinv
+    }
+}
+
+/// The factorised undamped reduced system at a solution.
+pub struct Linearization {
+    pub values: Vec<f64>,
+    pub factor: CholeskyFactor,
+}
+
+impl Linearization {
+    /// Column `c` of `S⁻¹`.
+    pub fn inverse_column(&self, n: usize, c: usize) -> Vec<f64> {
+        let mut e = vec![0.0; n];
+        e[c] = 1.0;
+        self.factor.solve_in_place(&mut e);
+        e
+    }
+    /// Columns `cols` of `S⁻¹`, column-major.
+    pub fn inverse_columns(&self, n: usize, cols: &[usize]) -> Vec<f64> {
+        let mut e = vec![0.0; n * cols.len()];
+        for (j, &c) in cols.iter().enumerate() {
+            e[j * n + c] = 1.0;
+        }
+        if !cols.is_empty() {
+            self.factor.solve_many_in_place(&mut e, cols.len());
+        }
+        e
+    }
+}

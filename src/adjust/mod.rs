@@ -1,0 +1,2 @@
+//! The adjustment engine.
+pub mod lsq;

@@ -1,0 +1,134 @@
+//! Control CSV: `point,x,y,z,sx,sy,sz,role` with role `full|horizontal|vertical|check`.
+//! A check point's coordinates never enter the adjustment; a vertical point constrains z only,
+//! a horizontal one x and y. σ columns may be empty for components the role does not use.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::{InputError, Table};
+use crate::geometry::Vec3;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControlRole {
+    Full,
+    Horizontal,
+    Vertical,
+    Check,
+}
+
+impl ControlRole {
+    /// Which coordinates enter the adjustment as observations.
+    pub fn constrained_axes(self) -> [bool; 3] {
+        match self {
+            ControlRole::Full => [true, true, true],
+            ControlRole::Horizontal => [true, true, false],
+            ControlRole::Vertical => [false, false, true],
+            ControlRole::Check => [false, false, false],
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            ControlRole::Full => "full",
+            ControlRole::Horizontal => "horizontal",
+            ControlRole::Vertical => "vertical",
+            ControlRole::Check => "check",
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct ControlPoint {
+    pub name: String,
+    pub line: u64,
+    pub position_m: Vec3,
+    /// σ per axis (m); `NaN` for axes the role does not constrain and no σ was given.
+    pub sigma_m: Vec3,
+    pub role: ControlRole,
+}
+
+pub fn read_control(file: &Path) -> Result<Vec<ControlPoint>, InputError> {
+    parse_control(&Table::read(file)?)
+}
+
+pub fn parse_control(t: &Table) -> Result<Vec<ControlPoint>, InputError> {
+    let cp = t.require("point", "point name")?;
+    let cx = [t.require("x", "coordinate (m)")?, t.require("y", "coordinate (m)")?, t.require("z", "coordinate (m)")?];
+    let cs = [t.column("sx"), t.column("sy"), t.column("sz")];
+    let cr = t.require("role", "full|horizontal|vertical|check")?;
+    let mut out = Vec::with_capacity(t.rows.len());
+    let mut seen: HashMap<String, u64> = HashMap::new();
+    for (line, f) in &t.rows {
+        let line = *line;
+        let name = t.name(line, f, cp)?;
+        if let Some(first) = seen.insert(name.clone(), line) {
+            return Err(t.field_error(line, cp, format!("point `{name}` is already defined on line {first}")));
+        }
+        let role = match f[cr].to_ascii_lowercase().as_str() {
+            "full" => ControlRole::Full,
+            "horizontal" => ControlRole::Horizontal,
+            "vertical" => ControlRole::Vertical,
+            "check" => ControlRole::Check,
+            other => {
+                return Err(t.field_error(line, cr, format!("expected one of full|horizontal|vertical|check, found `{other}`")))
+            }
+        };
+        let mut p = Vec3::zeros();
+        let mut s = Vec3::repeat(f64::NAN);
+        let axes = role.constrained_axes();
+        for i in 0..3 {
+            p[i] = t.number(line, f, cx[i])?;
+            match t.sigma(line, f, cs[i])? {
+                Some(v) => s[i] = v,
+                None if axes[i] => {
+                    let column = ["sx", "sy", "sz"][i];
+                    return Err(InputError::Line {
+                        file: t.file.clone(),
+                        line,
+                        message: format!("column `{column}`: a {} control point needs a σ for this axis", role.name()),
+                    });
+                }
+                None => {}
+            }
+        }
+        out.push(ControlPoint { name, line, position_m: p, sigma_m: s, role });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Vec<ControlPoint>, InputError> {
+        parse_control(&Table::parse(Path::new("control.csv"), text.as_bytes()).unwrap())
+    }
+
+    #[test]
+    fn reads_roles_and_sigmas() {
+        let c = parse("point,x,y,z,sx,sy,sz,role\nv1,1,2,3,,,0.1,vertical\nc1,4,5,6,,,,check\nf,1,1,1,0.02,0.02,0.03,FULL\n")
+            .unwrap();
+        assert_eq!(c[0].role, ControlRole::Vertical);
+        assert_eq!(c[0].sigma_m[2], 0.1);
+        assert!(c[0].sigma_m[0].is_nan());
+        assert_eq!(c[1].role, ControlRole::Check);
+        assert_eq!(c[2].role, ControlRole::Full);
+        assert_eq!(ControlRole::Horizontal.constrained_axes(), [true, true, false]);
+    }
+
+    #[test]
+    fn rejects_bad_rows_with_position() {
+        let e = parse("point,x,y,z,sx,sy,sz,role\np,1,2,3,0.1,0.1,0.1,gcp\n").err().unwrap();
+        assert_eq!(
+            e.to_string(),
+            "control.csv:2: column `role`: expected one of full|horizontal|vertical|check, found `gcp`"
+        );
+        let e = parse("point,x,y,z,sx,sy,sz,role\np,1,2,3,0.1,,0.1,full\n").err().unwrap();
+        assert_eq!(e.to_string(), "control.csv:2: column `sy`: a full control point needs a σ for this axis");
+        let e = parse("point,x,y,z,sx,sy,sz,role\np,1,2,3,,,,check\np,1,2,3,,,,check\n").err().unwrap();
+        assert!(e.to_string().contains("already defined on line 2"));
+        assert!(parse("point,x,y,sx,sy,sz,role\n").is_err());
+    }
+}

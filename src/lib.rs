@@ -1,0 +1,7 @@
+//! isopipe: Integrated Sensor Orientation and direct georeferencing for aerial frame-camera
+//! blocks flown with a GNSS/INS (POS). See README.md for the architecture.
+
+pub mod adjust;
+pub mod geometry;
+pub mod io;
+pub mod sparse;
