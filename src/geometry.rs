@@ -116,8 +116,34 @@ pub fn skew(v: &Vec3) -> Mat3 {
 }
 
 /// Rotation vector (axis·angle) of a rotation matrix: the log map. Wrap-around free.
+/// Accurate near the identity (where `acos` of the trace loses half the digits) and near π.
 pub fn log_so3(r: &Mat3) -> Vec3 {
-    Rotation3::from_matrix_unchecked(*r).scaled_axis()
+    let s = vee(&(0.5 * (r - r.transpose())));
+    let sin_t = s.norm();
+    let cos_t = 0.5 * (r.trace() - 1.0);
+    let theta = sin_t.atan2(cos_t);
+    if theta < 1e-4 {
+        // θ/sinθ = 1 + θ²/6 + O(θ⁴)
+        return s * (1.0 + theta * theta / 6.0);
+    }
+    if theta < std::f64::consts::PI - 1e-3 {
+        return s * (theta / sin_t);
+    }
+    // Near π the antisymmetric part vanishes: take the axis from R + I = 2 n nᵀ + O(π − θ)
+    // and its sign from the antisymmetric part (symmetrised, so
+    // the O(π − θ) antisymmetric term does not tilt the axis).
+    let b = 0.5 * (r + r.transpose()) + Mat3::identity();
+    let mut best = 0;
+    for j in 1..3 {
+        if b.column(j).norm() > b.column(best).norm() {
+            best = j;
+        }
+    }
+    let mut n: Vec3 = b.column(best).normalize();
+    if n.dot(&s) < 0.0 {
+        n = -n;
+    }
+    n * theta
 }
 
 /// Rotation matrix of a rotation vector: the exp map.
@@ -609,6 +635,11 @@ mod tests {
             d[i] = 1e-6;
             let fd = (log_so3(&(exp_so3(&phi) * exp_so3(&d))) - log_so3(&(exp_so3(&phi) * exp_so3(&-d)))) / 2e-6;
             assert!((fd - jinv.column(i)).norm() < 1e-7);
+        }
+        // Accurate near the identity and near π.
+        for phi in [Vec3::new(1e-9, -2e-9, 3e-9), Vec3::new(0.0, 0.0, std::f64::consts::PI - 1e-5), Vec3::new(1.0, 2.0, -0.5).normalize() * 3.14159]
+        {
+            assert!((log_so3(&exp_so3(&phi)) - phi).norm() < 1e-12 * phi.norm().max(1.0) + 1e-15, "{phi:?}");
         }
         // Near 180° the log stays bounded: no wrap-around jump.
         let r = rotation_opk(&Vec3::new(0.0, 0.0, 181f64.to_radians()));

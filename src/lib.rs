@@ -2,6 +2,7 @@
 //! blocks flown with a GNSS/INS (POS). See README.md for the architecture.
 
 pub mod adjust;
+pub mod block;
 pub mod geometry;
 pub mod io;
 pub mod sparse;
