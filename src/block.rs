@@ -89,12 +89,20 @@ impl Block {
                 name: r.image.clone(),
                 pos_m: r.position_m,
                 body_to_ground: r.body_to_ground,
-                sigma_pos_m: r.sigma_position_m.unwrap_or(Vec3::repeat(sig.pos_position_m)),
-                sigma_att_rad: r.sigma_attitude_arcsec.unwrap_or(sig.pos_attitude_arcsec) / ARCSEC_PER_RAD,
+                sigma_pos_m: r
+                    .sigma_position_m
+                    .unwrap_or(Vec3::repeat(sig.pos_position_m)),
+                sigma_att_rad: r.sigma_attitude_arcsec.unwrap_or(sig.pos_attitude_arcsec)
+                    / ARCSEC_PER_RAD,
             })
             .collect();
-        let image_index: HashMap<&str, usize> = images.iter().enumerate().map(|(i, im)| (im.name.as_str(), i)).collect();
-        let control_index: HashMap<&str, &ControlPoint> = control.iter().map(|c| (c.name.as_str(), c)).collect();
+        let image_index: HashMap<&str, usize> = images
+            .iter()
+            .enumerate()
+            .map(|(i, im)| (im.name.as_str(), i))
+            .collect();
+        let control_index: HashMap<&str, &ControlPoint> =
+            control.iter().map(|c| (c.name.as_str(), c)).collect();
 
         let mut point_index: HashMap<String, usize> = HashMap::new();
         let mut points: Vec<BlockPoint> = Vec::new();
@@ -104,7 +112,10 @@ impl Block {
             let Some(&image) = image_index.get(o.image.as_str()) else {
                 return Err(InputError::File {
                     file: o.source.clone().into(),
-                    message: format!("observation of point `{}` in image `{}`, which has no POS record", o.point, o.image),
+                    message: format!(
+                        "observation of point `{}` in image `{}`, which has no POS record",
+                        o.point, o.image
+                    ),
                 });
             };
             if !camera.contains_pixel(o.col_px, o.row_px) {
@@ -117,20 +128,36 @@ impl Block {
                 });
             }
             let point = *point_index.entry(o.point.clone()).or_insert_with(|| {
-                points.push(BlockPoint { name: o.point.clone(), control: control_index.get(o.point.as_str()).map(|c| (*c).clone()) });
+                points.push(BlockPoint {
+                    name: o.point.clone(),
+                    control: control_index.get(o.point.as_str()).map(|c| (*c).clone()),
+                });
                 points.len() - 1
             });
             if let Some(first) = seen.insert((image, point), &o.source) {
                 return Err(InputError::File {
                     file: o.source.clone().into(),
-                    message: format!("point `{}` is measured twice in image `{}` (first at {first})", o.point, o.image),
+                    message: format!(
+                        "point `{}` is measured twice in image `{}` (first at {first})",
+                        o.point, o.image
+                    ),
                 });
             }
-            obs.push(BlockObservation { image, point, col_px: o.col_px, row_px: o.row_px, sigma_px: o.sigma_px.unwrap_or(sig.image_px) });
+            obs.push(BlockObservation {
+                image,
+                point,
+                col_px: o.col_px,
+                row_px: o.row_px,
+                sigma_px: o.sigma_px.unwrap_or(sig.image_px),
+            });
         }
         for c in control {
             if !point_index.contains_key(&c.name) {
-                report.warnings.push(format!("control point `{}` ({}) is not measured in any image", c.name, c.role.name()));
+                report.warnings.push(format!(
+                    "control point `{}` ({}) is not measured in any image",
+                    c.name,
+                    c.role.name()
+                ));
             }
         }
         // Drop points with fewer than two rays unless full control fixes them.
@@ -141,7 +168,9 @@ impl Block {
         let keep: Vec<bool> = points
             .iter()
             .zip(&count)
-            .map(|(p, &n)| n >= 2 || matches!(&p.control, Some(c) if c.role == ControlRole::Full && n >= 1))
+            .map(|(p, &n)| {
+                n >= 2 || matches!(&p.control, Some(c) if c.role == ControlRole::Full && n >= 1)
+            })
             .collect();
         let mut remap = vec![usize::MAX; points.len()];
         let mut kept = Vec::new();
@@ -160,7 +189,10 @@ impl Block {
             }
         }
         if report.dropped_points > 0 {
-            report.warnings.push(format!("{} point(s) seen in fewer than 2 images were dropped", report.dropped_points));
+            report.warnings.push(format!(
+                "{} point(s) seen in fewer than 2 images were dropped",
+                report.dropped_points
+            ));
         }
         let obs: Vec<BlockObservation> = obs
             .into_iter()
@@ -183,7 +215,16 @@ impl Block {
                 report.images_without_observations.join(", ")
             ));
         }
-        Ok((Block { camera, images, points: kept, observations: obs, frame: pos.frame }, report))
+        Ok((
+            Block {
+                camera,
+                images,
+                points: kept,
+                observations: obs,
+                frame: pos.frame,
+            },
+            report,
+        ))
     }
 
     pub fn observations_per_point(&self) -> Vec<Vec<usize>> {

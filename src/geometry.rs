@@ -182,14 +182,25 @@ pub struct CameraPose {
 impl CameraPose {
     /// Direct georeferencing of one exposure (paper Eq. 2 and 3 solved for the EOP):
     /// `R_c^G = R_b^G · R_c^b`, `X_o = X_pos − R_c^G · P`.
-    pub fn from_pos(pos_m: &Vec3, body_to_ground: &Mat3, lever_arm_m: &Vec3, cam_to_body: &Mat3) -> Self {
+    pub fn from_pos(
+        pos_m: &Vec3,
+        body_to_ground: &Mat3,
+        lever_arm_m: &Vec3,
+        cam_to_body: &Mat3,
+    ) -> Self {
         let cam_to_ground = body_to_ground * cam_to_body;
-        Self { center_m: pos_m - cam_to_ground * lever_arm_m, cam_to_ground }
+        Self {
+            center_m: pos_m - cam_to_ground * lever_arm_m,
+            cam_to_ground,
+        }
     }
 
     /// The POS position and attitude this pose implies for given mounting parameters.
     pub fn to_pos(&self, lever_arm_m: &Vec3, cam_to_body: &Mat3) -> (Vec3, Mat3) {
-        (self.center_m + self.cam_to_ground * lever_arm_m, self.cam_to_ground * cam_to_body.transpose())
+        (
+            self.center_m + self.cam_to_ground * lever_arm_m,
+            self.cam_to_ground * cam_to_body.transpose(),
+        )
     }
 }
 
@@ -246,7 +257,15 @@ impl Camera {
 
     /// Pixel `(col,row)` to photo coordinates (mm, principal point at the origin).
     pub fn photo_from_pixel(&self, col: f64, row: f64) -> (f64, f64) {
-        photo_from_pixel(self.width_px, self.height_px, self.pixel_size_mm, self.xp_mm, self.yp_mm, col, row)
+        photo_from_pixel(
+            self.width_px,
+            self.height_px,
+            self.pixel_size_mm,
+            self.xp_mm,
+            self.yp_mm,
+            col,
+            row,
+        )
     }
 
     /// Photo coordinates (mm) to pixel `(col,row)`.
@@ -311,8 +330,19 @@ impl Camera {
 
 /// Pixel to photo coordinates with explicit parameters (used by the adjustment, where xp, yp
 /// are unknowns).
-pub fn photo_from_pixel(w: u32, h: u32, ps: f64, xp: f64, yp: f64, col: f64, row: f64) -> (f64, f64) {
-    ((col - w as f64 / 2.0) * ps - xp, (h as f64 / 2.0 - row) * ps - yp)
+pub fn photo_from_pixel(
+    w: u32,
+    h: u32,
+    ps: f64,
+    xp: f64,
+    yp: f64,
+    col: f64,
+    row: f64,
+) -> (f64, f64) {
+    (
+        (col - w as f64 / 2.0) * ps - xp,
+        (h as f64 / 2.0 - row) * ps - yp,
+    )
 }
 
 /// Brown–Conrady distortion for IOP vector `[c, xp, yp, k1, k2, k3, p1, p2]` at photo
@@ -339,8 +369,20 @@ pub fn distortion_derivatives(iop: &[f64; 8], x: f64, y: f64) -> ([[f64; 2]; 2],
     let dydx = y * dradial_dr2 * 2.0 * x + 2.0 * p1 * y + p2 * 2.0 * x;
     let dydy = radial + y * dradial_dr2 * 2.0 * y + 2.0 * p1 * x + p2 * 6.0 * y;
     let d_coef = [
-        [x * r2, x * r2 * r2, x * r2 * r2 * r2, r2 + 2.0 * x * x, 2.0 * x * y],
-        [y * r2, y * r2 * r2, y * r2 * r2 * r2, 2.0 * x * y, r2 + 2.0 * y * y],
+        [
+            x * r2,
+            x * r2 * r2,
+            x * r2 * r2 * r2,
+            r2 + 2.0 * x * x,
+            2.0 * x * y,
+        ],
+        [
+            y * r2,
+            y * r2 * r2,
+            y * r2 * r2 * r2,
+            2.0 * x * y,
+            r2 + 2.0 * y * y,
+        ],
     ];
     ([[dxdx, dxdy], [dydx, dydy]], d_coef)
 }
@@ -355,7 +397,11 @@ pub fn ecef_from_geodetic(lat: f64, lon: f64, h: f64) -> Vec3 {
     let (slat, clat) = lat.sin_cos();
     let (slon, clon) = lon.sin_cos();
     let n = WGS84_A / (1.0 - e2 * slat * slat).sqrt();
-    Vec3::new((n + h) * clat * clon, (n + h) * clat * slon, (n * (1.0 - e2) + h) * slat)
+    Vec3::new(
+        (n + h) * clat * clon,
+        (n + h) * clat * slon,
+        (n * (1.0 - e2) + h) * slat,
+    )
 }
 
 /// ECEF to geodetic (Bowring's iteration, converged to well below a millimetre).
@@ -453,10 +499,18 @@ mod tests {
             [0.543838142482326, 0.823172944645501, -0.163175911166535],
             [-0.204874128702862, 0.318795777597168, 0.925416578398323],
         ];
-        let r = rotation_opk(&Vec3::new(10f64.to_radians(), 20f64.to_radians(), 30f64.to_radians()));
+        let r = rotation_opk(&Vec3::new(
+            10f64.to_radians(),
+            20f64.to_radians(),
+            30f64.to_radians(),
+        ));
         for i in 0..3 {
             for j in 0..3 {
-                assert!(close(r[(i, j)], expected[i][j], 1e-12), "R[{i}{j}] = {}", r[(i, j)]);
+                assert!(
+                    close(r[(i, j)], expected[i][j], 1e-12),
+                    "R[{i}{j}] = {}",
+                    r[(i, j)]
+                );
             }
         }
     }
@@ -471,10 +525,19 @@ mod tests {
     #[test]
     fn rph_heading_east_points_body_x_to_east() {
         let r = rotation_rph(0.0, 0.0, 90f64.to_radians());
-        assert!((r * Vec3::x() - Vec3::x()).norm() < 1e-12, "forward is east");
-        assert!((r * Vec3::z() + Vec3::z()).norm() < 1e-12, "body down is ground down");
+        assert!(
+            (r * Vec3::x() - Vec3::x()).norm() < 1e-12,
+            "forward is east"
+        );
+        assert!(
+            (r * Vec3::z() + Vec3::z()).norm() < 1e-12,
+            "body down is ground down"
+        );
         let r0 = rotation_rph(0.0, 0.0, 0.0);
-        assert!((r0 * Vec3::x() - Vec3::y()).norm() < 1e-12, "heading 0 flies north");
+        assert!(
+            (r0 * Vec3::x() - Vec3::y()).norm() < 1e-12,
+            "heading 0 flies north"
+        );
         // Positive pitch raises the nose.
         let rp = rotation_rph(0.0, 10f64.to_radians(), 0.0);
         assert!((rp * Vec3::x())[2] > 0.0);
@@ -482,9 +545,17 @@ mod tests {
 
     #[test]
     fn wrap_helpers() {
-        assert!(close(wrap_pi(3.0 * std::f64::consts::PI), std::f64::consts::PI, 1e-12));
+        assert!(close(
+            wrap_pi(3.0 * std::f64::consts::PI),
+            std::f64::consts::PI,
+            1e-12
+        ));
         assert!(close(wrap_pi(-0.1), -0.1, 1e-15));
-        assert!(close(wrap_two_pi(-0.1), 2.0 * std::f64::consts::PI - 0.1, 1e-12));
+        assert!(close(
+            wrap_two_pi(-0.1),
+            2.0 * std::f64::consts::PI - 0.1,
+            1e-12
+        ));
     }
 
     proptest! {
@@ -571,12 +642,19 @@ mod tests {
         // pyproj Transformer EPSG:4979 -> EPSG:4978 for (lat 50.8225, lon -0.1372, h 45.0),
         // computed independently.
         let p = ecef_from_geodetic(50.8225f64.to_radians(), (-0.1372f64).to_radians(), 45.0);
-        assert!((p - Vec3::new(4_037_373.973_164, -9_667.880_821, 4_921_129.024_975)).norm() < 1e-3, "{p:?}");
+        assert!(
+            (p - Vec3::new(4_037_373.973_164, -9_667.880_821, 4_921_129.024_975)).norm() < 1e-3,
+            "{p:?}"
+        );
     }
 
     #[test]
     fn enu_axes_point_east_and_north() {
-        let f = EnuFrame { origin_lat_deg: 10.0, origin_lon_deg: 20.0, origin_h_m: 0.0 };
+        let f = EnuFrame {
+            origin_lat_deg: 10.0,
+            origin_lon_deg: 20.0,
+            origin_h_m: 0.0,
+        };
         let e = f.enu_from_geodetic(10.0, 20.001, 0.0);
         assert!(e[0] > 100.0 && e[1].abs() < 0.01, "{e:?}");
         let n = f.enu_from_geodetic(10.001, 20.0, 0.0);
@@ -620,8 +698,16 @@ mod tests {
             let mut im = iop;
             im[3 + k] -= step;
             let (a, b) = (distortion(&ip, x, y), distortion(&im, x, y));
-            assert!(close((a.0 - b.0) / (2.0 * step), dcoef[0][k], 1e-6 * dcoef[0][k].abs().max(1.0)));
-            assert!(close((a.1 - b.1) / (2.0 * step), dcoef[1][k], 1e-6 * dcoef[1][k].abs().max(1.0)));
+            assert!(close(
+                (a.0 - b.0) / (2.0 * step),
+                dcoef[0][k],
+                1e-6 * dcoef[0][k].abs().max(1.0)
+            ));
+            assert!(close(
+                (a.1 - b.1) / (2.0 * step),
+                dcoef[1][k],
+                1e-6 * dcoef[1][k].abs().max(1.0)
+            ));
         }
     }
 
@@ -633,13 +719,21 @@ mod tests {
         for i in 0..3 {
             let mut d = Vec3::zeros();
             d[i] = 1e-6;
-            let fd = (log_so3(&(exp_so3(&phi) * exp_so3(&d))) - log_so3(&(exp_so3(&phi) * exp_so3(&-d)))) / 2e-6;
+            let fd = (log_so3(&(exp_so3(&phi) * exp_so3(&d)))
+                - log_so3(&(exp_so3(&phi) * exp_so3(&-d))))
+                / 2e-6;
             assert!((fd - jinv.column(i)).norm() < 1e-7);
         }
         // Accurate near the identity and near π.
-        for phi in [Vec3::new(1e-9, -2e-9, 3e-9), Vec3::new(0.0, 0.0, std::f64::consts::PI - 1e-5), Vec3::new(1.0, 2.0, -0.5).normalize() * 3.14159]
-        {
-            assert!((log_so3(&exp_so3(&phi)) - phi).norm() < 1e-12 * phi.norm().max(1.0) + 1e-15, "{phi:?}");
+        for phi in [
+            Vec3::new(1e-9, -2e-9, 3e-9),
+            Vec3::new(0.0, 0.0, std::f64::consts::PI - 1e-5),
+            Vec3::new(1.0, 2.0, -0.5).normalize() * 3.14159,
+        ] {
+            assert!(
+                (log_so3(&exp_so3(&phi)) - phi).norm() < 1e-12 * phi.norm().max(1.0) + 1e-15,
+                "{phi:?}"
+            );
         }
         // Near 180° the log stays bounded: no wrap-around jump.
         let r = rotation_opk(&Vec3::new(0.0, 0.0, 181f64.to_radians()));
@@ -649,7 +743,11 @@ mod tests {
     #[test]
     fn pose_from_pos_round_trip() {
         let la = Vec3::new(0.5, 0.5, 1.0);
-        let bs = rotation_opk(&Vec3::new(0.5f64.to_radians(), 0.5f64.to_radians(), 181f64.to_radians()));
+        let bs = rotation_opk(&Vec3::new(
+            0.5f64.to_radians(),
+            0.5f64.to_radians(),
+            181f64.to_radians(),
+        ));
         let rb = rotation_opk(&Vec3::new(0.01, -0.02, 1.2));
         let xpos = Vec3::new(100.0, 200.0, 550.0);
         let pose = CameraPose::from_pos(&xpos, &rb, &la, &bs);

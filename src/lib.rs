@@ -3,6 +3,10 @@
 
 pub mod adjust;
 pub mod block;
+pub mod config;
+pub mod dg;
 pub mod geometry;
 pub mod io;
+pub mod simulate;
 pub mod sparse;
+pub mod stages;

@@ -6,8 +6,8 @@
 //! numeric factorisation afterwards reuses it.
 
 use faer::linalg::solvers::Solve;
-use faer::sparse::linalg::LltError;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::linalg::LltError;
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
 use faer::{MatMut, Side};
 
@@ -56,9 +56,9 @@ impl SparseCholesky {
         let mat = SparseColMatRef::new(self.pattern.as_ref(), values);
         match Llt::try_new_with_symbolic(self.symbolic.clone(), mat, Side::Lower) {
             Ok(llt) => Ok(CholeskyFactor { llt, n: self.dim() }),
-            Err(LltError::Numeric(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot {
-                index,
-            })) => Err(FactorError::NotPositiveDefinite { index: Some(index) }),
+            Err(LltError::Numeric(
+                faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index },
+            )) => Err(FactorError::NotPositiveDefinite { index: Some(index) }),
             Err(e) => Err(FactorError::Other(format!("{e:?}"))),
         }
     }

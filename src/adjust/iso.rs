@@ -1,0 +1,1000 @@
+//! The ISO driver: initial values by direct georeferencing, a determinability check before
+//! iterating, Levenberg–Marquardt with an optional Huber loss, Baarda data snooping on the image
+//! observations, and the full statistics of the result.
+
+use std::collections::HashSet;
+use std::time::Instant;
+
+use nalgebra::DMatrix;
+use serde::Serialize;
+
+use super::lsq::{Linearization, Params, Problem, SolveError, Solver, SolverOptions};
+use super::model::{IsoProblem, Method, ModelOptions, ResidualKind};
+use crate::block::Block;
+use crate::dg;
+use crate::geometry::{opk_from_rotation, wrap_two_pi, Vec3, ARCSEC_PER_RAD, IOP_NAMES};
+
+#[derive(Clone, Debug)]
+pub struct IsoOptions {
+    pub model: ModelOptions,
+    pub max_iterations: usize,
+    /// Huber threshold (in σ) for the first solve; `None` = plain least squares throughout.
+    pub huber_sigma: Option<f64>,
+    /// Critical value of Baarda's w-test for rejecting image observations; `None` = off.
+    pub snooping_critical: Option<f64>,
+    pub max_snooping_rounds: usize,
+    /// Dense covariance of the reduced parameters is computed up to this dimension; above it
+    /// only the mounting/IOP blocks and check points are recovered.
+    pub dense_covariance_max_dim: usize,
+    /// Tie points whose rays meet at less than this angle (deg) are left out.
+    pub min_intersection_deg: f64,
+    /// Scale covariances with the a-priori σ0 = 1 instead of σ̂0 (planning on noise-free data).
+    pub apriori_sigma0: bool,
+    pub verbose: bool,
+}
+
+impl IsoOptions {
+    pub fn new(model: ModelOptions) -> Self {
+        Self {
+            model,
+            max_iterations: 50,
+            huber_sigma: Some(3.0),
+            snooping_critical: Some(3.29),
+            max_snooping_rounds: 10,
+            dense_covariance_max_dim: 2500,
+            min_intersection_deg: 2.0,
+            apriori_sigma0: false,
+            verbose: false,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum IsoError {
+    #[error("the adjustment is not determined:\n{}", .0.join("\n"))]
+    NotDetermined(Vec<String>),
+    #[error("point `{0}` is not determined: it is seen in fewer than 2 images and not controlled")]
+    PointNotDetermined(String),
+    #[error("the adjustment diverged: {0}")]
+    Diverged(String),
+    #[error("the block has no image observations")]
+    Empty,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Rejected {
+    pub image: String,
+    pub point: String,
+    pub residual_px: [f64; 2],
+    /// Baarda's normalised residual (the larger of x and y).
+    pub w: f64,
+    pub round: usize,
+    pub reason: String,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ImageResult {
+    pub image: String,
+    /// Perspective centre (m) and ω, φ, κ (deg) of `R_c^G`.
+    pub center_m: [f64; 3],
+    pub opk_deg: [f64; 3],
+    /// σ of the image unknowns: EOP (Method 1) or POS (Method 2); m and arcsec.
+    pub sigma_position_m: Option<[f64; 3]>,
+    pub sigma_attitude_arcsec: Option<[f64; 3]>,
+    /// Adjusted POS position (m) and attitude ω, φ, κ of `R_b^G` (deg).
+    pub pos_m: [f64; 3],
+    pub pos_opk_deg: [f64; 3],
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct PointResult {
+    pub point: String,
+    pub role: String,
+    pub position_m: [f64; 3],
+    pub sigma_m: Option<[f64; 3]>,
+    pub rays: usize,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct GroupStats {
+    pub group: String,
+    pub count: usize,
+    /// RMS of the residuals per component, in the group's unit.
+    pub rms: Vec<f64>,
+    pub unit: String,
+    /// Sum of the redundancy numbers of the group (when computed).
+    pub redundancy: Option<f64>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Correlation {
+    pub a: String,
+    pub b: String,
+    pub r: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct IsoResult {
+    pub method: Method,
+    pub sigma0: f64,
+    /// σ̂0 in mm of image space (σ̂0 × a-priori image σ), as in the paper's Table 1.
+    pub sigma0_mm: f64,
+    pub dof: usize,
+    pub observations: usize,
+    pub unknowns: usize,
+    pub chi2: f64,
+    pub chi2_lower: f64,
+    pub chi2_upper: f64,
+    pub chi2_pass: bool,
+    pub lever_arm_m: [f64; 3],
+    pub lever_arm_sigma_m: Option<[f64; 3]>,
+    pub boresight_deg: [f64; 3],
+    pub boresight_sigma_arcsec: Option<[f64; 3]>,
+    pub iop: Vec<(String, f64, Option<f64>)>,
+    /// Names and correlation matrix of mounting parameters and IOP.
+    pub calibration_names: Vec<String>,
+    pub calibration_correlation: Vec<Vec<f64>>,
+    pub mean_abs_correlation: Option<f64>,
+    pub largest_correlations: Vec<Correlation>,
+    pub images: Vec<ImageResult>,
+    pub points: Vec<PointResult>,
+    pub groups: Vec<GroupStats>,
+    pub rejected: Vec<Rejected>,
+    pub warnings: Vec<String>,
+    pub iterations: usize,
+    pub termination: String,
+    pub solve_ms: f64,
+    pub ms_per_iteration: f64,
+}
+
+/// Quantile of χ²(dof) by the Wilson–Hilferty approximation (relative error < 1e-3 for
+/// dof ≥ 10, far below that for the thousands of degrees of freedom of a block).
+pub fn chi2_quantile(dof: f64, z: f64) -> f64 {
+    let a = 2.0 / (9.0 * dof);
+    dof * (1.0 - a + z * a.sqrt()).powi(3)
+}
+
+/// Runs ISO on a block.
+pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> {
+    if block.observations.is_empty() {
+        return Err(IsoError::Empty);
+    }
+    let t0 = Instant::now();
+    let mut warnings = Vec::new();
+    // Initial points by DG with the initial mounting parameters.
+    let poses = dg::poses_from_pos(block, &opts.model.lever_arm_m, &opts.model.boresight_rad);
+    let dgp = dg::intersect_all(block, &block.camera, &poses);
+    let mut work = block.clone();
+    let mut initial: Vec<Vec3> = Vec::new();
+    let mut keep = vec![true; block.points.len()];
+    let per_point = block.observations_per_point();
+    let mut weak = 0;
+    for (p, pt) in block.points.iter().enumerate() {
+        // A tie point whose rays meet at less than `min_intersection_deg` has no depth: it would
+        // only slide along its rays, so it is left out.
+        let strong = |x: &Vec3| {
+            let dirs: Vec<Vec3> = per_point[p]
+                .iter()
+                .map(|&k| (x - poses[block.observations[k].image].center_m).normalize())
+                .collect();
+            let cos_min = opts.min_intersection_deg.to_radians().cos();
+            dirs.iter()
+                .enumerate()
+                .any(|(a, ua)| dirs[a + 1..].iter().any(|ub| ua.dot(ub) < cos_min))
+        };
+        match (&dgp[p], &pt.control) {
+            (Some(d), c) if c.is_some() || strong(&Vec3::from(d.position_m)) => {
+                initial.push(Vec3::from(d.position_m))
+            }
+            (Some(_), _) => {
+                weak += 1;
+                keep[p] = false;
+            }
+            (None, Some(c)) if c.role == crate::io::control::ControlRole::Full => {
+                initial.push(c.position_m)
+            }
+            _ => keep[p] = false,
+        }
+    }
+    if weak > 0 {
+        warnings.push(format!(
+            "{weak} tie point(s) with rays meeting at less than {}° were left out",
+            opts.min_intersection_deg
+        ));
+    }
+    if keep.iter().any(|k| !k) {
+        let n = keep.iter().filter(|k| !**k).count() - weak;
+        if n > 0 {
+            warnings.push(format!("{n} point(s) could not be intersected from the POS (parallel rays) and were left out"));
+        }
+        work = filter_points(block, &keep);
+    }
+    let mut rejected: Vec<Rejected> = Vec::new();
+    let mut x: Option<Params> = None;
+    let mut round = 0;
+    let mut total_iters = 0;
+    let mut iter_ms = Vec::new();
+    let mut termination = String::new();
+    loop {
+        let prob = IsoProblem::new(&work, opts.model.clone());
+        let mut solver = Solver::new(&prob).map_err(|e| map_solve_error(&prob, e))?;
+        let mut xx = match &x {
+            None => prob.initial_params(&initial),
+            Some(prev) => carry_params(&prob, prev, &initial),
+        };
+        if round == 0 {
+            check_determinability(&prob, &mut solver, &xx)?;
+        }
+        let robust = if round == 0 { opts.huber_sigma } else { None };
+        let passes: &[Option<f64>] = if robust.is_some() {
+            &[robust, None]
+        } else {
+            &[None]
+        };
+        for &h in passes {
+            let sopts = SolverOptions {
+                max_iterations: opts.max_iterations,
+                huber: h,
+                verbose: opts.verbose,
+                ..Default::default()
+            };
+            let summary = solver
+                .solve(&mut xx, &sopts)
+                .map_err(|e| map_solve_error(&prob, e))?;
+            total_iters += summary.iterations.len();
+            iter_ms.extend(summary.iterations.iter().map(|i| i.iter_ms));
+            termination = summary.termination.clone();
+            if !summary.final_cost.is_finite() {
+                return Err(IsoError::Diverged("non-finite cost".into()));
+            }
+            if !summary.converged {
+                warnings.push(format!(
+                    "{} (round {round}): {}",
+                    prob.opts.method.key(),
+                    summary.termination
+                ));
+            }
+        }
+        let lin = solver
+            .linearize(&xx, None)
+            .map_err(|e| map_solve_error(&prob, e))?;
+        // Baarda data snooping on image observations.
+        let crit = match opts.snooping_critical {
+            Some(c) if round < opts.max_snooping_rounds => c,
+            _ => {
+                return Ok(finish(
+                    &prob,
+                    &solver,
+                    &lin,
+                    &xx,
+                    opts,
+                    warnings,
+                    rejected,
+                    total_iters,
+                    termination,
+                    t0,
+                    &iter_ms,
+                ));
+            }
+        };
+        let w = normalized_image_residuals(&prob, &solver, &lin, &xx, opts);
+        let wmax = w.iter().map(|(_, w, _)| *w).fold(0.0, f64::max);
+        if wmax <= crit {
+            return Ok(finish(
+                &prob,
+                &solver,
+                &lin,
+                &xx,
+                opts,
+                warnings,
+                rejected,
+                total_iters,
+                termination,
+                t0,
+                &iter_ms,
+            ));
+        }
+        // Reject the observations above the critical value that are also within a factor 2 of
+        // the largest: the largest is the most likely blunder, and well-separated groups of
+        // blunders go in one round.
+        let mut drop = HashSet::new();
+        for (k, wk, res) in &w {
+            if *wk > crit && *wk > 0.5 * wmax {
+                let o = &work.observations[*k];
+                rejected.push(Rejected {
+                    image: work.images[o.image].name.clone(),
+                    point: work.points[o.point].name.clone(),
+                    residual_px: *res,
+                    w: *wk,
+                    round,
+                    reason: format!(
+                        "normalised residual {wk:.2} > critical value {crit:.2} (Baarda w-test)"
+                    ),
+                });
+                drop.insert(*k);
+            }
+        }
+        let prev_points: Vec<Vec3> = prob.point_block.iter().map(|&b| xx.vec3(b)).collect();
+        let next = remove_observations(&work, &drop);
+        // Carry the solution over (points may drop out).
+        let (next_block, kept_points) = next;
+        initial = kept_points.iter().map(|&p| prev_points[p]).collect();
+        x = Some(xx.clone());
+        work = next_block;
+        round += 1;
+    }
+}
+
+/// Builds start values for a problem from a previous solution with the same image/mounting
+/// layout, points from `points_m`.
+/// Non-point blocks come first in the layout, so they carry over as long as the same images
+/// are adjusted; otherwise the start is the POS again.
+fn carry_params(prob: &IsoProblem, prev: &Params, points_m: &[Vec3]) -> Params {
+    let mut x = prob.initial_params(points_m);
+    let n_non_point = prob
+        .point_block
+        .first()
+        .copied()
+        .unwrap_or(x.offsets.len() - 1);
+    if x.offsets[n_non_point] <= prev.values.len()
+        && prev.offsets.get(n_non_point) == Some(&x.offsets[n_non_point])
+    {
+        let end = x.offsets[n_non_point];
+        x.values[..end].copy_from_slice(&prev.values[..end]);
+    }
+    x
+}
+
+fn filter_points(block: &Block, keep: &[bool]) -> Block {
+    let mut remap = vec![usize::MAX; block.points.len()];
+    let mut b = block.clone();
+    b.points.clear();
+    for (i, p) in block.points.iter().enumerate() {
+        if keep[i] {
+            remap[i] = b.points.len();
+            b.points.push(p.clone());
+        }
+    }
+    b.observations = block
+        .observations
+        .iter()
+        .filter(|o| keep[o.point])
+        .map(|o| {
+            let mut o = o.clone();
+            o.point = remap[o.point];
+            o
+        })
+        .collect();
+    b
+}
+
+/// Removes observations; points left with fewer than two rays (and not full control) go too.
+/// Returns the new block and the old indices of the kept points.
+fn remove_observations(block: &Block, drop: &HashSet<usize>) -> (Block, Vec<usize>) {
+    let mut b = block.clone();
+    b.observations = block
+        .observations
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| !drop.contains(k))
+        .map(|(_, o)| o.clone())
+        .collect();
+    let mut count = vec![0; block.points.len()];
+    for o in &b.observations {
+        count[o.point] += 1;
+    }
+    let keep: Vec<bool> = block
+        .points
+        .iter()
+        .zip(&count)
+        .map(|(p, &n)| n >= 2 || (n >= 1 && matches!(&p.control, Some(c) if c.role == crate::io::control::ControlRole::Full)))
+        .collect();
+    let kept: Vec<usize> = (0..block.points.len()).filter(|&p| keep[p]).collect();
+    (filter_points(&b, &keep), kept)
+}
+
+fn map_solve_error(prob: &IsoProblem, e: SolveError) -> IsoError {
+    match e {
+        SolveError::SingularPoint { block } => {
+            let p = prob.point_block.iter().position(|&b| b == block);
+            IsoError::PointNotDetermined(
+                p.map(|p| prob.block.points[p].name.clone())
+                    .unwrap_or_default(),
+            )
+        }
+        SolveError::SingularReduced { column } => IsoError::NotDetermined(vec![format!(
+            "the normal matrix is singular{}",
+            column
+                .map(|c| format!(" (factorisation broke down at reduced column {c})"))
+                .unwrap_or_default()
+        )]),
+        e => IsoError::Diverged(e.to_string()),
+    }
+}
+
+/// Before iterating: names the parameters the data cannot determine. Uses the eigenvectors of
+/// the Jacobi-scaled reduced normal matrix for blocks small enough for a dense analysis, and
+/// a sparse factorisation attempt above that.
+fn check_determinability(
+    prob: &IsoProblem,
+    solver: &mut Solver<IsoProblem>,
+    x: &Params,
+) -> Result<(), IsoError> {
+    let values = solver
+        .normal_values(x)
+        .map_err(|e| map_solve_error(prob, e))?;
+    let n = solver.reduced_dim();
+    if n > 2500 {
+        return match solver.linearize(x, None) {
+            Ok(_) => Ok(()),
+            Err(SolveError::SingularReduced { .. }) => {
+                Err(IsoError::NotDetermined(vec!["the reduced normal matrix is singular: fix mounting or IOP parameters, or add control".into()]))
+            }
+            Err(e) => Err(map_solve_error(prob, e)),
+        };
+    }
+    let m = solver.dense_reduced(&values);
+    let mut problems = Vec::new();
+    let mut scale = vec![0.0; n];
+    for i in 0..n {
+        let d = m[(i, i)];
+        if d <= 1e-300 {
+            let (b, c) = solver.block_of_reduced_column(i);
+            problems.push(format!(
+                "{} is not determined (no observation depends on it): {}",
+                prob.param_name(b, c),
+                prob.param_hint(b, c)
+            ));
+        }
+        scale[i] = if d > 1e-300 { 1.0 / d.sqrt() } else { 0.0 };
+    }
+    if !problems.is_empty() {
+        return Err(IsoError::NotDetermined(problems));
+    }
+    let scaled = DMatrix::from_fn(n, n, |i, j| m[(i, j)] * scale[i] * scale[j]);
+    let eig = scaled.symmetric_eigen();
+    let max = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
+    if std::env::var_os("ISOPIPE_DEBUG_RANK").is_some() {
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|a, b| eig.eigenvalues[*a].total_cmp(&eig.eigenvalues[*b]));
+        for &k in order.iter().take(4) {
+            let v = eig.eigenvectors.column(k);
+            let mut comps: Vec<(usize, f64)> = (0..n).map(|i| (i, v[i])).collect();
+            comps.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
+            let names: Vec<String> = comps
+                .iter()
+                .take(6)
+                .map(|(i, c)| {
+                    let (b, cc) = solver.block_of_reduced_column(*i);
+                    format!("{}={c:.2}", prob.param_name(b, cc))
+                })
+                .collect();
+            eprintln!(
+                "eigenvalue/max {:.3e}: {}",
+                eig.eigenvalues[k] / max,
+                names.join(" ")
+            );
+        }
+    }
+    let mut named = HashSet::new();
+    for (k, &ev) in eig.eigenvalues.iter().enumerate() {
+        if ev < 1e-10 * max {
+            let v = eig.eigenvectors.column(k);
+            let mut comps: Vec<(usize, f64)> = (0..n)
+                .map(|i| (i, v[i].abs()))
+                .filter(|(_, a)| *a > 0.2)
+                .collect();
+            comps.sort_by(|a, b| b.1.total_cmp(&a.1));
+            let names: Vec<String> = comps
+                .iter()
+                .take(4)
+                .map(|(i, _)| {
+                    let (b, c) = solver.block_of_reduced_column(*i);
+                    prob.param_name(b, c)
+                })
+                .collect();
+            let (b, c) = solver.block_of_reduced_column(comps.first().map(|c| c.0).unwrap_or(0));
+            let msg = format!(
+                "{} is not determined{}: {}",
+                names[0],
+                if names.len() > 1 {
+                    format!(" (it trades off against {})", names[1..].join(", "))
+                } else {
+                    String::new()
+                },
+                prob.param_hint(b, c)
+            );
+            if named.insert(names[0].clone()) {
+                problems.push(msg);
+            }
+        }
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(IsoError::NotDetermined(problems))
+    }
+}
+
+/// Covariance columns of the reduced parameters: dense when small, on demand otherwise.
+struct Cov<'a> {
+    dense: Option<DMatrix<f64>>,
+    lin: &'a Linearization,
+    n: usize,
+}
+
+impl<'a> Cov<'a> {
+    fn new(lin: &'a Linearization, n: usize, max_dense: usize) -> Self {
+        let dense = (n <= max_dense).then(|| {
+            let cols: Vec<usize> = (0..n).collect();
+            DMatrix::from_column_slice(n, n, &lin.inverse_columns(n, &cols))
+        });
+        Self { dense, lin, n }
+    }
+    fn column(&self, c: usize) -> Vec<f64> {
+        match &self.dense {
+            Some(m) => m.column(c).iter().cloned().collect(),
+            None => self.lin.inverse_column(self.n, c),
+        }
+    }
+}
+
+/// Normalised residuals `w = r / √(q_vv)` of every image observation, whitened by the
+/// a-priori σ, with `q_vv = 1 − (J Q Jᵀ)_ii`. `Q` includes the point–image correlations when the
+/// dense reduced covariance is available, and the point block alone otherwise.
+fn normalized_image_residuals(
+    prob: &IsoProblem,
+    solver: &Solver<IsoProblem>,
+    lin: &Linearization,
+    x: &Params,
+    opts: &IsoOptions,
+) -> Vec<(usize, f64, [f64; 2])> {
+    let n = solver.reduced_dim();
+    let cov = Cov::new(lin, n, opts.dense_covariance_max_dim);
+    let redund = redundancy_numbers(prob, solver, &cov, x);
+    let mut out = Vec::new();
+    for (k, kind) in prob.kinds.iter().enumerate() {
+        if let ResidualKind::Image { obs } = kind {
+            let mut r = [0.0; 2];
+            prob.evaluate(k, x, &mut r, None);
+            let o = &prob.block.observations[*obs];
+            let q = &redund[k];
+            let w0 = r[0].abs() / q[0].max(1e-6).sqrt();
+            let w1 = r[1].abs() / q[1].max(1e-6).sqrt();
+            out.push((*obs, w0.max(w1), [r[0] * o.sigma_px, r[1] * o.sigma_px]));
+        }
+    }
+    out
+}
+
+/// Redundancy numbers (per scalar residual) of every residual block.
+fn redundancy_numbers(
+    prob: &IsoProblem,
+    solver: &Solver<IsoProblem>,
+    cov: &Cov,
+    x: &Params,
+) -> Vec<Vec<f64>> {
+    let dims = prob.param_dims();
+    let rbs = prob.residual_blocks();
+    let dense = cov.dense.is_some();
+    let mut out = Vec::with_capacity(rbs.len());
+    for (k, rb) in rbs.iter().enumerate() {
+        let width: usize = rb.params.iter().map(|&b| dims[b]).sum();
+        let mut r = vec![0.0; rb.dim];
+        let mut jac = vec![0.0; rb.dim * width];
+        prob.evaluate(k, x, &mut r, Some(&mut jac));
+        // Joint covariance of the block's parameters in Jacobian column order.
+        let mut cols: Vec<Option<usize>> = Vec::with_capacity(width);
+        let mut point_at = None;
+        for &b in &rb.params {
+            match solver.reduced_offset_of_block(b) {
+                Some(o) => cols.extend((0..dims[b]).map(|c| Some(o + c))),
+                None => {
+                    point_at = Some((cols.len(), b));
+                    cols.extend([None, None, None]);
+                }
+            }
+        }
+        let mut q = DMatrix::<f64>::zeros(width, width);
+        if dense {
+            let m = cov.dense.as_ref().unwrap();
+            for i in 0..width {
+                for j in 0..width {
+                    if let (Some(a), Some(b)) = (cols[i], cols[j]) {
+                        q[(i, j)] = m[(a, b)];
+                    }
+                }
+            }
+        }
+        if let Some((pc, pb)) = point_at {
+            if dense {
+                let m = cov.dense.as_ref().unwrap();
+                let qpp = solver.point_covariance(pb, &|c| m.column(c).iter().cloned().collect());
+                let qpr =
+                    solver.point_reduced_covariance(pb, &|c| m.column(c).iter().cloned().collect());
+                for a in 0..3 {
+                    for b in 0..3 {
+                        q[(pc + a, pc + b)] = qpp[(a, b)];
+                    }
+                    for j in 0..width {
+                        if let Some(cj) = cols[j] {
+                            if let Some(v) = qpr.get(&cj) {
+                                q[(pc + a, j)] = v[a];
+                                q[(j, pc + a)] = v[a];
+                            }
+                        }
+                    }
+                }
+            } else {
+                let qpp = solver.point_conditional_covariance(pb);
+                for a in 0..3 {
+                    for b in 0..3 {
+                        q[(pc + a, pc + b)] = qpp[(a, b)];
+                    }
+                }
+            }
+        }
+        let j = DMatrix::from_row_slice(rb.dim, width, &jac);
+        let jq = &j * &q;
+        out.push(
+            (0..rb.dim)
+                .map(|i| (1.0 - jq.row(i).dot(&j.row(i))).clamp(0.0, 1.0))
+                .collect(),
+        );
+    }
+    out
+}
+
+#[allow(clippy::too_many_arguments)]
+fn finish(
+    prob: &IsoProblem,
+    solver: &Solver<IsoProblem>,
+    lin: &Linearization,
+    x: &Params,
+    opts: &IsoOptions,
+    mut warnings: Vec<String>,
+    rejected: Vec<Rejected>,
+    iterations: usize,
+    termination: String,
+    t0: Instant,
+    iter_ms: &[f64],
+) -> IsoResult {
+    let block = prob.block;
+    let dims = prob.param_dims();
+    let n_obs: usize = prob.residual_blocks().iter().map(|r| r.dim).sum();
+    let n_unk: usize = dims.iter().sum();
+    let dof = n_obs.saturating_sub(n_unk);
+    let cost: f64 = (0..prob.residual_blocks().len())
+        .map(|k| {
+            let mut r = vec![0.0; prob.residual_blocks()[k].dim];
+            prob.evaluate(k, x, &mut r, None);
+            r.iter().map(|v| v * v).sum::<f64>()
+        })
+        .sum();
+    let sigma0 = if dof > 0 {
+        (cost / dof as f64).sqrt()
+    } else {
+        f64::NAN
+    };
+    let s0 = if opts.apriori_sigma0 || !sigma0.is_finite() {
+        1.0
+    } else {
+        sigma0
+    };
+    let sigma_img_mm = block.observations.iter().map(|o| o.sigma_px).sum::<f64>()
+        / block.observations.len() as f64
+        * block.camera.pixel_size_mm;
+    let n = solver.reduced_dim();
+    let cov = Cov::new(lin, n, opts.dense_covariance_max_dim);
+    // Calibration parameters: mounting + IOP columns.
+    let mut calib: Vec<(String, usize, usize)> = Vec::new();
+    for b in [prob.lever_block, prob.boresight_block, prob.iop_block]
+        .into_iter()
+        .flatten()
+    {
+        let o = solver.reduced_offset_of_block(b).unwrap();
+        for c in 0..dims[b] {
+            calib.push((prob.param_name(b, c), o + c, b));
+        }
+    }
+    let calib_cols: Vec<Vec<f64>> = calib.iter().map(|(_, c, _)| cov.column(*c)).collect();
+    let sd = |c: usize, col: &[f64]| s0 * col[c].max(0.0).sqrt();
+    let la = prob.lever_arm(x);
+    let bs = prob.boresight(x);
+    let mut lever_arm_sigma_m = None;
+    let mut boresight_sigma_arcsec = None;
+    if let Some(b) = prob.lever_block {
+        let o = solver.reduced_offset_of_block(b).unwrap();
+        let i0 = calib.iter().position(|c| c.1 == o).unwrap();
+        lever_arm_sigma_m = Some([
+            sd(o, &calib_cols[i0]),
+            sd(o + 1, &calib_cols[i0 + 1]),
+            sd(o + 2, &calib_cols[i0 + 2]),
+        ]);
+    }
+    if let Some(b) = prob.boresight_block {
+        let o = solver.reduced_offset_of_block(b).unwrap();
+        let i0 = calib.iter().position(|c| c.1 == o).unwrap();
+        boresight_sigma_arcsec = Some([
+            sd(o, &calib_cols[i0]) * ARCSEC_PER_RAD,
+            sd(o + 1, &calib_cols[i0 + 1]) * ARCSEC_PER_RAD,
+            sd(o + 2, &calib_cols[i0 + 2]) * ARCSEC_PER_RAD,
+        ]);
+    }
+    let iopv = prob.iop(x);
+    let mut iop = Vec::new();
+    for (k, name) in IOP_NAMES.iter().enumerate() {
+        let sigma = prob.iop_block.and_then(|b| {
+            let j = prob.iop_free.iter().position(|&f| f == k)?;
+            let o = solver.reduced_offset_of_block(b).unwrap() + j;
+            let i = calib.iter().position(|c| c.1 == o).unwrap();
+            Some(sd(o, &calib_cols[i]))
+        });
+        iop.push((name.to_string(), iopv[k], sigma));
+    }
+    let calibration_correlation: Vec<Vec<f64>> = (0..calib.len())
+        .map(|i| {
+            (0..calib.len())
+                .map(|j| {
+                    let (ci, cj) = (calib[i].1, calib[j].1);
+                    calib_cols[i][cj] / (calib_cols[i][ci] * calib_cols[j][cj]).sqrt()
+                })
+                .collect()
+        })
+        .collect();
+    // Weak parameters.
+    if let Some(s) = lever_arm_sigma_m {
+        for (a, v) in s.iter().enumerate() {
+            if *v > 1.0 {
+                warnings.push(format!(
+                    "lever arm {} is poorly determined (σ = {v:.2} m)",
+                    ["x", "y", "z"][a]
+                ));
+            }
+        }
+    }
+    if let Some(s) = boresight_sigma_arcsec {
+        for (a, v) in s.iter().enumerate() {
+            if *v > 600.0 {
+                warnings.push(format!(
+                    "boresight {} is poorly determined (σ = {v:.0}\")",
+                    ["Δω", "Δφ", "Δκ"][a]
+                ));
+            }
+        }
+    }
+    // Correlations among all reduced parameters (dense only).
+    let (mean_abs_correlation, largest_correlations) = match &cov.dense {
+        Some(m) => {
+            let mut sum = 0.0;
+            let mut cnt = 0usize;
+            let mut top: Vec<(f64, usize, usize)> = Vec::new();
+            for i in 0..n {
+                for j in 0..i {
+                    let r = m[(i, j)] / (m[(i, i)] * m[(j, j)]).sqrt();
+                    sum += r.abs();
+                    cnt += 1;
+                    if r.abs() > 0.5 {
+                        top.push((r, i, j));
+                    }
+                }
+            }
+            top.sort_by(|a, b| b.0.abs().total_cmp(&a.0.abs()));
+            let named = top
+                .iter()
+                .take(10)
+                .map(|(r, i, j)| {
+                    let (bi, ci) = solver.block_of_reduced_column(*i);
+                    let (bj, cj) = solver.block_of_reduced_column(*j);
+                    Correlation {
+                        a: prob.param_name(bi, ci),
+                        b: prob.param_name(bj, cj),
+                        r: *r,
+                    }
+                })
+                .collect();
+            (Some(if cnt > 0 { sum / cnt as f64 } else { 0.0 }), named)
+        }
+        None => (None, Vec::new()),
+    };
+    // Images.
+    let mut images = Vec::new();
+    let r_cb = crate::geometry::rotation_opk(&bs);
+    for (i, b) in prob.image_block.iter().enumerate() {
+        let Some(b) = *b else { continue };
+        let (center, rc) = prob.camera_pose(b, x);
+        let (pos, rb) = crate::geometry::CameraPose {
+            center_m: center,
+            cam_to_ground: rc,
+        }
+        .to_pos(&la, &r_cb);
+        let o = solver.reduced_offset_of_block(b).unwrap();
+        let (sp, sa) = match &cov.dense {
+            Some(m) => {
+                let s = |c: usize| s0 * m[(o + c, o + c)].max(0.0).sqrt();
+                (
+                    Some([s(0), s(1), s(2)]),
+                    Some([
+                        s(3) * ARCSEC_PER_RAD,
+                        s(4) * ARCSEC_PER_RAD,
+                        s(5) * ARCSEC_PER_RAD,
+                    ]),
+                )
+            }
+            None => (None, None),
+        };
+        let opk = opk_from_rotation(&rc);
+        let popk = opk_from_rotation(&rb);
+        images.push(ImageResult {
+            image: block.images[i].name.clone(),
+            center_m: [center[0], center[1], center[2]],
+            opk_deg: [
+                opk[0].to_degrees(),
+                opk[1].to_degrees(),
+                opk[2].to_degrees(),
+            ],
+            sigma_position_m: sp,
+            sigma_attitude_arcsec: sa,
+            pos_m: [pos[0], pos[1], pos[2]],
+            pos_opk_deg: [
+                popk[0].to_degrees(),
+                popk[1].to_degrees(),
+                popk[2].to_degrees(),
+            ],
+        });
+    }
+    // Points (σ for all points when dense, for check and control points otherwise).
+    let per_point = block.observations_per_point();
+    let points: Vec<PointResult> = prob
+        .point_block
+        .iter()
+        .enumerate()
+        .map(|(p, &b)| {
+            let pt = &block.points[p];
+            let want = cov.dense.is_some() || pt.control.is_some();
+            let sigma = want.then(|| {
+                let q = solver.point_covariance(b, &|c| cov.column(c));
+                [
+                    s0 * q[(0, 0)].sqrt(),
+                    s0 * q[(1, 1)].sqrt(),
+                    s0 * q[(2, 2)].sqrt(),
+                ]
+            });
+            let v = x.vec3(b);
+            PointResult {
+                point: pt.name.clone(),
+                role: pt
+                    .control
+                    .as_ref()
+                    .map(|c| c.role.name())
+                    .unwrap_or("tie")
+                    .to_string(),
+                position_m: [v[0], v[1], v[2]],
+                sigma_m: sigma,
+                rays: per_point[p].len(),
+            }
+        })
+        .collect();
+    // Residual groups.
+    let redund = cov
+        .dense
+        .as_ref()
+        .map(|_| redundancy_numbers(prob, solver, &cov, x));
+    let mut groups: Vec<GroupStats> = Vec::new();
+    let mut acc = |name: &str, unit: &str, k: usize, vals: Vec<f64>, dimn: usize| {
+        let g = match groups.iter_mut().position(|g| g.group == name) {
+            Some(i) => &mut groups[i],
+            None => {
+                groups.push(GroupStats {
+                    group: name.into(),
+                    count: 0,
+                    rms: vec![0.0; dimn],
+                    unit: unit.into(),
+                    redundancy: redund.as_ref().map(|_| 0.0),
+                });
+                groups.last_mut().unwrap()
+            }
+        };
+        g.count += 1;
+        for (i, v) in vals.iter().enumerate().take(dimn) {
+            g.rms[i] += v * v;
+        }
+        if let (Some(rd), Some(sum)) = (&redund, g.redundancy.as_mut()) {
+            *sum += rd[k].iter().sum::<f64>();
+        }
+    };
+    for (k, kind) in prob.kinds.iter().enumerate() {
+        let mut r = vec![0.0; prob.residual_blocks()[k].dim];
+        prob.evaluate(k, x, &mut r, None);
+        match kind {
+            ResidualKind::Image { obs } => {
+                let s = block.observations[*obs].sigma_px;
+                acc("image", "px", k, vec![r[0] * s, r[1] * s], 2)
+            }
+            ResidualKind::PosPosition { image } => {
+                let s = block.images[*image].sigma_pos_m;
+                acc(
+                    "pos_position",
+                    "m",
+                    k,
+                    vec![r[0] * s[0], r[1] * s[1], r[2] * s[2]],
+                    3,
+                )
+            }
+            ResidualKind::PosAttitude { image } => {
+                let s = block.images[*image].sigma_att_rad * ARCSEC_PER_RAD;
+                acc(
+                    "pos_attitude",
+                    "arcsec",
+                    k,
+                    vec![r[0] * s, r[1] * s, r[2] * s],
+                    3,
+                )
+            }
+            ResidualKind::Control { point } => {
+                let c = block.points[*point].control.as_ref().unwrap();
+                let axes: Vec<usize> = (0..3).filter(|&a| c.role.constrained_axes()[a]).collect();
+                let mut v = vec![0.0; 3];
+                for (i, &a) in axes.iter().enumerate() {
+                    v[a] = r[i] * c.sigma_m[a];
+                }
+                acc("control", "m", k, v, 3)
+            }
+            ResidualKind::LeverArmPrior => acc("lever_arm_prior", "σ", k, r.clone(), 3),
+            ResidualKind::BoresightPrior => acc("boresight_prior", "σ", k, r.clone(), 3),
+        }
+    }
+    for g in &mut groups {
+        for v in &mut g.rms {
+            *v = (*v / g.count.max(1) as f64).sqrt();
+        }
+    }
+    let chi2 = cost;
+    let (lo, hi) = if dof > 0 {
+        (
+            chi2_quantile(dof as f64, -1.959964),
+            chi2_quantile(dof as f64, 1.959964),
+        )
+    } else {
+        (f64::NAN, f64::NAN)
+    };
+    let solve_ms = t0.elapsed().as_secs_f64() * 1e3;
+    IsoResult {
+        method: prob.opts.method,
+        sigma0,
+        sigma0_mm: sigma0 * sigma_img_mm,
+        dof,
+        observations: n_obs,
+        unknowns: n_unk,
+        chi2,
+        chi2_lower: lo,
+        chi2_upper: hi,
+        chi2_pass: chi2 >= lo && chi2 <= hi,
+        lever_arm_m: [la[0], la[1], la[2]],
+        lever_arm_sigma_m,
+        boresight_deg: [
+            bs[0].to_degrees(),
+            bs[1].to_degrees(),
+            wrap_two_pi(bs[2]).to_degrees(),
+        ],
+        boresight_sigma_arcsec,
+        iop,
+        calibration_names: calib.iter().map(|c| c.0.clone()).collect(),
+        calibration_correlation,
+        mean_abs_correlation,
+        largest_correlations,
+        images,
+        points,
+        groups,
+        rejected,
+        warnings,
+        iterations,
+        termination,
+        solve_ms,
+        ms_per_iteration: if iter_ms.is_empty() {
+            0.0
+        } else {
+            iter_ms.iter().sum::<f64>() / iter_ms.len() as f64
+        },
+    }
+}

@@ -1,0 +1,628 @@
+//! `pipeline.toml`: the run configuration. Parsed in two steps, raw TOML then typed sections,
+//! so that every violation (unknown key, wrong type, value out of range) is reported at once,
+//! each naming the key, the value and the rule. Paths are relative to the config file.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::adjust::model::Method;
+use crate::geometry::{Camera, IOP_NAMES};
+use crate::io::pos::{PosFormat, POS_COLUMNS};
+
+/// The shipped default configuration file (kept equal to [`Config::default`] by a test).
+pub const SHIPPED_PIPELINE_TOML: &str = include_str!("../pipeline.toml");
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InputConfig {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub images: Option<String>,
+    #[serde(default = "default_pos")]
+    pub pos: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control: Option<String>,
+    #[serde(default)]
+    pub observations: Vec<String>,
+    #[serde(default = "default_workspace")]
+    pub workspace: String,
+}
+
+fn default_pos() -> String {
+    "pos.csv".into()
+}
+fn default_workspace() -> String {
+    "work".into()
+}
+
+impl Default for InputConfig {
+    fn default() -> Self {
+        Self {
+            images: None,
+            pos: default_pos(),
+            control: None,
+            observations: Vec::new(),
+            workspace: default_workspace(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SigmaConfig {
+    pub image_px: f64,
+    pub pos_position_m: f64,
+    pub pos_attitude_arcsec: f64,
+}
+
+impl Default for SigmaConfig {
+    fn default() -> Self {
+        Self {
+            image_px: 0.5,
+            pos_position_m: 0.1,
+            pos_attitude_arcsec: 10.0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MountingConfig {
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lever_arm_sigma_m: Option<[f64; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub boresight_sigma_arcsec: Option<[f64; 3]>,
+    pub estimate_lever_arm: bool,
+    pub estimate_boresight: bool,
+}
+
+impl Default for MountingConfig {
+    fn default() -> Self {
+        Self {
+            lever_arm_m: [0.0; 3],
+            boresight_deg: [0.0; 3],
+            lever_arm_sigma_m: None,
+            boresight_sigma_arcsec: None,
+            estimate_lever_arm: true,
+            estimate_boresight: true,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IsoConfig {
+    pub methods: Vec<Method>,
+    pub estimate_iop: Vec<String>,
+    pub max_iterations: usize,
+    /// Huber threshold in σ for the first solve; 0 = off.
+    pub huber_sigma: f64,
+    /// Critical value of Baarda's w-test; 0 = no data snooping.
+    pub snooping_critical: f64,
+    pub max_snooping_rounds: usize,
+}
+
+impl Default for IsoConfig {
+    fn default() -> Self {
+        Self {
+            methods: vec![Method::Method1, Method::Method2],
+            estimate_iop: Vec::new(),
+            max_iterations: 50,
+            huber_sigma: 3.0,
+            snooping_critical: 3.29,
+            max_snooping_rounds: 10,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DgConfig {
+    pub min_rays: usize,
+}
+
+impl Default for DgConfig {
+    fn default() -> Self {
+        Self { min_rays: 2 }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    #[serde(default)]
+    pub input: InputConfig,
+    #[serde(default)]
+    pub pos_format: PosFormat,
+    /// Absent: a first guess from the frames' EXIF.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<Camera>,
+    #[serde(default)]
+    pub sigma: SigmaConfig,
+    #[serde(default)]
+    pub mounting: MountingConfig,
+    #[serde(default)]
+    pub iso: IsoConfig,
+    #[serde(default)]
+    pub dg: DgConfig,
+}
+
+/// A violation of the configuration rules.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Violation {
+    pub key: String,
+    pub message: String,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{}: cannot read: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: invalid TOML: {message}", path.display())]
+    Syntax { path: PathBuf, message: String },
+    #[error("{}: {} problem(s):\n{}", path.display(), violations.len(), violations.iter().map(|v| format!("  {}: {}", v.key, v.message)).collect::<Vec<_>>().join("\n"))]
+    Invalid {
+        path: PathBuf,
+        violations: Vec<Violation>,
+    },
+}
+
+/// A loaded configuration with the folder its relative paths are resolved against.
+#[derive(Clone, Debug)]
+pub struct LoadedConfig {
+    pub config: Config,
+    pub path: PathBuf,
+    pub base_dir: PathBuf,
+}
+
+impl LoadedConfig {
+    pub fn resolve(&self, p: &str) -> PathBuf {
+        let p = Path::new(p);
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            self.base_dir.join(p)
+        }
+    }
+    pub fn workspace(&self) -> PathBuf {
+        self.resolve(&self.config.input.workspace)
+    }
+}
+
+/// Every key a `pipeline.toml` may contain, as dotted paths (tables included).
+fn known_keys() -> BTreeSet<String> {
+    let mut full = Config {
+        camera: Some(Camera {
+            width_px: 1,
+            height_px: 1,
+            pixel_size_mm: 1.0,
+            focal_mm: 1.0,
+            xp_mm: 0.0,
+            yp_mm: 0.0,
+            k1: 0.0,
+            k2: 0.0,
+            k3: 0.0,
+            p1: 0.0,
+            p2: 0.0,
+        }),
+        ..Config::default()
+    };
+    full.input.images = Some(String::new());
+    full.input.control = Some(String::new());
+    full.mounting.lever_arm_sigma_m = Some([1.0; 3]);
+    full.mounting.boresight_sigma_arcsec = Some([1.0; 3]);
+    let v = toml::Value::try_from(&full).expect("config serialises");
+    let mut keys = BTreeSet::new();
+    fn walk(prefix: &str, v: &toml::Value, keys: &mut BTreeSet<String>) {
+        if let toml::Value::Table(t) = v {
+            for (k, v) in t {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                keys.insert(key.clone());
+                walk(&key, v, keys);
+            }
+        }
+    }
+    walk("", &v, &mut keys);
+    keys.insert("pos_format.columns".into());
+    for c in POS_COLUMNS.iter().chain(["sx", "sy", "sz"].iter()) {
+        keys.insert(format!("pos_format.columns.{c}"));
+    }
+    keys
+}
+
+fn unknown_keys(v: &toml::Value, known: &BTreeSet<String>, prefix: &str, out: &mut Vec<Violation>) {
+    if let toml::Value::Table(t) = v {
+        for (k, v) in t {
+            let key = if prefix.is_empty() {
+                k.clone()
+            } else {
+                format!("{prefix}.{k}")
+            };
+            if !known.contains(&key) {
+                let near: Vec<&String> = known
+                    .iter()
+                    .filter(|c| {
+                        c.rsplit('.').next() == key.rsplit('.').next()
+                            || c.starts_with(&format!("{prefix}."))
+                                && !c[prefix.len() + 1..].contains('.')
+                    })
+                    .take(12)
+                    .collect();
+                out.push(Violation {
+                    key: key.clone(),
+                    message: format!(
+                        "unknown key{}",
+                        if near.is_empty() {
+                            String::new()
+                        } else {
+                            format!(
+                                " (known here: {})",
+                                near.iter()
+                                    .map(|s| s.as_str())
+                                    .collect::<Vec<_>>()
+                                    .join(", ")
+                            )
+                        }
+                    ),
+                });
+            } else {
+                unknown_keys(v, known, &key, out);
+            }
+        }
+    }
+}
+
+impl Config {
+    /// Parses and validates config text; `path` is only used in messages.
+    pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let value: toml::Value = toml::from_str(text).map_err(|e| ConfigError::Syntax {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let mut violations = Vec::new();
+        unknown_keys(&value, &known_keys(), "", &mut violations);
+        let table = value.as_table().cloned().unwrap_or_default();
+        // Each section on its own, so type errors in several sections are all reported.
+        let mut cfg = Config::default();
+        macro_rules! section {
+            ($name:literal, $field:ident, $ty:ty) => {
+                if let Some(v) = table.get($name) {
+                    match <$ty>::deserialize(v.clone()) {
+                        Ok(s) => cfg.$field = s,
+                        Err(e) if !e.to_string().contains("unknown field") => {
+                            violations.push(Violation {
+                                key: $name.into(),
+                                message: e.to_string().trim().replace('\n', " "),
+                            })
+                        }
+                        Err(_) => {}
+                    }
+                }
+            };
+        }
+        section!("input", input, InputConfig);
+        section!("pos_format", pos_format, PosFormat);
+        section!("sigma", sigma, SigmaConfig);
+        section!("mounting", mounting, MountingConfig);
+        section!("iso", iso, IsoConfig);
+        section!("dg", dg, DgConfig);
+        if let Some(v) = table.get("camera") {
+            match Camera::deserialize(v.clone()) {
+                Ok(c) => cfg.camera = Some(c),
+                Err(e) if !e.to_string().contains("unknown field") => violations.push(Violation {
+                    key: "camera".into(),
+                    message: e.to_string().trim().replace('\n', " "),
+                }),
+                Err(_) => {}
+            }
+        }
+        violations.extend(cfg.validate());
+        if violations.is_empty() {
+            Ok(cfg)
+        } else {
+            Err(ConfigError::Invalid {
+                path: path.to_path_buf(),
+                violations,
+            })
+        }
+    }
+
+    pub fn load(path: &Path) -> Result<LoadedConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let config = Config::parse(&text, path)?;
+        let base_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        let base_dir = if base_dir.as_os_str().is_empty() {
+            PathBuf::from(".")
+        } else {
+            base_dir
+        };
+        Ok(LoadedConfig {
+            config,
+            path: path.to_path_buf(),
+            base_dir,
+        })
+    }
+
+    /// Range and consistency rules.
+    pub fn validate(&self) -> Vec<Violation> {
+        let mut v = Vec::new();
+        let mut bad = |key: &str, message: String| {
+            v.push(Violation {
+                key: key.into(),
+                message,
+            })
+        };
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if let Some(c) = &self.camera {
+            if c.width_px == 0 || c.height_px == 0 {
+                bad(
+                    "camera.width_px",
+                    format!(
+                        "frame size must be positive, found {}×{}",
+                        c.width_px, c.height_px
+                    ),
+                );
+            }
+            for (k, x) in [
+                ("camera.pixel_size_mm", c.pixel_size_mm),
+                ("camera.focal_mm", c.focal_mm),
+            ] {
+                if !positive(x) {
+                    bad(k, format!("must be > 0, found {x}"));
+                }
+            }
+            for (k, x) in [
+                ("camera.xp_mm", c.xp_mm),
+                ("camera.yp_mm", c.yp_mm),
+                ("camera.k1", c.k1),
+                ("camera.k2", c.k2),
+                ("camera.k3", c.k3),
+                ("camera.p1", c.p1),
+                ("camera.p2", c.p2),
+            ] {
+                if !x.is_finite() {
+                    bad(k, format!("must be finite, found {x}"));
+                }
+            }
+        }
+        for (k, x) in [
+            ("sigma.image_px", self.sigma.image_px),
+            ("sigma.pos_position_m", self.sigma.pos_position_m),
+            ("sigma.pos_attitude_arcsec", self.sigma.pos_attitude_arcsec),
+        ] {
+            if !positive(x) {
+                bad(k, format!("a standard deviation must be > 0, found {x}"));
+            }
+        }
+        if let Some(s) = self.mounting.lever_arm_sigma_m {
+            if !s.iter().all(|x| positive(*x)) {
+                bad(
+                    "mounting.lever_arm_sigma_m",
+                    format!("σ must be > 0, found {s:?} (leave the key out for a free lever arm)"),
+                );
+            }
+        }
+        if let Some(s) = self.mounting.boresight_sigma_arcsec {
+            if !s.iter().all(|x| positive(*x)) {
+                bad(
+                    "mounting.boresight_sigma_arcsec",
+                    format!("σ must be > 0, found {s:?} (leave the key out for a free boresight)"),
+                );
+            }
+        }
+        if !self
+            .mounting
+            .lever_arm_m
+            .iter()
+            .chain(self.mounting.boresight_deg.iter())
+            .all(|x| x.is_finite())
+        {
+            bad(
+                "mounting",
+                "initial mounting parameters must be finite".into(),
+            );
+        }
+        if self.iso.methods.is_empty() {
+            bad(
+                "iso.methods",
+                "list at least one of \"method1\", \"method2\"".into(),
+            );
+        }
+        let mut seen = BTreeSet::new();
+        for m in &self.iso.methods {
+            if !seen.insert(m.key()) {
+                bad("iso.methods", format!("`{}` is listed twice", m.key()));
+            }
+        }
+        let mut seen = BTreeSet::new();
+        for p in &self.iso.estimate_iop {
+            if !IOP_NAMES.contains(&p.as_str()) {
+                bad(
+                    "iso.estimate_iop",
+                    format!(
+                        "unknown IOP `{p}`: expected some of {}",
+                        IOP_NAMES.join(", ")
+                    ),
+                );
+            } else if !seen.insert(p.clone()) {
+                bad("iso.estimate_iop", format!("`{p}` is listed twice"));
+            }
+        }
+        if self.iso.max_iterations == 0 {
+            bad("iso.max_iterations", "must be ≥ 1, found 0".into());
+        }
+        if !(self.iso.huber_sigma >= 0.0 && self.iso.huber_sigma.is_finite()) {
+            bad(
+                "iso.huber_sigma",
+                format!("must be ≥ 0 (0 = off), found {}", self.iso.huber_sigma),
+            );
+        }
+        if !(self.iso.snooping_critical >= 0.0 && self.iso.snooping_critical.is_finite()) {
+            bad(
+                "iso.snooping_critical",
+                format!(
+                    "must be ≥ 0 (0 = off), found {}",
+                    self.iso.snooping_critical
+                ),
+            );
+        }
+        if self.dg.min_rays < 2 {
+            bad(
+                "dg.min_rays",
+                format!(
+                    "an intersection needs at least 2 rays, found {}",
+                    self.dg.min_rays
+                ),
+            );
+        }
+        if self.input.workspace.trim().is_empty() {
+            bad("input.workspace", "must name a folder".into());
+        }
+        for k in self.pos_format.columns.keys() {
+            if !POS_COLUMNS.contains(&k.as_str()) && !["sx", "sy", "sz"].contains(&k.as_str()) {
+                bad(
+                    &format!("pos_format.columns.{k}"),
+                    format!(
+                        "unknown POS column; expected one of {}",
+                        POS_COLUMNS.join(", ")
+                    ),
+                );
+            }
+        }
+        v
+    }
+
+    /// IOP estimation flags in the order of [`IOP_NAMES`].
+    pub fn estimate_iop_flags(&self) -> [bool; 8] {
+        let mut f = [false; 8];
+        for (i, n) in IOP_NAMES.iter().enumerate() {
+            f[i] = self.iso.estimate_iop.iter().any(|p| p == n);
+        }
+        f
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_file_equals_built_in_defaults() {
+        let c = Config::parse(SHIPPED_PIPELINE_TOML, Path::new("pipeline.toml")).unwrap();
+        assert_eq!(c, Config::default());
+    }
+
+    #[test]
+    fn empty_file_gives_defaults() {
+        assert_eq!(
+            Config::parse("", Path::new("p.toml")).unwrap(),
+            Config::default()
+        );
+    }
+
+    #[test]
+    fn all_violations_are_reported_at_once() {
+        let text = r#"
+[input]
+pos = "p.csv"
+extra = 1
+[sigma]
+image_px = -1
+pos_position_m = 0
+[iso]
+methods = []
+estimate_iop = ["c", "q"]
+[camera]
+width_px = 10
+height_px = 10
+pixel_size_mm = 0.01
+focal_mm = 0
+[nonsense]
+a = 1
+"#;
+        let e = Config::parse(text, Path::new("p.toml")).err().unwrap();
+        let ConfigError::Invalid { violations, .. } = &e else {
+            panic!("{e}")
+        };
+        let keys: Vec<&str> = violations.iter().map(|v| v.key.as_str()).collect();
+        for k in [
+            "input.extra",
+            "nonsense",
+            "sigma.image_px",
+            "sigma.pos_position_m",
+            "iso.methods",
+            "iso.estimate_iop",
+            "camera.focal_mm",
+        ] {
+            assert!(keys.contains(&k), "missing {k} in {keys:?}");
+        }
+        let msg = e.to_string();
+        assert!(
+            msg.contains("sigma.image_px: a standard deviation must be > 0, found -1"),
+            "{msg}"
+        );
+        assert!(msg.contains("unknown IOP `q`"), "{msg}");
+    }
+
+    #[test]
+    fn type_errors_name_the_section_and_value() {
+        let e = Config::parse(
+            "[sigma]\nimage_px = \"half\"\n[dg]\nmin_rays = 1\n",
+            Path::new("p.toml"),
+        )
+        .err()
+        .unwrap();
+        let msg = e.to_string();
+        assert!(msg.contains("sigma:") && msg.contains("half"), "{msg}");
+        assert!(msg.contains("dg.min_rays"), "{msg}");
+        let e = Config::parse("[iso]\nmethods = [\"method3\"]\n", Path::new("p.toml"))
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("method3"), "{e}");
+        assert!(matches!(
+            Config::parse("[sigma\n", Path::new("p.toml")),
+            Err(ConfigError::Syntax { .. })
+        ));
+    }
+
+    #[test]
+    fn paths_resolve_relative_to_the_config_file() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("sub/pipeline.toml");
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(
+            &p,
+            "[input]\npos = \"data/pos.csv\"\nworkspace = \"/abs/work\"\n",
+        )
+        .unwrap();
+        let l = Config::load(&p).unwrap();
+        assert_eq!(
+            l.resolve(&l.config.input.pos),
+            d.path().join("sub/data/pos.csv")
+        );
+        assert_eq!(l.workspace(), PathBuf::from("/abs/work"));
+    }
+
+    #[test]
+    fn iop_flags_follow_names() {
+        let mut c = Config::default();
+        c.iso.estimate_iop = vec!["c".into(), "k1".into()];
+        assert_eq!(
+            c.estimate_iop_flags(),
+            [true, false, false, true, false, false, false, false]
+        );
+    }
+}

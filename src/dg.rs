@@ -1,0 +1,104 @@
+//! Direct georeferencing: every point intersected from POS + mounting parameters alone, with
+//! no adjustment (the paper's DG). Per point: coordinates, σ from the ray geometry, number of
+//! rays and the image-space residuals that remain (the y-parallax of DG models).
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::block::Block;
+use crate::geometry::{intersect_rays, rotation_opk, Camera, CameraPose, Mat3, Vec3};
+
+#[derive(Clone, Debug, Serialize)]
+pub struct DgPoint {
+    pub point: usize,
+    pub position_m: [f64; 3],
+    /// σ per axis from the ray geometry and the image σ (m).
+    pub sigma_m: [f64; 3],
+    pub rays: usize,
+    /// RMS of the reprojection residuals over its rays (px).
+    pub residual_rms_px: f64,
+    /// RMS of the residual component across the base direction (px): the y-parallax.
+    pub y_parallax_rms_px: f64,
+}
+
+/// Poses of all images from POS and mounting parameters (paper Eq. 2–3, inverted).
+pub fn poses_from_pos(block: &Block, lever_arm_m: &Vec3, boresight_rad: &Vec3) -> Vec<CameraPose> {
+    let r_cb = rotation_opk(boresight_rad);
+    block
+        .images
+        .iter()
+        .map(|im| CameraPose::from_pos(&im.pos_m, &im.body_to_ground, lever_arm_m, &r_cb))
+        .collect()
+}
+
+/// Multi-ray least-squares intersection of every point of the block. Points whose rays are
+/// (nearly) parallel or behind a camera are left out (`None`).
+pub fn intersect_all(block: &Block, camera: &Camera, poses: &[CameraPose]) -> Vec<Option<DgPoint>> {
+    let per_point = block.observations_per_point();
+    per_point
+        .par_iter()
+        .enumerate()
+        .map(|(p, obs)| {
+            let mut rays = Vec::with_capacity(obs.len());
+            for &k in obs {
+                let o = &block.observations[k];
+                let pose = &poses[o.image];
+                let u = camera.ray(&pose.cam_to_ground, o.col_px, o.row_px);
+                rays.push((pose.center_m, u, o.sigma_px, o.image));
+            }
+            if rays.len() < 2 {
+                return None;
+            }
+            // First pass unweighted to get ranges, then weight by 1/(range·σ_angle)².
+            let unweighted: Vec<(Vec3, Vec3, f64)> = rays.iter().map(|r| (r.0, r.1, 1.0)).collect();
+            let (x0, _) = intersect_rays(&unweighted)?;
+            let weighted: Vec<(Vec3, Vec3, f64)> = rays
+                .iter()
+                .map(|r| {
+                    let range = (x0 - r.0).norm().max(1e-3);
+                    let sigma_ang = r.2 * camera.pixel_size_mm / camera.focal_mm;
+                    (r.0, r.1, 1.0 / (range * sigma_ang).powi(2))
+                })
+                .collect();
+            let (x, n) = intersect_rays(&weighted)?;
+            let cov: Mat3 = n.try_inverse()?;
+            let mut sum2 = 0.0;
+            let mut sum2_y = 0.0;
+            let mut count = 0usize;
+            for (i, &k) in obs.iter().enumerate() {
+                let o = &block.observations[k];
+                let pose = &poses[rays[i].3];
+                let (c, r) = camera.project(&pose.center_m, &pose.cam_to_ground, &x)?;
+                let (dc, dr) = (c - o.col_px, r - o.row_px);
+                sum2 += dc * dc + dr * dr;
+                // Across-base component: the base of an aerial pair runs along the flight, which
+                // for the image is the direction to the other rays' centres projected into it.
+                let other = rays
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != i)
+                    .map(|(_, r)| r.0)
+                    .sum::<Vec3>()
+                    / (rays.len() - 1) as f64;
+                let base_cam = pose.cam_to_ground.transpose() * (other - pose.center_m);
+                let b2 = nalgebra::Vector2::new(base_cam[0], -base_cam[1]);
+                let across = if b2.norm() > 0.0 {
+                    nalgebra::Vector2::new(-b2[1], b2[0]).normalize()
+                } else {
+                    nalgebra::Vector2::new(0.0, 1.0)
+                };
+                let e = across.dot(&nalgebra::Vector2::new(dc, dr));
+                sum2_y += e * e;
+                count += 1;
+            }
+            Some(DgPoint {
+                point: p,
+                position_m: [x[0], x[1], x[2]],
+                sigma_m: [cov[(0, 0)].sqrt(), cov[(1, 1)].sqrt(), cov[(2, 2)].sqrt()],
+                rays: rays.len(),
+                residual_rms_px: (sum2 / (2 * count) as f64).sqrt(),
+                y_parallax_rms_px: (sum2_y / count as f64).sqrt(),
+            })
+        })
+        .collect()
+}

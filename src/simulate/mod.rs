@@ -1,0 +1,408 @@
+//! Flight-plan simulator with ground truth. A block definition (TOML, or a built-in preset)
+//! gives flight lines, camera, mounting, terrain, noise and control; the simulator produces the
+//! POS, control and observation CSVs, a ready-to-run `pipeline.toml` and `truth.json`.
+
+pub mod spec;
+
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::Serialize;
+
+use crate::geometry::{
+    exp_so3, opk_from_rotation, rotation_opk, wrap_two_pi, Camera, CameraPose, Mat3, Vec3,
+    ARCSEC_PER_RAD,
+};
+use crate::io::control::ControlRole;
+pub use spec::{BlockSpec, ControlSpec, LineSpec, Terrain};
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TruthImage {
+    pub image: String,
+    pub line: usize,
+    pub center_m: [f64; 3],
+    /// ω, φ, κ of `R_c^G` (deg).
+    pub opk_deg: [f64; 3],
+    /// Noise-free POS position (m) and body attitude ω, φ, κ of `R_b^G` (deg).
+    pub pos_m: [f64; 3],
+    pub pos_opk_deg: [f64; 3],
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TruthPoint {
+    pub point: String,
+    pub role: String,
+    pub position_m: [f64; 3],
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Truth {
+    pub seed: u64,
+    pub camera: Camera,
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
+    pub images: Vec<TruthImage>,
+    pub points: Vec<TruthPoint>,
+    pub blunders: Vec<(String, String)>,
+}
+
+/// A simulated block in memory: the same content the files hold.
+pub struct Simulated {
+    pub spec: BlockSpec,
+    pub truth: Truth,
+    /// Rows of the POS CSV: image, x, y, z, ω, φ, κ (deg).
+    pub pos_rows: Vec<(String, [f64; 6])>,
+    /// Rows of the control CSV: point, x, y, z, σ, role.
+    pub control_rows: Vec<(String, [f64; 3], [f64; 3], ControlRole)>,
+    /// Rows of the observation CSV: image, point, col, row.
+    pub obs_rows: Vec<(String, String, f64, f64)>,
+}
+
+/// Poses of every exposure of the spec's flight lines (truth): `R_b^G` and the POS position.
+fn exposures(spec: &BlockSpec, rng: &mut ChaCha8Rng) -> Vec<(usize, Vec3, Mat3)> {
+    let cam = &spec.camera;
+    let jitter = Normal::new(0.0, spec.attitude_jitter_deg.to_radians().max(1e-12)).unwrap();
+    let mut out = Vec::new();
+    for (li, line) in spec.lines.iter().enumerate() {
+        let start = Vec3::new(line.start_m[0], line.start_m[1], 0.0);
+        let end = Vec3::new(line.end_m[0], line.end_m[1], 0.0);
+        let dir = end - start;
+        let len = dir.norm();
+        let heading = dir[1].atan2(dir[0]);
+        let h_agl = line.height_m - spec.terrain.mean_height_m();
+        // Camera x runs along the flight line (boresight κ ≈ 180°): the along-track footprint
+        // is the frame width.
+        let along_m = cam.width_px as f64 * cam.pixel_size_mm / cam.focal_mm * h_agl;
+        let base = line
+            .spacing_m
+            .unwrap_or((1.0 - spec.forward_overlap) * along_m);
+        let n = ((len / base).round() as usize).max(0) + 1;
+        for k in 0..n {
+            let t = if n > 1 {
+                k as f64 / (n - 1) as f64
+            } else {
+                0.5
+            };
+            let p = start + dir * t;
+            let pos = Vec3::new(p[0], p[1], line.height_m);
+            let att = Vec3::new(
+                jitter.sample(rng),
+                jitter.sample(rng),
+                heading + jitter.sample(rng),
+            );
+            out.push((li, pos, rotation_opk(&att)));
+        }
+    }
+    out
+}
+
+/// Simulates a block.
+pub fn simulate(spec: &BlockSpec) -> Simulated {
+    let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+    let cam = spec.camera.clone();
+    let la = Vec3::from(spec.lever_arm_m);
+    let bs_rad = Vec3::new(
+        spec.boresight_deg[0].to_radians(),
+        spec.boresight_deg[1].to_radians(),
+        spec.boresight_deg[2].to_radians(),
+    );
+    let r_cb = rotation_opk(&bs_rad);
+    let ex = exposures(spec, &mut rng);
+    let poses: Vec<CameraPose> = ex
+        .iter()
+        .map(|(_, p, rb)| CameraPose::from_pos(p, rb, &la, &r_cb))
+        .collect();
+    let names: Vec<String> = (0..ex.len()).map(|i| format!("img{:04}", i + 1)).collect();
+
+    // Ground points on a jittered grid over the union of footprints.
+    let mut lo = Vec3::repeat(f64::MAX);
+    let mut hi = Vec3::repeat(f64::MIN);
+    for pose in &poses {
+        for (c, r) in [
+            (0.0, 0.0),
+            (cam.width_px as f64, 0.0),
+            (0.0, cam.height_px as f64),
+            (cam.width_px as f64, cam.height_px as f64),
+        ] {
+            let u = cam.ray(&pose.cam_to_ground, c, r);
+            let s = (spec.terrain.mean_height_m() - pose.center_m[2]) / u[2];
+            let g = pose.center_m + u * s;
+            for a in 0..2 {
+                lo[a] = lo[a].min(g[a]);
+                hi[a] = hi[a].max(g[a]);
+            }
+        }
+    }
+    let sp = spec.tie_spacing_m;
+    let nx = ((hi[0] - lo[0]) / sp).ceil() as usize;
+    let ny = ((hi[1] - lo[1]) / sp).ceil() as usize;
+    let noise = Normal::new(0.0, spec.image_noise_px.max(1e-300)).unwrap();
+    let mut pts: Vec<(Vec3, Vec<(usize, f64, f64)>)> = Vec::new();
+    for iy in 0..ny {
+        for ix in 0..nx {
+            let x = lo[0] + (ix as f64 + rng.random::<f64>()) * sp;
+            let y = lo[1] + (iy as f64 + rng.random::<f64>()) * sp;
+            let g = Vec3::new(x, y, spec.terrain.height(x, y));
+            let mut seen = Vec::new();
+            for (i, pose) in poses.iter().enumerate() {
+                if let Some((c, r)) = cam.project(&pose.center_m, &pose.cam_to_ground, &g) {
+                    // Keep a margin so that noise never pushes a measurement off the frame.
+                    let m = 2.0;
+                    if c > m && r > m && c < cam.width_px as f64 - m && r < cam.height_px as f64 - m
+                    {
+                        seen.push((i, c, r));
+                    }
+                }
+            }
+            // A tie point needs two rays with a usable intersection angle (> 3°).
+            let strong = seen.iter().enumerate().any(|(a, sa)| {
+                seen[a + 1..].iter().any(|sb| {
+                    let ua = (g - poses[sa.0].center_m).normalize();
+                    let ub = (g - poses[sb.0].center_m).normalize();
+                    ua.dot(&ub) < 3f64.to_radians().cos()
+                })
+            });
+            if strong {
+                pts.push((g, seen));
+            }
+        }
+    }
+    // Roles: control points nearest to requested locations, then random check points.
+    let mut role = vec![None::<(ControlRole, f64)>; pts.len()];
+    for c in &spec.control {
+        let want = Vec3::new(c.at_m[0], c.at_m[1], 0.0);
+        let best = (0..pts.len())
+            .filter(|&p| role[p].is_none())
+            .max_by(|&a, &b| {
+                let sa = pts[a].1.len() as f64 - ((pts[a].0 - want).xy().norm() / sp);
+                let sb = pts[b].1.len() as f64 - ((pts[b].0 - want).xy().norm() / sp);
+                sa.total_cmp(&sb)
+            });
+        if let Some(p) = best {
+            role[p] = Some((c.role, c.sigma_m));
+        }
+    }
+    let free: Vec<usize> = (0..pts.len())
+        .filter(|&p| role[p].is_none() && pts[p].1.len() >= 3)
+        .collect();
+    let mut chosen = Vec::new();
+    let mut pool = free;
+    for _ in 0..spec.check_points.min(pool.len()) {
+        let i = rng.random_range(0..pool.len());
+        chosen.push(pool.swap_remove(i));
+    }
+    for p in chosen {
+        role[p] = Some((ControlRole::Check, 0.0));
+    }
+    let mut truth_points = Vec::new();
+    let mut control_rows = Vec::new();
+    let mut obs_rows = Vec::new();
+    let mut blunders = Vec::new();
+    let (mut n_tie, mut n_ctl, mut n_chk) = (0, 0, 0);
+    for (p, (g, seen)) in pts.iter().enumerate() {
+        let name = match role[p] {
+            None => {
+                n_tie += 1;
+                format!("t{n_tie:06}")
+            }
+            Some((ControlRole::Check, _)) => {
+                n_chk += 1;
+                format!("chk{n_chk:03}")
+            }
+            Some(_) => {
+                n_ctl += 1;
+                format!("gcp{n_ctl:02}")
+            }
+        };
+        truth_points.push(TruthPoint {
+            point: name.clone(),
+            role: role[p].map(|r| r.0.name()).unwrap_or("tie").to_string(),
+            position_m: [g[0], g[1], g[2]],
+        });
+        if let Some((r, s)) = role[p] {
+            let axes = r.constrained_axes();
+            let mut surveyed = *g;
+            let mut sig = [f64::NAN; 3];
+            for a in 0..3 {
+                if axes[a] {
+                    surveyed[a] += Normal::new(0.0, s).unwrap().sample(&mut rng);
+                    sig[a] = s;
+                }
+            }
+            control_rows.push((
+                name.clone(),
+                [surveyed[0], surveyed[1], surveyed[2]],
+                sig,
+                r,
+            ));
+        }
+        for &(i, c, r) in seen {
+            let (mut c, mut r) = (c + noise.sample(&mut rng), r + noise.sample(&mut rng));
+            if role[p].is_none()
+                && spec.blunder_fraction > 0.0
+                && rng.random::<f64>() < spec.blunder_fraction
+            {
+                let mag = rng.random_range(5.0..30.0);
+                let ang = rng.random_range(0.0..std::f64::consts::TAU);
+                c = (c + mag * ang.cos()).clamp(0.5, cam.width_px as f64 - 0.5);
+                r = (r + mag * ang.sin()).clamp(0.5, cam.height_px as f64 - 0.5);
+                blunders.push((names[i].clone(), name.clone()));
+            }
+            obs_rows.push((names[i].clone(), name.clone(), c, r));
+        }
+    }
+    // Noisy POS.
+    let pos_noise = Normal::new(0.0, spec.pos_position_sigma_m.max(1e-300)).unwrap();
+    let att_noise = Normal::new(
+        0.0,
+        (spec.pos_attitude_sigma_arcsec / ARCSEC_PER_RAD).max(1e-300),
+    )
+    .unwrap();
+    let mut pos_rows = Vec::new();
+    let mut truth_images = Vec::new();
+    for (i, (li, pos, rb)) in ex.iter().enumerate() {
+        let np = pos
+            + Vec3::new(
+                pos_noise.sample(&mut rng),
+                pos_noise.sample(&mut rng),
+                pos_noise.sample(&mut rng),
+            );
+        let nr = rb
+            * exp_so3(&Vec3::new(
+                att_noise.sample(&mut rng),
+                att_noise.sample(&mut rng),
+                att_noise.sample(&mut rng),
+            ));
+        let a = opk_from_rotation(&nr);
+        pos_rows.push((
+            names[i].clone(),
+            [
+                np[0],
+                np[1],
+                np[2],
+                a[0].to_degrees(),
+                a[1].to_degrees(),
+                a[2].to_degrees(),
+            ],
+        ));
+        let c = opk_from_rotation(&poses[i].cam_to_ground);
+        let b = opk_from_rotation(rb);
+        let x = poses[i].center_m;
+        truth_images.push(TruthImage {
+            image: names[i].clone(),
+            line: *li,
+            center_m: [x[0], x[1], x[2]],
+            opk_deg: [c[0].to_degrees(), c[1].to_degrees(), c[2].to_degrees()],
+            pos_m: [pos[0], pos[1], pos[2]],
+            pos_opk_deg: [b[0].to_degrees(), b[1].to_degrees(), b[2].to_degrees()],
+        });
+    }
+    let truth = Truth {
+        seed: spec.seed,
+        camera: cam,
+        lever_arm_m: spec.lever_arm_m,
+        boresight_deg: [
+            bs_rad[0].to_degrees(),
+            bs_rad[1].to_degrees(),
+            wrap_two_pi(bs_rad[2]).to_degrees(),
+        ],
+        images: truth_images,
+        points: truth_points,
+        blunders,
+    };
+    Simulated {
+        spec: spec.clone(),
+        truth,
+        pos_rows,
+        control_rows,
+        obs_rows,
+    }
+}
+
+fn csv_bytes(header: &[&str], rows: impl Iterator<Item = Vec<String>>) -> Vec<u8> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(header).expect("in-memory CSV");
+    for r in rows {
+        w.write_record(&r).expect("in-memory CSV");
+    }
+    w.into_inner().expect("in-memory CSV")
+}
+
+impl Simulated {
+    /// Writes pos.csv, control.csv, observations.csv, pipeline.toml and truth.json to `dir`.
+    pub fn write(&self, dir: &Path) -> std::io::Result<()> {
+        use crate::io::write_atomic;
+        std::fs::create_dir_all(dir)?;
+        write_atomic(
+            &dir.join("pos.csv"),
+            &csv_bytes(
+                &["image", "x", "y", "z", "omega", "phi", "kappa"],
+                self.pos_rows.iter().map(|(n, v)| {
+                    let mut r = vec![n.clone()];
+                    r.extend(v[..3].iter().map(|x| format!("{x:.4}")));
+                    r.extend(v[3..].iter().map(|x| format!("{x:.7}")));
+                    r
+                }),
+            ),
+        )?;
+        write_atomic(
+            &dir.join("control.csv"),
+            &csv_bytes(
+                &["point", "x", "y", "z", "sx", "sy", "sz", "role"],
+                self.control_rows.iter().map(|(n, p, s, role)| {
+                    let mut r = vec![n.clone()];
+                    r.extend(p.iter().map(|x| format!("{x:.4}")));
+                    r.extend(s.iter().map(|x| {
+                        if x.is_nan() {
+                            String::new()
+                        } else {
+                            format!("{x}")
+                        }
+                    }));
+                    r.push(role.name().to_string());
+                    r
+                }),
+            ),
+        )?;
+        write_atomic(
+            &dir.join("observations.csv"),
+            &csv_bytes(
+                &["image", "point", "x_px", "y_px"],
+                self.obs_rows.iter().map(|(i, p, c, r)| {
+                    vec![i.clone(), p.clone(), format!("{c:.4}"), format!("{r:.4}")]
+                }),
+            ),
+        )?;
+        write_atomic(&dir.join("pipeline.toml"), self.pipeline_toml().as_bytes())?;
+        let json = serde_json::to_vec_pretty(&self.truth).map_err(std::io::Error::other)?;
+        write_atomic(&dir.join("truth.json"), &json)
+    }
+
+    /// A ready-to-run pipeline.toml for the simulated files.
+    pub fn pipeline_toml(&self) -> String {
+        let s = &self.spec;
+        let c = &s.camera;
+        let mut cfg = crate::config::Config::default();
+        cfg.input.images = None;
+        cfg.input.pos = "pos.csv".into();
+        cfg.input.control = Some("control.csv".into());
+        cfg.input.observations = vec!["observations.csv".into()];
+        cfg.input.workspace = "work".into();
+        cfg.camera = Some(c.clone());
+        cfg.sigma.image_px = s.image_noise_px.max(0.01);
+        cfg.sigma.pos_position_m = s.pos_position_sigma_m.max(1e-4);
+        cfg.sigma.pos_attitude_arcsec = s.pos_attitude_sigma_arcsec.max(0.01);
+        cfg.mounting.lever_arm_m = s.nominal_lever_arm_m;
+        cfg.mounting.boresight_deg = s.nominal_boresight_deg;
+        cfg.mounting.lever_arm_sigma_m = None;
+        cfg.mounting.boresight_sigma_arcsec = None;
+        format!(
+            "# Simulated block `{}` (seed {}). Truth in truth.json.\n{}",
+            s.name,
+            s.seed,
+            toml::to_string(&cfg).expect("config serialises")
+        )
+    }
+}

@@ -1,0 +1,3 @@
+//! The pipeline stages, one module each, in run order.
+pub mod ingest;
+pub mod iso;
