@@ -1,1 +1,292 @@
-fn main() {}
+//! The `isopipe` command line. Exit codes: 0 ok, 1 comparison out of tolerance, 2 error.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+
+use isopipe::config::Config;
+use isopipe::simulate::{simulate, BlockSpec};
+use isopipe::stages::{self, report, Ctx, Selection};
+use isopipe::workspace::{StageState, Workspace};
+
+#[derive(Parser)]
+#[command(
+    name = "isopipe",
+    version,
+    about = "Integrated Sensor Orientation and direct georeferencing for aerial frame-camera blocks with GNSS/INS"
+)]
+struct Cli {
+    /// No progress bars or warnings on stderr.
+    #[arg(long, short, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the stale stages of the pipeline (all by default) and print the DG vs ISO comparison.
+    Run {
+        #[arg(short, long, default_value = "pipeline.toml")]
+        config: PathBuf,
+        /// Run only this stage (its upstream stages must be fresh).
+        #[arg(long, value_name = "STAGE")]
+        only: Option<String>,
+        /// Start at this stage.
+        #[arg(long, value_name = "STAGE")]
+        from: Option<String>,
+        /// Stop after this stage.
+        #[arg(long, value_name = "STAGE")]
+        until: Option<String>,
+        /// Run the selected stages even when fresh.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Say per stage whether it is fresh, stale (and why) or missing.
+    Status {
+        #[arg(short, long, default_value = "pipeline.toml")]
+        config: PathBuf,
+    },
+    /// Compare two runs (workspace folders or report.json files); exit 1 when they differ
+    /// beyond tolerance.
+    Compare {
+        a: PathBuf,
+        b: PathBuf,
+        /// Tolerance on lengths: lever arm, check-point RMSE (m).
+        #[arg(long, default_value_t = 0.001)]
+        tolerance: f64,
+        /// Tolerance on boresight angles (arcsec).
+        #[arg(long, default_value_t = 1.0)]
+        tolerance_arcsec: f64,
+    },
+    /// Simulate a block with ground truth: CSVs, a ready-to-run pipeline.toml and truth.json.
+    Simulate {
+        /// A built-in block: habib2010, habib2010_one_direction, small, scale1000, scale5000.
+        #[arg(long, conflicts_with = "block")]
+        preset: Option<String>,
+        /// A block definition TOML (the format of `--print-block`).
+        #[arg(long)]
+        block: Option<PathBuf>,
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Predict σ of mounting parameters and IOP, their correlations and the check-point
+        /// accuracy from the noise-free block, and flag what the flight cannot determine.
+        #[arg(long)]
+        plan: bool,
+        /// Print the block definition TOML (of the preset) and exit.
+        #[arg(long)]
+        print_block: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match dispatch(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e}");
+            for cause in e.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn dispatch(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Command::Run {
+            config,
+            only,
+            from,
+            until,
+            force,
+        } => {
+            let cfg = Config::load(&config)?;
+            let ctx = Ctx {
+                cfg: &cfg,
+                ws: Workspace::new(cfg.workspace()),
+                quiet: cli.quiet,
+            };
+            let runs = stages::run(
+                &ctx,
+                &Selection {
+                    only,
+                    from,
+                    until,
+                    force,
+                },
+            )?;
+            for r in &runs {
+                println!("{:8} {:8} {:7.2} s", r.stage, r.action, r.seconds);
+            }
+            let md = ctx.ws.report_dir().join("report.md");
+            if runs.iter().any(|r| r.stage == "report") && md.exists() {
+                println!();
+                print!("{}", std::fs::read_to_string(&md)?);
+                println!("\nReport: {}", md.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Status { config } => {
+            let cfg = Config::load(&config)?;
+            let ctx = Ctx {
+                cfg: &cfg,
+                ws: Workspace::new(cfg.workspace()),
+                quiet: cli.quiet,
+            };
+            for (stage, state) in stages::status(&ctx)? {
+                match state {
+                    StageState::Fresh => println!("{stage:8} fresh"),
+                    StageState::Missing => println!("{stage:8} missing"),
+                    StageState::Stale(why) => println!("{stage:8} stale: {}", why.join("; ")),
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Compare {
+            a,
+            b,
+            tolerance,
+            tolerance_arcsec,
+        } => compare(&a, &b, tolerance, tolerance_arcsec),
+        Command::Simulate {
+            preset,
+            block,
+            out,
+            seed,
+            plan,
+            print_block,
+        } => {
+            let mut spec = match (&preset, &block) {
+                (Some(p), _) => BlockSpec::preset(p).with_context(|| {
+                    format!(
+                        "unknown preset `{p}`: expected one of {}",
+                        isopipe::simulate::spec::PRESETS.join(", ")
+                    )
+                })?,
+                (None, Some(f)) => {
+                    let text = std::fs::read_to_string(f)
+                        .with_context(|| format!("reading {}", f.display()))?;
+                    toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?
+                }
+                (None, None) => bail!("give --preset NAME or --block FILE"),
+            };
+            if let Some(s) = seed {
+                spec.seed = s;
+            }
+            if print_block {
+                print!("{}", toml::to_string(&spec)?);
+                return Ok(ExitCode::SUCCESS);
+            }
+            if plan {
+                let p = isopipe::simulate::plan::plan(&spec)?;
+                print!("{}", p.text());
+                if let Some(out) = &out {
+                    std::fs::create_dir_all(out)?;
+                    isopipe::io::write_atomic(
+                        &out.join("plan.json"),
+                        &serde_json::to_vec_pretty(&p)?,
+                    )?;
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
+            let out = out.context("give --out DIR")?;
+            guard_output(&out)?;
+            let sim = simulate(&spec);
+            sim.write(&out)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "simulated `{}`: {} images, {} points, {} observations → {}",
+                spec.name,
+                sim.truth.images.len(),
+                sim.truth.points.len(),
+                sim.obs_rows.len(),
+                out.display()
+            );
+            println!(
+                "run it: isopipe run -c {}",
+                out.join("pipeline.toml").display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+/// The simulator writes only into an empty folder or one it wrote before.
+fn guard_output(out: &Path) -> Result<()> {
+    if out.is_dir() && std::fs::read_dir(out)?.next().is_some() && !out.join("truth.json").exists()
+    {
+        bail!(
+            "{}: folder exists and does not hold a simulated block; choose an empty or new folder",
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+fn compare(a: &Path, b: &Path, tol_m: f64, tol_arcsec: f64) -> Result<ExitCode> {
+    let ra = report::load_report(a)?;
+    let rb = report::load_report(b)?;
+    let mut worst_out = false;
+    println!(
+        "{:16} {:28} {:>12} {:>12} {:>10}",
+        "run", "quantity", "A", "B", "diff"
+    );
+    for (name, x) in &ra.runs {
+        let Some(y) = rb.runs.get(name) else {
+            println!("{name:16} only in A");
+            continue;
+        };
+        let mut row = |q: String, va: f64, vb: f64, tol: f64, scale: f64| {
+            let d = (va - vb) * scale;
+            let out = d.abs() > tol;
+            worst_out |= out;
+            println!(
+                "{name:16} {q:28} {va:12.5} {vb:12.5} {d:10.5}{}",
+                if out { "  OUT" } else { "" }
+            );
+        };
+        for i in 0..3 {
+            row(
+                format!("lever_arm_m[{i}]"),
+                x.lever_arm_m[i],
+                y.lever_arm_m[i],
+                tol_m,
+                1.0,
+            );
+        }
+        for i in 0..3 {
+            row(
+                format!("boresight (arcsec) [{i}]"),
+                x.boresight_deg[i],
+                y.boresight_deg[i],
+                tol_arcsec,
+                3600.0,
+            );
+        }
+        for i in 0..3 {
+            row(
+                format!("check_rmse_m[{i}]"),
+                x.check_rmse_m[i],
+                y.check_rmse_m[i],
+                tol_m,
+                1.0,
+            );
+        }
+    }
+    for name in rb.runs.keys() {
+        if !ra.runs.contains_key(name) {
+            println!("{name:16} only in B");
+        }
+    }
+    Ok(if worst_out {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
+}

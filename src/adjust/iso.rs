@@ -6,7 +6,7 @@ use std::collections::HashSet;
 use std::time::Instant;
 
 use nalgebra::DMatrix;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::lsq::{Linearization, Params, Problem, SolveError, Solver, SolverOptions};
 use super::model::{IsoProblem, Method, ModelOptions, ResidualKind};
@@ -59,9 +59,14 @@ pub enum IsoError {
     Diverged(String),
     #[error("the block has no image observations")]
     Empty,
+    #[error("the adjustment has no redundancy ({observations} observations for {unknowns} unknowns): add tie points or control")]
+    NoRedundancy {
+        observations: usize,
+        unknowns: usize,
+    },
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Rejected {
     pub image: String,
     pub point: String,
@@ -72,7 +77,7 @@ pub struct Rejected {
     pub reason: String,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ImageResult {
     pub image: String,
     /// Perspective centre (m) and ω, φ, κ (deg) of `R_c^G`.
@@ -86,7 +91,7 @@ pub struct ImageResult {
     pub pos_opk_deg: [f64; 3],
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct PointResult {
     pub point: String,
     pub role: String,
@@ -95,7 +100,7 @@ pub struct PointResult {
     pub rays: usize,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct GroupStats {
     pub group: String,
     pub count: usize,
@@ -106,14 +111,14 @@ pub struct GroupStats {
     pub redundancy: Option<f64>,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Correlation {
     pub a: String,
     pub b: String,
     pub r: f64,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct IsoResult {
     pub method: Method,
     pub sigma0: f64,
@@ -223,6 +228,14 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             Some(prev) => carry_params(&prob, prev, &initial),
         };
         if round == 0 {
+            let n_obs: usize = prob.residual_blocks().iter().map(|r| r.dim).sum();
+            let n_unk: usize = prob.param_dims().iter().sum();
+            if n_obs <= n_unk {
+                return Err(IsoError::NoRedundancy {
+                    observations: n_obs,
+                    unknowns: n_unk,
+                });
+            }
             check_determinability(&prob, &mut solver, &xx)?;
         }
         let robust = if round == 0 { opts.huber_sigma } else { None };

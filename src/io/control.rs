@@ -39,14 +39,33 @@ impl ControlRole {
     }
 }
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ControlPoint {
     pub name: String,
     pub line: u64,
     pub position_m: Vec3,
-    /// σ per axis (m); `NaN` for axes the role does not constrain and no σ was given.
+    /// σ per axis (m); `NaN` for axes the role does not constrain and no σ was given
+    /// (`null` in JSON).
+    #[serde(with = "nan_as_null")]
     pub sigma_m: Vec3,
     pub role: ControlRole,
+}
+
+mod nan_as_null {
+    use super::Vec3;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+    pub fn serialize<S: Serializer>(v: &Vec3, s: S) -> Result<S::Ok, S::Error> {
+        let a: [Option<f64>; 3] = [0, 1, 2].map(|i| (!v[i].is_nan()).then_some(v[i]));
+        a.serialize(s)
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec3, D::Error> {
+        let a = <[Option<f64>; 3]>::deserialize(d)?;
+        Ok(Vec3::new(
+            a[0].unwrap_or(f64::NAN),
+            a[1].unwrap_or(f64::NAN),
+            a[2].unwrap_or(f64::NAN),
+        ))
+    }
 }
 
 pub fn read_control(file: &Path) -> Result<Vec<ControlPoint>, InputError> {

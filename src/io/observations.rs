@@ -5,7 +5,7 @@ use std::path::Path;
 
 use super::{InputError, Table};
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ImageObservation {
     pub image: String,
     pub point: String,

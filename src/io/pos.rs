@@ -65,7 +65,7 @@ pub const POS_COLUMNS: [&str; 14] = [
     "s_att",
 ];
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PosRecord {
     pub image: String,
     pub line: u64,
@@ -77,7 +77,7 @@ pub struct PosRecord {
     pub sigma_attitude_arcsec: Option<f64>,
 }
 
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct PosFile {
     pub records: Vec<PosRecord>,
     /// Set when positions were geodetic: the local ENU frame they were converted to.

@@ -2,6 +2,7 @@
 //! gives flight lines, camera, mounting, terrain, noise and control; the simulator produces the
 //! POS, control and observation CSVs, a ready-to-run `pipeline.toml` and `truth.json`.
 
+pub mod plan;
 pub mod spec;
 
 use std::path::Path;
@@ -331,6 +332,70 @@ fn csv_bytes(header: &[&str], rows: impl Iterator<Item = Vec<String>>) -> Vec<u8
 }
 
 impl Simulated {
+    /// The simulated block in memory, as `isopipe run` would assemble it from the files.
+    pub fn block(
+        &self,
+        image_px: f64,
+        pos_position_m: f64,
+        pos_attitude_arcsec: f64,
+    ) -> anyhow::Result<crate::block::Block> {
+        use crate::io::control::ControlPoint;
+        use crate::io::observations::ImageObservation;
+        use crate::io::pos::{PosFile, PosRecord};
+        let records = self
+            .pos_rows
+            .iter()
+            .enumerate()
+            .map(|(i, (n, v))| PosRecord {
+                image: n.clone(),
+                line: i as u64 + 2,
+                position_m: Vec3::new(v[0], v[1], v[2]),
+                body_to_ground: rotation_opk(&Vec3::new(
+                    v[3].to_radians(),
+                    v[4].to_radians(),
+                    v[5].to_radians(),
+                )),
+                sigma_position_m: None,
+                sigma_attitude_arcsec: None,
+            })
+            .collect();
+        let pos = PosFile {
+            records,
+            frame: None,
+            warnings: Vec::new(),
+        };
+        let control: Vec<ControlPoint> = self
+            .control_rows
+            .iter()
+            .enumerate()
+            .map(|(i, (n, p, s, role))| ControlPoint {
+                name: n.clone(),
+                line: i as u64 + 2,
+                position_m: Vec3::from(*p),
+                sigma_m: Vec3::from(*s),
+                role: *role,
+            })
+            .collect();
+        let obs: Vec<ImageObservation> = self
+            .obs_rows
+            .iter()
+            .map(|(i, p, c, r)| ImageObservation {
+                image: i.clone(),
+                point: p.clone(),
+                col_px: *c,
+                row_px: *r,
+                sigma_px: None,
+                source: "simulation".into(),
+            })
+            .collect();
+        let sig = crate::block::DefaultSigmas {
+            image_px,
+            pos_position_m,
+            pos_attitude_arcsec,
+        };
+        Ok(crate::block::Block::assemble(self.truth.camera.clone(), &pos, &control, &obs, sig)?.0)
+    }
+
     /// Writes pos.csv, control.csv, observations.csv, pipeline.toml and truth.json to `dir`.
     pub fn write(&self, dir: &Path) -> std::io::Result<()> {
         use crate::io::write_atomic;

@@ -55,3 +55,76 @@ pub fn assemble(
         .context("assembling the block")?;
     Ok((block, report))
 }
+
+/// Stage entry: validates the inputs and stores them in the workspace.
+pub fn run(ctx: &super::Ctx) -> Result<super::StageOutput> {
+    let inputs = read_inputs(ctx.cfg)?;
+    // Assemble once to surface every input error now, not in a later stage.
+    let (block, rep) = assemble(ctx.cfg, &inputs, &[])?;
+    let mut artifacts = std::collections::BTreeMap::new();
+    let json = serde_json::to_vec(&StoredInputs {
+        pos: inputs.pos.clone(),
+        control: inputs.control.clone(),
+        observations: inputs.observations.clone(),
+    })?;
+    ctx.ws
+        .write_artifact("ingest", "inputs.json", &json, &mut artifacts)?;
+    let mut roles = std::collections::BTreeMap::<&str, usize>::new();
+    for c in &inputs.control {
+        *roles.entry(c.role.name()).or_default() += 1;
+    }
+    let report = serde_json::json!({
+        "pos_records": inputs.pos.records.len(),
+        "local_frame": inputs.pos.frame,
+        "control_points": roles,
+        "operator_observations": inputs.observations.len(),
+        "points": block.points.len(),
+        "dropped_points": rep.dropped_points,
+        "images_without_observations": rep.images_without_observations,
+        "warnings": rep.warnings,
+    });
+    for w in &rep.warnings {
+        crate::progress::warn(ctx.quiet, w);
+    }
+    Ok(super::StageOutput {
+        artifacts,
+        report,
+        skipped: false,
+    })
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct StoredInputs {
+    pos: PosFile,
+    control: Vec<ControlPoint>,
+    observations: Vec<ImageObservation>,
+}
+
+/// The inputs as stored by the ingest stage.
+pub fn load_inputs(ws: &crate::workspace::Workspace) -> Result<Inputs> {
+    let p = ws.inputs_json();
+    let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+    let s: StoredInputs = serde_json::from_slice(&bytes).with_context(|| {
+        format!(
+            "{}: damaged; rerun `isopipe run --from ingest`",
+            p.display()
+        )
+    })?;
+    Ok(Inputs {
+        pos: s.pos,
+        control: s.control,
+        observations: s.observations,
+    })
+}
+
+/// The adjustment block: stored inputs plus the automatic tie points, if any.
+pub fn load_block(ctx: &super::Ctx) -> Result<(Block, AssemblyReport)> {
+    let inputs = load_inputs(&ctx.ws)?;
+    let tracks = ctx.ws.tracks_csv();
+    let extra = if tracks.exists() {
+        read_observations(&tracks)?
+    } else {
+        Vec::new()
+    };
+    assemble(ctx.cfg, &inputs, &extra)
+}

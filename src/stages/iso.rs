@@ -32,3 +32,144 @@ pub fn iso_options(cfg: &Config, method: Method) -> IsoOptions {
     o.max_snooping_rounds = cfg.iso.max_snooping_rounds;
     o
 }
+
+use std::collections::BTreeMap;
+
+use anyhow::{Context, Result};
+
+use super::{Ctx, StageOutput};
+use crate::adjust::iso::{run_iso, IsoResult};
+
+/// EOPs as an omega-phi-kappa CSV (the form photogrammetric suites import).
+pub fn eop_csv(r: &IsoResult) -> Vec<u8> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record([
+        "image",
+        "x",
+        "y",
+        "z",
+        "omega",
+        "phi",
+        "kappa",
+        "sx",
+        "sy",
+        "sz",
+        "s_omega_arcsec",
+        "s_phi_arcsec",
+        "s_kappa_arcsec",
+    ])
+    .expect("in-memory CSV");
+    for im in &r.images {
+        let mut row = vec![im.image.clone()];
+        row.extend(im.center_m.iter().map(|v| format!("{v:.4}")));
+        row.extend(im.opk_deg.iter().map(|v| format!("{v:.7}")));
+        // σ of the EOP are the unknowns' σ in Method 1; in Method 2 the unknowns are the POS.
+        let (sp, sa) = match r.method {
+            Method::Method1 => (im.sigma_position_m, im.sigma_attitude_arcsec),
+            Method::Method2 => (None, None),
+        };
+        row.extend((0..3).map(|i| sp.map(|s| format!("{:.4}", s[i])).unwrap_or_default()));
+        row.extend((0..3).map(|i| sa.map(|s| format!("{:.2}", s[i])).unwrap_or_default()));
+        w.write_record(&row).expect("in-memory CSV");
+    }
+    w.into_inner().expect("in-memory CSV")
+}
+
+pub fn points_csv(r: &IsoResult) -> Vec<u8> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["point", "role", "x", "y", "z", "sx", "sy", "sz", "rays"])
+        .expect("in-memory CSV");
+    for p in &r.points {
+        let mut row = vec![p.point.clone(), p.role.clone()];
+        row.extend(p.position_m.iter().map(|v| format!("{v:.4}")));
+        row.extend((0..3).map(|i| {
+            p.sigma_m
+                .map(|s| format!("{:.4}", s[i]))
+                .unwrap_or_default()
+        }));
+        row.push(p.rays.to_string());
+        w.write_record(&row).expect("in-memory CSV");
+    }
+    w.into_inner().expect("in-memory CSV")
+}
+
+/// The camera with the IOP an ISO run estimated.
+pub fn calibrated_camera(base: &crate::geometry::Camera, r: &IsoResult) -> crate::geometry::Camera {
+    let mut cam = base.clone();
+    let mut v = cam.iop_vector();
+    for (i, (_, value, _)) in r.iop.iter().enumerate().take(8) {
+        v[i] = *value;
+    }
+    cam.set_iop_vector(&v);
+    cam
+}
+
+pub fn run(ctx: &Ctx) -> Result<StageOutput> {
+    let (block, _) = super::ingest::load_block(ctx)?;
+    let mut artifacts = BTreeMap::new();
+    let mut summary = serde_json::Map::new();
+    let mut first: Option<IsoResult> = None;
+    for &method in &ctx.cfg.config.iso.methods {
+        let opts = iso_options(&ctx.cfg.config, method);
+        let r = run_iso(&block, &opts).with_context(|| format!("ISO {}", method.key()))?;
+        for w in &r.warnings {
+            crate::progress::warn(ctx.quiet, &format!("{}: {w}", method.key()));
+        }
+        let k = method.key();
+        ctx.ws.write_artifact(
+            "iso",
+            &format!("{k}/result.json"),
+            &serde_json::to_vec_pretty(&r)?,
+            &mut artifacts,
+        )?;
+        ctx.ws
+            .write_artifact("iso", &format!("{k}/eop.csv"), &eop_csv(&r), &mut artifacts)?;
+        ctx.ws.write_artifact(
+            "iso",
+            &format!("{k}/points.csv"),
+            &points_csv(&r),
+            &mut artifacts,
+        )?;
+        summary.insert(
+            k.into(),
+            serde_json::json!({
+                "sigma0": r.sigma0, "dof": r.dof, "iterations": r.iterations, "termination": r.termination,
+                "rejected": r.rejected.len(), "solve_ms": r.solve_ms, "ms_per_iteration": r.ms_per_iteration,
+                "warnings": r.warnings,
+            }),
+        );
+        if first.is_none() {
+            first = Some(r);
+        }
+    }
+    // DG with the calibrated mounting parameters (and IOP) of the first method.
+    if let Some(r) = &first {
+        let cam = calibrated_camera(&block.camera, r);
+        let mut dgc = super::dg::dg_run(
+            "dg_calibrated",
+            &block,
+            &cam,
+            r.lever_arm_m,
+            r.boresight_deg,
+            ctx.cfg.config.dg.min_rays,
+        );
+        dgc.name = format!("dg_calibrated ({})", r.method.key());
+        ctx.ws.write_artifact(
+            "iso",
+            "dg_calibrated.json",
+            &serde_json::to_vec(&dgc)?,
+            &mut artifacts,
+        )?;
+        ctx.ws.write_artifact(
+            "iso",
+            "dg_calibrated_points.csv",
+            &super::dg::points_csv(&dgc),
+            &mut artifacts,
+        )?;
+    }
+    Ok(StageOutput {
+        artifacts,
+        report: serde_json::Value::Object(summary),
+        skipped: false,
+    })
+}

@@ -1,0 +1,420 @@
+//! Stage `report`: DG-nominal, DG-calibrated and the ISO methods side by side, in the layout
+//! of the paper's Tables 1–4, as `report.md`, `report.json` (keys relied on by scripts),
+//! `check_points.csv` and SVG plots.
+
+use std::collections::BTreeMap;
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+use super::dg::DgRun;
+use super::{Ctx, StageOutput};
+use crate::adjust::iso::IsoResult;
+use crate::io::control::ControlRole;
+
+/// One run's numbers in `report.json` (`runs.<name>`). Key names are a stable interface.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct RunSummary {
+    pub sigma0_mm: f64,
+    pub lever_arm_m: [f64; 3],
+    pub lever_arm_sigma_m: Option<[f64; 3]>,
+    pub boresight_deg: [f64; 3],
+    pub boresight_sigma_arcsec: Option<[f64; 3]>,
+    pub check_rmse_m: [f64; 3],
+    pub check_mean_m: [f64; 3],
+    pub check_max_m: [f64; 3],
+    pub check_count: usize,
+    pub mean_abs_correlation: Option<f64>,
+    pub largest_correlations: Vec<(String, String, f64)>,
+    pub image_residual_rms_px: f64,
+    pub y_parallax_rms_px: Option<f64>,
+    pub points: usize,
+    pub rays: usize,
+    pub rejected_observations: usize,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Report {
+    pub tool_version: String,
+    pub images: usize,
+    pub check_points: usize,
+    pub control_points: usize,
+    /// Run name → summary; `dg_nominal`, `dg_calibrated`, `iso_method1`, `iso_method2`.
+    pub runs: BTreeMap<String, RunSummary>,
+    /// Order in which the runs are tabulated.
+    pub order: Vec<String>,
+}
+
+/// Per-axis statistics of estimated − surveyed over the check points.
+pub fn check_stats(
+    estimated: &BTreeMap<String, [f64; 3]>,
+    surveyed: &BTreeMap<String, [f64; 3]>,
+) -> ([f64; 3], [f64; 3], [f64; 3], usize) {
+    let mut sum2 = [0.0; 3];
+    let mut sum = [0.0; 3];
+    let mut max = [0.0f64; 3];
+    let mut n = 0;
+    for (name, s) in surveyed {
+        if let Some(e) = estimated.get(name) {
+            n += 1;
+            for a in 0..3 {
+                let d = e[a] - s[a];
+                sum2[a] += d * d;
+                sum[a] += d;
+                max[a] = max[a].max(d.abs());
+            }
+        }
+    }
+    let k = n.max(1) as f64;
+    (
+        [0, 1, 2].map(|a| (sum2[a] / k).sqrt()),
+        [0, 1, 2].map(|a| sum[a] / k),
+        max,
+        n,
+    )
+}
+
+fn dg_summary(r: &DgRun, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSummary {
+    let est: BTreeMap<String, [f64; 3]> = r
+        .points
+        .iter()
+        .map(|p| (p.point.clone(), p.position_m))
+        .collect();
+    let (rmse, mean, max, n) = check_stats(&est, surveyed);
+    RunSummary {
+        sigma0_mm: r.sigma0_mm,
+        lever_arm_m: r.lever_arm_m,
+        lever_arm_sigma_m: None,
+        boresight_deg: r.boresight_deg,
+        boresight_sigma_arcsec: None,
+        check_rmse_m: rmse,
+        check_mean_m: mean,
+        check_max_m: max,
+        check_count: n,
+        mean_abs_correlation: None,
+        largest_correlations: Vec::new(),
+        image_residual_rms_px: r.residual_rms_px,
+        y_parallax_rms_px: Some(r.y_parallax_rms_px),
+        points: r.points.len(),
+        rays: r.rays,
+        rejected_observations: 0,
+    }
+}
+
+fn iso_summary(r: &IsoResult, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSummary {
+    let est: BTreeMap<String, [f64; 3]> = r
+        .points
+        .iter()
+        .map(|p| (p.point.clone(), p.position_m))
+        .collect();
+    let (rmse, mean, max, n) = check_stats(&est, surveyed);
+    let img = r.groups.iter().find(|g| g.group == "image");
+    RunSummary {
+        sigma0_mm: r.sigma0_mm,
+        lever_arm_m: r.lever_arm_m,
+        lever_arm_sigma_m: r.lever_arm_sigma_m,
+        boresight_deg: r.boresight_deg,
+        boresight_sigma_arcsec: r.boresight_sigma_arcsec,
+        check_rmse_m: rmse,
+        check_mean_m: mean,
+        check_max_m: max,
+        check_count: n,
+        mean_abs_correlation: r.mean_abs_correlation,
+        largest_correlations: r
+            .largest_correlations
+            .iter()
+            .take(5)
+            .map(|c| (c.a.clone(), c.b.clone(), c.r))
+            .collect(),
+        image_residual_rms_px: img
+            .map(|g| (0.5 * (g.rms[0].powi(2) + g.rms[1].powi(2))).sqrt())
+            .unwrap_or(f64::NAN),
+        y_parallax_rms_px: None,
+        points: r.points.len(),
+        rays: r.points.iter().map(|p| p.rays).sum(),
+        rejected_observations: r.rejected.len(),
+    }
+}
+
+fn fmt3(v: &[f64; 3], prec: usize) -> String {
+    v.iter()
+        .map(|x| format!("{x:.prec$}"))
+        .collect::<Vec<_>>()
+        .join(" / ")
+}
+
+/// The tables, as Markdown.
+pub fn markdown(rep: &Report) -> String {
+    let runs: Vec<(&String, &RunSummary)> = rep
+        .order
+        .iter()
+        .filter_map(|n| rep.runs.get_key_value(n))
+        .collect();
+    let mut s = String::new();
+    s.push_str(&format!(
+        "# isopipe report\n\n{} images, {} control points, {} check points.\n\n",
+        rep.images, rep.control_points, rep.check_points
+    ));
+    s.push_str("## Mounting parameters (Table 1 layout)\n\n| | ");
+    s.push_str(
+        &runs
+            .iter()
+            .map(|(n, _)| n.as_str())
+            .collect::<Vec<_>>()
+            .join(" | "),
+    );
+    s.push_str(" |\n|---|");
+    s.push_str(&"---|".repeat(runs.len()));
+    s.push('\n');
+    let row = |label: &str, f: &dyn Fn(&RunSummary) -> String| -> String {
+        format!(
+            "| {label} | {} |\n",
+            runs.iter()
+                .map(|(_, r)| f(r))
+                .collect::<Vec<_>>()
+                .join(" | ")
+        )
+    };
+    s.push_str(&row("σ̂0 (mm)", &|r| format!("{:.4}", r.sigma0_mm)));
+    for (a, name) in ["ΔX (m ± m)", "ΔY (m ± m)", "ΔZ (m ± m)"]
+        .iter()
+        .enumerate()
+    {
+        s.push_str(&row(name, &|r| match r.lever_arm_sigma_m {
+            Some(sg) => format!("{:.4} ± {:.3}", r.lever_arm_m[a], sg[a]),
+            None => format!("{:.4}", r.lever_arm_m[a]),
+        }));
+    }
+    for (a, name) in ["Δω (deg ± sec)", "Δφ (deg ± sec)", "Δκ (deg ± sec)"]
+        .iter()
+        .enumerate()
+    {
+        s.push_str(&row(name, &|r| match r.boresight_sigma_arcsec {
+            Some(sg) => format!("{:.4} ± {:.1}", r.boresight_deg[a], sg[a]),
+            None => format!("{:.4}", r.boresight_deg[a]),
+        }));
+    }
+    s.push_str(&row("mean abs. correlation", &|r| {
+        r.mean_abs_correlation
+            .map(|c| format!("{c:.3}"))
+            .unwrap_or("–".into())
+    }));
+    s.push_str("\n## Check points (Table 2 layout)\n\n| | ");
+    s.push_str(
+        &runs
+            .iter()
+            .map(|(n, _)| n.as_str())
+            .collect::<Vec<_>>()
+            .join(" | "),
+    );
+    s.push_str(" |\n|---|");
+    s.push_str(&"---|".repeat(runs.len()));
+    s.push('\n');
+    for (a, axis) in ["X", "Y", "Z"].iter().enumerate() {
+        s.push_str(&row(&format!("RMS_{axis} (m)"), &|r| {
+            format!("{:.3}", r.check_rmse_m[a])
+        }));
+    }
+    s.push_str(&row("mean X/Y/Z (m)", &|r| fmt3(&r.check_mean_m, 3)));
+    s.push_str(&row("max |X/Y/Z| (m)", &|r| fmt3(&r.check_max_m, 3)));
+    s.push_str(&row("check points", &|r| r.check_count.to_string()));
+    s.push_str("\n## Image space\n\n| | ");
+    s.push_str(
+        &runs
+            .iter()
+            .map(|(n, _)| n.as_str())
+            .collect::<Vec<_>>()
+            .join(" | "),
+    );
+    s.push_str(" |\n|---|");
+    s.push_str(&"---|".repeat(runs.len()));
+    s.push('\n');
+    s.push_str(&row("residual RMS (px)", &|r| {
+        format!("{:.3}", r.image_residual_rms_px)
+    }));
+    s.push_str(&row("y-parallax RMS (px)", &|r| {
+        r.y_parallax_rms_px
+            .map(|v| format!("{v:.3}"))
+            .unwrap_or("–".into())
+    }));
+    s.push_str(&row("points", &|r| r.points.to_string()));
+    s.push_str(&row("rays", &|r| r.rays.to_string()));
+    s.push_str(&row("rejected observations", &|r| {
+        r.rejected_observations.to_string()
+    }));
+    let corr: Vec<String> = runs
+        .iter()
+        .flat_map(|(n, r)| {
+            r.largest_correlations
+                .iter()
+                .map(move |(a, b, c)| format!("- {n}: {a} ↔ {b}: {c:.3}"))
+        })
+        .collect();
+    if !corr.is_empty() {
+        s.push_str("\n## Largest correlations\n\n");
+        s.push_str(&corr.join("\n"));
+        s.push('\n');
+    }
+    s
+}
+
+pub fn run(ctx: &Ctx) -> Result<StageOutput> {
+    let inputs = super::ingest::load_inputs(&ctx.ws)?;
+    let surveyed: BTreeMap<String, [f64; 3]> = inputs
+        .control
+        .iter()
+        .filter(|c| c.role == ControlRole::Check)
+        .map(|c| {
+            (
+                c.name.clone(),
+                [c.position_m[0], c.position_m[1], c.position_m[2]],
+            )
+        })
+        .collect();
+    let read = |p: std::path::PathBuf| -> Result<Vec<u8>> {
+        std::fs::read(&p).with_context(|| format!("reading {}", p.display()))
+    };
+    let mut runs = BTreeMap::new();
+    let mut order = Vec::new();
+    let mut dg_runs: Vec<(String, DgRun)> = Vec::new();
+    let dgn: DgRun = serde_json::from_slice(&read(ctx.ws.dg_nominal_json())?)?;
+    runs.insert("dg_nominal".to_string(), dg_summary(&dgn, &surveyed));
+    order.push("dg_nominal".to_string());
+    dg_runs.push(("dg_nominal".into(), dgn));
+    if ctx.ws.dg_calibrated_json().exists() {
+        let dgc: DgRun = serde_json::from_slice(&read(ctx.ws.dg_calibrated_json())?)?;
+        runs.insert("dg_calibrated".to_string(), dg_summary(&dgc, &surveyed));
+        order.push("dg_calibrated".to_string());
+        dg_runs.push(("dg_calibrated".into(), dgc));
+    }
+    let mut iso_runs: Vec<(String, IsoResult)> = Vec::new();
+    for m in &ctx.cfg.config.iso.methods {
+        let r: IsoResult = serde_json::from_slice(&read(ctx.ws.iso_result_json(m.key()))?)?;
+        let name = format!("iso_{}", m.key());
+        runs.insert(name.clone(), iso_summary(&r, &surveyed));
+        order.push(name.clone());
+        iso_runs.push((name, r));
+    }
+    let rep = Report {
+        tool_version: crate::workspace::TOOL_VERSION.into(),
+        images: inputs.pos.records.len(),
+        check_points: surveyed.len(),
+        control_points: inputs
+            .control
+            .iter()
+            .filter(|c| c.role != ControlRole::Check)
+            .count(),
+        runs,
+        order,
+    };
+    let mut artifacts = BTreeMap::new();
+    let md = markdown(&rep);
+    ctx.ws
+        .write_artifact("report", "report.md", md.as_bytes(), &mut artifacts)?;
+    // Per check point, per run.
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["run", "point", "x", "y", "z", "dx", "dy", "dz"])?;
+    let mut errors: Vec<(String, Vec<([f64; 3], [f64; 3])>)> = Vec::new();
+    let mut push =
+        |run: &str, est: BTreeMap<String, [f64; 3]>, w: &mut csv::Writer<Vec<u8>>| -> Result<()> {
+            let mut v = Vec::new();
+            for (name, s) in &surveyed {
+                if let Some(e) = est.get(name) {
+                    let d = [e[0] - s[0], e[1] - s[1], e[2] - s[2]];
+                    w.write_record([
+                        run.to_string(),
+                        name.clone(),
+                        format!("{:.4}", e[0]),
+                        format!("{:.4}", e[1]),
+                        format!("{:.4}", e[2]),
+                        format!("{:.4}", d[0]),
+                        format!("{:.4}", d[1]),
+                        format!("{:.4}", d[2]),
+                    ])?;
+                    v.push((*s, d));
+                }
+            }
+            errors.push((run.to_string(), v));
+            Ok(())
+        };
+    for (n, r) in &dg_runs {
+        push(
+            n,
+            r.points
+                .iter()
+                .map(|p| (p.point.clone(), p.position_m))
+                .collect(),
+            &mut w,
+        )?;
+    }
+    for (n, r) in &iso_runs {
+        push(
+            n,
+            r.points
+                .iter()
+                .map(|p| (p.point.clone(), p.position_m))
+                .collect(),
+            &mut w,
+        )?;
+    }
+    ctx.ws.write_artifact(
+        "report",
+        "check_points.csv",
+        &w.into_inner()?,
+        &mut artifacts,
+    )?;
+    // Plots.
+    let (block, _) = super::ingest::load_block(ctx)?;
+    ctx.ws.write_artifact(
+        "report",
+        "block_layout.svg",
+        crate::plot::block_layout(&block, &ctx.cfg.config.mounting).as_bytes(),
+        &mut artifacts,
+    )?;
+    ctx.ws.write_artifact(
+        "report",
+        "check_errors.svg",
+        crate::plot::check_errors(&errors).as_bytes(),
+        &mut artifacts,
+    )?;
+    let hist: Vec<(String, Vec<f64>)> = dg_runs
+        .iter()
+        .map(|(n, r)| {
+            (
+                format!("{n}: y-parallax per point (px)"),
+                r.points.iter().map(|p| p.y_parallax_rms_px).collect(),
+            )
+        })
+        .collect();
+    ctx.ws.write_artifact(
+        "report",
+        "residuals.svg",
+        crate::plot::histograms(&hist).as_bytes(),
+        &mut artifacts,
+    )?;
+    let json = serde_json::to_value(&rep)?;
+    // `report.json` (stage report) carries the same numbers: the runner adds stage keys to it.
+    Ok(StageOutput {
+        artifacts,
+        report: json,
+        skipped: false,
+    })
+}
+
+/// Reads a `report.json` from a workspace folder, a report folder or the file itself.
+pub fn load_report(path: &std::path::Path) -> Result<Report> {
+    let candidates = [
+        path.to_path_buf(),
+        path.join("report.json"),
+        path.join("report").join("report.json"),
+    ];
+    let p = candidates.iter().find(|p| p.is_file()).with_context(|| {
+        format!(
+            "{}: no report.json there (run `isopipe run` first)",
+            path.display()
+        )
+    })?;
+    let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
+    serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not an isopipe report", p.display()))
+}

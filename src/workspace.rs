@@ -1,0 +1,283 @@
+//! The workspace: the one place that knows artifact paths, and the stage manifests that make
+//! re-runs incremental.
+//!
+//! ```text
+//! WORKSPACE/
+//!   ingest/   inputs.json                       (POS, control, operator observations)
+//!   features/ pairs/ matches/                   (image front end)
+//!   tracks/   observations.csv                  (automatic tie points)
+//!   dg/       dg_nominal_points.csv  dg_nominal.json
+//!   iso/      method1/result.json eop.csv points.csv  method2/…  dg_calibrated_points.csv …
+//!   report/   report.md report.json check_points.csv *.svg
+//! ```
+//! Every stage folder holds `report.json` (counts, timings, warnings) and, written last and
+//! atomically, `manifest.json`: a stage without a valid manifest is incomplete and is redone.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::io::write_atomic;
+
+/// Stages in run order.
+pub const STAGES: [&str; 8] = [
+    "ingest", "features", "pairs", "matches", "tracks", "dg", "iso", "report",
+];
+
+/// Stages that need frames.
+pub const IMAGE_STAGES: [&str; 4] = ["features", "pairs", "matches", "tracks"];
+
+pub const TOOL_VERSION: &str = env!("CARGO_PKG_VERSION");
+
+#[derive(Clone, Debug)]
+pub struct Workspace {
+    pub root: PathBuf,
+}
+
+/// What a stage's result depends on: named configuration values, input files and upstream
+/// fingerprints. Kept in the manifest so that `status` can say what changed.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Dependencies {
+    /// Configuration key → canonical JSON of its value.
+    pub config: BTreeMap<String, String>,
+    /// Input file path → content hash.
+    pub inputs: BTreeMap<String, String>,
+    /// Upstream stage → its fingerprint.
+    pub upstream: BTreeMap<String, String>,
+}
+
+impl Dependencies {
+    pub fn fingerprint(&self, stage: &str) -> String {
+        let mut h = blake3::Hasher::new();
+        h.update(TOOL_VERSION.as_bytes());
+        h.update(stage.as_bytes());
+        h.update(
+            serde_json::to_string(self)
+                .expect("dependencies serialise")
+                .as_bytes(),
+        );
+        h.finalize().to_hex().to_string()
+    }
+
+    pub fn config_value<T: Serialize>(&mut self, key: &str, value: &T) {
+        self.config.insert(
+            key.to_string(),
+            serde_json::to_string(value).expect("config serialises"),
+        );
+    }
+
+    pub fn input_file(&mut self, path: &Path) -> std::io::Result<()> {
+        let bytes = std::fs::read(path)?;
+        self.inputs.insert(
+            path.display().to_string(),
+            blake3::hash(&bytes).to_hex().to_string(),
+        );
+        Ok(())
+    }
+
+    /// Human-readable differences from `old` (what made a stage stale).
+    pub fn changes_from(&self, old: &Dependencies) -> Vec<String> {
+        let mut out = Vec::new();
+        let diff = |what: &str,
+                    a: &BTreeMap<String, String>,
+                    b: &BTreeMap<String, String>,
+                    out: &mut Vec<String>| {
+            for (k, v) in a {
+                match b.get(k) {
+                    None => out.push(format!("{what} `{k}` is new")),
+                    Some(o) if o != v => out.push(format!("{what} `{k}` changed")),
+                    _ => {}
+                }
+            }
+            for k in b.keys() {
+                if !a.contains_key(k) {
+                    out.push(format!("{what} `{k}` was removed"));
+                }
+            }
+        };
+        diff("key", &self.config, &old.config, &mut out);
+        diff("input", &self.inputs, &old.inputs, &mut out);
+        diff("upstream stage", &self.upstream, &old.upstream, &mut out);
+        out
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Manifest {
+    pub stage: String,
+    pub tool_version: String,
+    pub fingerprint: String,
+    pub dependencies: Dependencies,
+    /// Artifacts the stage wrote (relative to its folder) with content hashes.
+    pub artifacts: BTreeMap<String, String>,
+    /// True when the stage had nothing to do (e.g. image stages without frames).
+    pub skipped: bool,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum StageState {
+    Fresh,
+    Stale(Vec<String>),
+    Missing,
+}
+
+impl Workspace {
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        Self { root: root.into() }
+    }
+
+    pub fn stage_dir(&self, stage: &str) -> PathBuf {
+        self.root.join(stage)
+    }
+    pub fn manifest_path(&self, stage: &str) -> PathBuf {
+        self.stage_dir(stage).join("manifest.json")
+    }
+    pub fn stage_report_path(&self, stage: &str) -> PathBuf {
+        self.stage_dir(stage).join("report.json")
+    }
+    pub fn inputs_json(&self) -> PathBuf {
+        self.stage_dir("ingest").join("inputs.json")
+    }
+    pub fn tracks_csv(&self) -> PathBuf {
+        self.stage_dir("tracks").join("observations.csv")
+    }
+    pub fn dg_nominal_json(&self) -> PathBuf {
+        self.stage_dir("dg").join("dg_nominal.json")
+    }
+    pub fn iso_dir(&self, method: &str) -> PathBuf {
+        self.stage_dir("iso").join(method)
+    }
+    pub fn iso_result_json(&self, method: &str) -> PathBuf {
+        self.iso_dir(method).join("result.json")
+    }
+    pub fn dg_calibrated_json(&self) -> PathBuf {
+        self.stage_dir("iso").join("dg_calibrated.json")
+    }
+    pub fn report_dir(&self) -> PathBuf {
+        self.stage_dir("report")
+    }
+    pub fn report_json(&self) -> PathBuf {
+        self.report_dir().join("report.json")
+    }
+
+    pub fn read_manifest(&self, stage: &str) -> Option<Manifest> {
+        let bytes = std::fs::read(self.manifest_path(stage)).ok()?;
+        let m: Manifest = serde_json::from_slice(&bytes).ok()?;
+        // Artifacts must still be there and unchanged.
+        for (rel, hash) in &m.artifacts {
+            let bytes = std::fs::read(self.stage_dir(stage).join(rel)).ok()?;
+            if blake3::hash(&bytes).to_hex().to_string() != *hash {
+                return None;
+            }
+        }
+        Some(m)
+    }
+
+    pub fn state(&self, stage: &str, deps: &Dependencies) -> StageState {
+        let path = self.manifest_path(stage);
+        match self.read_manifest(stage) {
+            None if path.exists() => StageState::Stale(vec![
+                "its manifest or an artifact is damaged or was changed".into(),
+            ]),
+            None => StageState::Missing,
+            Some(m) => {
+                if m.fingerprint == deps.fingerprint(stage) {
+                    StageState::Fresh
+                } else {
+                    let mut why = deps.changes_from(&m.dependencies);
+                    if m.tool_version != TOOL_VERSION {
+                        why.push(format!(
+                            "tool version {} → {}",
+                            m.tool_version, TOOL_VERSION
+                        ));
+                    }
+                    if why.is_empty() {
+                        why.push("fingerprint differs".into());
+                    }
+                    StageState::Stale(why)
+                }
+            }
+        }
+    }
+
+    /// Starts a stage: removes its manifest first, so a crash mid-stage leaves it incomplete.
+    pub fn begin_stage(&self, stage: &str) -> std::io::Result<PathBuf> {
+        let dir = self.stage_dir(stage);
+        std::fs::create_dir_all(&dir)?;
+        match std::fs::remove_file(self.manifest_path(stage)) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e),
+        }
+        Ok(dir)
+    }
+
+    /// Writes an artifact of a stage atomically; returns its relative name for the manifest.
+    pub fn write_artifact(
+        &self,
+        stage: &str,
+        rel: &str,
+        bytes: &[u8],
+        artifacts: &mut BTreeMap<String, String>,
+    ) -> std::io::Result<()> {
+        let path = self.stage_dir(stage).join(rel);
+        write_atomic(&path, bytes)?;
+        artifacts.insert(rel.to_string(), blake3::hash(bytes).to_hex().to_string());
+        Ok(())
+    }
+
+    /// Completes a stage: the manifest, written last and atomically.
+    pub fn finish_stage(
+        &self,
+        stage: &str,
+        deps: Dependencies,
+        artifacts: BTreeMap<String, String>,
+        skipped: bool,
+    ) -> std::io::Result<()> {
+        let m = Manifest {
+            stage: stage.to_string(),
+            tool_version: TOOL_VERSION.to_string(),
+            fingerprint: deps.fingerprint(stage),
+            dependencies: deps,
+            artifacts,
+            skipped,
+        };
+        write_atomic(
+            &self.manifest_path(stage),
+            &serde_json::to_vec_pretty(&m).expect("manifest serialises"),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn manifest_life_cycle_and_staleness_reasons() {
+        let d = tempfile::tempdir().unwrap();
+        let ws = Workspace::new(d.path());
+        let mut deps = Dependencies::default();
+        deps.config_value("sigma.image_px", &0.5);
+        assert_eq!(ws.state("dg", &deps), StageState::Missing);
+        ws.begin_stage("dg").unwrap();
+        let mut arts = BTreeMap::new();
+        ws.write_artifact("dg", "a.csv", b"x,y\n", &mut arts)
+            .unwrap();
+        ws.finish_stage("dg", deps.clone(), arts, false).unwrap();
+        assert_eq!(ws.state("dg", &deps), StageState::Fresh);
+        let mut changed = deps.clone();
+        changed.config_value("sigma.image_px", &0.7);
+        assert_eq!(
+            ws.state("dg", &changed),
+            StageState::Stale(vec!["key `sigma.image_px` changed".into()])
+        );
+        // A tampered artifact makes the stage incomplete.
+        std::fs::write(ws.stage_dir("dg").join("a.csv"), b"other").unwrap();
+        assert!(matches!(ws.state("dg", &deps), StageState::Stale(_)));
+        // Beginning a stage invalidates it until it finishes.
+        ws.begin_stage("dg").unwrap();
+        assert_eq!(ws.state("dg", &deps), StageState::Missing);
+    }
+}
