@@ -28,15 +28,9 @@ fn main() -> anyhow::Result<()> {
         println!("{:?}: {:.2}s iters {} s0 {:.4} s0mm {:.5} la {:?} ± {:?} bs {:?} ± {:?} mac {:?} term {} rejected {} warnings {:?}", m, t.elapsed().as_secs_f64(), r.iterations, r.sigma0, r.sigma0_mm, r.lever_arm_m, r.lever_arm_sigma_m, r.boresight_deg, r.boresight_sigma_arcsec, r.mean_abs_correlation, r.termination, r.rejected.len(), r.warnings);
         println!(
             "  groups {:?}",
-            r.groups
-                .iter()
-                .map(|g| (&g.group, g.count, &g.rms, g.redundancy))
-                .collect::<Vec<_>>()
+            r.groups.iter().map(|g| (&g.group, g.count, &g.rms, g.redundancy)).collect::<Vec<_>>()
         );
-        println!(
-            "  top corr {:?}",
-            r.largest_correlations.iter().take(3).collect::<Vec<_>>()
-        );
+        println!("  top corr {:?}", r.largest_correlations.iter().take(3).collect::<Vec<_>>());
     }
     Ok(())
 }

@@ -89,20 +89,13 @@ impl Block {
                 name: r.image.clone(),
                 pos_m: r.position_m,
                 body_to_ground: r.body_to_ground,
-                sigma_pos_m: r
-                    .sigma_position_m
-                    .unwrap_or(Vec3::repeat(sig.pos_position_m)),
-                sigma_att_rad: r.sigma_attitude_arcsec.unwrap_or(sig.pos_attitude_arcsec)
-                    / ARCSEC_PER_RAD,
+                sigma_pos_m: r.sigma_position_m.unwrap_or(Vec3::repeat(sig.pos_position_m)),
+                sigma_att_rad: r.sigma_attitude_arcsec.unwrap_or(sig.pos_attitude_arcsec) / ARCSEC_PER_RAD,
             })
             .collect();
-        let image_index: HashMap<&str, usize> = images
-            .iter()
-            .enumerate()
-            .map(|(i, im)| (im.name.as_str(), i))
-            .collect();
-        let control_index: HashMap<&str, &ControlPoint> =
-            control.iter().map(|c| (c.name.as_str(), c)).collect();
+        let image_index: HashMap<&str, usize> =
+            images.iter().enumerate().map(|(i, im)| (im.name.as_str(), i)).collect();
+        let control_index: HashMap<&str, &ControlPoint> = control.iter().map(|c| (c.name.as_str(), c)).collect();
 
         let mut point_index: HashMap<String, usize> = HashMap::new();
         let mut points: Vec<BlockPoint> = Vec::new();
@@ -137,10 +130,7 @@ impl Block {
             if let Some(first) = seen.insert((image, point), &o.source) {
                 return Err(InputError::File {
                     file: o.source.clone().into(),
-                    message: format!(
-                        "point `{}` is measured twice in image `{}` (first at {first})",
-                        o.point, o.image
-                    ),
+                    message: format!("point `{}` is measured twice in image `{}` (first at {first})", o.point, o.image),
                 });
             }
             obs.push(BlockObservation {
@@ -168,9 +158,7 @@ impl Block {
         let keep: Vec<bool> = points
             .iter()
             .zip(&count)
-            .map(|(p, &n)| {
-                n >= 2 || matches!(&p.control, Some(c) if c.role == ControlRole::Full && n >= 1)
-            })
+            .map(|(p, &n)| n >= 2 || matches!(&p.control, Some(c) if c.role == ControlRole::Full && n >= 1))
             .collect();
         let mut remap = vec![usize::MAX; points.len()];
         let mut kept = Vec::new();
@@ -189,10 +177,9 @@ impl Block {
             }
         }
         if report.dropped_points > 0 {
-            report.warnings.push(format!(
-                "{} point(s) seen in fewer than 2 images were dropped",
-                report.dropped_points
-            ));
+            report
+                .warnings
+                .push(format!("{} point(s) seen in fewer than 2 images were dropped", report.dropped_points));
         }
         let obs: Vec<BlockObservation> = obs
             .into_iter()
@@ -215,16 +202,7 @@ impl Block {
                 report.images_without_observations.join(", ")
             ));
         }
-        Ok((
-            Block {
-                camera,
-                images,
-                points: kept,
-                observations: obs,
-                frame: pos.frame,
-            },
-            report,
-        ))
+        Ok((Block { camera, images, points: kept, observations: obs, frame: pos.frame }, report))
     }
 
     pub fn observations_per_point(&self) -> Vec<Vec<usize>> {

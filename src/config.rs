@@ -58,11 +58,7 @@ pub struct SigmaConfig {
 
 impl Default for SigmaConfig {
     fn default() -> Self {
-        Self {
-            image_px: 0.5,
-            pos_position_m: 0.1,
-            pos_attitude_arcsec: 10.0,
-        }
+        Self { image_px: 0.5, pos_position_m: 0.1, pos_attitude_arcsec: 10.0 }
     }
 }
 
@@ -160,17 +156,11 @@ pub struct Violation {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("{}: cannot read: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("{}: invalid TOML: {message}", path.display())]
     Syntax { path: PathBuf, message: String },
     #[error("{}: {} problem(s):\n{}", path.display(), violations.len(), violations.iter().map(|v| format!("  {}: {}", v.key, v.message)).collect::<Vec<_>>().join("\n"))]
-    Invalid {
-        path: PathBuf,
-        violations: Vec<Violation>,
-    },
+    Invalid { path: PathBuf, violations: Vec<Violation> },
 }
 
 /// A loaded configuration with the folder its relative paths are resolved against.
@@ -222,11 +212,7 @@ fn known_keys() -> BTreeSet<String> {
     fn walk(prefix: &str, v: &toml::Value, keys: &mut BTreeSet<String>) {
         if let toml::Value::Table(t) = v {
             for (k, v) in t {
-                let key = if prefix.is_empty() {
-                    k.clone()
-                } else {
-                    format!("{prefix}.{k}")
-                };
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
                 keys.insert(key.clone());
                 walk(&key, v, keys);
             }
@@ -243,18 +229,13 @@ fn known_keys() -> BTreeSet<String> {
 fn unknown_keys(v: &toml::Value, known: &BTreeSet<String>, prefix: &str, out: &mut Vec<Violation>) {
     if let toml::Value::Table(t) = v {
         for (k, v) in t {
-            let key = if prefix.is_empty() {
-                k.clone()
-            } else {
-                format!("{prefix}.{k}")
-            };
+            let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
             if !known.contains(&key) {
                 let near: Vec<&String> = known
                     .iter()
                     .filter(|c| {
                         c.rsplit('.').next() == key.rsplit('.').next()
-                            || c.starts_with(&format!("{prefix}."))
-                                && !c[prefix.len() + 1..].contains('.')
+                            || c.starts_with(&format!("{prefix}.")) && !c[prefix.len() + 1..].contains('.')
                     })
                     .take(12)
                     .collect();
@@ -265,13 +246,7 @@ fn unknown_keys(v: &toml::Value, known: &BTreeSet<String>, prefix: &str, out: &m
                         if near.is_empty() {
                             String::new()
                         } else {
-                            format!(
-                                " (known here: {})",
-                                near.iter()
-                                    .map(|s| s.as_str())
-                                    .collect::<Vec<_>>()
-                                    .join(", ")
-                            )
+                            format!(" (known here: {})", near.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "))
                         }
                     ),
                 });
@@ -285,10 +260,8 @@ fn unknown_keys(v: &toml::Value, known: &BTreeSet<String>, prefix: &str, out: &m
 impl Config {
     /// Parses and validates config text; `path` is only used in messages.
     pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
-        let value: toml::Value = toml::from_str(text).map_err(|e| ConfigError::Syntax {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+        let value: toml::Value = toml::from_str(text)
+            .map_err(|e| ConfigError::Syntax { path: path.to_path_buf(), message: e.to_string() })?;
         let mut violations = Vec::new();
         unknown_keys(&value, &known_keys(), "", &mut violations);
         let table = value.as_table().cloned().unwrap_or_default();
@@ -299,12 +272,8 @@ impl Config {
                 if let Some(v) = table.get($name) {
                     match <$ty>::deserialize(v.clone()) {
                         Ok(s) => cfg.$field = s,
-                        Err(e) if !e.to_string().contains("unknown field") => {
-                            violations.push(Violation {
-                                key: $name.into(),
-                                message: e.to_string().trim().replace('\n', " "),
-                            })
-                        }
+                        Err(e) if !e.to_string().contains("unknown field") => violations
+                            .push(Violation { key: $name.into(), message: e.to_string().trim().replace('\n', " ") }),
                         Err(_) => {}
                     }
                 }
@@ -319,10 +288,8 @@ impl Config {
         if let Some(v) = table.get("camera") {
             match Camera::deserialize(v.clone()) {
                 Ok(c) => cfg.camera = Some(c),
-                Err(e) if !e.to_string().contains("unknown field") => violations.push(Violation {
-                    key: "camera".into(),
-                    message: e.to_string().trim().replace('\n', " "),
-                }),
+                Err(e) if !e.to_string().contains("unknown field") => violations
+                    .push(Violation { key: "camera".into(), message: e.to_string().trim().replace('\n', " ") }),
                 Err(_) => {}
             }
         }
@@ -330,56 +297,29 @@ impl Config {
         if violations.is_empty() {
             Ok(cfg)
         } else {
-            Err(ConfigError::Invalid {
-                path: path.to_path_buf(),
-                violations,
-            })
+            Err(ConfigError::Invalid { path: path.to_path_buf(), violations })
         }
     }
 
     pub fn load(path: &Path) -> Result<LoadedConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
         let config = Config::parse(&text, path)?;
         let base_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
-        let base_dir = if base_dir.as_os_str().is_empty() {
-            PathBuf::from(".")
-        } else {
-            base_dir
-        };
-        Ok(LoadedConfig {
-            config,
-            path: path.to_path_buf(),
-            base_dir,
-        })
+        let base_dir = if base_dir.as_os_str().is_empty() { PathBuf::from(".") } else { base_dir };
+        Ok(LoadedConfig { config, path: path.to_path_buf(), base_dir })
     }
 
     /// Range and consistency rules.
     pub fn validate(&self) -> Vec<Violation> {
         let mut v = Vec::new();
-        let mut bad = |key: &str, message: String| {
-            v.push(Violation {
-                key: key.into(),
-                message,
-            })
-        };
+        let mut bad = |key: &str, message: String| v.push(Violation { key: key.into(), message });
         let positive = |x: f64| x.is_finite() && x > 0.0;
         if let Some(c) = &self.camera {
             if c.width_px == 0 || c.height_px == 0 {
-                bad(
-                    "camera.width_px",
-                    format!(
-                        "frame size must be positive, found {}×{}",
-                        c.width_px, c.height_px
-                    ),
-                );
+                bad("camera.width_px", format!("frame size must be positive, found {}×{}", c.width_px, c.height_px));
             }
-            for (k, x) in [
-                ("camera.pixel_size_mm", c.pixel_size_mm),
-                ("camera.focal_mm", c.focal_mm),
-            ] {
+            for (k, x) in [("camera.pixel_size_mm", c.pixel_size_mm), ("camera.focal_mm", c.focal_mm)] {
                 if !positive(x) {
                     bad(k, format!("must be > 0, found {x}"));
                 }
@@ -423,23 +363,11 @@ impl Config {
                 );
             }
         }
-        if !self
-            .mounting
-            .lever_arm_m
-            .iter()
-            .chain(self.mounting.boresight_deg.iter())
-            .all(|x| x.is_finite())
-        {
-            bad(
-                "mounting",
-                "initial mounting parameters must be finite".into(),
-            );
+        if !self.mounting.lever_arm_m.iter().chain(self.mounting.boresight_deg.iter()).all(|x| x.is_finite()) {
+            bad("mounting", "initial mounting parameters must be finite".into());
         }
         if self.iso.methods.is_empty() {
-            bad(
-                "iso.methods",
-                "list at least one of \"method1\", \"method2\"".into(),
-            );
+            bad("iso.methods", "list at least one of \"method1\", \"method2\"".into());
         }
         let mut seen = BTreeSet::new();
         for m in &self.iso.methods {
@@ -450,13 +378,7 @@ impl Config {
         let mut seen = BTreeSet::new();
         for p in &self.iso.estimate_iop {
             if !IOP_NAMES.contains(&p.as_str()) {
-                bad(
-                    "iso.estimate_iop",
-                    format!(
-                        "unknown IOP `{p}`: expected some of {}",
-                        IOP_NAMES.join(", ")
-                    ),
-                );
+                bad("iso.estimate_iop", format!("unknown IOP `{p}`: expected some of {}", IOP_NAMES.join(", ")));
             } else if !seen.insert(p.clone()) {
                 bad("iso.estimate_iop", format!("`{p}` is listed twice"));
             }
@@ -465,28 +387,13 @@ impl Config {
             bad("iso.max_iterations", "must be ≥ 1, found 0".into());
         }
         if !(self.iso.huber_sigma >= 0.0 && self.iso.huber_sigma.is_finite()) {
-            bad(
-                "iso.huber_sigma",
-                format!("must be ≥ 0 (0 = off), found {}", self.iso.huber_sigma),
-            );
+            bad("iso.huber_sigma", format!("must be ≥ 0 (0 = off), found {}", self.iso.huber_sigma));
         }
         if !(self.iso.snooping_critical >= 0.0 && self.iso.snooping_critical.is_finite()) {
-            bad(
-                "iso.snooping_critical",
-                format!(
-                    "must be ≥ 0 (0 = off), found {}",
-                    self.iso.snooping_critical
-                ),
-            );
+            bad("iso.snooping_critical", format!("must be ≥ 0 (0 = off), found {}", self.iso.snooping_critical));
         }
         if self.dg.min_rays < 2 {
-            bad(
-                "dg.min_rays",
-                format!(
-                    "an intersection needs at least 2 rays, found {}",
-                    self.dg.min_rays
-                ),
-            );
+            bad("dg.min_rays", format!("an intersection needs at least 2 rays, found {}", self.dg.min_rays));
         }
         if self.input.workspace.trim().is_empty() {
             bad("input.workspace", "must name a folder".into());
@@ -495,10 +402,7 @@ impl Config {
             if !POS_COLUMNS.contains(&k.as_str()) && !["sx", "sy", "sz"].contains(&k.as_str()) {
                 bad(
                     &format!("pos_format.columns.{k}"),
-                    format!(
-                        "unknown POS column; expected one of {}",
-                        POS_COLUMNS.join(", ")
-                    ),
+                    format!("unknown POS column; expected one of {}", POS_COLUMNS.join(", ")),
                 );
             }
         }
@@ -527,10 +431,7 @@ mod tests {
 
     #[test]
     fn empty_file_gives_defaults() {
-        assert_eq!(
-            Config::parse("", Path::new("p.toml")).unwrap(),
-            Config::default()
-        );
+        assert_eq!(Config::parse("", Path::new("p.toml")).unwrap(), Config::default());
     }
 
     #[test]
@@ -554,9 +455,7 @@ focal_mm = 0
 a = 1
 "#;
         let e = Config::parse(text, Path::new("p.toml")).err().unwrap();
-        let ConfigError::Invalid { violations, .. } = &e else {
-            panic!("{e}")
-        };
+        let ConfigError::Invalid { violations, .. } = &e else { panic!("{e}") };
         let keys: Vec<&str> = violations.iter().map(|v| v.key.as_str()).collect();
         for k in [
             "input.extra",
@@ -570,32 +469,19 @@ a = 1
             assert!(keys.contains(&k), "missing {k} in {keys:?}");
         }
         let msg = e.to_string();
-        assert!(
-            msg.contains("sigma.image_px: a standard deviation must be > 0, found -1"),
-            "{msg}"
-        );
+        assert!(msg.contains("sigma.image_px: a standard deviation must be > 0, found -1"), "{msg}");
         assert!(msg.contains("unknown IOP `q`"), "{msg}");
     }
 
     #[test]
     fn type_errors_name_the_section_and_value() {
-        let e = Config::parse(
-            "[sigma]\nimage_px = \"half\"\n[dg]\nmin_rays = 1\n",
-            Path::new("p.toml"),
-        )
-        .err()
-        .unwrap();
+        let e = Config::parse("[sigma]\nimage_px = \"half\"\n[dg]\nmin_rays = 1\n", Path::new("p.toml")).err().unwrap();
         let msg = e.to_string();
         assert!(msg.contains("sigma:") && msg.contains("half"), "{msg}");
         assert!(msg.contains("dg.min_rays"), "{msg}");
-        let e = Config::parse("[iso]\nmethods = [\"method3\"]\n", Path::new("p.toml"))
-            .err()
-            .unwrap();
+        let e = Config::parse("[iso]\nmethods = [\"method3\"]\n", Path::new("p.toml")).err().unwrap();
         assert!(e.to_string().contains("method3"), "{e}");
-        assert!(matches!(
-            Config::parse("[sigma\n", Path::new("p.toml")),
-            Err(ConfigError::Syntax { .. })
-        ));
+        assert!(matches!(Config::parse("[sigma\n", Path::new("p.toml")), Err(ConfigError::Syntax { .. })));
     }
 
     #[test]
@@ -603,16 +489,9 @@ a = 1
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("sub/pipeline.toml");
         std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-        std::fs::write(
-            &p,
-            "[input]\npos = \"data/pos.csv\"\nworkspace = \"/abs/work\"\n",
-        )
-        .unwrap();
+        std::fs::write(&p, "[input]\npos = \"data/pos.csv\"\nworkspace = \"/abs/work\"\n").unwrap();
         let l = Config::load(&p).unwrap();
-        assert_eq!(
-            l.resolve(&l.config.input.pos),
-            d.path().join("sub/data/pos.csv")
-        );
+        assert_eq!(l.resolve(&l.config.input.pos), d.path().join("sub/data/pos.csv"));
         assert_eq!(l.workspace(), PathBuf::from("/abs/work"));
     }
 
@@ -620,9 +499,6 @@ a = 1
     fn iop_flags_follow_names() {
         let mut c = Config::default();
         c.iso.estimate_iop = vec!["c".into(), "k1".into()];
-        assert_eq!(
-            c.estimate_iop_flags(),
-            [true, false, false, true, false, false, false, false]
-        );
+        assert_eq!(c.estimate_iop_flags(), [true, false, false, true, false, false, false, false]);
     }
 }

@@ -24,11 +24,7 @@ pub struct DgPoint {
 /// Poses of all images from POS and mounting parameters (paper Eq. 2–3, inverted).
 pub fn poses_from_pos(block: &Block, lever_arm_m: &Vec3, boresight_rad: &Vec3) -> Vec<CameraPose> {
     let r_cb = rotation_opk(boresight_rad);
-    block
-        .images
-        .iter()
-        .map(|im| CameraPose::from_pos(&im.pos_m, &im.body_to_ground, lever_arm_m, &r_cb))
-        .collect()
+    block.images.iter().map(|im| CameraPose::from_pos(&im.pos_m, &im.body_to_ground, lever_arm_m, &r_cb)).collect()
 }
 
 /// Multi-ray least-squares intersection of every point of the block. Points whose rays are
@@ -73,12 +69,7 @@ pub fn intersect_all(block: &Block, camera: &Camera, poses: &[CameraPose]) -> Ve
                 sum2 += dc * dc + dr * dr;
                 // Across-base component: the base of an aerial pair runs along the flight, which
                 // for the image is the direction to the other rays' centres projected into it.
-                let other = rays
-                    .iter()
-                    .enumerate()
-                    .filter(|(j, _)| *j != i)
-                    .map(|(_, r)| r.0)
-                    .sum::<Vec3>()
+                let other = rays.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, r)| r.0).sum::<Vec3>()
                     / (rays.len() - 1) as f64;
                 let base_cam = pose.cam_to_ground.transpose() * (other - pose.center_m);
                 let b2 = nalgebra::Vector2::new(base_cam[0], -base_cam[1]);

@@ -58,11 +58,7 @@ pub fn rotation_opk(opk: &Vec3) -> Mat3 {
 /// The three partial derivatives `∂R/∂ω, ∂R/∂φ, ∂R/∂κ`.
 pub fn rotation_opk_derivatives(opk: &Vec3) -> [Mat3; 3] {
     let (rx, ry, rz) = (rot_x(opk[0]), rot_y(opk[1]), rot_z(opk[2]));
-    [
-        d_rot_x(opk[0]) * ry * rz,
-        rx * d_rot_y(opk[1]) * rz,
-        rx * ry * d_rot_z(opk[2]),
-    ]
+    [d_rot_x(opk[0]) * ry * rz, rx * d_rot_y(opk[1]) * rz, rx * ry * d_rot_z(opk[2])]
 }
 
 /// Inverse of [`rotation_opk`]: angles with φ in [−90°, 90°] and ω, κ in (−180°, 180°].
@@ -165,11 +161,7 @@ pub fn so3_right_jacobian_inv(phi: &Vec3) -> Mat3 {
 
 /// Vee of a skew-symmetric matrix.
 pub fn vee(m: &Mat3) -> Vec3 {
-    Vec3::new(
-        0.5 * (m[(2, 1)] - m[(1, 2)]),
-        0.5 * (m[(0, 2)] - m[(2, 0)]),
-        0.5 * (m[(1, 0)] - m[(0, 1)]),
-    )
+    Vec3::new(0.5 * (m[(2, 1)] - m[(1, 2)]), 0.5 * (m[(0, 2)] - m[(2, 0)]), 0.5 * (m[(1, 0)] - m[(0, 1)]))
 }
 
 /// Exterior orientation of one exposure: perspective centre `X_o` and `R_c^G`.
@@ -182,25 +174,14 @@ pub struct CameraPose {
 impl CameraPose {
     /// Direct georeferencing of one exposure (paper Eq. 2 and 3 solved for the EOP):
     /// `R_c^G = R_b^G · R_c^b`, `X_o = X_pos − R_c^G · P`.
-    pub fn from_pos(
-        pos_m: &Vec3,
-        body_to_ground: &Mat3,
-        lever_arm_m: &Vec3,
-        cam_to_body: &Mat3,
-    ) -> Self {
+    pub fn from_pos(pos_m: &Vec3, body_to_ground: &Mat3, lever_arm_m: &Vec3, cam_to_body: &Mat3) -> Self {
         let cam_to_ground = body_to_ground * cam_to_body;
-        Self {
-            center_m: pos_m - cam_to_ground * lever_arm_m,
-            cam_to_ground,
-        }
+        Self { center_m: pos_m - cam_to_ground * lever_arm_m, cam_to_ground }
     }
 
     /// The POS position and attitude this pose implies for given mounting parameters.
     pub fn to_pos(&self, lever_arm_m: &Vec3, cam_to_body: &Mat3) -> (Vec3, Mat3) {
-        (
-            self.center_m + self.cam_to_ground * lever_arm_m,
-            self.cam_to_ground * cam_to_body.transpose(),
-        )
+        (self.center_m + self.cam_to_ground * lever_arm_m, self.cam_to_ground * cam_to_body.transpose())
     }
 }
 
@@ -233,16 +214,7 @@ pub const IOP_NAMES: [&str; 8] = ["c", "xp", "yp", "k1", "k2", "k3", "p1", "p2"]
 
 impl Camera {
     pub fn iop_vector(&self) -> [f64; 8] {
-        [
-            self.focal_mm,
-            self.xp_mm,
-            self.yp_mm,
-            self.k1,
-            self.k2,
-            self.k3,
-            self.p1,
-            self.p2,
-        ]
+        [self.focal_mm, self.xp_mm, self.yp_mm, self.k1, self.k2, self.k3, self.p1, self.p2]
     }
     pub fn set_iop_vector(&mut self, v: &[f64; 8]) {
         self.focal_mm = v[0];
@@ -257,15 +229,7 @@ impl Camera {
 
     /// Pixel `(col,row)` to photo coordinates (mm, principal point at the origin).
     pub fn photo_from_pixel(&self, col: f64, row: f64) -> (f64, f64) {
-        photo_from_pixel(
-            self.width_px,
-            self.height_px,
-            self.pixel_size_mm,
-            self.xp_mm,
-            self.yp_mm,
-            col,
-            row,
-        )
+        photo_from_pixel(self.width_px, self.height_px, self.pixel_size_mm, self.xp_mm, self.yp_mm, col, row)
     }
 
     /// Photo coordinates (mm) to pixel `(col,row)`.
@@ -330,19 +294,8 @@ impl Camera {
 
 /// Pixel to photo coordinates with explicit parameters (used by the adjustment, where xp, yp
 /// are unknowns).
-pub fn photo_from_pixel(
-    w: u32,
-    h: u32,
-    ps: f64,
-    xp: f64,
-    yp: f64,
-    col: f64,
-    row: f64,
-) -> (f64, f64) {
-    (
-        (col - w as f64 / 2.0) * ps - xp,
-        (h as f64 / 2.0 - row) * ps - yp,
-    )
+pub fn photo_from_pixel(w: u32, h: u32, ps: f64, xp: f64, yp: f64, col: f64, row: f64) -> (f64, f64) {
+    ((col - w as f64 / 2.0) * ps - xp, (h as f64 / 2.0 - row) * ps - yp)
 }
 
 /// Brown–Conrady distortion for IOP vector `[c, xp, yp, k1, k2, k3, p1, p2]` at photo
@@ -351,10 +304,7 @@ pub fn distortion(iop: &[f64; 8], x: f64, y: f64) -> (f64, f64) {
     let (k1, k2, k3, p1, p2) = (iop[3], iop[4], iop[5], iop[6], iop[7]);
     let r2 = x * x + y * y;
     let radial = k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2;
-    (
-        x * radial + p1 * (r2 + 2.0 * x * x) + 2.0 * p2 * x * y,
-        y * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * y * y),
-    )
+    (x * radial + p1 * (r2 + 2.0 * x * x) + 2.0 * p2 * x * y, y * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * y * y))
 }
 
 /// Partial derivatives of the distortion: `[[∂dx/∂x, ∂dx/∂y], [∂dy/∂x, ∂dy/∂y]]` and
@@ -369,20 +319,8 @@ pub fn distortion_derivatives(iop: &[f64; 8], x: f64, y: f64) -> ([[f64; 2]; 2],
     let dydx = y * dradial_dr2 * 2.0 * x + 2.0 * p1 * y + p2 * 2.0 * x;
     let dydy = radial + y * dradial_dr2 * 2.0 * y + 2.0 * p1 * x + p2 * 6.0 * y;
     let d_coef = [
-        [
-            x * r2,
-            x * r2 * r2,
-            x * r2 * r2 * r2,
-            r2 + 2.0 * x * x,
-            2.0 * x * y,
-        ],
-        [
-            y * r2,
-            y * r2 * r2,
-            y * r2 * r2 * r2,
-            2.0 * x * y,
-            r2 + 2.0 * y * y,
-        ],
+        [x * r2, x * r2 * r2, x * r2 * r2 * r2, r2 + 2.0 * x * x, 2.0 * x * y],
+        [y * r2, y * r2 * r2, y * r2 * r2 * r2, 2.0 * x * y, r2 + 2.0 * y * y],
     ];
     ([[dxdx, dxdy], [dydx, dydy]], d_coef)
 }
@@ -397,11 +335,7 @@ pub fn ecef_from_geodetic(lat: f64, lon: f64, h: f64) -> Vec3 {
     let (slat, clat) = lat.sin_cos();
     let (slon, clon) = lon.sin_cos();
     let n = WGS84_A / (1.0 - e2 * slat * slat).sqrt();
-    Vec3::new(
-        (n + h) * clat * clon,
-        (n + h) * clat * slon,
-        (n * (1.0 - e2) + h) * slat,
-    )
+    Vec3::new((n + h) * clat * clon, (n + h) * clat * slon, (n * (1.0 - e2) + h) * slat)
 }
 
 /// ECEF to geodetic (Bowring's iteration, converged to well below a millimetre).
@@ -435,11 +369,7 @@ impl EnuFrame {
         Mat3::new(-so, co, 0.0, -sl * co, -sl * so, cl, cl * co, cl * so, sl)
     }
     fn origin_ecef(&self) -> Vec3 {
-        ecef_from_geodetic(
-            self.origin_lat_deg.to_radians(),
-            self.origin_lon_deg.to_radians(),
-            self.origin_h_m,
-        )
+        ecef_from_geodetic(self.origin_lat_deg.to_radians(), self.origin_lon_deg.to_radians(), self.origin_h_m)
     }
     /// Geodetic (degrees, m) to local ENU (m).
     pub fn enu_from_geodetic(&self, lat_deg: f64, lon_deg: f64, h_m: f64) -> Vec3 {
@@ -499,18 +429,10 @@ mod tests {
             [0.543838142482326, 0.823172944645501, -0.163175911166535],
             [-0.204874128702862, 0.318795777597168, 0.925416578398323],
         ];
-        let r = rotation_opk(&Vec3::new(
-            10f64.to_radians(),
-            20f64.to_radians(),
-            30f64.to_radians(),
-        ));
+        let r = rotation_opk(&Vec3::new(10f64.to_radians(), 20f64.to_radians(), 30f64.to_radians()));
         for i in 0..3 {
             for j in 0..3 {
-                assert!(
-                    close(r[(i, j)], expected[i][j], 1e-12),
-                    "R[{i}{j}] = {}",
-                    r[(i, j)]
-                );
+                assert!(close(r[(i, j)], expected[i][j], 1e-12), "R[{i}{j}] = {}", r[(i, j)]);
             }
         }
     }
@@ -525,19 +447,10 @@ mod tests {
     #[test]
     fn rph_heading_east_points_body_x_to_east() {
         let r = rotation_rph(0.0, 0.0, 90f64.to_radians());
-        assert!(
-            (r * Vec3::x() - Vec3::x()).norm() < 1e-12,
-            "forward is east"
-        );
-        assert!(
-            (r * Vec3::z() + Vec3::z()).norm() < 1e-12,
-            "body down is ground down"
-        );
+        assert!((r * Vec3::x() - Vec3::x()).norm() < 1e-12, "forward is east");
+        assert!((r * Vec3::z() + Vec3::z()).norm() < 1e-12, "body down is ground down");
         let r0 = rotation_rph(0.0, 0.0, 0.0);
-        assert!(
-            (r0 * Vec3::x() - Vec3::y()).norm() < 1e-12,
-            "heading 0 flies north"
-        );
+        assert!((r0 * Vec3::x() - Vec3::y()).norm() < 1e-12, "heading 0 flies north");
         // Positive pitch raises the nose.
         let rp = rotation_rph(0.0, 10f64.to_radians(), 0.0);
         assert!((rp * Vec3::x())[2] > 0.0);
@@ -545,17 +458,9 @@ mod tests {
 
     #[test]
     fn wrap_helpers() {
-        assert!(close(
-            wrap_pi(3.0 * std::f64::consts::PI),
-            std::f64::consts::PI,
-            1e-12
-        ));
+        assert!(close(wrap_pi(3.0 * std::f64::consts::PI), std::f64::consts::PI, 1e-12));
         assert!(close(wrap_pi(-0.1), -0.1, 1e-15));
-        assert!(close(
-            wrap_two_pi(-0.1),
-            2.0 * std::f64::consts::PI - 0.1,
-            1e-12
-        ));
+        assert!(close(wrap_two_pi(-0.1), 2.0 * std::f64::consts::PI - 0.1, 1e-12));
     }
 
     proptest! {
@@ -642,19 +547,12 @@ mod tests {
         // pyproj Transformer EPSG:4979 -> EPSG:4978 for (lat 50.8225, lon -0.1372, h 45.0),
         // computed independently.
         let p = ecef_from_geodetic(50.8225f64.to_radians(), (-0.1372f64).to_radians(), 45.0);
-        assert!(
-            (p - Vec3::new(4_037_373.973_164, -9_667.880_821, 4_921_129.024_975)).norm() < 1e-3,
-            "{p:?}"
-        );
+        assert!((p - Vec3::new(4_037_373.973_164, -9_667.880_821, 4_921_129.024_975)).norm() < 1e-3, "{p:?}");
     }
 
     #[test]
     fn enu_axes_point_east_and_north() {
-        let f = EnuFrame {
-            origin_lat_deg: 10.0,
-            origin_lon_deg: 20.0,
-            origin_h_m: 0.0,
-        };
+        let f = EnuFrame { origin_lat_deg: 10.0, origin_lon_deg: 20.0, origin_h_m: 0.0 };
         let e = f.enu_from_geodetic(10.0, 20.001, 0.0);
         assert!(e[0] > 100.0 && e[1].abs() < 0.01, "{e:?}");
         let n = f.enu_from_geodetic(10.001, 20.0, 0.0);
@@ -698,16 +596,8 @@ mod tests {
             let mut im = iop;
             im[3 + k] -= step;
             let (a, b) = (distortion(&ip, x, y), distortion(&im, x, y));
-            assert!(close(
-                (a.0 - b.0) / (2.0 * step),
-                dcoef[0][k],
-                1e-6 * dcoef[0][k].abs().max(1.0)
-            ));
-            assert!(close(
-                (a.1 - b.1) / (2.0 * step),
-                dcoef[1][k],
-                1e-6 * dcoef[1][k].abs().max(1.0)
-            ));
+            assert!(close((a.0 - b.0) / (2.0 * step), dcoef[0][k], 1e-6 * dcoef[0][k].abs().max(1.0)));
+            assert!(close((a.1 - b.1) / (2.0 * step), dcoef[1][k], 1e-6 * dcoef[1][k].abs().max(1.0)));
         }
     }
 
@@ -719,9 +609,7 @@ mod tests {
         for i in 0..3 {
             let mut d = Vec3::zeros();
             d[i] = 1e-6;
-            let fd = (log_so3(&(exp_so3(&phi) * exp_so3(&d)))
-                - log_so3(&(exp_so3(&phi) * exp_so3(&-d))))
-                / 2e-6;
+            let fd = (log_so3(&(exp_so3(&phi) * exp_so3(&d))) - log_so3(&(exp_so3(&phi) * exp_so3(&-d)))) / 2e-6;
             assert!((fd - jinv.column(i)).norm() < 1e-7);
         }
         // Accurate near the identity and near π.
@@ -730,10 +618,7 @@ mod tests {
             Vec3::new(0.0, 0.0, std::f64::consts::PI - 1e-5),
             Vec3::new(1.0, 2.0, -0.5).normalize() * 3.14159,
         ] {
-            assert!(
-                (log_so3(&exp_so3(&phi)) - phi).norm() < 1e-12 * phi.norm().max(1.0) + 1e-15,
-                "{phi:?}"
-            );
+            assert!((log_so3(&exp_so3(&phi)) - phi).norm() < 1e-12 * phi.norm().max(1.0) + 1e-15, "{phi:?}");
         }
         // Near 180° the log stays bounded: no wrap-around jump.
         let r = rotation_opk(&Vec3::new(0.0, 0.0, 181f64.to_radians()));
@@ -743,11 +628,7 @@ mod tests {
     #[test]
     fn pose_from_pos_round_trip() {
         let la = Vec3::new(0.5, 0.5, 1.0);
-        let bs = rotation_opk(&Vec3::new(
-            0.5f64.to_radians(),
-            0.5f64.to_radians(),
-            181f64.to_radians(),
-        ));
+        let bs = rotation_opk(&Vec3::new(0.5f64.to_radians(), 0.5f64.to_radians(), 181f64.to_radians()));
         let rb = rotation_opk(&Vec3::new(0.01, -0.02, 1.2));
         let xpos = Vec3::new(100.0, 200.0, 550.0);
         let pose = CameraPose::from_pos(&xpos, &rb, &la, &bs);
@@ -762,10 +643,7 @@ mod tests {
         let target = Vec3::new(10.0, 20.0, 5.0);
         let o1 = Vec3::new(0.0, 0.0, 500.0);
         let o2 = Vec3::new(200.0, 0.0, 500.0);
-        let rays = [
-            (o1, (target - o1).normalize(), 1.0),
-            (o2, (target - o2).normalize(), 1.0),
-        ];
+        let rays = [(o1, (target - o1).normalize(), 1.0), (o2, (target - o2).normalize(), 1.0)];
         let (x, _) = intersect_rays(&rays).unwrap();
         assert!((x - target).norm() < 1e-9);
         assert!(intersect_rays(&rays[..1]).is_none());

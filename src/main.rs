@@ -43,11 +43,17 @@ enum Command {
         /// Run the selected stages even when fresh.
         #[arg(long)]
         force: bool,
+        /// Workspace folder (overrides `[input] workspace`; relative to the current folder).
+        #[arg(long)]
+        workspace: Option<PathBuf>,
     },
     /// Say per stage whether it is fresh, stale (and why) or missing.
     Status {
         #[arg(short, long, default_value = "pipeline.toml")]
         config: PathBuf,
+        /// Workspace folder (overrides `[input] workspace`).
+        #[arg(long)]
+        workspace: Option<PathBuf>,
     },
     /// Compare two runs (workspace folders or report.json files); exit 1 when they differ
     /// beyond tolerance.
@@ -99,28 +105,10 @@ fn main() -> ExitCode {
 
 fn dispatch(cli: Cli) -> Result<ExitCode> {
     match cli.command {
-        Command::Run {
-            config,
-            only,
-            from,
-            until,
-            force,
-        } => {
-            let cfg = Config::load(&config)?;
-            let ctx = Ctx {
-                cfg: &cfg,
-                ws: Workspace::new(cfg.workspace()),
-                quiet: cli.quiet,
-            };
-            let runs = stages::run(
-                &ctx,
-                &Selection {
-                    only,
-                    from,
-                    until,
-                    force,
-                },
-            )?;
+        Command::Run { config, only, from, until, force, workspace } => {
+            let cfg = load(&config, workspace)?;
+            let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet: cli.quiet };
+            let runs = stages::run(&ctx, &Selection { only, from, until, force })?;
             for r in &runs {
                 println!("{:8} {:8} {:7.2} s", r.stage, r.action, r.seconds);
             }
@@ -132,13 +120,9 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Status { config } => {
-            let cfg = Config::load(&config)?;
-            let ctx = Ctx {
-                cfg: &cfg,
-                ws: Workspace::new(cfg.workspace()),
-                quiet: cli.quiet,
-            };
+        Command::Status { config, workspace } => {
+            let cfg = load(&config, workspace)?;
+            let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet: cli.quiet };
             for (stage, state) in stages::status(&ctx)? {
                 match state {
                     StageState::Fresh => println!("{stage:8} fresh"),
@@ -148,30 +132,14 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Compare {
-            a,
-            b,
-            tolerance,
-            tolerance_arcsec,
-        } => compare(&a, &b, tolerance, tolerance_arcsec),
-        Command::Simulate {
-            preset,
-            block,
-            out,
-            seed,
-            plan,
-            print_block,
-        } => {
+        Command::Compare { a, b, tolerance, tolerance_arcsec } => compare(&a, &b, tolerance, tolerance_arcsec),
+        Command::Simulate { preset, block, out, seed, plan, print_block } => {
             let mut spec = match (&preset, &block) {
                 (Some(p), _) => BlockSpec::preset(p).with_context(|| {
-                    format!(
-                        "unknown preset `{p}`: expected one of {}",
-                        isopipe::simulate::spec::PRESETS.join(", ")
-                    )
+                    format!("unknown preset `{p}`: expected one of {}", isopipe::simulate::spec::PRESETS.join(", "))
                 })?,
                 (None, Some(f)) => {
-                    let text = std::fs::read_to_string(f)
-                        .with_context(|| format!("reading {}", f.display()))?;
+                    let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
                     toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?
                 }
                 (None, None) => bail!("give --preset NAME or --block FILE"),
@@ -188,18 +156,14 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
                 print!("{}", p.text());
                 if let Some(out) = &out {
                     std::fs::create_dir_all(out)?;
-                    isopipe::io::write_atomic(
-                        &out.join("plan.json"),
-                        &serde_json::to_vec_pretty(&p)?,
-                    )?;
+                    isopipe::io::write_atomic(&out.join("plan.json"), &serde_json::to_vec_pretty(&p)?)?;
                 }
                 return Ok(ExitCode::SUCCESS);
             }
             let out = out.context("give --out DIR")?;
             guard_output(&out)?;
             let sim = simulate(&spec);
-            sim.write(&out)
-                .with_context(|| format!("writing {}", out.display()))?;
+            sim.write(&out).with_context(|| format!("writing {}", out.display()))?;
             println!(
                 "simulated `{}`: {} images, {} points, {} observations → {}",
                 spec.name,
@@ -208,23 +172,25 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
                 sim.obs_rows.len(),
                 out.display()
             );
-            println!(
-                "run it: isopipe run -c {}",
-                out.join("pipeline.toml").display()
-            );
+            println!("run it: isopipe run -c {}", out.join("pipeline.toml").display());
             Ok(ExitCode::SUCCESS)
         }
     }
 }
 
+fn load(config: &Path, workspace: Option<PathBuf>) -> Result<isopipe::config::LoadedConfig> {
+    let mut cfg = Config::load(config)?;
+    if let Some(w) = workspace {
+        let w = if w.is_absolute() { w } else { std::env::current_dir()?.join(w) };
+        cfg.config.input.workspace = w.display().to_string();
+    }
+    Ok(cfg)
+}
+
 /// The simulator writes only into an empty folder or one it wrote before.
 fn guard_output(out: &Path) -> Result<()> {
-    if out.is_dir() && std::fs::read_dir(out)?.next().is_some() && !out.join("truth.json").exists()
-    {
-        bail!(
-            "{}: folder exists and does not hold a simulated block; choose an empty or new folder",
-            out.display()
-        );
+    if out.is_dir() && std::fs::read_dir(out)?.next().is_some() && !out.join("truth.json").exists() {
+        bail!("{}: folder exists and does not hold a simulated block; choose an empty or new folder", out.display());
     }
     Ok(())
 }
@@ -233,10 +199,7 @@ fn compare(a: &Path, b: &Path, tol_m: f64, tol_arcsec: f64) -> Result<ExitCode> 
     let ra = report::load_report(a)?;
     let rb = report::load_report(b)?;
     let mut worst_out = false;
-    println!(
-        "{:16} {:28} {:>12} {:>12} {:>10}",
-        "run", "quantity", "A", "B", "diff"
-    );
+    println!("{:16} {:28} {:>12} {:>12} {:>10}", "run", "quantity", "A", "B", "diff");
     for (name, x) in &ra.runs {
         let Some(y) = rb.runs.get(name) else {
             println!("{name:16} only in A");
@@ -246,37 +209,16 @@ fn compare(a: &Path, b: &Path, tol_m: f64, tol_arcsec: f64) -> Result<ExitCode> 
             let d = (va - vb) * scale;
             let out = d.abs() > tol;
             worst_out |= out;
-            println!(
-                "{name:16} {q:28} {va:12.5} {vb:12.5} {d:10.5}{}",
-                if out { "  OUT" } else { "" }
-            );
+            println!("{name:16} {q:28} {va:12.5} {vb:12.5} {d:10.5}{}", if out { "  OUT" } else { "" });
         };
         for i in 0..3 {
-            row(
-                format!("lever_arm_m[{i}]"),
-                x.lever_arm_m[i],
-                y.lever_arm_m[i],
-                tol_m,
-                1.0,
-            );
+            row(format!("lever_arm_m[{i}]"), x.lever_arm_m[i], y.lever_arm_m[i], tol_m, 1.0);
         }
         for i in 0..3 {
-            row(
-                format!("boresight (arcsec) [{i}]"),
-                x.boresight_deg[i],
-                y.boresight_deg[i],
-                tol_arcsec,
-                3600.0,
-            );
+            row(format!("boresight (arcsec) [{i}]"), x.boresight_deg[i], y.boresight_deg[i], tol_arcsec, 3600.0);
         }
         for i in 0..3 {
-            row(
-                format!("check_rmse_m[{i}]"),
-                x.check_rmse_m[i],
-                y.check_rmse_m[i],
-                tol_m,
-                1.0,
-            );
+            row(format!("check_rmse_m[{i}]"), x.check_rmse_m[i], y.check_rmse_m[i], tol_m, 1.0);
         }
     }
     for name in rb.runs.keys() {
@@ -284,9 +226,5 @@ fn compare(a: &Path, b: &Path, tol_m: f64, tol_arcsec: f64) -> Result<ExitCode> 
             println!("{name:16} only in B");
         }
     }
-    Ok(if worst_out {
-        ExitCode::from(1)
-    } else {
-        ExitCode::SUCCESS
-    })
+    Ok(if worst_out { ExitCode::from(1) } else { ExitCode::SUCCESS })
 }

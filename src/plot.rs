@@ -8,9 +8,7 @@ use crate::config::MountingConfig;
 use crate::geometry::{rotation_opk, CameraPose, Vec3};
 use crate::io::control::ControlRole;
 
-const COLOURS: [&str; 6] = [
-    "#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b",
-];
+const COLOURS: [&str; 6] = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"];
 
 struct Frame {
     x0: f64,
@@ -25,20 +23,10 @@ impl Frame {
     fn fit(lo: [f64; 2], hi: [f64; 2], ox: f64, oy: f64, w: f64, h: f64) -> Self {
         let sx = w / (hi[0] - lo[0]).max(1e-9);
         let sy = h / (hi[1] - lo[1]).max(1e-9);
-        Frame {
-            x0: lo[0],
-            y0: lo[1],
-            scale: sx.min(sy),
-            ox,
-            oy,
-            h,
-        }
+        Frame { x0: lo[0], y0: lo[1], scale: sx.min(sy), ox, oy, h }
     }
     fn p(&self, x: f64, y: f64) -> (f64, f64) {
-        (
-            self.ox + (x - self.x0) * self.scale,
-            self.oy + self.h - (y - self.y0) * self.scale,
-        )
+        (self.ox + (x - self.x0) * self.scale, self.oy + self.h - (y - self.y0) * self.scale)
     }
 }
 
@@ -56,21 +44,11 @@ pub fn block_layout(block: &Block, mounting: &MountingConfig) -> String {
     );
     let r_cb = rotation_opk(&bs);
     let cam = &block.camera;
-    let z = block
-        .points
-        .iter()
-        .filter_map(|p| p.control.as_ref().map(|c| c.position_m[2]))
-        .next()
-        .unwrap_or(0.0);
+    let z = block.points.iter().filter_map(|p| p.control.as_ref().map(|c| c.position_m[2])).next().unwrap_or(0.0);
     let mut polys = Vec::new();
     let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
     for im in &block.images {
-        let pose = CameraPose::from_pos(
-            &im.pos_m,
-            &im.body_to_ground,
-            &Vec3::from(mounting.lever_arm_m),
-            &r_cb,
-        );
+        let pose = CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &Vec3::from(mounting.lever_arm_m), &r_cb);
         let corners = [
             (0.0, 0.0),
             (cam.width_px as f64, 0.0),
@@ -105,20 +83,24 @@ pub fn block_layout(block: &Block, mounting: &MountingConfig) -> String {
                 format!("{x:.1},{y:.1}")
             })
             .collect();
-        let _ = writeln!(s, "<polygon points=\"{}\" fill=\"#1f77b4\" fill-opacity=\"0.06\" stroke=\"#1f77b4\" stroke-width=\"0.7\"/>", pts.join(" "));
+        let _ = writeln!(
+            s,
+            "<polygon points=\"{}\" fill=\"#1f77b4\" fill-opacity=\"0.06\" stroke=\"#1f77b4\" stroke-width=\"0.7\"/>",
+            pts.join(" ")
+        );
     }
     for (_, c, name) in &polys {
         let (x, y) = f.p(c[0], c[1]);
-        let _ = writeln!(s, "<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"2.5\" fill=\"#1f77b4\"><title>{name}</title></circle>");
+        let _ = writeln!(
+            s,
+            "<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"2.5\" fill=\"#1f77b4\"><title>{name}</title></circle>"
+        );
     }
     for p in &block.points {
         let Some(c) = &p.control else { continue };
         let (x, y) = f.p(c.position_m[0], c.position_m[1]);
         let (colour, shape) = match c.role {
-            ControlRole::Check => (
-                "#2ca02c",
-                format!("<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"3\""),
-            ),
+            ControlRole::Check => ("#2ca02c", format!("<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"3\"")),
             _ => (
                 "#d62728",
                 format!(
@@ -137,18 +119,10 @@ pub fn block_layout(block: &Block, mounting: &MountingConfig) -> String {
             "{shape} fill=\"{colour}\"><title>{} ({})</title></{}>",
             p.name,
             c.role.name(),
-            if c.role == ControlRole::Check {
-                "circle"
-            } else {
-                "polygon"
-            }
+            if c.role == ControlRole::Check { "circle" } else { "polygon" }
         );
     }
-    let _ = writeln!(
-        s,
-        "<text x=\"40\" y=\"{}\">● image centre  ▲ control  ● (green) check point</text>",
-        h - 12.0
-    );
+    let _ = writeln!(s, "<text x=\"40\" y=\"{}\">● image centre  ▲ control  ● (green) check point</text>", h - 12.0);
     s.push_str("</svg>\n");
     s
 }
@@ -169,9 +143,7 @@ pub fn check_errors(runs: &[(String, Vec<([f64; 3], [f64; 3])>)]) -> String {
                 lo[a] = lo[a].min(p[a]);
                 hi[a] = hi[a].max(p[a]);
             }
-            max_err = max_err
-                .max((d[0] * d[0] + d[1] * d[1]).sqrt())
-                .max(d[2].abs());
+            max_err = max_err.max((d[0] * d[0] + d[1] * d[1]).sqrt()).max(d[2].abs());
         }
     }
     let span = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(1.0);
@@ -189,22 +161,14 @@ pub fn check_errors(runs: &[(String, Vec<([f64; 3], [f64; 3])>)]) -> String {
             pw - 10.0,
             ph - 10.0
         );
-        let _ = writeln!(
-            s,
-            "<text x=\"{}\" y=\"{}\" font-size=\"13\">{name}</text>",
-            cx + 12.0,
-            cy + 22.0
-        );
+        let _ = writeln!(s, "<text x=\"{}\" y=\"{}\" font-size=\"13\">{name}</text>", cx + 12.0, cy + 22.0);
         for (p, d) in v {
             let (x, y) = f.p(p[0], p[1]);
             let (x2, y2) = f.p(p[0] + d[0] * exaggeration, p[1] + d[1] * exaggeration);
             let _ = writeln!(s, "<line x1=\"{x:.1}\" y1=\"{y:.1}\" x2=\"{x2:.1}\" y2=\"{y2:.1}\" stroke=\"{colour}\" stroke-width=\"1.4\"/>");
             let dz = d[2] * exaggeration * f.scale;
             let _ = writeln!(s, "<line x1=\"{x:.1}\" y1=\"{y:.1}\" x2=\"{x:.1}\" y2=\"{:.1}\" stroke=\"#555\" stroke-width=\"3\" stroke-opacity=\"0.5\"/>", y - dz);
-            let _ = writeln!(
-                s,
-                "<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"1.5\" fill=\"black\"/>"
-            );
+            let _ = writeln!(s, "<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"1.5\" fill=\"black\"/>");
         }
     }
     s.push_str("</svg>\n");
@@ -218,11 +182,7 @@ pub fn histograms(series: &[(String, Vec<f64>)]) -> String {
     let mut s = header(pw, ph * n as f64);
     for (i, (name, v)) in series.iter().enumerate() {
         let oy = i as f64 * ph;
-        let _ = writeln!(
-            s,
-            "<text x=\"10\" y=\"{}\" font-size=\"13\">{name}</text>",
-            oy + 18.0
-        );
+        let _ = writeln!(s, "<text x=\"10\" y=\"{}\" font-size=\"13\">{name}</text>", oy + 18.0);
         if v.is_empty() {
             continue;
         }
@@ -232,9 +192,7 @@ pub fn histograms(series: &[(String, Vec<f64>)]) -> String {
         let bins = 30;
         let mut counts = vec![0usize; bins];
         for x in &sorted {
-            let b = ((x / hi) * bins as f64)
-                .floor()
-                .clamp(0.0, (bins - 1) as f64) as usize;
+            let b = ((x / hi) * bins as f64).floor().clamp(0.0, (bins - 1) as f64) as usize;
             counts[b] += 1;
         }
         let cmax = *counts.iter().max().unwrap_or(&1) as f64;

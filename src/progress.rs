@@ -11,8 +11,7 @@ pub fn stage_bar(quiet: bool, len: u64) -> ProgressBar {
         bar.set_draw_target(ProgressDrawTarget::hidden());
     } else {
         bar.set_style(
-            ProgressStyle::with_template("{spinner} [{pos}/{len}] stage {msg} {elapsed}")
-                .expect("static template"),
+            ProgressStyle::with_template("{spinner} [{pos}/{len}] stage {msg} {elapsed}").expect("static template"),
         );
         bar.enable_steady_tick(std::time::Duration::from_millis(200));
     }

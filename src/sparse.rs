@@ -38,8 +38,8 @@ impl SparseCholesky {
     /// n×n symmetric matrix, rows sorted within each column.
     pub fn new(n: usize, col_ptr: Vec<usize>, row_idx: Vec<usize>) -> Result<Self, FactorError> {
         let pattern = SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx);
-        let symbolic = SymbolicLlt::try_new(pattern.as_ref(), Side::Lower)
-            .map_err(|e| FactorError::Other(format!("{e:?}")))?;
+        let symbolic =
+            SymbolicLlt::try_new(pattern.as_ref(), Side::Lower).map_err(|e| FactorError::Other(format!("{e:?}")))?;
         Ok(Self { pattern, symbolic })
     }
 
@@ -56,9 +56,9 @@ impl SparseCholesky {
         let mat = SparseColMatRef::new(self.pattern.as_ref(), values);
         match Llt::try_new_with_symbolic(self.symbolic.clone(), mat, Side::Lower) {
             Ok(llt) => Ok(CholeskyFactor { llt, n: self.dim() }),
-            Err(LltError::Numeric(
-                faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index },
-            )) => Err(FactorError::NotPositiveDefinite { index: Some(index) }),
+            Err(LltError::Numeric(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index })) => {
+                Err(FactorError::NotPositiveDefinite { index: Some(index) })
+            }
             Err(e) => Err(FactorError::Other(format!("{e:?}"))),
         }
     }
@@ -114,9 +114,6 @@ mod tests {
     #[test]
     fn reports_an_indefinite_matrix() {
         let chol = SparseCholesky::new(2, vec![0, 2, 3], vec![0, 1, 1]).unwrap();
-        assert!(matches!(
-            chol.factorize(&[1.0, 2.0, 1.0]),
-            Err(FactorError::NotPositiveDefinite { .. })
-        ));
+        assert!(matches!(chol.factorize(&[1.0, 2.0, 1.0]), Err(FactorError::NotPositiveDefinite { .. })));
     }
 }

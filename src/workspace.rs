@@ -21,9 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::io::write_atomic;
 
 /// Stages in run order.
-pub const STAGES: [&str; 8] = [
-    "ingest", "features", "pairs", "matches", "tracks", "dg", "iso", "report",
-];
+pub const STAGES: [&str; 8] = ["ingest", "features", "pairs", "matches", "tracks", "dg", "iso", "report"];
 
 /// Stages that need frames.
 pub const IMAGE_STAGES: [&str; 4] = ["features", "pairs", "matches", "tracks"];
@@ -52,37 +50,24 @@ impl Dependencies {
         let mut h = blake3::Hasher::new();
         h.update(TOOL_VERSION.as_bytes());
         h.update(stage.as_bytes());
-        h.update(
-            serde_json::to_string(self)
-                .expect("dependencies serialise")
-                .as_bytes(),
-        );
+        h.update(serde_json::to_string(self).expect("dependencies serialise").as_bytes());
         h.finalize().to_hex().to_string()
     }
 
     pub fn config_value<T: Serialize>(&mut self, key: &str, value: &T) {
-        self.config.insert(
-            key.to_string(),
-            serde_json::to_string(value).expect("config serialises"),
-        );
+        self.config.insert(key.to_string(), serde_json::to_string(value).expect("config serialises"));
     }
 
     pub fn input_file(&mut self, path: &Path) -> std::io::Result<()> {
         let bytes = std::fs::read(path)?;
-        self.inputs.insert(
-            path.display().to_string(),
-            blake3::hash(&bytes).to_hex().to_string(),
-        );
+        self.inputs.insert(path.display().to_string(), blake3::hash(&bytes).to_hex().to_string());
         Ok(())
     }
 
     /// Human-readable differences from `old` (what made a stage stale).
     pub fn changes_from(&self, old: &Dependencies) -> Vec<String> {
         let mut out = Vec::new();
-        let diff = |what: &str,
-                    a: &BTreeMap<String, String>,
-                    b: &BTreeMap<String, String>,
-                    out: &mut Vec<String>| {
+        let diff = |what: &str, a: &BTreeMap<String, String>, b: &BTreeMap<String, String>, out: &mut Vec<String>| {
             for (k, v) in a {
                 match b.get(k) {
                     None => out.push(format!("{what} `{k}` is new")),
@@ -177,9 +162,9 @@ impl Workspace {
     pub fn state(&self, stage: &str, deps: &Dependencies) -> StageState {
         let path = self.manifest_path(stage);
         match self.read_manifest(stage) {
-            None if path.exists() => StageState::Stale(vec![
-                "its manifest or an artifact is damaged or was changed".into(),
-            ]),
+            None if path.exists() => {
+                StageState::Stale(vec!["its manifest or an artifact is damaged or was changed".into()])
+            }
             None => StageState::Missing,
             Some(m) => {
                 if m.fingerprint == deps.fingerprint(stage) {
@@ -187,10 +172,7 @@ impl Workspace {
                 } else {
                     let mut why = deps.changes_from(&m.dependencies);
                     if m.tool_version != TOOL_VERSION {
-                        why.push(format!(
-                            "tool version {} → {}",
-                            m.tool_version, TOOL_VERSION
-                        ));
+                        why.push(format!("tool version {} → {}", m.tool_version, TOOL_VERSION));
                     }
                     if why.is_empty() {
                         why.push("fingerprint differs".into());
@@ -243,10 +225,7 @@ impl Workspace {
             artifacts,
             skipped,
         };
-        write_atomic(
-            &self.manifest_path(stage),
-            &serde_json::to_vec_pretty(&m).expect("manifest serialises"),
-        )
+        write_atomic(&self.manifest_path(stage), &serde_json::to_vec_pretty(&m).expect("manifest serialises"))
     }
 }
 
@@ -263,16 +242,12 @@ mod tests {
         assert_eq!(ws.state("dg", &deps), StageState::Missing);
         ws.begin_stage("dg").unwrap();
         let mut arts = BTreeMap::new();
-        ws.write_artifact("dg", "a.csv", b"x,y\n", &mut arts)
-            .unwrap();
+        ws.write_artifact("dg", "a.csv", b"x,y\n", &mut arts).unwrap();
         ws.finish_stage("dg", deps.clone(), arts, false).unwrap();
         assert_eq!(ws.state("dg", &deps), StageState::Fresh);
         let mut changed = deps.clone();
         changed.config_value("sigma.image_px", &0.7);
-        assert_eq!(
-            ws.state("dg", &changed),
-            StageState::Stale(vec!["key `sigma.image_px` changed".into()])
-        );
+        assert_eq!(ws.state("dg", &changed), StageState::Stale(vec!["key `sigma.image_px` changed".into()]));
         // A tampered artifact makes the stage incomplete.
         std::fs::write(ws.stage_dir("dg").join("a.csv"), b"other").unwrap();
         assert!(matches!(ws.state("dg", &deps), StageState::Stale(_)));

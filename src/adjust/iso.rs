@@ -60,10 +60,7 @@ pub enum IsoError {
     #[error("the block has no image observations")]
     Empty,
     #[error("the adjustment has no redundancy ({observations} observations for {unknowns} unknowns): add tie points or control")]
-    NoRedundancy {
-        observations: usize,
-        unknowns: usize,
-    },
+    NoRedundancy { observations: usize, unknowns: usize },
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -178,26 +175,18 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
         // A tie point whose rays meet at less than `min_intersection_deg` has no depth: it would
         // only slide along its rays, so it is left out.
         let strong = |x: &Vec3| {
-            let dirs: Vec<Vec3> = per_point[p]
-                .iter()
-                .map(|&k| (x - poses[block.observations[k].image].center_m).normalize())
-                .collect();
+            let dirs: Vec<Vec3> =
+                per_point[p].iter().map(|&k| (x - poses[block.observations[k].image].center_m).normalize()).collect();
             let cos_min = opts.min_intersection_deg.to_radians().cos();
-            dirs.iter()
-                .enumerate()
-                .any(|(a, ua)| dirs[a + 1..].iter().any(|ub| ua.dot(ub) < cos_min))
+            dirs.iter().enumerate().any(|(a, ua)| dirs[a + 1..].iter().any(|ub| ua.dot(ub) < cos_min))
         };
         match (&dgp[p], &pt.control) {
-            (Some(d), c) if c.is_some() || strong(&Vec3::from(d.position_m)) => {
-                initial.push(Vec3::from(d.position_m))
-            }
+            (Some(d), c) if c.is_some() || strong(&Vec3::from(d.position_m)) => initial.push(Vec3::from(d.position_m)),
             (Some(_), _) => {
                 weak += 1;
                 keep[p] = false;
             }
-            (None, Some(c)) if c.role == crate::io::control::ControlRole::Full => {
-                initial.push(c.position_m)
-            }
+            (None, Some(c)) if c.role == crate::io::control::ControlRole::Full => initial.push(c.position_m),
             _ => keep[p] = false,
         }
     }
@@ -210,7 +199,8 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
     if keep.iter().any(|k| !k) {
         let n = keep.iter().filter(|k| !**k).count() - weak;
         if n > 0 {
-            warnings.push(format!("{n} point(s) could not be intersected from the POS (parallel rays) and were left out"));
+            warnings
+                .push(format!("{n} point(s) could not be intersected from the POS (parallel rays) and were left out"));
         }
         work = filter_points(block, &keep);
     }
@@ -231,19 +221,12 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             let n_obs: usize = prob.residual_blocks().iter().map(|r| r.dim).sum();
             let n_unk: usize = prob.param_dims().iter().sum();
             if n_obs <= n_unk {
-                return Err(IsoError::NoRedundancy {
-                    observations: n_obs,
-                    unknowns: n_unk,
-                });
+                return Err(IsoError::NoRedundancy { observations: n_obs, unknowns: n_unk });
             }
             check_determinability(&prob, &mut solver, &xx)?;
         }
         let robust = if round == 0 { opts.huber_sigma } else { None };
-        let passes: &[Option<f64>] = if robust.is_some() {
-            &[robust, None]
-        } else {
-            &[None]
-        };
+        let passes: &[Option<f64>] = if robust.is_some() { &[robust, None] } else { &[None] };
         for &h in passes {
             let sopts = SolverOptions {
                 max_iterations: opts.max_iterations,
@@ -251,9 +234,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 verbose: opts.verbose,
                 ..Default::default()
             };
-            let summary = solver
-                .solve(&mut xx, &sopts)
-                .map_err(|e| map_solve_error(&prob, e))?;
+            let summary = solver.solve(&mut xx, &sopts).map_err(|e| map_solve_error(&prob, e))?;
             total_iters += summary.iterations.len();
             iter_ms.extend(summary.iterations.iter().map(|i| i.iter_ms));
             termination = summary.termination.clone();
@@ -261,16 +242,10 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 return Err(IsoError::Diverged("non-finite cost".into()));
             }
             if !summary.converged {
-                warnings.push(format!(
-                    "{} (round {round}): {}",
-                    prob.opts.method.key(),
-                    summary.termination
-                ));
+                warnings.push(format!("{} (round {round}): {}", prob.opts.method.key(), summary.termination));
             }
         }
-        let lin = solver
-            .linearize(&xx, None)
-            .map_err(|e| map_solve_error(&prob, e))?;
+        let lin = solver.linearize(&xx, None).map_err(|e| map_solve_error(&prob, e))?;
         // Baarda data snooping on image observations.
         let crit = match opts.snooping_critical {
             Some(c) if round < opts.max_snooping_rounds => c,
@@ -320,9 +295,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                     residual_px: *res,
                     w: *wk,
                     round,
-                    reason: format!(
-                        "normalised residual {wk:.2} > critical value {crit:.2} (Baarda w-test)"
-                    ),
+                    reason: format!("normalised residual {wk:.2} > critical value {crit:.2} (Baarda w-test)"),
                 });
                 drop.insert(*k);
             }
@@ -344,14 +317,8 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
 /// are adjusted; otherwise the start is the POS again.
 fn carry_params(prob: &IsoProblem, prev: &Params, points_m: &[Vec3]) -> Params {
     let mut x = prob.initial_params(points_m);
-    let n_non_point = prob
-        .point_block
-        .first()
-        .copied()
-        .unwrap_or(x.offsets.len() - 1);
-    if x.offsets[n_non_point] <= prev.values.len()
-        && prev.offsets.get(n_non_point) == Some(&x.offsets[n_non_point])
-    {
+    let n_non_point = prob.point_block.first().copied().unwrap_or(x.offsets.len() - 1);
+    if x.offsets[n_non_point] <= prev.values.len() && prev.offsets.get(n_non_point) == Some(&x.offsets[n_non_point]) {
         let end = x.offsets[n_non_point];
         x.values[..end].copy_from_slice(&prev.values[..end]);
     }
@@ -385,13 +352,8 @@ fn filter_points(block: &Block, keep: &[bool]) -> Block {
 /// Returns the new block and the old indices of the kept points.
 fn remove_observations(block: &Block, drop: &HashSet<usize>) -> (Block, Vec<usize>) {
     let mut b = block.clone();
-    b.observations = block
-        .observations
-        .iter()
-        .enumerate()
-        .filter(|(k, _)| !drop.contains(k))
-        .map(|(_, o)| o.clone())
-        .collect();
+    b.observations =
+        block.observations.iter().enumerate().filter(|(k, _)| !drop.contains(k)).map(|(_, o)| o.clone()).collect();
     let mut count = vec![0; block.points.len()];
     for o in &b.observations {
         count[o.point] += 1;
@@ -400,7 +362,9 @@ fn remove_observations(block: &Block, drop: &HashSet<usize>) -> (Block, Vec<usiz
         .points
         .iter()
         .zip(&count)
-        .map(|(p, &n)| n >= 2 || (n >= 1 && matches!(&p.control, Some(c) if c.role == crate::io::control::ControlRole::Full)))
+        .map(|(p, &n)| {
+            n >= 2 || (n >= 1 && matches!(&p.control, Some(c) if c.role == crate::io::control::ControlRole::Full))
+        })
         .collect();
     let kept: Vec<usize> = (0..block.points.len()).filter(|&p| keep[p]).collect();
     (filter_points(&b, &keep), kept)
@@ -410,16 +374,11 @@ fn map_solve_error(prob: &IsoProblem, e: SolveError) -> IsoError {
     match e {
         SolveError::SingularPoint { block } => {
             let p = prob.point_block.iter().position(|&b| b == block);
-            IsoError::PointNotDetermined(
-                p.map(|p| prob.block.points[p].name.clone())
-                    .unwrap_or_default(),
-            )
+            IsoError::PointNotDetermined(p.map(|p| prob.block.points[p].name.clone()).unwrap_or_default())
         }
         SolveError::SingularReduced { column } => IsoError::NotDetermined(vec![format!(
             "the normal matrix is singular{}",
-            column
-                .map(|c| format!(" (factorisation broke down at reduced column {c})"))
-                .unwrap_or_default()
+            column.map(|c| format!(" (factorisation broke down at reduced column {c})")).unwrap_or_default()
         )]),
         e => IsoError::Diverged(e.to_string()),
     }
@@ -428,21 +387,15 @@ fn map_solve_error(prob: &IsoProblem, e: SolveError) -> IsoError {
 /// Before iterating: names the parameters the data cannot determine. Uses the eigenvectors of
 /// the Jacobi-scaled reduced normal matrix for blocks small enough for a dense analysis, and
 /// a sparse factorisation attempt above that.
-fn check_determinability(
-    prob: &IsoProblem,
-    solver: &mut Solver<IsoProblem>,
-    x: &Params,
-) -> Result<(), IsoError> {
-    let values = solver
-        .normal_values(x)
-        .map_err(|e| map_solve_error(prob, e))?;
+fn check_determinability(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: &Params) -> Result<(), IsoError> {
+    let values = solver.normal_values(x).map_err(|e| map_solve_error(prob, e))?;
     let n = solver.reduced_dim();
     if n > 2500 {
         return match solver.linearize(x, None) {
             Ok(_) => Ok(()),
-            Err(SolveError::SingularReduced { .. }) => {
-                Err(IsoError::NotDetermined(vec!["the reduced normal matrix is singular: fix mounting or IOP parameters, or add control".into()]))
-            }
+            Err(SolveError::SingularReduced { .. }) => Err(IsoError::NotDetermined(vec![
+                "the reduced normal matrix is singular: fix mounting or IOP parameters, or add control".into(),
+            ])),
             Err(e) => Err(map_solve_error(prob, e)),
         };
     }
@@ -482,21 +435,14 @@ fn check_determinability(
                     format!("{}={c:.2}", prob.param_name(b, cc))
                 })
                 .collect();
-            eprintln!(
-                "eigenvalue/max {:.3e}: {}",
-                eig.eigenvalues[k] / max,
-                names.join(" ")
-            );
+            eprintln!("eigenvalue/max {:.3e}: {}", eig.eigenvalues[k] / max, names.join(" "));
         }
     }
     let mut named = HashSet::new();
     for (k, &ev) in eig.eigenvalues.iter().enumerate() {
         if ev < 1e-10 * max {
             let v = eig.eigenvectors.column(k);
-            let mut comps: Vec<(usize, f64)> = (0..n)
-                .map(|i| (i, v[i].abs()))
-                .filter(|(_, a)| *a > 0.2)
-                .collect();
+            let mut comps: Vec<(usize, f64)> = (0..n).map(|i| (i, v[i].abs())).filter(|(_, a)| *a > 0.2).collect();
             comps.sort_by(|a, b| b.1.total_cmp(&a.1));
             let names: Vec<String> = comps
                 .iter()
@@ -581,12 +527,7 @@ fn normalized_image_residuals(
 }
 
 /// Redundancy numbers (per scalar residual) of every residual block.
-fn redundancy_numbers(
-    prob: &IsoProblem,
-    solver: &Solver<IsoProblem>,
-    cov: &Cov,
-    x: &Params,
-) -> Vec<Vec<f64>> {
+fn redundancy_numbers(prob: &IsoProblem, solver: &Solver<IsoProblem>, cov: &Cov, x: &Params) -> Vec<Vec<f64>> {
     let dims = prob.param_dims();
     let rbs = prob.residual_blocks();
     let dense = cov.dense.is_some();
@@ -623,8 +564,7 @@ fn redundancy_numbers(
             if dense {
                 let m = cov.dense.as_ref().unwrap();
                 let qpp = solver.point_covariance(pb, &|c| m.column(c).iter().cloned().collect());
-                let qpr =
-                    solver.point_reduced_covariance(pb, &|c| m.column(c).iter().cloned().collect());
+                let qpr = solver.point_reduced_covariance(pb, &|c| m.column(c).iter().cloned().collect());
                 for a in 0..3 {
                     for b in 0..3 {
                         q[(pc + a, pc + b)] = qpp[(a, b)];
@@ -649,11 +589,7 @@ fn redundancy_numbers(
         }
         let j = DMatrix::from_row_slice(rb.dim, width, &jac);
         let jq = &j * &q;
-        out.push(
-            (0..rb.dim)
-                .map(|i| (1.0 - jq.row(i).dot(&j.row(i))).clamp(0.0, 1.0))
-                .collect(),
-        );
+        out.push((0..rb.dim).map(|i| (1.0 - jq.row(i).dot(&j.row(i))).clamp(0.0, 1.0)).collect());
     }
     out
 }
@@ -684,27 +620,15 @@ fn finish(
             r.iter().map(|v| v * v).sum::<f64>()
         })
         .sum();
-    let sigma0 = if dof > 0 {
-        (cost / dof as f64).sqrt()
-    } else {
-        f64::NAN
-    };
-    let s0 = if opts.apriori_sigma0 || !sigma0.is_finite() {
-        1.0
-    } else {
-        sigma0
-    };
-    let sigma_img_mm = block.observations.iter().map(|o| o.sigma_px).sum::<f64>()
-        / block.observations.len() as f64
+    let sigma0 = if dof > 0 { (cost / dof as f64).sqrt() } else { f64::NAN };
+    let s0 = if opts.apriori_sigma0 || !sigma0.is_finite() { 1.0 } else { sigma0 };
+    let sigma_img_mm = block.observations.iter().map(|o| o.sigma_px).sum::<f64>() / block.observations.len() as f64
         * block.camera.pixel_size_mm;
     let n = solver.reduced_dim();
     let cov = Cov::new(lin, n, opts.dense_covariance_max_dim);
     // Calibration parameters: mounting + IOP columns.
     let mut calib: Vec<(String, usize, usize)> = Vec::new();
-    for b in [prob.lever_block, prob.boresight_block, prob.iop_block]
-        .into_iter()
-        .flatten()
-    {
+    for b in [prob.lever_block, prob.boresight_block, prob.iop_block].into_iter().flatten() {
         let o = solver.reduced_offset_of_block(b).unwrap();
         for c in 0..dims[b] {
             calib.push((prob.param_name(b, c), o + c, b));
@@ -719,11 +643,8 @@ fn finish(
     if let Some(b) = prob.lever_block {
         let o = solver.reduced_offset_of_block(b).unwrap();
         let i0 = calib.iter().position(|c| c.1 == o).unwrap();
-        lever_arm_sigma_m = Some([
-            sd(o, &calib_cols[i0]),
-            sd(o + 1, &calib_cols[i0 + 1]),
-            sd(o + 2, &calib_cols[i0 + 2]),
-        ]);
+        lever_arm_sigma_m =
+            Some([sd(o, &calib_cols[i0]), sd(o + 1, &calib_cols[i0 + 1]), sd(o + 2, &calib_cols[i0 + 2])]);
     }
     if let Some(b) = prob.boresight_block {
         let o = solver.reduced_offset_of_block(b).unwrap();
@@ -759,20 +680,14 @@ fn finish(
     if let Some(s) = lever_arm_sigma_m {
         for (a, v) in s.iter().enumerate() {
             if *v > 1.0 {
-                warnings.push(format!(
-                    "lever arm {} is poorly determined (σ = {v:.2} m)",
-                    ["x", "y", "z"][a]
-                ));
+                warnings.push(format!("lever arm {} is poorly determined (σ = {v:.2} m)", ["x", "y", "z"][a]));
             }
         }
     }
     if let Some(s) = boresight_sigma_arcsec {
         for (a, v) in s.iter().enumerate() {
             if *v > 600.0 {
-                warnings.push(format!(
-                    "boresight {} is poorly determined (σ = {v:.0}\")",
-                    ["Δω", "Δφ", "Δκ"][a]
-                ));
+                warnings.push(format!("boresight {} is poorly determined (σ = {v:.0}\")", ["Δω", "Δφ", "Δκ"][a]));
             }
         }
     }
@@ -799,11 +714,7 @@ fn finish(
                 .map(|(r, i, j)| {
                     let (bi, ci) = solver.block_of_reduced_column(*i);
                     let (bj, cj) = solver.block_of_reduced_column(*j);
-                    Correlation {
-                        a: prob.param_name(bi, ci),
-                        b: prob.param_name(bj, cj),
-                        r: *r,
-                    }
+                    Correlation { a: prob.param_name(bi, ci), b: prob.param_name(bj, cj), r: *r }
                 })
                 .collect();
             (Some(if cnt > 0 { sum / cnt as f64 } else { 0.0 }), named)
@@ -816,23 +727,12 @@ fn finish(
     for (i, b) in prob.image_block.iter().enumerate() {
         let Some(b) = *b else { continue };
         let (center, rc) = prob.camera_pose(b, x);
-        let (pos, rb) = crate::geometry::CameraPose {
-            center_m: center,
-            cam_to_ground: rc,
-        }
-        .to_pos(&la, &r_cb);
+        let (pos, rb) = crate::geometry::CameraPose { center_m: center, cam_to_ground: rc }.to_pos(&la, &r_cb);
         let o = solver.reduced_offset_of_block(b).unwrap();
         let (sp, sa) = match &cov.dense {
             Some(m) => {
                 let s = |c: usize| s0 * m[(o + c, o + c)].max(0.0).sqrt();
-                (
-                    Some([s(0), s(1), s(2)]),
-                    Some([
-                        s(3) * ARCSEC_PER_RAD,
-                        s(4) * ARCSEC_PER_RAD,
-                        s(5) * ARCSEC_PER_RAD,
-                    ]),
-                )
+                (Some([s(0), s(1), s(2)]), Some([s(3) * ARCSEC_PER_RAD, s(4) * ARCSEC_PER_RAD, s(5) * ARCSEC_PER_RAD]))
             }
             None => (None, None),
         };
@@ -841,19 +741,11 @@ fn finish(
         images.push(ImageResult {
             image: block.images[i].name.clone(),
             center_m: [center[0], center[1], center[2]],
-            opk_deg: [
-                opk[0].to_degrees(),
-                opk[1].to_degrees(),
-                opk[2].to_degrees(),
-            ],
+            opk_deg: [opk[0].to_degrees(), opk[1].to_degrees(), opk[2].to_degrees()],
             sigma_position_m: sp,
             sigma_attitude_arcsec: sa,
             pos_m: [pos[0], pos[1], pos[2]],
-            pos_opk_deg: [
-                popk[0].to_degrees(),
-                popk[1].to_degrees(),
-                popk[2].to_degrees(),
-            ],
+            pos_opk_deg: [popk[0].to_degrees(), popk[1].to_degrees(), popk[2].to_degrees()],
         });
     }
     // Points (σ for all points when dense, for check and control points otherwise).
@@ -867,21 +759,12 @@ fn finish(
             let want = cov.dense.is_some() || pt.control.is_some();
             let sigma = want.then(|| {
                 let q = solver.point_covariance(b, &|c| cov.column(c));
-                [
-                    s0 * q[(0, 0)].sqrt(),
-                    s0 * q[(1, 1)].sqrt(),
-                    s0 * q[(2, 2)].sqrt(),
-                ]
+                [s0 * q[(0, 0)].sqrt(), s0 * q[(1, 1)].sqrt(), s0 * q[(2, 2)].sqrt()]
             });
             let v = x.vec3(b);
             PointResult {
                 point: pt.name.clone(),
-                role: pt
-                    .control
-                    .as_ref()
-                    .map(|c| c.role.name())
-                    .unwrap_or("tie")
-                    .to_string(),
+                role: pt.control.as_ref().map(|c| c.role.name()).unwrap_or("tie").to_string(),
                 position_m: [v[0], v[1], v[2]],
                 sigma_m: sigma,
                 rays: per_point[p].len(),
@@ -889,10 +772,7 @@ fn finish(
         })
         .collect();
     // Residual groups.
-    let redund = cov
-        .dense
-        .as_ref()
-        .map(|_| redundancy_numbers(prob, solver, &cov, x));
+    let redund = cov.dense.as_ref().map(|_| redundancy_numbers(prob, solver, &cov, x));
     let mut groups: Vec<GroupStats> = Vec::new();
     let mut acc = |name: &str, unit: &str, k: usize, vals: Vec<f64>, dimn: usize| {
         let g = match groups.iter_mut().position(|g| g.group == name) {
@@ -926,23 +806,11 @@ fn finish(
             }
             ResidualKind::PosPosition { image } => {
                 let s = block.images[*image].sigma_pos_m;
-                acc(
-                    "pos_position",
-                    "m",
-                    k,
-                    vec![r[0] * s[0], r[1] * s[1], r[2] * s[2]],
-                    3,
-                )
+                acc("pos_position", "m", k, vec![r[0] * s[0], r[1] * s[1], r[2] * s[2]], 3)
             }
             ResidualKind::PosAttitude { image } => {
                 let s = block.images[*image].sigma_att_rad * ARCSEC_PER_RAD;
-                acc(
-                    "pos_attitude",
-                    "arcsec",
-                    k,
-                    vec![r[0] * s, r[1] * s, r[2] * s],
-                    3,
-                )
+                acc("pos_attitude", "arcsec", k, vec![r[0] * s, r[1] * s, r[2] * s], 3)
             }
             ResidualKind::Control { point } => {
                 let c = block.points[*point].control.as_ref().unwrap();
@@ -964,10 +832,7 @@ fn finish(
     }
     let chi2 = cost;
     let (lo, hi) = if dof > 0 {
-        (
-            chi2_quantile(dof as f64, -1.959964),
-            chi2_quantile(dof as f64, 1.959964),
-        )
+        (chi2_quantile(dof as f64, -1.959964), chi2_quantile(dof as f64, 1.959964))
     } else {
         (f64::NAN, f64::NAN)
     };
@@ -985,11 +850,7 @@ fn finish(
         chi2_pass: chi2 >= lo && chi2 <= hi,
         lever_arm_m: [la[0], la[1], la[2]],
         lever_arm_sigma_m,
-        boresight_deg: [
-            bs[0].to_degrees(),
-            bs[1].to_degrees(),
-            wrap_two_pi(bs[2]).to_degrees(),
-        ],
+        boresight_deg: [bs[0].to_degrees(), bs[1].to_degrees(), wrap_two_pi(bs[2]).to_degrees()],
         boresight_sigma_arcsec,
         iop,
         calibration_names: calib.iter().map(|c| c.0.clone()).collect(),
@@ -1004,10 +865,6 @@ fn finish(
         iterations,
         termination,
         solve_ms,
-        ms_per_iteration: if iter_ms.is_empty() {
-            0.0
-        } else {
-            iter_ms.iter().sum::<f64>() / iter_ms.len() as f64
-        },
+        ms_per_iteration: if iter_ms.is_empty() { 0.0 } else { iter_ms.iter().sum::<f64>() / iter_ms.len() as f64 },
     }
 }

@@ -57,10 +57,7 @@ impl Params {
             o += d;
         }
         offsets.push(o);
-        Self {
-            values: vec![0.0; o],
-            offsets,
-        }
+        Self { values: vec![0.0; o], offsets }
     }
     pub fn block(&self, b: usize) -> &[f64] {
         &self.values[self.offsets[b]..self.offsets[b + 1]]
@@ -282,24 +279,14 @@ impl<'p, P: Problem> Solver<'p, P> {
         }
         let reduced_dim = off;
         let rbs = problem.residual_blocks();
-        let jac_widths: Vec<usize> = rbs
-            .iter()
-            .map(|rb| rb.params.iter().map(|&b| dims[b]).sum())
-            .collect();
+        let jac_widths: Vec<usize> = rbs.iter().map(|rb| rb.params.iter().map(|&b| dims[b]).sum()).collect();
 
         // Group residual blocks by point.
         let mut point_res: Vec<Vec<usize>> = vec![Vec::new(); point_blocks.len()];
         let mut free_res = Vec::new();
         for (k, rb) in rbs.iter().enumerate() {
-            let pts: Vec<usize> = rb
-                .params
-                .iter()
-                .filter_map(|&b| point_of_block[b])
-                .collect();
-            assert!(
-                pts.len() <= 1,
-                "residual block {k} touches more than one eliminated block"
-            );
+            let pts: Vec<usize> = rb.params.iter().filter_map(|&b| point_of_block[b]).collect();
+            assert!(pts.len() <= 1, "residual block {k} touches more than one eliminated block");
             match pts.first() {
                 Some(&p) => point_res[p].push(k),
                 None => free_res.push(k),
@@ -330,10 +317,8 @@ impl<'p, P: Problem> Solver<'p, P> {
         };
         let mut points = Vec::with_capacity(point_blocks.len());
         for (p, res) in point_res.into_iter().enumerate() {
-            let mut reduced: Vec<usize> = res
-                .iter()
-                .flat_map(|&k| rbs[k].params.iter().filter_map(|&b| reduced_of_block[b]))
-                .collect();
+            let mut reduced: Vec<usize> =
+                res.iter().flat_map(|&k| rbs[k].params.iter().filter_map(|&b| reduced_of_block[b])).collect();
             reduced.sort_unstable();
             reduced.dedup();
             let mut pairs = Vec::with_capacity(reduced.len() * (reduced.len() + 1) / 2);
@@ -344,9 +329,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             }
             let (local_offsets, local_dim) = local_struct(&reduced);
             if res.is_empty() {
-                return Err(SolveError::SingularPoint {
-                    block: point_blocks[p],
-                });
+                return Err(SolveError::SingularPoint { block: point_blocks[p] });
             }
             points.push(PointState {
                 reduced,
@@ -363,11 +346,7 @@ impl<'p, P: Problem> Solver<'p, P> {
         }
         let mut frees = Vec::with_capacity(free_res.len());
         for k in free_res {
-            let mut reduced: Vec<usize> = rbs[k]
-                .params
-                .iter()
-                .filter_map(|&b| reduced_of_block[b])
-                .collect();
+            let mut reduced: Vec<usize> = rbs[k].params.iter().filter_map(|&b| reduced_of_block[b]).collect();
             reduced.sort_unstable();
             reduced.dedup();
             let mut pairs = Vec::new();
@@ -377,13 +356,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                 }
             }
             let (local_offsets, local_dim) = local_struct(&reduced);
-            frees.push(FreeState {
-                residual: k,
-                reduced,
-                local_offsets,
-                local_dim,
-                pairs,
-            });
+            frees.push(FreeState { residual: k, reduced, local_offsets, local_dim, pairs });
         }
 
         // Scalar CSC of the lower triangle.
@@ -499,13 +472,7 @@ impl<'p, P: Problem> Solver<'p, P> {
     /// Evaluates one residual block with Jacobian into `acc.r`/`acc.jac`, applying the robust
     /// weight. Returns false when non-finite.
     #[inline]
-    fn eval_block(
-        &self,
-        k: usize,
-        x: &Params,
-        huber_k: Option<f64>,
-        acc: &mut Accumulator,
-    ) -> bool {
+    fn eval_block(&self, k: usize, x: &Params, huber_k: Option<f64>, acc: &mut Accumulator) -> bool {
         let rb = &self.problem.residual_blocks()[k];
         acc.r.clear();
         acc.r.resize(rb.dim, 0.0);
@@ -660,14 +627,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                         }
                     }
                     let local = std::mem::take(&mut acc.local);
-                    this.scatter(
-                        &mut acc.values,
-                        &st.reduced,
-                        &st.local_offsets,
-                        &st.pairs,
-                        &local,
-                        ld,
-                    );
+                    this.scatter(&mut acc.values, &st.reduced, &st.local_offsets, &st.pairs, &local, ld);
                     acc.local = local;
                     st.vinv = vinv;
                     st.gp = gp;
@@ -721,8 +681,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                     acc.diag[o + c] += local[l * ld + l];
                 }
             }
-            let (reduced, lo, pairs) =
-                (f.reduced.clone(), f.local_offsets.clone(), f.pairs.clone());
+            let (reduced, lo, pairs) = (f.reduced.clone(), f.local_offsets.clone(), f.pairs.clone());
             self.scatter(&mut acc.values, &reduced, &lo, &pairs, &local, ld);
         }
         if let Some(rad) = radius {
@@ -791,15 +750,9 @@ impl<'p, P: Problem> Solver<'p, P> {
     }
 
     /// Levenberg–Marquardt from `x` (updated in place).
-    pub fn solve(
-        &mut self,
-        x: &mut Params,
-        opts: &SolverOptions,
-    ) -> Result<SolveSummary, SolveError> {
+    pub fn solve(&mut self, x: &mut Params, opts: &SolverOptions) -> Result<SolveSummary, SolveError> {
         let huber_k = opts.huber;
-        let mut cost = self
-            .cost(x, huber_k)
-            .ok_or(SolveError::NonFinite { block: 0 })?;
+        let mut cost = self.cost(x, huber_k).ok_or(SolveError::NonFinite { block: 0 })?;
         let initial_cost = 0.5 * cost;
         let mut radius = opts.initial_trust_radius;
         let mut decrease = 2.0;
@@ -813,11 +766,8 @@ impl<'p, P: Problem> Solver<'p, P> {
             if let Some(k) = acc.bad_block {
                 return Err(SolveError::NonFinite { block: k });
             }
-            let gmax = acc
-                .grad
-                .iter()
-                .chain(self.points.iter().flat_map(|p| p.gp.iter()))
-                .fold(0.0f64, |m, v| m.max(v.abs()));
+            let gmax =
+                acc.grad.iter().chain(self.points.iter().flat_map(|p| p.gp.iter())).fold(0.0f64, |m, v| m.max(v.abs()));
             if !opts.fixed_iterations && gmax < opts.gradient_tolerance {
                 termination = format!("gradient max-norm {gmax:.3e} below tolerance");
                 converged = true;
@@ -827,9 +777,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             let factor = match acc.singular_point {
                 Some(b) => Err(SolveError::SingularPoint { block: b }),
                 None => self.chol.factorize(&acc.values).map_err(|e| match e {
-                    FactorError::NotPositiveDefinite { index } => {
-                        SolveError::SingularReduced { column: index }
-                    }
+                    FactorError::NotPositiveDefinite { index } => SolveError::SingularReduced { column: index },
                     e => SolveError::Factor(e),
                 }),
             };
@@ -838,10 +786,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             match factor {
                 Ok(f) => f.solve_in_place(&mut dr),
                 Err(e) => {
-                    if iterations.is_empty()
-                        && radius == opts.initial_trust_radius
-                        && opts.initial_trust_radius > 1e8
-                    {
+                    if iterations.is_empty() && radius == opts.initial_trust_radius && opts.initial_trust_radius > 1e8 {
                         return Err(e);
                     }
                     step_ok = false;
@@ -853,13 +798,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             let mut step_norm = 0.0;
             if step_ok {
                 self.apply_step(x, &dr, &mut x_new);
-                step_norm = x_new
-                    .values
-                    .iter()
-                    .zip(&x.values)
-                    .map(|(a, b)| (a - b) * (a - b))
-                    .sum::<f64>()
-                    .sqrt();
+                step_norm = x_new.values.iter().zip(&x.values).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
                 // Predicted decrease of ½‖r‖²: ½(δᵀg + δᵀDδ).
                 let mut pred = 0.0;
                 for c in 0..self.reduced_dim {
@@ -888,8 +827,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                         }
                         let xn = x.values.iter().map(|v| v * v).sum::<f64>().sqrt();
                         if !opts.fixed_iterations
-                            && step_norm
-                                <= opts.parameter_tolerance * (xn + opts.parameter_tolerance)
+                            && step_norm <= opts.parameter_tolerance * (xn + opts.parameter_tolerance)
                         {
                             termination = format!("step norm {step_norm:.3e} below tolerance");
                             converged = true;
@@ -928,22 +866,12 @@ impl<'p, P: Problem> Solver<'p, P> {
                 break;
             }
         }
-        Ok(SolveSummary {
-            initial_cost,
-            final_cost: 0.5 * cost,
-            iterations,
-            termination,
-            converged,
-        })
+        Ok(SolveSummary { initial_cost, final_cost: 0.5 * cost, iterations, termination, converged })
     }
 
     /// The undamped reduced normal matrix at `x`, factorised, with the per-point states set
     /// for covariance recovery. Errors name the singular point or reduced column.
-    pub fn linearize(
-        &mut self,
-        x: &Params,
-        huber_k: Option<f64>,
-    ) -> Result<Linearization, SolveError> {
+    pub fn linearize(&mut self, x: &Params, huber_k: Option<f64>) -> Result<Linearization, SolveError> {
         let acc = self.assemble(x, None, huber_k);
         if let Some(k) = acc.bad_block {
             return Err(SolveError::NonFinite { block: k });
@@ -953,9 +881,7 @@ impl<'p, P: Problem> Solver<'p, P> {
         }
         let values = acc.values;
         let factor = self.chol.factorize(&values).map_err(|e| match e {
-            FactorError::NotPositiveDefinite { index } => {
-                SolveError::SingularReduced { column: index }
-            }
+            FactorError::NotPositiveDefinite { index } => SolveError::SingularReduced { column: index },
             e => SolveError::Factor(e),
         })?;
         Ok(Linearization { values, factor })
@@ -1006,9 +932,8 @@ impl<'p, P: Problem> Solver<'p, P> {
             }
         }
         // Z = W V⁻¹ (local_dim × 3)
-        let z: Vec<Vector3<f64>> = (0..st.local_dim)
-            .map(|i| st.vinv * Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2]))
-            .collect();
+        let z: Vec<Vector3<f64>> =
+            (0..st.local_dim).map(|i| st.vinv * Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2])).collect();
         let mut q = st.vinv;
         for (i, &ci) in cols.iter().enumerate() {
             let col = qrr(ci);
@@ -1035,9 +960,8 @@ impl<'p, P: Problem> Solver<'p, P> {
                 cols.push(self.reduced_offsets[r] + c);
             }
         }
-        let z: Vec<Vector3<f64>> = (0..st.local_dim)
-            .map(|i| st.vinv * Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2]))
-            .collect();
+        let z: Vec<Vector3<f64>> =
+            (0..st.local_dim).map(|i| st.vinv * Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2])).collect();
         let mut out = HashMap::with_capacity(cols.len());
         for &c in &cols {
             let col = qrr(c);

@@ -11,8 +11,8 @@
 use super::lsq::{Params, Problem, ResidualBlock};
 use crate::block::Block;
 use crate::geometry::{
-    distortion, distortion_derivatives, log_so3, rotation_opk, rotation_opk_derivatives,
-    so3_right_jacobian_inv, vee, Mat3, Vec3,
+    distortion, distortion_derivatives, log_so3, rotation_opk, rotation_opk_derivatives, so3_right_jacobian_inv, vee,
+    Mat3, Vec3,
 };
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -107,18 +107,11 @@ impl<'b> IsoProblem<'b> {
             elim.push(e);
             dims.len() - 1
         };
-        let lever_block = opts
-            .estimate_lever_arm
-            .then(|| add(3, false, &mut dims, &mut elim));
-        let boresight_block = opts
-            .estimate_boresight
-            .then(|| add(3, false, &mut dims, &mut elim));
+        let lever_block = opts.estimate_lever_arm.then(|| add(3, false, &mut dims, &mut elim));
+        let boresight_block = opts.estimate_boresight.then(|| add(3, false, &mut dims, &mut elim));
         let iop_free: Vec<usize> = (0..8).filter(|&k| opts.estimate_iop[k]).collect();
-        let iop_block =
-            (!iop_free.is_empty()).then(|| add(iop_free.len(), false, &mut dims, &mut elim));
-        let point_block: Vec<usize> = (0..block.points.len())
-            .map(|_| add(3, true, &mut dims, &mut elim))
-            .collect();
+        let iop_block = (!iop_free.is_empty()).then(|| add(iop_free.len(), false, &mut dims, &mut elim));
+        let point_block: Vec<usize> = (0..block.points.len()).map(|_| add(3, true, &mut dims, &mut elim)).collect();
 
         let mut residuals = Vec::new();
         let mut kinds = Vec::new();
@@ -129,11 +122,7 @@ impl<'b> IsoProblem<'b> {
                 params.extend(boresight_block);
             }
             params.extend(iop_block);
-            residuals.push(ResidualBlock {
-                dim: 2,
-                params,
-                robust: true,
-            });
+            residuals.push(ResidualBlock { dim: 2, params, robust: true });
             kinds.push(ResidualKind::Image { obs: k });
         }
         if opts.use_pos {
@@ -145,17 +134,9 @@ impl<'b> IsoProblem<'b> {
                     pp.extend(lever_block);
                     pa.extend(boresight_block);
                 }
-                residuals.push(ResidualBlock {
-                    dim: 3,
-                    params: pp,
-                    robust: false,
-                });
+                residuals.push(ResidualBlock { dim: 3, params: pp, robust: false });
                 kinds.push(ResidualKind::PosPosition { image: i });
-                residuals.push(ResidualBlock {
-                    dim: 3,
-                    params: pa,
-                    robust: false,
-                });
+                residuals.push(ResidualBlock { dim: 3, params: pa, robust: false });
                 kinds.push(ResidualKind::PosAttitude { image: i });
             }
         }
@@ -164,30 +145,18 @@ impl<'b> IsoProblem<'b> {
             if let Some(c) = &pt.control {
                 let axes: Vec<usize> = (0..3).filter(|&a| c.role.constrained_axes()[a]).collect();
                 if !axes.is_empty() {
-                    residuals.push(ResidualBlock {
-                        dim: axes.len(),
-                        params: vec![point_block[p]],
-                        robust: false,
-                    });
+                    residuals.push(ResidualBlock { dim: axes.len(), params: vec![point_block[p]], robust: false });
                     kinds.push(ResidualKind::Control { point: p });
                     control_axes[p] = axes;
                 }
             }
         }
         if let (Some(b), Some(_)) = (lever_block, opts.lever_arm_sigma_m) {
-            residuals.push(ResidualBlock {
-                dim: 3,
-                params: vec![b],
-                robust: false,
-            });
+            residuals.push(ResidualBlock { dim: 3, params: vec![b], robust: false });
             kinds.push(ResidualKind::LeverArmPrior);
         }
         if let (Some(b), Some(_)) = (boresight_block, opts.boresight_sigma_rad) {
-            residuals.push(ResidualBlock {
-                dim: 3,
-                params: vec![b],
-                robust: false,
-            });
+            residuals.push(ResidualBlock { dim: 3, params: vec![b], robust: false });
             kinds.push(ResidualKind::BoresightPrior);
         }
         Self {
@@ -208,14 +177,10 @@ impl<'b> IsoProblem<'b> {
     }
 
     pub fn lever_arm(&self, x: &Params) -> Vec3 {
-        self.lever_block
-            .map(|b| x.vec3(b))
-            .unwrap_or(self.opts.lever_arm_m)
+        self.lever_block.map(|b| x.vec3(b)).unwrap_or(self.opts.lever_arm_m)
     }
     pub fn boresight(&self, x: &Params) -> Vec3 {
-        self.boresight_block
-            .map(|b| x.vec3(b))
-            .unwrap_or(self.opts.boresight_rad)
+        self.boresight_block.map(|b| x.vec3(b)).unwrap_or(self.opts.boresight_rad)
     }
     pub fn iop(&self, x: &Params) -> [f64; 8] {
         let mut v = self.block.camera.iop_vector();
@@ -262,16 +227,13 @@ impl<'b> IsoProblem<'b> {
                 Method::Method2 => (im.pos_m, im.body_to_ground),
             };
             let a = crate::geometry::opk_from_rotation(&r);
-            x.block_mut(b)
-                .copy_from_slice(&[t[0], t[1], t[2], a[0], a[1], a[2]]);
+            x.block_mut(b).copy_from_slice(&[t[0], t[1], t[2], a[0], a[1], a[2]]);
         }
         if let Some(b) = self.lever_block {
-            x.block_mut(b)
-                .copy_from_slice(self.opts.lever_arm_m.as_slice());
+            x.block_mut(b).copy_from_slice(self.opts.lever_arm_m.as_slice());
         }
         if let Some(b) = self.boresight_block {
-            x.block_mut(b)
-                .copy_from_slice(self.opts.boresight_rad.as_slice());
+            x.block_mut(b).copy_from_slice(self.opts.boresight_rad.as_slice());
         }
         if let Some(b) = self.iop_block {
             let v = self.block.camera.iop_vector();
@@ -304,11 +266,7 @@ impl<'b> IsoProblem<'b> {
             return format!("image {} {}", self.block.images[i].name, names[comp]);
         }
         if let Some(p) = self.point_block.iter().position(|b| *b == block) {
-            return format!(
-                "point {} {}",
-                self.block.points[p].name,
-                ["X", "Y", "Z"][comp]
-            );
+            return format!("point {} {}", self.block.points[p].name, ["X", "Y", "Z"][comp]);
         }
         format!("block {block}[{comp}]")
     }
@@ -395,11 +353,7 @@ impl<'b> IsoProblem<'b> {
                 Some(r_cb) => (dr * r_cb).transpose() * v,
             };
             for row in 0..2 {
-                put(
-                    row,
-                    col + 3 + j,
-                    dr_dd[row][0] * dd[0] + dr_dd[row][1] * dd[1] + dr_dd[row][2] * dd[2],
-                );
+                put(row, col + 3 + j, dr_dd[row][0] * dd[0] + dr_dd[row][1] * dd[1] + dr_dd[row][2] * dd[2]);
             }
         }
         col += 6;
@@ -424,11 +378,7 @@ impl<'b> IsoProblem<'b> {
                 for (j, dr) in bd.iter().enumerate() {
                     let dd = (r_img * dr).transpose() * v;
                     for row in 0..2 {
-                        put(
-                            row,
-                            col + j,
-                            dr_dd[row][0] * dd[0] + dr_dd[row][1] * dd[1] + dr_dd[row][2] * dd[2],
-                        );
+                        put(row, col + j, dr_dd[row][0] * dd[0] + dr_dd[row][1] * dd[1] + dr_dd[row][2] * dd[2]);
                     }
                 }
                 col += 3;
@@ -622,21 +572,13 @@ mod tests {
             p2: -2e-6,
         };
         let la = Vec3::new(0.5, 0.5, 1.0);
-        let bs = rotation_opk(&Vec3::new(
-            0.5f64.to_radians(),
-            0.5f64.to_radians(),
-            181f64.to_radians(),
-        ));
+        let bs = rotation_opk(&Vec3::new(0.5f64.to_radians(), 0.5f64.to_radians(), 181f64.to_radians()));
         let mut images = Vec::new();
         let mut poses = Vec::new();
         for s in 0..2 {
             for k in 0..3 {
                 let heading: f64 = if s == 0 { 0.0 } else { std::f64::consts::PI };
-                let rb = rotation_opk(&Vec3::new(
-                    0.01 * k as f64,
-                    -0.01,
-                    heading + 0.02 * k as f64,
-                ));
+                let rb = rotation_opk(&Vec3::new(0.01 * k as f64, -0.01, heading + 0.02 * k as f64));
                 let pos = Vec3::new(100.0 * k as f64, 150.0 * s as f64, 800.0 + 10.0 * s as f64);
                 poses.push(CameraPose::from_pos(&pos, &rb, &la, &bs));
                 images.push(BlockImage {
@@ -652,11 +594,7 @@ mod tests {
         let mut observations = Vec::new();
         for gx in 0..5 {
             for gy in 0..4 {
-                let p = Vec3::new(
-                    -50.0 + 60.0 * gx as f64,
-                    -40.0 + 60.0 * gy as f64,
-                    5.0 * (gx as f64).sin(),
-                );
+                let p = Vec3::new(-50.0 + 60.0 * gx as f64, -40.0 + 60.0 * gy as f64, 5.0 * (gx as f64).sin());
                 let pi = points.len();
                 let control = (gx == 2 && gy == 1).then(|| ControlPoint {
                     name: "v".into(),
@@ -665,10 +603,7 @@ mod tests {
                     sigma_m: Vec3::new(0.1, 0.1, 0.1),
                     role: ControlRole::Full,
                 });
-                points.push(BlockPoint {
-                    name: format!("p{pi}"),
-                    control,
-                });
+                points.push(BlockPoint { name: format!("p{pi}"), control });
                 for (i, pose) in poses.iter().enumerate() {
                     if let Some((c, r)) = camera.project(&pose.center_m, &pose.cam_to_ground, &p) {
                         if camera.contains_pixel(c, r) {
@@ -684,24 +619,14 @@ mod tests {
                 }
             }
         }
-        Block {
-            camera,
-            images,
-            points,
-            observations,
-            frame: None,
-        }
+        Block { camera, images, points, observations, frame: None }
     }
 
     fn opts(method: Method) -> ModelOptions {
         ModelOptions {
             method,
             lever_arm_m: Vec3::new(0.3, 0.6, 0.8),
-            boresight_rad: Vec3::new(
-                0.4f64.to_radians(),
-                0.6f64.to_radians(),
-                180.9f64.to_radians(),
-            ),
+            boresight_rad: Vec3::new(0.4f64.to_radians(), 0.6f64.to_radians(), 180.9f64.to_radians()),
             estimate_lever_arm: true,
             estimate_boresight: true,
             lever_arm_sigma_m: Some(Vec3::repeat(1.0)),
@@ -715,13 +640,7 @@ mod tests {
         let block = small_block();
         let prob = IsoProblem::new(&block, opts(method));
         let pts: Vec<Vec3> = (0..block.points.len())
-            .map(|p| {
-                Vec3::new(
-                    -50.0 + 60.0 * (p / 4) as f64,
-                    -40.0 + 60.0 * (p % 4) as f64,
-                    1.0,
-                )
-            })
+            .map(|p| Vec3::new(-50.0 + 60.0 * (p / 4) as f64, -40.0 + 60.0 * (p % 4) as f64, 1.0))
             .collect();
         let mut x = prob.initial_params(&pts);
         // Move away from the initial point so every term is exercised.
@@ -782,11 +701,7 @@ mod tests {
         for method in [Method::Method1, Method::Method2] {
             let mut o = opts(method);
             o.lever_arm_m = Vec3::new(0.5, 0.5, 1.0);
-            o.boresight_rad = Vec3::new(
-                0.5f64.to_radians(),
-                0.5f64.to_radians(),
-                181f64.to_radians(),
-            );
+            o.boresight_rad = Vec3::new(0.5f64.to_radians(), 0.5f64.to_radians(), 181f64.to_radians());
             let prob = IsoProblem::new(&block, o);
             let pts: Vec<Vec3> = (0..block.points.len())
                 .map(|p| {
@@ -801,11 +716,7 @@ mod tests {
             for (k, rb) in prob.residual_blocks().iter().enumerate() {
                 let mut r = vec![0.0; rb.dim];
                 prob.evaluate(k, &x, &mut r, None);
-                assert!(
-                    r.iter().all(|v| v.abs() < 1e-6),
-                    "{method:?} {:?}: {r:?}",
-                    prob.kinds[k]
-                );
+                assert!(r.iter().all(|v| v.abs() < 1e-6), "{method:?} {:?}: {r:?}", prob.kinds[k]);
             }
         }
     }

@@ -60,11 +60,7 @@ mod nan_as_null {
     }
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec3, D::Error> {
         let a = <[Option<f64>; 3]>::deserialize(d)?;
-        Ok(Vec3::new(
-            a[0].unwrap_or(f64::NAN),
-            a[1].unwrap_or(f64::NAN),
-            a[2].unwrap_or(f64::NAN),
-        ))
+        Ok(Vec3::new(a[0].unwrap_or(f64::NAN), a[1].unwrap_or(f64::NAN), a[2].unwrap_or(f64::NAN)))
     }
 }
 
@@ -74,11 +70,7 @@ pub fn read_control(file: &Path) -> Result<Vec<ControlPoint>, InputError> {
 
 pub fn parse_control(t: &Table) -> Result<Vec<ControlPoint>, InputError> {
     let cp = t.require("point", "point name")?;
-    let cx = [
-        t.require("x", "coordinate (m)")?,
-        t.require("y", "coordinate (m)")?,
-        t.require("z", "coordinate (m)")?,
-    ];
+    let cx = [t.require("x", "coordinate (m)")?, t.require("y", "coordinate (m)")?, t.require("z", "coordinate (m)")?];
     let cs = [t.column("sx"), t.column("sy"), t.column("sz")];
     let cr = t.require("role", "full|horizontal|vertical|check")?;
     let mut out = Vec::with_capacity(t.rows.len());
@@ -87,11 +79,7 @@ pub fn parse_control(t: &Table) -> Result<Vec<ControlPoint>, InputError> {
         let line = *line;
         let name = t.name(line, f, cp)?;
         if let Some(first) = seen.insert(name.clone(), line) {
-            return Err(t.field_error(
-                line,
-                cp,
-                format!("point `{name}` is already defined on line {first}"),
-            ));
+            return Err(t.field_error(line, cp, format!("point `{name}` is already defined on line {first}")));
         }
         let role = match f[cr].to_ascii_lowercase().as_str() {
             "full" => ControlRole::Full,
@@ -118,22 +106,13 @@ pub fn parse_control(t: &Table) -> Result<Vec<ControlPoint>, InputError> {
                     return Err(InputError::Line {
                         file: t.file.clone(),
                         line,
-                        message: format!(
-                            "column `{column}`: a {} control point needs a σ for this axis",
-                            role.name()
-                        ),
+                        message: format!("column `{column}`: a {} control point needs a σ for this axis", role.name()),
                     });
                 }
                 None => {}
             }
         }
-        out.push(ControlPoint {
-            name,
-            line,
-            position_m: p,
-            sigma_m: s,
-            role,
-        });
+        out.push(ControlPoint { name, line, position_m: p, sigma_m: s, role });
     }
     Ok(out)
 }
@@ -148,38 +127,28 @@ mod tests {
 
     #[test]
     fn reads_roles_and_sigmas() {
-        let c = parse("point,x,y,z,sx,sy,sz,role\nv1,1,2,3,,,0.1,vertical\nc1,4,5,6,,,,check\nf,1,1,1,0.02,0.02,0.03,FULL\n")
-            .unwrap();
+        let c = parse(
+            "point,x,y,z,sx,sy,sz,role\nv1,1,2,3,,,0.1,vertical\nc1,4,5,6,,,,check\nf,1,1,1,0.02,0.02,0.03,FULL\n",
+        )
+        .unwrap();
         assert_eq!(c[0].role, ControlRole::Vertical);
         assert_eq!(c[0].sigma_m[2], 0.1);
         assert!(c[0].sigma_m[0].is_nan());
         assert_eq!(c[1].role, ControlRole::Check);
         assert_eq!(c[2].role, ControlRole::Full);
-        assert_eq!(
-            ControlRole::Horizontal.constrained_axes(),
-            [true, true, false]
-        );
+        assert_eq!(ControlRole::Horizontal.constrained_axes(), [true, true, false]);
     }
 
     #[test]
     fn rejects_bad_rows_with_position() {
-        let e = parse("point,x,y,z,sx,sy,sz,role\np,1,2,3,0.1,0.1,0.1,gcp\n")
-            .err()
-            .unwrap();
+        let e = parse("point,x,y,z,sx,sy,sz,role\np,1,2,3,0.1,0.1,0.1,gcp\n").err().unwrap();
         assert_eq!(
             e.to_string(),
             "control.csv:2: column `role`: expected one of full|horizontal|vertical|check, found `gcp`"
         );
-        let e = parse("point,x,y,z,sx,sy,sz,role\np,1,2,3,0.1,,0.1,full\n")
-            .err()
-            .unwrap();
-        assert_eq!(
-            e.to_string(),
-            "control.csv:2: column `sy`: a full control point needs a σ for this axis"
-        );
-        let e = parse("point,x,y,z,sx,sy,sz,role\np,1,2,3,,,,check\np,1,2,3,,,,check\n")
-            .err()
-            .unwrap();
+        let e = parse("point,x,y,z,sx,sy,sz,role\np,1,2,3,0.1,,0.1,full\n").err().unwrap();
+        assert_eq!(e.to_string(), "control.csv:2: column `sy`: a full control point needs a σ for this axis");
+        let e = parse("point,x,y,z,sx,sy,sz,role\np,1,2,3,,,,check\np,1,2,3,,,,check\n").err().unwrap();
         assert!(e.to_string().contains("already defined on line 2"));
         assert!(parse("point,x,y,sx,sy,sz,role\n").is_err());
     }

@@ -12,33 +12,18 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum InputError {
     #[error("{}:{line}: column `{column}`: {message}", file.display())]
-    Field {
-        file: PathBuf,
-        line: u64,
-        column: String,
-        message: String,
-    },
+    Field { file: PathBuf, line: u64, column: String, message: String },
     #[error("{}:{line}: {message}", file.display())]
-    Line {
-        file: PathBuf,
-        line: u64,
-        message: String,
-    },
+    Line { file: PathBuf, line: u64, message: String },
     #[error("{}: {message}", file.display())]
     File { file: PathBuf, message: String },
     #[error("{}: cannot read: {source}", file.display())]
-    Io {
-        file: PathBuf,
-        source: std::io::Error,
-    },
+    Io { file: PathBuf, source: std::io::Error },
 }
 
 impl InputError {
     pub fn file(file: &Path, message: impl Into<String>) -> Self {
-        Self::File {
-            file: file.to_path_buf(),
-            message: message.into(),
-        }
+        Self::File { file: file.to_path_buf(), message: message.into() }
     }
 }
 
@@ -52,10 +37,7 @@ pub struct Table {
 
 impl Table {
     pub fn read(file: &Path) -> Result<Self, InputError> {
-        let bytes = std::fs::read(file).map_err(|source| InputError::Io {
-            file: file.to_path_buf(),
-            source,
-        })?;
+        let bytes = std::fs::read(file).map_err(|source| InputError::Io { file: file.to_path_buf(), source })?;
         Self::parse(file, &bytes)
     }
 
@@ -68,13 +50,7 @@ impl Table {
             .from_reader(bytes);
         // Line numbers from byte offsets: exact whatever comments and blank lines precede.
         let line_starts: Vec<usize> = std::iter::once(0)
-            .chain(
-                bytes
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, b)| **b == b'\n')
-                    .map(|(i, _)| i + 1),
-            )
+            .chain(bytes.iter().enumerate().filter(|(_, b)| **b == b'\n').map(|(i, _)| i + 1))
             .collect();
         let line_of = |byte: u64| -> u64 {
             // The reader reports a record from the end of the previous one: step over the blank
@@ -100,11 +76,7 @@ impl Table {
         for rec in rdr.byte_records() {
             let rec = rec.map_err(|e| {
                 let line = e.position().map(|p| line_of(p.byte())).unwrap_or(0);
-                InputError::Line {
-                    file: file.to_path_buf(),
-                    line,
-                    message: format!("malformed CSV: {e}"),
-                }
+                InputError::Line { file: file.to_path_buf(), line, message: format!("malformed CSV: {e}") }
             })?;
             let line = rec.position().map(|p| line_of(p.byte())).unwrap_or(0);
             if rec.iter().all(|f| f.is_empty()) {
@@ -145,24 +117,15 @@ impl Table {
                         return Err(InputError::Line {
                             file: file.to_path_buf(),
                             line,
-                            message: format!(
-                                "expected {} fields as in the header, found {}",
-                                h.len(),
-                                fields.len()
-                            ),
+                            message: format!("expected {} fields as in the header, found {}", h.len(), fields.len()),
                         });
                     }
                     rows.push((line, fields));
                 }
             }
         }
-        let header =
-            header.ok_or_else(|| InputError::file(file, "empty file: expected a header line"))?;
-        Ok(Self {
-            file: file.to_path_buf(),
-            header,
-            rows,
-        })
+        let header = header.ok_or_else(|| InputError::file(file, "empty file: expected a header line"))?;
+        Ok(Self { file: file.to_path_buf(), header, rows })
     }
 
     pub fn column(&self, name: &str) -> Option<usize> {
@@ -174,10 +137,7 @@ impl Table {
         self.column(name).ok_or_else(|| {
             InputError::file(
                 &self.file,
-                format!(
-                    "missing column `{name}` ({what}); header has: {}",
-                    self.header.join(",")
-                ),
+                format!("missing column `{name}` ({what}); header has: {}", self.header.join(",")),
             )
         })
     }
@@ -192,22 +152,13 @@ impl Table {
             message: format!("expected a number, found `{s}`"),
         })?;
         if !v.is_finite() {
-            return Err(self.field_error(
-                line,
-                col,
-                format!("expected a finite number, found `{s}`"),
-            ));
+            return Err(self.field_error(line, col, format!("expected a finite number, found `{s}`")));
         }
         Ok(v)
     }
 
     /// Like [`Table::number`] but an empty field gives `None`.
-    pub fn optional_number(
-        &self,
-        line: u64,
-        fields: &[String],
-        col: Option<usize>,
-    ) -> Result<Option<f64>, InputError> {
+    pub fn optional_number(&self, line: u64, fields: &[String], col: Option<usize>) -> Result<Option<f64>, InputError> {
         match col {
             Some(c) if !fields[c].is_empty() => self.number(line, fields, c).map(Some),
             _ => Ok(None),
@@ -215,29 +166,15 @@ impl Table {
     }
 
     pub fn field_error(&self, line: u64, col: usize, message: impl Into<String>) -> InputError {
-        InputError::Field {
-            file: self.file.clone(),
-            line,
-            column: self.header[col].clone(),
-            message: message.into(),
-        }
+        InputError::Field { file: self.file.clone(), line, column: self.header[col].clone(), message: message.into() }
     }
 
     /// A positive σ in column `col`.
-    pub fn sigma(
-        &self,
-        line: u64,
-        fields: &[String],
-        col: Option<usize>,
-    ) -> Result<Option<f64>, InputError> {
+    pub fn sigma(&self, line: u64, fields: &[String], col: Option<usize>) -> Result<Option<f64>, InputError> {
         let v = self.optional_number(line, fields, col)?;
         if let (Some(v), Some(c)) = (v, col) {
             if v <= 0.0 {
-                return Err(self.field_error(
-                    line,
-                    c,
-                    format!("a standard deviation must be > 0, found {v}"),
-                ));
+                return Err(self.field_error(line, c, format!("a standard deviation must be > 0, found {v}")));
             }
         }
         Ok(v)
@@ -259,11 +196,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     use std::io::Write;
     let dir = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir)?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
-        path.file_name().and_then(|s| s.to_str()).unwrap_or("out"),
-        std::process::id()
-    ));
+    let tmp =
+        dir.join(format!(".{}.tmp{}", path.file_name().and_then(|s| s.to_str()).unwrap_or("out"), std::process::id()));
     {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;
@@ -278,13 +212,8 @@ mod tests {
 
     #[test]
     fn table_reports_ragged_rows_with_line() {
-        let e = Table::parse(Path::new("t.csv"), b"a,b\n1,2\n3\n")
-            .err()
-            .unwrap();
-        assert_eq!(
-            e.to_string(),
-            "t.csv:3: expected 2 fields as in the header, found 1"
-        );
+        let e = Table::parse(Path::new("t.csv"), b"a,b\n1,2\n3\n").err().unwrap();
+        assert_eq!(e.to_string(), "t.csv:3: expected 2 fields as in the header, found 1");
     }
 
     #[test]
@@ -306,10 +235,7 @@ mod tests {
         let t = Table::parse(Path::new("t.csv"), b"a,b\n1,x\n").unwrap();
         let (line, f) = &t.rows[0];
         let e = t.number(*line, f, 1).err().unwrap();
-        assert_eq!(
-            e.to_string(),
-            "t.csv:2: column `b`: expected a number, found `x`"
-        );
+        assert_eq!(e.to_string(), "t.csv:2: column `b`: expected a number, found `x`");
         let t = Table::parse(Path::new("t.csv"), b"a\nNaN\n").unwrap();
         assert!(t.number(2, &t.rows[0].1, 0).is_err());
     }

@@ -54,9 +54,7 @@ pub fn write_observations(path: &Path, obs: &[ImageObservation]) -> std::io::Res
             o.sigma_px.map(|s| format!("{s}")).unwrap_or_default(),
         ])?;
     }
-    let bytes = w
-        .into_inner()
-        .map_err(|e| std::io::Error::other(e.to_string()))?;
+    let bytes = w.into_inner().map_err(|e| std::io::Error::other(e.to_string()))?;
     super::write_atomic(path, &bytes)
 }
 
@@ -66,11 +64,8 @@ mod tests {
 
     #[test]
     fn reads_with_and_without_sigma_and_round_trips() {
-        let t = Table::parse(
-            Path::new("o.csv"),
-            b"image,point,x_px,y_px,sigma_px\na,p1,10.5,20.25,\nb,p1,11,21,0.3\n",
-        )
-        .unwrap();
+        let t = Table::parse(Path::new("o.csv"), b"image,point,x_px,y_px,sigma_px\na,p1,10.5,20.25,\nb,p1,11,21,0.3\n")
+            .unwrap();
         let o = parse_observations(&t).unwrap();
         assert_eq!(o[0].sigma_px, None);
         assert_eq!(o[1].sigma_px, Some(0.3));
@@ -80,10 +75,7 @@ mod tests {
         write_observations(&p, &o).unwrap();
         let back = read_observations(&p).unwrap();
         assert_eq!(back.len(), 2);
-        assert_eq!(
-            (back[0].col_px, back[0].row_px, back[1].sigma_px),
-            (10.5, 20.25, Some(0.3))
-        );
+        assert_eq!((back[0].col_px, back[0].row_px, back[1].sigma_px), (10.5, 20.25, Some(0.3)));
     }
 
     #[test]
@@ -94,10 +86,6 @@ mod tests {
             "o.csv:2: column `point`: expected a name, found an empty field"
         );
         let t = Table::parse(Path::new("o.csv"), b"image,point,x_px\n").unwrap();
-        assert!(parse_observations(&t)
-            .err()
-            .unwrap()
-            .to_string()
-            .contains("missing column `y_px`"));
+        assert!(parse_observations(&t).err().unwrap().to_string().contains("missing column `y_px`"));
     }
 }

@@ -60,10 +60,8 @@ impl Default for PosFormat {
 }
 
 /// Canonical POS column names (keys allowed in `[pos_format.columns]`).
-pub const POS_COLUMNS: [&str; 14] = [
-    "image", "x", "y", "z", "lat", "lon", "h", "omega", "phi", "kappa", "roll", "pitch", "heading",
-    "s_att",
-];
+pub const POS_COLUMNS: [&str; 14] =
+    ["image", "x", "y", "z", "lat", "lon", "h", "omega", "phi", "kappa", "roll", "pitch", "heading", "s_att"];
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PosRecord {
@@ -88,11 +86,7 @@ pub struct PosFile {
 
 impl PosFile {
     pub fn index(&self) -> HashMap<&str, usize> {
-        self.records
-            .iter()
-            .enumerate()
-            .map(|(i, r)| (r.image.as_str(), i))
-            .collect()
+        self.records.iter().enumerate().map(|(i, r)| (r.image.as_str(), i)).collect()
     }
 }
 
@@ -102,33 +96,19 @@ pub fn read_pos(file: &Path, fmt: &PosFormat) -> Result<PosFile, InputError> {
 }
 
 pub fn parse_pos(table: &Table, fmt: &PosFormat) -> Result<PosFile, InputError> {
-    let col = |canon: &str| {
-        fmt.columns
-            .get(canon)
-            .map(String::as_str)
-            .unwrap_or(canon)
-            .to_string()
-    };
+    let col = |canon: &str| fmt.columns.get(canon).map(String::as_str).unwrap_or(canon).to_string();
     let ci = table.require(&col("image"), "image name")?;
     let (pnames, pwhat) = match fmt.position {
-        PositionKind::Xyz => (
-            ["x", "y", "z"],
-            "position in metres (pos_format.position = \"xyz\")",
-        ),
-        PositionKind::LatLonH => (
-            ["lat", "lon", "h"],
-            "geodetic position (pos_format.position = \"lat_lon_h\")",
-        ),
+        PositionKind::Xyz => (["x", "y", "z"], "position in metres (pos_format.position = \"xyz\")"),
+        PositionKind::LatLonH => (["lat", "lon", "h"], "geodetic position (pos_format.position = \"lat_lon_h\")"),
     };
     let (anames, awhat) = match fmt.attitude {
-        AttitudeKind::OmegaPhiKappa => (
-            ["omega", "phi", "kappa"],
-            "attitude (pos_format.attitude = \"omega_phi_kappa\")",
-        ),
-        AttitudeKind::RollPitchHeading => (
-            ["roll", "pitch", "heading"],
-            "attitude (pos_format.attitude = \"roll_pitch_heading\")",
-        ),
+        AttitudeKind::OmegaPhiKappa => {
+            (["omega", "phi", "kappa"], "attitude (pos_format.attitude = \"omega_phi_kappa\")")
+        }
+        AttitudeKind::RollPitchHeading => {
+            (["roll", "pitch", "heading"], "attitude (pos_format.attitude = \"roll_pitch_heading\")")
+        }
     };
     let mut pc = [0; 3];
     let mut ac = [0; 3];
@@ -136,11 +116,7 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat) -> Result<PosFile, InputError> 
         pc[i] = table.require(&col(pnames[i]), pwhat)?;
         ac[i] = table.require(&col(anames[i]), awhat)?;
     }
-    let sc = [
-        table.column(&col("sx")),
-        table.column(&col("sy")),
-        table.column(&col("sz")),
-    ];
+    let sc = [table.column(&col("sx")), table.column(&col("sy")), table.column(&col("sz"))];
     let satt = table.column(&col("s_att"));
     let to_rad = match fmt.angle_unit {
         AngleUnit::Deg => std::f64::consts::PI / 180.0,
@@ -184,22 +160,14 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat) -> Result<PosFile, InputError> 
                         format!("longitude must be within ±180°, found {}", p[1]),
                     ));
                 }
-                let fr = *frame.get_or_insert(EnuFrame {
-                    origin_lat_deg: p[0],
-                    origin_lon_deg: p[1],
-                    origin_h_m: 0.0,
-                });
+                let fr = *frame.get_or_insert(EnuFrame { origin_lat_deg: p[0], origin_lon_deg: p[1], origin_h_m: 0.0 });
                 fr.enu_from_geodetic(p[0], p[1], p[2])
             }
         };
         raw_angles.push(a);
         let body_to_ground = match fmt.attitude {
-            AttitudeKind::OmegaPhiKappa => {
-                rotation_opk(&Vec3::new(a[0] * to_rad, a[1] * to_rad, a[2] * to_rad))
-            }
-            AttitudeKind::RollPitchHeading => {
-                rotation_rph(a[0] * to_rad, a[1] * to_rad, a[2] * to_rad)
-            }
+            AttitudeKind::OmegaPhiKappa => rotation_opk(&Vec3::new(a[0] * to_rad, a[1] * to_rad, a[2] * to_rad)),
+            AttitudeKind::RollPitchHeading => rotation_rph(a[0] * to_rad, a[1] * to_rad, a[2] * to_rad),
         };
         let mut sig = [None; 3];
         for i in 0..3 {
@@ -217,14 +185,7 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat) -> Result<PosFile, InputError> 
             }
         };
         let sigma_attitude_arcsec = table.sigma(line, f, satt)?;
-        records.push(PosRecord {
-            image,
-            line,
-            position_m,
-            body_to_ground,
-            sigma_position_m,
-            sigma_attitude_arcsec,
-        });
+        records.push(PosRecord { image, line, position_m, body_to_ground, sigma_position_m, sigma_attitude_arcsec });
     }
     if records.is_empty() {
         return Err(InputError::file(&table.file, "no POS records"));
@@ -236,8 +197,7 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat) -> Result<PosFile, InputError> 
         for (i, name) in anames.iter().enumerate() {
             let vals: Vec<f64> = raw_angles.iter().map(|a| a[i]).collect();
             let max_abs = vals.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            let spread = vals.iter().cloned().fold(f64::MIN, f64::max)
-                - vals.iter().cloned().fold(f64::MAX, f64::min);
+            let spread = vals.iter().cloned().fold(f64::MIN, f64::max) - vals.iter().cloned().fold(f64::MAX, f64::min);
             if *name != "omega"
                 && *name != "roll"
                 && *name != "phi"
@@ -254,11 +214,7 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat) -> Result<PosFile, InputError> 
             }
         }
     }
-    Ok(PosFile {
-        records,
-        frame,
-        warnings,
-    })
+    Ok(PosFile { records, frame, warnings })
 }
 
 #[cfg(test)]
@@ -267,63 +223,36 @@ mod tests {
     use crate::geometry::opk_from_rotation;
 
     fn parse(text: &str, fmt: &PosFormat) -> Result<PosFile, InputError> {
-        parse_pos(
-            &Table::parse(Path::new("pos.csv"), text.as_bytes()).unwrap(),
-            fmt,
-        )
+        parse_pos(&Table::parse(Path::new("pos.csv"), text.as_bytes()).unwrap(), fmt)
     }
 
     #[test]
     fn reads_xyz_opk_in_degrees() {
-        let p = parse(
-            "image,x,y,z,omega,phi,kappa\nimg1,100,200,550,1,2,181\n",
-            &PosFormat::default(),
-        )
-        .unwrap();
+        let p = parse("image,x,y,z,omega,phi,kappa\nimg1,100,200,550,1,2,181\n", &PosFormat::default()).unwrap();
         let r = &p.records[0];
         assert_eq!(r.image, "img1");
         assert_eq!(r.position_m, Vec3::new(100.0, 200.0, 550.0));
         let opk = opk_from_rotation(&r.body_to_ground);
         assert!((opk[0].to_degrees() - 1.0).abs() < 1e-9);
-        assert!(
-            (opk[2].to_degrees() + 179.0).abs() < 1e-9,
-            "181° wraps to −179°"
-        );
+        assert!((opk[2].to_degrees() + 179.0).abs() < 1e-9, "181° wraps to −179°");
         assert!(p.frame.is_none());
     }
 
     #[test]
     fn reads_renamed_columns_sigmas_and_rph() {
-        let mut fmt = PosFormat {
-            attitude: AttitudeKind::RollPitchHeading,
-            ..Default::default()
-        };
+        let mut fmt = PosFormat { attitude: AttitudeKind::RollPitchHeading, ..Default::default() };
         fmt.columns.insert("image".into(), "photo".into());
-        let p = parse(
-            "photo,x,y,z,roll,pitch,heading,sx,sy,sz,s_att\na,0,0,0,0,0,90,0.1,0.1,0.2,10\n",
-            &fmt,
-        )
-        .unwrap();
+        let p = parse("photo,x,y,z,roll,pitch,heading,sx,sy,sz,s_att\na,0,0,0,0,0,90,0.1,0.1,0.2,10\n", &fmt).unwrap();
         let r = &p.records[0];
         assert_eq!(r.sigma_position_m, Some(Vec3::new(0.1, 0.1, 0.2)));
         assert_eq!(r.sigma_attitude_arcsec, Some(10.0));
-        assert!(
-            (r.body_to_ground * Vec3::x() - Vec3::x()).norm() < 1e-12,
-            "heading 90 = east"
-        );
+        assert!((r.body_to_ground * Vec3::x() - Vec3::x()).norm() < 1e-12, "heading 90 = east");
     }
 
     #[test]
     fn geodetic_positions_go_to_enu_at_first_record() {
-        let fmt = PosFormat {
-            position: PositionKind::LatLonH,
-            ..Default::default()
-        };
-        let p = parse(
-            "image,lat,lon,h,omega,phi,kappa\na,50.0,8.0,300,0,0,0\nb,50.001,8.0,300,0,0,0\n",
-            &fmt,
-        )
-        .unwrap();
+        let fmt = PosFormat { position: PositionKind::LatLonH, ..Default::default() };
+        let p = parse("image,lat,lon,h,omega,phi,kappa\na,50.0,8.0,300,0,0,0\nb,50.001,8.0,300,0,0,0\n", &fmt).unwrap();
         assert_eq!(p.frame.unwrap().origin_lat_deg, 50.0);
         assert!((p.records[0].position_m - Vec3::new(0.0, 0.0, 300.0)).norm() < 1e-6);
         assert!((p.records[1].position_m[1] - 111.2).abs() < 0.5);
@@ -332,47 +261,18 @@ mod tests {
     #[test]
     fn malformed_input_names_file_line_and_column() {
         let fmt = PosFormat::default();
-        let e = parse("image,x,y,z,omega,phi,kappa\na,1,2,three,0,0,0\n", &fmt)
-            .err()
-            .unwrap();
-        assert_eq!(
-            e.to_string(),
-            "pos.csv:2: column `z`: expected a number, found `three`"
-        );
-        let e = parse("image,x,y,omega,phi,kappa\na,1,2,0,0,0\n", &fmt)
-            .err()
-            .unwrap();
-        assert!(
-            e.to_string().starts_with("pos.csv: missing column `z`"),
-            "{e}"
-        );
-        let e = parse(
-            "image,x,y,z,omega,phi,kappa\na,1,2,3,0,0,0\na,1,2,3,0,0,0\n",
-            &fmt,
-        )
-        .err()
-        .unwrap();
-        assert_eq!(
-            e.to_string(),
-            "pos.csv:3: column `image`: image `a` already has a POS record on line 2"
-        );
-        let e = parse("image,x,y,z,omega,phi,kappa,sx\na,1,2,3,0,0,0,-1\n", &fmt)
-            .err()
-            .unwrap();
-        assert!(
-            e.to_string()
-                .contains("column `sx`: a standard deviation must be > 0"),
-            "{e}"
-        );
+        let e = parse("image,x,y,z,omega,phi,kappa\na,1,2,three,0,0,0\n", &fmt).err().unwrap();
+        assert_eq!(e.to_string(), "pos.csv:2: column `z`: expected a number, found `three`");
+        let e = parse("image,x,y,omega,phi,kappa\na,1,2,0,0,0\n", &fmt).err().unwrap();
+        assert!(e.to_string().starts_with("pos.csv: missing column `z`"), "{e}");
+        let e = parse("image,x,y,z,omega,phi,kappa\na,1,2,3,0,0,0\na,1,2,3,0,0,0\n", &fmt).err().unwrap();
+        assert_eq!(e.to_string(), "pos.csv:3: column `image`: image `a` already has a POS record on line 2");
+        let e = parse("image,x,y,z,omega,phi,kappa,sx\na,1,2,3,0,0,0,-1\n", &fmt).err().unwrap();
+        assert!(e.to_string().contains("column `sx`: a standard deviation must be > 0"), "{e}");
         let e = parse("image,x,y,z,omega,phi,kappa\n", &fmt).err().unwrap();
         assert_eq!(e.to_string(), "pos.csv: no POS records");
-        let fmt = PosFormat {
-            position: PositionKind::LatLonH,
-            ..Default::default()
-        };
-        let e = parse("image,lat,lon,h,omega,phi,kappa\na,95,8,3,0,0,0\n", &fmt)
-            .err()
-            .unwrap();
+        let fmt = PosFormat { position: PositionKind::LatLonH, ..Default::default() };
+        let e = parse("image,lat,lon,h,omega,phi,kappa\na,95,8,3,0,0,0\n", &fmt).err().unwrap();
         assert!(e.to_string().contains("column `lat`: latitude"), "{e}");
     }
 

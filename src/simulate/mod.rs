@@ -13,8 +13,7 @@ use rand_distr::{Distribution, Normal};
 use serde::Serialize;
 
 use crate::geometry::{
-    exp_so3, opk_from_rotation, rotation_opk, wrap_two_pi, Camera, CameraPose, Mat3, Vec3,
-    ARCSEC_PER_RAD,
+    exp_so3, opk_from_rotation, rotation_opk, wrap_two_pi, Camera, CameraPose, Mat3, Vec3, ARCSEC_PER_RAD,
 };
 use crate::io::control::ControlRole;
 pub use spec::{BlockSpec, ControlSpec, LineSpec, Terrain};
@@ -76,23 +75,13 @@ fn exposures(spec: &BlockSpec, rng: &mut ChaCha8Rng) -> Vec<(usize, Vec3, Mat3)>
         // Camera x runs along the flight line (boresight κ ≈ 180°): the along-track footprint
         // is the frame width.
         let along_m = cam.width_px as f64 * cam.pixel_size_mm / cam.focal_mm * h_agl;
-        let base = line
-            .spacing_m
-            .unwrap_or((1.0 - spec.forward_overlap) * along_m);
+        let base = line.spacing_m.unwrap_or((1.0 - spec.forward_overlap) * along_m);
         let n = ((len / base).round() as usize).max(0) + 1;
         for k in 0..n {
-            let t = if n > 1 {
-                k as f64 / (n - 1) as f64
-            } else {
-                0.5
-            };
+            let t = if n > 1 { k as f64 / (n - 1) as f64 } else { 0.5 };
             let p = start + dir * t;
             let pos = Vec3::new(p[0], p[1], line.height_m);
-            let att = Vec3::new(
-                jitter.sample(rng),
-                jitter.sample(rng),
-                heading + jitter.sample(rng),
-            );
+            let att = Vec3::new(jitter.sample(rng), jitter.sample(rng), heading + jitter.sample(rng));
             out.push((li, pos, rotation_opk(&att)));
         }
     }
@@ -111,10 +100,7 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
     );
     let r_cb = rotation_opk(&bs_rad);
     let ex = exposures(spec, &mut rng);
-    let poses: Vec<CameraPose> = ex
-        .iter()
-        .map(|(_, p, rb)| CameraPose::from_pos(p, rb, &la, &r_cb))
-        .collect();
+    let poses: Vec<CameraPose> = ex.iter().map(|(_, p, rb)| CameraPose::from_pos(p, rb, &la, &r_cb)).collect();
     let names: Vec<String> = (0..ex.len()).map(|i| format!("img{:04}", i + 1)).collect();
 
     // Ground points on a jittered grid over the union of footprints.
@@ -151,8 +137,7 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
                 if let Some((c, r)) = cam.project(&pose.center_m, &pose.cam_to_ground, &g) {
                     // Keep a margin so that noise never pushes a measurement off the frame.
                     let m = 2.0;
-                    if c > m && r > m && c < cam.width_px as f64 - m && r < cam.height_px as f64 - m
-                    {
+                    if c > m && r > m && c < cam.width_px as f64 - m && r < cam.height_px as f64 - m {
                         seen.push((i, c, r));
                     }
                 }
@@ -174,20 +159,16 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
     let mut role = vec![None::<(ControlRole, f64)>; pts.len()];
     for c in &spec.control {
         let want = Vec3::new(c.at_m[0], c.at_m[1], 0.0);
-        let best = (0..pts.len())
-            .filter(|&p| role[p].is_none())
-            .max_by(|&a, &b| {
-                let sa = pts[a].1.len() as f64 - ((pts[a].0 - want).xy().norm() / sp);
-                let sb = pts[b].1.len() as f64 - ((pts[b].0 - want).xy().norm() / sp);
-                sa.total_cmp(&sb)
-            });
+        let best = (0..pts.len()).filter(|&p| role[p].is_none()).max_by(|&a, &b| {
+            let sa = pts[a].1.len() as f64 - ((pts[a].0 - want).xy().norm() / sp);
+            let sb = pts[b].1.len() as f64 - ((pts[b].0 - want).xy().norm() / sp);
+            sa.total_cmp(&sb)
+        });
         if let Some(p) = best {
             role[p] = Some((c.role, c.sigma_m));
         }
     }
-    let free: Vec<usize> = (0..pts.len())
-        .filter(|&p| role[p].is_none() && pts[p].1.len() >= 3)
-        .collect();
+    let free: Vec<usize> = (0..pts.len()).filter(|&p| role[p].is_none() && pts[p].1.len() >= 3).collect();
     let mut chosen = Vec::new();
     let mut pool = free;
     for _ in 0..spec.check_points.min(pool.len()) {
@@ -232,19 +213,11 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
                     sig[a] = s;
                 }
             }
-            control_rows.push((
-                name.clone(),
-                [surveyed[0], surveyed[1], surveyed[2]],
-                sig,
-                r,
-            ));
+            control_rows.push((name.clone(), [surveyed[0], surveyed[1], surveyed[2]], sig, r));
         }
         for &(i, c, r) in seen {
             let (mut c, mut r) = (c + noise.sample(&mut rng), r + noise.sample(&mut rng));
-            if role[p].is_none()
-                && spec.blunder_fraction > 0.0
-                && rng.random::<f64>() < spec.blunder_fraction
-            {
+            if role[p].is_none() && spec.blunder_fraction > 0.0 && rng.random::<f64>() < spec.blunder_fraction {
                 let mag = rng.random_range(5.0..30.0);
                 let ang = rng.random_range(0.0..std::f64::consts::TAU);
                 c = (c + mag * ang.cos()).clamp(0.5, cam.width_px as f64 - 0.5);
@@ -256,38 +229,16 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
     }
     // Noisy POS.
     let pos_noise = Normal::new(0.0, spec.pos_position_sigma_m.max(1e-300)).unwrap();
-    let att_noise = Normal::new(
-        0.0,
-        (spec.pos_attitude_sigma_arcsec / ARCSEC_PER_RAD).max(1e-300),
-    )
-    .unwrap();
+    let att_noise = Normal::new(0.0, (spec.pos_attitude_sigma_arcsec / ARCSEC_PER_RAD).max(1e-300)).unwrap();
     let mut pos_rows = Vec::new();
     let mut truth_images = Vec::new();
     for (i, (li, pos, rb)) in ex.iter().enumerate() {
-        let np = pos
-            + Vec3::new(
-                pos_noise.sample(&mut rng),
-                pos_noise.sample(&mut rng),
-                pos_noise.sample(&mut rng),
-            );
+        let np = pos + Vec3::new(pos_noise.sample(&mut rng), pos_noise.sample(&mut rng), pos_noise.sample(&mut rng));
         let nr = rb
-            * exp_so3(&Vec3::new(
-                att_noise.sample(&mut rng),
-                att_noise.sample(&mut rng),
-                att_noise.sample(&mut rng),
-            ));
+            * exp_so3(&Vec3::new(att_noise.sample(&mut rng), att_noise.sample(&mut rng), att_noise.sample(&mut rng)));
         let a = opk_from_rotation(&nr);
-        pos_rows.push((
-            names[i].clone(),
-            [
-                np[0],
-                np[1],
-                np[2],
-                a[0].to_degrees(),
-                a[1].to_degrees(),
-                a[2].to_degrees(),
-            ],
-        ));
+        pos_rows
+            .push((names[i].clone(), [np[0], np[1], np[2], a[0].to_degrees(), a[1].to_degrees(), a[2].to_degrees()]));
         let c = opk_from_rotation(&poses[i].cam_to_ground);
         let b = opk_from_rotation(rb);
         let x = poses[i].center_m;
@@ -304,22 +255,12 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
         seed: spec.seed,
         camera: cam,
         lever_arm_m: spec.lever_arm_m,
-        boresight_deg: [
-            bs_rad[0].to_degrees(),
-            bs_rad[1].to_degrees(),
-            wrap_two_pi(bs_rad[2]).to_degrees(),
-        ],
+        boresight_deg: [bs_rad[0].to_degrees(), bs_rad[1].to_degrees(), wrap_two_pi(bs_rad[2]).to_degrees()],
         images: truth_images,
         points: truth_points,
         blunders,
     };
-    Simulated {
-        spec: spec.clone(),
-        truth,
-        pos_rows,
-        control_rows,
-        obs_rows,
-    }
+    Simulated { spec: spec.clone(), truth, pos_rows, control_rows, obs_rows }
 }
 
 fn csv_bytes(header: &[&str], rows: impl Iterator<Item = Vec<String>>) -> Vec<u8> {
@@ -350,20 +291,12 @@ impl Simulated {
                 image: n.clone(),
                 line: i as u64 + 2,
                 position_m: Vec3::new(v[0], v[1], v[2]),
-                body_to_ground: rotation_opk(&Vec3::new(
-                    v[3].to_radians(),
-                    v[4].to_radians(),
-                    v[5].to_radians(),
-                )),
+                body_to_ground: rotation_opk(&Vec3::new(v[3].to_radians(), v[4].to_radians(), v[5].to_radians())),
                 sigma_position_m: None,
                 sigma_attitude_arcsec: None,
             })
             .collect();
-        let pos = PosFile {
-            records,
-            frame: None,
-            warnings: Vec::new(),
-        };
+        let pos = PosFile { records, frame: None, warnings: Vec::new() };
         let control: Vec<ControlPoint> = self
             .control_rows
             .iter()
@@ -388,11 +321,7 @@ impl Simulated {
                 source: "simulation".into(),
             })
             .collect();
-        let sig = crate::block::DefaultSigmas {
-            image_px,
-            pos_position_m,
-            pos_attitude_arcsec,
-        };
+        let sig = crate::block::DefaultSigmas { image_px, pos_position_m, pos_attitude_arcsec };
         Ok(crate::block::Block::assemble(self.truth.camera.clone(), &pos, &control, &obs, sig)?.0)
     }
 
@@ -419,13 +348,7 @@ impl Simulated {
                 self.control_rows.iter().map(|(n, p, s, role)| {
                     let mut r = vec![n.clone()];
                     r.extend(p.iter().map(|x| format!("{x:.4}")));
-                    r.extend(s.iter().map(|x| {
-                        if x.is_nan() {
-                            String::new()
-                        } else {
-                            format!("{x}")
-                        }
-                    }));
+                    r.extend(s.iter().map(|x| if x.is_nan() { String::new() } else { format!("{x}") }));
                     r.push(role.name().to_string());
                     r
                 }),
@@ -435,9 +358,9 @@ impl Simulated {
             &dir.join("observations.csv"),
             &csv_bytes(
                 &["image", "point", "x_px", "y_px"],
-                self.obs_rows.iter().map(|(i, p, c, r)| {
-                    vec![i.clone(), p.clone(), format!("{c:.4}"), format!("{r:.4}")]
-                }),
+                self.obs_rows
+                    .iter()
+                    .map(|(i, p, c, r)| vec![i.clone(), p.clone(), format!("{c:.4}"), format!("{r:.4}")]),
             ),
         )?;
         write_atomic(&dir.join("pipeline.toml"), self.pipeline_toml().as_bytes())?;

@@ -48,10 +48,7 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
     )?;
     let mut estimate_iop = [false; 8];
     for n in PLANNED_IOP {
-        estimate_iop[crate::geometry::IOP_NAMES
-            .iter()
-            .position(|x| *x == n)
-            .unwrap()] = true;
+        estimate_iop[crate::geometry::IOP_NAMES.iter().position(|x| *x == n).unwrap()] = true;
     }
     let model = ModelOptions {
         method: Method::Method2,
@@ -90,24 +87,15 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
         Ok(r) => {
             p.lever_arm_sigma_m = r.lever_arm_sigma_m;
             p.boresight_sigma_arcsec = r.boresight_sigma_arcsec;
-            p.iop_sigma = r
-                .iop
-                .iter()
-                .filter_map(|(n, _, s)| s.map(|s| (n.clone(), s)))
-                .collect();
+            p.iop_sigma = r.iop.iter().filter_map(|(n, _, s)| s.map(|s| (n.clone(), s))).collect();
             p.calibration_names = r.calibration_names.clone();
             p.calibration_correlation = r.calibration_correlation.clone();
-            let checks: Vec<[f64; 3]> = r
-                .points
-                .iter()
-                .filter(|q| q.role == "check")
-                .filter_map(|q| q.sigma_m)
-                .collect();
+            let checks: Vec<[f64; 3]> =
+                r.points.iter().filter(|q| q.role == "check").filter_map(|q| q.sigma_m).collect();
             if !checks.is_empty() {
                 let n = checks.len() as f64;
-                p.check_sigma_rms_m = Some(
-                    [0, 1, 2].map(|a| (checks.iter().map(|s| s[a] * s[a]).sum::<f64>() / n).sqrt()),
-                );
+                p.check_sigma_rms_m =
+                    Some([0, 1, 2].map(|a| (checks.iter().map(|s| s[a] * s[a]).sum::<f64>() / n).sqrt()));
             }
             p.warnings = r.warnings;
             // A parameter predicted far worse than the POS itself is, in practice, not
@@ -115,20 +103,14 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
             if let Some(s) = r.lever_arm_sigma_m {
                 for (a, v) in s.iter().enumerate() {
                     if *v > 1.0 {
-                        p.not_determined.push(format!(
-                            "lever arm {} (predicted σ {v:.2} m)",
-                            ["x", "y", "z"][a]
-                        ));
+                        p.not_determined.push(format!("lever arm {} (predicted σ {v:.2} m)", ["x", "y", "z"][a]));
                     }
                 }
             }
             if let Some(s) = r.boresight_sigma_arcsec {
                 for (a, v) in s.iter().enumerate() {
                     if *v > 100.0 * spec.pos_attitude_sigma_arcsec.max(1.0) {
-                        p.not_determined.push(format!(
-                            "boresight {} (predicted σ {v:.0}\")",
-                            ["Δω", "Δφ", "Δκ"][a]
-                        ));
+                        p.not_determined.push(format!("boresight {} (predicted σ {v:.0}\")", ["Δω", "Δφ", "Δκ"][a]));
                     }
                 }
             }
@@ -147,36 +129,22 @@ impl Plan {
             self.block, self.images, self.points, self.observations
         );
         if let Some(l) = self.lever_arm_sigma_m {
-            s += &format!(
-                "predicted σ lever arm (m):        {:.3} {:.3} {:.3}\n",
-                l[0], l[1], l[2]
-            );
+            s += &format!("predicted σ lever arm (m):        {:.3} {:.3} {:.3}\n", l[0], l[1], l[2]);
         }
         if let Some(b) = self.boresight_sigma_arcsec {
-            s += &format!(
-                "predicted σ boresight (arcsec):   {:.1} {:.1} {:.1}\n",
-                b[0], b[1], b[2]
-            );
+            s += &format!("predicted σ boresight (arcsec):   {:.1} {:.1} {:.1}\n", b[0], b[1], b[2]);
         }
         for (n, v) in &self.iop_sigma {
             s += &format!("predicted σ IOP {n} (mm):          {v:.4}\n");
         }
         if let Some(c) = self.check_sigma_rms_m {
-            s += &format!(
-                "expected check-point σ (m):       {:.3} {:.3} {:.3}\n",
-                c[0], c[1], c[2]
-            );
+            s += &format!("expected check-point σ (m):       {:.3} {:.3} {:.3}\n", c[0], c[1], c[2]);
         }
         if !self.calibration_names.is_empty() {
             s += "correlations of the calibration parameters:\n";
             s += &format!("{:>14}", "");
             for n in &self.calibration_names {
-                s += &format!(
-                    "{:>10}",
-                    n.replace("lever arm ", "P")
-                        .replace("boresight ", "")
-                        .replace("IOP ", "")
-                );
+                s += &format!("{:>10}", n.replace("lever arm ", "P").replace("boresight ", "").replace("IOP ", ""));
             }
             s += "\n";
             for (i, n) in self.calibration_names.iter().enumerate() {

@@ -36,11 +36,7 @@ impl Terrain {
     pub fn height(&self, x: f64, y: f64) -> f64 {
         match *self {
             Terrain::Flat { height_m } => height_m,
-            Terrain::Waves {
-                height_m,
-                amplitude_m,
-                wavelength_m,
-            } => {
+            Terrain::Waves { height_m, amplitude_m, wavelength_m } => {
                 let k = std::f64::consts::TAU / wavelength_m;
                 height_m + amplitude_m * (k * x).sin() * (k * y).cos()
             }
@@ -91,13 +87,7 @@ pub struct BlockSpec {
     pub blunder_fraction: f64,
 }
 
-pub const PRESETS: [&str; 5] = [
-    "habib2010",
-    "habib2010_one_direction",
-    "small",
-    "scale1000",
-    "scale5000",
-];
+pub const PRESETS: [&str; 5] = ["habib2010", "habib2010_one_direction", "small", "scale1000", "scale5000"];
 
 /// Rollei P-65 (paper section 4).
 pub fn rollei_p65() -> Camera {
@@ -129,11 +119,7 @@ impl BlockSpec {
             lines: Vec::new(),
             forward_overlap: 0.6,
             attitude_jitter_deg: 1.0,
-            terrain: Terrain::Waves {
-                height_m: 0.0,
-                amplitude_m: 5.0,
-                wavelength_m: 600.0,
-            },
+            terrain: Terrain::Waves { height_m: 0.0, amplitude_m: 5.0, wavelength_m: 600.0 },
             pos_position_sigma_m: 0.1,
             pos_attitude_sigma_arcsec: 10.0,
             image_noise_px: 0.5,
@@ -154,45 +140,21 @@ impl BlockSpec {
         // The southbound line's exposures fall half a base from the northbound ones, as two
         // independent passes do.
         let ns = |north: bool| LineSpec {
-            start_m: if north {
-                [495.0, -369.0]
-            } else {
-                [495.0, 1139.5]
-            },
-            end_m: if north {
-                [495.0, 924.0]
-            } else {
-                [495.0, -153.5]
-            },
+            start_m: if north { [495.0, -369.0] } else { [495.0, 1139.5] },
+            end_m: if north { [495.0, 924.0] } else { [495.0, -153.5] },
             height_m: 1200.0,
             spacing_m: None,
         };
-        let centre_vertical = ControlSpec {
-            role: ControlRole::Vertical,
-            at_m: [495.0, 277.5],
-            sigma_m: 0.1,
-        };
+        let centre_vertical = ControlSpec { role: ControlRole::Vertical, at_m: [495.0, 277.5], sigma_m: 0.1 };
         match name {
             "habib2010" => Some(BlockSpec {
-                lines: vec![
-                    ew(0.0, true),
-                    ew(185.0, false),
-                    ew(370.0, true),
-                    ew(555.0, false),
-                    ns(true),
-                    ns(false),
-                ],
+                lines: vec![ew(0.0, true), ew(185.0, false), ew(370.0, true), ew(555.0, false), ns(true), ns(false)],
                 control: vec![centre_vertical],
                 ..base
             }),
             // All strips flown in one direction: lever arm and boresight not separable.
             "habib2010_one_direction" => Some(BlockSpec {
-                lines: vec![
-                    ew(0.0, true),
-                    ew(185.0, true),
-                    ew(370.0, true),
-                    ew(555.0, true),
-                ],
+                lines: vec![ew(0.0, true), ew(185.0, true), ew(370.0, true), ew(555.0, true)],
                 attitude_jitter_deg: 0.0,
                 control: vec![centre_vertical],
                 ..base
@@ -200,21 +162,13 @@ impl BlockSpec {
             // A quick block for tests: 2 opposite strips at 550 m and one cross strip at 1200 m.
             "small" => Some(BlockSpec {
                 lines: vec![ew(0.0, true), ew(185.0, false), ns(true), ns(false)],
-                control: vec![ControlSpec {
-                    role: ControlRole::Vertical,
-                    at_m: [495.0, 90.0],
-                    sigma_m: 0.1,
-                }],
+                control: vec![ControlSpec { role: ControlRole::Vertical, at_m: [495.0, 90.0], sigma_m: 0.1 }],
                 check_points: 30,
                 tie_spacing_m: 60.0,
                 ..base
             }),
             "scale1000" | "scale5000" => {
-                let (nlines, per_line) = if name == "scale1000" {
-                    (20, 50)
-                } else {
-                    (50, 100)
-                };
+                let (nlines, per_line) = if name == "scale1000" { (20, 50) } else { (50, 100) };
                 let length = (per_line - 1) as f64 * 198.0;
                 let lines = (0..nlines)
                     .map(|l| {

@@ -47,18 +47,12 @@ pub fn dg_run(
     boresight_deg: [f64; 3],
     min_rays: usize,
 ) -> DgRun {
-    let bs = Vec3::new(
-        boresight_deg[0].to_radians(),
-        boresight_deg[1].to_radians(),
-        boresight_deg[2].to_radians(),
-    );
+    let bs = Vec3::new(boresight_deg[0].to_radians(), boresight_deg[1].to_radians(), boresight_deg[2].to_radians());
     let poses = poses_from_pos(block, &Vec3::from(lever_arm_m), &bs);
     let pts: Vec<Option<DgPoint>> = intersect_all(block, camera, &poses);
     let mut points = Vec::new();
-    let (mut ss, mut ssy, mut rays, mut redundancy, mut missing) =
-        (0.0, 0.0, 0usize, 0usize, 0usize);
-    let sigma_px = block.observations.iter().map(|o| o.sigma_px).sum::<f64>()
-        / block.observations.len().max(1) as f64;
+    let (mut ss, mut ssy, mut rays, mut redundancy, mut missing) = (0.0, 0.0, 0usize, 0usize, 0usize);
+    let sigma_px = block.observations.iter().map(|o| o.sigma_px).sum::<f64>() / block.observations.len().max(1) as f64;
     for (p, d) in pts.iter().enumerate() {
         let Some(d) = d.as_ref().filter(|d| d.rays >= min_rays) else {
             missing += 1;
@@ -71,12 +65,7 @@ pub fn dg_run(
         redundancy += 2 * d.rays - 3;
         points.push(DgRunPoint {
             point: bp.name.clone(),
-            role: bp
-                .control
-                .as_ref()
-                .map(|c| c.role.name())
-                .unwrap_or("tie")
-                .into(),
+            role: bp.control.as_ref().map(|c| c.role.name()).unwrap_or("tie").into(),
             position_m: d.position_m,
             sigma_m: d.sigma_m,
             rays: d.rays,
@@ -102,20 +91,8 @@ pub fn dg_run(
 
 pub fn points_csv(run: &DgRun) -> Vec<u8> {
     let mut w = csv::Writer::from_writer(Vec::new());
-    w.write_record([
-        "point",
-        "role",
-        "x",
-        "y",
-        "z",
-        "sx",
-        "sy",
-        "sz",
-        "rays",
-        "residual_rms_px",
-        "y_parallax_rms_px",
-    ])
-    .expect("in-memory CSV");
+    w.write_record(["point", "role", "x", "y", "z", "sx", "sy", "sz", "rays", "residual_rms_px", "y_parallax_rms_px"])
+        .expect("in-memory CSV");
     for p in &run.points {
         let mut r = vec![p.point.clone(), p.role.clone()];
         r.extend(p.position_m.iter().map(|v| format!("{v:.4}")));
@@ -131,27 +108,10 @@ pub fn points_csv(run: &DgRun) -> Vec<u8> {
 pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let (block, _) = super::ingest::load_block(ctx)?;
     let m = &ctx.cfg.config.mounting;
-    let r = dg_run(
-        "dg_nominal",
-        &block,
-        &block.camera,
-        m.lever_arm_m,
-        m.boresight_deg,
-        ctx.cfg.config.dg.min_rays,
-    );
+    let r = dg_run("dg_nominal", &block, &block.camera, m.lever_arm_m, m.boresight_deg, ctx.cfg.config.dg.min_rays);
     let mut artifacts = BTreeMap::new();
-    ctx.ws.write_artifact(
-        "dg",
-        "dg_nominal.json",
-        &serde_json::to_vec(&r)?,
-        &mut artifacts,
-    )?;
-    ctx.ws.write_artifact(
-        "dg",
-        "dg_nominal_points.csv",
-        &points_csv(&r),
-        &mut artifacts,
-    )?;
+    ctx.ws.write_artifact("dg", "dg_nominal.json", &serde_json::to_vec(&r)?, &mut artifacts)?;
+    ctx.ws.write_artifact("dg", "dg_nominal_points.csv", &points_csv(&r), &mut artifacts)?;
     let report = serde_json::json!({
         "points": r.points.len(),
         "not_intersected": r.not_intersected,
@@ -159,9 +119,5 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         "residual_rms_px": r.residual_rms_px,
         "y_parallax_rms_px": r.y_parallax_rms_px,
     });
-    Ok(StageOutput {
-        artifacts,
-        report,
-        skipped: false,
-    })
+    Ok(StageOutput { artifacts, report, skipped: false })
 }

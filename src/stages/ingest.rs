@@ -27,19 +27,11 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
     for p in &c.input.observations {
         observations.extend(read_observations(&cfg.resolve(p))?);
     }
-    Ok(Inputs {
-        pos,
-        control,
-        observations,
-    })
+    Ok(Inputs { pos, control, observations })
 }
 
 /// Assembles the block from inputs plus extra observations (automatic tie points).
-pub fn assemble(
-    cfg: &LoadedConfig,
-    inputs: &Inputs,
-    extra: &[ImageObservation],
-) -> Result<(Block, AssemblyReport)> {
+pub fn assemble(cfg: &LoadedConfig, inputs: &Inputs, extra: &[ImageObservation]) -> Result<(Block, AssemblyReport)> {
     let c = &cfg.config;
     let Some(camera) = c.camera.clone() else {
         bail!("{}: no [camera] section, and no frames to guess it from: add [camera] with width_px, height_px, pixel_size_mm, focal_mm", cfg.path.display());
@@ -51,8 +43,8 @@ pub fn assemble(
     };
     let mut all = inputs.observations.clone();
     all.extend_from_slice(extra);
-    let (block, report) = Block::assemble(camera, &inputs.pos, &inputs.control, &all, sig)
-        .context("assembling the block")?;
+    let (block, report) =
+        Block::assemble(camera, &inputs.pos, &inputs.control, &all, sig).context("assembling the block")?;
     Ok((block, report))
 }
 
@@ -67,8 +59,7 @@ pub fn run(ctx: &super::Ctx) -> Result<super::StageOutput> {
         control: inputs.control.clone(),
         observations: inputs.observations.clone(),
     })?;
-    ctx.ws
-        .write_artifact("ingest", "inputs.json", &json, &mut artifacts)?;
+    ctx.ws.write_artifact("ingest", "inputs.json", &json, &mut artifacts)?;
     let mut roles = std::collections::BTreeMap::<&str, usize>::new();
     for c in &inputs.control {
         *roles.entry(c.role.name()).or_default() += 1;
@@ -86,11 +77,7 @@ pub fn run(ctx: &super::Ctx) -> Result<super::StageOutput> {
     for w in &rep.warnings {
         crate::progress::warn(ctx.quiet, w);
     }
-    Ok(super::StageOutput {
-        artifacts,
-        report,
-        skipped: false,
-    })
+    Ok(super::StageOutput { artifacts, report, skipped: false })
 }
 
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -104,27 +91,15 @@ struct StoredInputs {
 pub fn load_inputs(ws: &crate::workspace::Workspace) -> Result<Inputs> {
     let p = ws.inputs_json();
     let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-    let s: StoredInputs = serde_json::from_slice(&bytes).with_context(|| {
-        format!(
-            "{}: damaged; rerun `isopipe run --from ingest`",
-            p.display()
-        )
-    })?;
-    Ok(Inputs {
-        pos: s.pos,
-        control: s.control,
-        observations: s.observations,
-    })
+    let s: StoredInputs = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: damaged; rerun `isopipe run --from ingest`", p.display()))?;
+    Ok(Inputs { pos: s.pos, control: s.control, observations: s.observations })
 }
 
 /// The adjustment block: stored inputs plus the automatic tie points, if any.
 pub fn load_block(ctx: &super::Ctx) -> Result<(Block, AssemblyReport)> {
     let inputs = load_inputs(&ctx.ws)?;
     let tracks = ctx.ws.tracks_csv();
-    let extra = if tracks.exists() {
-        read_observations(&tracks)?
-    } else {
-        Vec::new()
-    };
+    let extra = if tracks.exists() { read_observations(&tracks)? } else { Vec::new() };
     assemble(ctx.cfg, &inputs, &extra)
 }

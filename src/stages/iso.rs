@@ -19,9 +19,7 @@ pub fn iso_options(cfg: &Config, method: Method) -> IsoOptions {
         estimate_lever_arm: m.estimate_lever_arm,
         estimate_boresight: m.estimate_boresight,
         lever_arm_sigma_m: m.lever_arm_sigma_m.map(Vec3::from),
-        boresight_sigma_rad: m
-            .boresight_sigma_arcsec
-            .map(|s| Vec3::from(s) / ARCSEC_PER_RAD),
+        boresight_sigma_rad: m.boresight_sigma_arcsec.map(|s| Vec3::from(s) / ARCSEC_PER_RAD),
         estimate_iop: cfg.estimate_iop_flags(),
         use_pos: true,
     };
@@ -77,16 +75,11 @@ pub fn eop_csv(r: &IsoResult) -> Vec<u8> {
 
 pub fn points_csv(r: &IsoResult) -> Vec<u8> {
     let mut w = csv::Writer::from_writer(Vec::new());
-    w.write_record(["point", "role", "x", "y", "z", "sx", "sy", "sz", "rays"])
-        .expect("in-memory CSV");
+    w.write_record(["point", "role", "x", "y", "z", "sx", "sy", "sz", "rays"]).expect("in-memory CSV");
     for p in &r.points {
         let mut row = vec![p.point.clone(), p.role.clone()];
         row.extend(p.position_m.iter().map(|v| format!("{v:.4}")));
-        row.extend((0..3).map(|i| {
-            p.sigma_m
-                .map(|s| format!("{:.4}", s[i]))
-                .unwrap_or_default()
-        }));
+        row.extend((0..3).map(|i| p.sigma_m.map(|s| format!("{:.4}", s[i])).unwrap_or_default()));
         row.push(p.rays.to_string());
         w.write_record(&row).expect("in-memory CSV");
     }
@@ -116,20 +109,9 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
             crate::progress::warn(ctx.quiet, &format!("{}: {w}", method.key()));
         }
         let k = method.key();
-        ctx.ws.write_artifact(
-            "iso",
-            &format!("{k}/result.json"),
-            &serde_json::to_vec_pretty(&r)?,
-            &mut artifacts,
-        )?;
-        ctx.ws
-            .write_artifact("iso", &format!("{k}/eop.csv"), &eop_csv(&r), &mut artifacts)?;
-        ctx.ws.write_artifact(
-            "iso",
-            &format!("{k}/points.csv"),
-            &points_csv(&r),
-            &mut artifacts,
-        )?;
+        ctx.ws.write_artifact("iso", &format!("{k}/result.json"), &serde_json::to_vec_pretty(&r)?, &mut artifacts)?;
+        ctx.ws.write_artifact("iso", &format!("{k}/eop.csv"), &eop_csv(&r), &mut artifacts)?;
+        ctx.ws.write_artifact("iso", &format!("{k}/points.csv"), &points_csv(&r), &mut artifacts)?;
         summary.insert(
             k.into(),
             serde_json::json!({
@@ -154,22 +136,8 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
             ctx.cfg.config.dg.min_rays,
         );
         dgc.name = format!("dg_calibrated ({})", r.method.key());
-        ctx.ws.write_artifact(
-            "iso",
-            "dg_calibrated.json",
-            &serde_json::to_vec(&dgc)?,
-            &mut artifacts,
-        )?;
-        ctx.ws.write_artifact(
-            "iso",
-            "dg_calibrated_points.csv",
-            &super::dg::points_csv(&dgc),
-            &mut artifacts,
-        )?;
+        ctx.ws.write_artifact("iso", "dg_calibrated.json", &serde_json::to_vec(&dgc)?, &mut artifacts)?;
+        ctx.ws.write_artifact("iso", "dg_calibrated_points.csv", &super::dg::points_csv(&dgc), &mut artifacts)?;
     }
-    Ok(StageOutput {
-        artifacts,
-        report: serde_json::Value::Object(summary),
-        skipped: false,
-    })
+    Ok(StageOutput { artifacts, report: serde_json::Value::Object(summary), skipped: false })
 }

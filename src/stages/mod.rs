@@ -42,12 +42,10 @@ pub struct Selection {
 }
 
 fn stage_index(name: &str) -> Result<usize> {
-    STAGES.iter().position(|s| *s == name).with_context(|| {
-        format!(
-            "unknown stage `{name}`: expected one of {}",
-            STAGES.join(", ")
-        )
-    })
+    STAGES
+        .iter()
+        .position(|s| *s == name)
+        .with_context(|| format!("unknown stage `{name}`: expected one of {}", STAGES.join(", ")))
 }
 
 impl Ctx<'_> {
@@ -72,17 +70,14 @@ impl Ctx<'_> {
                     d.config_value("input.images", &c.input.images);
                     d.config_value("pos_format", &c.pos_format);
                     let pos = self.cfg.resolve(&c.input.pos);
-                    d.input_file(&pos)
-                        .with_context(|| format!("reading POS file {}", pos.display()))?;
+                    d.input_file(&pos).with_context(|| format!("reading POS file {}", pos.display()))?;
                     if let Some(p) = &c.input.control {
                         let p = self.cfg.resolve(p);
-                        d.input_file(&p)
-                            .with_context(|| format!("reading control file {}", p.display()))?;
+                        d.input_file(&p).with_context(|| format!("reading control file {}", p.display()))?;
                     }
                     for p in &c.input.observations {
                         let p = self.cfg.resolve(p);
-                        d.input_file(&p)
-                            .with_context(|| format!("reading observation file {}", p.display()))?;
+                        d.input_file(&p).with_context(|| format!("reading observation file {}", p.display()))?;
                     }
                 }
                 "features" | "pairs" | "matches" | "tracks" => {
@@ -136,10 +131,7 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
         }
         (None, f, u) => (
             f.as_deref().map(stage_index).transpose()?.unwrap_or(0),
-            u.as_deref()
-                .map(stage_index)
-                .transpose()?
-                .unwrap_or(STAGES.len() - 1),
+            u.as_deref().map(stage_index).transpose()?.unwrap_or(STAGES.len() - 1),
         ),
     };
     if lo > hi {
@@ -157,11 +149,7 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
         let state = ctx.ws.state(stage, &d);
         let forced = sel.force || sel.only.is_some();
         if state == StageState::Fresh && !forced {
-            runs.push(StageRun {
-                stage: stage.into(),
-                action: "fresh".into(),
-                seconds: 0.0,
-            });
+            runs.push(StageRun { stage: stage.into(), action: "fresh".into(), seconds: 0.0 });
             bar.inc(1);
             continue;
         }
@@ -173,9 +161,7 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
             }
         }
         let t0 = Instant::now();
-        ctx.ws
-            .begin_stage(stage)
-            .with_context(|| format!("preparing {}", ctx.ws.stage_dir(stage).display()))?;
+        ctx.ws.begin_stage(stage).with_context(|| format!("preparing {}", ctx.ws.stage_dir(stage).display()))?;
         let out = match stage {
             "ingest" => ingest::run(ctx),
             s if IMAGE_STAGES.contains(&s) => frontend_stage(ctx, s),
@@ -193,20 +179,11 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
             m.insert("skipped".into(), out.skipped.into());
         }
         let mut artifacts = out.artifacts;
-        ctx.ws.write_artifact(
-            stage,
-            "report.json",
-            &serde_json::to_vec_pretty(&report)?,
-            &mut artifacts,
-        )?;
+        ctx.ws.write_artifact(stage, "report.json", &serde_json::to_vec_pretty(&report)?, &mut artifacts)?;
         ctx.ws.finish_stage(stage, d, artifacts, out.skipped)?;
         runs.push(StageRun {
             stage: stage.into(),
-            action: if out.skipped {
-                "skipped".into()
-            } else {
-                "ran".into()
-            },
+            action: if out.skipped { "skipped".into() } else { "ran".into() },
             seconds,
         });
         bar.inc(1);
@@ -230,8 +207,5 @@ fn frontend_stage(ctx: &Ctx, stage: &str) -> Result<StageOutput> {
 /// Per-stage state for `isopipe status`.
 pub fn status(ctx: &Ctx) -> Result<Vec<(String, StageState)>> {
     let deps = ctx.dependencies()?;
-    Ok(STAGES
-        .iter()
-        .map(|s| (s.to_string(), ctx.ws.state(s, &deps[s])))
-        .collect())
+    Ok(STAGES.iter().map(|s| (s.to_string(), ctx.ws.state(s, &deps[s]))).collect())
 }

@@ -66,20 +66,11 @@ pub fn check_stats(
         }
     }
     let k = n.max(1) as f64;
-    (
-        [0, 1, 2].map(|a| (sum2[a] / k).sqrt()),
-        [0, 1, 2].map(|a| sum[a] / k),
-        max,
-        n,
-    )
+    ([0, 1, 2].map(|a| (sum2[a] / k).sqrt()), [0, 1, 2].map(|a| sum[a] / k), max, n)
 }
 
 fn dg_summary(r: &DgRun, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSummary {
-    let est: BTreeMap<String, [f64; 3]> = r
-        .points
-        .iter()
-        .map(|p| (p.point.clone(), p.position_m))
-        .collect();
+    let est: BTreeMap<String, [f64; 3]> = r.points.iter().map(|p| (p.point.clone(), p.position_m)).collect();
     let (rmse, mean, max, n) = check_stats(&est, surveyed);
     RunSummary {
         sigma0_mm: r.sigma0_mm,
@@ -102,11 +93,7 @@ fn dg_summary(r: &DgRun, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSummary {
 }
 
 fn iso_summary(r: &IsoResult, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSummary {
-    let est: BTreeMap<String, [f64; 3]> = r
-        .points
-        .iter()
-        .map(|p| (p.point.clone(), p.position_m))
-        .collect();
+    let est: BTreeMap<String, [f64; 3]> = r.points.iter().map(|p| (p.point.clone(), p.position_m)).collect();
     let (rmse, mean, max, n) = check_stats(&est, surveyed);
     let img = r.groups.iter().find(|g| g.group == "image");
     RunSummary {
@@ -120,15 +107,8 @@ fn iso_summary(r: &IsoResult, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSumma
         check_max_m: max,
         check_count: n,
         mean_abs_correlation: r.mean_abs_correlation,
-        largest_correlations: r
-            .largest_correlations
-            .iter()
-            .take(5)
-            .map(|c| (c.a.clone(), c.b.clone(), c.r))
-            .collect(),
-        image_residual_rms_px: img
-            .map(|g| (0.5 * (g.rms[0].powi(2) + g.rms[1].powi(2))).sqrt())
-            .unwrap_or(f64::NAN),
+        largest_correlations: r.largest_correlations.iter().take(5).map(|c| (c.a.clone(), c.b.clone(), c.r)).collect(),
+        image_residual_rms_px: img.map(|g| (0.5 * (g.rms[0].powi(2) + g.rms[1].powi(2))).sqrt()).unwrap_or(f64::NAN),
         y_parallax_rms_px: None,
         points: r.points.len(),
         rays: r.points.iter().map(|p| p.rays).sum(),
@@ -137,118 +117,65 @@ fn iso_summary(r: &IsoResult, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSumma
 }
 
 fn fmt3(v: &[f64; 3], prec: usize) -> String {
-    v.iter()
-        .map(|x| format!("{x:.prec$}"))
-        .collect::<Vec<_>>()
-        .join(" / ")
+    v.iter().map(|x| format!("{x:.prec$}")).collect::<Vec<_>>().join(" / ")
 }
 
 /// The tables, as Markdown.
 pub fn markdown(rep: &Report) -> String {
-    let runs: Vec<(&String, &RunSummary)> = rep
-        .order
-        .iter()
-        .filter_map(|n| rep.runs.get_key_value(n))
-        .collect();
+    let runs: Vec<(&String, &RunSummary)> = rep.order.iter().filter_map(|n| rep.runs.get_key_value(n)).collect();
     let mut s = String::new();
     s.push_str(&format!(
         "# isopipe report\n\n{} images, {} control points, {} check points.\n\n",
         rep.images, rep.control_points, rep.check_points
     ));
     s.push_str("## Mounting parameters (Table 1 layout)\n\n| | ");
-    s.push_str(
-        &runs
-            .iter()
-            .map(|(n, _)| n.as_str())
-            .collect::<Vec<_>>()
-            .join(" | "),
-    );
+    s.push_str(&runs.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(" | "));
     s.push_str(" |\n|---|");
     s.push_str(&"---|".repeat(runs.len()));
     s.push('\n');
     let row = |label: &str, f: &dyn Fn(&RunSummary) -> String| -> String {
-        format!(
-            "| {label} | {} |\n",
-            runs.iter()
-                .map(|(_, r)| f(r))
-                .collect::<Vec<_>>()
-                .join(" | ")
-        )
+        format!("| {label} | {} |\n", runs.iter().map(|(_, r)| f(r)).collect::<Vec<_>>().join(" | "))
     };
     s.push_str(&row("σ̂0 (mm)", &|r| format!("{:.4}", r.sigma0_mm)));
-    for (a, name) in ["ΔX (m ± m)", "ΔY (m ± m)", "ΔZ (m ± m)"]
-        .iter()
-        .enumerate()
-    {
+    for (a, name) in ["ΔX (m ± m)", "ΔY (m ± m)", "ΔZ (m ± m)"].iter().enumerate() {
         s.push_str(&row(name, &|r| match r.lever_arm_sigma_m {
             Some(sg) => format!("{:.4} ± {:.3}", r.lever_arm_m[a], sg[a]),
             None => format!("{:.4}", r.lever_arm_m[a]),
         }));
     }
-    for (a, name) in ["Δω (deg ± sec)", "Δφ (deg ± sec)", "Δκ (deg ± sec)"]
-        .iter()
-        .enumerate()
-    {
+    for (a, name) in ["Δω (deg ± sec)", "Δφ (deg ± sec)", "Δκ (deg ± sec)"].iter().enumerate() {
         s.push_str(&row(name, &|r| match r.boresight_sigma_arcsec {
             Some(sg) => format!("{:.4} ± {:.1}", r.boresight_deg[a], sg[a]),
             None => format!("{:.4}", r.boresight_deg[a]),
         }));
     }
     s.push_str(&row("mean abs. correlation", &|r| {
-        r.mean_abs_correlation
-            .map(|c| format!("{c:.3}"))
-            .unwrap_or("–".into())
+        r.mean_abs_correlation.map(|c| format!("{c:.3}")).unwrap_or("–".into())
     }));
     s.push_str("\n## Check points (Table 2 layout)\n\n| | ");
-    s.push_str(
-        &runs
-            .iter()
-            .map(|(n, _)| n.as_str())
-            .collect::<Vec<_>>()
-            .join(" | "),
-    );
+    s.push_str(&runs.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(" | "));
     s.push_str(" |\n|---|");
     s.push_str(&"---|".repeat(runs.len()));
     s.push('\n');
     for (a, axis) in ["X", "Y", "Z"].iter().enumerate() {
-        s.push_str(&row(&format!("RMS_{axis} (m)"), &|r| {
-            format!("{:.3}", r.check_rmse_m[a])
-        }));
+        s.push_str(&row(&format!("RMS_{axis} (m)"), &|r| format!("{:.3}", r.check_rmse_m[a])));
     }
     s.push_str(&row("mean X/Y/Z (m)", &|r| fmt3(&r.check_mean_m, 3)));
     s.push_str(&row("max |X/Y/Z| (m)", &|r| fmt3(&r.check_max_m, 3)));
     s.push_str(&row("check points", &|r| r.check_count.to_string()));
     s.push_str("\n## Image space\n\n| | ");
-    s.push_str(
-        &runs
-            .iter()
-            .map(|(n, _)| n.as_str())
-            .collect::<Vec<_>>()
-            .join(" | "),
-    );
+    s.push_str(&runs.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(" | "));
     s.push_str(" |\n|---|");
     s.push_str(&"---|".repeat(runs.len()));
     s.push('\n');
-    s.push_str(&row("residual RMS (px)", &|r| {
-        format!("{:.3}", r.image_residual_rms_px)
-    }));
-    s.push_str(&row("y-parallax RMS (px)", &|r| {
-        r.y_parallax_rms_px
-            .map(|v| format!("{v:.3}"))
-            .unwrap_or("–".into())
-    }));
+    s.push_str(&row("residual RMS (px)", &|r| format!("{:.3}", r.image_residual_rms_px)));
+    s.push_str(&row("y-parallax RMS (px)", &|r| r.y_parallax_rms_px.map(|v| format!("{v:.3}")).unwrap_or("–".into())));
     s.push_str(&row("points", &|r| r.points.to_string()));
     s.push_str(&row("rays", &|r| r.rays.to_string()));
-    s.push_str(&row("rejected observations", &|r| {
-        r.rejected_observations.to_string()
-    }));
+    s.push_str(&row("rejected observations", &|r| r.rejected_observations.to_string()));
     let corr: Vec<String> = runs
         .iter()
-        .flat_map(|(n, r)| {
-            r.largest_correlations
-                .iter()
-                .map(move |(a, b, c)| format!("- {n}: {a} ↔ {b}: {c:.3}"))
-        })
+        .flat_map(|(n, r)| r.largest_correlations.iter().map(move |(a, b, c)| format!("- {n}: {a} ↔ {b}: {c:.3}")))
         .collect();
     if !corr.is_empty() {
         s.push_str("\n## Largest correlations\n\n");
@@ -264,12 +191,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         .control
         .iter()
         .filter(|c| c.role == ControlRole::Check)
-        .map(|c| {
-            (
-                c.name.clone(),
-                [c.position_m[0], c.position_m[1], c.position_m[2]],
-            )
-        })
+        .map(|c| (c.name.clone(), [c.position_m[0], c.position_m[1], c.position_m[2]]))
         .collect();
     let read = |p: std::path::PathBuf| -> Result<Vec<u8>> {
         std::fs::read(&p).with_context(|| format!("reading {}", p.display()))
@@ -299,70 +221,45 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         tool_version: crate::workspace::TOOL_VERSION.into(),
         images: inputs.pos.records.len(),
         check_points: surveyed.len(),
-        control_points: inputs
-            .control
-            .iter()
-            .filter(|c| c.role != ControlRole::Check)
-            .count(),
+        control_points: inputs.control.iter().filter(|c| c.role != ControlRole::Check).count(),
         runs,
         order,
     };
     let mut artifacts = BTreeMap::new();
     let md = markdown(&rep);
-    ctx.ws
-        .write_artifact("report", "report.md", md.as_bytes(), &mut artifacts)?;
+    ctx.ws.write_artifact("report", "report.md", md.as_bytes(), &mut artifacts)?;
     // Per check point, per run.
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record(["run", "point", "x", "y", "z", "dx", "dy", "dz"])?;
     let mut errors: Vec<(String, Vec<([f64; 3], [f64; 3])>)> = Vec::new();
-    let mut push =
-        |run: &str, est: BTreeMap<String, [f64; 3]>, w: &mut csv::Writer<Vec<u8>>| -> Result<()> {
-            let mut v = Vec::new();
-            for (name, s) in &surveyed {
-                if let Some(e) = est.get(name) {
-                    let d = [e[0] - s[0], e[1] - s[1], e[2] - s[2]];
-                    w.write_record([
-                        run.to_string(),
-                        name.clone(),
-                        format!("{:.4}", e[0]),
-                        format!("{:.4}", e[1]),
-                        format!("{:.4}", e[2]),
-                        format!("{:.4}", d[0]),
-                        format!("{:.4}", d[1]),
-                        format!("{:.4}", d[2]),
-                    ])?;
-                    v.push((*s, d));
-                }
+    let mut push = |run: &str, est: BTreeMap<String, [f64; 3]>, w: &mut csv::Writer<Vec<u8>>| -> Result<()> {
+        let mut v = Vec::new();
+        for (name, s) in &surveyed {
+            if let Some(e) = est.get(name) {
+                let d = [e[0] - s[0], e[1] - s[1], e[2] - s[2]];
+                w.write_record([
+                    run.to_string(),
+                    name.clone(),
+                    format!("{:.4}", e[0]),
+                    format!("{:.4}", e[1]),
+                    format!("{:.4}", e[2]),
+                    format!("{:.4}", d[0]),
+                    format!("{:.4}", d[1]),
+                    format!("{:.4}", d[2]),
+                ])?;
+                v.push((*s, d));
             }
-            errors.push((run.to_string(), v));
-            Ok(())
-        };
+        }
+        errors.push((run.to_string(), v));
+        Ok(())
+    };
     for (n, r) in &dg_runs {
-        push(
-            n,
-            r.points
-                .iter()
-                .map(|p| (p.point.clone(), p.position_m))
-                .collect(),
-            &mut w,
-        )?;
+        push(n, r.points.iter().map(|p| (p.point.clone(), p.position_m)).collect(), &mut w)?;
     }
     for (n, r) in &iso_runs {
-        push(
-            n,
-            r.points
-                .iter()
-                .map(|p| (p.point.clone(), p.position_m))
-                .collect(),
-            &mut w,
-        )?;
+        push(n, r.points.iter().map(|p| (p.point.clone(), p.position_m)).collect(), &mut w)?;
     }
-    ctx.ws.write_artifact(
-        "report",
-        "check_points.csv",
-        &w.into_inner()?,
-        &mut artifacts,
-    )?;
+    ctx.ws.write_artifact("report", "check_points.csv", &w.into_inner()?, &mut artifacts)?;
     // Plots.
     let (block, _) = super::ingest::load_block(ctx)?;
     ctx.ws.write_artifact(
@@ -380,41 +277,22 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let hist: Vec<(String, Vec<f64>)> = dg_runs
         .iter()
         .map(|(n, r)| {
-            (
-                format!("{n}: y-parallax per point (px)"),
-                r.points.iter().map(|p| p.y_parallax_rms_px).collect(),
-            )
+            (format!("{n}: y-parallax per point (px)"), r.points.iter().map(|p| p.y_parallax_rms_px).collect())
         })
         .collect();
-    ctx.ws.write_artifact(
-        "report",
-        "residuals.svg",
-        crate::plot::histograms(&hist).as_bytes(),
-        &mut artifacts,
-    )?;
+    ctx.ws.write_artifact("report", "residuals.svg", crate::plot::histograms(&hist).as_bytes(), &mut artifacts)?;
     let json = serde_json::to_value(&rep)?;
     // `report.json` (stage report) carries the same numbers: the runner adds stage keys to it.
-    Ok(StageOutput {
-        artifacts,
-        report: json,
-        skipped: false,
-    })
+    Ok(StageOutput { artifacts, report: json, skipped: false })
 }
 
 /// Reads a `report.json` from a workspace folder, a report folder or the file itself.
 pub fn load_report(path: &std::path::Path) -> Result<Report> {
-    let candidates = [
-        path.to_path_buf(),
-        path.join("report.json"),
-        path.join("report").join("report.json"),
-    ];
-    let p = candidates.iter().find(|p| p.is_file()).with_context(|| {
-        format!(
-            "{}: no report.json there (run `isopipe run` first)",
-            path.display()
-        )
-    })?;
+    let candidates = [path.to_path_buf(), path.join("report.json"), path.join("report").join("report.json")];
+    let p = candidates
+        .iter()
+        .find(|p| p.is_file())
+        .with_context(|| format!("{}: no report.json there (run `isopipe run` first)", path.display()))?;
     let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
-    serde_json::from_slice(&bytes)
-        .with_context(|| format!("{}: not an isopipe report", p.display()))
+    serde_json::from_slice(&bytes).with_context(|| format!("{}: not an isopipe report", p.display()))
 }
