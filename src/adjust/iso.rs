@@ -468,6 +468,44 @@ fn check_determinability(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: 
             }
         }
     }
+    if !problems.is_empty() {
+        return Err(IsoError::NotDetermined(problems));
+    }
+    weakly_determined(prob, solver, x)
+}
+
+/// Numerically regular but practically undetermined: a calibration parameter whose a-priori
+/// σ at the start exceeds what any use of it could tolerate (lever arm: 10× the POS position
+/// σ; boresight: 100× the POS attitude σ; principal distance and point: 0.5 mm).
+fn weakly_determined(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: &Params) -> Result<(), IsoError> {
+    let lin = solver.linearize(x, None).map_err(|e| map_solve_error(prob, e))?;
+    let n = solver.reduced_dim();
+    let imgs = &prob.block.images;
+    let pos_sigma = imgs.iter().map(|i| i.sigma_pos_m.mean()).sum::<f64>() / imgs.len().max(1) as f64;
+    let att_sigma = imgs.iter().map(|i| i.sigma_att_rad).sum::<f64>() / imgs.len().max(1) as f64;
+    let mut problems = Vec::new();
+    for (b, limit, unit, scale) in [
+        (prob.lever_block, 10.0 * pos_sigma, "m", 1.0),
+        (prob.boresight_block, 100.0 * att_sigma * ARCSEC_PER_RAD, "\"", ARCSEC_PER_RAD),
+        (prob.iop_block, 0.5, "mm", 1.0),
+    ] {
+        let Some(b) = b else { continue };
+        let o = solver.reduced_offset_of_block(b).expect("reduced block");
+        for c in 0..prob.param_dims()[b] {
+            if Some(b) == prob.iop_block && prob.iop_free[c] > 2 {
+                continue; // distortion coefficients have no natural bound
+            }
+            let q = lin.inverse_column(n, o + c)[o + c];
+            let sigma = q.max(0.0).sqrt() * scale;
+            if !(sigma <= limit) {
+                problems.push(format!(
+                    "{} is not determined (a-priori σ {sigma:.3}{unit} > {limit:.3}{unit}): {}",
+                    prob.param_name(b, c),
+                    prob.param_hint(b, c)
+                ));
+            }
+        }
+    }
     if problems.is_empty() {
         Ok(())
     } else {

@@ -7,7 +7,7 @@ use serde::Serialize;
 use super::{simulate, BlockSpec};
 use crate::adjust::iso::{run_iso, IsoError, IsoOptions};
 use crate::adjust::model::{Method, ModelOptions};
-use crate::geometry::{Vec3, ARCSEC_PER_RAD};
+use crate::geometry::Vec3;
 
 /// IOP estimated by the plan, as a photogrammetrist would self-calibrate in flight.
 pub const PLANNED_IOP: [&str; 3] = ["c", "xp", "yp"];
@@ -98,19 +98,30 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
                     Some([0, 1, 2].map(|a| (checks.iter().map(|s| s[a] * s[a]).sum::<f64>() / n).sqrt()));
             }
             p.warnings = r.warnings;
-            // A parameter predicted far worse than the POS itself is, in practice, not
-            // determined by this flight.
+            // A parameter predicted far worse than the POS measures the same quantity is,
+            // in practice, not determined by this flight: 5× the POS position σ for the lever
+            // arm, 10× the POS attitude σ for the boresight.
+            let lever_limit = 5.0 * spec.pos_position_sigma_m.max(0.01);
+            let bore_limit = 10.0 * spec.pos_attitude_sigma_arcsec.max(1.0);
             if let Some(s) = r.lever_arm_sigma_m {
                 for (a, v) in s.iter().enumerate() {
-                    if *v > 1.0 {
-                        p.not_determined.push(format!("lever arm {} (predicted σ {v:.2} m)", ["x", "y", "z"][a]));
+                    if *v > lever_limit {
+                        let hint = if a == 2 {
+                            "add a vertical control point or fix it"
+                        } else {
+                            "fly strips in opposite directions, add horizontal control, or fix it"
+                        };
+                        p.not_determined.push(format!(
+                            "lever arm {} (predicted σ {v:.2} m > {lever_limit:.2} m): {hint}",
+                            ["x", "y", "z"][a]
+                        ));
                     }
                 }
             }
             if let Some(s) = r.boresight_sigma_arcsec {
                 for (a, v) in s.iter().enumerate() {
-                    if *v > 100.0 * spec.pos_attitude_sigma_arcsec.max(1.0) {
-                        p.not_determined.push(format!("boresight {} (predicted σ {v:.0}\")", ["Δω", "Δφ", "Δκ"][a]));
+                    if *v > bore_limit {
+                        p.not_determined.push(format!("boresight {} (predicted σ {v:.0}\" > {bore_limit:.0}\"): fly strips in opposite directions, or fix it", ["Δω", "Δφ", "Δκ"][a]));
                     }
                 }
             }
@@ -118,7 +129,6 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
         Err(IsoError::NotDetermined(msgs)) => p.not_determined = msgs,
         Err(e) => return Err(e.into()),
     }
-    let _ = ARCSEC_PER_RAD;
     Ok(p)
 }
 

@@ -1,0 +1,173 @@
+//! ISO on simulated blocks with known truth: the paper's experiment (Tables 1 and 2), the
+//! equivalence of Method 1 and Method 2, the planner, blunders and a Monte-Carlo check of σ.
+
+use isopipe::adjust::iso::{run_iso, IsoOptions, IsoResult};
+use isopipe::adjust::model::{Method, ModelOptions};
+use isopipe::block::Block;
+use isopipe::geometry::Vec3;
+use isopipe::simulate::plan::plan;
+use isopipe::simulate::{simulate, BlockSpec};
+
+fn block_of(spec: &BlockSpec) -> (Block, isopipe::simulate::Simulated) {
+    let sim = simulate(spec);
+    let b = sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec).unwrap();
+    (b, sim)
+}
+
+fn options(spec: &BlockSpec, method: Method) -> IsoOptions {
+    IsoOptions::new(ModelOptions {
+        method,
+        lever_arm_m: Vec3::from(spec.nominal_lever_arm_m),
+        boresight_rad: Vec3::from(spec.nominal_boresight_deg.map(f64::to_radians)),
+        estimate_lever_arm: true,
+        estimate_boresight: true,
+        lever_arm_sigma_m: None,
+        boresight_sigma_rad: None,
+        estimate_iop: [false; 8],
+        use_pos: true,
+    })
+}
+
+fn check_rmse(r: &IsoResult, sim: &isopipe::simulate::Simulated) -> [f64; 3] {
+    let mut s = [0.0; 3];
+    let mut n = 0;
+    for p in r.points.iter().filter(|p| p.role == "check") {
+        let t = sim.truth.points.iter().find(|t| t.point == p.point).unwrap();
+        for a in 0..3 {
+            s[a] += (p.position_m[a] - t.position_m[a]).powi(2);
+        }
+        n += 1;
+    }
+    assert!(n > 50, "{n} check points");
+    s.map(|v| (v / n as f64).sqrt())
+}
+
+fn assert_within_3_sigma(r: &IsoResult, spec: &BlockSpec) {
+    let ls = r.lever_arm_sigma_m.unwrap();
+    let bs = r.boresight_sigma_arcsec.unwrap();
+    for a in 0..3 {
+        let dl = r.lever_arm_m[a] - spec.lever_arm_m[a];
+        assert!(dl.abs() < 3.0 * ls[a], "{:?} lever arm[{a}] off by {dl} m, σ {}", r.method, ls[a]);
+        let db = (r.boresight_deg[a] - spec.boresight_deg[a]) * 3600.0;
+        assert!(db.abs() < 3.0 * bs[a], "{:?} boresight[{a}] off by {db}\", σ {}", r.method, bs[a]);
+    }
+}
+
+#[test]
+fn habib2010_table1_and_table2_both_methods() {
+    let spec = BlockSpec::preset("habib2010").unwrap();
+    let (block, sim) = block_of(&spec);
+    assert_eq!(block.images.len(), 32);
+    let r1 = run_iso(&block, &options(&spec, Method::Method1)).unwrap();
+    let r2 = run_iso(&block, &options(&spec, Method::Method2)).unwrap();
+    for r in [&r1, &r2] {
+        assert_within_3_sigma(r, &spec);
+        // The paper: σ̂0 = 0.0030 mm; σ ≈ 0.03 m horizontal, ≈ 0.09 m vertical; ≈ 11".
+        assert!((r.sigma0_mm - 0.003).abs() < 0.0005, "σ̂0 {} mm", r.sigma0_mm);
+        assert!(r.chi2_pass || (r.sigma0 - 1.0).abs() < 0.05, "χ² test: σ̂0 {}", r.sigma0);
+        let ls = r.lever_arm_sigma_m.unwrap();
+        assert!(ls[0] > 0.01 && ls[0] < 0.06 && ls[1] > 0.01 && ls[1] < 0.06, "{ls:?}");
+        assert!(ls[2] > 0.04 && ls[2] < 0.2, "{ls:?}");
+        for s in r.boresight_sigma_arcsec.unwrap() {
+            assert!(s > 1.0 && s < 30.0, "boresight σ {s}\"");
+        }
+        // Table 2: RMSE 0.033 / 0.050 / 0.165 m.
+        let rmse = check_rmse(r, &sim);
+        assert!(rmse[0] < 0.08 && rmse[1] < 0.08 && rmse[2] < 0.3, "check RMSE {rmse:?}");
+    }
+    // Same data, same stochastic model: the same minimum.
+    for a in 0..3 {
+        assert!((r1.lever_arm_m[a] - r2.lever_arm_m[a]).abs() < 1e-4, "lever arm {a}");
+        assert!(((r1.boresight_deg[a] - r2.boresight_deg[a]) * 3600.0).abs() < 0.05, "boresight {a}");
+    }
+    // Method 1 carries more correlation than Method 2 (paper: 0.12 vs 0.08) and the Zo of
+    // neighbouring images correlate strongly in Method 1 (paper: 0.95).
+    let (c1, c2) = (r1.mean_abs_correlation.unwrap(), r2.mean_abs_correlation.unwrap());
+    assert!(c1 > c2 && c1 < 0.3 && c2 > 0.01, "mean |r|: {c1} vs {c2}");
+    assert!(r1.largest_correlations[0].r.abs() > 0.9 && r1.largest_correlations[0].a.contains("Zo"));
+}
+
+#[test]
+fn planner_judges_flight_configurations() {
+    let good = plan(&BlockSpec::preset("habib2010").unwrap()).unwrap();
+    assert!(good.not_determined.is_empty(), "{:?}", good.not_determined);
+    let ls = good.lever_arm_sigma_m.unwrap();
+    assert!(ls.iter().all(|s| *s < 0.2), "{ls:?}");
+    assert_eq!(good.iop_sigma.len(), 3);
+    let one_way = plan(&BlockSpec::preset("habib2010_one_direction").unwrap()).unwrap();
+    assert!(one_way.not_determined.iter().any(|m| m.contains("lever arm")), "{:?}", one_way.not_determined);
+    let mut no_control = BlockSpec::preset("small").unwrap();
+    no_control.control.clear();
+    let p = plan(&no_control).unwrap();
+    assert!(
+        p.not_determined.iter().any(|m| m.contains("lever arm z") && m.contains("vertical control")),
+        "{:?}",
+        p.not_determined
+    );
+}
+
+#[test]
+fn rank_deficiency_is_named_before_iterating() {
+    let spec = BlockSpec::preset("habib2010_one_direction").unwrap();
+    let (block, _) = block_of(&spec);
+    let e = match run_iso(&block, &options(&spec, Method::Method2)) {
+        Ok(r) => panic!("adjusted an undetermined block: lever arm σ {:?}", r.lever_arm_sigma_m),
+        Err(e) => e.to_string(),
+    };
+    assert!(e.contains("lever arm") && e.contains("not determined"), "{e}");
+}
+
+#[test]
+fn five_percent_blunders_are_found_and_mounting_stays_within_3_sigma() {
+    let mut spec = BlockSpec::preset("habib2010").unwrap();
+    spec.blunder_fraction = 0.05;
+    let (block, sim) = block_of(&spec);
+    let blunders: std::collections::HashSet<(String, String)> = sim.truth.blunders.iter().cloned().collect();
+    assert!(blunders.len() > 150, "{} blunders", blunders.len());
+    let r = run_iso(&block, &options(&spec, Method::Method2)).unwrap();
+    assert_within_3_sigma(&r, &spec);
+    let rejected: std::collections::HashSet<(String, String)> =
+        r.rejected.iter().map(|x| (x.image.clone(), x.point.clone())).collect();
+    let found = blunders.iter().filter(|b| rejected.contains(b)).count();
+    // Blunders below the detectable size remain; nearly all large ones are listed.
+    assert!(found as f64 > 0.9 * blunders.len() as f64, "found {found} of {}", blunders.len());
+    // A blunder in a two-ray point makes both rays equally suspect, so companions go too.
+    assert!(
+        rejected.len() < blunders.len() * 3 / 2 + 20,
+        "{} rejected for {} blunders",
+        rejected.len(),
+        blunders.len()
+    );
+    assert!(r.rejected.iter().all(|x| x.reason.contains("w-test")));
+}
+
+#[test]
+fn monte_carlo_spread_matches_reported_sigma() {
+    // 40 seeds of the small block: the empirical spread of the estimates against the mean
+    // reported σ, for each mounting parameter (within ±25%; deterministic seeds).
+    let base = BlockSpec::preset("small").unwrap();
+    let mut est: Vec<[f64; 6]> = Vec::new();
+    let mut sig: Vec<[f64; 6]> = Vec::new();
+    for seed in 0..40 {
+        let mut spec = base.clone();
+        spec.seed = 1000 + seed;
+        let (block, _) = block_of(&spec);
+        let mut o = options(&spec, Method::Method2);
+        o.snooping_critical = None;
+        o.huber_sigma = None;
+        o.dense_covariance_max_dim = 0;
+        let r = run_iso(&block, &o).unwrap();
+        let (l, ls) = (r.lever_arm_m, r.lever_arm_sigma_m.unwrap());
+        let (b, bs) = (r.boresight_deg, r.boresight_sigma_arcsec.unwrap());
+        est.push([l[0], l[1], l[2], b[0] * 3600.0, b[1] * 3600.0, b[2] * 3600.0]);
+        sig.push([ls[0], ls[1], ls[2], bs[0], bs[1], bs[2]]);
+    }
+    let n = est.len() as f64;
+    for k in 0..6 {
+        let mean = est.iter().map(|e| e[k]).sum::<f64>() / n;
+        let spread = (est.iter().map(|e| (e[k] - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+        let reported = (sig.iter().map(|s| s[k] * s[k]).sum::<f64>() / n).sqrt();
+        let ratio = spread / reported;
+        assert!((0.75..=1.25).contains(&ratio), "parameter {k}: spread {spread} vs σ {reported} (ratio {ratio:.2})");
+    }
+}
