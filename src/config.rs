@@ -257,6 +257,16 @@ fn unknown_keys(v: &toml::Value, known: &BTreeSet<String>, prefix: &str, out: &m
     }
 }
 
+fn strip_unknown(v: &mut toml::Value, known: &BTreeSet<String>, prefix: &str) {
+    if let toml::Value::Table(t) = v {
+        t.retain(|k, _| known.contains(&if prefix.is_empty() { k.to_string() } else { format!("{prefix}.{k}") }));
+        for (k, v) in t.iter_mut() {
+            let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+            strip_unknown(v, known, &key);
+        }
+    }
+}
+
 impl Config {
     /// Parses and validates config text; `path` is only used in messages.
     pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
@@ -264,6 +274,10 @@ impl Config {
             .map_err(|e| ConfigError::Syntax { path: path.to_path_buf(), message: e.to_string() })?;
         let mut violations = Vec::new();
         unknown_keys(&value, &known_keys(), "", &mut violations);
+        // Unknown keys are reported above; strip them so each section's values are still checked.
+        let known = known_keys();
+        let mut value = value;
+        strip_unknown(&mut value, &known, "");
         let table = value.as_table().cloned().unwrap_or_default();
         // Each section on its own, so type errors in several sections are all reported.
         let mut cfg = Config::default();

@@ -1,0 +1,210 @@
+//! The command line end to end on simulated blocks: run, incremental re-runs through the
+//! manifests, status, compare, error exits, report keys, determinism and the fixture.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn isopipe(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_isopipe")).args(args).output().expect("isopipe runs")
+}
+
+fn ok(out: &Output) -> String {
+    let so = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "exit {:?}\nstdout:\n{so}\nstderr:\n{}",
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    so
+}
+
+fn simulate_small(dir: &Path) -> PathBuf {
+    ok(&isopipe(&["simulate", "--preset", "small", "--out", dir.to_str().unwrap()]));
+    dir.join("pipeline.toml")
+}
+
+/// `stage → action` from the run summary lines.
+fn actions(stdout: &str) -> Vec<(String, String)> {
+    stdout
+        .lines()
+        .take_while(|l| !l.is_empty())
+        .filter_map(|l| {
+            let mut it = l.split_whitespace();
+            Some((it.next()?.to_string(), it.next()?.to_string()))
+        })
+        .collect()
+}
+
+fn action(a: &[(String, String)], stage: &str) -> String {
+    a.iter().find(|(s, _)| s == stage).map(|(_, x)| x.clone()).unwrap_or_default()
+}
+
+#[test]
+fn run_then_rerun_only_what_changed() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = simulate_small(d.path());
+    let c = cfg.to_str().unwrap();
+    let first = ok(&isopipe(&["run", "-c", c, "--quiet"]));
+    let a = actions(&first);
+    for s in ["ingest", "dg", "iso", "report"] {
+        assert_eq!(action(&a, s), "ran", "{s}: {first}");
+    }
+    assert_eq!(action(&a, "features"), "skipped");
+    assert!(first.contains("## Mounting parameters"), "prints the comparison");
+    // Nothing changed: everything fresh.
+    let again = actions(&ok(&isopipe(&["run", "-c", c, "--quiet"])));
+    assert!(again.iter().all(|(_, x)| x == "fresh"), "{again:?}");
+    // A DG-only key: dg and report rerun, iso stays.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, text.replace("min_rays = 2", "min_rays = 3")).unwrap();
+    let status = ok(&isopipe(&["status", "-c", c]));
+    assert!(status.contains("dg       stale: key `dg` changed"), "{status}");
+    let a = actions(&ok(&isopipe(&["run", "-c", c, "--quiet"])));
+    assert_eq!(
+        (action(&a, "ingest"), action(&a, "dg"), action(&a, "iso"), action(&a, "report")),
+        ("fresh".into(), "ran".into(), "ran".into(), "ran".into()),
+        "{a:?}"
+    );
+    // (iso depends on [dg] too: its DG-calibrated run uses min_rays.) A sigma key reruns dg, iso.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, text.replace("pos_attitude_arcsec = 10.0", "pos_attitude_arcsec = 12.0")).unwrap();
+    let a = actions(&ok(&isopipe(&["run", "-c", c, "--quiet"])));
+    assert_eq!(
+        (action(&a, "ingest"), action(&a, "dg"), action(&a, "iso")),
+        ("fresh".into(), "ran".into(), "ran".into()),
+        "{a:?}"
+    );
+    // Manifests agree: every stage fresh now.
+    let status = ok(&isopipe(&["status", "-c", c]));
+    assert!(status.lines().all(|l| l.ends_with("fresh")), "{status}");
+    // --only iso reruns just that stage on the external tracks.
+    let a = actions(&ok(&isopipe(&["run", "-c", c, "--only", "iso", "--quiet"])));
+    assert_eq!(a, vec![("iso".to_string(), "ran".to_string())]);
+    // An edited input makes ingest stale; --only iso then refuses to use stale upstream.
+    let obs = d.path().join("observations.csv");
+    let text = std::fs::read_to_string(&obs).unwrap();
+    let mut lines: Vec<&str> = text.lines().collect();
+    lines.pop();
+    std::fs::write(&obs, lines.join("\n") + "\n").unwrap();
+    let out = isopipe(&["run", "-c", c, "--only", "iso", "--quiet"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("needs stage `ingest`"));
+    let status = ok(&isopipe(&["status", "-c", c]));
+    assert!(status.contains("ingest   stale: input") && status.contains("observations.csv` changed"), "{status}");
+}
+
+#[test]
+fn report_json_keys_and_deterministic_tables() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = simulate_small(d.path());
+    let c = cfg.to_str().unwrap();
+    let ws1 = d.path().join("ws1");
+    let ws2 = d.path().join("ws2");
+    ok(&isopipe(&["run", "-c", c, "--quiet", "--workspace", ws1.to_str().unwrap()]));
+    ok(&isopipe(&["run", "-c", c, "--quiet", "--workspace", ws2.to_str().unwrap()]));
+    let rep: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ws1.join("report/report.json")).unwrap()).unwrap();
+    for run in ["dg_nominal", "dg_calibrated", "iso_method1", "iso_method2"] {
+        let r = &rep["runs"][run];
+        for key in [
+            "sigma0_mm",
+            "lever_arm_m",
+            "boresight_deg",
+            "check_rmse_m",
+            "check_count",
+            "mean_abs_correlation",
+            "lever_arm_sigma_m",
+            "boresight_sigma_arcsec",
+        ] {
+            assert!(r.get(key).is_some(), "runs.{run}.{key} missing");
+        }
+        assert_eq!(r["check_rmse_m"].as_array().unwrap().len(), 3);
+    }
+    assert!(rep["runs"]["iso_method2"]["lever_arm_sigma_m"].is_array());
+    // DG with the calibrated mounting is clearly better than DG with the nominal one.
+    let rmse = |run: &str| -> f64 {
+        rep["runs"][run]["check_rmse_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap().powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    assert!(rmse("dg_calibrated") < 0.2 * rmse("dg_nominal"), "{} vs {}", rmse("dg_calibrated"), rmse("dg_nominal"));
+    // Same inputs, same config: byte-identical tables.
+    for t in [
+        "iso/method1/eop.csv",
+        "iso/method2/points.csv",
+        "dg/dg_nominal_points.csv",
+        "report/check_points.csv",
+        "report/report.md",
+    ] {
+        assert_eq!(std::fs::read(ws1.join(t)).unwrap(), std::fs::read(ws2.join(t)).unwrap(), "{t} differs");
+    }
+    // compare: identical → 0; a changed run → 1.
+    ok(&isopipe(&["compare", ws1.to_str().unwrap(), ws2.to_str().unwrap()]));
+    let mut other = rep.clone();
+    other["runs"]["iso_method1"]["lever_arm_m"][0] =
+        serde_json::json!(rep["runs"]["iso_method1"]["lever_arm_m"][0].as_f64().unwrap() + 0.01);
+    let f = d.path().join("other.json");
+    std::fs::write(&f, serde_json::to_vec(&other).unwrap()).unwrap();
+    let out = isopipe(&["compare", ws1.to_str().unwrap(), f.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("OUT"));
+    // Plots exist and are SVG.
+    for p in ["block_layout.svg", "check_errors.svg", "residuals.svg"] {
+        assert!(std::fs::read_to_string(ws1.join("report").join(p)).unwrap().starts_with("<svg"));
+    }
+}
+
+#[test]
+fn errors_exit_2_and_name_the_problem() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = simulate_small(d.path());
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, text.replace("image_px = 0.5", "image_px = -0.5\nbogus = 1")).unwrap();
+    let out = isopipe(&["run", "-c", cfg.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.starts_with("error: "), "{err}");
+    assert!(
+        err.contains("sigma.image_px: a standard deviation must be > 0") && err.contains("sigma.bogus: unknown key"),
+        "{err}"
+    );
+    // A malformed POS line names file, line and column.
+    std::fs::write(&cfg, text).unwrap();
+    let pos = d.path().join("pos.csv");
+    let p = std::fs::read_to_string(&pos).unwrap();
+    let bad: Vec<String> =
+        p.lines().enumerate().map(|(i, l)| if i == 3 { l.replacen(',', ",x", 2) } else { l.to_string() }).collect();
+    std::fs::write(&pos, bad.join("\n")).unwrap();
+    let out = isopipe(&["run", "-c", cfg.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("pos.csv:4: column `x`: expected a number"), "{err}");
+    // Unknown stage names are refused.
+    let out = isopipe(&["run", "-c", cfg.to_str().unwrap(), "--only", "bundle"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown stage `bundle`"));
+}
+
+#[test]
+fn fixture_is_the_simulation_of_its_preset() {
+    // fixtures/habib2010 is `isopipe simulate --preset habib2010`: seeds are reproducible.
+    let d = tempfile::tempdir().unwrap();
+    ok(&isopipe(&["simulate", "--preset", "habib2010", "--out", d.path().to_str().unwrap()]));
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/habib2010");
+    for f in ["pos.csv", "control.csv", "observations.csv", "pipeline.toml", "truth.json"] {
+        assert_eq!(
+            std::fs::read(d.path().join(f)).unwrap(),
+            std::fs::read(fixture.join(f)).unwrap(),
+            "{f} differs from a fresh simulation"
+        );
+    }
+    // Another seed gives other noise.
+    let e = tempfile::tempdir().unwrap();
+    ok(&isopipe(&["simulate", "--preset", "habib2010", "--seed", "2", "--out", e.path().to_str().unwrap()]));
+    assert_ne!(std::fs::read(e.path().join("pos.csv")).unwrap(), std::fs::read(fixture.join("pos.csv")).unwrap());
+}
