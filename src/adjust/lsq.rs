@@ -199,8 +199,6 @@ struct Accumulator {
     singular_point: Option<usize>,
     r: Vec<f64>,
     jac: Vec<f64>,
-    local: Vec<f64>,
-    local_g: Vec<f64>,
 }
 
 impl Accumulator {
@@ -215,8 +213,6 @@ impl Accumulator {
             singular_point: None,
             r: Vec::new(),
             jac: Vec::new(),
-            local: Vec::new(),
-            local_g: Vec::new(),
         }
     }
     fn merge(mut self, o: Accumulator) -> Self {
@@ -279,6 +275,9 @@ impl<'p, P: Problem> Solver<'p, P> {
         }
         let reduced_dim = off;
         let rbs = problem.residual_blocks();
+        // Fixed-size scratch in the assembly: at most 8 blocks per residual, 16 per block.
+        assert!(rbs.iter().all(|rb| rb.params.len() <= 8), "a residual block depends on more than 8 parameter blocks");
+        assert!(dims.iter().all(|&d| d <= 16), "a parameter block has more than 16 components");
         let jac_widths: Vec<usize> = rbs.iter().map(|rb| rb.params.iter().map(|&b| dims[b]).sum()).collect();
 
         // Group residual blocks by point.
@@ -500,141 +499,152 @@ impl<'p, P: Problem> Solver<'p, P> {
         let rbs = self.problem.residual_blocks();
         let mut points = std::mem::take(&mut self.points);
         let this = &*self;
-        let acc = points
-            .par_iter_mut()
-            .enumerate()
-            .fold(
-                || Accumulator::new(nnz, nr),
-                |mut acc, (p, st)| {
-                    let pblock = this.point_blocks[p];
-                    let ld = st.local_dim;
-                    acc.local.clear();
-                    acc.local.resize(ld * ld, 0.0);
-                    acc.local_g.clear();
-                    acc.local_g.resize(ld, 0.0);
-                    st.w.iter_mut().for_each(|v| *v = 0.0);
-                    let mut v = Matrix3::<f64>::zeros();
-                    let mut gp = Vector3::<f64>::zeros();
-                    for &k in &st.residuals {
-                        if !this.eval_block(k, x, huber_k, &mut acc) {
-                            acc.bad_block = Some(k);
+        // One accumulator per thread over contiguous chunks: an accumulator holds a full copy of
+        // the reduced system, so their number must not follow rayon's adaptive splitting.
+        let threads = rayon::current_num_threads().max(1);
+        let chunk = points.len().div_ceil(threads).max(1);
+        let body = |acc: &mut Accumulator, p: usize, st: &mut PointState| {
+            let pblock = this.point_blocks[p];
+            st.w.iter_mut().for_each(|v| *v = 0.0);
+            let mut v = Matrix3::<f64>::zeros();
+            let mut gp = Vector3::<f64>::zeros();
+            for &k in &st.residuals {
+                if !this.eval_block(k, x, huber_k, acc) {
+                    acc.bad_block = Some(k);
+                    continue;
+                }
+                let rb = &rbs[k];
+                let width = this.jac_widths[k];
+                // Jacobian column ranges: (jacobian column, local index, local offset, dim).
+                let mut col = 0;
+                let mut segs: [(usize, usize, usize, usize); 8] = [(0, 0, 0, 0); 8];
+                let mut nseg = 0;
+                let mut pcol = usize::MAX;
+                for &b in &rb.params {
+                    let d = dims[b];
+                    if b == pblock {
+                        pcol = col;
+                    } else {
+                        let r = this.reduced_of_block[b].expect("reduced block");
+                        let li = st.reduced.binary_search(&r).expect("block of the point");
+                        segs[nseg] = (col, li, st.local_offsets[li], d);
+                        nseg += 1;
+                    }
+                    col += d;
+                }
+                let jac = &acc.jac;
+                let res = &acc.r;
+                // V, gp and W from the point columns.
+                if pcol != usize::MAX {
+                    for row in 0..rb.dim {
+                        let jr = &jac[row * width..(row + 1) * width];
+                        let jp = [jr[pcol], jr[pcol + 1], jr[pcol + 2]];
+                        let rv = res[row];
+                        for a in 0..3 {
+                            gp[a] -= jp[a] * rv;
+                            for b in 0..3 {
+                                v[(a, b)] += jp[a] * jp[b];
+                            }
+                        }
+                        for s in &segs[..nseg] {
+                            for i in 0..s.3 {
+                                let ji = jr[s.0 + i];
+                                let w = &mut st.w[(s.2 + i) * 3..(s.2 + i) * 3 + 3];
+                                w[0] += ji * jp[0];
+                                w[1] += ji * jp[1];
+                                w[2] += ji * jp[2];
+                            }
+                        }
+                    }
+                }
+                // U straight into the reduced system, gradient and diagonal.
+                for s in &segs[..nseg] {
+                    let o = this.reduced_offsets[st.reduced[s.1]];
+                    for i in 0..s.3 {
+                        let mut g = 0.0;
+                        let mut dg = 0.0;
+                        for row in 0..rb.dim {
+                            let ji = jac[row * width + s.0 + i];
+                            g -= ji * res[row];
+                            dg += ji * ji;
+                        }
+                        acc.grad[o + i] += g;
+                        acc.rhs[o + i] += g;
+                        acc.diag[o + i] += dg;
+                    }
+                    for t in &segs[..nseg] {
+                        if t.1 > s.1 {
                             continue;
                         }
-                        let rb = &rbs[k];
-                        let width = this.jac_widths[k];
-                        // Column ranges of the Jacobian: (local offset or None for the point, dim).
-                        let mut col = 0;
-                        let mut segs: [(usize, usize, usize); 8] = [(0, 0, 0); 8];
-                        let mut nseg = 0;
-                        let mut pcol = usize::MAX;
-                        for &b in &rb.params {
-                            let d = dims[b];
-                            if b == pblock {
-                                pcol = col;
-                            } else {
-                                let r = this.reduced_of_block[b].unwrap();
-                                let li = st.reduced.binary_search(&r).unwrap();
-                                segs[nseg] = (col, st.local_offsets[li], d);
-                                nseg += 1;
-                            }
-                            col += d;
-                        }
-                        for row in 0..rb.dim {
-                            let jr = &acc.jac[row * width..(row + 1) * width];
-                            let rv = acc.r[row];
-                            if pcol != usize::MAX {
-                                let jp = [jr[pcol], jr[pcol + 1], jr[pcol + 2]];
-                                for a in 0..3 {
-                                    gp[a] -= jp[a] * rv;
-                                    for b in 0..3 {
-                                        v[(a, b)] += jp[a] * jp[b];
-                                    }
+                        let diag = t.1 == s.1;
+                        let cs = &this.pair_col_starts[st.pairs[s.1 * (s.1 + 1) / 2 + t.1]];
+                        for c in 0..t.3 {
+                            let (first, base) = if diag { (c, cs[c] - c) } else { (0, cs[c]) };
+                            for r in first..s.3 {
+                                let mut sum = 0.0;
+                                for row in 0..rb.dim {
+                                    sum += jac[row * width + s.0 + r] * jac[row * width + t.0 + c];
                                 }
-                                for s in &segs[..nseg] {
-                                    for i in 0..s.2 {
-                                        let ji = jr[s.0 + i];
-                                        let wrow = &mut st.w[(s.1 + i) * 3..(s.1 + i) * 3 + 3];
-                                        wrow[0] += ji * jp[0];
-                                        wrow[1] += ji * jp[1];
-                                        wrow[2] += ji * jp[2];
-                                    }
-                                }
-                            }
-                            for s in &segs[..nseg] {
-                                for i in 0..s.2 {
-                                    let ji = jr[s.0 + i];
-                                    if ji == 0.0 {
-                                        continue;
-                                    }
-                                    let li = s.1 + i;
-                                    acc.local_g[li] -= ji * rv;
-                                    for t in &segs[..nseg] {
-                                        // Lower block triangle in local order only.
-                                        if t.1 > s.1 {
-                                            continue;
-                                        }
-                                        let lrow = &mut acc.local[li * ld..li * ld + ld];
-                                        for j in 0..t.2 {
-                                            lrow[t.1 + j] += ji * jr[t.0 + j];
-                                        }
-                                    }
-                                }
+                                acc.values[base + r] += sum;
                             }
                         }
                     }
-                    // Gradient and undamped diagonal of the reduced part.
-                    for (li, &r) in st.reduced.iter().enumerate() {
-                        let o = this.reduced_offsets[r];
-                        let d = dims[this.reduced_blocks[r]];
-                        for c in 0..d {
-                            let l = st.local_offsets[li] + c;
-                            acc.grad[o + c] += acc.local_g[l];
-                            acc.rhs[o + c] += acc.local_g[l];
-                            acc.diag[o + c] += acc.local[l * ld + l];
+                }
+            }
+            // Damp and invert V.
+            let mut dp = Vector3::zeros();
+            if let Some(rad) = radius {
+                for a in 0..3 {
+                    dp[a] = v[(a, a)].clamp(DIAG_MIN, DIAG_MAX) / rad;
+                    v[(a, a)] += dp[a];
+                }
+            }
+            let vinv = match v.try_inverse() {
+                Some(m) if m.iter().all(|e| e.is_finite()) && v.determinant() > 0.0 => m,
+                _ => {
+                    acc.singular_point = Some(pblock);
+                    Matrix3::zeros()
+                }
+            };
+            // S −= W V⁻¹ Wᵀ and rhs −= W V⁻¹ gp, block pair by block pair.
+            let vg = vinv * gp;
+            let n = st.reduced.len();
+            for li in 0..n {
+                let (oi, di) = (st.local_offsets[li], dims[this.reduced_blocks[st.reduced[li]]]);
+                let o = this.reduced_offsets[st.reduced[li]];
+                let mut zi = [Vector3::zeros(); 16];
+                for r in 0..di {
+                    let w = Vector3::new(st.w[(oi + r) * 3], st.w[(oi + r) * 3 + 1], st.w[(oi + r) * 3 + 2]);
+                    acc.rhs[o + r] -= w.dot(&vg);
+                    zi[r] = vinv * w;
+                }
+                for lj in 0..=li {
+                    let (oj, dj) = (st.local_offsets[lj], dims[this.reduced_blocks[st.reduced[lj]]]);
+                    let cs = &this.pair_col_starts[st.pairs[li * (li + 1) / 2 + lj]];
+                    let diag = li == lj;
+                    for c in 0..dj {
+                        let wj = &st.w[(oj + c) * 3..(oj + c) * 3 + 3];
+                        let (first, base) = if diag { (c, cs[c] - c) } else { (0, cs[c]) };
+                        for r in first..di {
+                            acc.values[base + r] -= zi[r][0] * wj[0] + zi[r][1] * wj[1] + zi[r][2] * wj[2];
                         }
                     }
-                    // Damp and invert V.
-                    let mut dp = Vector3::zeros();
-                    if let Some(rad) = radius {
-                        for a in 0..3 {
-                            dp[a] = v[(a, a)].clamp(DIAG_MIN, DIAG_MAX) / rad;
-                            v[(a, a)] += dp[a];
-                        }
-                    }
-                    let vinv = match v.try_inverse() {
-                        Some(m) if m.iter().all(|e| e.is_finite()) && v.determinant() > 0.0 => m,
-                        _ => {
-                            acc.singular_point = Some(pblock);
-                            Matrix3::zeros()
-                        }
-                    };
-                    // S_local = U − W V⁻¹ Wᵀ, rhs_local = g − W V⁻¹ gp.
-                    let vg = vinv * gp;
-                    for i in 0..ld {
-                        let wi = Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2]);
-                        let wv = vinv * wi; // symmetric V⁻¹
-                        acc.local_g[i] = -wi.dot(&vg);
-                        for j in 0..=i {
-                            let wj = Vector3::new(st.w[j * 3], st.w[j * 3 + 1], st.w[j * 3 + 2]);
-                            acc.local[i * ld + j] -= wv.dot(&wj);
-                        }
-                    }
-                    for (li, &r) in st.reduced.iter().enumerate() {
-                        let o = this.reduced_offsets[r];
-                        let d = dims[this.reduced_blocks[r]];
-                        for c in 0..d {
-                            acc.rhs[o + c] += acc.local_g[st.local_offsets[li] + c];
-                        }
-                    }
-                    let local = std::mem::take(&mut acc.local);
-                    this.scatter(&mut acc.values, &st.reduced, &st.local_offsets, &st.pairs, &local, ld);
-                    acc.local = local;
-                    st.vinv = vinv;
-                    st.gp = gp;
-                    st.dp = dp;
-                    acc
-                },
-            )
+                }
+            }
+            st.vinv = vinv;
+            st.gp = gp;
+            st.dp = dp;
+        };
+        let acc = points
+            .par_chunks_mut(chunk)
+            .enumerate()
+            .map(|(ci, states)| {
+                let mut acc = Accumulator::new(nnz, nr);
+                for (j, st) in states.iter_mut().enumerate() {
+                    body(&mut acc, ci * chunk + j, st);
+                }
+                acc
+            })
             .reduce(|| Accumulator::new(nnz, nr), Accumulator::merge);
         self.points = points;
         let mut acc = acc;
