@@ -578,14 +578,19 @@ impl<'p, P: Problem> Solver<'p, P> {
                         }
                         let diag = t.1 == s.1;
                         let cs = &this.pair_col_starts[st.pairs[s.1 * (s.1 + 1) / 2 + t.1]];
-                        for c in 0..t.3 {
-                            let (first, base) = if diag { (c, cs[c] - c) } else { (0, cs[c]) };
-                            for r in first..s.3 {
-                                let mut sum = 0.0;
-                                for row in 0..rb.dim {
-                                    sum += jac[row * width + s.0 + r] * jac[row * width + t.0 + c];
+                        for row in 0..rb.dim {
+                            let jr = &jac[row * width..(row + 1) * width];
+                            let js = &jr[s.0..s.0 + s.3];
+                            for c in 0..t.3 {
+                                let jc = jr[t.0 + c];
+                                if jc == 0.0 {
+                                    continue;
                                 }
-                                acc.values[base + r] += sum;
+                                let first = if diag { c } else { 0 };
+                                let out = &mut acc.values[cs[c]..cs[c] + s.3 - first];
+                                for (o, j) in out.iter_mut().zip(&js[first..]) {
+                                    *o += j * jc;
+                                }
                             }
                         }
                     }
@@ -624,9 +629,12 @@ impl<'p, P: Problem> Solver<'p, P> {
                     let diag = li == lj;
                     for c in 0..dj {
                         let wj = &st.w[(oj + c) * 3..(oj + c) * 3 + 3];
-                        let (first, base) = if diag { (c, cs[c] - c) } else { (0, cs[c]) };
-                        for r in first..di {
-                            acc.values[base + r] -= zi[r][0] * wj[0] + zi[r][1] * wj[1] + zi[r][2] * wj[2];
+                        let (w0, w1, w2) = (wj[0], wj[1], wj[2]);
+                        let (first, start) = if diag { (c, cs[c]) } else { (0, cs[c]) };
+                        // Contiguous column segment: slices instead of indexed writes.
+                        let out = &mut acc.values[start..start + di - first];
+                        for (o, z) in out.iter_mut().zip(&zi[first..di]) {
+                            *o -= z[0] * w0 + z[1] * w1 + z[2] * w2;
                         }
                     }
                 }
