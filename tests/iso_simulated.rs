@@ -171,3 +171,30 @@ fn monte_carlo_spread_matches_reported_sigma() {
         assert!((0.75..=1.25).contains(&ratio), "parameter {k}: spread {spread} vs σ {reported} (ratio {ratio:.2})");
     }
 }
+
+#[test]
+fn sparse_covariance_recovery_matches_dense_inverse() {
+    let spec = BlockSpec::preset("small").unwrap();
+    let (block, _) = block_of(&spec);
+    let mut o = options(&spec, Method::Method1);
+    o.snooping_critical = None;
+    let dense = run_iso(&block, &o).unwrap();
+    o.dense_covariance_max_dim = 0;
+    let sparse = run_iso(&block, &o).unwrap();
+    assert!(dense.mean_abs_correlation.is_some() && sparse.mean_abs_correlation.is_none());
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-8 * a.abs().max(1e-12);
+    for a in 0..3 {
+        assert!(close(dense.lever_arm_sigma_m.unwrap()[a], sparse.lever_arm_sigma_m.unwrap()[a]));
+        assert!(close(dense.boresight_sigma_arcsec.unwrap()[a], sparse.boresight_sigma_arcsec.unwrap()[a]));
+    }
+    let mut compared = 0;
+    for (p, q) in dense.points.iter().zip(&sparse.points) {
+        if let (Some(sd), Some(ss)) = (p.sigma_m, q.sigma_m) {
+            for a in 0..3 {
+                assert!(close(sd[a], ss[a]), "{}: {sd:?} vs {ss:?}", p.point);
+            }
+            compared += 1;
+        }
+    }
+    assert!(compared >= 30, "{compared} points compared");
+}

@@ -796,7 +796,10 @@ fn finish(
             let pt = &block.points[p];
             let want = cov.dense.is_some() || pt.control.is_some();
             let sigma = want.then(|| {
-                let q = solver.point_covariance(b, &|c| cov.column(c));
+                let q = match &cov.dense {
+                    Some(_) => solver.point_covariance(b, &|c| cov.column(c)),
+                    None => solver.point_covariance_solve(b, lin),
+                };
                 [s0 * q[(0, 0)].sqrt(), s0 * q[(1, 1)].sqrt(), s0 * q[(2, 2)].sqrt()]
             });
             let v = x.vec3(b);

@@ -962,6 +962,37 @@ impl<'p, P: Problem> Solver<'p, P> {
         q
     }
 
+    /// Point covariance by three solves with the factorised reduced system:
+    /// `Q_pp = V⁻¹ + Zᵀ S⁻¹ Z` with `Z = W V⁻¹` (for large blocks, where `S⁻¹` is not dense).
+    pub fn point_covariance_solve(&self, block: usize, lin: &Linearization) -> Matrix3<f64> {
+        let p = self.point_of_block[block].expect("not a point block");
+        let st = &self.points[p];
+        let dims = self.problem.param_dims();
+        let n = self.reduced_dim;
+        let mut rhs = vec![0.0; 3 * n];
+        let mut cols = Vec::with_capacity(st.local_dim);
+        for &r in &st.reduced {
+            for c in 0..dims[self.reduced_blocks[r]] {
+                cols.push(self.reduced_offsets[r] + c);
+            }
+        }
+        for (l, &c) in cols.iter().enumerate() {
+            let z = st.vinv * Vector3::new(st.w[l * 3], st.w[l * 3 + 1], st.w[l * 3 + 2]);
+            for a in 0..3 {
+                rhs[a * n + c] = z[a];
+            }
+        }
+        let z_cols = rhs.clone();
+        lin.factor.solve_many_in_place(&mut rhs, 3);
+        let mut q = st.vinv;
+        for a in 0..3 {
+            for b in 0..3 {
+                q[(a, b)] += cols.iter().map(|&c| z_cols[a * n + c] * rhs[b * n + c]).sum::<f64>();
+            }
+        }
+        q
+    }
+
     /// Cross-covariance `Q_pc = −V⁻¹ Wᵀ Q_rr` of a point with every reduced column it touches
     /// (keyed by reduced column). Must follow [`Solver::linearize`].
     pub fn point_reduced_covariance(
