@@ -198,3 +198,22 @@ fn sparse_covariance_recovery_matches_dense_inverse() {
     }
     assert!(compared >= 30, "{compared} points compared");
 }
+
+#[test]
+fn self_calibration_recovers_a_wrong_principal_distance() {
+    // The block is measured with c = 60 mm; the configured camera says 60.15 mm.
+    let spec = BlockSpec::preset("habib2010").unwrap();
+    let (mut block, _) = block_of(&spec);
+    block.camera.focal_mm = 60.15;
+    let mut o = options(&spec, Method::Method2);
+    o.model.estimate_iop = [true, true, true, false, false, false, false, false];
+    let r = run_iso(&block, &o).unwrap();
+    let (name, c, sc) = &r.iop[0];
+    assert_eq!(name, "c");
+    let sc = sc.unwrap();
+    assert!((c - 60.0).abs() < 3.0 * sc && sc < 0.02, "c = {c} ± {sc}");
+    assert_within_3_sigma(&r, &spec);
+    // Without self-calibration the wrong c biases the mounting (vertical lever arm).
+    let fixed = run_iso(&block, &options(&spec, Method::Method2)).unwrap();
+    assert!((fixed.lever_arm_m[2] - 1.0).abs() > (r.lever_arm_m[2] - 1.0).abs(), "{} vs {}", fixed.lever_arm_m[2], r.lever_arm_m[2]);
+}

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Benchmarks (not tests; these machines are noisy: read ratios measured in one run).
+#  1. BAL problem-49-7776 side by side with Ceres (needs ../shared/peers/setup.sh once).
+#  2. ISO time per iteration from 32 to 1,000 to 5,000 simulated images.
+#  3. The 1,000-image aerial block written as BAL: Ceres sparse Schur vs isopipe, same file.
+set -u
+cd "$(dirname "$0")/.."
+PEERS=../shared/peers
+PY=${PEERS_PY:-/tmp/isopipe-peers/bin/python}
+echo "machine: $(nproc) cores, load $(cut -d' ' -f1-3 /proc/loadavg)"
+if [ -x "$PY" ]; then
+  OUR_BA="$PWD/target/release/examples/bal --input {in} --output {out} --iters {it} --threads {th}" \
+    bash $PEERS/side_by_side.sh ../shared/data/bal/problem-49-7776-pre.txt 20
+else
+  echo "skipping Ceres side by side: run $PEERS/setup.sh first"
+fi
+THREADS=1 target/release/examples/iso_scale habib2010 scale1000 scale5000
+target/release/examples/sim_to_bal scale1000 /tmp/isopipe_aerial1000.txt
+if [ -x "$PY" ]; then
+  $PY $PEERS/bal_ceres.py /tmp/isopipe_aerial1000.txt --mode colmap --solver sparse_schur --threads 1 --iters 5 --fixed-iters | grep -E "PER ITERATION"
+fi
+target/release/examples/bal --input /tmp/isopipe_aerial1000.txt --iters 5 --threads 1 | grep -o "iter_ms=[0-9.]*" | tr '\n' ' '
+echo
