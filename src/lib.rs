@@ -2,6 +2,8 @@
 //! blocks flown with a GNSS/INS (POS). See README.md for the architecture.
 
 pub mod adjust;
+pub mod cv;
 pub mod geometry;
 pub mod io;
 pub mod sparse;
+pub mod spatial;

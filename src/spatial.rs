@@ -1,0 +1,156 @@
+//! A static 2-D point index ("all points within a radius / within a box"), the only module
+//! that uses `kiddo`, so its API churn stays here.
+//!
+//! Points are `[f64; 2]` in whatever frame the caller uses (pixels, ground metres); results
+//! are the indices of the points in the slice the index was built from, in ascending order
+//! (deterministic whatever the tree layout).
+
+use kiddo::{Chebyshev, ImmutableKdTree, SquaredEuclidean};
+
+/// Immutable 2-D index over a point set.
+pub struct PointIndex2 {
+    tree: Option<ImmutableKdTree<f64, 2>>,
+    points: Vec<[f64; 2]>,
+}
+
+impl PointIndex2 {
+    /// Builds the index. Non-finite points are kept in `points()` but never returned by queries.
+    pub fn new(points: &[[f64; 2]]) -> Self {
+        let finite: Vec<(u32, [f64; 2])> = points
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| p[0].is_finite() && p[1].is_finite())
+            .map(|(i, p)| (i as u32, *p))
+            .collect();
+        let tree = if finite.is_empty() {
+            None
+        } else {
+            ImmutableKdTree::new_from_entries(&finite).ok()
+        };
+        Self {
+            tree,
+            points: points.to_vec(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    pub fn points(&self) -> &[[f64; 2]] {
+        &self.points
+    }
+
+    /// Indices of all points with Euclidean distance `<= radius` from `center`, ascending.
+    pub fn within_radius(&self, center: [f64; 2], radius: f64) -> Vec<usize> {
+        let Some(tree) = &self.tree else {
+            return Vec::new();
+        };
+        if !(radius >= 0.0) || !center[0].is_finite() || !center[1].is_finite() {
+            return Vec::new();
+        }
+        let mut out: Vec<usize> = tree
+            .query(&center)
+            .within::<SquaredEuclidean<f64>>(radius * radius)
+            .unsorted()
+            .execute()
+            .into_iter()
+            .map(|r| r.item as usize)
+            .collect();
+        out.sort_unstable();
+        out
+    }
+
+    /// Indices of all points inside the closed axis-aligned box `[min, max]`, ascending.
+    pub fn within_box(&self, min: [f64; 2], max: [f64; 2]) -> Vec<usize> {
+        let Some(tree) = &self.tree else {
+            return Vec::new();
+        };
+        if !(min[0] <= max[0] && min[1] <= max[1])
+            || min.iter().chain(max.iter()).any(|v| !v.is_finite())
+        {
+            return Vec::new();
+        }
+        // A Chebyshev ball is a square: query the square around the box, keep what is inside.
+        let center = [0.5 * (min[0] + max[0]), 0.5 * (min[1] + max[1])];
+        let half = 0.5 * (max[0] - min[0]).max(max[1] - min[1]);
+        let mut out: Vec<usize> = tree
+            .query(&center)
+            .within::<Chebyshev<f64>>(half)
+            .unsorted()
+            .execute()
+            .into_iter()
+            .map(|r| r.item as usize)
+            .filter(|&i| {
+                let p = self.points[i];
+                p[0] >= min[0] && p[0] <= max[0] && p[1] >= min[1] && p[1] <= max[1]
+            })
+            .collect();
+        out.sort_unstable();
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn brute_radius(p: &[[f64; 2]], c: [f64; 2], r: f64) -> Vec<usize> {
+        (0..p.len())
+            .filter(|&i| (p[i][0] - c[0]).hypot(p[i][1] - c[1]) <= r)
+            .collect()
+    }
+
+    #[test]
+    fn radius_and_box_queries_match_brute_force() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let pts: Vec<[f64; 2]> = (0..3000)
+            .map(|_| [rng.random_range(0.0..4000.0), rng.random_range(0.0..3000.0)])
+            .collect();
+        let idx = PointIndex2::new(&pts);
+        assert_eq!(idx.len(), 3000);
+        for _ in 0..50 {
+            let c = [
+                rng.random_range(-100.0..4100.0),
+                rng.random_range(-100.0..3100.0),
+            ];
+            let r = rng.random_range(0.0..300.0);
+            assert_eq!(idx.within_radius(c, r), brute_radius(&pts, c, r));
+            let min = [c[0] - r, c[1] - 0.3 * r];
+            let max = [c[0] + 0.5 * r, c[1] + 2.0 * r];
+            let brute: Vec<usize> = (0..pts.len())
+                .filter(|&i| {
+                    pts[i][0] >= min[0]
+                        && pts[i][0] <= max[0]
+                        && pts[i][1] >= min[1]
+                        && pts[i][1] <= max[1]
+                })
+                .collect();
+            assert_eq!(idx.within_box(min, max), brute);
+        }
+    }
+
+    #[test]
+    fn empty_and_degenerate_inputs() {
+        let idx = PointIndex2::new(&[]);
+        assert!(idx.is_empty());
+        assert!(idx.within_radius([0.0, 0.0], 10.0).is_empty());
+        let idx = PointIndex2::new(&[[1.0, 1.0], [f64::NAN, 0.0], [1.0, 1.0]]);
+        assert_eq!(
+            idx.within_radius([1.0, 1.0], 0.0),
+            vec![0, 2],
+            "inclusive radius, duplicates kept"
+        );
+        assert!(idx.within_radius([1.0, 1.0], -1.0).is_empty());
+        assert!(
+            idx.within_box([2.0, 2.0], [0.0, 0.0]).is_empty(),
+            "inverted box"
+        );
+        assert_eq!(idx.within_box([1.0, 1.0], [1.0, 1.0]), vec![0, 2]);
+    }
+}
