@@ -416,6 +416,54 @@ pub fn find_fundamental(
     }))
 }
 
+/// A robust 2-D affine map `b ≈ M·[a; 1]` (`M` 2×3, row-major) from correspondences, with
+/// RANSAC inlier flags. `None` when fewer than 3 correspondences or no model is found.
+pub fn estimate_affine(
+    a: &[[f64; 2]],
+    b: &[[f64; 2]],
+    threshold_px: f64,
+    confidence: f64,
+    max_iters: u32,
+) -> Result<Option<([f64; 6], Vec<bool>)>, CvError> {
+    if a.len() != b.len() {
+        return Err(CvError(format!("{} points against {}", a.len(), b.len())));
+    }
+    if a.len() < 3 {
+        return Ok(None);
+    }
+    let pa: Vector<Point2f> = a
+        .iter()
+        .map(|p| Point2f::new(p[0] as f32, p[1] as f32))
+        .collect();
+    let pb: Vector<Point2f> = b
+        .iter()
+        .map(|p| Point2f::new(p[0] as f32, p[1] as f32))
+        .collect();
+    let mut mask = Mat::default();
+    let m = opencv::calib3d::estimate_affine_2d(
+        &pa,
+        &pb,
+        &mut mask,
+        opencv::calib3d::RANSAC,
+        threshold_px,
+        max_iters as usize,
+        confidence,
+        10,
+    )?;
+    if m.rows() != 2 || m.cols() != 3 {
+        return Ok(None);
+    }
+    let mut out = [0.0; 6];
+    for (k, v) in out.iter_mut().enumerate() {
+        *v = *m.at_2d::<f64>((k / 3) as i32, (k % 3) as i32)?;
+    }
+    let flags = mask.data_bytes()?;
+    if flags.len() != a.len() {
+        return Ok(None);
+    }
+    Ok(Some((out, flags.iter().map(|&f| f != 0).collect())))
+}
+
 /// Limits OpenCV's own thread pool (call with 1 when the caller parallelises over images).
 pub fn set_opencv_threads(n: usize) {
     let _ = cvcore::set_num_threads(n.min(i32::MAX as usize) as i32);

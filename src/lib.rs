@@ -7,3 +7,4 @@ pub mod geometry;
 pub mod io;
 pub mod sparse;
 pub mod spatial;
+pub mod frontend;

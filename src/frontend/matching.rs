@@ -1,0 +1,769 @@
+//! POS-guided matching of a frame pair and geometric verification.
+//!
+//! For a keypoint in frame A, its ray meets the terrain planes `z_min` and `z_max`; both
+//! points projected into frame B bound the POS-predicted epipolar segment on which the
+//! match must lie (the epipolar line of the POS relative orientation, cut to the height
+//! range). Only B keypoints within `search_radius_px` of that segment are compared (found
+//! through `spatial::PointIndex2`), then the Lowe ratio test and a mutual check (the same
+//! guided search from B to A) select putative matches, and a fundamental matrix RANSAC
+//! (OpenCV, via `cv`) keeps the inliers.
+//!
+//! POS attitude and a first-guess camera can put the prediction tens to hundreds of pixels
+//! off. With `refine_prediction` a coarse pass (strongest keypoints, wide radius, ratio test)
+//! first fits a robust affine correction from predicted to found positions in B; the fine pass
+//! then searches around corrected predictions with the small radius.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::features::Features;
+use super::pairs::{ray_plane_point, FrameGeometry, ImagePair};
+use super::FrontendError;
+use crate::cv::{self, FundamentalMethod};
+use crate::spatial::PointIndex2;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VerifyMethod {
+    /// OpenCV `FM_RANSAC`.
+    Ransac,
+    /// OpenCV `USAC_MAGSAC`.
+    Magsac,
+}
+
+/// Matching settings (the `[matching]` table).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MatchConfig {
+    /// Radius around the predicted segment, full-frame px (default 40).
+    pub search_radius_px: f64,
+    /// Lowe ratio: best distance < ratio × second best (default 0.8).
+    pub ratio: f64,
+    /// Keep a match only when it is also the best from B to A (default true).
+    pub mutual: bool,
+    /// Fit an affine correction of the prediction in a coarse pass first (default true).
+    pub refine_prediction: bool,
+    /// Coarse pass: search radius (default 250 px) and number of A keypoints (default 1500).
+    pub coarse_radius_px: f64,
+    pub coarse_keypoints: usize,
+    /// Geometric verification (default `ransac`).
+    pub verify: VerifyMethod,
+    /// RANSAC threshold, full-frame px (default 3).
+    pub ransac_threshold_px: f64,
+    pub ransac_confidence: f64,
+    pub ransac_max_iters: u32,
+    /// A pair with fewer inliers is not verified and gives no matches (default 15).
+    pub min_inliers: usize,
+}
+
+impl Default for MatchConfig {
+    fn default() -> Self {
+        Self {
+            search_radius_px: 40.0,
+            ratio: 0.8,
+            mutual: true,
+            refine_prediction: true,
+            coarse_radius_px: 250.0,
+            coarse_keypoints: 1500,
+            verify: VerifyMethod::Ransac,
+            ransac_threshold_px: 3.0,
+            ransac_confidence: 0.999,
+            ransac_max_iters: 10_000,
+            min_inliers: 15,
+        }
+    }
+}
+
+impl MatchConfig {
+    pub fn validate(&self) -> Result<(), FrontendError> {
+        let bad = |m: &str| Err(FrontendError::Config(m.into()));
+        if !(self.search_radius_px > 0.0) || !(self.coarse_radius_px > 0.0) {
+            return bad("matching radii must be > 0");
+        }
+        if !(self.ratio > 0.0 && self.ratio <= 1.0) {
+            return bad("matching.ratio must be in (0, 1]");
+        }
+        if !(self.ransac_threshold_px > 0.0)
+            || !(self.ransac_confidence > 0.0 && self.ransac_confidence < 1.0)
+        {
+            return bad("matching.ransac_threshold_px must be > 0 and ransac_confidence in (0, 1)");
+        }
+        Ok(())
+    }
+}
+
+/// Height range of the terrain (ground frame z, m).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TerrainRange {
+    pub z_min_m: f64,
+    pub z_max_m: f64,
+}
+
+impl TerrainRange {
+    pub fn mean_m(&self) -> f64 {
+        0.5 * (self.z_min_m + self.z_max_m)
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MatchStats {
+    pub keypoints_a: usize,
+    pub keypoints_b: usize,
+    /// Descriptor distances computed (both directions, coarse pass included).
+    pub candidates_compared: u64,
+    /// What brute-force matching would compute: `keypoints_a × keypoints_b`.
+    pub exhaustive_comparisons: u64,
+    /// A keypoints whose prediction fell inside B.
+    pub predicted_in_b: usize,
+    /// After ratio test and mutual check.
+    pub putative: usize,
+    /// Fundamental-matrix inliers (0 when not verified).
+    pub inliers: usize,
+    pub verified: bool,
+    /// Affine correction of the prediction (2×3 row-major) when the coarse pass found one.
+    pub prediction_correction: Option<[f64; 6]>,
+    /// Median distance of the inliers from their (corrected) predicted segment, px.
+    pub median_segment_offset_px: f64,
+}
+
+/// Verified matches of one pair: `(keypoint in a, keypoint in b)`, sorted.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PairMatches {
+    pub a: usize,
+    pub b: usize,
+    pub matches: Vec<(u32, u32)>,
+    pub stats: MatchStats,
+}
+
+/// Squared L2 distance of byte descriptors (SIFT).
+#[inline]
+pub fn l2_squared(a: &[u8], b: &[u8]) -> u32 {
+    let mut s = 0u32;
+    for (x, y) in a.iter().zip(b) {
+        let d = *x as i32 - *y as i32;
+        s += (d * d) as u32;
+    }
+    s
+}
+
+/// Hamming distance of binary descriptors (ORB, AKAZE).
+#[inline]
+pub fn hamming(a: &[u8], b: &[u8]) -> u32 {
+    let mut s = 0u32;
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        let x = u64::from_le_bytes(x.try_into().unwrap_or([0; 8]));
+        let y = u64::from_le_bytes(y.try_into().unwrap_or([0; 8]));
+        s += (x ^ y).count_ones();
+    }
+    for (x, y) in ra.iter().zip(rb) {
+        s += (x ^ y).count_ones();
+    }
+    s
+}
+
+/// The ratio test on raw distances: squared L2 compares squared, Hamming compares plain.
+fn passes_ratio(best: u32, second: Option<u32>, ratio: f64, binary: bool) -> bool {
+    match second {
+        None => true,
+        Some(s) => {
+            let r = if binary { ratio } else { ratio * ratio };
+            (best as f64) < r * s as f64
+        }
+    }
+}
+
+fn point_segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let l2 = dx * dx + dy * dy;
+    let t = if l2 > 0.0 {
+        (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    (p[0] - a[0] - t * dx).hypot(p[1] - a[1] - t * dy)
+}
+
+fn apply_affine(m: &[f64; 6], p: [f64; 2]) -> [f64; 2] {
+    [
+        m[0] * p[0] + m[1] * p[1] + m[2],
+        m[3] * p[0] + m[4] * p[1] + m[5],
+    ]
+}
+
+/// The POS-predicted segment in `to` of keypoint `(col, row)` of `from`, or `None` when a
+/// height-range end does not project into the camera.
+fn predicted_segment(
+    from: &FrameGeometry,
+    to: &FrameGeometry,
+    col: f64,
+    row: f64,
+    terrain: &TerrainRange,
+) -> Option<([f64; 2], [f64; 2])> {
+    let lo = ray_plane_point(&from.camera, &from.pose, col, row, terrain.z_min_m)?;
+    let hi = ray_plane_point(&from.camera, &from.pose, col, row, terrain.z_max_m)?;
+    let p = to
+        .camera
+        .project(&to.pose.center_m, &to.pose.cam_to_ground, &lo)?;
+    let q = to
+        .camera
+        .project(&to.pose.center_m, &to.pose.cam_to_ground, &hi)?;
+    Some(([p.0, p.1], [q.0, q.1]))
+}
+
+/// One direction of guided search: for each `from` keypoint in `subset` (all when `None`),
+/// the best `to` keypoint passing the ratio test, with its distance from the segment.
+struct Directed {
+    best: Vec<Option<(u32, f64)>>,
+    compared: u64,
+    predicted_inside: usize,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn guided_search(
+    fa: &Features,
+    ga: &FrameGeometry,
+    fb: &Features,
+    gb: &FrameGeometry,
+    index_b: &PointIndex2,
+    terrain: &TerrainRange,
+    radius: f64,
+    ratio: f64,
+    correction: Option<&[f64; 6]>,
+    subset: Option<&[usize]>,
+) -> Directed {
+    let binary = fa.detector.is_binary();
+    let mut best = vec![None; fa.len()];
+    let mut compared = 0u64;
+    let mut predicted_inside = 0usize;
+    let all: Vec<usize>;
+    let ids = match subset {
+        Some(s) => s,
+        None => {
+            all = (0..fa.len()).collect();
+            &all
+        }
+    };
+    let (wb, hb) = (gb.camera.width_px as f64, gb.camera.height_px as f64);
+    for &i in ids {
+        let k = &fa.keypoints[i];
+        let Some((mut p, mut q)) =
+            predicted_segment(ga, gb, k.col_px as f64, k.row_px as f64, terrain)
+        else {
+            continue;
+        };
+        if let Some(m) = correction {
+            p = apply_affine(m, p);
+            q = apply_affine(m, q);
+        }
+        let min = [p[0].min(q[0]) - radius, p[1].min(q[1]) - radius];
+        let max = [p[0].max(q[0]) + radius, p[1].max(q[1]) + radius];
+        if max[0] < 0.0 || max[1] < 0.0 || min[0] > wb || min[1] > hb {
+            continue;
+        }
+        predicted_inside += 1;
+        let da = fa.descriptor(i);
+        let mut b1: Option<(u32, u32, f64)> = None;
+        let mut b2: Option<u32> = None;
+        for j in index_b.within_box(min, max) {
+            let pt = index_b.points()[j];
+            let off = point_segment_distance(pt, p, q);
+            if off > radius {
+                continue;
+            }
+            let d = if binary {
+                hamming(da, fb.descriptor(j))
+            } else {
+                l2_squared(da, fb.descriptor(j))
+            };
+            compared += 1;
+            match b1 {
+                Some((bd, _, _)) if d >= bd => {
+                    if b2.is_none_or(|s| d < s) {
+                        b2 = Some(d);
+                    }
+                }
+                _ => {
+                    if let Some((bd, _, _)) = b1 {
+                        b2 = Some(bd);
+                    }
+                    b1 = Some((d, j as u32, off));
+                }
+            }
+        }
+        if let Some((d, j, off)) = b1 {
+            if passes_ratio(d, b2, ratio, binary) {
+                best[i] = Some((j, off));
+            }
+        }
+    }
+    Directed {
+        best,
+        compared,
+        predicted_inside,
+    }
+}
+
+fn keypoint_index(f: &Features) -> PointIndex2 {
+    let pts: Vec<[f64; 2]> = f
+        .keypoints
+        .iter()
+        .map(|k| [k.col_px as f64, k.row_px as f64])
+        .collect();
+    PointIndex2::new(&pts)
+}
+
+/// Inverts a 2×3 affine map; `None` when singular.
+fn invert_affine(m: &[f64; 6]) -> Option<[f64; 6]> {
+    let det = m[0] * m[4] - m[1] * m[3];
+    if det.abs() < 1e-12 {
+        return None;
+    }
+    let (a, b, c, d) = (m[4] / det, -m[1] / det, -m[3] / det, m[0] / det);
+    Some([a, b, -(a * m[2] + b * m[5]), c, d, -(c * m[2] + d * m[5])])
+}
+
+/// Indices of up to `n` keypoints spread over the list (features are stored strongest-first
+/// per bucket, so an even stride keeps the spatial spread).
+fn spread_subset(len: usize, n: usize) -> Vec<usize> {
+    if len <= n {
+        return (0..len).collect();
+    }
+    (0..n).map(|k| k * len / n).collect()
+}
+
+/// Guided matching and verification of one pair with prebuilt keypoint indices.
+#[allow(clippy::too_many_arguments)]
+pub fn match_pair_indexed(
+    (ia, fa, ga, index_a): (usize, &Features, &FrameGeometry, &PointIndex2),
+    (ib, fb, gb, index_b): (usize, &Features, &FrameGeometry, &PointIndex2),
+    terrain: &TerrainRange,
+    cfg: &MatchConfig,
+) -> Result<PairMatches, FrontendError> {
+    if fa.detector != fb.detector {
+        return Err(FrontendError::Config(format!(
+            "{} and {} were detected with different detectors",
+            fa.image, fb.image
+        )));
+    }
+    let mut stats = MatchStats {
+        keypoints_a: fa.len(),
+        keypoints_b: fb.len(),
+        exhaustive_comparisons: fa.len() as u64 * fb.len() as u64,
+        ..Default::default()
+    };
+    // Coarse pass: affine correction of the prediction A→B.
+    let mut correction: Option<[f64; 6]> = None;
+    let mut radius = cfg.search_radius_px;
+    if cfg.refine_prediction {
+        let subset = spread_subset(fa.len(), cfg.coarse_keypoints);
+        let coarse = guided_search(
+            fa,
+            ga,
+            fb,
+            gb,
+            index_b,
+            terrain,
+            cfg.coarse_radius_px,
+            cfg.ratio.min(0.75),
+            None,
+            Some(&subset),
+        );
+        stats.candidates_compared += coarse.compared;
+        let z = terrain.mean_m();
+        let mut pred = Vec::new();
+        let mut found = Vec::new();
+        for &i in &subset {
+            if let Some((j, _)) = coarse.best[i] {
+                let k = &fa.keypoints[i];
+                let Some(g) =
+                    ray_plane_point(&ga.camera, &ga.pose, k.col_px as f64, k.row_px as f64, z)
+                else {
+                    continue;
+                };
+                let Some(p) = gb
+                    .camera
+                    .project(&gb.pose.center_m, &gb.pose.cam_to_ground, &g)
+                else {
+                    continue;
+                };
+                let kb = &fb.keypoints[j as usize];
+                pred.push([p.0, p.1]);
+                found.push([kb.col_px as f64, kb.row_px as f64]);
+            }
+        }
+        // The residual of the affine fit includes the parallax of the height range.
+        let thr = (cfg.search_radius_px * 0.5).max(cfg.ransac_threshold_px);
+        if let Some((m, inl)) = cv::estimate_affine(&pred, &found, thr, 0.999, 5000)
+            .map_err(|e| FrontendError::Geometry(format!("{} / {}: {}", fa.image, fb.image, e.0)))?
+        {
+            if inl.iter().filter(|&&v| v).count() >= cfg.min_inliers.max(8) {
+                correction = Some(m);
+            }
+        }
+        if correction.is_none() {
+            radius = cfg.coarse_radius_px;
+        }
+    }
+    stats.prediction_correction = correction;
+    let fwd = guided_search(
+        fa,
+        ga,
+        fb,
+        gb,
+        index_b,
+        terrain,
+        radius,
+        cfg.ratio,
+        correction.as_ref(),
+        None,
+    );
+    stats.candidates_compared += fwd.compared;
+    stats.predicted_in_b = fwd.predicted_inside;
+    let mut putative: Vec<(u32, u32, f64)> = Vec::new();
+    if cfg.mutual {
+        // B→A: the prediction lives in A's uncorrected frame; correct by the inverse map.
+        let inv = correction.as_ref().and_then(invert_affine);
+        // Only B keypoints that some A keypoint chose need the reverse search.
+        let mut chosen: Vec<usize> = fwd
+            .best
+            .iter()
+            .flatten()
+            .map(|(j, _)| *j as usize)
+            .collect();
+        chosen.sort_unstable();
+        chosen.dedup();
+        let back = guided_search_reverse(
+            fb,
+            gb,
+            fa,
+            ga,
+            index_a,
+            terrain,
+            radius,
+            cfg.ratio,
+            inv.as_ref(),
+            &chosen,
+        );
+        stats.candidates_compared += back.compared;
+        for (i, b) in fwd.best.iter().enumerate() {
+            if let Some((j, off)) = b {
+                if back.best[*j as usize].map(|(i2, _)| i2 as usize) == Some(i) {
+                    putative.push((i as u32, *j, *off));
+                }
+            }
+        }
+    } else {
+        putative = fwd
+            .best
+            .iter()
+            .enumerate()
+            .filter_map(|(i, b)| b.map(|(j, off)| (i as u32, j, off)))
+            .collect();
+    }
+    stats.putative = putative.len();
+    let pa: Vec<[f64; 2]> = putative
+        .iter()
+        .map(|&(i, _, _)| {
+            [
+                fa.keypoints[i as usize].col_px as f64,
+                fa.keypoints[i as usize].row_px as f64,
+            ]
+        })
+        .collect();
+    let pb: Vec<[f64; 2]> = putative
+        .iter()
+        .map(|&(_, j, _)| {
+            [
+                fb.keypoints[j as usize].col_px as f64,
+                fb.keypoints[j as usize].row_px as f64,
+            ]
+        })
+        .collect();
+    let method = match cfg.verify {
+        VerifyMethod::Ransac => FundamentalMethod::Ransac,
+        VerifyMethod::Magsac => FundamentalMethod::Magsac,
+    };
+    let fund = cv::find_fundamental(
+        &pa,
+        &pb,
+        method,
+        cfg.ransac_threshold_px,
+        cfg.ransac_confidence,
+        cfg.ransac_max_iters,
+    )
+    .map_err(|e| FrontendError::Geometry(format!("{} / {}: {}", fa.image, fb.image, e.0)))?;
+    let mut matches = Vec::new();
+    let mut offsets = Vec::new();
+    if let Some(f) = fund {
+        for (k, &(i, j, off)) in putative.iter().enumerate() {
+            if f.inliers[k] {
+                matches.push((i, j));
+                offsets.push(off);
+            }
+        }
+    }
+    stats.inliers = matches.len();
+    stats.verified = matches.len() >= cfg.min_inliers;
+    if !stats.verified {
+        matches.clear();
+    }
+    offsets.sort_by(f64::total_cmp);
+    stats.median_segment_offset_px = offsets.get(offsets.len() / 2).copied().unwrap_or(f64::NAN);
+    matches.sort_unstable();
+    Ok(PairMatches {
+        a: ia,
+        b: ib,
+        matches,
+        stats,
+    })
+}
+
+/// Reverse search B→A for the keypoints in `subset`; `correction_in_a` maps A's uncorrected
+/// predictions (made with the A→B correction's inverse).
+#[allow(clippy::too_many_arguments)]
+fn guided_search_reverse(
+    fb: &Features,
+    gb: &FrameGeometry,
+    fa: &Features,
+    ga: &FrameGeometry,
+    index_a: &PointIndex2,
+    terrain: &TerrainRange,
+    radius: f64,
+    ratio: f64,
+    correction_in_a: Option<&[f64; 6]>,
+    subset: &[usize],
+) -> Directed {
+    // The A→B correction maps predicted B positions to true B positions. Predicting A from a
+    // true B position, first map it back to the POS-consistent B position (inverse), predict
+    // in A: the POS predicts A from that consistently. So correct the B keypoint, not the
+    // prediction: done by predicting from the corrected coordinates.
+    match correction_in_a {
+        None => guided_search(
+            fb,
+            gb,
+            fa,
+            ga,
+            index_a,
+            terrain,
+            radius,
+            ratio,
+            None,
+            Some(subset),
+        ),
+        Some(inv) => {
+            let mut moved = fb.clone();
+            for k in moved.keypoints.iter_mut() {
+                let p = apply_affine(inv, [k.col_px as f64, k.row_px as f64]);
+                k.col_px = p[0] as f32;
+                k.row_px = p[1] as f32;
+            }
+            guided_search(
+                &moved,
+                gb,
+                fa,
+                ga,
+                index_a,
+                terrain,
+                radius,
+                ratio,
+                None,
+                Some(subset),
+            )
+        }
+    }
+}
+
+/// Guided matching and verification of one pair.
+pub fn match_pair(
+    (ia, fa, ga): (usize, &Features, &FrameGeometry),
+    (ib, fb, gb): (usize, &Features, &FrameGeometry),
+    terrain: &TerrainRange,
+    cfg: &MatchConfig,
+) -> Result<PairMatches, FrontendError> {
+    cfg.validate()?;
+    let (xa, xb) = (keypoint_index(fa), keypoint_index(fb));
+    match_pair_indexed((ia, fa, ga, &xa), (ib, fb, gb, &xb), terrain, cfg)
+}
+
+/// Matches all selected pairs in parallel (keypoint indices built once per frame). Returns
+/// every pair with its stats, verified or not, in the order of `pairs`.
+pub fn match_pairs(
+    features: &[Features],
+    frames: &[FrameGeometry],
+    pairs: &[ImagePair],
+    terrain: &TerrainRange,
+    cfg: &MatchConfig,
+) -> Result<Vec<PairMatches>, FrontendError> {
+    cfg.validate()?;
+    if features.len() != frames.len() {
+        return Err(FrontendError::Config(format!(
+            "{} feature sets for {} frames",
+            features.len(),
+            frames.len()
+        )));
+    }
+    cv::set_opencv_threads(1);
+    let indices: Vec<PointIndex2> = features.par_iter().map(keypoint_index).collect();
+    pairs
+        .par_iter()
+        .map(|p| {
+            match_pair_indexed(
+                (p.a, &features[p.a], &frames[p.a], &indices[p.a]),
+                (p.b, &features[p.b], &frames[p.b], &indices[p.b]),
+                terrain,
+                cfg,
+            )
+        })
+        .collect()
+}
+
+/// Brute-force mutual ratio-test matching with the same verification, for comparison
+/// (`keypoints_a × keypoints_b` descriptor distances).
+pub fn match_pair_exhaustive(
+    ia: usize,
+    fa: &Features,
+    ib: usize,
+    fb: &Features,
+    cfg: &MatchConfig,
+) -> Result<PairMatches, FrontendError> {
+    cfg.validate()?;
+    let binary = fa.detector.is_binary();
+    let dist = |i: usize, j: usize| {
+        if binary {
+            hamming(fa.descriptor(i), fb.descriptor(j))
+        } else {
+            l2_squared(fa.descriptor(i), fb.descriptor(j))
+        }
+    };
+    let best_of = |n_from: usize,
+                   n_to: usize,
+                   d: &(dyn Fn(usize, usize) -> u32 + Sync)|
+     -> Vec<Option<u32>> {
+        (0..n_from)
+            .into_par_iter()
+            .map(|i| {
+                let (mut b1, mut b2) = (u32::MAX, u32::MAX);
+                let mut arg = None;
+                for j in 0..n_to {
+                    let v = d(i, j);
+                    if v < b1 {
+                        b2 = b1;
+                        b1 = v;
+                        arg = Some(j as u32);
+                    } else if v < b2 {
+                        b2 = v;
+                    }
+                }
+                arg.filter(|_| passes_ratio(b1, (b2 != u32::MAX).then_some(b2), cfg.ratio, binary))
+            })
+            .collect()
+    };
+    let fwd = best_of(fa.len(), fb.len(), &dist);
+    let back = best_of(fb.len(), fa.len(), &|j, i| dist(i, j));
+    let putative: Vec<(u32, u32)> = fwd
+        .iter()
+        .enumerate()
+        .filter_map(|(i, b)| {
+            b.filter(|j| !cfg.mutual || back[*j as usize] == Some(i as u32))
+                .map(|j| (i as u32, j))
+        })
+        .collect();
+    let pa: Vec<[f64; 2]> = putative
+        .iter()
+        .map(|&(i, _)| {
+            [
+                fa.keypoints[i as usize].col_px as f64,
+                fa.keypoints[i as usize].row_px as f64,
+            ]
+        })
+        .collect();
+    let pb: Vec<[f64; 2]> = putative
+        .iter()
+        .map(|&(_, j)| {
+            [
+                fb.keypoints[j as usize].col_px as f64,
+                fb.keypoints[j as usize].row_px as f64,
+            ]
+        })
+        .collect();
+    let method = match cfg.verify {
+        VerifyMethod::Ransac => FundamentalMethod::Ransac,
+        VerifyMethod::Magsac => FundamentalMethod::Magsac,
+    };
+    let fund = cv::find_fundamental(
+        &pa,
+        &pb,
+        method,
+        cfg.ransac_threshold_px,
+        cfg.ransac_confidence,
+        cfg.ransac_max_iters,
+    )
+    .map_err(|e| FrontendError::Geometry(format!("{} / {}: {}", fa.image, fb.image, e.0)))?;
+    let mut matches: Vec<(u32, u32)> = match fund {
+        Some(f) => putative
+            .iter()
+            .zip(&f.inliers)
+            .filter(|(_, &k)| k)
+            .map(|(m, _)| *m)
+            .collect(),
+        None => Vec::new(),
+    };
+    let n = fa.len() as u64 * fb.len() as u64;
+    let stats = MatchStats {
+        keypoints_a: fa.len(),
+        keypoints_b: fb.len(),
+        candidates_compared: 2 * n,
+        exhaustive_comparisons: n,
+        predicted_in_b: 0,
+        putative: putative.len(),
+        inliers: matches.len(),
+        verified: matches.len() >= cfg.min_inliers,
+        prediction_correction: None,
+        median_segment_offset_px: f64::NAN,
+    };
+    if !stats.verified {
+        matches.clear();
+    }
+    matches.sort_unstable();
+    Ok(PairMatches {
+        a: ia,
+        b: ib,
+        matches,
+        stats,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn descriptor_distances() {
+        let a = [0u8, 10, 255, 3];
+        let b = [1u8, 7, 250, 3];
+        assert_eq!(l2_squared(&a, &b), 1 + 9 + 25);
+        let x: Vec<u8> = (0..61).map(|i| i as u8).collect();
+        let mut y = x.clone();
+        y[0] ^= 0b1011;
+        y[60] ^= 0xff;
+        assert_eq!(hamming(&x, &y), 3 + 8);
+        assert!(passes_ratio(60, Some(100), 0.8, false), "60 < 0.64·100");
+        assert!(!passes_ratio(70, Some(100), 0.8, false));
+        assert!(passes_ratio(79, Some(100), 0.8, true) && !passes_ratio(80, Some(100), 0.8, true));
+        assert!(passes_ratio(5, None, 0.8, true));
+    }
+
+    #[test]
+    fn geometry_helpers() {
+        assert!((point_segment_distance([0.0, 1.0], [-1.0, 0.0], [1.0, 0.0]) - 1.0).abs() < 1e-12);
+        assert!((point_segment_distance([3.0, 4.0], [0.0, 0.0], [0.0, 0.0]) - 5.0).abs() < 1e-12);
+        assert!((point_segment_distance([2.0, 0.0], [-1.0, 0.0], [1.0, 0.0]) - 1.0).abs() < 1e-12);
+        let m = [1.1, 0.1, 5.0, -0.2, 0.9, -3.0];
+        let inv = invert_affine(&m).unwrap();
+        let p = apply_affine(&inv, apply_affine(&m, [12.0, -7.0]));
+        assert!((p[0] - 12.0).abs() < 1e-9 && (p[1] + 7.0).abs() < 1e-9);
+        assert_eq!(spread_subset(10, 3), vec![0, 3, 6]);
+    }
+}

@@ -1,0 +1,330 @@
+//! Tracks: union-find over the verified matches of all pairs. A track holding two different
+//! keypoints of one image is inconsistent and dropped (counted); so are tracks shorter than
+//! `min_track_length`. Tracks are numbered in a deterministic order (by their first
+//! `(image, keypoint)`), named `t000000`, `t000001`, ….
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::features::Features;
+use super::matching::PairMatches;
+use super::FrontendError;
+use crate::io::observations::ImageObservation;
+
+/// Track building settings (the `[tracks]` table).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackConfig {
+    /// Minimum number of images per track (default 2).
+    pub min_track_length: usize,
+    /// `sigma_px` written with every observation (default none: the adjustment's default).
+    pub sigma_px: Option<f64>,
+}
+
+impl Default for TrackConfig {
+    fn default() -> Self {
+        Self {
+            min_track_length: 2,
+            sigma_px: None,
+        }
+    }
+}
+
+/// One track: `(image index, keypoint index)` sorted by image, and its mean colour.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Track {
+    pub name: String,
+    pub observations: Vec<(usize, usize)>,
+    pub rgb: [u8; 3],
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TrackSet {
+    pub tracks: Vec<Track>,
+    /// Tracks dropped for holding two keypoints of one image.
+    pub dropped_conflicting: usize,
+    /// Tracks dropped for being shorter than `min_track_length`.
+    pub dropped_short: usize,
+}
+
+struct UnionFind {
+    parent: Vec<u32>,
+    rank: Vec<u8>,
+}
+
+impl UnionFind {
+    fn new(n: usize) -> Self {
+        Self {
+            parent: (0..n as u32).collect(),
+            rank: vec![0; n],
+        }
+    }
+    fn find(&mut self, mut x: u32) -> u32 {
+        while self.parent[x as usize] != x {
+            let p = self.parent[x as usize];
+            self.parent[x as usize] = self.parent[p as usize];
+            x = p;
+        }
+        x
+    }
+    fn union(&mut self, a: u32, b: u32) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        if ra == rb {
+            return;
+        }
+        let (ra, rb) = if self.rank[ra as usize] < self.rank[rb as usize] {
+            (rb, ra)
+        } else {
+            (ra, rb)
+        };
+        self.parent[rb as usize] = ra;
+        if self.rank[ra as usize] == self.rank[rb as usize] {
+            self.rank[ra as usize] += 1;
+        }
+    }
+}
+
+/// Builds tracks from the matches of all pairs (image indices into `features`).
+pub fn build_tracks(
+    features: &[Features],
+    pairs: &[PairMatches],
+    cfg: &TrackConfig,
+) -> Result<TrackSet, FrontendError> {
+    let mut offset = Vec::with_capacity(features.len() + 1);
+    offset.push(0usize);
+    for f in features {
+        offset.push(offset.last().copied().unwrap_or(0) + f.len());
+    }
+    let total = *offset.last().unwrap_or(&0);
+    if total > u32::MAX as usize {
+        return Err(FrontendError::Config(
+            "more than 2³² keypoints in the block".into(),
+        ));
+    }
+    let mut uf = UnionFind::new(total);
+    let mut used = vec![false; total];
+    for p in pairs {
+        if p.a >= features.len() || p.b >= features.len() {
+            return Err(FrontendError::Config(format!(
+                "pair ({}, {}) refers to a missing image",
+                p.a, p.b
+            )));
+        }
+        for &(i, j) in &p.matches {
+            if i as usize >= features[p.a].len() || j as usize >= features[p.b].len() {
+                return Err(FrontendError::Config(format!(
+                    "match ({i}, {j}) of {} / {} refers to a missing keypoint",
+                    features[p.a].image, features[p.b].image
+                )));
+            }
+            let (ga, gb) = (offset[p.a] + i as usize, offset[p.b] + j as usize);
+            used[ga] = true;
+            used[gb] = true;
+            uf.union(ga as u32, gb as u32);
+        }
+    }
+    // Group in global-id order: deterministic whatever the union order.
+    let image_of = |g: usize| offset.partition_point(|&o| o <= g) - 1;
+    let mut groups: BTreeMap<u32, Vec<usize>> = BTreeMap::new();
+    let mut first_seen: Vec<u32> = Vec::new();
+    for g in 0..total {
+        if !used[g] {
+            continue;
+        }
+        let r = uf.find(g as u32);
+        let e = groups.entry(r).or_default();
+        if e.is_empty() {
+            first_seen.push(r);
+        }
+        e.push(g);
+    }
+    let mut out = TrackSet::default();
+    for r in first_seen {
+        let members = &groups[&r];
+        let obs: Vec<(usize, usize)> = members
+            .iter()
+            .map(|&g| {
+                let im = image_of(g);
+                (im, g - offset[im])
+            })
+            .collect();
+        // Members are in global order, hence grouped by image: a repeat is adjacent.
+        if obs.windows(2).any(|w| w[0].0 == w[1].0) {
+            out.dropped_conflicting += 1;
+            continue;
+        }
+        if obs.len() < cfg.min_track_length.max(2) {
+            out.dropped_short += 1;
+            continue;
+        }
+        let mut sum = [0u64; 3];
+        for &(im, k) in &obs {
+            let c = features[im].keypoints[k].rgb;
+            for ch in 0..3 {
+                sum[ch] += c[ch] as u64;
+            }
+        }
+        let n = obs.len() as u64;
+        let rgb = [0, 1, 2].map(|ch| ((sum[ch] + n / 2) / n) as u8);
+        out.tracks.push(Track {
+            name: format!("t{:06}", out.tracks.len()),
+            observations: obs,
+            rgb,
+        });
+    }
+    Ok(out)
+}
+
+/// Observation records for `io::observations::write_observations`, track by track.
+pub fn to_observations(
+    tracks: &TrackSet,
+    features: &[Features],
+    cfg: &TrackConfig,
+) -> Vec<ImageObservation> {
+    let mut out = Vec::new();
+    for t in &tracks.tracks {
+        for &(im, k) in &t.observations {
+            let kp = &features[im].keypoints[k];
+            out.push(ImageObservation {
+                image: features[im].image.clone(),
+                point: t.name.clone(),
+                col_px: kp.col_px as f64,
+                row_px: kp.row_px as f64,
+                sigma_px: cfg.sigma_px,
+                source: format!("front end: {} keypoint {k}", features[im].image),
+            });
+        }
+    }
+    out
+}
+
+/// Writes `point,r,g,b` for every track (atomically).
+pub fn write_track_colours(path: &Path, tracks: &TrackSet) -> Result<(), FrontendError> {
+    let mut s = String::from("point,r,g,b\n");
+    for t in &tracks.tracks {
+        s.push_str(&format!(
+            "{},{},{},{}\n",
+            t.name, t.rgb[0], t.rgb[1], t.rgb[2]
+        ));
+    }
+    crate::io::write_atomic(path, s.as_bytes()).map_err(|e| FrontendError::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frontend::features::{Detector, Keypoint};
+    use crate::frontend::matching::MatchStats;
+
+    fn feats(name: &str, n: usize, shade: u8) -> Features {
+        Features {
+            image: name.into(),
+            width_px: 100,
+            height_px: 100,
+            detector: Detector::Orb,
+            descriptor_len: 32,
+            keypoints: (0..n)
+                .map(|i| Keypoint {
+                    col_px: i as f32 + 0.5,
+                    row_px: 10.0,
+                    size_px: 5.0,
+                    angle_deg: 0.0,
+                    response: 1.0,
+                    rgb: [shade, 0, i as u8],
+                })
+                .collect(),
+            descriptors: vec![0; n * 32],
+        }
+    }
+
+    fn pm(a: usize, b: usize, m: &[(u32, u32)]) -> PairMatches {
+        PairMatches {
+            a,
+            b,
+            matches: m.to_vec(),
+            stats: MatchStats::default(),
+        }
+    }
+
+    #[test]
+    fn union_find_tracks_with_a_conflict() {
+        let f = vec![
+            feats("a.jpg", 5, 10),
+            feats("b.jpg", 5, 20),
+            feats("c.jpg", 5, 30),
+        ];
+        let pairs = vec![
+            // a0–b1–c2: a good three-image track.
+            pm(0, 1, &[(0, 1), (3, 3)]),
+            pm(1, 2, &[(1, 2), (3, 4), (4, 0)]),
+            // a3–b3–c4 and c4–a4: a3 and a4 end up in one track: conflict.
+            pm(0, 2, &[(4, 4), (0, 2)]),
+        ];
+        let t = build_tracks(&f, &pairs, &TrackConfig::default()).unwrap();
+        assert_eq!(t.dropped_conflicting, 1);
+        assert_eq!(t.tracks.len(), 2);
+        assert_eq!(t.tracks[0].name, "t000000");
+        assert_eq!(t.tracks[0].observations, vec![(0, 0), (1, 1), (2, 2)]);
+        assert_eq!(
+            t.tracks[0].rgb,
+            [20, 0, 1],
+            "mean colour (10+20+30)/3, (0+1+2)/3"
+        );
+        assert_eq!(t.tracks[1].observations, vec![(1, 4), (2, 0)]);
+        let obs = to_observations(
+            &t,
+            &f,
+            &TrackConfig {
+                sigma_px: Some(0.5),
+                ..Default::default()
+            },
+        );
+        assert_eq!(obs.len(), 5);
+        assert_eq!(
+            (obs[1].image.as_str(), obs[1].point.as_str(), obs[1].col_px),
+            ("b.jpg", "t000000", 1.5)
+        );
+        // min track length 3 drops the two-image track.
+        let t3 = build_tracks(
+            &f,
+            &pairs,
+            &TrackConfig {
+                min_track_length: 3,
+                sigma_px: None,
+            },
+        )
+        .unwrap();
+        assert_eq!(
+            (t3.tracks.len(), t3.dropped_short, t3.dropped_conflicting),
+            (1, 1, 1)
+        );
+        // Same result whatever the order of the pairs.
+        let mut rev = pairs.clone();
+        rev.reverse();
+        assert_eq!(build_tracks(&f, &rev, &TrackConfig::default()).unwrap(), t);
+        // Observations round-trip through the observation CSV.
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("obs.csv");
+        crate::io::observations::write_observations(&p, &obs).unwrap();
+        let back = crate::io::observations::read_observations(&p).unwrap();
+        assert_eq!(back.len(), 5);
+        assert_eq!(back[4].point, "t000001");
+        write_track_colours(&d.path().join("c.csv"), &t).unwrap();
+    }
+
+    #[test]
+    fn bad_indices_are_errors() {
+        let f = vec![feats("a.jpg", 2, 0), feats("b.jpg", 2, 0)];
+        assert!(build_tracks(&f, &[pm(0, 1, &[(0, 5)])], &TrackConfig::default()).is_err());
+        assert!(build_tracks(&f, &[pm(0, 3, &[(0, 0)])], &TrackConfig::default()).is_err());
+        assert_eq!(
+            build_tracks(&f, &[], &TrackConfig::default())
+                .unwrap()
+                .tracks
+                .len(),
+            0
+        );
+    }
+}
