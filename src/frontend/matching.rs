@@ -9,9 +9,11 @@
 //! (OpenCV, via `cv`) keeps the inliers.
 //!
 //! POS attitude and a first-guess camera can put the prediction tens to hundreds of pixels
-//! off. With `refine_prediction` a coarse pass (strongest keypoints, wide radius, ratio test)
-//! first fits a robust affine correction from predicted to found positions in B; the fine pass
-//! then searches around corrected predictions with the small radius.
+//! off (and consumer-drone metadata can be wrong by 180° in heading: brighton_beach strip 2).
+//! With `refine_prediction` a coarse pass (a spread subset of keypoints, wide radius, ratio
+//! test) first fits a robust affine correction from predicted to found positions in B; when
+//! that finds none, brute-force matching of keypoint subsets (`fallback_keypoints` each) does.
+//! The fine pass then searches around corrected predictions with the small radius.
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -46,6 +48,8 @@ pub struct MatchConfig {
     /// Coarse pass: search radius (default 250 px) and number of A keypoints (default 1500).
     pub coarse_radius_px: f64,
     pub coarse_keypoints: usize,
+    /// Brute-force fallback of the coarse pass: keypoints per frame (default 3000).
+    pub fallback_keypoints: usize,
     /// Geometric verification (default `ransac`).
     pub verify: VerifyMethod,
     /// RANSAC threshold, full-frame px (default 3).
@@ -65,6 +69,7 @@ impl Default for MatchConfig {
             refine_prediction: true,
             coarse_radius_px: 250.0,
             coarse_keypoints: 1500,
+            fallback_keypoints: 3000,
             verify: VerifyMethod::Ransac,
             ransac_threshold_px: 3.0,
             ransac_confidence: 0.999,
@@ -333,6 +338,81 @@ fn spread_subset(len: usize, n: usize) -> Vec<usize> {
     (0..n).map(|k| k * len / n).collect()
 }
 
+/// Affine map from POS-predicted B positions (mean terrain) to the B positions of coarse
+/// matches `(a keypoint, b keypoint)`, fitted robustly; `None` with too few inliers.
+fn fit_correction(
+    fa: &Features,
+    ga: &FrameGeometry,
+    fb: &Features,
+    gb: &FrameGeometry,
+    terrain: &TerrainRange,
+    found: &[(usize, usize)],
+    cfg: &MatchConfig,
+) -> Result<Option<[f64; 6]>, FrontendError> {
+    let z = terrain.mean_m();
+    let mut pred = Vec::with_capacity(found.len());
+    let mut obs = Vec::with_capacity(found.len());
+    for &(i, j) in found {
+        let k = &fa.keypoints[i];
+        let Some(g) = ray_plane_point(&ga.camera, &ga.pose, k.col_px as f64, k.row_px as f64, z)
+        else {
+            continue;
+        };
+        let Some(p) = gb
+            .camera
+            .project(&gb.pose.center_m, &gb.pose.cam_to_ground, &g)
+        else {
+            continue;
+        };
+        let kb = &fb.keypoints[j];
+        pred.push([p.0, p.1]);
+        obs.push([kb.col_px as f64, kb.row_px as f64]);
+    }
+    // The residual of the affine fit includes the parallax of the relief (trees, buildings),
+    // so the threshold is loose; the fine pass searches the whole height range anyway.
+    let thr = (cfg.coarse_radius_px * 0.25).max(cfg.ransac_threshold_px);
+    let fit = cv::estimate_affine(&pred, &obs, thr, 0.999, 5000)
+        .map_err(|e| FrontendError::Geometry(format!("{} / {}: {}", fa.image, fb.image, e.0)))?;
+    Ok(fit
+        .filter(|(_, inl)| inl.iter().filter(|&&v| v).count() >= cfg.min_inliers.max(8))
+        .map(|(m, _)| m))
+}
+
+/// Brute-force ratio-test matching of keypoint subsets: `(a, b)` pairs and the number of
+/// descriptor distances computed.
+fn brute_force_subset(
+    fa: &Features,
+    fb: &Features,
+    sa: &[usize],
+    sb: &[usize],
+    ratio: f64,
+) -> (Vec<(usize, usize)>, u64) {
+    let binary = fa.detector.is_binary();
+    let mut out = Vec::new();
+    for &i in sa {
+        let da = fa.descriptor(i);
+        let (mut b1, mut b2, mut arg) = (u32::MAX, u32::MAX, usize::MAX);
+        for &j in sb {
+            let d = if binary {
+                hamming(da, fb.descriptor(j))
+            } else {
+                l2_squared(da, fb.descriptor(j))
+            };
+            if d < b1 {
+                b2 = b1;
+                b1 = d;
+                arg = j;
+            } else if d < b2 {
+                b2 = d;
+            }
+        }
+        if arg != usize::MAX && passes_ratio(b1, (b2 != u32::MAX).then_some(b2), ratio, binary) {
+            out.push((i, arg));
+        }
+    }
+    (out, sa.len() as u64 * sb.len() as u64)
+}
+
 /// Guided matching and verification of one pair with prebuilt keypoint indices.
 #[allow(clippy::too_many_arguments)]
 pub fn match_pair_indexed(
@@ -353,7 +433,9 @@ pub fn match_pair_indexed(
         exhaustive_comparisons: fa.len() as u64 * fb.len() as u64,
         ..Default::default()
     };
-    // Coarse pass: affine correction of the prediction A→B.
+    // Coarse pass: affine correction of the prediction A→B, from a guided search with a wide
+    // radius, else (POS far off, e.g. a heading wrong by 180°) from brute-force matching of
+    // keypoint subsets.
     let mut correction: Option<[f64; 6]> = None;
     let mut radius = cfg.search_radius_px;
     if cfg.refine_prediction {
@@ -371,36 +453,18 @@ pub fn match_pair_indexed(
             Some(&subset),
         );
         stats.candidates_compared += coarse.compared;
-        let z = terrain.mean_m();
-        let mut pred = Vec::new();
-        let mut found = Vec::new();
-        for &i in &subset {
-            if let Some((j, _)) = coarse.best[i] {
-                let k = &fa.keypoints[i];
-                let Some(g) =
-                    ray_plane_point(&ga.camera, &ga.pose, k.col_px as f64, k.row_px as f64, z)
-                else {
-                    continue;
-                };
-                let Some(p) = gb
-                    .camera
-                    .project(&gb.pose.center_m, &gb.pose.cam_to_ground, &g)
-                else {
-                    continue;
-                };
-                let kb = &fb.keypoints[j as usize];
-                pred.push([p.0, p.1]);
-                found.push([kb.col_px as f64, kb.row_px as f64]);
-            }
-        }
-        // The residual of the affine fit includes the parallax of the height range.
-        let thr = (cfg.search_radius_px * 0.5).max(cfg.ransac_threshold_px);
-        if let Some((m, inl)) = cv::estimate_affine(&pred, &found, thr, 0.999, 5000)
-            .map_err(|e| FrontendError::Geometry(format!("{} / {}: {}", fa.image, fb.image, e.0)))?
-        {
-            if inl.iter().filter(|&&v| v).count() >= cfg.min_inliers.max(8) {
-                correction = Some(m);
-            }
+        let found: Vec<(usize, usize)> = subset
+            .iter()
+            .filter_map(|&i| coarse.best[i].map(|(j, _)| (i, j as usize)))
+            .collect();
+        correction = fit_correction(fa, ga, fb, gb, terrain, &found, cfg)?;
+        if correction.is_none() {
+            let subset_a = spread_subset(fa.len(), cfg.fallback_keypoints);
+            let subset_b = spread_subset(fb.len(), cfg.fallback_keypoints);
+            let (found, compared) =
+                brute_force_subset(fa, fb, &subset_a, &subset_b, cfg.ratio.min(0.8));
+            stats.candidates_compared += compared;
+            correction = fit_correction(fa, ga, fb, gb, terrain, &found, cfg)?;
         }
         if correction.is_none() {
             radius = cfg.coarse_radius_px;

@@ -1,0 +1,205 @@
+//! Front end on real data: `../shared/data/brighton_beach` (18 DJI FC300S frames). Skips with
+//! a note when the data is not there.
+
+use std::path::PathBuf;
+
+use isopipe::frontend::exif::{self, AttitudeSource};
+use isopipe::frontend::features::{detect_all, FeatureConfig};
+use isopipe::frontend::ingest::{list_frames, match_frames, NameMatchConfig};
+use isopipe::frontend::matching::{match_pairs, MatchConfig, TerrainRange};
+use isopipe::frontend::pairs::{select_pairs, FrameGeometry, ImagePair, PairConfig};
+use isopipe::frontend::tracks::{build_tracks, to_observations, TrackConfig};
+use isopipe::geometry::{rph_from_rotation, CameraPose, Vec3};
+use isopipe::io::Table;
+
+fn data_dir() -> Option<PathBuf> {
+    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/brighton_beach");
+    if d.join("images").is_dir() {
+        Some(d)
+    } else {
+        eprintln!("note: {} not found, skipping", d.display());
+        None
+    }
+}
+
+#[test]
+fn exif_and_xmp_match_the_independent_extraction() {
+    let Some(d) = data_dir() else { return };
+    let frames = list_frames(&d.join("images")).unwrap();
+    assert_eq!(frames.len(), 18);
+    let t = Table::read(&d.join("pos_from_exif_xmp.csv")).unwrap();
+    let col = |n: &str| t.column(n).unwrap();
+    let metas: Vec<_> = frames
+        .iter()
+        .map(|f| exif::read_metadata(f).unwrap())
+        .collect();
+    for (line, f) in &t.rows {
+        let m = metas
+            .iter()
+            .find(|m| m.file.file_name().unwrap().to_string_lossy() == f[col("image")])
+            .unwrap();
+        let num = |n: &str| t.number(*line, f, col(n)).unwrap();
+        assert_eq!(
+            (m.width_px as f64, m.height_px as f64),
+            (num("width"), num("height"))
+        );
+        assert!(
+            (m.lat_deg.unwrap() - num("exif_lat")).abs() < 1e-9,
+            "{}",
+            f[0]
+        );
+        assert!(
+            (m.lon_deg.unwrap() - num("exif_lon")).abs() < 1e-9,
+            "{}",
+            f[0]
+        );
+        assert!(
+            (m.alt_m.unwrap() - num("exif_alt")).abs() < 1e-3,
+            "{}",
+            f[0]
+        );
+        let g = m.xmp.gimbal.unwrap();
+        assert_eq!(g.yaw_deg, num("drone-dji:gimbalyawdegree"));
+        assert_eq!(g.pitch_deg, num("drone-dji:gimbalpitchdegree"));
+        assert_eq!(g.roll_deg, num("drone-dji:gimbalrolldegree"));
+        let fl = m.xmp.flight.unwrap();
+        assert_eq!(
+            (fl.yaw_deg, fl.pitch_deg, fl.roll_deg),
+            (
+                num("drone-dji:flightyawdegree"),
+                num("drone-dji:flightpitchdegree"),
+                num("drone-dji:flightrolldegree")
+            )
+        );
+        assert_eq!(
+            m.xmp.relative_altitude_m,
+            Some(num("drone-dji:relativealtitude"))
+        );
+        assert_eq!(
+            m.xmp.absolute_altitude_m,
+            Some(num("drone-dji:absolutealtitude"))
+        );
+        assert_eq!(m.datetime.as_deref(), Some(f[col("exif_time")].as_str()));
+        assert_eq!(
+            (m.focal_mm, m.focal_35mm_mm),
+            (Some(3.61), Some(20.0)),
+            "PROVENANCE.md: f = 3.61 mm, 20 mm equiv."
+        );
+    }
+    // POS records: near-level nadir bodies heading with the gimbal yaw, ~40 m above ground.
+    let (pos, missing) = exif::pos_from_metadata(&metas, AttitudeSource::Gimbal);
+    assert!(missing.is_empty());
+    let pos = pos.unwrap();
+    assert_eq!(pos.records.len(), 18);
+    let ground = exif::terrain_height_from_metadata(&metas).unwrap();
+    for (r, m) in pos.records.iter().zip(&metas) {
+        let rph = rph_from_rotation(&r.body_to_ground);
+        assert!(
+            rph[0].abs() < 1e-6
+                && (rph[1].to_degrees() - (m.xmp.gimbal.unwrap().pitch_deg + 90.0)).abs() < 1e-6
+        );
+        let dh = isopipe::geometry::wrap_pi(rph[2] - m.xmp.gimbal.unwrap().yaw_deg.to_radians());
+        assert!(dh.abs() < 1e-6);
+        assert!(
+            (r.position_m[2] - ground - 40.0).abs() < 1.0,
+            "{}",
+            r.position_m[2] - ground
+        );
+    }
+    // Consecutive exposures ~13.6 m apart (PROVENANCE.md).
+    let base = (pos.records[1].position_m - pos.records[0].position_m).norm();
+    assert!((base - 13.6).abs() < 1.5, "{base}");
+    let ingest = match_frames(&frames, &pos, &NameMatchConfig::default()).unwrap();
+    assert_eq!(ingest.matched.len(), 18);
+}
+
+#[test]
+fn guided_matching_ties_a_real_pair_and_builds_tracks() {
+    let Some(d) = data_dir() else { return };
+    let frames: Vec<PathBuf> = ["DJI_0018.JPG", "DJI_0019.JPG", "DJI_0020.JPG"]
+        .iter()
+        .map(|n| d.join("images").join(n))
+        .collect();
+    let metas: Vec<_> = frames
+        .iter()
+        .map(|f| exif::read_metadata(f).unwrap())
+        .collect();
+    let (camera, _) = exif::first_guess_camera(&metas[0]).unwrap();
+    let pos = exif::pos_from_metadata(&metas, AttitudeSource::Gimbal)
+        .0
+        .unwrap();
+    let ground = exif::terrain_height_from_metadata(&metas).unwrap();
+    let geoms: Vec<FrameGeometry> = pos
+        .records
+        .iter()
+        .map(|r| FrameGeometry {
+            name: r.image.clone(),
+            camera: camera.clone(),
+            pose: CameraPose::from_pos(
+                &r.position_m,
+                &r.body_to_ground,
+                &Vec3::zeros(),
+                &exif::nadir_camera_to_body(),
+            ),
+        })
+        .collect();
+    let sel = select_pairs(&geoms, ground, &PairConfig::default());
+    assert_eq!(sel.exhaustive_pairs, 3);
+    assert!(
+        sel.pairs
+            .iter()
+            .any(|p| p.a == 0 && p.b == 1 && p.overlap > 0.5),
+        "{:?}",
+        sel.pairs
+    );
+    let cfg = FeatureConfig {
+        max_keypoints: 4000,
+        working_max_dim_px: 2000,
+        ..Default::default()
+    };
+    let feats = detect_all(&frames[..2], &cfg).unwrap();
+    assert!(
+        feats.iter().all(|f| f.len() > 3000),
+        "{:?}",
+        feats.iter().map(|f| f.len()).collect::<Vec<_>>()
+    );
+    let terrain = TerrainRange {
+        z_min_m: ground - 5.0,
+        z_max_m: ground + 25.0,
+    };
+    let pairs = [ImagePair {
+        a: 0,
+        b: 1,
+        overlap: 0.6,
+    }];
+    let pm = match_pairs(
+        &feats,
+        &geoms[..2],
+        &pairs,
+        &terrain,
+        &MatchConfig::default(),
+    )
+    .unwrap();
+    let s = &pm[0].stats;
+    eprintln!("{s:?}");
+    assert!(s.verified, "{s:?}");
+    assert!(s.inliers >= 100, "{s:?}");
+    assert!(s.inliers as f64 >= 0.6 * s.putative as f64, "{s:?}");
+    assert!(
+        s.candidates_compared * 10 < s.exhaustive_comparisons,
+        "guided must compare far fewer: {s:?}"
+    );
+    assert!(s.prediction_correction.is_some());
+    // Inliers obey one epipolar geometry: all lie near their corrected predicted segment.
+    assert!(s.median_segment_offset_px < 10.0, "{s:?}");
+    let tracks = build_tracks(&feats, &pm, &TrackConfig::default()).unwrap();
+    assert_eq!(
+        tracks.tracks.len() + tracks.dropped_conflicting,
+        pm[0].matches.len()
+    );
+    let obs = to_observations(&tracks, &feats, &TrackConfig::default());
+    assert_eq!(obs.len(), 2 * tracks.tracks.len());
+    assert!(obs
+        .iter()
+        .all(|o| o.col_px >= 0.0 && o.col_px <= 4000.0 && o.row_px >= 0.0 && o.row_px <= 2250.0));
+}
