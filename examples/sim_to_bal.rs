@@ -27,7 +27,14 @@ fn main() -> anyhow::Result<()> {
     let f_px = cam.focal_mm / cam.pixel_size_mm;
     let keep: Vec<Option<usize>> = {
         let mut n = 0;
-        pts.iter().map(|p| p.as_ref().map(|_| { n += 1; n - 1 })).collect()
+        pts.iter()
+            .map(|p| {
+                p.as_ref().map(|_| {
+                    n += 1;
+                    n - 1
+                })
+            })
+            .collect()
     };
     let obs: Vec<_> = block.observations.iter().filter(|o| keep[o.point].is_some()).collect();
     let mut w = std::io::BufWriter::new(std::fs::File::create(&out)?);

@@ -4,12 +4,15 @@
 pub mod adjust;
 pub mod block;
 pub mod config;
+pub mod cv;
 pub mod dg;
+pub mod frontend;
 pub mod geometry;
 pub mod io;
 pub mod plot;
 pub mod progress;
 pub mod simulate;
 pub mod sparse;
+pub mod spatial;
 pub mod stages;
 pub mod workspace;

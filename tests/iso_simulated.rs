@@ -215,5 +215,10 @@ fn self_calibration_recovers_a_wrong_principal_distance() {
     assert_within_3_sigma(&r, &spec);
     // Without self-calibration the wrong c biases the mounting (vertical lever arm).
     let fixed = run_iso(&block, &options(&spec, Method::Method2)).unwrap();
-    assert!((fixed.lever_arm_m[2] - 1.0).abs() > (r.lever_arm_m[2] - 1.0).abs(), "{} vs {}", fixed.lever_arm_m[2], r.lever_arm_m[2]);
+    assert!(
+        (fixed.lever_arm_m[2] - 1.0).abs() > (r.lever_arm_m[2] - 1.0).abs(),
+        "{} vs {}",
+        fixed.lever_arm_m[2],
+        r.lever_arm_m[2]
+    );
 }
