@@ -8,6 +8,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::adjust::model::Method;
+use crate::frontend::features::FeatureConfig;
+use crate::frontend::matching::MatchConfig;
+use crate::frontend::pairs::PairConfig;
+use crate::frontend::tracks::TrackConfig;
 use crate::geometry::{Camera, IOP_NAMES};
 use crate::io::pos::{PosFormat, POS_COLUMNS};
 
@@ -126,6 +130,56 @@ impl Default for DgConfig {
     }
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OnUnreadable {
+    /// Skip the frame with a warning in the stage report.
+    Skip,
+    /// Stop the run.
+    Fail,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AttitudeSourceConfig {
+    Gimbal,
+    Flight,
+}
+
+/// How frames are found, named and read (the `[frames]` table).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FramesConfig {
+    /// Templates matching a frame file to its POS `image`: `{stem}`, `{name}`.
+    pub name_patterns: Vec<String>,
+    pub case_sensitive: bool,
+    pub on_unreadable: OnUnreadable,
+    /// With `[input] pos = "exif"`: the attitude the POS records take from XMP.
+    pub attitude_source: AttitudeSourceConfig,
+    /// Mean terrain height (m) for footprints and guided matching; absent: from the frames'
+    /// metadata, else the mean of the control points, else 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub terrain_height_m: Option<f64>,
+    /// Terrain range around that height searched by guided matching (m below, m above).
+    pub height_range_m: [f64; 2],
+    /// Turn the POS heading of frames whose image content shows it 180° off.
+    pub fix_heading_flips: bool,
+}
+
+impl Default for FramesConfig {
+    fn default() -> Self {
+        Self {
+            name_patterns: vec!["{stem}".into(), "{name}".into()],
+            case_sensitive: true,
+            on_unreadable: OnUnreadable::Skip,
+            attitude_source: AttitudeSourceConfig::Gimbal,
+            terrain_height_m: None,
+            height_range_m: [-20.0, 30.0],
+            fix_heading_flips: true,
+        }
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
@@ -144,6 +198,16 @@ pub struct Config {
     pub iso: IsoConfig,
     #[serde(default)]
     pub dg: DgConfig,
+    #[serde(default)]
+    pub frames: FramesConfig,
+    #[serde(default)]
+    pub features: FeatureConfig,
+    #[serde(default)]
+    pub pairs: PairConfig,
+    #[serde(default)]
+    pub matching: MatchConfig,
+    #[serde(default)]
+    pub tracks: TrackConfig,
 }
 
 /// A violation of the configuration rules.
@@ -207,6 +271,8 @@ fn known_keys() -> BTreeSet<String> {
     full.input.control = Some(String::new());
     full.mounting.lever_arm_sigma_m = Some([1.0; 3]);
     full.mounting.boresight_sigma_arcsec = Some([1.0; 3]);
+    full.frames.terrain_height_m = Some(0.0);
+    full.tracks.sigma_px = Some(1.0);
     let v = toml::Value::try_from(&full).expect("config serialises");
     let mut keys = BTreeSet::new();
     fn walk(prefix: &str, v: &toml::Value, keys: &mut BTreeSet<String>) {
@@ -299,6 +365,11 @@ impl Config {
         section!("mounting", mounting, MountingConfig);
         section!("iso", iso, IsoConfig);
         section!("dg", dg, DgConfig);
+        section!("frames", frames, FramesConfig);
+        section!("features", features, FeatureConfig);
+        section!("pairs", pairs, PairConfig);
+        section!("matching", matching, MatchConfig);
+        section!("tracks", tracks, TrackConfig);
         if let Some(v) = table.get("camera") {
             match Camera::deserialize(v.clone()) {
                 Ok(c) => cfg.camera = Some(c),
@@ -411,6 +482,38 @@ impl Config {
         }
         if self.input.workspace.trim().is_empty() {
             bad("input.workspace", "must name a folder".into());
+        }
+        if let Err(e) = self.features.validate() {
+            bad("features", e.to_string());
+        }
+        if let Err(e) = self.matching.validate() {
+            bad("matching", e.to_string());
+        }
+        if !(self.pairs.min_overlap > 0.0 && self.pairs.min_overlap < 1.0) {
+            bad("pairs.min_overlap", format!("must be in (0, 1), found {}", self.pairs.min_overlap));
+        }
+        if self.tracks.min_track_length < 2 {
+            bad(
+                "tracks.min_track_length",
+                format!("a track needs at least 2 images, found {}", self.tracks.min_track_length),
+            );
+        }
+        if let Some(s) = self.tracks.sigma_px {
+            if !positive(s) {
+                bad("tracks.sigma_px", format!("a standard deviation must be > 0, found {s}"));
+            }
+        }
+        let [lo, hi] = self.frames.height_range_m;
+        if !(lo.is_finite() && hi.is_finite() && lo <= 0.0 && hi >= 0.0 && hi > lo) {
+            bad("frames.height_range_m", format!("expected [below ≤ 0, above ≥ 0], found [{lo}, {hi}]"));
+        }
+        if self.frames.name_patterns.is_empty()
+            || self.frames.name_patterns.iter().any(|p| !p.contains("{stem}") && !p.contains("{name}"))
+        {
+            bad(
+                "frames.name_patterns",
+                format!("each pattern needs {{stem}} or {{name}}, found {:?}", self.frames.name_patterns),
+            );
         }
         for k in self.pos_format.columns.keys() {
             if !POS_COLUMNS.contains(&k.as_str()) && !["sx", "sy", "sz"].contains(&k.as_str()) {

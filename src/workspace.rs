@@ -64,6 +64,27 @@ impl Dependencies {
         Ok(())
     }
 
+    /// Frames of a folder by name, size and modification time (hashing every frame's bytes
+    /// on each `status` would cost minutes on a real block; an edited frame changes its mtime).
+    pub fn frame_files(&mut self, dir: &Path) -> std::io::Result<()> {
+        let mut entries: Vec<_> = std::fs::read_dir(dir)?.filter_map(|e| e.ok()).collect();
+        entries.sort_by_key(|e| e.file_name());
+        for e in entries {
+            let md = e.metadata()?;
+            if !md.is_file() {
+                continue;
+            }
+            let mtime = md
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map(|d| d.as_nanos())
+                .unwrap_or(0);
+            self.inputs.insert(e.path().display().to_string(), format!("size {} mtime {mtime}", md.len()));
+        }
+        Ok(())
+    }
+
     /// Human-readable differences from `old` (what made a stage stale).
     pub fn changes_from(&self, old: &Dependencies) -> Vec<String> {
         let mut out = Vec::new();
@@ -123,6 +144,15 @@ impl Workspace {
     }
     pub fn inputs_json(&self) -> PathBuf {
         self.stage_dir("ingest").join("inputs.json")
+    }
+    pub fn features_index(&self) -> PathBuf {
+        self.stage_dir("features").join("frames.json")
+    }
+    pub fn pairs_json(&self) -> PathBuf {
+        self.stage_dir("pairs").join("pairs.json")
+    }
+    pub fn matches_json(&self) -> PathBuf {
+        self.stage_dir("matches").join("matches.json")
     }
     pub fn tracks_csv(&self) -> PathBuf {
         self.stage_dir("tracks").join("observations.csv")

@@ -245,6 +245,19 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 warnings.push(format!("{} (round {round}): {}", prob.opts.method.key(), summary.termination));
             }
         }
+        // Points that drifted to a degenerate geometry (rays almost parallel, or behind a
+        // camera) carry no information and make the normal matrix singular: drop, re-solve.
+        let weak = weak_points(&prob, &xx, opts.min_intersection_deg);
+        if !weak.is_empty() && round < opts.max_snooping_rounds + 5 {
+            warnings.push(format!("round {round}: {} point(s) left out after adjustment (rays meet at < {}° or a camera sees them behind it)", weak.len(), opts.min_intersection_deg));
+            let keep: Vec<bool> = (0..work.points.len()).map(|p| !weak.contains(&p)).collect();
+            let prev_points: Vec<Vec3> = prob.point_block.iter().map(|&b| xx.vec3(b)).collect();
+            initial = (0..work.points.len()).filter(|&p| keep[p]).map(|p| prev_points[p]).collect();
+            x = Some(xx.clone());
+            work = filter_points(&work, &keep);
+            round += 1;
+            continue;
+        }
         let lin = solver.linearize(&xx, None).map_err(|e| map_solve_error(&prob, e))?;
         // Baarda data snooping on image observations.
         let crit = match opts.snooping_critical {
@@ -323,6 +336,35 @@ fn carry_params(prob: &IsoProblem, prev: &Params, points_m: &[Vec3]) -> Params {
         x.values[..end].copy_from_slice(&prev.values[..end]);
     }
     x
+}
+
+/// Tie points (not control) whose rays at `x` meet at less than `min_deg`, or that lie
+/// behind one of their cameras.
+fn weak_points(prob: &IsoProblem, x: &Params, min_deg: f64) -> HashSet<usize> {
+    let block = prob.block;
+    let cos_min = min_deg.to_radians().cos();
+    let per_point = block.observations_per_point();
+    let mut out = HashSet::new();
+    for (p, obs) in per_point.iter().enumerate() {
+        if block.points[p].is_control() {
+            continue;
+        }
+        let xg = x.vec3(prob.point_block[p]);
+        let mut dirs = Vec::with_capacity(obs.len());
+        let mut behind = false;
+        for &k in obs {
+            let b = prob.image_block[block.observations[k].image].expect("observed image");
+            let (c, r) = prob.camera_pose(b, x);
+            let v = xg - c;
+            behind |= (r.transpose() * v)[2] >= 0.0;
+            dirs.push(v.normalize());
+        }
+        let strong = dirs.iter().enumerate().any(|(a, ua)| dirs[a + 1..].iter().any(|ub| ua.dot(ub) < cos_min));
+        if behind || !strong || !xg.iter().all(|v| v.is_finite()) {
+            out.insert(p);
+        }
+    }
+    out
 }
 
 fn filter_points(block: &Block, keep: &[bool]) -> Block {

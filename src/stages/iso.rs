@@ -103,7 +103,8 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let mut summary = serde_json::Map::new();
     let mut first: Option<IsoResult> = None;
     for &method in &ctx.cfg.config.iso.methods {
-        let opts = iso_options(&ctx.cfg.config, method);
+        let mut opts = iso_options(&ctx.cfg.config, method);
+        opts.verbose = std::env::var_os("ISOPIPE_VERBOSE").is_some();
         let r = run_iso(&block, &opts).with_context(|| format!("ISO {}", method.key()))?;
         for w in &r.warnings {
             crate::progress::warn(ctx.quiet, &format!("{}: {w}", method.key()));

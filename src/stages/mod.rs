@@ -5,6 +5,7 @@
 //! or missing stages unless told otherwise.
 
 pub mod dg;
+pub mod frontend;
 pub mod ingest;
 pub mod iso;
 pub mod report;
@@ -68,9 +69,17 @@ impl Ctx<'_> {
             match stage {
                 "ingest" => {
                     d.config_value("input.images", &c.input.images);
+                    d.config_value("input.pos", &c.input.pos);
                     d.config_value("pos_format", &c.pos_format);
-                    let pos = self.cfg.resolve(&c.input.pos);
-                    d.input_file(&pos).with_context(|| format!("reading POS file {}", pos.display()))?;
+                    d.config_value("camera", &c.camera);
+                    d.config_value("frames", &c.frames);
+                    if c.input.pos != ingest::POS_FROM_EXIF {
+                        let pos = self.cfg.resolve(&c.input.pos);
+                        d.input_file(&pos).with_context(|| format!("reading POS file {}", pos.display()))?;
+                    }
+                    if let Some(dir) = &c.input.images {
+                        d.frame_files(&self.cfg.resolve(dir))?;
+                    }
                     if let Some(p) = &c.input.control {
                         let p = self.cfg.resolve(p);
                         d.input_file(&p).with_context(|| format!("reading control file {}", p.display()))?;
@@ -80,11 +89,24 @@ impl Ctx<'_> {
                         d.input_file(&p).with_context(|| format!("reading observation file {}", p.display()))?;
                     }
                 }
-                "features" | "pairs" | "matches" | "tracks" => {
-                    d.config_value("input.images", &c.input.images);
-                    d.config_value("camera", &c.camera);
-                    let prev = STAGES[stage_index(stage)? - 1];
-                    up(&mut d, &[prev]);
+                "features" => {
+                    d.config_value("features", &c.features);
+                    d.config_value("frames.on_unreadable", &c.frames.on_unreadable);
+                    up(&mut d, &["ingest"]);
+                }
+                "pairs" => {
+                    d.config_value("pairs", &c.pairs);
+                    d.config_value("mounting.lever_arm_m", &c.mounting.lever_arm_m);
+                    d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
+                    up(&mut d, &["ingest", "features"]);
+                }
+                "matches" => {
+                    d.config_value("matching", &c.matching);
+                    up(&mut d, &["features", "pairs"]);
+                }
+                "tracks" => {
+                    d.config_value("tracks", &c.tracks);
+                    up(&mut d, &["features", "matches"]);
                 }
                 "dg" => {
                     d.config_value("camera", &c.camera);
@@ -92,9 +114,11 @@ impl Ctx<'_> {
                     d.config_value("mounting.lever_arm_m", &c.mounting.lever_arm_m);
                     d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
                     d.config_value("dg", &c.dg);
+                    d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
                     up(&mut d, &["ingest", "tracks"]);
                 }
                 "iso" => {
+                    d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
                     d.config_value("camera", &c.camera);
                     d.config_value("sigma", &c.sigma);
                     d.config_value("mounting", &c.mounting);
@@ -164,7 +188,11 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
         ctx.ws.begin_stage(stage).with_context(|| format!("preparing {}", ctx.ws.stage_dir(stage).display()))?;
         let out = match stage {
             "ingest" => ingest::run(ctx),
-            s if IMAGE_STAGES.contains(&s) => frontend_stage(ctx, s),
+            s if IMAGE_STAGES.contains(&s) && !ctx.has_images() => Ok(skipped_image_stage()),
+            "features" => frontend::features(ctx),
+            "pairs" => frontend::pairs(ctx),
+            "matches" => frontend::matches(ctx),
+            "tracks" => frontend::tracks(ctx),
             "dg" => dg::run(ctx),
             "iso" => iso::run(ctx),
             "report" => report::run(ctx),
@@ -192,16 +220,13 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
     Ok(runs)
 }
 
-/// The image front-end stages. Without frames they have nothing to do.
-fn frontend_stage(ctx: &Ctx, stage: &str) -> Result<StageOutput> {
-    if !ctx.has_images() {
-        return Ok(StageOutput {
-            artifacts: BTreeMap::new(),
-            report: serde_json::json!({ "note": "no [input] images: stage skipped; the adjustment uses the given observations" }),
-            skipped: true,
-        });
+/// The image front-end stages without frames have nothing to do.
+fn skipped_image_stage() -> StageOutput {
+    StageOutput {
+        artifacts: BTreeMap::new(),
+        report: serde_json::json!({ "note": "no [input] images: stage skipped; the adjustment uses the given observations" }),
+        skipped: true,
     }
-    bail!("stage `{stage}`: processing frames is not available in this build yet; give tie points as [input] observations")
 }
 
 /// Per-stage state for `isopipe status`.

@@ -76,7 +76,7 @@ fn dg_summary(r: &DgRun, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSummary {
         sigma0_mm: r.sigma0_mm,
         lever_arm_m: r.lever_arm_m,
         lever_arm_sigma_m: None,
-        boresight_deg: r.boresight_deg,
+        boresight_deg: [r.boresight_deg[0], r.boresight_deg[1], r.boresight_deg[2].rem_euclid(360.0)],
         boresight_sigma_arcsec: None,
         check_rmse_m: rmse,
         check_mean_m: mean,
@@ -157,11 +157,18 @@ pub fn markdown(rep: &Report) -> String {
     s.push_str(" |\n|---|");
     s.push_str(&"---|".repeat(runs.len()));
     s.push('\n');
+    let none = |r: &RunSummary| r.check_count == 0;
     for (a, axis) in ["X", "Y", "Z"].iter().enumerate() {
-        s.push_str(&row(&format!("RMS_{axis} (m)"), &|r| format!("{:.3}", r.check_rmse_m[a])));
+        s.push_str(&row(&format!("RMS_{axis} (m)"), &|r| {
+            if none(r) {
+                "–".into()
+            } else {
+                format!("{:.3}", r.check_rmse_m[a])
+            }
+        }));
     }
-    s.push_str(&row("mean X/Y/Z (m)", &|r| fmt3(&r.check_mean_m, 3)));
-    s.push_str(&row("max |X/Y/Z| (m)", &|r| fmt3(&r.check_max_m, 3)));
+    s.push_str(&row("mean X/Y/Z (m)", &|r| if none(r) { "–".into() } else { fmt3(&r.check_mean_m, 3) }));
+    s.push_str(&row("max |X/Y/Z| (m)", &|r| if none(r) { "–".into() } else { fmt3(&r.check_max_m, 3) }));
     s.push_str(&row("check points", &|r| r.check_count.to_string()));
     s.push_str("\n## Image space\n\n| | ");
     s.push_str(&runs.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(" | "));

@@ -1,0 +1,381 @@
+//! Stages `features`, `pairs`, `matches`, `tracks`: the image front end on the frames
+//! matched at ingest, with the POS as prior (footprints for pairs, predicted positions for
+//! matching). The algorithms live in `crate::frontend`; these functions read and write the
+//! workspace.
+
+use std::collections::BTreeMap;
+
+use anyhow::{bail, Context, Result};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::{Ctx, StageOutput};
+use crate::config::OnUnreadable;
+use crate::frontend::features::{decode_features, detect, encode_features, Features};
+use crate::frontend::matching::{match_pairs, MatchStats, PairMatches, TerrainRange};
+use crate::frontend::pairs::{select_pairs, FrameGeometry, ImagePair};
+use crate::frontend::tracks::{build_tracks, to_observations};
+use crate::frontend::FrontendError;
+use crate::geometry::{rotation_opk, CameraPose, Vec3};
+
+/// `features/frames.json`: the frames that have features, in ingest order.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FeatureIndex {
+    /// (POS name, feature file relative to the stage folder, keypoints)
+    pub frames: Vec<(String, String, usize)>,
+    pub skipped: Vec<(String, String)>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct StoredPairs {
+    pairs: Vec<(usize, usize, f64)>,
+    exhaustive_pairs: usize,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct StoredMatches {
+    pairs: Vec<(usize, usize, Vec<(u32, u32)>)>,
+}
+
+fn load_index(ctx: &Ctx) -> Result<FeatureIndex> {
+    let p = ctx.ws.features_index();
+    serde_json::from_slice(&std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?)
+        .with_context(|| format!("{}: damaged; rerun `isopipe run --from features`", p.display()))
+}
+
+fn load_features(ctx: &Ctx, index: &FeatureIndex) -> Result<Vec<Features>> {
+    index
+        .frames
+        .par_iter()
+        .map(|(_, file, _)| {
+            let p = ctx.ws.stage_dir("features").join(file);
+            let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+            Ok(decode_features(&bytes, &p)?)
+        })
+        .collect()
+}
+
+/// Frame geometry from the POS and the nominal mounting, for the indexed frames.
+fn frame_geometry(ctx: &Ctx, index: &FeatureIndex) -> Result<(Vec<FrameGeometry>, super::ingest::Inputs)> {
+    let inputs = super::ingest::load_inputs(&ctx.ws)?;
+    let camera = inputs.camera.clone().context("no camera: add [camera] to the configuration")?;
+    let m = &ctx.cfg.config.mounting;
+    let r_cb = rotation_opk(&Vec3::from(m.boresight_deg.map(f64::to_radians)));
+    let by_name = inputs.pos.index();
+    let frames = index
+        .frames
+        .iter()
+        .map(|(name, _, _)| {
+            let rec = &inputs.pos.records[*by_name.get(name.as_str()).context("frame without POS record")?];
+            Ok(FrameGeometry {
+                name: name.clone(),
+                camera: camera.clone(),
+                pose: CameraPose::from_pos(&rec.position_m, &rec.body_to_ground, &Vec3::from(m.lever_arm_m), &r_cb),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok((frames, inputs))
+}
+
+/// Mean terrain height: configured, from metadata, from the control points, else 0.
+fn terrain_height(ctx: &Ctx, inputs: &super::ingest::Inputs) -> (f64, &'static str) {
+    if let Some(h) = ctx.cfg.config.frames.terrain_height_m {
+        return (h, "frames.terrain_height_m");
+    }
+    if let Some(h) = inputs.metadata_terrain_m {
+        return (h, "frame metadata");
+    }
+    if !inputs.control.is_empty() {
+        let z = inputs.control.iter().map(|c| c.position_m[2]).sum::<f64>() / inputs.control.len() as f64;
+        return (z, "mean of the control points");
+    }
+    (0.0, "default 0")
+}
+
+pub fn features(ctx: &Ctx) -> Result<StageOutput> {
+    let inputs = super::ingest::load_inputs(&ctx.ws)?;
+    let cfg = &ctx.cfg.config.features;
+    crate::cv::set_opencv_threads(1);
+    let t0 = std::time::Instant::now();
+    // Frames are streamed: each task decodes, detects, encodes and drops its frame.
+    let results: Vec<(usize, Result<(Vec<u8>, usize), FrontendError>)> = inputs
+        .frames
+        .par_iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let r = detect(&f.path, cfg).map(|mut feats| {
+                feats.image = f.name.clone();
+                let n = feats.keypoints.len();
+                (encode_features(&feats), n)
+            });
+            (i, r)
+        })
+        .collect();
+    let mut artifacts = BTreeMap::new();
+    let mut index = FeatureIndex { frames: Vec::new(), skipped: Vec::new() };
+    let mut total = 0;
+    for (i, r) in results {
+        let f = &inputs.frames[i];
+        match r {
+            Ok((bytes, n)) => {
+                let rel = format!("{i:05}.feat");
+                ctx.ws.write_artifact("features", &rel, &bytes, &mut artifacts)?;
+                index.frames.push((f.name.clone(), rel, n));
+                total += n;
+            }
+            Err(e @ (FrontendError::Decode { .. } | FrontendError::Io { .. })) => {
+                if ctx.cfg.config.frames.on_unreadable == OnUnreadable::Fail {
+                    return Err(e).context("unreadable frame (frames.on_unreadable = \"fail\")");
+                }
+                crate::progress::warn(ctx.quiet, &format!("skipping unreadable frame: {e}"));
+                index.skipped.push((f.name.clone(), e.to_string()));
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+    if index.frames.len() < 2 {
+        bail!("fewer than 2 readable frames: nothing to match");
+    }
+    ctx.ws.write_artifact("features", "frames.json", &serde_json::to_vec_pretty(&index)?, &mut artifacts)?;
+    let report = serde_json::json!({
+        "frames": index.frames.len(),
+        "skipped_unreadable": index.skipped,
+        "keypoints": total,
+        "keypoints_per_frame": total as f64 / index.frames.len() as f64,
+        "detector": cfg.detector,
+        "detect_seconds": t0.elapsed().as_secs_f64(),
+    });
+    Ok(StageOutput { artifacts, report, skipped: false })
+}
+
+pub fn pairs(ctx: &Ctx) -> Result<StageOutput> {
+    let index = load_index(ctx)?;
+    let (frames, inputs) = frame_geometry(ctx, &index)?;
+    let (z, source) = terrain_height(ctx, &inputs);
+    let sel = select_pairs(&frames, z, &ctx.cfg.config.pairs);
+    let stored = StoredPairs {
+        pairs: sel.pairs.iter().map(|p| (p.a, p.b, p.overlap)).collect(),
+        exhaustive_pairs: sel.exhaustive_pairs,
+    };
+    let mut artifacts = BTreeMap::new();
+    ctx.ws.write_artifact("pairs", "pairs.json", &serde_json::to_vec(&stored)?, &mut artifacts)?;
+    let no_fp: Vec<&str> = sel.frames_without_footprint.iter().map(|&i| frames[i].name.as_str()).collect();
+    let report = serde_json::json!({
+        "pairs": sel.pairs.len(),
+        "exhaustive_pairs": sel.exhaustive_pairs,
+        "pair_fraction_of_exhaustive": sel.pairs.len() as f64 / sel.exhaustive_pairs.max(1) as f64,
+        "terrain_height_m": z,
+        "terrain_height_from": source,
+        "frames_without_footprint": no_fp,
+    });
+    Ok(StageOutput { artifacts, report, skipped: false })
+}
+
+fn stats_json(s: &MatchStats) -> serde_json::Value {
+    serde_json::json!({
+        "candidates_compared": s.candidates_compared,
+        "exhaustive_comparisons": s.exhaustive_comparisons,
+        "putative": s.putative,
+        "inliers": s.inliers,
+        "verified": s.verified,
+        "median_segment_offset_px": s.median_segment_offset_px,
+    })
+}
+
+pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
+    let index = load_index(ctx)?;
+    let feats = load_features(ctx, &index)?;
+    let (frames, inputs) = frame_geometry(ctx, &index)?;
+    let (z, _) = terrain_height(ctx, &inputs);
+    let [below, above] = ctx.cfg.config.frames.height_range_m;
+    let p = ctx.ws.pairs_json();
+    let stored: StoredPairs =
+        serde_json::from_slice(&std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?)?;
+    let pairs: Vec<ImagePair> = stored.pairs.iter().map(|&(a, b, overlap)| ImagePair { a, b, overlap }).collect();
+    let t0 = std::time::Instant::now();
+    let res: Vec<PairMatches> = match_pairs(
+        &feats,
+        &frames,
+        &pairs,
+        &TerrainRange { z_min_m: z + below, z_max_m: z + above },
+        &ctx.cfg.config.matching,
+    )?;
+    let secs = t0.elapsed().as_secs_f64();
+    let verified: Vec<&PairMatches> = res.iter().filter(|m| m.stats.verified).collect();
+    let out = StoredMatches { pairs: verified.iter().map(|m| (m.a, m.b, m.matches.clone())).collect() };
+    let mut artifacts = BTreeMap::new();
+    ctx.ws.write_artifact("matches", "matches.json", &serde_json::to_vec(&out)?, &mut artifacts)?;
+    let flips = heading_flips(&frames, &res);
+    ctx.ws.write_artifact("matches", "heading_flips.json", &serde_json::to_vec_pretty(&flips)?, &mut artifacts)?;
+    if !flips.flipped.is_empty() {
+        crate::progress::warn(
+            ctx.quiet,
+            &format!(
+                "the POS heading of {} frame(s) disagrees with the image content by about 180°: {}",
+                flips.flipped.len(),
+                flips.flipped.join(", ")
+            ),
+        );
+    }
+    let compared: u64 = res.iter().map(|m| m.stats.candidates_compared).sum();
+    let exhaustive: u64 = res.iter().map(|m| m.stats.exhaustive_comparisons).sum();
+    let per_pair: Vec<serde_json::Value> = res
+        .iter()
+        .map(|m| {
+            let mut v = stats_json(&m.stats);
+            v["a"] = frames[m.a].name.clone().into();
+            v["b"] = frames[m.b].name.clone().into();
+            v
+        })
+        .collect();
+    let report = serde_json::json!({
+        "pairs": res.len(),
+        "verified_pairs": verified.len(),
+        "verified_matches": verified.iter().map(|m| m.matches.len()).sum::<usize>(),
+        "descriptor_comparisons": compared,
+        "exhaustive_descriptor_comparisons": exhaustive,
+        "comparison_fraction": compared as f64 / exhaustive.max(1) as f64,
+        "match_seconds": secs,
+        "heading_flips": flips,
+        "per_pair": per_pair,
+    });
+    Ok(StageOutput { artifacts, report, skipped: false })
+}
+
+pub fn tracks(ctx: &Ctx) -> Result<StageOutput> {
+    let index = load_index(ctx)?;
+    let feats = load_features(ctx, &index)?;
+    let p = ctx.ws.matches_json();
+    let stored: StoredMatches =
+        serde_json::from_slice(&std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?)?;
+    let pairs: Vec<PairMatches> = stored
+        .pairs
+        .into_iter()
+        .map(|(a, b, matches)| PairMatches {
+            a,
+            b,
+            matches,
+            stats: MatchStats { verified: true, ..Default::default() },
+        })
+        .collect();
+    let cfg = &ctx.cfg.config.tracks;
+    let set = build_tracks(&feats, &pairs, cfg)?;
+    let obs = to_observations(&set, &feats, cfg);
+    let mut artifacts = BTreeMap::new();
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record(["image", "point", "x_px", "y_px", "sigma_px"])?;
+    for o in &obs {
+        w.write_record([
+            o.image.clone(),
+            o.point.clone(),
+            format!("{:.3}", o.col_px),
+            format!("{:.3}", o.row_px),
+            o.sigma_px.map(|s| s.to_string()).unwrap_or_default(),
+        ])?;
+    }
+    ctx.ws.write_artifact("tracks", "observations.csv", &w.into_inner()?, &mut artifacts)?;
+    let mut colours = String::from("point,r,g,b\n");
+    for t in &set.tracks {
+        colours.push_str(&format!("{},{},{},{}\n", t.name, t.rgb[0], t.rgb[1], t.rgb[2]));
+    }
+    ctx.ws.write_artifact("tracks", "colours.csv", colours.as_bytes(), &mut artifacts)?;
+    let mut lengths: BTreeMap<usize, usize> = BTreeMap::new();
+    for t in &set.tracks {
+        *lengths.entry(t.observations.len()).or_default() += 1;
+    }
+    let mut per_image = vec![0usize; feats.len()];
+    for t in &set.tracks {
+        for &(im, _) in &t.observations {
+            per_image[im] += 1;
+        }
+    }
+    let untied: Vec<&str> =
+        per_image.iter().enumerate().filter(|(_, n)| **n == 0).map(|(i, _)| feats[i].image.as_str()).collect();
+    let report = serde_json::json!({
+        "tracks": set.tracks.len(),
+        "observations": obs.len(),
+        "dropped_conflicting": set.dropped_conflicting,
+        "dropped_short": set.dropped_short,
+        "track_length_histogram": lengths,
+        "frames_without_tie_points": untied,
+    });
+    Ok(StageOutput { artifacts, report, skipped: false })
+}
+
+/// Frames whose POS heading is off by about 180° (`matches/heading_flips.json`).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct HeadingFlips {
+    pub flipped: Vec<String>,
+    /// Verified pairs whose prediction correction agrees / disagrees with the assignment.
+    pub consistent_pairs: usize,
+    pub conflicting_pairs: usize,
+}
+
+/// Reads the per-pair affine corrections of the POS prediction: a rotation near 180° says the
+/// two frames' POS headings differ from the truth by 180° relative to each other. A two-colouring
+/// of the pair graph gives each frame a flip state; the larger class is taken as right (the
+/// POS is mostly right), the other class is reported flipped.
+pub fn heading_flips(frames: &[FrameGeometry], res: &[PairMatches]) -> HeadingFlips {
+    let n = frames.len();
+    let mut adj: Vec<Vec<(usize, bool)>> = vec![Vec::new(); n];
+    for m in res.iter().filter(|m| m.stats.verified) {
+        if let Some(c) = m.stats.prediction_correction {
+            let angle = c[3].atan2(c[0]);
+            let flip = angle.abs() > std::f64::consts::FRAC_PI_2;
+            adj[m.a].push((m.b, flip));
+            adj[m.b].push((m.a, flip));
+        }
+    }
+    let mut state: Vec<Option<bool>> = vec![None; n];
+    let mut out = HeadingFlips::default();
+    for start in 0..n {
+        if state[start].is_some() || adj[start].is_empty() {
+            continue;
+        }
+        // Breadth-first two-colouring of one connected component.
+        let mut comp = vec![start];
+        state[start] = Some(false);
+        let mut k = 0;
+        while k < comp.len() {
+            let u = comp[k];
+            k += 1;
+            for &(v, flip) in &adj[u] {
+                if state[v].is_none() {
+                    state[v] = Some(state[u].unwrap() ^ flip);
+                    comp.push(v);
+                }
+            }
+        }
+        let flipped_count = comp.iter().filter(|&&u| state[u] == Some(true)).count();
+        let minority = flipped_count * 2 < comp.len();
+        for &u in &comp {
+            let is_flipped = state[u] == Some(minority);
+            if is_flipped {
+                out.flipped.push(frames[u].name.clone());
+            }
+        }
+    }
+    for (u, edges) in adj.iter().enumerate() {
+        for &(v, flip) in edges {
+            if u < v {
+                if (state[u] != state[v]) == flip {
+                    out.consistent_pairs += 1;
+                } else {
+                    out.conflicting_pairs += 1;
+                }
+            }
+        }
+    }
+    // A heading state that many pairs contradict is not trusted.
+    if out.conflicting_pairs * 4 > out.consistent_pairs {
+        out.flipped.clear();
+    }
+    out.flipped.sort();
+    out
+}
+
+/// The flips found by the matches stage, when there is one.
+pub fn load_heading_flips(ws: &crate::workspace::Workspace) -> Option<HeadingFlips> {
+    let p = ws.stage_dir("matches").join("heading_flips.json");
+    serde_json::from_slice(&std::fs::read(p).ok()?).ok()
+}
