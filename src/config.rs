@@ -8,6 +8,35 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::adjust::model::Method;
+
+/// An entry of `[iso] methods`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IsoMethod {
+    /// Collinearity + POS constraint equations (paper Eq. 1–3).
+    Method1,
+    /// POS and mounting parameters inside the collinearity equations (Eq. 4).
+    Method2,
+    /// AT without POS, then per-image mounting estimates averaged (section 3).
+    TwoStep,
+}
+
+impl IsoMethod {
+    pub fn key(self) -> &'static str {
+        match self {
+            IsoMethod::Method1 => "method1",
+            IsoMethod::Method2 => "method2",
+            IsoMethod::TwoStep => "two_step",
+        }
+    }
+    /// The residual formulation the method's adjustment uses.
+    pub fn formulation(self) -> Method {
+        match self {
+            IsoMethod::Method2 => Method::Method2,
+            IsoMethod::Method1 | IsoMethod::TwoStep => Method::Method1,
+        }
+    }
+}
 use crate::frontend::features::FeatureConfig;
 use crate::frontend::matching::MatchConfig;
 use crate::frontend::pairs::PairConfig;
@@ -95,7 +124,7 @@ impl Default for MountingConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IsoConfig {
-    pub methods: Vec<Method>,
+    pub methods: Vec<IsoMethod>,
     pub estimate_iop: Vec<String>,
     pub max_iterations: usize,
     /// Huber threshold in σ for the first solve; 0 = off.
@@ -103,17 +132,20 @@ pub struct IsoConfig {
     /// Critical value of Baarda's w-test; 0 = no data snooping.
     pub snooping_critical: f64,
     pub max_snooping_rounds: usize,
+    /// Two-step: leave the images at the ends of the strips out of the average.
+    pub two_step_leave_out_strip_ends: bool,
 }
 
 impl Default for IsoConfig {
     fn default() -> Self {
         Self {
-            methods: vec![Method::Method1, Method::Method2],
+            methods: vec![IsoMethod::Method1, IsoMethod::Method2],
             estimate_iop: Vec::new(),
             max_iterations: 50,
             huber_sigma: 3.0,
             snooping_critical: 3.29,
             max_snooping_rounds: 10,
+            two_step_leave_out_strip_ends: true,
         }
     }
 }
@@ -452,7 +484,7 @@ impl Config {
             bad("mounting", "initial mounting parameters must be finite".into());
         }
         if self.iso.methods.is_empty() {
-            bad("iso.methods", "list at least one of \"method1\", \"method2\"".into());
+            bad("iso.methods", "list at least one of \"method1\", \"method2\", \"two_step\"".into());
         }
         let mut seen = BTreeSet::new();
         for m in &self.iso.methods {

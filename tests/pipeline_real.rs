@@ -42,7 +42,8 @@ working_max_dim_px = 1600
 "#,
     )
     .unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_isopipe")).args(["run", "-q", "-c", cfg.to_str().unwrap()]).output().unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_isopipe")).args(["run", "-q", "-c", cfg.to_str().unwrap()]).output().unwrap();
     assert!(out.status.success(), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     let ws = d.path().join("work");
     let read = |p: &str| -> serde_json::Value { serde_json::from_slice(&std::fs::read(ws.join(p)).unwrap()).unwrap() };
@@ -51,7 +52,8 @@ working_max_dim_px = 1600
     let pairs = read("pairs/report.json");
     assert!(pairs["pairs"].as_u64().unwrap() < pairs["exhaustive_pairs"].as_u64().unwrap());
     let matches = read("matches/report.json");
-    let flipped: Vec<&str> = matches["heading_flips"]["flipped"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    let flipped: Vec<&str> =
+        matches["heading_flips"]["flipped"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
     assert_eq!(flipped, ["DJI_0024.JPG", "DJI_0025.JPG"], "the strip-2 frames' heading is 180° off");
     let tracks = read("tracks/report.json");
     assert!(tracks["frames_without_tie_points"].as_array().unwrap().is_empty(), "every frame is tied");

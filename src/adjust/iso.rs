@@ -462,52 +462,45 @@ fn check_determinability(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: 
     let scaled = DMatrix::from_fn(n, n, |i, j| m[(i, j)] * scale[i] * scale[j]);
     let eig = scaled.symmetric_eigen();
     let max = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
-    if std::env::var_os("ISOPIPE_DEBUG_RANK").is_some() {
-        let mut order: Vec<usize> = (0..n).collect();
-        order.sort_by(|a, b| eig.eigenvalues[*a].total_cmp(&eig.eigenvalues[*b]));
-        for &k in order.iter().take(4) {
-            let v = eig.eigenvectors.column(k);
-            let mut comps: Vec<(usize, f64)> = (0..n).map(|i| (i, v[i])).collect();
-            comps.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
-            let names: Vec<String> = comps
-                .iter()
-                .take(6)
-                .map(|(i, c)| {
-                    let (b, cc) = solver.block_of_reduced_column(*i);
-                    format!("{}={c:.2}", prob.param_name(b, cc))
-                })
-                .collect();
-            eprintln!("eigenvalue/max {:.3e}: {}", eig.eigenvalues[k] / max, names.join(" "));
-        }
-    }
     let mut named = HashSet::new();
     for (k, &ev) in eig.eigenvalues.iter().enumerate() {
-        if ev < 1e-10 * max {
-            let v = eig.eigenvectors.column(k);
-            let mut comps: Vec<(usize, f64)> = (0..n).map(|i| (i, v[i].abs())).filter(|(_, a)| *a > 0.2).collect();
-            comps.sort_by(|a, b| b.1.total_cmp(&a.1));
-            let names: Vec<String> = comps
-                .iter()
-                .take(4)
-                .map(|(i, _)| {
-                    let (b, c) = solver.block_of_reduced_column(*i);
-                    prob.param_name(b, c)
-                })
-                .collect();
-            let (b, c) = solver.block_of_reduced_column(comps.first().map(|c| c.0).unwrap_or(0));
-            let msg = format!(
+        if ev >= 1e-10 * max {
+            continue;
+        }
+        let v = eig.eigenvectors.column(k);
+        let mut comps: Vec<(usize, f64)> = (0..n).map(|i| (i, v[i].abs())).collect();
+        comps.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let names: Vec<String> = comps
+            .iter()
+            .take(4)
+            .map(|(i, _)| {
+                let (b, c) = solver.block_of_reduced_column(*i);
+                prob.param_name(b, c)
+            })
+            .collect();
+        let msg = if comps[0].1 < 0.2 {
+            // Spread over many images: a free shift, rotation or scale of the whole block.
+            format!(
+                "the datum is not determined: the whole block can move (shift, rotation or scale of all images, e.g. {}): add control points (full, or horizontal and vertical) or POS observations",
+                names.join(", ")
+            )
+        } else {
+            let (b, c) = solver.block_of_reduced_column(comps[0].0);
+            let others: Vec<&str> =
+                names[1..].iter().zip(&comps[1..]).filter(|(_, c)| c.1 > 0.2).map(|(n, _)| n.as_str()).collect();
+            format!(
                 "{} is not determined{}: {}",
                 names[0],
-                if names.len() > 1 {
-                    format!(" (it trades off against {})", names[1..].join(", "))
-                } else {
+                if others.is_empty() {
                     String::new()
+                } else {
+                    format!(" (it trades off against {})", others.join(", "))
                 },
                 prob.param_hint(b, c)
-            );
-            if named.insert(names[0].clone()) {
-                problems.push(msg);
-            }
+            )
+        };
+        if named.insert(names[0].clone()) {
+            problems.push(msg);
         }
     }
     if !problems.is_empty() {

@@ -4,3 +4,4 @@ pub mod bal;
 pub mod iso;
 pub mod lsq;
 pub mod model;
+pub mod two_step;

@@ -87,7 +87,8 @@ pub struct BlockSpec {
     pub blunder_fraction: f64,
 }
 
-pub const PRESETS: [&str; 5] = ["habib2010", "habib2010_one_direction", "small", "scale1000", "scale5000"];
+pub const PRESETS: [&str; 6] =
+    ["habib2010", "habib2010_control", "habib2010_one_direction", "small", "scale1000", "scale5000"];
 
 /// Rollei P-65 (paper section 4).
 pub fn rollei_p65() -> Camera {
@@ -150,6 +151,16 @@ impl BlockSpec {
             "habib2010" => Some(BlockSpec {
                 lines: vec![ew(0.0, true), ew(185.0, false), ew(370.0, true), ew(555.0, false), ns(true), ns(false)],
                 control: vec![centre_vertical],
+                ..base
+            }),
+            // The same flight over a control field (5 full control points), as the two-step
+            // calibration needs.
+            "habib2010_control" => Some(BlockSpec {
+                lines: vec![ew(0.0, true), ew(185.0, false), ew(370.0, true), ew(555.0, false), ns(true), ns(false)],
+                control: [[0.0, 0.0], [990.0, 0.0], [0.0, 555.0], [990.0, 555.0], [495.0, 277.5]]
+                    .iter()
+                    .map(|&at_m| ControlSpec { role: ControlRole::Full, at_m, sigma_m: 0.05 })
+                    .collect(),
                 ..base
             }),
             // All strips flown in one direction: lever arm and boresight not separable.

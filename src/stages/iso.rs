@@ -102,14 +102,38 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let mut artifacts = BTreeMap::new();
     let mut summary = serde_json::Map::new();
     let mut first: Option<IsoResult> = None;
-    for &method in &ctx.cfg.config.iso.methods {
-        let mut opts = iso_options(&ctx.cfg.config, method);
+    for &iso_method in &ctx.cfg.config.iso.methods {
+        let mut opts = iso_options(&ctx.cfg.config, iso_method.formulation());
         opts.verbose = std::env::var_os("ISOPIPE_VERBOSE").is_some();
-        let r = run_iso(&block, &opts).with_context(|| format!("ISO {}", method.key()))?;
+        let k = iso_method.key();
+        let r = if iso_method == crate::config::IsoMethod::TwoStep {
+            let (r, details) =
+                crate::adjust::two_step::run_two_step(&block, &opts, ctx.cfg.config.iso.two_step_leave_out_strip_ends)
+                    .context("two-step calibration")?;
+            ctx.ws.write_artifact(
+                "iso",
+                "two_step/two_step.json",
+                &serde_json::to_vec_pretty(&details)?,
+                &mut artifacts,
+            )?;
+            let cam = calibrated_camera(&block.camera, &r);
+            let dgt = super::dg::dg_run(
+                "dg_two_step",
+                &block,
+                &cam,
+                r.lever_arm_m,
+                r.boresight_deg,
+                ctx.cfg.config.dg.min_rays,
+            );
+            ctx.ws.write_artifact("iso", "dg_two_step.json", &serde_json::to_vec(&dgt)?, &mut artifacts)?;
+            ctx.ws.write_artifact("iso", "dg_two_step_points.csv", &super::dg::points_csv(&dgt), &mut artifacts)?;
+            r
+        } else {
+            run_iso(&block, &opts).with_context(|| format!("ISO {k}"))?
+        };
         for w in &r.warnings {
-            crate::progress::warn(ctx.quiet, &format!("{}: {w}", method.key()));
+            crate::progress::warn(ctx.quiet, &format!("{k}: {w}"));
         }
-        let k = method.key();
         ctx.ws.write_artifact("iso", &format!("{k}/result.json"), &serde_json::to_vec_pretty(&r)?, &mut artifacts)?;
         ctx.ws.write_artifact("iso", &format!("{k}/eop.csv"), &eop_csv(&r), &mut artifacts)?;
         ctx.ws.write_artifact("iso", &format!("{k}/points.csv"), &points_csv(&r), &mut artifacts)?;
@@ -121,7 +145,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
                 "warnings": r.warnings,
             }),
         );
-        if first.is_none() {
+        if first.is_none() && iso_method != crate::config::IsoMethod::TwoStep {
             first = Some(r);
         }
     }

@@ -216,6 +216,13 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         order.push("dg_calibrated".to_string());
         dg_runs.push(("dg_calibrated".into(), dgc));
     }
+    let dgt_path = ctx.ws.stage_dir("iso").join("dg_two_step.json");
+    if ctx.cfg.config.iso.methods.contains(&crate::config::IsoMethod::TwoStep) && dgt_path.exists() {
+        let dgt: DgRun = serde_json::from_slice(&read(dgt_path)?)?;
+        runs.insert("dg_two_step".to_string(), dg_summary(&dgt, &surveyed));
+        order.push("dg_two_step".to_string());
+        dg_runs.push(("dg_two_step".into(), dgt));
+    }
     let mut iso_runs: Vec<(String, IsoResult)> = Vec::new();
     for m in &ctx.cfg.config.iso.methods {
         let r: IsoResult = serde_json::from_slice(&read(ctx.ws.iso_result_json(m.key()))?)?;
