@@ -208,3 +208,34 @@ fn fixture_is_the_simulation_of_its_preset() {
     ok(&isopipe(&["simulate", "--preset", "habib2010", "--seed", "2", "--out", e.path().to_str().unwrap()]));
     assert_ne!(std::fs::read(e.path().join("pos.csv")).unwrap(), std::fs::read(fixture.join("pos.csv")).unwrap());
 }
+
+#[test]
+fn colmap_export_imports_back_as_tracks() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = simulate_small(d.path());
+    ok(&isopipe(&["run", "-c", cfg.to_str().unwrap(), "--quiet"]));
+    let model = d.path().join("work/report/export/colmap");
+    for f in ["cameras.txt", "images.txt", "points3D.txt"] {
+        assert!(model.join(f).is_file(), "{f}");
+    }
+    assert!(std::fs::read_to_string(d.path().join("work/report/export/points.ply")).unwrap().starts_with("ply"));
+    // The exported tracks as the only observations of a new run (no images, no control).
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let imported = text
+        .replace("observations = [\"observations.csv\"]", &format!("observations = [\"{}\"]", model.display()))
+        .replace("workspace = \"work\"", "workspace = \"work2\"")
+        .replace("control = \"control.csv\"\n", "")
+        .replace("methods = [\"method1\", \"method2\"]", "methods = [\"method2\"]");
+    let cfg2 = d.path().join("imported.toml");
+    std::fs::write(&cfg2, imported).unwrap();
+    // Without the vertical control point the lever arm z is not determined: fix the mounting.
+    let t = std::fs::read_to_string(&cfg2).unwrap().replace("estimate_lever_arm = true", "estimate_lever_arm = false");
+    std::fs::write(&cfg2, t).unwrap();
+    ok(&isopipe(&["run", "-c", cfg2.to_str().unwrap(), "--quiet", "--until", "iso"]));
+    let a: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.path().join("work/ingest/report.json")).unwrap()).unwrap();
+    let b: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.path().join("work2/ingest/report.json")).unwrap()).unwrap();
+    let n_points = |v: &serde_json::Value| v["points"].as_u64().unwrap();
+    assert!(n_points(&b) + 5 >= n_points(&a), "{} imported points vs {}", n_points(&b), n_points(&a));
+}

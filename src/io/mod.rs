@@ -1,6 +1,7 @@
 //! Input and output formats: POS, control and observation CSV files, and the error type that
 //! names the file, line and column of bad input.
 
+pub mod colmap;
 pub mod control;
 pub mod observations;
 pub mod pos;

@@ -123,7 +123,13 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
     };
     let mut observations = Vec::new();
     for p in &c.input.observations {
-        observations.extend(read_observations(&cfg.resolve(p))?);
+        let p = cfg.resolve(p);
+        // A folder is a COLMAP text model: its tracks become observations.
+        if p.is_dir() {
+            observations.extend(crate::io::colmap::read_colmap_tracks(&p)?);
+        } else {
+            observations.extend(read_observations(&p)?);
+        }
     }
     Ok(Inputs { pos, control, observations, frames, camera, metadata_terrain_m, warnings })
 }

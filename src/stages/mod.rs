@@ -86,7 +86,11 @@ impl Ctx<'_> {
                     }
                     for p in &c.input.observations {
                         let p = self.cfg.resolve(p);
-                        d.input_file(&p).with_context(|| format!("reading observation file {}", p.display()))?;
+                        let files =
+                            if p.is_dir() { vec![p.join("images.txt"), p.join("points3D.txt")] } else { vec![p] };
+                        for f in files {
+                            d.input_file(&f).with_context(|| format!("reading observation file {}", f.display()))?;
+                        }
                     }
                 }
                 "features" => {

@@ -295,6 +295,72 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         })
         .collect();
     ctx.ws.write_artifact("report", "residuals.svg", crate::plot::histograms(&hist).as_bytes(), &mut artifacts)?;
+    // Interchange: the oriented block of the first ISO method as a COLMAP text model and PLY.
+    if let Some((name, r)) = iso_runs.iter().find(|(n, _)| n != "iso_two_step") {
+        let colours: BTreeMap<String, [u8; 3]> =
+            std::fs::read_to_string(ctx.ws.stage_dir("tracks").join("colours.csv"))
+                .unwrap_or_default()
+                .lines()
+                .skip(1)
+                .filter_map(|l| {
+                    let f: Vec<&str> = l.split(',').collect();
+                    Some((
+                        f.first()?.to_string(),
+                        [f.get(1)?.parse().ok()?, f.get(2)?.parse().ok()?, f.get(3)?.parse().ok()?],
+                    ))
+                })
+                .collect();
+        let img_index: BTreeMap<&str, usize> =
+            r.images.iter().enumerate().map(|(i, im)| (im.image.as_str(), i)).collect();
+        let images: Vec<crate::io::colmap::ExportImage> = r
+            .images
+            .iter()
+            .map(|im| crate::io::colmap::ExportImage {
+                name: &im.image,
+                center_m: crate::geometry::Vec3::from(im.center_m),
+                cam_to_ground: crate::geometry::rotation_opk(&crate::geometry::Vec3::from(
+                    im.opk_deg.map(f64::to_radians),
+                )),
+            })
+            .collect();
+        let point_index: BTreeMap<&str, usize> =
+            block.points.iter().enumerate().map(|(i, p)| (p.name.as_str(), i)).collect();
+        let per_point = block.observations_per_point();
+        let points: Vec<crate::io::colmap::ExportPoint> = r
+            .points
+            .iter()
+            .filter_map(|p| {
+                let bp = *point_index.get(p.point.as_str())?;
+                let track = per_point[bp]
+                    .iter()
+                    .filter_map(|&k| {
+                        let o = &block.observations[k];
+                        Some((*img_index.get(block.images[o.image].name.as_str())?, o.col_px, o.row_px))
+                    })
+                    .collect();
+                Some(crate::io::colmap::ExportPoint {
+                    position_m: crate::geometry::Vec3::from(p.position_m),
+                    rgb: colours.get(&p.point).copied().unwrap_or([128, 128, 128]),
+                    track,
+                    error_px: 0.0,
+                })
+            })
+            .collect();
+        let cam = super::iso::calibrated_camera(&block.camera, r);
+        let (c, i, p) = crate::io::colmap::colmap_text(&cam, &images, &points);
+        ctx.ws.write_artifact("report", "export/colmap/cameras.txt", c.as_bytes(), &mut artifacts)?;
+        ctx.ws.write_artifact("report", "export/colmap/images.txt", i.as_bytes(), &mut artifacts)?;
+        ctx.ws.write_artifact("report", "export/colmap/points3D.txt", p.as_bytes(), &mut artifacts)?;
+        ctx.ws.write_artifact(
+            "report",
+            "export/points.ply",
+            crate::io::colmap::ply(&points).as_bytes(),
+            &mut artifacts,
+        )?;
+        let eop = super::iso::eop_csv(r);
+        ctx.ws.write_artifact("report", "export/eop_opk.csv", &eop, &mut artifacts)?;
+        let _ = name;
+    }
     let json = serde_json::to_value(&rep)?;
     // `report.json` (stage report) carries the same numbers: the runner adds stage keys to it.
     Ok(StageOutput { artifacts, report: json, skipped: false })
