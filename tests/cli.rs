@@ -239,3 +239,42 @@ fn colmap_export_imports_back_as_tracks() {
     let n_points = |v: &serde_json::Value| v["points"].as_u64().unwrap();
     assert!(n_points(&b) + 5 >= n_points(&a), "{} imported points vs {}", n_points(&b), n_points(&a));
 }
+
+#[test]
+fn a_run_killed_at_any_point_is_completed_by_the_next_run_with_identical_results() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = simulate_small(d.path());
+    let c = cfg.to_str().unwrap();
+    let reference = d.path().join("ref");
+    ok(&isopipe(&["run", "-c", c, "--quiet", "--workspace", reference.to_str().unwrap()]));
+    let tables = [
+        "iso/method1/eop.csv",
+        "iso/method2/points.csv",
+        "dg/dg_nominal_points.csv",
+        "report/check_points.csv",
+        "report/report.md",
+    ];
+    // Kill after a spread of delays (deterministic, covering ingest to report).
+    for (i, delay_ms) in [5u64, 40, 120, 250, 400, 700].iter().enumerate() {
+        let ws = d.path().join(format!("ws{i}"));
+        let mut child = Command::new(env!("CARGO_BIN_EXE_isopipe"))
+            .args(["run", "-c", c, "--quiet", "--workspace", ws.to_str().unwrap()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(*delay_ms));
+        let _ = child.kill(); // SIGKILL: no chance to clean up
+        let _ = child.wait();
+        ok(&isopipe(&["run", "-c", c, "--quiet", "--workspace", ws.to_str().unwrap()]));
+        for t in tables {
+            assert_eq!(
+                std::fs::read(ws.join(t)).unwrap(),
+                std::fs::read(reference.join(t)).unwrap(),
+                "{t} after a kill at {delay_ms} ms"
+            );
+        }
+        let status = ok(&isopipe(&["status", "-c", c, "--workspace", ws.to_str().unwrap()]));
+        assert!(status.lines().all(|l| l.ends_with("fresh")), "{status}");
+    }
+}

@@ -131,7 +131,31 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
             observations.extend(read_observations(&p)?);
         }
     }
+    warnings.extend(height_plausibility(&pos, &control, metadata_terrain_m.or(c.frames.terrain_height_m)));
     Ok(Inputs { pos, control, observations, frames, camera, metadata_terrain_m, warnings })
+}
+
+/// POS heights that do not fit the block: at or below the terrain, or far from the typical
+/// flying height (a wrong height datum or a unit mix-up in one record).
+fn height_plausibility(pos: &PosFile, control: &[ControlPoint], terrain_m: Option<f64>) -> Vec<String> {
+    let terrain = terrain_m.or_else(|| {
+        (!control.is_empty()).then(|| control.iter().map(|c| c.position_m[2]).sum::<f64>() / control.len() as f64)
+    });
+    let Some(terrain) = terrain else { return Vec::new() };
+    let mut h: Vec<f64> = pos.records.iter().map(|r| r.position_m[2] - terrain).collect();
+    h.sort_by(|a, b| a.total_cmp(b));
+    let median = h[h.len() / 2];
+    let mut out = Vec::new();
+    for r in &pos.records {
+        let hr = r.position_m[2] - terrain;
+        if hr <= 0.0 || (median > 0.0 && (hr < 0.3 * median || hr > 3.0 * median)) {
+            out.push(format!(
+                "POS record `{}` (line {}): height {:.1} m above the mean terrain ({terrain:.1} m) while the block's median is {median:.1} m",
+                r.image, r.line, hr
+            ));
+        }
+    }
+    out
 }
 
 /// Assembles the block from inputs plus extra observations (automatic tie points).
