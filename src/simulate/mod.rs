@@ -3,6 +3,7 @@
 //! POS, control and observation CSVs, a ready-to-run `pipeline.toml` and `truth.json`.
 
 pub mod plan;
+pub mod render;
 pub mod spec;
 
 use std::path::Path;
@@ -263,6 +264,9 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
     Simulated { spec: spec.clone(), truth, pos_rows, control_rows, obs_rows }
 }
 
+/// The observation file of a rendered block: control and check point measurements only.
+pub const CONTROL_OBSERVATIONS_CSV: &str = "control_observations.csv";
+
 fn csv_bytes(header: &[&str], rows: impl Iterator<Item = Vec<String>>) -> Vec<u8> {
     let mut w = csv::Writer::from_writer(Vec::new());
     w.write_record(header).expect("in-memory CSV");
@@ -327,6 +331,21 @@ impl Simulated {
 
     /// Writes pos.csv, control.csv, observations.csv, pipeline.toml and truth.json to `dir`.
     pub fn write(&self, dir: &Path) -> std::io::Result<()> {
+        self.write_with_frames(dir, None)
+    }
+
+    /// The observations of control and check points only: what an operator measures on the
+    /// targets in a real workflow (tie points come from the image front end).
+    pub fn control_observation_rows(&self) -> impl Iterator<Item = &(String, String, f64, f64)> {
+        let control: std::collections::HashSet<&str> = self.control_rows.iter().map(|r| r.0.as_str()).collect();
+        self.obs_rows.iter().filter(move |o| control.contains(o.1.as_str()))
+    }
+
+    /// As [`Simulated::write`]; with `frames = Some(folder)` (rendered frames in `dir/folder`)
+    /// the block is written as a real workflow has it: control_observations.csv holds only the
+    /// control and check point measurements (instead of observations.csv with all of them) and
+    /// pipeline.toml reads the frames.
+    pub fn write_with_frames(&self, dir: &Path, frames: Option<&str>) -> std::io::Result<()> {
         use crate::io::write_atomic;
         std::fs::create_dir_all(dir)?;
         write_atomic(
@@ -354,29 +373,39 @@ impl Simulated {
                 }),
             ),
         )?;
-        write_atomic(
-            &dir.join("observations.csv"),
-            &csv_bytes(
-                &["image", "point", "x_px", "y_px"],
-                self.obs_rows
-                    .iter()
-                    .map(|(i, p, c, r)| vec![i.clone(), p.clone(), format!("{c:.4}"), format!("{r:.4}")]),
-            ),
-        )?;
-        write_atomic(&dir.join("pipeline.toml"), self.pipeline_toml().as_bytes())?;
+        let obs_row = |(i, p, c, r): &(String, String, f64, f64)| {
+            vec![i.clone(), p.clone(), format!("{c:.4}"), format!("{r:.4}")]
+        };
+        let obs_header = ["image", "point", "x_px", "y_px"];
+        match frames {
+            None => {
+                write_atomic(&dir.join("observations.csv"), &csv_bytes(&obs_header, self.obs_rows.iter().map(obs_row)))?
+            }
+            Some(_) => write_atomic(
+                &dir.join(CONTROL_OBSERVATIONS_CSV),
+                &csv_bytes(&obs_header, self.control_observation_rows().map(obs_row)),
+            )?,
+        }
+        write_atomic(&dir.join("pipeline.toml"), self.pipeline_toml_with_frames(frames).as_bytes())?;
         let json = serde_json::to_vec_pretty(&self.truth).map_err(std::io::Error::other)?;
         write_atomic(&dir.join("truth.json"), &json)
     }
 
     /// A ready-to-run pipeline.toml for the simulated files.
     pub fn pipeline_toml(&self) -> String {
+        self.pipeline_toml_with_frames(None)
+    }
+
+    /// pipeline.toml for the files of [`Simulated::write_with_frames`].
+    pub fn pipeline_toml_with_frames(&self, frames: Option<&str>) -> String {
         let s = &self.spec;
         let c = &s.camera;
         let mut cfg = crate::config::Config::default();
-        cfg.input.images = None;
+        cfg.input.images = frames.map(str::to_string);
         cfg.input.pos = "pos.csv".into();
         cfg.input.control = Some("control.csv".into());
-        cfg.input.observations = vec!["observations.csv".into()];
+        cfg.input.observations =
+            vec![if frames.is_some() { CONTROL_OBSERVATIONS_CSV } else { "observations.csv" }.into()];
         cfg.input.workspace = "work".into();
         cfg.camera = Some(c.clone());
         cfg.sigma.image_px = s.image_noise_px.max(0.01);

@@ -87,7 +87,8 @@ pub struct BlockSpec {
     pub blunder_fraction: f64,
 }
 
-pub const PRESETS: [&str; 5] = ["habib2010", "habib2010_one_direction", "small", "scale1000", "scale5000"];
+pub const PRESETS: [&str; 6] =
+    ["habib2010", "habib2010_one_direction", "small", "scale1000", "scale5000", "rendered_small"];
 
 /// Rollei P-65 (paper section 4).
 pub fn rollei_p65() -> Camera {
@@ -165,6 +166,27 @@ impl BlockSpec {
                 control: vec![ControlSpec { role: ControlRole::Vertical, at_m: [495.0, 90.0], sigma_m: 0.1 }],
                 check_points: 30,
                 tie_spacing_m: 60.0,
+                ..base
+            }),
+            // A block small enough to render into a repository fixture (`--render`): two
+            // opposite strips of 4 exposures at 550 m and a cross strip of 3 at 1200 m (11
+            // frames, 60% forward overlap), mild lens distortion, two full and one vertical
+            // control point and 10 check points (all signalised in the rendered frames).
+            "rendered_small" => Some(BlockSpec {
+                camera: Camera { k1: -5.0e-6, p1: 2.0e-6, ..rollei_p65() },
+                lines: vec![
+                    LineSpec { start_m: [0.0, 0.0], end_m: [594.0, 0.0], height_m: 550.0, spacing_m: None },
+                    LineSpec { start_m: [594.0, 185.0], end_m: [0.0, 185.0], height_m: 550.0, spacing_m: None },
+                    LineSpec { start_m: [297.0, -339.0], end_m: [297.0, 523.0], height_m: 1200.0, spacing_m: None },
+                ],
+                control: vec![
+                    ControlSpec { role: ControlRole::Full, at_m: [60.0, 20.0], sigma_m: 0.05 },
+                    ControlSpec { role: ControlRole::Full, at_m: [534.0, 165.0], sigma_m: 0.05 },
+                    ControlSpec { role: ControlRole::Vertical, at_m: [297.0, 92.5], sigma_m: 0.05 },
+                ],
+                check_points: 10,
+                tie_spacing_m: 40.0,
+                image_noise_px: 0.3,
                 ..base
             }),
             "scale1000" | "scale5000" => {
