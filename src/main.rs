@@ -69,7 +69,8 @@ enum Command {
     },
     /// Simulate a block with ground truth: CSVs, a ready-to-run pipeline.toml and truth.json.
     Simulate {
-        /// A built-in block: habib2010, habib2010_one_direction, small, scale1000, scale5000.
+        /// A built-in block: habib2010, habib2010_one_direction, small, scale1000, scale5000,
+        /// rendered_small.
         #[arg(long, conflicts_with = "block")]
         preset: Option<String>,
         /// A block definition TOML (the format of `--print-block`).
@@ -86,6 +87,26 @@ enum Command {
         /// Print the block definition TOML (of the preset) and exit.
         #[arg(long)]
         print_block: bool,
+        /// Render the frames into OUT/frames (ray-cast terrain, textured, with signalised
+        /// targets on control and check points); pipeline.toml then reads the frames and only
+        /// the control/check point measurements (control_observations.csv).
+        #[arg(long)]
+        render: bool,
+        /// Camera resolution divisor K for --render: frames of width/K × height/K pixels.
+        #[arg(long, default_value_t = 1, requires = "render")]
+        scale: u32,
+        /// Frame format for --render: jpeg, png or tiff.
+        #[arg(long, default_value = "jpeg", requires = "render")]
+        format: String,
+        /// JPEG quality for --render (1–100).
+        #[arg(long, default_value_t = 92, requires = "render")]
+        jpeg_quality: u8,
+        /// Sub-pixel rays per pixel along each axis for --render.
+        #[arg(long, default_value_t = 3, requires = "render")]
+        supersampling: u32,
+        /// A photo to mirror over the ground as texture for --render (default: procedural).
+        #[arg(long, requires = "render")]
+        texture: Option<PathBuf>,
     },
 }
 
@@ -133,7 +154,20 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Compare { a, b, tolerance, tolerance_arcsec } => compare(&a, &b, tolerance, tolerance_arcsec),
-        Command::Simulate { preset, block, out, seed, plan, print_block } => {
+        Command::Simulate {
+            preset,
+            block,
+            out,
+            seed,
+            plan,
+            print_block,
+            render,
+            scale,
+            format,
+            jpeg_quality,
+            supersampling,
+            texture,
+        } => {
             let mut spec = match (&preset, &block) {
                 (Some(p), _) => BlockSpec::preset(p).with_context(|| {
                     format!("unknown preset `{p}`: expected one of {}", isopipe::simulate::spec::PRESETS.join(", "))
@@ -162,6 +196,44 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             let out = out.context("give --out DIR")?;
             guard_output(&out)?;
+            if render {
+                use isopipe::simulate::render::{self, FrameFormat, RenderOptions, TextureSource};
+                let opts = RenderOptions {
+                    scale,
+                    format: FrameFormat::parse(&format)
+                        .with_context(|| format!("unknown --format `{format}`: expected jpeg, png or tiff"))?,
+                    jpeg_quality,
+                    supersampling,
+                    texture: match texture {
+                        Some(path) => TextureSource::Image { path, metres_per_px: None },
+                        None => TextureSource::Procedural,
+                    },
+                    ..RenderOptions::default()
+                };
+                let spec = render::rendered_spec(&spec, &opts)?;
+                let sim = simulate(&spec);
+                let n = sim.truth.images.len();
+                let quiet = cli.quiet;
+                let summary = render::write_rendered_block(&sim, &opts, &out, |i, p| {
+                    if !quiet {
+                        eprintln!("rendered {}/{n}: {}", i + 1, p.display());
+                    }
+                })
+                .with_context(|| format!("rendering into {}", out.display()))?;
+                println!(
+                    "simulated `{}`: {} frames of {}×{} px ({:.1} MB, {:.1} s), {} control/check points → {}",
+                    spec.name,
+                    summary.frames,
+                    summary.width_px,
+                    summary.height_px,
+                    summary.bytes as f64 / 1e6,
+                    summary.seconds,
+                    sim.control_rows.len(),
+                    out.display()
+                );
+                println!("run it: isopipe run -c {}", out.join("pipeline.toml").display());
+                return Ok(ExitCode::SUCCESS);
+            }
             let sim = simulate(&spec);
             sim.write(&out).with_context(|| format!("writing {}", out.display()))?;
             println!(
