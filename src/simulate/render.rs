@@ -800,6 +800,35 @@ mod tests {
     }
 
     #[test]
+    fn render_photo_texture_is_mirrored_and_sampled() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("checker.png");
+        let img = GrayImage::from_fn(32, 32, |c, r| image::Luma([if (c / 8 + r / 8) % 2 == 0 { 0 } else { 255 }]));
+        img.save(&path).unwrap();
+        let photo = Photo::load(&path, 5.0).unwrap();
+        assert!(photo.levels.len() >= 2 && photo.levels[1].0 == 16);
+        // Mirrored at the tile edges: continuous across x = 0 and x = 160 m.
+        for (x, y) in [(0.0, -12.0), (160.0, -37.0)] {
+            let (a, b) = (photo.albedo(x - 1e-6, y, 1.0), photo.albedo(x + 1e-6, y, 1.0));
+            assert!((a - b).abs() < 1e-4, "{x}: {a} {b}");
+        }
+        // Texel centres give the pixel values (row 0 is the northern edge, y = 0).
+        assert!((photo.albedo(2.5, -2.5, 1.0) - 0.04).abs() < 1e-9);
+        assert!((photo.albedo(42.5, -2.5, 1.0) - 0.96).abs() < 1e-9);
+        // A rendered frame shows the 40 m squares: mostly black or white pixels.
+        let (sim, opts) = tiny(40);
+        let opts = RenderOptions { texture: TextureSource::Image { path, metres_per_px: Some(5.0) }, ..opts };
+        let f = Renderer::new(&sim, &opts).unwrap().render(0);
+        let extreme = f.pixels.as_raw().iter().filter(|&&v| v < 40 || v > 215).count();
+        assert!(extreme as f64 > 0.7 * f.pixels.len() as f64, "{extreme} of {}", f.pixels.len());
+        let missing = RenderOptions {
+            texture: TextureSource::Image { path: dir.path().join("no.png"), metres_per_px: None },
+            ..opts
+        };
+        assert!(Renderer::new(&sim, &missing).is_err());
+    }
+
+    #[test]
     fn render_texture_is_band_limited_and_busy() {
         let p = Procedural::new(1);
         // Fine octaves average out: samples with a coarse cut-off vary less than fine ones.
