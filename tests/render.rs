@@ -128,7 +128,21 @@ fn fixture_equals_a_fresh_render() {
     for i in [0, 5, r.len() - 1] {
         let bytes = r.encode(&r.render(i)).unwrap();
         let name = r.file_name(i);
-        assert!(bytes == std::fs::read(dir.join("frames").join(&name)).unwrap(), "{name} differs from a fresh render");
+        let stored = std::fs::read(dir.join("frames").join(&name)).unwrap();
+        if bytes != stored {
+            let (a, b) = (
+                image::load_from_memory(&bytes).unwrap().to_luma8(),
+                image::load_from_memory(&stored).unwrap().to_luma8(),
+            );
+            let diff: Vec<i32> =
+                a.as_raw().iter().zip(b.as_raw()).map(|(x, y)| *x as i32 - *y as i32).filter(|d| *d != 0).collect();
+            panic!(
+                "{name} differs from a fresh render: {} of {} decoded pixels differ, by up to {}",
+                diff.len(),
+                a.len(),
+                diff.iter().map(|d| d.abs()).max().unwrap_or(0)
+            );
+        }
     }
 }
 
@@ -239,11 +253,17 @@ fn write_rendered_block_writes_tables_frames_and_render_json() {
     let opts = RenderOptions { scale: 48, format: FrameFormat::Tiff, ..Default::default() };
     let sim = simulate(&rendered_spec(&BlockSpec::preset("rendered_small").unwrap(), &opts).unwrap());
     let d = tempfile::tempdir().unwrap();
+    // A frame of an earlier render in another format goes.
+    std::fs::create_dir_all(d.path().join("frames")).unwrap();
+    std::fs::write(d.path().join("frames/img0001.png"), b"old").unwrap();
+    std::fs::write(d.path().join("frames/notes.txt"), b"kept").unwrap();
     let mut n = 0;
     let s = write_rendered_block(&sim, &opts, d.path(), |_, _| n += 1).unwrap();
     assert_eq!((s.frames, n), (11, 11));
     let frames = list_frames(&d.path().join("frames")).unwrap();
+    assert_eq!(frames.len(), 11);
     assert!(frames.iter().all(|f| f.extension().unwrap() == "tif"));
+    assert!(d.path().join("frames/notes.txt").exists());
     let img = image::open(&frames[3]).unwrap().to_luma8();
     assert_eq!(img.dimensions(), (sim.truth.camera.width_px, sim.truth.camera.height_px));
     assert!(d.path().join("render.json").exists() && d.path().join("truth.json").exists());

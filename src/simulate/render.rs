@@ -675,6 +675,16 @@ impl Renderer {
     pub fn write_frames(&self, dir: &Path, mut on_frame: impl FnMut(usize, &Path)) -> Result<RenderSummary> {
         let start = std::time::Instant::now();
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        // A frame of an earlier render in another format would be a second frame of the same
+        // POS image.
+        for name in &self.names {
+            for ext in crate::frontend::ingest::FRAME_EXTENSIONS {
+                let stale = dir.join(format!("{name}.{ext}"));
+                if ext != self.opts.format.extension() && stale.is_file() {
+                    std::fs::remove_file(&stale).with_context(|| format!("removing {}", stale.display()))?;
+                }
+            }
+        }
         let mut bytes = 0u64;
         for i in 0..self.len() {
             let frame = self.render(i);
@@ -819,7 +829,7 @@ mod tests {
         let (sim, opts) = tiny(40);
         let opts = RenderOptions { texture: TextureSource::Image { path, metres_per_px: Some(5.0) }, ..opts };
         let f = Renderer::new(&sim, &opts).unwrap().render(0);
-        let extreme = f.pixels.as_raw().iter().filter(|&&v| v < 40 || v > 215).count();
+        let extreme = f.pixels.as_raw().iter().filter(|&&v| !(40..=215).contains(&v)).count();
         assert!(extreme as f64 > 0.7 * f.pixels.len() as f64, "{extreme} of {}", f.pixels.len());
         let missing = RenderOptions {
             texture: TextureSource::Image { path: dir.path().join("no.png"), metres_per_px: None },
