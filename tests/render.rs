@@ -268,3 +268,27 @@ fn write_rendered_block_writes_tables_frames_and_render_json() {
     assert_eq!(img.dimensions(), (sim.truth.camera.width_px, sim.truth.camera.height_px));
     assert!(d.path().join("render.json").exists() && d.path().join("truth.json").exists());
 }
+
+/// The same check on frames textured with a real photo (brighton_beach, BSD-2): slow, run with
+/// `cargo test --test render photo -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn front_end_ties_photo_textured_frames_within_a_pixel() {
+    let photo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/brighton_beach/images/DJI_0018.JPG");
+    if !photo.is_file() {
+        eprintln!("note: {} not found, skipping", photo.display());
+        return;
+    }
+    let opts = RenderOptions {
+        scale: FIXTURE_SCALE,
+        texture: isopipe::simulate::render::TextureSource::Image { path: photo, metres_per_px: None },
+        ..RenderOptions::default()
+    };
+    let sim = simulate(&rendered_spec(&BlockSpec::preset("rendered_small").unwrap(), &opts).unwrap());
+    let d = tempfile::tempdir().unwrap();
+    write_rendered_block(&sim, &opts, d.path(), |_, _| ()).unwrap();
+    let (n_tracks, n_obs, share, off) = front_end_accuracy(&d.path().join("frames"), &sim, &opts);
+    assert!(n_obs > 1000, "{n_obs}");
+    assert!(share >= 0.99, "{share}");
+    assert!((off as f64) < 0.01 * n_tracks as f64, "{off} of {n_tracks}");
+}
