@@ -1,0 +1,99 @@
+//! The whole pipeline on the rendered fixture block (frames with truth): image stages, ISO
+//! recovering the mounting parameters, and a re-run after one key changes that redoes only the
+//! stages downstream of it (asserted through the run summary and the manifests).
+
+use std::path::Path;
+use std::process::Command;
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            if e.file_name() != "work" {
+                copy_dir(&e.path(), &dst);
+            }
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}
+
+fn run(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_isopipe")).args(args).output().unwrap();
+    assert!(out.status.success(), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).to_string()
+}
+
+fn action(stdout: &str, stage: &str) -> String {
+    stdout
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some(stage))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .unwrap_or("")
+        .to_string()
+}
+
+#[test]
+fn rendered_block_end_to_end_and_incremental() {
+    let d = tempfile::tempdir().unwrap();
+    copy_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/rendered_small"), d.path());
+    let cfg = d.path().join("pipeline.toml");
+    let c = cfg.to_str().unwrap();
+    let first = run(&["run", "-q", "-c", c]);
+    for s in ["ingest", "features", "pairs", "matches", "tracks", "dg", "iso", "report"] {
+        assert_eq!(action(&first, s), "ran", "{s}\n{first}");
+    }
+    let ws = d.path().join("work");
+    let json = |p: &str| -> serde_json::Value { serde_json::from_slice(&std::fs::read(ws.join(p)).unwrap()).unwrap() };
+    let truth: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.path().join("truth.json")).unwrap()).unwrap();
+    let tracks = json("tracks/report.json");
+    assert!(tracks["frames_without_tie_points"].as_array().unwrap().is_empty());
+    let rep = json("report/report.json");
+    for run_name in ["iso_method1", "iso_method2"] {
+        let r = &rep["runs"][run_name];
+        for a in 0..3 {
+            let est = r["lever_arm_m"][a].as_f64().unwrap();
+            let sig = r["lever_arm_sigma_m"][a].as_f64().unwrap();
+            let t = truth["lever_arm_m"][a].as_f64().unwrap();
+            assert!((est - t).abs() < 3.0 * sig, "{run_name} lever arm[{a}] {est} ± {sig} vs {t}");
+            let est = r["boresight_deg"][a].as_f64().unwrap();
+            let sig = r["boresight_sigma_arcsec"][a].as_f64().unwrap();
+            let t = truth["boresight_deg"][a].as_f64().unwrap();
+            assert!(((est - t) * 3600.0).abs() < 3.0 * sig, "{run_name} boresight[{a}] {est} ± {sig}\" vs {t}");
+        }
+    }
+    // DG with the calibrated mounting is far better than with the nominal one.
+    let rmse = |n: &str| -> f64 {
+        rep["runs"][n]["check_rmse_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap().powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    assert!(rmse("dg_calibrated") < 0.2 * rmse("dg_nominal"));
+    // One key of the tracks stage: tracks and everything after it rerun, the rest is fresh.
+    let manifest_fp = |s: &str| json(&format!("{s}/manifest.json"))["fingerprint"].as_str().unwrap().to_string();
+    let before: Vec<String> = ["features", "pairs", "matches"].iter().map(|s| manifest_fp(s)).collect();
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let changed = if text.contains("min_track_length = 2") {
+        text.replace("min_track_length = 2", "min_track_length = 3")
+    } else {
+        format!("{text}\n[tracks]\nmin_track_length = 3\n")
+    };
+    std::fs::write(&cfg, changed).unwrap();
+    let second = run(&["run", "-q", "-c", c]);
+    for s in ["ingest", "features", "pairs", "matches"] {
+        assert_eq!(action(&second, s), "fresh", "{s}\n{second}");
+    }
+    for s in ["tracks", "dg", "iso", "report"] {
+        assert_eq!(action(&second, s), "ran", "{s}\n{second}");
+    }
+    let after: Vec<String> = ["features", "pairs", "matches"].iter().map(|s| manifest_fp(s)).collect();
+    assert_eq!(before, after, "upstream manifests untouched");
+    assert_eq!(json("tracks/report.json")["track_length_histogram"].get("2"), None, "no 2-ray tracks any more");
+}
