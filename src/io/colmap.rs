@@ -247,7 +247,8 @@ mod tests {
         let pc = q * x + Vec3::new(head[4], head[5], head[6]);
         assert!(pc[2] > 0.0, "in front of a COLMAP camera");
         let (u, v) = (1000.0 * pc[0] / pc[2] + 500.0, 1000.0 * pc[1] / pc[2] + 400.0);
-        assert!((u - track[0].1).abs() < 1e-6 && (v - track[0].2).abs() < 1e-6, "{u} {v} vs {:?}", track[0]);
+        // Translations are written with 6 decimals: a few 1e-6 px of rounding.
+        assert!((u - track[0].1).abs() < 1e-4 && (v - track[0].2).abs() < 1e-4, "{u} {v} vs {:?}", track[0]);
         assert!(cams.contains("FULL_OPENCV 1000 800"));
         let d = tempfile::tempdir().unwrap();
         std::fs::write(d.path().join("images.txt"), &images).unwrap();
