@@ -8,6 +8,39 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::adjust::model::Method;
+
+/// An entry of `[iso] methods`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IsoMethod {
+    /// Collinearity + POS constraint equations (paper Eq. 1–3).
+    Method1,
+    /// POS and mounting parameters inside the collinearity equations (Eq. 4).
+    Method2,
+    /// AT without POS, then per-image mounting estimates averaged (section 3).
+    TwoStep,
+}
+
+impl IsoMethod {
+    pub fn key(self) -> &'static str {
+        match self {
+            IsoMethod::Method1 => "method1",
+            IsoMethod::Method2 => "method2",
+            IsoMethod::TwoStep => "two_step",
+        }
+    }
+    /// The residual formulation the method's adjustment uses.
+    pub fn formulation(self) -> Method {
+        match self {
+            IsoMethod::Method2 => Method::Method2,
+            IsoMethod::Method1 | IsoMethod::TwoStep => Method::Method1,
+        }
+    }
+}
+use crate::frontend::features::FeatureConfig;
+use crate::frontend::matching::MatchConfig;
+use crate::frontend::pairs::PairConfig;
+use crate::frontend::tracks::TrackConfig;
 use crate::geometry::{Camera, IOP_NAMES};
 use crate::io::pos::{PosFormat, POS_COLUMNS};
 
@@ -91,7 +124,7 @@ impl Default for MountingConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IsoConfig {
-    pub methods: Vec<Method>,
+    pub methods: Vec<IsoMethod>,
     pub estimate_iop: Vec<String>,
     pub max_iterations: usize,
     /// Huber threshold in σ for the first solve; 0 = off.
@@ -99,17 +132,20 @@ pub struct IsoConfig {
     /// Critical value of Baarda's w-test; 0 = no data snooping.
     pub snooping_critical: f64,
     pub max_snooping_rounds: usize,
+    /// Two-step: leave the images at the ends of the strips out of the average.
+    pub two_step_leave_out_strip_ends: bool,
 }
 
 impl Default for IsoConfig {
     fn default() -> Self {
         Self {
-            methods: vec![Method::Method1, Method::Method2],
+            methods: vec![IsoMethod::Method1, IsoMethod::Method2],
             estimate_iop: Vec::new(),
             max_iterations: 50,
             huber_sigma: 3.0,
             snooping_critical: 3.29,
             max_snooping_rounds: 10,
+            two_step_leave_out_strip_ends: true,
         }
     }
 }
@@ -123,6 +159,56 @@ pub struct DgConfig {
 impl Default for DgConfig {
     fn default() -> Self {
         Self { min_rays: 2 }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OnUnreadable {
+    /// Skip the frame with a warning in the stage report.
+    Skip,
+    /// Stop the run.
+    Fail,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AttitudeSourceConfig {
+    Gimbal,
+    Flight,
+}
+
+/// How frames are found, named and read (the `[frames]` table).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FramesConfig {
+    /// Templates matching a frame file to its POS `image`: `{stem}`, `{name}`.
+    pub name_patterns: Vec<String>,
+    pub case_sensitive: bool,
+    pub on_unreadable: OnUnreadable,
+    /// With `[input] pos = "exif"`: the attitude the POS records take from XMP.
+    pub attitude_source: AttitudeSourceConfig,
+    /// Mean terrain height (m) for footprints and guided matching; absent: from the frames'
+    /// metadata, else the mean of the control points, else 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub terrain_height_m: Option<f64>,
+    /// Terrain range around that height searched by guided matching (m below, m above).
+    pub height_range_m: [f64; 2],
+    /// Turn the POS heading of frames whose image content shows it 180° off.
+    pub fix_heading_flips: bool,
+}
+
+impl Default for FramesConfig {
+    fn default() -> Self {
+        Self {
+            name_patterns: vec!["{stem}".into(), "{name}".into()],
+            case_sensitive: true,
+            on_unreadable: OnUnreadable::Skip,
+            attitude_source: AttitudeSourceConfig::Gimbal,
+            terrain_height_m: None,
+            height_range_m: [-20.0, 30.0],
+            fix_heading_flips: true,
+        }
     }
 }
 
@@ -144,6 +230,16 @@ pub struct Config {
     pub iso: IsoConfig,
     #[serde(default)]
     pub dg: DgConfig,
+    #[serde(default)]
+    pub frames: FramesConfig,
+    #[serde(default)]
+    pub features: FeatureConfig,
+    #[serde(default)]
+    pub pairs: PairConfig,
+    #[serde(default)]
+    pub matching: MatchConfig,
+    #[serde(default)]
+    pub tracks: TrackConfig,
 }
 
 /// A violation of the configuration rules.
@@ -207,6 +303,8 @@ fn known_keys() -> BTreeSet<String> {
     full.input.control = Some(String::new());
     full.mounting.lever_arm_sigma_m = Some([1.0; 3]);
     full.mounting.boresight_sigma_arcsec = Some([1.0; 3]);
+    full.frames.terrain_height_m = Some(0.0);
+    full.tracks.sigma_px = Some(1.0);
     let v = toml::Value::try_from(&full).expect("config serialises");
     let mut keys = BTreeSet::new();
     fn walk(prefix: &str, v: &toml::Value, keys: &mut BTreeSet<String>) {
@@ -299,6 +397,11 @@ impl Config {
         section!("mounting", mounting, MountingConfig);
         section!("iso", iso, IsoConfig);
         section!("dg", dg, DgConfig);
+        section!("frames", frames, FramesConfig);
+        section!("features", features, FeatureConfig);
+        section!("pairs", pairs, PairConfig);
+        section!("matching", matching, MatchConfig);
+        section!("tracks", tracks, TrackConfig);
         if let Some(v) = table.get("camera") {
             match Camera::deserialize(v.clone()) {
                 Ok(c) => cfg.camera = Some(c),
@@ -381,7 +484,7 @@ impl Config {
             bad("mounting", "initial mounting parameters must be finite".into());
         }
         if self.iso.methods.is_empty() {
-            bad("iso.methods", "list at least one of \"method1\", \"method2\"".into());
+            bad("iso.methods", "list at least one of \"method1\", \"method2\", \"two_step\"".into());
         }
         let mut seen = BTreeSet::new();
         for m in &self.iso.methods {
@@ -411,6 +514,38 @@ impl Config {
         }
         if self.input.workspace.trim().is_empty() {
             bad("input.workspace", "must name a folder".into());
+        }
+        if let Err(e) = self.features.validate() {
+            bad("features", e.to_string());
+        }
+        if let Err(e) = self.matching.validate() {
+            bad("matching", e.to_string());
+        }
+        if !(self.pairs.min_overlap > 0.0 && self.pairs.min_overlap < 1.0) {
+            bad("pairs.min_overlap", format!("must be in (0, 1), found {}", self.pairs.min_overlap));
+        }
+        if self.tracks.min_track_length < 2 {
+            bad(
+                "tracks.min_track_length",
+                format!("a track needs at least 2 images, found {}", self.tracks.min_track_length),
+            );
+        }
+        if let Some(s) = self.tracks.sigma_px {
+            if !positive(s) {
+                bad("tracks.sigma_px", format!("a standard deviation must be > 0, found {s}"));
+            }
+        }
+        let [lo, hi] = self.frames.height_range_m;
+        if !(lo.is_finite() && hi.is_finite() && lo <= 0.0 && hi >= 0.0 && hi > lo) {
+            bad("frames.height_range_m", format!("expected [below ≤ 0, above ≥ 0], found [{lo}, {hi}]"));
+        }
+        if self.frames.name_patterns.is_empty()
+            || self.frames.name_patterns.iter().any(|p| !p.contains("{stem}") && !p.contains("{name}"))
+        {
+            bad(
+                "frames.name_patterns",
+                format!("each pattern needs {{stem}} or {{name}}, found {:?}", self.frames.name_patterns),
+            );
         }
         for k in self.pos_format.columns.keys() {
             if !POS_COLUMNS.contains(&k.as_str()) && !["sx", "sy", "sz"].contains(&k.as_str()) {

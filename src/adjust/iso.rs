@@ -245,6 +245,19 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 warnings.push(format!("{} (round {round}): {}", prob.opts.method.key(), summary.termination));
             }
         }
+        // Points that drifted to a degenerate geometry (rays almost parallel, or behind a
+        // camera) carry no information and make the normal matrix singular: drop, re-solve.
+        let weak = weak_points(&prob, &xx, opts.min_intersection_deg);
+        if !weak.is_empty() && round < opts.max_snooping_rounds + 5 {
+            warnings.push(format!("round {round}: {} point(s) left out after adjustment (rays meet at < {}° or a camera sees them behind it)", weak.len(), opts.min_intersection_deg));
+            let keep: Vec<bool> = (0..work.points.len()).map(|p| !weak.contains(&p)).collect();
+            let prev_points: Vec<Vec3> = prob.point_block.iter().map(|&b| xx.vec3(b)).collect();
+            initial = (0..work.points.len()).filter(|&p| keep[p]).map(|p| prev_points[p]).collect();
+            x = Some(xx.clone());
+            work = filter_points(&work, &keep);
+            round += 1;
+            continue;
+        }
         let lin = solver.linearize(&xx, None).map_err(|e| map_solve_error(&prob, e))?;
         // Baarda data snooping on image observations.
         let crit = match opts.snooping_critical {
@@ -323,6 +336,35 @@ fn carry_params(prob: &IsoProblem, prev: &Params, points_m: &[Vec3]) -> Params {
         x.values[..end].copy_from_slice(&prev.values[..end]);
     }
     x
+}
+
+/// Tie points (not control) whose rays at `x` meet at less than `min_deg`, or that lie
+/// behind one of their cameras.
+fn weak_points(prob: &IsoProblem, x: &Params, min_deg: f64) -> HashSet<usize> {
+    let block = prob.block;
+    let cos_min = min_deg.to_radians().cos();
+    let per_point = block.observations_per_point();
+    let mut out = HashSet::new();
+    for (p, obs) in per_point.iter().enumerate() {
+        if block.points[p].is_control() {
+            continue;
+        }
+        let xg = x.vec3(prob.point_block[p]);
+        let mut dirs = Vec::with_capacity(obs.len());
+        let mut behind = false;
+        for &k in obs {
+            let b = prob.image_block[block.observations[k].image].expect("observed image");
+            let (c, r) = prob.camera_pose(b, x);
+            let v = xg - c;
+            behind |= (r.transpose() * v)[2] >= 0.0;
+            dirs.push(v.normalize());
+        }
+        let strong = dirs.iter().enumerate().any(|(a, ua)| dirs[a + 1..].iter().any(|ub| ua.dot(ub) < cos_min));
+        if behind || !strong || !xg.iter().all(|v| v.is_finite()) {
+            out.insert(p);
+        }
+    }
+    out
 }
 
 fn filter_points(block: &Block, keep: &[bool]) -> Block {
@@ -420,52 +462,45 @@ fn check_determinability(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: 
     let scaled = DMatrix::from_fn(n, n, |i, j| m[(i, j)] * scale[i] * scale[j]);
     let eig = scaled.symmetric_eigen();
     let max = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
-    if std::env::var_os("ISOPIPE_DEBUG_RANK").is_some() {
-        let mut order: Vec<usize> = (0..n).collect();
-        order.sort_by(|a, b| eig.eigenvalues[*a].total_cmp(&eig.eigenvalues[*b]));
-        for &k in order.iter().take(4) {
-            let v = eig.eigenvectors.column(k);
-            let mut comps: Vec<(usize, f64)> = (0..n).map(|i| (i, v[i])).collect();
-            comps.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
-            let names: Vec<String> = comps
-                .iter()
-                .take(6)
-                .map(|(i, c)| {
-                    let (b, cc) = solver.block_of_reduced_column(*i);
-                    format!("{}={c:.2}", prob.param_name(b, cc))
-                })
-                .collect();
-            eprintln!("eigenvalue/max {:.3e}: {}", eig.eigenvalues[k] / max, names.join(" "));
-        }
-    }
     let mut named = HashSet::new();
     for (k, &ev) in eig.eigenvalues.iter().enumerate() {
-        if ev < 1e-10 * max {
-            let v = eig.eigenvectors.column(k);
-            let mut comps: Vec<(usize, f64)> = (0..n).map(|i| (i, v[i].abs())).filter(|(_, a)| *a > 0.2).collect();
-            comps.sort_by(|a, b| b.1.total_cmp(&a.1));
-            let names: Vec<String> = comps
-                .iter()
-                .take(4)
-                .map(|(i, _)| {
-                    let (b, c) = solver.block_of_reduced_column(*i);
-                    prob.param_name(b, c)
-                })
-                .collect();
-            let (b, c) = solver.block_of_reduced_column(comps.first().map(|c| c.0).unwrap_or(0));
-            let msg = format!(
+        if ev >= 1e-10 * max {
+            continue;
+        }
+        let v = eig.eigenvectors.column(k);
+        let mut comps: Vec<(usize, f64)> = (0..n).map(|i| (i, v[i].abs())).collect();
+        comps.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let names: Vec<String> = comps
+            .iter()
+            .take(4)
+            .map(|(i, _)| {
+                let (b, c) = solver.block_of_reduced_column(*i);
+                prob.param_name(b, c)
+            })
+            .collect();
+        let msg = if comps[0].1 < 0.2 {
+            // Spread over many images: a free shift, rotation or scale of the whole block.
+            format!(
+                "the datum is not determined: the whole block can move (shift, rotation or scale of all images, e.g. {}): add control points (full, or horizontal and vertical) or POS observations",
+                names.join(", ")
+            )
+        } else {
+            let (b, c) = solver.block_of_reduced_column(comps[0].0);
+            let others: Vec<&str> =
+                names[1..].iter().zip(&comps[1..]).filter(|(_, c)| c.1 > 0.2).map(|(n, _)| n.as_str()).collect();
+            format!(
                 "{} is not determined{}: {}",
                 names[0],
-                if names.len() > 1 {
-                    format!(" (it trades off against {})", names[1..].join(", "))
-                } else {
+                if others.is_empty() {
                     String::new()
+                } else {
+                    format!(" (it trades off against {})", others.join(", "))
                 },
                 prob.param_hint(b, c)
-            );
-            if named.insert(names[0].clone()) {
-                problems.push(msg);
-            }
+            )
+        };
+        if named.insert(names[0].clone()) {
+            problems.push(msg);
         }
     }
     if !problems.is_empty() {
