@@ -402,6 +402,9 @@ impl Simulated {
         let c = &s.camera;
         let mut cfg = crate::config::Config::default();
         cfg.input.images = frames.map(str::to_string);
+        if frames.is_some() {
+            cfg.frames.terrain_height_m = Some(s.terrain.mean_height_m());
+        }
         cfg.input.pos = "pos.csv".into();
         cfg.input.control = Some("control.csv".into());
         cfg.input.observations =
