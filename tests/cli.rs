@@ -278,3 +278,20 @@ fn a_run_killed_at_any_point_is_completed_by_the_next_run_with_identical_results
         assert!(status.lines().all(|l| l.ends_with("fresh")), "{status}");
     }
 }
+
+#[test]
+fn inputs_inside_the_written_workspace_are_refused_even_through_symlinks() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = simulate_small(d.path());
+    // Move the POS into a stage folder of the workspace and point at it through a symlink.
+    let stage = d.path().join("work/ingest");
+    std::fs::create_dir_all(&stage).unwrap();
+    std::fs::rename(d.path().join("pos.csv"), stage.join("pos.csv")).unwrap();
+    std::os::unix::fs::symlink(stage.join("pos.csv"), d.path().join("pos.csv")).unwrap();
+    let before = std::fs::read(stage.join("pos.csv")).unwrap();
+    let out = isopipe(&["run", "-c", cfg.to_str().unwrap(), "--quiet"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("inside the workspace folders isopipe writes"), "{err}");
+    assert_eq!(std::fs::read(stage.join("pos.csv")).unwrap(), before, "the input is untouched");
+}

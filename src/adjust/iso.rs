@@ -263,7 +263,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
         let crit = match opts.snooping_critical {
             Some(c) if round < opts.max_snooping_rounds => c,
             _ => {
-                return Ok(finish(
+                return checked(finish(
                     &prob,
                     &solver,
                     &lin,
@@ -281,7 +281,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
         let w = normalized_image_residuals(&prob, &solver, &lin, &xx, opts);
         let wmax = w.iter().map(|(_, w, _)| *w).fold(0.0, f64::max);
         if wmax <= crit {
-            return Ok(finish(
+            return checked(finish(
                 &prob,
                 &solver,
                 &lin,
@@ -365,6 +365,14 @@ fn weak_points(prob: &IsoProblem, x: &Params, min_deg: f64) -> HashSet<usize> {
         }
     }
     out
+}
+
+/// A result with non-finite numbers is never returned (nor written): it is a divergence.
+fn checked(r: IsoResult) -> Result<IsoResult, IsoError> {
+    match r.warnings.iter().find(|w| w.starts_with("non-finite")) {
+        Some(w) => Err(IsoError::Diverged(w.clone())),
+        None => Ok(r),
+    }
 }
 
 fn filter_points(block: &Block, keep: &[bool]) -> Block {
@@ -913,6 +921,15 @@ fn finish(
         (f64::NAN, f64::NAN)
     };
     let solve_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+    if !finite(&[sigma0])
+        || !finite(la.as_slice())
+        || !finite(bs.as_slice())
+        || points.iter().any(|p| !finite(&p.position_m))
+        || images.iter().any(|i| !finite(&i.center_m) || !finite(&i.opk_deg))
+    {
+        warnings.push("non-finite values in the solution: the adjustment diverged".into());
+    }
     IsoResult {
         method: prob.opts.method,
         sigma0,

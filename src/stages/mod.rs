@@ -149,6 +149,7 @@ pub struct StageRun {
 
 /// Runs the pipeline: stale stages in the selection, in order.
 pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
+    guard_inputs(ctx)?;
     let (lo, hi) = match (&sel.only, &sel.from, &sel.until) {
         (Some(_), Some(_), _) | (Some(_), _, Some(_)) => {
             bail!("--only cannot be combined with --from or --until")
@@ -231,6 +232,34 @@ fn skipped_image_stage() -> StageOutput {
         report: serde_json::json!({ "note": "no [input] images: stage skipped; the adjustment uses the given observations" }),
         skipped: true,
     }
+}
+
+/// isopipe writes only below `WORKSPACE/<stage>/`. Refuse to run when an input (after
+/// resolving symlinks and `..`) lies there, so a run can never overwrite its own inputs.
+fn guard_inputs(ctx: &Ctx) -> Result<()> {
+    let c = &ctx.cfg.config;
+    let ws = ctx.ws.root.canonicalize().unwrap_or_else(|_| ctx.ws.root.clone());
+    let stage_dirs: Vec<std::path::PathBuf> = STAGES.iter().map(|s| ws.join(s)).collect();
+    let mut inputs: Vec<std::path::PathBuf> = Vec::new();
+    if c.input.pos != ingest::POS_FROM_EXIF {
+        inputs.push(ctx.cfg.resolve(&c.input.pos));
+    }
+    inputs.extend(c.input.control.iter().map(|p| ctx.cfg.resolve(p)));
+    inputs.extend(c.input.observations.iter().map(|p| ctx.cfg.resolve(p)));
+    inputs.extend(c.input.images.iter().map(|p| ctx.cfg.resolve(p)));
+    inputs.push(ctx.cfg.path.clone());
+    for p in inputs {
+        let Ok(real) = p.canonicalize() else { continue };
+        if real == ws || stage_dirs.iter().any(|d| real.starts_with(d)) || ws.starts_with(&real) && real.is_file() {
+            bail!(
+                "input {} resolves to {}, inside the workspace folders isopipe writes ({}): move the input or choose another [input] workspace",
+                p.display(),
+                real.display(),
+                ws.display()
+            );
+        }
+    }
+    Ok(())
 }
 
 /// Per-stage state for `isopipe status`.
