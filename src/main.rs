@@ -174,7 +174,10 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
                 })?,
                 (None, Some(f)) => {
                     let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
-                    toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?
+                    let mut spec: BlockSpec =
+                        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", f.display()))?;
+                    spec.resolve(f.parent().unwrap_or(Path::new(".")))?;
+                    spec
                 }
                 (None, None) => bail!("give --preset NAME or --block FILE"),
             };

@@ -295,3 +295,44 @@ fn inputs_inside_the_written_workspace_are_refused_even_through_symlinks() {
     assert!(err.contains("inside the workspace folders isopipe writes"), "{err}");
     assert_eq!(std::fs::read(stage.join("pos.csv")).unwrap(), before, "the input is untouched");
 }
+
+#[test]
+fn simulate_on_a_dem_raster_puts_points_on_the_dem() {
+    let d = tempfile::tempdir().unwrap();
+    let block = String::from_utf8(isopipe(&["simulate", "--preset", "small", "--print-block"]).stdout).unwrap();
+    let start = block.find("[terrain]").unwrap();
+    let end = block[start..].find("\n\n").map(|e| start + e).unwrap_or(block.len());
+    let dem_block = format!("{}[terrain]\nkind = \"dem\"\npath = \"hills.asc\"\n{}", &block[..start], &block[end..]);
+    std::fs::write(d.path().join("block.toml"), dem_block).unwrap();
+    // A 2 km × 2 km DEM with a 30 m hill, 20 m cells.
+    let mut asc = String::from("ncols 101\nnrows 101\nxllcorner -500\nyllcorner -700\ncellsize 20\n");
+    let h = |x: f64, y: f64| 30.0 * (-((x - 500.0).powi(2) + (y - 200.0).powi(2)) / (2.0 * 300.0f64.powi(2))).exp();
+    for r in (0..101).rev() {
+        let row: Vec<String> =
+            (0..101).map(|c| format!("{:.3}", h(-490.0 + 20.0 * c as f64, -690.0 + 20.0 * r as f64))).collect();
+        asc += &(row.join(" ") + "\n");
+    }
+    std::fs::write(d.path().join("hills.asc"), asc).unwrap();
+    let out = d.path().join("blk");
+    ok(&isopipe(&[
+        "simulate",
+        "--block",
+        d.path().join("block.toml").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let truth: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("truth.json")).unwrap()).unwrap();
+    let pts = truth["points"].as_array().unwrap();
+    assert!(pts.len() > 100);
+    let zmax = pts.iter().map(|p| p["position_m"][2].as_f64().unwrap()).fold(f64::MIN, f64::max);
+    assert!(zmax > 20.0, "points follow the hill: max z {zmax}");
+    for p in pts.iter().take(50) {
+        let (x, y, z) = (
+            p["position_m"][0].as_f64().unwrap(),
+            p["position_m"][1].as_f64().unwrap(),
+            p["position_m"][2].as_f64().unwrap(),
+        );
+        assert!((z - h(x, y)).abs() < 0.5, "point at ({x}, {y}): z {z} vs DEM {}", h(x, y));
+    }
+    ok(&isopipe(&["run", "-q", "-c", out.join("pipeline.toml").to_str().unwrap(), "--until", "iso"]));
+}

@@ -390,10 +390,7 @@ impl Texture {
 
 /// Lowest and highest terrain height.
 pub fn terrain_height_range(t: &Terrain) -> (f64, f64) {
-    match *t {
-        Terrain::Flat { height_m } => (height_m, height_m),
-        Terrain::Waves { height_m, amplitude_m, .. } => (height_m - amplitude_m.abs(), height_m + amplitude_m.abs()),
-    }
+    t.height_range()
 }
 
 /// Distance along the unit ray `o + t·u` to the terrain; `None` when the ray does not go

@@ -30,9 +30,111 @@ pub enum Terrain {
         amplitude_m: f64,
         wavelength_m: f64,
     },
+    /// A DEM raster in ESRI ASCII grid format (`.asc`), bilinear between cell centres and
+    /// clamped at the edges; loaded by [`BlockSpec::resolve`] (path relative to the block file).
+    Dem {
+        path: String,
+        #[serde(skip)]
+        grid: Option<std::sync::Arc<DemGrid>>,
+    },
+}
+
+/// An ESRI ASCII grid: `ncols`, `nrows`, `xllcorner|xllcenter`, `yllcorner|yllcenter`,
+/// `cellsize`, optional `nodata_value`, then rows from north to south.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DemGrid {
+    pub ncols: usize,
+    pub nrows: usize,
+    /// Centre of the south-west cell (m).
+    pub x0: f64,
+    pub y0: f64,
+    pub cell_m: f64,
+    /// Row-major from south to north; nodata cells hold the mean.
+    pub heights: Vec<f64>,
+    pub mean_m: f64,
+    pub min_m: f64,
+    pub max_m: f64,
+}
+
+impl DemGrid {
+    pub fn read(path: &std::path::Path) -> Result<Self, crate::io::InputError> {
+        use crate::io::InputError;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| InputError::Io { file: path.to_path_buf(), source })?;
+        let bad = |line: usize, m: String| InputError::Line { file: path.to_path_buf(), line: line as u64, message: m };
+        let mut header = std::collections::HashMap::new();
+        let mut lines = text.lines().enumerate().peekable();
+        while let Some((i, l)) = lines.peek() {
+            let mut it = l.split_whitespace();
+            let (Some(k), Some(v)) = (it.next(), it.next()) else { break };
+            if k.parse::<f64>().is_ok() {
+                break;
+            }
+            let v: f64 = v.parse().map_err(|_| bad(i + 1, format!("header `{k}`: expected a number, found `{v}`")))?;
+            header.insert(k.to_ascii_lowercase(), v);
+            lines.next();
+        }
+        let get = |k: &str| header.get(k).copied().ok_or_else(|| bad(1, format!("missing header `{k}`")));
+        let ncols = get("ncols")? as usize;
+        let nrows = get("nrows")? as usize;
+        let cell_m = get("cellsize")?;
+        if ncols < 2 || nrows < 2 || !(cell_m > 0.0) {
+            return Err(bad(1, format!("need ncols, nrows ≥ 2 and cellsize > 0, found {ncols}, {nrows}, {cell_m}")));
+        }
+        let (x0, y0) = match (header.get("xllcenter"), header.get("yllcenter")) {
+            (Some(x), Some(y)) => (*x, *y),
+            _ => (get("xllcorner")? + 0.5 * cell_m, get("yllcorner")? + 0.5 * cell_m),
+        };
+        let nodata = header.get("nodata_value").copied();
+        let mut north_first = Vec::with_capacity(ncols * nrows);
+        for (i, l) in lines {
+            for tok in l.split_whitespace() {
+                let v: f64 = tok.parse().map_err(|_| bad(i + 1, format!("expected a height, found `{tok}`")))?;
+                north_first.push(if Some(v) == nodata || !v.is_finite() { f64::NAN } else { v });
+            }
+        }
+        if north_first.len() != ncols * nrows {
+            return Err(bad(
+                0,
+                format!("expected {} heights ({ncols}×{nrows}), found {}", ncols * nrows, north_first.len()),
+            ));
+        }
+        let valid: Vec<f64> = north_first.iter().cloned().filter(|v| v.is_finite()).collect();
+        if valid.is_empty() {
+            return Err(bad(0, "every cell is nodata".into()));
+        }
+        let mean_m = valid.iter().sum::<f64>() / valid.len() as f64;
+        let min_m = valid.iter().cloned().fold(f64::MAX, f64::min);
+        let max_m = valid.iter().cloned().fold(f64::MIN, f64::max);
+        let mut heights = vec![0.0; ncols * nrows];
+        for r in 0..nrows {
+            for c in 0..ncols {
+                let v = north_first[(nrows - 1 - r) * ncols + c];
+                heights[r * ncols + c] = if v.is_finite() { v } else { mean_m };
+            }
+        }
+        Ok(Self { ncols, nrows, x0, y0, cell_m, heights, mean_m, min_m, max_m })
+    }
+
+    /// Bilinear height between cell centres, clamped at the edges.
+    pub fn height(&self, x: f64, y: f64) -> f64 {
+        let fx = ((x - self.x0) / self.cell_m).clamp(0.0, (self.ncols - 1) as f64);
+        let fy = ((y - self.y0) / self.cell_m).clamp(0.0, (self.nrows - 1) as f64);
+        let (c, r) = ((fx.floor() as usize).min(self.ncols - 2), (fy.floor() as usize).min(self.nrows - 2));
+        let (tx, ty) = (fx - c as f64, fy - r as f64);
+        let h = |r: usize, c: usize| self.heights[r * self.ncols + c];
+        (1.0 - ty) * ((1.0 - tx) * h(r, c) + tx * h(r, c + 1)) + ty * ((1.0 - tx) * h(r + 1, c) + tx * h(r + 1, c + 1))
+    }
 }
 
 impl Terrain {
+    fn dem(&self) -> &DemGrid {
+        match self {
+            Terrain::Dem { grid: Some(g), .. } => g,
+            Terrain::Dem { path, .. } => panic!("DEM `{path}` used before BlockSpec::resolve loaded it"),
+            _ => unreachable!("not a DEM"),
+        }
+    }
     pub fn height(&self, x: f64, y: f64) -> f64 {
         match *self {
             Terrain::Flat { height_m } => height_m,
@@ -40,11 +142,23 @@ impl Terrain {
                 let k = std::f64::consts::TAU / wavelength_m;
                 height_m + amplitude_m * (k * x).sin() * (k * y).cos()
             }
+            Terrain::Dem { .. } => self.dem().height(x, y),
         }
     }
     pub fn mean_height_m(&self) -> f64 {
         match *self {
             Terrain::Flat { height_m } | Terrain::Waves { height_m, .. } => height_m,
+            Terrain::Dem { .. } => self.dem().mean_m,
+        }
+    }
+    /// Lowest and highest terrain height.
+    pub fn height_range(&self) -> (f64, f64) {
+        match *self {
+            Terrain::Flat { height_m } => (height_m, height_m),
+            Terrain::Waves { height_m, amplitude_m, .. } => {
+                (height_m - amplitude_m.abs(), height_m + amplitude_m.abs())
+            }
+            Terrain::Dem { .. } => (self.dem().min_m, self.dem().max_m),
         }
     }
 }
@@ -108,6 +222,15 @@ pub fn rollei_p65() -> Camera {
 }
 
 impl BlockSpec {
+    /// Loads what the definition refers to (a DEM), relative to `base_dir`.
+    pub fn resolve(&mut self, base_dir: &std::path::Path) -> Result<(), crate::io::InputError> {
+        if let Terrain::Dem { path, grid } = &mut self.terrain {
+            let p = base_dir.join(path.as_str());
+            *grid = Some(std::sync::Arc::new(DemGrid::read(&p)?));
+        }
+        Ok(())
+    }
+
     pub fn preset(name: &str) -> Option<BlockSpec> {
         let base = BlockSpec {
             name: name.to_string(),
@@ -228,5 +351,39 @@ impl BlockSpec {
             }
             _ => None,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dem_grid_reads_interpolates_and_rejects_bad_files() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("dem.asc");
+        // z = 5 + 0.01 x + 0.02 y sampled at cell centres (x = 100 + 10 c, y = 200 + 10 r).
+        let mut text = String::from("ncols 4\nnrows 3\nxllcorner 95\nyllcorner 195\ncellsize 10\nNODATA_value -9999\n");
+        for r in (0..3).rev() {
+            let row: Vec<String> = (0..4)
+                .map(|c| format!("{}", 5.0 + 0.01 * (100.0 + 10.0 * c as f64) + 0.02 * (200.0 + 10.0 * r as f64)))
+                .collect();
+            text += &(row.join(" ") + "\n");
+        }
+        std::fs::write(&p, &text).unwrap();
+        let g = DemGrid::read(&p).unwrap();
+        for (x, y) in [(100.0, 200.0), (113.7, 211.2), (130.0, 220.0)] {
+            assert!((g.height(x, y) - (5.0 + 0.01 * x + 0.02 * y)).abs() < 1e-9, "{x} {y}");
+        }
+        // Clamped outside.
+        assert!((g.height(0.0, 200.0) - g.height(100.0, 200.0)).abs() < 1e-12);
+        let mut spec = BlockSpec::preset("small").unwrap();
+        spec.terrain = Terrain::Dem { path: "dem.asc".into(), grid: None };
+        spec.resolve(d.path()).unwrap();
+        assert!((spec.terrain.mean_height_m() - g.mean_m).abs() < 1e-12);
+        std::fs::write(&p, "ncols 4\nnrows 3\ncellsize x\n").unwrap();
+        assert!(DemGrid::read(&p).unwrap_err().to_string().contains("dem.asc:3"));
+        std::fs::write(&p, "ncols 2\nnrows 2\nxllcorner 0\nyllcorner 0\ncellsize 1\n1 2 3\n").unwrap();
+        assert!(DemGrid::read(&p).unwrap_err().to_string().contains("expected 4 heights"));
     }
 }
