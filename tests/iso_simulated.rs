@@ -222,3 +222,34 @@ fn self_calibration_recovers_a_wrong_principal_distance() {
         r.lever_arm_m[2]
     );
 }
+
+#[test]
+fn truth_projections_reproduce_the_simulated_observations() {
+    use isopipe::geometry::{rotation_opk, Vec3 as V};
+    for noise in [0.0, 0.5] {
+        let mut spec = BlockSpec::preset("habib2010").unwrap();
+        spec.image_noise_px = noise;
+        let sim = simulate(&spec);
+        let cam = &sim.truth.camera;
+        let img: std::collections::HashMap<&str, (V, isopipe::geometry::Mat3)> = sim
+            .truth
+            .images
+            .iter()
+            .map(|i| (i.image.as_str(), (V::from(i.center_m), rotation_opk(&V::from(i.opk_deg.map(f64::to_radians))))))
+            .collect();
+        let pts: std::collections::HashMap<&str, V> =
+            sim.truth.points.iter().map(|p| (p.point.as_str(), V::from(p.position_m))).collect();
+        let mut sum2 = 0.0;
+        for (i, p, c, r) in &sim.obs_rows {
+            let (xo, rc) = img[i.as_str()];
+            let (pc, pr) = cam.project(&xo, &rc, &pts[p.as_str()]).unwrap();
+            sum2 += (pc - c).powi(2) + (pr - r).powi(2);
+        }
+        let rms = (sum2 / (2 * sim.obs_rows.len()) as f64).sqrt();
+        if noise == 0.0 {
+            assert!(rms < 1e-3, "noise-free: RMS {rms} px (CSV rounding only)");
+        } else {
+            assert!((rms - noise).abs() < 0.03 * noise, "RMS {rms} px for σ {noise} px");
+        }
+    }
+}
