@@ -97,16 +97,23 @@ pub fn features(ctx: &Ctx) -> Result<StageOutput> {
     let cfg = &ctx.cfg.config.features;
     crate::cv::set_opencv_threads(1);
     let t0 = std::time::Instant::now();
-    // Frames are streamed: each task decodes, detects, encodes and drops its frame.
-    let results: Vec<(usize, Result<(Vec<u8>, usize), FrontendError>)> = inputs
+    // Frames are streamed: each task decodes, detects, encodes, writes and drops its frame, so
+    // that peak memory does not grow with the number of frames.
+    let dir = ctx.ws.stage_dir("features");
+    let results: Vec<(usize, Result<(String, String, usize), FrontendError>)> = inputs
         .frames
         .par_iter()
         .enumerate()
         .map(|(i, f)| {
-            let r = detect(&f.path, cfg).map(|mut feats| {
+            let r = detect(&f.path, cfg).and_then(|mut feats| {
                 feats.image = f.name.clone();
                 let n = feats.keypoints.len();
-                (encode_features(&feats), n)
+                let bytes = encode_features(&feats);
+                drop(feats);
+                let rel = format!("{i:05}.feat");
+                let path = dir.join(&rel);
+                crate::io::write_atomic(&path, &bytes).map_err(|e| FrontendError::Io { file: path, source: e })?;
+                Ok((rel, blake3::hash(&bytes).to_hex().to_string(), n))
             });
             (i, r)
         })
@@ -117,13 +124,12 @@ pub fn features(ctx: &Ctx) -> Result<StageOutput> {
     for (i, r) in results {
         let f = &inputs.frames[i];
         match r {
-            Ok((bytes, n)) => {
-                let rel = format!("{i:05}.feat");
-                ctx.ws.write_artifact("features", &rel, &bytes, &mut artifacts)?;
+            Ok((rel, hash, n)) => {
+                artifacts.insert(rel.clone(), hash);
                 index.frames.push((f.name.clone(), rel, n));
                 total += n;
             }
-            Err(e @ (FrontendError::Decode { .. } | FrontendError::Io { .. })) => {
+            Err(e @ FrontendError::Decode { .. }) => {
                 if ctx.cfg.config.frames.on_unreadable == OnUnreadable::Fail {
                     return Err(e).context("unreadable frame (frames.on_unreadable = \"fail\")");
                 }
