@@ -97,3 +97,58 @@ fn rendered_block_end_to_end_and_incremental() {
     assert_eq!(before, after, "upstream manifests untouched");
     assert_eq!(json("tracks/report.json")["track_length_histogram"].get("2"), None, "no 2-ray tracks any more");
 }
+
+#[test]
+fn a_truncated_frame_is_skipped_with_a_warning_or_stops_the_run_when_configured() {
+    let d = tempfile::tempdir().unwrap();
+    copy_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/rendered_small"), d.path());
+    // Cut a frame in half, as an interrupted copy from the camera card would.
+    let frame = d.path().join("frames/img0005.jpg");
+    let bytes = std::fs::read(&frame).unwrap();
+    std::fs::write(&frame, &bytes[..bytes.len() / 2]).unwrap();
+    let cfg = d.path().join("pipeline.toml");
+    let c = cfg.to_str().unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_isopipe")).args(["run", "-c", c, "--until", "features"]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if out.status.success() {
+        // The JPEG decoder may recover a truncated file; then it must still have features.
+        let rep: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(d.path().join("work/features/report.json")).unwrap()).unwrap();
+        let skipped = rep["skipped_unreadable"].as_array().unwrap();
+        assert_eq!(
+            rep["frames"].as_u64().unwrap() as usize + skipped.len(),
+            11,
+            "every frame is used or listed: {rep}"
+        );
+        if skipped.len() == 1 {
+            assert!(stderr.contains("skipping unreadable frame") && stderr.contains("img0005"), "{stderr}");
+        }
+    } else {
+        panic!("a truncated frame must not stop the run by default: {stderr}");
+    }
+    // Garbage bytes are never decodable: skipped by default, fatal with on_unreadable = "fail".
+    std::fs::write(&frame, b"not a jpeg at all").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_isopipe"))
+        .args(["run", "-q", "-c", c, "--until", "features"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rep: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.path().join("work/features/report.json")).unwrap()).unwrap();
+    assert_eq!(rep["skipped_unreadable"].as_array().unwrap().len(), 1, "{rep}");
+    assert_eq!(rep["frames"], 10);
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let strict = if text.contains("on_unreadable = \"skip\"") {
+        text.replace("on_unreadable = \"skip\"", "on_unreadable = \"fail\"")
+    } else {
+        format!("{text}\n[frames]\non_unreadable = \"fail\"\n")
+    };
+    std::fs::write(&cfg, strict).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_isopipe"))
+        .args(["run", "-q", "-c", c, "--until", "features"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("img0005"), "{}", String::from_utf8_lossy(&out.stderr));
+}
