@@ -59,8 +59,69 @@ pub enum IsoError {
     Diverged(String),
     #[error("the block has no image observations")]
     Empty,
+    /// A failure after iterations had started: the last accepted (finite, lowest-cost) state
+    /// comes with it so that it can be saved.
+    #[error("{error}")]
+    AfterIterations { error: Box<IsoError>, last_good: Box<LastGood> },
     #[error("the adjustment has no redundancy ({observations} observations for {unknowns} unknowns): add tie points or control")]
     NoRedundancy { observations: usize, unknowns: usize },
+}
+
+/// The last accepted state of a failed adjustment.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct LastGood {
+    pub method: Method,
+    pub round: usize,
+    pub iterations: usize,
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
+    /// Image, perspective centre (m), ω φ κ (deg).
+    pub images: Vec<(String, [f64; 3], [f64; 3])>,
+}
+
+fn last_good(prob: &IsoProblem, x: &Params, round: usize, iterations: usize) -> LastGood {
+    let la = prob.lever_arm(x);
+    let bs = prob.boresight(x);
+    let images = prob
+        .image_block
+        .iter()
+        .enumerate()
+        .filter_map(|(i, b)| {
+            let (c, r) = prob.camera_pose((*b)?, x);
+            let a = opk_from_rotation(&r);
+            Some((
+                prob.block.images[i].name.clone(),
+                [c[0], c[1], c[2]],
+                [a[0].to_degrees(), a[1].to_degrees(), a[2].to_degrees()],
+            ))
+        })
+        .collect();
+    LastGood {
+        method: prob.opts.method,
+        round,
+        iterations,
+        lever_arm_m: [la[0], la[1], la[2]],
+        boresight_deg: [bs[0].to_degrees(), bs[1].to_degrees(), wrap_two_pi(bs[2]).to_degrees()],
+        images,
+    }
+}
+
+impl IsoError {
+    /// The error itself, without the last-good-state wrapper.
+    pub fn into_root(self) -> IsoError {
+        match self {
+            IsoError::AfterIterations { error, .. } => error.into_root(),
+            e => e,
+        }
+    }
+
+    /// The last good state, when the failure came after iterating.
+    pub fn last_good(&self) -> Option<&LastGood> {
+        match self {
+            IsoError::AfterIterations { last_good, .. } => Some(last_good),
+            _ => None,
+        }
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -234,7 +295,11 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 verbose: opts.verbose,
                 ..Default::default()
             };
-            let summary = solver.solve(&mut xx, &sopts).map_err(|e| map_solve_error(&prob, e))?;
+            let before = xx.clone();
+            let summary = solver.solve(&mut xx, &sopts).map_err(|e| IsoError::AfterIterations {
+                error: Box::new(map_solve_error(&prob, e)),
+                last_good: Box::new(last_good(&prob, &before, round, total_iters)),
+            })?;
             total_iters += summary.iterations.len();
             iter_ms.extend(summary.iterations.iter().map(|i| i.iter_ms));
             termination = summary.termination.clone();
@@ -258,7 +323,10 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             round += 1;
             continue;
         }
-        let lin = solver.linearize(&xx, None).map_err(|e| map_solve_error(&prob, e))?;
+        let lin = solver.linearize(&xx, None).map_err(|e| IsoError::AfterIterations {
+            error: Box::new(map_solve_error(&prob, e)),
+            last_good: Box::new(last_good(&prob, &xx, round, total_iters)),
+        })?;
         // Baarda data snooping on image observations.
         let crit = match opts.snooping_critical {
             Some(c) if round < opts.max_snooping_rounds => c,

@@ -77,7 +77,7 @@ pub fn run_two_step(
     at_opts.model.estimate_lever_arm = false;
     at_opts.model.estimate_boresight = false;
     at_opts.model.method = super::model::Method::Method1;
-    let mut at = run_iso(block, &at_opts).map_err(|e| match e {
+    let mut at = run_iso(block, &at_opts).map_err(|e| match e.into_root() {
         IsoError::NotDetermined(mut m) => {
             m.push("two-step calibration needs an aerial triangulation without POS: add full control points (at least 3, well spread) or use method1/method2".into());
             IsoError::NotDetermined(m)

@@ -83,7 +83,7 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
         check_sigma_rms_m: None,
         warnings: Vec::new(),
     };
-    match run_iso(&block, &opts) {
+    match run_iso(&block, &opts).map_err(IsoError::into_root) {
         Ok(r) => {
             p.lever_arm_sigma_m = r.lever_arm_sigma_m;
             p.boresight_sigma_arcsec = r.boresight_sigma_arcsec;

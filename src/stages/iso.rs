@@ -129,7 +129,19 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
             ctx.ws.write_artifact("iso", "dg_two_step_points.csv", &super::dg::points_csv(&dgt), &mut artifacts)?;
             r
         } else {
-            run_iso(&block, &opts).with_context(|| format!("ISO {k}"))?
+            match run_iso(&block, &opts) {
+                Ok(r) => r,
+                Err(e) => {
+                    // Keep the last accepted state for inspection; the stage stays incomplete.
+                    if let Some(lg) = e.last_good() {
+                        let p = ctx.ws.iso_dir(k).join("last_good.json");
+                        crate::io::write_atomic(&p, &serde_json::to_vec_pretty(lg)?)?;
+                        return Err(anyhow::Error::new(e))
+                            .with_context(|| format!("ISO {k} (last good state saved to {})", p.display()));
+                    }
+                    return Err(anyhow::Error::new(e)).with_context(|| format!("ISO {k}"));
+                }
+            }
         };
         for w in &r.warnings {
             crate::progress::warn(ctx.quiet, &format!("{k}: {w}"));
