@@ -1,8 +1,7 @@
 //! Time per LM iteration of ISO (Method 2) on simulated blocks of growing size, e.g.
 //!   cargo run --release --example iso_scale -- habib2010 scale1000 scale5000
-use isopipe::adjust::iso::{run_iso, IsoOptions};
-use isopipe::adjust::model::{Method, ModelOptions};
-use isopipe::geometry::Vec3;
+use isopipe::adjust::iso::run_iso;
+use isopipe::adjust::model::Method;
 use isopipe::simulate::{simulate, BlockSpec};
 
 fn main() -> anyhow::Result<()> {
@@ -13,17 +12,7 @@ fn main() -> anyhow::Result<()> {
         let spec = BlockSpec::preset(&name).ok_or_else(|| anyhow::anyhow!("unknown preset {name}"))?;
         let sim = simulate(&spec);
         let block = sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec)?;
-        let mut o = IsoOptions::new(ModelOptions {
-            method: Method::Method2,
-            lever_arm_m: Vec3::from(spec.nominal_lever_arm_m),
-            boresight_rad: Vec3::from(spec.nominal_boresight_deg.map(f64::to_radians)),
-            estimate_lever_arm: true,
-            estimate_boresight: true,
-            lever_arm_sigma_m: None,
-            boresight_sigma_rad: None,
-            estimate_iop: [false; 8],
-            use_pos: true,
-        });
+        let mut o = isopipe::simulate::iso_options(&spec, Method::Method2);
         o.huber_sigma = None;
         o.snooping_critical = None;
         o.dense_covariance_max_dim = 0;

@@ -2,9 +2,8 @@
 //! equivalence of Method 1 and Method 2, the planner, blunders and a Monte-Carlo check of σ.
 
 use isopipe::adjust::iso::{run_iso, IsoOptions, IsoResult};
-use isopipe::adjust::model::{Method, ModelOptions};
+use isopipe::adjust::model::Method;
 use isopipe::block::Block;
-use isopipe::geometry::Vec3;
 use isopipe::simulate::plan::plan;
 use isopipe::simulate::{simulate, BlockSpec};
 
@@ -15,17 +14,7 @@ fn block_of(spec: &BlockSpec) -> (Block, isopipe::simulate::Simulated) {
 }
 
 fn options(spec: &BlockSpec, method: Method) -> IsoOptions {
-    IsoOptions::new(ModelOptions {
-        method,
-        lever_arm_m: Vec3::from(spec.nominal_lever_arm_m),
-        boresight_rad: Vec3::from(spec.nominal_boresight_deg.map(f64::to_radians)),
-        estimate_lever_arm: true,
-        estimate_boresight: true,
-        lever_arm_sigma_m: None,
-        boresight_sigma_rad: None,
-        estimate_iop: [false; 8],
-        use_pos: true,
-    })
+    isopipe::simulate::iso_options(spec, method)
 }
 
 fn check_rmse(r: &IsoResult, sim: &isopipe::simulate::Simulated) -> [f64; 3] {

@@ -2,23 +2,12 @@
 //! habib2010 flight over a control field.
 
 use isopipe::adjust::iso::{run_iso, IsoOptions};
-use isopipe::adjust::model::{Method, ModelOptions};
+use isopipe::adjust::model::Method;
 use isopipe::adjust::two_step::{run_two_step, strip_ends};
-use isopipe::geometry::Vec3;
 use isopipe::simulate::{simulate, BlockSpec};
 
 fn options(spec: &BlockSpec, method: Method) -> IsoOptions {
-    IsoOptions::new(ModelOptions {
-        method,
-        lever_arm_m: Vec3::from(spec.nominal_lever_arm_m),
-        boresight_rad: Vec3::from(spec.nominal_boresight_deg.map(f64::to_radians)),
-        estimate_lever_arm: true,
-        estimate_boresight: true,
-        lever_arm_sigma_m: None,
-        boresight_sigma_rad: None,
-        estimate_iop: [false; 8],
-        use_pos: true,
-    })
+    isopipe::simulate::iso_options(spec, method)
 }
 
 #[test]

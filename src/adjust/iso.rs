@@ -327,28 +327,17 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             error: Box::new(map_solve_error(&prob, e)),
             last_good: Box::new(last_good(&prob, &xx, round, total_iters)),
         })?;
-        // Baarda data snooping on image observations.
-        let crit = match opts.snooping_critical {
-            Some(c) if round < opts.max_snooping_rounds => c,
-            _ => {
-                return checked(finish(
-                    &prob,
-                    &solver,
-                    &lin,
-                    &xx,
-                    opts,
-                    warnings,
-                    rejected,
-                    total_iters,
-                    termination,
-                    t0,
-                    &iter_ms,
-                ));
+        // Baarda data snooping on image observations; done when nothing exceeds the critical
+        // value or the rounds are used up.
+        let snoop = match opts.snooping_critical {
+            Some(c) if round < opts.max_snooping_rounds => {
+                let w = normalized_image_residuals(&prob, &solver, &lin, &xx, opts);
+                let wmax = w.iter().map(|(_, w, _)| *w).fold(0.0, f64::max);
+                (wmax > c).then_some((c, w, wmax))
             }
+            _ => None,
         };
-        let w = normalized_image_residuals(&prob, &solver, &lin, &xx, opts);
-        let wmax = w.iter().map(|(_, w, _)| *w).fold(0.0, f64::max);
-        if wmax <= crit {
+        let Some((crit, w, wmax)) = snoop else {
             return checked(finish(
                 &prob,
                 &solver,
@@ -362,7 +351,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 t0,
                 &iter_ms,
             ));
-        }
+        };
         // Reject the observations above the critical value that are also within a factor 2 of
         // the largest: the largest is the most likely blunder, and well-separated groups of
         // blunders go in one round.

@@ -939,19 +939,7 @@ impl<'p, P: Problem> Solver<'p, P> {
     /// `V⁻¹ + V⁻¹ Wᵀ Q_rr W V⁻¹`, given a function returning columns of `Q_rr = S⁻¹`.
     /// Must follow [`Solver::linearize`].
     pub fn point_covariance(&self, block: usize, qrr: &dyn Fn(usize) -> Vec<f64>) -> Matrix3<f64> {
-        let p = self.point_of_block[block].expect("not a point block");
-        let st = &self.points[p];
-        let dims = self.problem.param_dims();
-        // Global reduced columns touched by the point.
-        let mut cols = Vec::with_capacity(st.local_dim);
-        for &r in &st.reduced {
-            for c in 0..dims[self.reduced_blocks[r]] {
-                cols.push(self.reduced_offsets[r] + c);
-            }
-        }
-        // Z = W V⁻¹ (local_dim × 3)
-        let z: Vec<Vector3<f64>> =
-            (0..st.local_dim).map(|i| st.vinv * Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2])).collect();
+        let (st, cols, z) = self.point_columns(block);
         let mut q = st.vinv;
         for (i, &ci) in cols.iter().enumerate() {
             let col = qrr(ci);
@@ -962,24 +950,31 @@ impl<'p, P: Problem> Solver<'p, P> {
         q
     }
 
-    /// Point covariance by three solves with the factorised reduced system:
-    /// `Q_pp = V⁻¹ + Zᵀ S⁻¹ Z` with `Z = W V⁻¹` (for large blocks, where `S⁻¹` is not dense).
-    pub fn point_covariance_solve(&self, block: usize, lin: &Linearization) -> Matrix3<f64> {
-        let p = self.point_of_block[block].expect("not a point block");
-        let st = &self.points[p];
+    /// A point's state at the last linearisation, the reduced columns it touches and
+    /// `Z = V⁻¹ Wᵀ` per column (the pieces of its covariance blocks).
+    fn point_columns(&self, block: usize) -> (&PointState, Vec<usize>, Vec<Vector3<f64>>) {
+        let st = &self.points[self.point_of_block[block].expect("not a point block")];
         let dims = self.problem.param_dims();
-        let n = self.reduced_dim;
-        let mut rhs = vec![0.0; 3 * n];
         let mut cols = Vec::with_capacity(st.local_dim);
         for &r in &st.reduced {
             for c in 0..dims[self.reduced_blocks[r]] {
                 cols.push(self.reduced_offsets[r] + c);
             }
         }
+        let z =
+            (0..st.local_dim).map(|i| st.vinv * Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2])).collect();
+        (st, cols, z)
+    }
+
+    /// Point covariance by three solves with the factorised reduced system:
+    /// `Q_pp = V⁻¹ + Zᵀ S⁻¹ Z` with `Z = W V⁻¹` (for large blocks, where `S⁻¹` is not dense).
+    pub fn point_covariance_solve(&self, block: usize, lin: &Linearization) -> Matrix3<f64> {
+        let (st, cols, z) = self.point_columns(block);
+        let n = self.reduced_dim;
+        let mut rhs = vec![0.0; 3 * n];
         for (l, &c) in cols.iter().enumerate() {
-            let z = st.vinv * Vector3::new(st.w[l * 3], st.w[l * 3 + 1], st.w[l * 3 + 2]);
             for a in 0..3 {
-                rhs[a * n + c] = z[a];
+                rhs[a * n + c] = z[l][a];
             }
         }
         let z_cols = rhs.clone();
@@ -1000,17 +995,7 @@ impl<'p, P: Problem> Solver<'p, P> {
         block: usize,
         qrr: &dyn Fn(usize) -> Vec<f64>,
     ) -> HashMap<usize, Vector3<f64>> {
-        let p = self.point_of_block[block].expect("not a point block");
-        let st = &self.points[p];
-        let dims = self.problem.param_dims();
-        let mut cols = Vec::with_capacity(st.local_dim);
-        for &r in &st.reduced {
-            for c in 0..dims[self.reduced_blocks[r]] {
-                cols.push(self.reduced_offsets[r] + c);
-            }
-        }
-        let z: Vec<Vector3<f64>> =
-            (0..st.local_dim).map(|i| st.vinv * Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2])).collect();
+        let (_, cols, z) = self.point_columns(block);
         let mut out = HashMap::with_capacity(cols.len());
         for &c in &cols {
             let col = qrr(c);

@@ -61,6 +61,22 @@ pub struct Simulated {
     pub obs_rows: Vec<(String, String, f64, f64)>,
 }
 
+/// ISO options for a simulated block: the spec's nominal mounting as start, lever arm and
+/// boresight free, IOP fixed (what the tests, examples and planner start from).
+pub fn iso_options(spec: &BlockSpec, method: crate::adjust::model::Method) -> crate::adjust::iso::IsoOptions {
+    crate::adjust::iso::IsoOptions::new(crate::adjust::model::ModelOptions {
+        method,
+        lever_arm_m: Vec3::from(spec.nominal_lever_arm_m),
+        boresight_rad: Vec3::from(spec.nominal_boresight_deg.map(f64::to_radians)),
+        estimate_lever_arm: true,
+        estimate_boresight: true,
+        lever_arm_sigma_m: None,
+        boresight_sigma_rad: None,
+        estimate_iop: [false; 8],
+        use_pos: true,
+    })
+}
+
 /// Poses of every exposure of the spec's flight lines (truth): `R_b^G` and the POS position.
 fn exposures(spec: &BlockSpec, rng: &mut ChaCha8Rng) -> Vec<(usize, Vec3, Mat3)> {
     let cam = &spec.camera;
