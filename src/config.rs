@@ -283,22 +283,7 @@ impl LoadedConfig {
 
 /// Every key a `pipeline.toml` may contain, as dotted paths (tables included).
 fn known_keys() -> BTreeSet<String> {
-    let mut full = Config {
-        camera: Some(Camera {
-            width_px: 1,
-            height_px: 1,
-            pixel_size_mm: 1.0,
-            focal_mm: 1.0,
-            xp_mm: 0.0,
-            yp_mm: 0.0,
-            k1: 0.0,
-            k2: 0.0,
-            k3: 0.0,
-            p1: 0.0,
-            p2: 0.0,
-        }),
-        ..Config::default()
-    };
+    let mut full = Config { camera: Some(Camera::pinhole(1, 1, 1.0, 1.0)), ..Config::default() };
     full.input.images = Some(String::new());
     full.input.control = Some(String::new());
     full.mounting.lever_arm_sigma_m = Some([1.0; 3]);

@@ -213,6 +213,23 @@ pub struct Camera {
 pub const IOP_NAMES: [&str; 8] = ["c", "xp", "yp", "k1", "k2", "k3", "p1", "p2"];
 
 impl Camera {
+    /// A camera without distortion, the principal point at the frame centre.
+    pub fn pinhole(width_px: u32, height_px: u32, pixel_size_mm: f64, focal_mm: f64) -> Self {
+        Self {
+            width_px,
+            height_px,
+            pixel_size_mm,
+            focal_mm,
+            xp_mm: 0.0,
+            yp_mm: 0.0,
+            k1: 0.0,
+            k2: 0.0,
+            k3: 0.0,
+            p1: 0.0,
+            p2: 0.0,
+        }
+    }
+
     pub fn iop_vector(&self) -> [f64; 8] {
         [self.focal_mm, self.xp_mm, self.yp_mm, self.k1, self.k2, self.k3, self.p1, self.p2]
     }

@@ -327,11 +327,15 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             error: Box::new(map_solve_error(&prob, e)),
             last_good: Box::new(last_good(&prob, &xx, round, total_iters)),
         })?;
+        // Covariance and redundancy numbers once per round: snooping and the statistics share them.
+        let cov = Cov::new(&lin, solver.reduced_dim(), opts.dense_covariance_max_dim);
+        let snooping = matches!(opts.snooping_critical, Some(_) if round < opts.max_snooping_rounds);
+        let redund = (snooping || cov.dense.is_some()).then(|| redundancy_numbers(&prob, &solver, &cov, &xx));
         // Baarda data snooping on image observations; done when nothing exceeds the critical
         // value or the rounds are used up.
         let snoop = match opts.snooping_critical {
             Some(c) if round < opts.max_snooping_rounds => {
-                let w = normalized_image_residuals(&prob, &solver, &lin, &xx, opts);
+                let w = normalized_image_residuals(&prob, &xx, redund.as_deref().expect("computed when snooping"));
                 let wmax = w.iter().map(|(_, w, _)| *w).fold(0.0, f64::max);
                 (wmax > c).then_some((c, w, wmax))
             }
@@ -341,7 +345,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             return checked(finish(
                 &prob,
                 &solver,
-                &lin,
+                &cov,
                 &xx,
                 opts,
                 warnings,
@@ -350,6 +354,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 termination,
                 t0,
                 &iter_ms,
+                redund,
             ));
         };
         // Reject the observations above the critical value that are also within a factor 2 of
@@ -639,16 +644,7 @@ impl<'a> Cov<'a> {
 /// Normalised residuals `w = r / √(q_vv)` of every image observation, whitened by the
 /// a-priori σ, with `q_vv = 1 − (J Q Jᵀ)_ii`. `Q` includes the point–image correlations when the
 /// dense reduced covariance is available, and the point block alone otherwise.
-fn normalized_image_residuals(
-    prob: &IsoProblem,
-    solver: &Solver<IsoProblem>,
-    lin: &Linearization,
-    x: &Params,
-    opts: &IsoOptions,
-) -> Vec<(usize, f64, [f64; 2])> {
-    let n = solver.reduced_dim();
-    let cov = Cov::new(lin, n, opts.dense_covariance_max_dim);
-    let redund = redundancy_numbers(prob, solver, &cov, x);
+fn normalized_image_residuals(prob: &IsoProblem, x: &Params, redund: &[Vec<f64>]) -> Vec<(usize, f64, [f64; 2])> {
     let mut out = Vec::new();
     for (k, kind) in prob.kinds.iter().enumerate() {
         if let ResidualKind::Image { obs } = kind {
@@ -736,7 +732,7 @@ fn redundancy_numbers(prob: &IsoProblem, solver: &Solver<IsoProblem>, cov: &Cov,
 fn finish(
     prob: &IsoProblem,
     solver: &Solver<IsoProblem>,
-    lin: &Linearization,
+    cov: &Cov,
     x: &Params,
     opts: &IsoOptions,
     mut warnings: Vec<String>,
@@ -745,6 +741,7 @@ fn finish(
     termination: String,
     t0: Instant,
     iter_ms: &[f64],
+    redund: Option<Vec<Vec<f64>>>,
 ) -> IsoResult {
     let block = prob.block;
     let dims = prob.param_dims();
@@ -763,7 +760,6 @@ fn finish(
     let sigma_img_mm = block.observations.iter().map(|o| o.sigma_px).sum::<f64>() / block.observations.len() as f64
         * block.camera.pixel_size_mm;
     let n = solver.reduced_dim();
-    let cov = Cov::new(lin, n, opts.dense_covariance_max_dim);
     // Calibration parameters: mounting + IOP columns.
     let mut calib: Vec<(String, usize, usize)> = Vec::new();
     for b in [prob.lever_block, prob.boresight_block, prob.iop_block].into_iter().flatten() {
@@ -898,7 +894,7 @@ fn finish(
             let sigma = want.then(|| {
                 let q = match &cov.dense {
                     Some(_) => solver.point_covariance(b, &|c| cov.column(c)),
-                    None => solver.point_covariance_solve(b, lin),
+                    None => solver.point_covariance_solve(b, cov.lin),
                 };
                 [s0 * q[(0, 0)].sqrt(), s0 * q[(1, 1)].sqrt(), s0 * q[(2, 2)].sqrt()]
             });
@@ -913,7 +909,8 @@ fn finish(
         })
         .collect();
     // Residual groups.
-    let redund = cov.dense.as_ref().map(|_| redundancy_numbers(prob, solver, &cov, x));
+    // Group redundancies only where they are exact (dense covariance).
+    let redund = redund.filter(|_| cov.dense.is_some());
     let mut groups: Vec<GroupStats> = Vec::new();
     let mut acc = |name: &str, unit: &str, k: usize, vals: Vec<f64>, dimn: usize| {
         let g = match groups.iter_mut().position(|g| g.group == name) {

@@ -378,19 +378,7 @@ pub fn first_guess_camera(m: &FrameMetadata) -> Option<(Camera, String)> {
         let ps = FULL_FRAME_DIAGONAL_MM * f / (f35 * diag_px);
         (ps, format!("pixel size {:.5} mm from the 35 mm equivalent focal length {f35} mm", ps))
     };
-    let cam = Camera {
-        width_px: m.width_px,
-        height_px: m.height_px,
-        pixel_size_mm: ps,
-        focal_mm: f,
-        xp_mm: 0.0,
-        yp_mm: 0.0,
-        k1: 0.0,
-        k2: 0.0,
-        k3: 0.0,
-        p1: 0.0,
-        p2: 0.0,
-    };
+    let cam = Camera::pinhole(m.width_px, m.height_px, ps, f);
     Some((cam, note))
 }
 

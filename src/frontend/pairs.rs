@@ -212,19 +212,7 @@ pub(crate) mod tests {
     use crate::geometry::rotation_opk;
 
     pub(crate) fn nadir_camera() -> Camera {
-        Camera {
-            width_px: 4000,
-            height_px: 3000,
-            pixel_size_mm: 0.005,
-            focal_mm: 20.0,
-            xp_mm: 0.0,
-            yp_mm: 0.0,
-            k1: 0.0,
-            k2: 0.0,
-            k3: 0.0,
-            p1: 0.0,
-            p2: 0.0,
-        }
+        Camera::pinhole(4000, 3000, 0.005, 20.0)
     }
 
     pub(crate) fn nadir_frame(name: &str, x: f64, y: f64, z: f64, kappa_deg: f64) -> FrameGeometry {

@@ -211,19 +211,7 @@ mod tests {
 
     #[test]
     fn export_round_trips_tracks_and_poses_follow_colmap_conventions() {
-        let camera = Camera {
-            width_px: 1000,
-            height_px: 800,
-            pixel_size_mm: 0.01,
-            focal_mm: 10.0,
-            xp_mm: 0.0,
-            yp_mm: 0.0,
-            k1: 0.0,
-            k2: 0.0,
-            k3: 0.0,
-            p1: 0.0,
-            p2: 0.0,
-        };
+        let camera = Camera::pinhole(1000, 800, 0.01, 10.0);
         let r = rotation_opk(&Vec3::new(0.02, -0.01, 2.0));
         let imgs = [
             ExportImage { name: "a.jpg", center_m: Vec3::new(0.0, 0.0, 100.0), cam_to_ground: r },

@@ -206,19 +206,7 @@ pub const PRESETS: [&str; 7] =
 
 /// Rollei P-65 (paper section 4).
 pub fn rollei_p65() -> Camera {
-    Camera {
-        width_px: 8984,
-        height_px: 6732,
-        pixel_size_mm: 0.006,
-        focal_mm: 60.0,
-        xp_mm: 0.0,
-        yp_mm: 0.0,
-        k1: 0.0,
-        k2: 0.0,
-        k3: 0.0,
-        p1: 0.0,
-        p2: 0.0,
-    }
+    Camera::pinhole(8984, 6732, 0.006, 60.0)
 }
 
 impl BlockSpec {
