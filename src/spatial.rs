@@ -84,6 +84,43 @@ impl PointIndex2 {
         out.sort_unstable();
         out
     }
+
+    /// Indices of all points within Euclidean distance `radius` of the segment `a`–`b`,
+    /// ascending. The segment is covered by square queries of side about `4 × radius`, so a
+    /// long, oblique segment does not scan its whole bounding box.
+    pub fn within_segment(&self, a: [f64; 2], b: [f64; 2], radius: f64) -> Vec<usize> {
+        let Some(tree) = &self.tree else {
+            return Vec::new();
+        };
+        if !(radius >= 0.0) || a.iter().chain(b.iter()).any(|v| !v.is_finite()) {
+            return Vec::new();
+        }
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let len2 = dx * dx + dy * dy;
+        let pieces = ((len2.sqrt() / (2.0 * radius).max(1e-9)).ceil() as usize).clamp(1, 10_000);
+        let r2 = radius * radius;
+        let mut out = Vec::new();
+        for k in 0..pieces {
+            let (t0, t1) = (k as f64 / pieces as f64, (k + 1) as f64 / pieces as f64);
+            let tm = 0.5 * (t0 + t1);
+            let center = [a[0] + tm * dx, a[1] + tm * dy];
+            let half = radius + 0.5 * (t1 - t0) * len2.sqrt();
+            for r in tree.query(&center).within::<Chebyshev<f64>>(half).unsorted().execute() {
+                let p = self.points[r.item as usize];
+                let t =
+                    if len2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+                // Each point belongs to the piece holding its nearest segment point, so a point
+                // seen by two overlapping squares is reported once.
+                let own = (t >= t0 && t < t1) || (k + 1 == pieces && t >= t1);
+                let (ex, ey) = (p[0] - a[0] - t * dx, p[1] - a[1] - t * dy);
+                if own && ex * ex + ey * ey <= r2 {
+                    out.push(r.item as usize);
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
 }
 
 #[cfg(test)]
@@ -113,6 +150,33 @@ mod tests {
                 .collect();
             assert_eq!(idx.within_box(min, max), brute);
         }
+    }
+
+    #[test]
+    fn segment_queries_match_brute_force() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let pts: Vec<[f64; 2]> =
+            (0..4000).map(|_| [rng.random_range(0.0..4000.0), rng.random_range(0.0..3000.0)]).collect();
+        let idx = PointIndex2::new(&pts);
+        let dist = |p: [f64; 2], a: [f64; 2], b: [f64; 2]| {
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let l2 = dx * dx + dy * dy;
+            let t = if l2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+            (p[0] - a[0] - t * dx).hypot(p[1] - a[1] - t * dy)
+        };
+        for n in 0..60 {
+            let a = [rng.random_range(-200.0..4200.0), rng.random_range(-200.0..3200.0)];
+            // Long oblique, short and zero-length segments.
+            let b = match n % 3 {
+                0 => [rng.random_range(-200.0..4200.0), rng.random_range(-200.0..3200.0)],
+                1 => [a[0] + rng.random_range(-30.0..30.0), a[1] + rng.random_range(-30.0..30.0)],
+                _ => a,
+            };
+            let r = rng.random_range(0.5..150.0);
+            let brute: Vec<usize> = (0..pts.len()).filter(|&i| dist(pts[i], a, b) <= r).collect();
+            assert_eq!(idx.within_segment(a, b, r), brute, "segment {a:?}–{b:?}, radius {r}");
+        }
+        assert!(idx.within_segment([0.0, 0.0], [f64::NAN, 1.0], 10.0).is_empty());
     }
 
     #[test]

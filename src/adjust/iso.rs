@@ -295,11 +295,16 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 verbose: opts.verbose,
                 ..Default::default()
             };
-            let before = xx.clone();
-            let summary = solver.solve(&mut xx, &sopts).map_err(|e| IsoError::AfterIterations {
-                error: Box::new(map_solve_error(&prob, e)),
-                last_good: Box::new(last_good(&prob, &before, round, total_iters)),
-            })?;
+            // On failure the solver leaves `xx` at its last accepted (finite, lowest-cost) iterate.
+            let summary = match solver.solve(&mut xx, &sopts) {
+                Ok(s) => s,
+                Err(e) => {
+                    return Err(IsoError::AfterIterations {
+                        error: Box::new(map_solve_error(&prob, e)),
+                        last_good: Box::new(last_good(&prob, &xx, round, total_iters)),
+                    })
+                }
+            };
             total_iters += summary.iterations.len();
             iter_ms.extend(summary.iterations.iter().map(|i| i.iter_ms));
             termination = summary.termination.clone();

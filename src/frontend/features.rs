@@ -58,14 +58,17 @@ impl Detector {
 pub struct FeatureConfig {
     /// `"sift"` (default), `"orb"` or `"akaze"`.
     pub detector: Detector,
-    /// Keypoints kept per image (default 8000).
+    /// Keypoints kept per image (default 16000).
     pub max_keypoints: usize,
     /// Bucketing grid over the frame (default 8 × 6): the budget is spread evenly over the
     /// cells, strongest first; budget a cell cannot use goes to the strongest rest.
     pub grid_cols: u32,
     pub grid_rows: u32,
-    /// Detect on a copy downscaled so its longer side is at most this (default 3200 px; 0 =
-    /// full resolution). Keypoints are returned in full-frame pixels.
+    /// Detect on a copy downscaled so its longer side is at most this (default 1600 px; 0 =
+    /// full resolution). Keypoints are returned in full-frame pixels. OpenCV's SIFT doubles the
+    /// working copy internally, so 1600 gives a 3200 px scale-space base; on the real DJI block
+    /// 1600 gave 3.7× more verified matches than 3200, 4× faster, at 0.62 instead of 0.53 px
+    /// ISO reprojection RMS (README, front end).
     pub working_max_dim_px: u32,
     /// SIFT contrast threshold (default 0.02; OpenCV's own default is 0.04).
     pub sift_contrast_threshold: f64,
@@ -77,10 +80,10 @@ impl Default for FeatureConfig {
     fn default() -> Self {
         Self {
             detector: Detector::Sift,
-            max_keypoints: 8000,
+            max_keypoints: 16000,
             grid_cols: 8,
             grid_rows: 6,
-            working_max_dim_px: 3200,
+            working_max_dim_px: 1600,
             sift_contrast_threshold: 0.02,
             akaze_threshold: 0.001,
         }

@@ -10,10 +10,14 @@
 //!
 //! POS attitude and a first-guess camera can put the prediction tens to hundreds of pixels
 //! off (and consumer-drone metadata can be wrong by 180° in heading: brighton_beach strip 2).
-//! With `refine_prediction` a coarse pass (a spread subset of keypoints, wide radius, ratio
-//! test) first fits a robust affine correction from predicted to found positions in B; when
-//! that finds none, brute-force matching of keypoint subsets (`fallback_keypoints` each) does.
-//! The fine pass then searches around corrected predictions with the small radius.
+//! With `refine_prediction` a coarse pass (a spread subset of A keypoints, wide radius, ratio
+//! test) first fits a robust affine correction from predicted to found
+//! positions in B. It tries the POS as given and, when that does not explain the pair well,
+//! the hypotheses that A's, B's or both frames' headings are off by 180° (each frame's pose
+//! turned exactly, so the affine map only absorbs the remaining, small errors); the
+//! hypothesis with most inliers wins. When none fits, brute-force matching of keypoint subsets
+//! (`fallback_keypoints` each, when set) may. The fine pass then searches around corrected predictions
+//! with the small radius.
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -48,7 +52,11 @@ pub struct MatchConfig {
     /// Coarse pass: search radius (default 250 px) and number of A keypoints (default 1500).
     pub coarse_radius_px: f64,
     pub coarse_keypoints: usize,
-    /// Brute-force fallback of the coarse pass: keypoints per frame (default 3000).
+    /// Also try the coarse pass with either or both frames' headings turned by 180° when the
+    /// POS as given does not explain the pair well (default true).
+    pub try_heading_flips: bool,
+    /// Brute-force fallback when no coarse pass fits: keypoints per frame (default 0 = off;
+    /// about 3000 copes with a POS that is wildly off, at ~10⁷ distances per pair).
     pub fallback_keypoints: usize,
     /// Geometric verification (default `ransac`).
     pub verify: VerifyMethod,
@@ -69,7 +77,8 @@ impl Default for MatchConfig {
             refine_prediction: true,
             coarse_radius_px: 250.0,
             coarse_keypoints: 1500,
-            fallback_keypoints: 3000,
+            try_heading_flips: true,
+            fallback_keypoints: 0,
             verify: VerifyMethod::Ransac,
             ransac_threshold_px: 3.0,
             ransac_confidence: 0.999,
@@ -108,6 +117,21 @@ impl TerrainRange {
     }
 }
 
+/// Outcome of the coarse pass that corrects the POS prediction of a pair.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CoarsePass {
+    /// `refine_prediction = false`, or an exhaustive match.
+    #[default]
+    Off,
+    /// The guided wide-radius search found the correction.
+    Guided,
+    /// The brute-force subset match found it.
+    BruteForce,
+    /// Neither did: the fine pass searched the coarse radius around the raw prediction.
+    Failed,
+}
+
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct MatchStats {
     pub keypoints_a: usize,
@@ -125,8 +149,22 @@ pub struct MatchStats {
     pub verified: bool,
     /// Affine correction of the prediction (2×3 row-major) when the coarse pass found one.
     pub prediction_correction: Option<[f64; 6]>,
+    /// How the coarse pass found the correction.
+    pub coarse_pass: CoarsePass,
+    /// Heading hypothesis the matches were found under: (A, B) turned by 180°.
+    pub heading_flipped: [bool; 2],
     /// Median distance of the inliers from their (corrected) predicted segment, px.
     pub median_segment_offset_px: f64,
+}
+
+impl MatchStats {
+    /// Whether the image content says the two POS headings differ from the truth by 180°
+    /// relative to each other: the heading hypothesis, and a half-turn left in the correction.
+    pub fn relative_heading_flip(&self) -> Option<bool> {
+        let c = self.prediction_correction?;
+        let turned = c[3].atan2(c[0]).abs() > std::f64::consts::FRAC_PI_2;
+        Some(self.heading_flipped[0] ^ self.heading_flipped[1] ^ turned)
+    }
 }
 
 /// Verified matches of one pair: `(keypoint in a, keypoint in b)`, sorted.
@@ -265,32 +303,28 @@ fn guided_search(
         }
         predicted_inside += 1;
         let da = fa.descriptor(i);
-        let mut b1: Option<(u32, u32, f64)> = None;
+        let mut b1: Option<(u32, u32)> = None;
         let mut b2: Option<u32> = None;
-        for j in index_b.within_box(min, max) {
-            let pt = index_b.points()[j];
-            let off = point_segment_distance(pt, p, q);
-            if off > radius {
-                continue;
-            }
+        for j in index_b.within_segment(p, q, radius) {
             let d = if binary { hamming(da, fb.descriptor(j)) } else { l2_squared(da, fb.descriptor(j)) };
             compared += 1;
             match b1 {
-                Some((bd, _, _)) if d >= bd => {
+                Some((bd, _)) if d >= bd => {
                     if b2.is_none_or(|s| d < s) {
                         b2 = Some(d);
                     }
                 }
                 _ => {
-                    if let Some((bd, _, _)) = b1 {
+                    if let Some((bd, _)) = b1 {
                         b2 = Some(bd);
                     }
-                    b1 = Some((d, j as u32, off));
+                    b1 = Some((d, j as u32));
                 }
             }
         }
-        if let Some((d, j, off)) = b1 {
+        if let Some((d, j)) = b1 {
             if passes_ratio(d, b2, ratio, binary) {
+                let off = point_segment_distance(index_b.points()[j as usize], p, q);
                 best[i] = Some((j, off));
             }
         }
@@ -301,6 +335,15 @@ fn guided_search(
 fn keypoint_index(f: &Features) -> PointIndex2 {
     let pts: Vec<[f64; 2]> = f.keypoints.iter().map(|k| [k.col_px as f64, k.row_px as f64]).collect();
     PointIndex2::new(&pts)
+}
+
+/// Heading hypotheses of the coarse pass, (A turned, B turned), in the order tried.
+const HEADING_HYPOTHESES: [[bool; 2]; 4] = [[false, false], [true, false], [false, true], [true, true]];
+
+/// A coarse correction and its number of inliers.
+struct CoarseFit {
+    correction: [f64; 6],
+    inliers: usize,
 }
 
 /// Inverts a 2×3 affine map; `None` when singular.
@@ -332,7 +375,7 @@ fn fit_correction(
     terrain: &TerrainRange,
     found: &[(usize, usize)],
     cfg: &MatchConfig,
-) -> Result<Option<[f64; 6]>, FrontendError> {
+) -> Result<Option<CoarseFit>, FrontendError> {
     let z = terrain.mean_m();
     let mut pred = Vec::with_capacity(found.len());
     let mut obs = Vec::with_capacity(found.len());
@@ -353,7 +396,40 @@ fn fit_correction(
     let thr = (cfg.coarse_radius_px * 0.25).max(cfg.ransac_threshold_px);
     let fit = cv::estimate_affine(&pred, &obs, thr, 0.999, 5000)
         .map_err(|e| FrontendError::Geometry(format!("{} / {}: {}", fa.image, fb.image, e.0)))?;
-    Ok(fit.filter(|(_, inl)| inl.iter().filter(|&&v| v).count() >= cfg.min_inliers.max(8)).map(|(m, _)| m))
+    Ok(fit.and_then(|(m, inl)| {
+        let inliers = inl.iter().filter(|&&v| v).count();
+        (inliers >= cfg.min_inliers.max(8) && plausible_correction(&m)).then_some(CoarseFit { correction: m, inliers })
+    }))
+}
+
+/// A correction of a POS prediction is close to a rotation (scale between frames changes with
+/// flying height only a little): a fit that shrinks, stretches or mirrors is a chance
+/// alignment of wrong matches.
+fn plausible_correction(m: &[f64; 6]) -> bool {
+    let (a, b, c, d) = (m[0], m[1], m[3], m[4]);
+    // Singular values of the 2×2 linear part.
+    let q = (0.5 * (a + d)).hypot(0.5 * (c - b));
+    let r = (0.5 * (a - d)).hypot(0.5 * (c + b));
+    let (s_max, s_min) = (q + r, (q - r).abs());
+    a * d - b * c > 0.0 && s_min > 0.6 && s_max < 1.0 / 0.6
+}
+
+/// The coarse pass under one heading hypothesis: guided wide-radius search of a spread subset
+/// of A keypoints among all B keypoints, then the robust affine fit.
+fn coarse_fit(
+    (fa, ga): (&Features, &FrameGeometry),
+    (fb, gb, index_b): (&Features, &FrameGeometry, &PointIndex2),
+    terrain: &TerrainRange,
+    cfg: &MatchConfig,
+    compared: &mut u64,
+) -> Result<Option<CoarseFit>, FrontendError> {
+    let subset = spread_subset(fa.len(), cfg.coarse_keypoints);
+    let coarse =
+        guided_search(fa, ga, fb, gb, index_b, terrain, cfg.coarse_radius_px, cfg.ratio.min(0.75), None, Some(&subset));
+    *compared += coarse.compared;
+    let found: Vec<(usize, usize)> =
+        subset.iter().filter_map(|&i| coarse.best[i].map(|(j, _)| (i, j as usize))).collect();
+    fit_correction(fa, ga, fb, gb, terrain, &found, cfg)
 }
 
 /// Brute-force ratio-test matching of keypoint subsets: `(a, b)` pairs and the number of
@@ -407,40 +483,54 @@ pub fn match_pair_indexed(
         exhaustive_comparisons: fa.len() as u64 * fb.len() as u64,
         ..Default::default()
     };
-    // Coarse pass: affine correction of the prediction A→B, from a guided search with a wide
-    // radius, else (POS far off, e.g. a heading wrong by 180°) from brute-force matching of
-    // keypoint subsets.
+    // Coarse pass: affine correction of the prediction A→B under the heading hypotheses, else
+    // (POS far off) from brute-force matching of keypoint subsets.
     let mut correction: Option<[f64; 6]> = None;
     let mut radius = cfg.search_radius_px;
+    let (mut ga_h, mut gb_h) = (ga.clone(), gb.clone());
     if cfg.refine_prediction {
-        let subset = spread_subset(fa.len(), cfg.coarse_keypoints);
-        let coarse = guided_search(
-            fa,
-            ga,
-            fb,
-            gb,
-            index_b,
-            terrain,
-            cfg.coarse_radius_px,
-            cfg.ratio.min(0.75),
-            None,
-            Some(&subset),
-        );
-        stats.candidates_compared += coarse.compared;
-        let found: Vec<(usize, usize)> =
-            subset.iter().filter_map(|&i| coarse.best[i].map(|(j, _)| (i, j as usize))).collect();
-        correction = fit_correction(fa, ga, fb, gb, terrain, &found, cfg)?;
-        if correction.is_none() {
+        // The POS as given explains the pair this well: its headings are not doubted.
+        let confident = 3 * cfg.min_inliers.max(8);
+        let mut best: Option<([bool; 2], CoarseFit)> = None;
+        let n_hypotheses = if cfg.try_heading_flips { HEADING_HYPOTHESES.len() } else { 1 };
+        for flip in HEADING_HYPOTHESES.into_iter().take(n_hypotheses) {
+            let ga_t = if flip[0] { ga.heading_flipped() } else { ga.clone() };
+            let gb_t = if flip[1] { gb.heading_flipped() } else { gb.clone() };
+            let fit = coarse_fit((fa, &ga_t), (fb, &gb_t, index_b), terrain, cfg, &mut stats.candidates_compared)?;
+            if let Some(fit) = fit {
+                let done = flip == [false, false] && fit.inliers >= confident;
+                if best.as_ref().is_none_or(|(_, b)| fit.inliers > b.inliers) {
+                    best = Some((flip, fit));
+                }
+                if done {
+                    break;
+                }
+            }
+        }
+        if let Some((flip, fit)) = best {
+            stats.coarse_pass = CoarsePass::Guided;
+            stats.heading_flipped = flip;
+            correction = Some(fit.correction);
+            if flip[0] {
+                ga_h = ga.heading_flipped();
+            }
+            if flip[1] {
+                gb_h = gb.heading_flipped();
+            }
+        } else if cfg.fallback_keypoints > 0 {
+            stats.coarse_pass = CoarsePass::BruteForce;
             let subset_a = spread_subset(fa.len(), cfg.fallback_keypoints);
             let subset_b = spread_subset(fb.len(), cfg.fallback_keypoints);
             let (found, compared) = brute_force_subset(fa, fb, &subset_a, &subset_b, cfg.ratio.min(0.8));
             stats.candidates_compared += compared;
-            correction = fit_correction(fa, ga, fb, gb, terrain, &found, cfg)?;
+            correction = fit_correction(fa, ga, fb, gb, terrain, &found, cfg)?.map(|f| f.correction);
         }
         if correction.is_none() {
+            stats.coarse_pass = CoarsePass::Failed;
             radius = cfg.coarse_radius_px;
         }
     }
+    let (ga, gb) = (&ga_h, &gb_h);
     stats.prediction_correction = correction;
     let fwd = guided_search(fa, ga, fb, gb, index_b, terrain, radius, cfg.ratio, correction.as_ref(), None);
     stats.candidates_compared += fwd.compared;
@@ -650,6 +740,8 @@ pub fn match_pair_exhaustive(
         inliers: matches.len(),
         verified: matches.len() >= cfg.min_inliers,
         prediction_correction: None,
+        coarse_pass: CoarsePass::Off,
+        heading_flipped: [false, false],
         median_segment_offset_px: f64::NAN,
     };
     if !stats.verified {

@@ -17,6 +17,19 @@ pub struct FrameGeometry {
     pub pose: CameraPose,
 }
 
+impl FrameGeometry {
+    /// The same frame with its heading turned by 180° about the vertical through the
+    /// perspective centre: the hypothesis that the POS heading is wrong by half a turn.
+    pub fn heading_flipped(&self) -> Self {
+        let half_turn = crate::geometry::Mat3::new(-1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0);
+        Self {
+            name: self.name.clone(),
+            camera: self.camera.clone(),
+            pose: CameraPose { center_m: self.pose.center_m, cam_to_ground: half_turn * self.pose.cam_to_ground },
+        }
+    }
+}
+
 /// Pair selection settings (the `[pairs]` table).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

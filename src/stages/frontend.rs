@@ -185,6 +185,9 @@ fn stats_json(s: &MatchStats) -> serde_json::Value {
         "inliers": s.inliers,
         "verified": s.verified,
         "median_segment_offset_px": s.median_segment_offset_px,
+        "coarse_pass": s.coarse_pass,
+        "heading_flipped": s.heading_flipped,
+        "prediction_correction": s.prediction_correction,
     })
 }
 
@@ -198,14 +201,15 @@ pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
     let stored: StoredPairs =
         serde_json::from_slice(&std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?)?;
     let pairs: Vec<ImagePair> = stored.pairs.iter().map(|&(a, b, overlap)| ImagePair { a, b, overlap }).collect();
+    // A range top near or above a camera would send its rays past the plane (no prediction):
+    // it is kept at most half way from the terrain up to the lowest camera.
+    let lowest_camera_m = frames.iter().map(|f| f.pose.center_m[2]).fold(f64::INFINITY, f64::min);
+    let mut terrain = TerrainRange { z_min_m: z + below, z_max_m: z + above };
+    if lowest_camera_m.is_finite() && lowest_camera_m > z {
+        terrain.z_max_m = terrain.z_max_m.min(z + 0.5 * (lowest_camera_m - z));
+    }
     let t0 = std::time::Instant::now();
-    let res: Vec<PairMatches> = match_pairs(
-        &feats,
-        &frames,
-        &pairs,
-        &TerrainRange { z_min_m: z + below, z_max_m: z + above },
-        &ctx.cfg.config.matching,
-    )?;
+    let res: Vec<PairMatches> = match_pairs(&feats, &frames, &pairs, &terrain, &ctx.cfg.config.matching)?;
     let secs = t0.elapsed().as_secs_f64();
     let verified: Vec<&PairMatches> = res.iter().filter(|m| m.stats.verified).collect();
     let out = StoredMatches { pairs: verified.iter().map(|m| (m.a, m.b, m.matches.clone())).collect() };
@@ -242,6 +246,7 @@ pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
         "exhaustive_descriptor_comparisons": exhaustive,
         "comparison_fraction": compared as f64 / exhaustive.max(1) as f64,
         "match_seconds": secs,
+        "height_range_searched_m": [terrain.z_min_m, terrain.z_max_m],
         "heading_flips": flips,
         "per_pair": per_pair,
     });
@@ -317,17 +322,16 @@ pub struct HeadingFlips {
     pub conflicting_pairs: usize,
 }
 
-/// Reads the per-pair affine corrections of the POS prediction: a rotation near 180° says the
-/// two frames' POS headings differ from the truth by 180° relative to each other. A two-colouring
+/// Reads each verified pair's heading hypothesis and affine correction of the POS prediction
+/// (`MatchStats::relative_heading_flip`): whether the two frames' POS headings differ from the
+/// truth by 180° relative to each other. A two-colouring
 /// of the pair graph gives each frame a flip state; the larger class is taken as right (the
 /// POS is mostly right), the other class is reported flipped.
 pub fn heading_flips(frames: &[FrameGeometry], res: &[PairMatches]) -> HeadingFlips {
     let n = frames.len();
     let mut adj: Vec<Vec<(usize, bool)>> = vec![Vec::new(); n];
     for m in res.iter().filter(|m| m.stats.verified) {
-        if let Some(c) = m.stats.prediction_correction {
-            let angle = c[3].atan2(c[0]);
-            let flip = angle.abs() > std::f64::consts::FRAC_PI_2;
+        if let Some(flip) = m.stats.relative_heading_flip() {
             adj[m.a].push((m.b, flip));
             adj[m.b].push((m.a, flip));
         }
