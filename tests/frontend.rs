@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use isopipe::frontend::exif::{self, AttitudeSource};
 use isopipe::frontend::features::{detect_all, FeatureConfig};
 use isopipe::frontend::ingest::{list_frames, match_frames, NameMatchConfig};
-use isopipe::frontend::matching::{match_pairs, MatchConfig, TerrainRange};
+use isopipe::frontend::matching::{match_pairs, CoarsePass, MatchConfig, TerrainRange};
 use isopipe::frontend::pairs::{select_pairs, FrameGeometry, ImagePair, PairConfig};
 use isopipe::frontend::tracks::{build_tracks, to_observations, TrackConfig};
 use isopipe::geometry::{rph_from_rotation, CameraPose, Vec3};
@@ -112,4 +112,46 @@ fn guided_matching_ties_a_real_pair_and_builds_tracks() {
     let obs = to_observations(&tracks, &feats, &TrackConfig::default());
     assert_eq!(obs.len(), 2 * tracks.tracks.len());
     assert!(obs.iter().all(|o| o.col_px >= 0.0 && o.col_px <= 4000.0 && o.row_px >= 0.0 && o.row_px <= 2250.0));
+}
+
+/// A POS heading wrong by 180° (as DJI writes for whole strips) is found by the coarse pass's
+/// heading hypotheses, for either frame or both, without brute-force matching.
+#[test]
+fn coarse_pass_finds_a_pos_heading_wrong_by_half_a_turn() {
+    let Some(d) = data_dir() else { return };
+    let frames: Vec<PathBuf> = ["DJI_0018.JPG", "DJI_0019.JPG"].iter().map(|n| d.join("images").join(n)).collect();
+    let metas: Vec<_> = frames.iter().map(|f| exif::read_metadata(f).unwrap()).collect();
+    let (camera, _) = exif::first_guess_camera(&metas[0]).unwrap();
+    let pos = exif::pos_from_metadata(&metas, AttitudeSource::Gimbal).0.unwrap();
+    let ground = exif::terrain_height_from_metadata(&metas).unwrap();
+    let geoms: Vec<FrameGeometry> = pos
+        .records
+        .iter()
+        .map(|r| FrameGeometry {
+            name: r.image.clone(),
+            camera: camera.clone(),
+            pose: CameraPose::from_pos(&r.position_m, &r.body_to_ground, &Vec3::zeros(), &exif::nadir_camera_to_body()),
+        })
+        .collect();
+    let feats = detect_all(&frames, &FeatureConfig { max_keypoints: 4000, ..Default::default() }).unwrap();
+    let terrain = TerrainRange { z_min_m: ground - 10.0, z_max_m: ground + 10.0 };
+    let pairs = [ImagePair { a: 0, b: 1, overlap: 0.6 }];
+    let cfg = MatchConfig::default();
+    let as_given = match_pairs(&feats, &geoms, &pairs, &terrain, &cfg).unwrap().remove(0).stats;
+    assert!(as_given.verified && as_given.heading_flipped == [false, false], "{as_given:?}");
+    assert_eq!(as_given.relative_heading_flip(), Some(false));
+    for turned in [[false, true], [true, false], [true, true]] {
+        let g: Vec<FrameGeometry> =
+            geoms.iter().zip(turned).map(|(g, t)| if t { g.heading_flipped() } else { g.clone() }).collect();
+        let s = match_pairs(&feats, &g, &pairs, &terrain, &cfg).unwrap().remove(0).stats;
+        assert!(s.verified, "{turned:?}: {s:?}");
+        assert_eq!(s.coarse_pass, CoarsePass::Guided, "{turned:?}: {s:?}");
+        assert_eq!(s.heading_flipped, turned, "the hypothesis undoes the wrong heading: {s:?}");
+        assert_eq!(s.relative_heading_flip(), Some(turned[0] ^ turned[1]));
+        assert!(s.inliers as f64 > 0.8 * as_given.inliers as f64, "{turned:?}: {} vs {}", s.inliers, as_given.inliers);
+        // Without the hypotheses the guided pass cannot explain the pair.
+        let off = MatchConfig { try_heading_flips: false, ..MatchConfig::default() };
+        let s = match_pairs(&feats, &g, &pairs, &terrain, &off).unwrap().remove(0).stats;
+        assert!(s.inliers * 2 < as_given.inliers, "{turned:?}: {s:?}");
+    }
 }

@@ -55,6 +55,13 @@ working_max_dim_px = 1600
     let flipped: Vec<&str> =
         matches["heading_flips"]["flipped"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
     assert_eq!(flipped, ["DJI_0024.JPG", "DJI_0025.JPG"], "the strip-2 frames' heading is 180° off");
+    // Pairs across the strips are matched under the hypothesis that the later frame's heading
+    // is turned, and the pair inside strip 2 under both turned.
+    let per_pair = matches["per_pair"].as_array().unwrap();
+    let under =
+        |h: serde_json::Value| per_pair.iter().filter(|p| p["verified"] == true && p["heading_flipped"] == h).count();
+    assert!(under(serde_json::json!([false, true])) >= 2, "{per_pair:?}");
+    assert!(under(serde_json::json!([true, true])) >= 1, "{per_pair:?}");
     let tracks = read("tracks/report.json");
     assert!(tracks["frames_without_tie_points"].as_array().unwrap().is_empty(), "every frame is tied");
     assert!(tracks["tracks"].as_u64().unwrap() > 500, "{}", tracks["tracks"]);

@@ -1041,3 +1041,53 @@ impl Linearization {
         e
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `r = x − 10`, whose Jacobian breaks down (NaN) beyond `x = 4`: a model that fails in
+    /// part of the parameter space, as a collinearity model does when a point crosses a
+    /// camera's plane.
+    struct BreaksBeyondFour {
+        dims: Vec<usize>,
+        elim: Vec<bool>,
+        blocks: Vec<ResidualBlock>,
+    }
+
+    impl Problem for BreaksBeyondFour {
+        fn param_dims(&self) -> &[usize] {
+            &self.dims
+        }
+        fn eliminated(&self) -> &[bool] {
+            &self.elim
+        }
+        fn residual_blocks(&self) -> &[ResidualBlock] {
+            &self.blocks
+        }
+        fn evaluate(&self, _k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
+            let v = x.block(0)[0];
+            r[0] = v - 10.0;
+            if let Some(j) = jac {
+                j[0] = if v > 4.0 { f64::NAN } else { 1.0 };
+            }
+        }
+    }
+
+    #[test]
+    fn a_failure_after_iterating_leaves_the_last_accepted_state() {
+        let p = BreaksBeyondFour {
+            dims: vec![1],
+            elim: vec![false],
+            blocks: vec![ResidualBlock { dim: 1, params: vec![0], robust: false }],
+        };
+        let mut solver = Solver::new(&p).unwrap();
+        let mut x = Params::new(&[1]);
+        let err = solver.solve(&mut x, &SolverOptions::default()).unwrap_err();
+        assert!(matches!(err, SolveError::NonFinite { block: 0 }), "{err}");
+        // The first step was accepted (cost 50 → about 0) before the Jacobian broke down there:
+        // the state handed back is that step, finite, not the start and not a NaN.
+        let v = x.block(0)[0];
+        assert!(v.is_finite() && (v - 10.0).abs() < 1e-3, "x = {v}");
+    }
+}
