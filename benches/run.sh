@@ -3,6 +3,7 @@
 #  1. BAL problem-49-7776 side by side with Ceres (needs ../shared/peers/setup.sh once).
 #  2. ISO time per iteration from 32 to 1,000 to 5,000 simulated images.
 #  3. The 1,000-image aerial block written as BAL: Ceres sparse Schur vs isopipe, same file.
+#  4. The image front end on real frames vs pycolmap (below).
 set -u
 cd "$(dirname "$0")/.."
 PEERS=../shared/peers
@@ -21,3 +22,15 @@ if [ -x "$PY" ]; then
 fi
 target/release/examples/bal --input /tmp/isopipe_aerial1000.txt --iters 5 --threads 1 | grep -o "iter_ms=[0-9.]*" | tr '\n' ' '
 echo
+# 4. The image front end on the 18 real brighton_beach frames, side by side with pycolmap
+#    (CPU SIFT extraction, exhaustive and spatial matching with geometric verification).
+BB=../shared/data/brighton_beach/images
+if [ -d "$BB" ]; then
+  echo "load: $(cut -d' ' -f1-3 /proc/loadavg)"
+  target/release/examples/frontend_bench "$BB" --exhaustive-sample 0 --below 10 --above 10
+  if [ -x "$PY" ]; then
+    echo "load: $(cut -d' ' -f1-3 /proc/loadavg)"
+    $PY $PEERS/colmap_pipeline_bench.py "$BB" /tmp/isopipe_colmap_bb --first-octave 0 2>/dev/null | grep -E "^(extract|match)"
+    $PY benches/colmap_inliers.py /tmp/isopipe_colmap_bb/exhaustive.db
+  fi
+fi
