@@ -22,6 +22,26 @@ fn data_dir() -> Option<PathBuf> {
     }
 }
 
+/// The named frames with their EXIF/XMP POS (gimbal attitude, nadir camera, EXIF camera
+/// guess) as frame geometries, and the terrain height from their metadata.
+fn frames_with_pos(d: &std::path::Path, names: &[&str]) -> (Vec<PathBuf>, Vec<FrameGeometry>, f64) {
+    let frames: Vec<PathBuf> = names.iter().map(|n| d.join("images").join(n)).collect();
+    let metas: Vec<_> = frames.iter().map(|f| exif::read_metadata(f).unwrap()).collect();
+    let (camera, _) = exif::first_guess_camera(&metas[0]).unwrap();
+    let pos = exif::pos_from_metadata(&metas, AttitudeSource::Gimbal).0.unwrap();
+    let ground = exif::terrain_height_from_metadata(&metas).unwrap();
+    let geoms = pos
+        .records
+        .iter()
+        .map(|r| FrameGeometry {
+            name: r.image.clone(),
+            camera: camera.clone(),
+            pose: CameraPose::from_pos(&r.position_m, &r.body_to_ground, &Vec3::zeros(), &exif::nadir_camera_to_body()),
+        })
+        .collect();
+    (frames, geoms, ground)
+}
+
 #[test]
 fn exif_and_xmp_match_the_independent_extraction() {
     let Some(d) = data_dir() else { return };
@@ -74,21 +94,7 @@ fn exif_and_xmp_match_the_independent_extraction() {
 #[test]
 fn guided_matching_ties_a_real_pair_and_builds_tracks() {
     let Some(d) = data_dir() else { return };
-    let frames: Vec<PathBuf> =
-        ["DJI_0018.JPG", "DJI_0019.JPG", "DJI_0020.JPG"].iter().map(|n| d.join("images").join(n)).collect();
-    let metas: Vec<_> = frames.iter().map(|f| exif::read_metadata(f).unwrap()).collect();
-    let (camera, _) = exif::first_guess_camera(&metas[0]).unwrap();
-    let pos = exif::pos_from_metadata(&metas, AttitudeSource::Gimbal).0.unwrap();
-    let ground = exif::terrain_height_from_metadata(&metas).unwrap();
-    let geoms: Vec<FrameGeometry> = pos
-        .records
-        .iter()
-        .map(|r| FrameGeometry {
-            name: r.image.clone(),
-            camera: camera.clone(),
-            pose: CameraPose::from_pos(&r.position_m, &r.body_to_ground, &Vec3::zeros(), &exif::nadir_camera_to_body()),
-        })
-        .collect();
+    let (frames, geoms, ground) = frames_with_pos(&d, &["DJI_0018.JPG", "DJI_0019.JPG", "DJI_0020.JPG"]);
     let sel = select_pairs(&geoms, ground, &PairConfig::default());
     assert_eq!(sel.exhaustive_pairs, 3);
     assert!(sel.pairs.iter().any(|p| p.a == 0 && p.b == 1 && p.overlap > 0.5), "{:?}", sel.pairs);
@@ -119,20 +125,7 @@ fn guided_matching_ties_a_real_pair_and_builds_tracks() {
 #[test]
 fn coarse_pass_finds_a_pos_heading_wrong_by_half_a_turn() {
     let Some(d) = data_dir() else { return };
-    let frames: Vec<PathBuf> = ["DJI_0018.JPG", "DJI_0019.JPG"].iter().map(|n| d.join("images").join(n)).collect();
-    let metas: Vec<_> = frames.iter().map(|f| exif::read_metadata(f).unwrap()).collect();
-    let (camera, _) = exif::first_guess_camera(&metas[0]).unwrap();
-    let pos = exif::pos_from_metadata(&metas, AttitudeSource::Gimbal).0.unwrap();
-    let ground = exif::terrain_height_from_metadata(&metas).unwrap();
-    let geoms: Vec<FrameGeometry> = pos
-        .records
-        .iter()
-        .map(|r| FrameGeometry {
-            name: r.image.clone(),
-            camera: camera.clone(),
-            pose: CameraPose::from_pos(&r.position_m, &r.body_to_ground, &Vec3::zeros(), &exif::nadir_camera_to_body()),
-        })
-        .collect();
+    let (frames, geoms, ground) = frames_with_pos(&d, &["DJI_0018.JPG", "DJI_0019.JPG"]);
     let feats = detect_all(&frames, &FeatureConfig { max_keypoints: 4000, ..Default::default() }).unwrap();
     let terrain = TerrainRange { z_min_m: ground - 10.0, z_max_m: ground + 10.0 };
     let pairs = [ImagePair { a: 0, b: 1, overlap: 0.6 }];
