@@ -128,29 +128,58 @@ pub fn opencv_from_project_px(col: f64, row: f64, scale: f64) -> (f64, f64) {
     (col * scale - 0.5, row * scale - 0.5)
 }
 
-/// The systematic offset (px, same on both axes, in the detection image) of a keypoint
-/// position reported by an OpenCV 4.6 detector from the true OpenCV-convention position:
+/// ORB's pyramid as configured in [`engine`]: scale factor and number of levels.
+const ORB_SCALE_FACTOR: f64 = 1.2;
+const ORB_LEVELS: i32 = 8;
+
+/// The true OpenCV-convention position `(x, y)` in the detection image (`width_px ×
+/// height_px`) of a keypoint as an OpenCV 4.6 detector reports it:
 ///
 /// * SIFT upsamples the image ×2 with a centre-aligned resize but maps coordinates back by a
 ///   plain ×½, so every keypoint is reported +0.25 px too far right/down, at all octaves
 ///   (measured: +0.245 ± 0.03 px on synthetic blobs, see the tests).
-/// * ORB scales level coordinates by `s = 1.2^level` without the half-pixel term of the
-///   centre-aligned pyramid: reported = true − ½(s − 1).
-/// * AKAZE includes the half-pixel term itself: no offset.
-pub fn detector_offset_px(kind: DetectorKind, kp: &CvKeypoint) -> f64 {
+/// * ORB detects on levels of `round(w / 1.2^l) × round(h / 1.2^l)` px, each resized from the
+///   level above with a centre-aligned resize, and reports level coordinates times `1.2^l`:
+///   without the half-pixel terms and with the ratio of the rounded sizes (not 1.2) per axis.
+///   The exact chain of level-to-level maps is undone here; the plain `1.2^l` was up to
+///   0.2 px off at the frame edges.
+/// * AKAZE includes the half-pixel term itself: reported as is.
+///
+/// `tests/descriptors.rs` proves all three to 0.005 px on a frame and its half turn.
+pub fn keypoint_opencv_px(kind: DetectorKind, kp: &CvKeypoint, width_px: u32, height_px: u32) -> (f64, f64) {
+    let (x, y) = (kp.x as f64, kp.y as f64);
     match kind {
-        DetectorKind::Sift => 0.25,
-        DetectorKind::Orb => -0.5 * (1.2f64.powi(kp.octave.clamp(0, 31)) - 1.0),
-        DetectorKind::Akaze => 0.0,
+        DetectorKind::Sift => (x - 0.25, y - 0.25),
+        DetectorKind::Akaze => (x, y),
+        DetectorKind::Orb => {
+            let level = kp.octave.clamp(0, ORB_LEVELS - 1);
+            // OpenCV's level scale and sizes (float scale, rounded sizes).
+            let scale = |l: i32| ORB_SCALE_FACTOR.powi(l) as f32 as f64;
+            let size = |n: u32, l: i32| if l == 0 { n as f64 } else { (n as f64 / scale(l)).round() };
+            let to_base = |v: f64, n: u32| {
+                let mut v = v / scale(level);
+                for l in (1..=level).rev() {
+                    v = (v + 0.5) * size(n, l - 1) / size(n, l) - 0.5;
+                }
+                v
+            };
+            (to_base(x, width_px), to_base(y, height_px))
+        }
     }
 }
 
-/// Full-frame project pixel coordinates `(col, row)` of a keypoint detected in an image scaled
-/// by `scale`: removes the detector's offset ([`detector_offset_px`]), then applies
-/// [`project_px_from_opencv`].
-pub fn keypoint_project_px(kind: DetectorKind, kp: &CvKeypoint, scale: f64) -> (f64, f64) {
-    let d = detector_offset_px(kind, kp);
-    project_px_from_opencv(kp.x as f64 - d, kp.y as f64 - d, scale)
+/// Full-frame project pixel coordinates `(col, row)` of a keypoint detected in a
+/// `width_px × height_px` image that was scaled by `scale` (working size / full size): the
+/// true detection-image position ([`keypoint_opencv_px`]), then [`project_px_from_opencv`].
+pub fn keypoint_project_px(
+    kind: DetectorKind,
+    kp: &CvKeypoint,
+    width_px: u32,
+    height_px: u32,
+    scale: f64,
+) -> (f64, f64) {
+    let (x, y) = keypoint_opencv_px(kind, kp, width_px, height_px);
+    project_px_from_opencv(x, y, scale)
 }
 
 /// The feature detectors/descriptors available.
@@ -232,8 +261,8 @@ fn engine(p: &DetectorParams) -> Result<Engine, CvError> {
         )?),
         DetectorKind::Orb => Engine::Orb(opencv::features2d::ORB::create(
             p.orb_features.clamp(1, i32::MAX as usize) as i32,
-            1.2,
-            8,
+            ORB_SCALE_FACTOR as f32,
+            ORB_LEVELS,
             31,
             0,
             2,
@@ -473,7 +502,7 @@ mod tests {
                 let img = blob_image(n, n, &[(c0, r0, sigma)]);
                 let p = DetectorParams { kind, akaze_threshold: 0.0001, ..sift() };
                 let best = strongest(&detect_keypoints(&img, &p).unwrap());
-                let (c, r) = keypoint_project_px(kind, &best, 1.0);
+                let (c, r) = keypoint_project_px(kind, &best, n, n, 1.0);
                 assert!((c - c0).abs() < 0.1 && (r - r0).abs() < 0.1, "{kind:?} σ={sigma}: ({c}, {r}) vs ({c0}, {r0})");
                 // Without the detector offset SIFT would be a quarter pixel off.
                 if kind == DetectorKind::Sift {
@@ -491,7 +520,7 @@ mod tests {
         let half = resize_grey(&img, 100, 80).unwrap();
         let p = DetectorParams { kind: DetectorKind::Akaze, akaze_threshold: 0.0001, ..sift() };
         let best = strongest(&detect_keypoints(&half, &p).unwrap());
-        let (c, r) = keypoint_project_px(DetectorKind::Akaze, &best, 0.5);
+        let (c, r) = keypoint_project_px(DetectorKind::Akaze, &best, 100, 80, 0.5);
         assert!((c - 101.0).abs() < 0.2 && (r - 79.0).abs() < 0.2, "({c}, {r})");
     }
 

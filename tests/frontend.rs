@@ -148,3 +148,58 @@ fn coarse_pass_finds_a_pos_heading_wrong_by_half_a_turn() {
         assert!(s.inliers * 2 < as_given.inliers, "{turned:?}: {s:?}");
     }
 }
+
+/// Every detector's keypoint positions, after the conventions of `cv::keypoint_opencv_px`, are
+/// free of any image-fixed offset: detected in a rendered frame and in the same frame turned
+/// half a turn, a keypoint and its partner must sit at positions that add up to the frame size.
+/// A uniform offset δ shows as 2δ; a per-level scale error (ORB) as a spread that does not
+/// average out over an odd-sized frame. δ of 0.06 px would bias boresight ω by 12″ on the
+/// rendered fixture.
+#[test]
+fn keypoint_positions_have_no_image_fixed_offset() {
+    use isopipe::cv::{self, DetectorKind, DetectorParams, GreyImage};
+    use isopipe::spatial::PointIndex2;
+    let frame = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/rendered_small/frames/img0001.jpg");
+    let img = cv::decode_image(&frame).unwrap().grey;
+    let (w, h) = (img.width_px as usize, img.height_px as usize);
+    assert!(w % 2 == 0 && h % 2 == 1, "an odd side checks the half-pixel terms: {w}×{h}");
+    let mut turned = img.pixels.clone();
+    for r in 0..h {
+        for c in 0..w {
+            turned[(h - 1 - r) * w + (w - 1 - c)] = img.pixels[r * w + c];
+        }
+    }
+    let turned = GreyImage { pixels: turned, ..img.clone() };
+    for kind in [DetectorKind::Sift, DetectorKind::Akaze, DetectorKind::Orb] {
+        let p = DetectorParams { kind, sift_contrast_threshold: 0.02, akaze_threshold: 0.001, orb_features: 20000 };
+        let project = |g: &GreyImage| -> Vec<([f64; 2], f32)> {
+            cv::detect_keypoints(g, &p)
+                .unwrap()
+                .iter()
+                .map(|k| {
+                    let (c, r) = cv::keypoint_project_px(kind, k, g.width_px, g.height_px, 1.0);
+                    ([c, r], k.size)
+                })
+                .collect()
+        };
+        let (a, b) = (project(&img), project(&turned));
+        let index = PointIndex2::new(&b.iter().map(|q| q.0).collect::<Vec<_>>());
+        let (mut sum, mut n) = ([0.0f64; 2], 0usize);
+        for (pa, size) in &a {
+            let partner = [w as f64 - pa[0], h as f64 - pa[1]];
+            // The same keypoint: same scale, within half a pixel of where the turn puts it.
+            let near = index.within_radius(partner, 0.5);
+            if let Some(&j) = near.iter().find(|&&j| (b[j].1 / size - 1.0).abs() < 0.05) {
+                sum[0] += 0.5 * (pa[0] + b[j].0[0] - w as f64);
+                sum[1] += 0.5 * (pa[1] + b[j].0[1] - h as f64);
+                n += 1;
+            }
+        }
+        assert!(n * 2 > a.len() && n > 1000, "{kind:?}: {n} of {} keypoints paired", a.len());
+        let offset = [sum[0] / n as f64, sum[1] / n as f64];
+        assert!(
+            offset[0].abs() < 0.005 && offset[1].abs() < 0.005,
+            "{kind:?}: offset {offset:?} px over {n} keypoints"
+        );
+    }
+}

@@ -40,12 +40,8 @@ fn rendered_block_end_to_end_and_incremental() {
     let d = tempfile::tempdir().unwrap();
     copy_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/rendered_small"), d.path());
     let cfg = d.path().join("pipeline.toml");
-    // Checked at 8000 keypoints per frame (21k tracks). Known open defect: boresight ω comes
-    // out about 10–12″ off on these frames whatever the density (a uniform ~0.06 px row
-    // offset of the tie points, cause not found), 2.7σ here and 3.4σ at the default 16000.
-    let text = std::fs::read_to_string(&cfg).unwrap();
-    assert!(text.contains("max_keypoints = 16000"));
-    std::fs::write(&cfg, text.replace("max_keypoints = 16000", "max_keypoints = 8000")).unwrap();
+    // At the fixture's default density (16000 keypoints per frame, about 43k tracks) every
+    // mounting parameter must come back within 3σ of the truth.
     let c = cfg.to_str().unwrap();
     let first = run(&["run", "-q", "-c", c]);
     for s in ["ingest", "features", "pairs", "matches", "tracks", "dg", "iso", "report"] {

@@ -223,9 +223,8 @@ pub fn detect(path: &Path, cfg: &FeatureConfig) -> Result<Features, FrontendErro
     let keypoints = kps
         .iter()
         .map(|k| {
-            let d = cv::detector_offset_px(kind, k);
-            let col = (k.x as f64 - d + 0.5) / sx;
-            let row = (k.y as f64 - d + 0.5) / sy;
+            let (x, y) = cv::keypoint_opencv_px(kind, k, img.width_px, img.height_px);
+            let (col, row) = ((x + 0.5) / sx, (y + 0.5) / sy);
             Keypoint {
                 col_px: col as f32,
                 row_px: row as f32,

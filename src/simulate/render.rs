@@ -13,8 +13,10 @@
 //! * The ground texture is procedural (gradient-noise octaves with sharp-edged blobs and
 //!   disks in every octave, from 256 m down to 1.6 cm wavelength, deterministic from the
 //!   block seed) or a photo mirrored over the ground (bilinear in a mip pyramid). Octaves
-//!   finer than a pixel's ground footprint fade out to their mean, so a frame is a band-limited
-//!   view of one fixed ground pattern at whatever scale it is flown.
+//!   shorter than two pixels' ground footprint (the frame's Nyquist wavelength) are left out and
+//!   those up to four fade in, so a frame is a band-limited view of one fixed ground pattern at
+//!   whatever scale it is flown; only the sharp edges of disks and targets reach beyond, and
+//!   the sub-pixel rays average those.
 //! * Every control and check point carries a signalised target centred exactly on its truth
 //!   position: a black disk in a white ring (ring radius 2.5 × disk radius). Pixels near a
 //!   target are sampled with at least 8 × 8 rays.
@@ -491,6 +493,10 @@ pub struct Renderer {
 /// Ring radius of a target over its black-disk radius.
 pub const TARGET_RING_RATIO: f64 = 2.5;
 
+/// The shortest texture wavelength a frame shows, in pixels: octaves fade in from here to twice
+/// this (see [`Procedural::albedo`]).
+pub const NYQUIST_PX: f64 = 2.0;
+
 impl Renderer {
     /// A renderer for `sim` (simulated from [`rendered_spec`]: the frames have the pixels of
     /// `sim.truth.camera`). Loads an image texture.
@@ -607,7 +613,11 @@ impl Renderer {
                     Some(t) => {
                         let g = o + u * t;
                         let footprint = t * ps_over_f;
-                        let cutoff = footprint * (2.0 / n as f64).max(1.0);
+                        // Band-limited at the frame's Nyquist wavelength (two pixels), whatever `n`: averaging
+                        // sub-samples is a box filter, which passes much of what lies beyond Nyquist;
+                        // that content aliased and pulled the tie points off (boresight ω +8.5″ at 3 × 3
+                        // with a one-pixel cut-off, +1.9″ at 1 × 1).
+                        let cutoff = NYQUIST_PX * footprint;
                         let reach = self.ring_radius_m + 2.0 * footprint;
                         let near_target =
                             targets.iter().any(|q| (g[0] - q[0]).powi(2) + (g[1] - q[1]).powi(2) < reach * reach);
@@ -849,5 +859,36 @@ mod tests {
         // Deterministic from the seed.
         assert_eq!(p.albedo(12.3, 45.6, 0.5), Procedural::new(1).albedo(12.3, 45.6, 0.5));
         assert_ne!(p.albedo(12.3, 45.6, 0.5), Procedural::new(2).albedo(12.3, 45.6, 0.5));
+    }
+
+    /// A camera turned half a turn about its axis sees the same ground: the frame must be the
+    /// first one turned (no offset from the sub-pixel pattern or the pixel convention, which
+    /// would bias the boresight; the camera's decentring distortion is the one asymmetric
+    /// term and is set to zero here).
+    #[test]
+    fn render_is_symmetric_under_a_half_turn_of_the_camera() {
+        let (sim, opts) = tiny(10);
+        for n in [1u32, 3] {
+            let opts = RenderOptions { supersampling: n, vignetting: 0.3, ..opts.clone() };
+            let mut r = Renderer::new(&sim, &opts).unwrap();
+            (r.camera.p1, r.camera.p2) = (0.0, 0.0);
+            let a = r.render(0);
+            let half_turn = crate::geometry::Mat3::new(-1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0);
+            r.poses[0].cam_to_ground *= half_turn;
+            let b = r.render(0);
+            let (w, h) = (a.pixels.width() as usize, a.pixels.height() as usize);
+            let (pa, pb) = (a.pixels.as_raw(), b.pixels.as_raw());
+            let (mut differing, mut sum) = (0usize, 0i64);
+            for row in 0..h {
+                for col in 0..w {
+                    let d = pa[row * w + col] as i64 - pb[(h - 1 - row) * w + (w - 1 - col)] as i64;
+                    differing += (d != 0) as usize;
+                    sum += d;
+                }
+            }
+            // Sub-rays that fall on a disk edge may round apart: a few pixels, no net shift.
+            assert!(differing * 10_000 < w * h, "n = {n}: {differing} of {} pixels differ", w * h);
+            assert!(sum.abs() * 100 < (w * h) as i64, "n = {n}: net difference {sum}");
+        }
     }
 }
