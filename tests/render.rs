@@ -182,14 +182,22 @@ fn cli_renders_a_frame_based_block() {
     assert_eq!(bad.status.code(), Some(2));
 }
 
-/// Front end on frames of a rendered block with the truth poses: the share of tie
-/// observations within 1 px of the reprojected multi-ray intersection, and tracks off the
-/// terrain.
-fn front_end_accuracy(
-    dir: &Path,
-    sim: &isopipe::simulate::Simulated,
-    opts: &RenderOptions,
-) -> (usize, usize, f64, usize) {
+/// What [`front_end_accuracy`] measured.
+struct FrontEndAccuracy {
+    tracks: usize,
+    tie_observations: usize,
+    /// Share of tie observations within 1 px of the reprojected multi-ray intersection.
+    within_1px: f64,
+    /// Tracks more than 2 m off the terrain.
+    off_terrain: usize,
+    /// Mean signed residual (col, row; px) of the observations of tracks seen from both of the
+    /// opposite 550 m strips: an image-fixed offset δ of the tie points shows here as δ (the
+    /// two headings push the intersection apart), while within one strip it would be absorbed.
+    mean_residual_opposite_strips_px: [f64; 2],
+}
+
+/// Front end on frames of a rendered block with the truth poses.
+fn front_end_accuracy(dir: &Path, sim: &isopipe::simulate::Simulated, opts: &RenderOptions) -> FrontEndAccuracy {
     let r = Renderer::new(sim, opts).unwrap();
     let frames: Vec<PathBuf> = (0..r.len()).map(|i| dir.join(r.file_name(i))).collect();
     let feats = detect_all(&frames, &FeatureConfig { max_keypoints: 4000, ..Default::default() }).unwrap();
@@ -203,7 +211,11 @@ fn front_end_accuracy(
     let tracks = build_tracks(&feats, &pm, &TrackConfig::default()).unwrap();
     let cam = r.camera();
     let (mut n_obs, mut within, mut off_terrain) = (0usize, 0usize, 0usize);
+    let (mut opposite_sum, mut opposite_n) = ([0.0f64; 2], 0usize);
     for t in &tracks.tracks {
+        let lines: std::collections::BTreeSet<usize> =
+            t.observations.iter().map(|&(im, _)| sim.truth.images[im].line).collect();
+        let opposite_strips = lines.contains(&0) && lines.contains(&1);
         let obs: Vec<(usize, f64, f64)> = t
             .observations
             .iter()
@@ -222,6 +234,11 @@ fn front_end_accuracy(
             if let Some((pc, pr)) = cam.project(&r.pose(im).center_m, &r.pose(im).cam_to_ground, &x) {
                 if (pc - c).powi(2) + (pr - row).powi(2) <= 1.0 {
                     within += 1;
+                    if opposite_strips {
+                        opposite_sum[0] += c - pc;
+                        opposite_sum[1] += row - pr;
+                        opposite_n += 1;
+                    }
                 }
             }
         }
@@ -235,17 +252,28 @@ fn front_end_accuracy(
         tracks.dropped_conflicting,
         100.0 * within as f64 / n_obs.max(1) as f64
     );
-    (tracks.tracks.len(), n_obs, within as f64 / n_obs.max(1) as f64, off_terrain)
+    let mean = opposite_sum.map(|v| v / opposite_n.max(1) as f64);
+    eprintln!("{opposite_n} observations in tracks of both opposite strips: mean residual {mean:?} px");
+    FrontEndAccuracy {
+        tracks: tracks.tracks.len(),
+        tie_observations: n_obs,
+        within_1px: within as f64 / n_obs.max(1) as f64,
+        off_terrain,
+        mean_residual_opposite_strips_px: mean,
+    }
 }
 
 #[test]
 fn front_end_ties_the_fixture_within_a_pixel() {
     let opts = fixture_options();
     let sim = simulate(&rendered_spec(&BlockSpec::preset("rendered_small").unwrap(), &opts).unwrap());
-    let (n_tracks, n_obs, share, off) = front_end_accuracy(&fixture().join("frames"), &sim, &opts);
-    assert!(n_obs > 5000, "{n_obs}");
-    assert!(share >= 0.99, "{share}");
-    assert!((off as f64) < 0.01 * n_tracks as f64, "{off} of {n_tracks}");
+    let a = front_end_accuracy(&fixture().join("frames"), &sim, &opts);
+    assert!(a.tie_observations > 5000, "{}", a.tie_observations);
+    assert!(a.within_1px >= 0.99, "{}", a.within_1px);
+    assert!((a.off_terrain as f64) < 0.01 * a.tracks as f64, "{} of {}", a.off_terrain, a.tracks);
+    // No image-fixed offset: 0.01 px is 2″ of boresight ω on this block.
+    let m = a.mean_residual_opposite_strips_px;
+    assert!(m[0].abs() < 0.01 && m[1].abs() < 0.01, "{m:?}");
 }
 
 #[test]
@@ -287,8 +315,8 @@ fn front_end_ties_photo_textured_frames_within_a_pixel() {
     let sim = simulate(&rendered_spec(&BlockSpec::preset("rendered_small").unwrap(), &opts).unwrap());
     let d = tempfile::tempdir().unwrap();
     write_rendered_block(&sim, &opts, d.path(), |_, _| ()).unwrap();
-    let (n_tracks, n_obs, share, off) = front_end_accuracy(&d.path().join("frames"), &sim, &opts);
-    assert!(n_obs > 1000, "{n_obs}");
-    assert!(share >= 0.99, "{share}");
-    assert!((off as f64) < 0.01 * n_tracks as f64, "{off} of {n_tracks}");
+    let a = front_end_accuracy(&d.path().join("frames"), &sim, &opts);
+    assert!(a.tie_observations > 1000, "{}", a.tie_observations);
+    assert!(a.within_1px >= 0.99, "{}", a.within_1px);
+    assert!((a.off_terrain as f64) < 0.01 * a.tracks as f64, "{} of {}", a.off_terrain, a.tracks);
 }
