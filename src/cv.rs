@@ -143,14 +143,27 @@ const ORB_LEVELS: i32 = 8;
 ///   without the half-pixel terms and with the ratio of the rounded sizes (not 1.2) per axis.
 ///   The exact chain of level-to-level maps is undone here; the plain `1.2^l` was up to
 ///   0.2 px off at the frame edges.
-/// * AKAZE includes the half-pixel term itself: reported as is.
+/// * AKAZE includes the half-pixel term but scales octave `o` by `2^o` where the octave is
+///   `floor(w / 2^o)` px wide: on a side not divisible by `2^o` its keypoints drift up to
+///   `2^(o−1)` px towards the far edge (1 px at octave 1 on a 673-row frame). The ratio of
+///   the sizes is used here.
 ///
 /// `tests/descriptors.rs` proves all three to 0.005 px on a frame and its half turn.
 pub fn keypoint_opencv_px(kind: DetectorKind, kp: &CvKeypoint, width_px: u32, height_px: u32) -> (f64, f64) {
     let (x, y) = (kp.x as f64, kp.y as f64);
     match kind {
         DetectorKind::Sift => (x - 0.25, y - 0.25),
-        DetectorKind::Akaze => (x, y),
+        DetectorKind::Akaze => {
+            // Octave o is `floor(w / 2^o) × floor(h / 2^o)` px, halved from the octave above
+            // with a centre-aligned area resize; AKAZE reports `(x_o + ½)·2^o − ½`.
+            let o = kp.octave.clamp(0, 30);
+            let to_base = |v: f64, n: u32| {
+                let p = (1u64 << o) as f64;
+                let n_o = (n as f64 / p).floor().max(1.0);
+                (v + 0.5) * n as f64 / (n_o * p) - 0.5
+            };
+            (to_base(x, width_px), to_base(y, height_px))
+        }
         DetectorKind::Orb => {
             let level = kp.octave.clamp(0, ORB_LEVELS - 1);
             // OpenCV's level scale and sizes (float scale, rounded sizes).

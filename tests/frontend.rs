@@ -151,18 +151,20 @@ fn coarse_pass_finds_a_pos_heading_wrong_by_half_a_turn() {
 
 /// Every detector's keypoint positions, after the conventions of `cv::keypoint_opencv_px`, are
 /// free of any image-fixed offset: detected in a rendered frame and in the same frame turned
-/// half a turn, a keypoint and its partner must sit at positions that add up to the frame size.
-/// A uniform offset δ shows as 2δ; a per-level scale error (ORB) as a spread that does not
-/// average out over an odd-sized frame. δ of 0.06 px would bias boresight ω by 12″ on the
-/// rendered fixture.
+/// half a turn, a keypoint and its partner (same octave and scale) must sit at positions that
+/// add up to the frame size. A uniform offset δ shows as 2δ, a scale error of an octave or
+/// pyramid level (AKAZE's and ORB's rounded level sizes) as a shift of its keypoints that does
+/// not average out. Checked per octave on a frame with an odd side; δ of 0.06 px would bias
+/// boresight ω by 12″ on the rendered fixture.
 #[test]
 fn keypoint_positions_have_no_image_fixed_offset() {
     use isopipe::cv::{self, DetectorKind, DetectorParams, GreyImage};
     use isopipe::spatial::PointIndex2;
+    use std::collections::BTreeMap;
     let frame = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/rendered_small/frames/img0001.jpg");
     let img = cv::decode_image(&frame).unwrap().grey;
     let (w, h) = (img.width_px as usize, img.height_px as usize);
-    assert!(w % 2 == 0 && h % 2 == 1, "an odd side checks the half-pixel terms: {w}×{h}");
+    assert!(w % 4 == 2 && h % 2 == 1, "odd sides at octaves 0–2 check the level sizes: {w}×{h}");
     let mut turned = img.pixels.clone();
     for r in 0..h {
         for c in 0..w {
@@ -172,34 +174,63 @@ fn keypoint_positions_have_no_image_fixed_offset() {
     let turned = GreyImage { pixels: turned, ..img.clone() };
     for kind in [DetectorKind::Sift, DetectorKind::Akaze, DetectorKind::Orb] {
         let p = DetectorParams { kind, sift_contrast_threshold: 0.02, akaze_threshold: 0.001, orb_features: 20000 };
-        let project = |g: &GreyImage| -> Vec<([f64; 2], f32)> {
+        let project = |g: &GreyImage| -> Vec<([f64; 2], f32, i32)> {
             cv::detect_keypoints(g, &p)
                 .unwrap()
                 .iter()
                 .map(|k| {
                     let (c, r) = cv::keypoint_project_px(kind, k, g.width_px, g.height_px, 1.0);
-                    ([c, r], k.size)
+                    // SIFT packs octave, layer and sub-layer position; keep octave and layer.
+                    let octave = if kind == DetectorKind::Sift { k.octave & 0xffff } else { k.octave };
+                    ([c, r], k.size, octave)
                 })
                 .collect()
         };
         let (a, b) = (project(&img), project(&turned));
         let index = PointIndex2::new(&b.iter().map(|q| q.0).collect::<Vec<_>>());
-        let (mut sum, mut n) = ([0.0f64; 2], 0usize);
-        for (pa, size) in &a {
+        // octave → (sums of offsets, sums of squares, pairs).
+        let mut per_octave: BTreeMap<i32, ([f64; 2], [f64; 2], usize)> = BTreeMap::new();
+        let mut paired = 0usize;
+        for (pa, size, octave) in &a {
             let partner = [w as f64 - pa[0], h as f64 - pa[1]];
-            // The same keypoint: same scale, within half a pixel of where the turn puts it.
-            let near = index.within_radius(partner, 0.5);
-            if let Some(&j) = near.iter().find(|&&j| (b[j].1 / size - 1.0).abs() < 0.05) {
-                sum[0] += 0.5 * (pa[0] + b[j].0[0] - w as f64);
-                sum[1] += 0.5 * (pa[1] + b[j].0[1] - h as f64);
-                n += 1;
+            // The same keypoint: same octave and scale, the nearest within 3 px of where the
+            // turn puts it (wide enough to catch a level scale error).
+            let d2 = |j: usize| (b[j].0[0] - partner[0]).powi(2) + (b[j].0[1] - partner[1]).powi(2);
+            let best = index
+                .within_radius(partner, 3.0)
+                .into_iter()
+                .filter(|&j| b[j].2 == *octave && (b[j].1 / size - 1.0).abs() < 0.05)
+                .min_by(|&i, &j| d2(i).total_cmp(&d2(j)));
+            if let Some(j) = best {
+                let e = per_octave.entry(*octave).or_insert(([0.0; 2], [0.0; 2], 0));
+                for (axis, size) in [(0, w), (1, h)] {
+                    let d = 0.5 * (pa[axis] + b[j].0[axis] - size as f64);
+                    e.0[axis] += d;
+                    e.1[axis] += d * d;
+                }
+                e.2 += 1;
+                paired += 1;
             }
         }
-        assert!(n * 2 > a.len() && n > 1000, "{kind:?}: {n} of {} keypoints paired", a.len());
-        let offset = [sum[0] / n as f64, sum[1] / n as f64];
-        assert!(
-            offset[0].abs() < 0.005 && offset[1].abs() < 0.005,
-            "{kind:?}: offset {offset:?} px over {n} keypoints"
-        );
+        assert!(paired * 2 > a.len() && paired > 1000, "{kind:?}: {paired} of {} keypoints paired", a.len());
+        let checked: Vec<_> = per_octave.iter().filter(|(_, (_, _, n))| *n >= 100).collect();
+        if kind == DetectorKind::Sift {
+            assert!(!checked.is_empty(), "{per_octave:?}");
+        } else {
+            assert!(checked.len() >= 2, "{kind:?}: {per_octave:?}");
+        }
+        for (octave, (sum, sum2, n)) in checked {
+            let n = *n as f64;
+            for axis in 0..2 {
+                // Where the turned frame's octave samples another pixel phase (SIFT beyond its
+                // base), positions differ by noise: allow three standard errors on top.
+                let mean = sum[axis] / n;
+                let se = ((sum2[axis] / n - mean * mean).max(0.0) / n).sqrt();
+                assert!(
+                    mean.abs() < 0.005 + 3.0 * se,
+                    "{kind:?} octave {octave}, axis {axis}: offset {mean:+.4} ± {se:.4} px over {n} keypoints"
+                );
+            }
+        }
     }
 }
