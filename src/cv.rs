@@ -141,14 +141,15 @@ const ORB_LEVELS: i32 = 8;
 /// * ORB detects on levels of `round(w / 1.2^l) × round(h / 1.2^l)` px, each resized from the
 ///   level above with a centre-aligned resize, and reports level coordinates times `1.2^l`:
 ///   without the half-pixel terms and with the ratio of the rounded sizes (not 1.2) per axis.
-///   The exact chain of level-to-level maps is undone here; the plain `1.2^l` was up to
-///   0.2 px off at the frame edges.
+///   The exact chain of level-to-level maps is undone here; with the plain `1.2^l` a frame
+///   and its half turn disagreed by a mean of 0.09 px.
 /// * AKAZE includes the half-pixel term but scales octave `o` by `2^o` where the octave is
 ///   `floor(w / 2^o)` px wide: on a side not divisible by `2^o` its keypoints drift up to
 ///   `2^(o−1)` px towards the far edge (1 px at octave 1 on a 673-row frame). The ratio of
 ///   the sizes is used here.
 ///
-/// `tests/descriptors.rs` proves all three to 0.005 px on a frame and its half turn.
+/// `tests/frontend.rs` (`keypoint_positions_have_no_image_fixed_offset`) proves all three to
+/// 0.005 px per octave on a frame and its half turn.
 pub fn keypoint_opencv_px(kind: DetectorKind, kp: &CvKeypoint, width_px: u32, height_px: u32) -> (f64, f64) {
     let (x, y) = (kp.x as f64, kp.y as f64);
     match kind {

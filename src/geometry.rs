@@ -37,6 +37,10 @@ pub fn rot_z(a: f64) -> Mat3 {
     let (s, c) = a.sin_cos();
     Mat3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
 }
+/// `rot_z(π)` exactly (no 1e-16 residue): a half turn about z.
+pub fn half_turn_z() -> Mat3 {
+    Mat3::new(-1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0)
+}
 fn d_rot_x(a: f64) -> Mat3 {
     let (s, c) = a.sin_cos();
     Mat3::new(0.0, 0.0, 0.0, 0.0, -s, -c, 0.0, c, -s)

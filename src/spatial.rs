@@ -96,24 +96,21 @@ impl PointIndex2 {
             return Vec::new();
         }
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-        let len2 = dx * dx + dy * dy;
-        let pieces = ((len2.sqrt() / (2.0 * radius).max(1e-9)).ceil() as usize).clamp(1, 10_000);
+        let len = dx.hypot(dy);
+        let pieces = ((len / (2.0 * radius).max(1e-9)).ceil() as usize).clamp(1, 10_000);
         let r2 = radius * radius;
         let mut out = Vec::new();
         for k in 0..pieces {
             let (t0, t1) = (k as f64 / pieces as f64, (k + 1) as f64 / pieces as f64);
             let tm = 0.5 * (t0 + t1);
             let center = [a[0] + tm * dx, a[1] + tm * dy];
-            let half = radius + 0.5 * (t1 - t0) * len2.sqrt();
+            let half = radius + 0.5 * (t1 - t0) * len;
             for r in tree.query(&center).within::<Chebyshev<f64>>(half).unsorted().execute() {
-                let p = self.points[r.item as usize];
-                let t =
-                    if len2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+                let (t, d2) = nearest_on_segment(self.points[r.item as usize], a, b);
                 // Each point belongs to the piece holding its nearest segment point, so a point
                 // seen by two overlapping squares is reported once.
                 let own = (t >= t0 && t < t1) || (k + 1 == pieces && t >= t1);
-                let (ex, ey) = (p[0] - a[0] - t * dx, p[1] - a[1] - t * dy);
-                if own && ex * ex + ey * ey <= r2 {
+                if own && d2 <= r2 {
                     out.push(r.item as usize);
                 }
             }
@@ -121,6 +118,15 @@ impl PointIndex2 {
         out.sort_unstable();
         out
     }
+}
+
+/// The nearest point of segment `a`–`b` to `p`: its parameter `t` in [0, 1] along the segment
+/// and the squared distance to it.
+pub fn nearest_on_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> (f64, f64) {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let len2 = dx * dx + dy * dy;
+    let t = if len2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    (t, (p[0] - a[0] - t * dx).powi(2) + (p[1] - a[1] - t * dy).powi(2))
 }
 
 #[cfg(test)]

@@ -19,6 +19,8 @@
 //! (`fallback_keypoints` each, when set) may. The fine pass then searches around corrected predictions
 //! with the small radius.
 
+use std::borrow::Cow;
+
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -26,7 +28,7 @@ use super::features::Features;
 use super::pairs::{ray_plane_point, FrameGeometry, ImagePair};
 use super::FrontendError;
 use crate::cv::{self, FundamentalMethod};
-use crate::spatial::PointIndex2;
+use crate::spatial::{nearest_on_segment, PointIndex2};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -227,10 +229,7 @@ fn passes_ratio(best: u32, second: Option<u32>, ratio: f64, binary: bool) -> boo
 }
 
 fn point_segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
-    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-    let l2 = dx * dx + dy * dy;
-    let t = if l2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
-    (p[0] - a[0] - t * dx).hypot(p[1] - a[1] - t * dy)
+    nearest_on_segment(p, a, b).1.sqrt()
 }
 
 fn apply_affine(m: &[f64; 6], p: [f64; 2]) -> [f64; 2] {
@@ -335,6 +334,15 @@ fn guided_search(
 fn keypoint_index(f: &Features) -> PointIndex2 {
     let pts: Vec<[f64; 2]> = f.keypoints.iter().map(|k| [k.col_px as f64, k.row_px as f64]).collect();
     PointIndex2::new(&pts)
+}
+
+/// A frame's geometry under a heading hypothesis: as given, or turned by 180°.
+fn turned(g: &FrameGeometry, flip: bool) -> Cow<'_, FrameGeometry> {
+    if flip {
+        Cow::Owned(g.heading_flipped())
+    } else {
+        Cow::Borrowed(g)
+    }
 }
 
 /// Heading hypotheses of the coarse pass, (A turned, B turned), in the order tried.
@@ -487,15 +495,13 @@ pub fn match_pair_indexed(
     // (POS far off) from brute-force matching of keypoint subsets.
     let mut correction: Option<[f64; 6]> = None;
     let mut radius = cfg.search_radius_px;
-    let (mut ga_h, mut gb_h) = (ga.clone(), gb.clone());
     if cfg.refine_prediction {
         // The POS as given explains the pair this well: its headings are not doubted.
         let confident = 3 * cfg.min_inliers.max(8);
         let mut best: Option<([bool; 2], CoarseFit)> = None;
         let n_hypotheses = if cfg.try_heading_flips { HEADING_HYPOTHESES.len() } else { 1 };
         for flip in HEADING_HYPOTHESES.into_iter().take(n_hypotheses) {
-            let ga_t = if flip[0] { ga.heading_flipped() } else { ga.clone() };
-            let gb_t = if flip[1] { gb.heading_flipped() } else { gb.clone() };
+            let (ga_t, gb_t) = (turned(ga, flip[0]), turned(gb, flip[1]));
             let fit = coarse_fit((fa, &ga_t), (fb, &gb_t, index_b), terrain, cfg, &mut stats.candidates_compared)?;
             if let Some(fit) = fit {
                 let done = flip == [false, false] && fit.inliers >= confident;
@@ -511,12 +517,6 @@ pub fn match_pair_indexed(
             stats.coarse_pass = CoarsePass::Guided;
             stats.heading_flipped = flip;
             correction = Some(fit.correction);
-            if flip[0] {
-                ga_h = ga.heading_flipped();
-            }
-            if flip[1] {
-                gb_h = gb.heading_flipped();
-            }
         } else if cfg.fallback_keypoints > 0 {
             stats.coarse_pass = CoarsePass::BruteForce;
             let subset_a = spread_subset(fa.len(), cfg.fallback_keypoints);
@@ -530,7 +530,8 @@ pub fn match_pair_indexed(
             radius = cfg.coarse_radius_px;
         }
     }
-    let (ga, gb) = (&ga_h, &gb_h);
+    // The fine pass runs under the heading hypothesis the coarse pass chose.
+    let (ga, gb) = (&*turned(ga, stats.heading_flipped[0]), &*turned(gb, stats.heading_flipped[1]));
     stats.prediction_correction = correction;
     let fwd = guided_search(fa, ga, fb, gb, index_b, terrain, radius, cfg.ratio, correction.as_ref(), None);
     stats.candidates_compared += fwd.compared;

@@ -21,11 +21,13 @@ impl FrameGeometry {
     /// The same frame with its heading turned by 180° about the vertical through the
     /// perspective centre: the hypothesis that the POS heading is wrong by half a turn.
     pub fn heading_flipped(&self) -> Self {
-        let half_turn = crate::geometry::Mat3::new(-1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0);
         Self {
             name: self.name.clone(),
             camera: self.camera.clone(),
-            pose: CameraPose { center_m: self.pose.center_m, cam_to_ground: half_turn * self.pose.cam_to_ground },
+            pose: CameraPose {
+                center_m: self.pose.center_m,
+                cam_to_ground: crate::geometry::half_turn_z() * self.pose.cam_to_ground,
+            },
         }
     }
 }

@@ -873,8 +873,8 @@ mod tests {
             let mut r = Renderer::new(&sim, &opts).unwrap();
             (r.camera.p1, r.camera.p2) = (0.0, 0.0);
             let a = r.render(0);
-            let half_turn = crate::geometry::Mat3::new(-1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0);
-            r.poses[0].cam_to_ground *= half_turn;
+            // About the camera's own axis: turned on the right.
+            r.poses[0].cam_to_ground *= crate::geometry::half_turn_z();
             let b = r.render(0);
             let (w, h) = (a.pixels.width() as usize, a.pixels.height() as usize);
             let (pa, pb) = (a.pixels.as_raw(), b.pixels.as_raw());
