@@ -214,7 +214,7 @@ fn main() -> anyhow::Result<()> {
             p.stats.candidates_compared,
             p.stats.putative,
             p.stats.inliers,
-            p.stats.median_segment_offset_px,
+            p.stats.median_segment_offset_px.unwrap_or(f64::NAN),
             c.unwrap_or_else(|| "none".into())
         );
     }

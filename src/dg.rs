@@ -82,14 +82,79 @@ pub fn intersect_all(block: &Block, camera: &Camera, poses: &[CameraPose]) -> Ve
                 sum2_y += e * e;
                 count += 1;
             }
-            Some(DgPoint {
+            let d = DgPoint {
                 point: p,
                 position_m: [x[0], x[1], x[2]],
                 sigma_m: [cov[(0, 0)].sqrt(), cov[(1, 1)].sqrt(), cov[(2, 2)].sqrt()],
                 rays: rays.len(),
                 residual_rms_px: (sum2 / (2 * count) as f64).sqrt(),
                 y_parallax_rms_px: (sum2_y / count as f64).sqrt(),
-            })
+            };
+            // A degenerate intersection (rays nearly parallel: a covariance that is not
+            // positive, a point at infinity) is not an intersection.
+            let finite = d.position_m.iter().chain(&d.sigma_m).all(|v| v.is_finite())
+                && d.residual_rms_px.is_finite()
+                && d.y_parallax_rms_px.is_finite();
+            finite.then_some(d)
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::block::{BlockImage, BlockObservation, BlockPoint};
+
+    /// Two frames `base_m` apart, level, both seeing pixel `(c, r)` and `(c + dc, r)`: rays
+    /// from nearly parallel to skew. Every intersection is either finite in every number or
+    /// absent — never NaN or ∞ (which would reach the DG artifacts as `null`).
+    #[test]
+    fn degenerate_intersections_are_finite_or_absent() {
+        let camera = Camera::pinhole(1000, 800, 0.01, 10.0);
+        let mut rng_state = 12345u64;
+        let mut next = || {
+            rng_state = rng_state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (rng_state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut seen = [0usize; 2];
+        for _ in 0..400 {
+            let base_m = 10f64.powf(-9.0 + 12.0 * next());
+            let dc = 10f64.powf(-12.0 + 14.0 * next()) * if next() < 0.5 { -1.0 } else { 1.0 };
+            let tilt = 1e-9 * next();
+            let images = (0..2)
+                .map(|i| BlockImage {
+                    name: format!("i{i}"),
+                    pos_m: Vec3::new(i as f64 * base_m, 0.0, 500.0),
+                    body_to_ground: crate::geometry::rot_x(tilt * i as f64),
+                    sigma_pos_m: Vec3::repeat(0.1),
+                    sigma_att_rad: 1e-4,
+                })
+                .collect();
+            let block = Block {
+                camera: camera.clone(),
+                images,
+                points: vec![BlockPoint { name: "p".into(), control: None }],
+                observations: (0..2)
+                    .map(|i| BlockObservation {
+                        image: i,
+                        point: 0,
+                        col_px: 500.0 + 0.37 + if i == 1 { dc } else { 0.0 },
+                        row_px: 400.0 - 0.21,
+                        sigma_px: 0.5,
+                    })
+                    .collect(),
+                frame: None,
+            };
+            let poses = poses_from_pos(&block, &Vec3::zeros(), &Vec3::zeros());
+            match &intersect_all(&block, &camera, &poses)[0] {
+                Some(d) => {
+                    seen[0] += 1;
+                    let all = d.position_m.iter().chain(&d.sigma_m).chain([&d.residual_rms_px, &d.y_parallax_rms_px]);
+                    assert!(all.into_iter().all(|v| v.is_finite()), "{d:?} (base {base_m}, dc {dc})");
+                }
+                None => seen[1] += 1,
+            }
+        }
+        assert!(seen[0] > 0 && seen[1] > 0, "both outcomes occur: {seen:?}");
+    }
 }

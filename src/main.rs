@@ -105,8 +105,15 @@ enum Command {
         #[arg(long, default_value_t = 3, requires = "render")]
         supersampling: u32,
         /// A photo to mirror over the ground as texture for --render (default: procedural).
-        #[arg(long, requires = "render")]
+        #[arg(long, requires = "render", conflicts_with = "ground")]
         texture: Option<PathBuf>,
+        /// Procedural ground for --render: procedural, crops (crop rows and orchards),
+        /// nir (low-contrast near-infrared fields) or water_sand (a shore).
+        #[arg(long, requires = "render", default_value = "procedural")]
+        ground: String,
+        /// Illumination change between frames for --render, 0–1 (gain, gradient, cloud shadows).
+        #[arg(long, requires = "render", default_value_t = 0.0)]
+        illumination: f64,
     },
 }
 
@@ -167,6 +174,8 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             jpeg_quality,
             supersampling,
             texture,
+            ground,
+            illumination,
         } => {
             let mut spec = match (&preset, &block) {
                 (Some(p), _) => BlockSpec::preset(p).with_context(|| {
@@ -209,8 +218,15 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
                     supersampling,
                     texture: match texture {
                         Some(path) => TextureSource::Image { path, metres_per_px: None },
-                        None => TextureSource::Procedural,
+                        None => match ground.as_str() {
+                            "procedural" => TextureSource::Procedural,
+                            "crops" => TextureSource::CropFields,
+                            "nir" => TextureSource::LowContrast,
+                            "water_sand" => TextureSource::WaterSand,
+                            g => bail!("unknown --ground `{g}`: expected procedural, crops, nir or water_sand"),
+                        },
                     },
+                    illumination_change: illumination,
                     ..RenderOptions::default()
                 };
                 let spec = render::rendered_spec(&spec, &opts)?;

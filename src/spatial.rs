@@ -58,6 +58,26 @@ impl PointIndex2 {
         out
     }
 
+    /// Indices of the `n` points nearest to `center` (fewer when the index holds fewer), nearest
+    /// first; ties in distance by ascending index.
+    pub fn nearest_n(&self, center: [f64; 2], n: usize) -> Vec<usize> {
+        let (Some(tree), Some(n)) = (&self.tree, std::num::NonZeroUsize::new(n)) else {
+            return Vec::new();
+        };
+        if !center[0].is_finite() || !center[1].is_finite() {
+            return Vec::new();
+        }
+        let mut found: Vec<(f64, usize)> = tree
+            .query(&center)
+            .nearest_n::<SquaredEuclidean<f64>>(n)
+            .execute()
+            .into_iter()
+            .map(|r| (r.distance, r.item as usize))
+            .collect();
+        found.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        found.into_iter().map(|(_, i)| i).collect()
+    }
+
     /// Indices of all points inside the closed axis-aligned box `[min, max]`, ascending.
     pub fn within_box(&self, min: [f64; 2], max: [f64; 2]) -> Vec<usize> {
         let Some(tree) = &self.tree else {
@@ -156,6 +176,24 @@ mod tests {
                 .collect();
             assert_eq!(idx.within_box(min, max), brute);
         }
+    }
+
+    #[test]
+    fn nearest_n_matches_brute_force() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let pts: Vec<[f64; 2]> =
+            (0..2000).map(|_| [rng.random_range(0.0..1000.0), rng.random_range(0.0..800.0)]).collect();
+        let idx = PointIndex2::new(&pts);
+        for _ in 0..50 {
+            let c = [rng.random_range(-50.0..1050.0), rng.random_range(-50.0..850.0)];
+            let mut brute: Vec<(f64, usize)> =
+                (0..pts.len()).map(|i| ((pts[i][0] - c[0]).powi(2) + (pts[i][1] - c[1]).powi(2), i)).collect();
+            brute.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let want: Vec<usize> = brute.iter().take(9).map(|b| b.1).collect();
+            assert_eq!(idx.nearest_n(c, 9), want);
+        }
+        assert_eq!(PointIndex2::new(&pts[..3]).nearest_n([0.0, 0.0], 9).len(), 3);
+        assert!(idx.nearest_n([f64::NAN, 0.0], 3).is_empty() && idx.nearest_n([0.0, 0.0], 0).is_empty());
     }
 
     #[test]

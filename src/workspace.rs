@@ -239,6 +239,21 @@ impl Workspace {
         Ok(())
     }
 
+    /// Writes a JSON artifact through [`crate::io::json::to_json`]: a non-finite number is
+    /// refused (naming the artifact and the field), never written as a `null` a reader chokes on.
+    pub fn write_json_artifact<T: serde::Serialize + ?Sized>(
+        &self,
+        stage: &str,
+        rel: &str,
+        value: &T,
+        pretty: bool,
+        artifacts: &mut BTreeMap<String, String>,
+    ) -> std::io::Result<()> {
+        let bytes = crate::io::json::to_json(value, pretty)
+            .map_err(|e| std::io::Error::new(e.kind(), format!("{stage}/{rel}: {e}")))?;
+        self.write_artifact(stage, rel, &bytes, artifacts)
+    }
+
     /// Completes a stage: the manifest, written last and atomically.
     pub fn finish_stage(
         &self,

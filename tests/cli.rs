@@ -336,3 +336,82 @@ fn simulate_on_a_dem_raster_puts_points_on_the_dem() {
     }
     ok(&isopipe(&["run", "-q", "-c", out.join("pipeline.toml").to_str().unwrap(), "--until", "iso"]));
 }
+
+/// Every artifact of a run whose points include single-ray and degenerate cases reads back:
+/// JSON through the typed readers of the stages that consume it, CSV, Markdown and SVG with
+/// no `NaN` or `inf` in them (a non-finite number written as JSON `null` broke the report
+/// stage once: `invalid type: null, expected f64`).
+#[test]
+fn artifacts_of_a_run_with_degenerate_points_all_read_back() {
+    let d = tempfile::tempdir().unwrap();
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/habib2010");
+    for f in ["pos.csv", "control.csv", "observations.csv", "pipeline.toml"] {
+        std::fs::copy(fixture.join(f), d.path().join(f)).unwrap();
+    }
+    let mut obs = std::fs::read_to_string(d.path().join("observations.csv")).unwrap();
+    // One ray only; two rays from the same strip at the same pixel (nearly parallel); two
+    // rays from frames that do not overlap (skew rays that do not meet); a check point and a
+    // full control point seen once.
+    obs += "img0001,deg_single,4000.0,3000.0\n";
+    obs += "img0002,deg_parallel,4500.0,3300.0\nimg0003,deg_parallel,4500.2,3300.1\n";
+    obs += "img0001,deg_skew,1000.0,1000.0\nimg0024,deg_skew,8000.0,6000.0\n";
+    obs += "img0005,chk_single,2000.0,2500.0\n";
+    obs += "img0007,gcp_single,3000.0,2000.0\n";
+    std::fs::write(d.path().join("observations.csv"), obs).unwrap();
+    let mut control = std::fs::read_to_string(d.path().join("control.csv")).unwrap();
+    control += "chk_single,10.0,20.0,0.0,,,,check\ngcp_single,700.0,100.0,0.0,0.05,0.05,0.05,full\n";
+    std::fs::write(d.path().join("control.csv"), control).unwrap();
+    let cfg = d.path().join("pipeline.toml");
+    ok(&isopipe(&["run", "-q", "-c", cfg.to_str().unwrap()]));
+    let ws = d.path().join("work");
+    let mut files = Vec::new();
+    let mut stack = vec![ws.clone()];
+    while let Some(dir) = stack.pop() {
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                files.push(p);
+            }
+        }
+    }
+    let mut typed = 0;
+    for p in &files {
+        let bytes = std::fs::read(p).unwrap();
+        let rel = p.strip_prefix(&ws).unwrap().to_string_lossy().to_string();
+        match p.extension().and_then(|e| e.to_str()) {
+            Some("json") => {
+                let v: serde_json::Value =
+                    serde_json::from_slice(&bytes).unwrap_or_else(|e| panic!("{rel}: not JSON: {e}"));
+                assert!(v.is_object() || v.is_array(), "{rel}");
+                if rel.starts_with("dg/dg_nominal.json") || rel == "iso/dg_calibrated.json" {
+                    serde_json::from_slice::<isopipe::stages::dg::DgRun>(&bytes)
+                        .unwrap_or_else(|e| panic!("{rel}: {e}"));
+                    typed += 1;
+                } else if rel.ends_with("/result.json") {
+                    serde_json::from_slice::<isopipe::adjust::iso::IsoResult>(&bytes)
+                        .unwrap_or_else(|e| panic!("{rel}: {e}"));
+                    typed += 1;
+                } else if rel == "report/report.json" {
+                    isopipe::stages::report::load_report(p).unwrap_or_else(|e| panic!("{rel}: {e}"));
+                    typed += 1;
+                }
+            }
+            Some("csv") | Some("md") | Some("svg") | Some("txt") | Some("ply") => {
+                let text = String::from_utf8_lossy(&bytes);
+                for bad in ["NaN", "nan,", ",inf", "-inf", "null"] {
+                    assert!(!text.contains(bad), "{rel} holds `{bad}`");
+                }
+            }
+            _ => {}
+        }
+    }
+    assert_eq!(typed, 5, "dg_nominal, dg_calibrated, two ISO results and the report were read back");
+    // The degenerate points are named as left out, not carried as NaN.
+    let r: isopipe::adjust::iso::IsoResult =
+        serde_json::from_slice(&std::fs::read(ws.join("iso/method2/result.json")).unwrap()).unwrap();
+    for p in ["deg_single", "deg_parallel", "deg_skew"] {
+        assert!(!r.points.iter().any(|x| x.point == p), "{p} adjusted");
+    }
+}

@@ -112,7 +112,7 @@ fn guided_matching_ties_a_real_pair_and_builds_tracks() {
     assert!(s.candidates_compared * 10 < s.exhaustive_comparisons, "guided must compare far fewer: {s:?}");
     assert!(s.prediction_correction.is_some());
     // Inliers obey one epipolar geometry: all lie near their corrected predicted segment.
-    assert!(s.median_segment_offset_px < 10.0, "{s:?}");
+    assert!(s.median_segment_offset_px.unwrap() < 10.0, "{s:?}");
     let tracks = build_tracks(&feats, &pm, &TrackConfig::default()).unwrap();
     assert_eq!(tracks.tracks.len() + tracks.dropped_conflicting, pm[0].matches.len());
     let obs = to_observations(&tracks, &feats, &TrackConfig::default());

@@ -127,7 +127,92 @@ fn five_percent_blunders_are_found_and_mounting_stays_within_3_sigma() {
         rejected.len(),
         blunders.len()
     );
-    assert!(r.rejected.iter().all(|x| x.reason.contains("w-test")));
+    assert!(r.rejected.iter().all(|x| x.reason.contains("w-test") || x.reason.contains("robust round")));
+}
+
+/// Wrong partners on the epipolar line: the observation moved to where another ground point
+/// on the ray of another image of the same track projects (a repetitive pattern matched one
+/// period off). The fundamental matrix cannot see them; only rays from a third image can.
+/// Returns the corrupted block and the (image, point) names moved.
+fn with_epipolar_blunders(
+    block: &Block,
+    sim: &isopipe::simulate::Simulated,
+    share: f64,
+    seed: u64,
+) -> (Block, Vec<(String, String)>) {
+    use isopipe::geometry::{rotation_opk, Vec3};
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let truth_pose = |i: usize| {
+        let t = &sim.truth.images[i];
+        let a = t.opk_deg.map(f64::to_radians);
+        (Vec3::from(t.center_m), rotation_opk(&Vec3::new(a[0], a[1], a[2])))
+    };
+    let cam = &block.camera;
+    let per_point = block.observations_per_point();
+    let mut out = block.clone();
+    let mut moved = Vec::new();
+    for (k, o) in block.observations.iter().enumerate() {
+        if block.points[o.point].control.is_some() || rng.random::<f64>() >= share {
+            continue;
+        }
+        let others: Vec<usize> = per_point[o.point].iter().copied().filter(|&j| j != k).collect();
+        let other = &block.observations[others[rng.random_range(0..others.len())]];
+        let t = sim.truth.points.iter().find(|t| t.point == block.points[o.point].name).unwrap();
+        let (ca, _) = truth_pose(other.image);
+        let (cb, rb) = truth_pose(o.image);
+        // Slide the ground point along the other image's ray by 6–25 m of height.
+        let x = Vec3::from(t.position_m);
+        let u = (x - ca).normalize();
+        let dz = rng.random_range(6.0..25.0) * if rng.random::<bool>() { 1.0 } else { -1.0 };
+        let x2 = x + u * (dz / u[2]);
+        let Some((c, r)) = cam.project(&cb, &rb, &x2) else { continue };
+        let shift = (c - o.col_px).hypot(r - o.row_px);
+        let inside = c > 1.0 && r > 1.0 && c < cam.width_px as f64 - 1.0 && r < cam.height_px as f64 - 1.0;
+        if shift < 3.0 || !inside {
+            continue;
+        }
+        out.observations[k].col_px = c;
+        out.observations[k].row_px = r;
+        moved.push((block.images[o.image].name.clone(), block.points[o.point].name.clone()));
+    }
+    (out, moved)
+}
+
+#[test]
+fn ten_percent_wrong_matches_on_the_epipolar_line_leave_the_mounting_unchanged() {
+    let spec = BlockSpec::preset("habib2010").unwrap();
+    let (clean, sim) = block_of(&spec);
+    let (bad, moved) = with_epipolar_blunders(&clean, &sim, 0.10, 3);
+    let ties = clean.observations.iter().filter(|o| clean.points[o.point].control.is_none()).count();
+    assert!(moved.len() as f64 > 0.07 * ties as f64, "{} of {ties} moved", moved.len());
+    for method in [Method::Method1, Method::Method2] {
+        let r0 = run_iso(&clean, &options(&spec, method)).unwrap();
+        let r1 = run_iso(&bad, &options(&spec, method)).unwrap();
+        let (ls, bs) = (r0.lever_arm_sigma_m.unwrap(), r0.boresight_sigma_arcsec.unwrap());
+        for a in 0..3 {
+            let dl = r1.lever_arm_m[a] - r0.lever_arm_m[a];
+            assert!(dl.abs() < ls[a], "{method:?} lever arm[{a}]: {dl} m off the clean block's, σ {}", ls[a]);
+            let db = (r1.boresight_deg[a] - r0.boresight_deg[a]) * 3600.0;
+            assert!(db.abs() < bs[a], "{method:?} boresight[{a}]: {db}\" off the clean block's, σ {}", bs[a]);
+        }
+        // The wrong ones are listed: those in tracks of three or more rays can be seen.
+        let rejected: std::collections::HashSet<(String, String)> =
+            r1.rejected.iter().map(|x| (x.image.clone(), x.point.clone())).collect();
+        let rays = |p: &str| clean.observations.iter().filter(|o| clean.points[o.point].name == p).count();
+        let visible: Vec<&(String, String)> = moved.iter().filter(|m| rays(&m.1) >= 3).collect();
+        let found = visible.iter().filter(|m| rejected.contains(*m)).count();
+        eprintln!(
+            "{method:?}: {} moved, {found} of {} in tracks of ≥ 3 rays listed, {} rejected; σ̂0 {:.3} (clean {:.3})",
+            moved.len(),
+            visible.len(),
+            r1.rejected.len(),
+            r1.sigma0,
+            r0.sigma0
+        );
+        assert!(found as f64 > 0.9 * visible.len() as f64, "{method:?}: {found} of {} listed", visible.len());
+        assert!(r1.sigma0 < 1.3 * r0.sigma0.max(1.0), "{method:?}: σ̂0 {} vs clean {}", r1.sigma0, r0.sigma0);
+    }
 }
 
 #[test]
@@ -239,6 +324,37 @@ fn truth_projections_reproduce_the_simulated_observations() {
             assert!(rms < 1e-3, "noise-free: RMS {rms} px (CSV rounding only)");
         } else {
             assert!((rms - noise).abs() < 0.03 * noise, "RMS {rms} px for σ {noise} px");
+        }
+    }
+}
+
+/// A near-degenerate start: one image's tie observations carry a weight 10¹⁰ times the rest
+/// (σ = 5·10⁻⁶ px against 0.5), so eliminating its points cancels its orientation's diagonal
+/// below zero (measured: ω's 9.8e19 before elimination, −1.6e10 after; the old check read
+/// that as "no observation depends on it"). That is a numerical breakdown, not a missing observation: the check must
+/// not say "no observation depends on it", and the adjustment must still run.
+#[test]
+fn a_cancelled_reduced_pivot_is_not_reported_as_a_missing_observation() {
+    let spec = BlockSpec::preset("habib2010").unwrap();
+    let (mut block, _) = block_of(&spec);
+    let img = block.images.iter().position(|i| i.name == "img0010").unwrap();
+    for o in block.observations.iter_mut().filter(|o| o.image == img) {
+        o.sigma_px = 5e-6;
+    }
+    let mut o = options(&spec, Method::Method1);
+    o.huber_sigma = None;
+    o.snooping_critical = None;
+    match run_iso(&block, &o) {
+        Ok(r) => {
+            assert!(!r.warnings.iter().any(|w| w.contains("no observation depends on it")), "{:?}", r.warnings);
+            assert!(r.lever_arm_m.iter().all(|v| v.is_finite()));
+        }
+        Err(e) => {
+            // Iterating worked; only the final covariance factorisation may break down at
+            // this conditioning, and it must say that it is a matter of floating point.
+            let e = e.to_string();
+            assert!(!e.contains("no observation depends on it"), "{e}");
+            assert!(e.contains("floating point") && e.contains("5.000e-6"), "{e}");
         }
     }
 }

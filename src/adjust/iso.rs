@@ -30,6 +30,13 @@ pub struct IsoOptions {
     pub min_intersection_deg: f64,
     /// Scale covariances with the a-priori σ0 = 1 instead of σ̂0 (planning on noise-free data).
     pub apriori_sigma0: bool,
+    /// Ground heights (m, ground frame z) a tie point may have; a point intersected outside
+    /// is a wrong match and is left out before adjusting. `None`: no limit.
+    pub height_range_m: Option<[f64; 2]>,
+    /// Robust rounds: with `huber_sigma`, every round solves with the Huber loss and removes
+    /// the image observations whose normalised residual exceeds the critical value times the
+    /// robust scale of all of them, until a round removes none (or this many rounds ran).
+    pub max_robust_rounds: usize,
     pub verbose: bool,
 }
 
@@ -44,6 +51,8 @@ impl IsoOptions {
             dense_covariance_max_dim: 2500,
             min_intersection_deg: 2.0,
             apriori_sigma0: false,
+            height_range_m: None,
+            max_robust_rounds: 10,
             verbose: false,
         }
     }
@@ -204,11 +213,22 @@ pub struct IsoResult {
     pub groups: Vec<GroupStats>,
     pub rejected: Vec<Rejected>,
     pub warnings: Vec<String>,
+    /// Why this run's estimates are suspect (σ̂0 far above 1, many observations rejected);
+    /// empty for a run that passed. The report shows them next to the run.
+    #[serde(default)]
+    pub quality_flags: Vec<String>,
     pub iterations: usize,
     pub termination: String,
     pub solve_ms: f64,
     pub ms_per_iteration: f64,
 }
+
+/// σ̂0 above which a run is flagged as suspect: 1.5 is far outside the χ² band of any block
+/// with more than a few dozen degrees of freedom.
+pub const SIGMA0_SUSPECT: f64 = 1.5;
+
+/// Share of image observations rejected as blunders above which a run is flagged.
+pub const REJECTED_SUSPECT: f64 = 0.1;
 
 /// Quantile of χ²(dof) by the Wilson–Hilferty approximation (relative error < 1e-3 for
 /// dof ≥ 10, far below that for the thousands of degrees of freedom of a block).
@@ -224,53 +244,27 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
     }
     let t0 = Instant::now();
     let mut warnings = Vec::new();
-    // Initial points by DG with the initial mounting parameters.
+    // Initial points by DG with the initial mounting parameters; points whose start is
+    // degenerate are left out before any check (they would only make the normal matrix
+    // singular or pull the first iterations astray).
     let poses = dg::poses_from_pos(block, &opts.model.lever_arm_m, &opts.model.boresight_rad);
     let dgp = dg::intersect_all(block, &block.camera, &poses);
-    let mut work = block.clone();
-    let mut initial: Vec<Vec3> = Vec::new();
-    let mut keep = vec![true; block.points.len()];
-    let per_point = block.observations_per_point();
-    let mut weak = 0;
-    for (p, pt) in block.points.iter().enumerate() {
-        // A tie point whose rays meet at less than `min_intersection_deg` has no depth: it would
-        // only slide along its rays, so it is left out.
-        let strong = |x: &Vec3| {
-            let dirs: Vec<Vec3> =
-                per_point[p].iter().map(|&k| (x - poses[block.observations[k].image].center_m).normalize()).collect();
-            let cos_min = opts.min_intersection_deg.to_radians().cos();
-            dirs.iter().enumerate().any(|(a, ua)| dirs[a + 1..].iter().any(|ub| ua.dot(ub) < cos_min))
-        };
-        match (&dgp[p], &pt.control) {
-            (Some(d), c) if c.is_some() || strong(&Vec3::from(d.position_m)) => initial.push(Vec3::from(d.position_m)),
-            (Some(_), _) => {
-                weak += 1;
-                keep[p] = false;
-            }
-            (None, Some(c)) if c.role == crate::io::control::ControlRole::Full => initial.push(c.position_m),
-            _ => keep[p] = false,
-        }
-    }
-    if weak > 0 {
-        warnings.push(format!(
-            "{weak} tie point(s) with rays meeting at less than {}° were left out",
-            opts.min_intersection_deg
-        ));
-    }
-    if keep.iter().any(|k| !k) {
-        let n = keep.iter().filter(|k| !**k).count() - weak;
-        if n > 0 {
-            warnings
-                .push(format!("{n} point(s) could not be intersected from the POS (parallel rays) and were left out"));
-        }
-        work = filter_points(block, &keep);
-    }
+    let screen = screen_start_points(block, &poses, &dgp, opts);
+    warnings.extend(screen.warnings());
+    let mut initial = screen.initial;
+    let mut work = if screen.keep.iter().all(|k| *k) { block.clone() } else { filter_points(block, &screen.keep) };
     let mut rejected: Vec<Rejected> = Vec::new();
     let mut x: Option<Params> = None;
     let mut round = 0;
     let mut total_iters = 0;
     let mut iter_ms = Vec::new();
-    let mut termination = String::new();
+    let mut termination;
+    // Robust phase first (Huber, batch removal by the robust scale), then plain least squares
+    // with Baarda's data snooping.
+    let mut robust = opts.huber_sigma.is_some();
+    let mut robust_rounds = 0;
+    let mut snooping_rounds = 0;
+    let mut robust_scale = 1.0f64;
     loop {
         let prob = IsoProblem::new(&work, opts.model.clone());
         let mut solver = Solver::new(&prob).map_err(|e| map_solve_error(&prob, e))?;
@@ -284,41 +278,42 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             if n_obs <= n_unk {
                 return Err(IsoError::NoRedundancy { observations: n_obs, unknowns: n_unk });
             }
-            check_determinability(&prob, &mut solver, &xx)?;
+            warnings.extend(check_determinability(&prob, &mut solver, &xx)?);
         }
-        let robust = if round == 0 { opts.huber_sigma } else { None };
-        let passes: &[Option<f64>] = if robust.is_some() { &[robust, None] } else { &[None] };
-        for &h in passes {
-            let sopts = SolverOptions {
-                max_iterations: opts.max_iterations,
-                huber: h,
-                verbose: opts.verbose,
-                ..Default::default()
-            };
-            // On failure the solver leaves `xx` at its last accepted (finite, lowest-cost) iterate.
-            let summary = match solver.solve(&mut xx, &sopts) {
-                Ok(s) => s,
-                Err(e) => {
-                    return Err(IsoError::AfterIterations {
-                        error: Box::new(map_solve_error(&prob, e)),
-                        last_good: Box::new(last_good(&prob, &xx, round, total_iters)),
-                    })
-                }
-            };
-            total_iters += summary.iterations.len();
-            iter_ms.extend(summary.iterations.iter().map(|i| i.iter_ms));
-            termination = summary.termination.clone();
-            if !summary.final_cost.is_finite() {
-                return Err(IsoError::Diverged("non-finite cost".into()));
+        // The Huber threshold follows the robust scale of the residuals, so that a too small
+        // a-priori σ does not turn the robust loss into an L1 fit of everything.
+        let huber = if robust { opts.huber_sigma.map(|h| h * robust_scale.max(1.0)) } else { None };
+        let mut sopts =
+            SolverOptions { max_iterations: opts.max_iterations, huber, verbose: opts.verbose, ..Default::default() };
+        if huber.is_some() {
+            // A robust pass only has to make the blunders stand out; under Huber the points of
+            // blunders slide along their rays for many iterations at a relative cost change of
+            // 2e-5 per iteration (measured), which the plain pass that follows finishes in a few.
+            sopts.function_tolerance = 1e-4;
+        }
+        // On failure the solver leaves `xx` at its last accepted (finite, lowest-cost) iterate.
+        let summary = match solver.solve(&mut xx, &sopts) {
+            Ok(s) => s,
+            Err(e) => {
+                return Err(IsoError::AfterIterations {
+                    error: Box::new(map_solve_error(&prob, e)),
+                    last_good: Box::new(last_good(&prob, &xx, round, total_iters)),
+                })
             }
-            if !summary.converged {
-                warnings.push(format!("{} (round {round}): {}", prob.opts.method.key(), summary.termination));
-            }
+        };
+        total_iters += summary.iterations.len();
+        iter_ms.extend(summary.iterations.iter().map(|i| i.iter_ms));
+        termination = summary.termination.clone();
+        if !summary.final_cost.is_finite() {
+            return Err(IsoError::Diverged("non-finite cost".into()));
+        }
+        if !summary.converged {
+            warnings.push(format!("{} (round {round}): {}", prob.opts.method.key(), summary.termination));
         }
         // Points that drifted to a degenerate geometry (rays almost parallel, or behind a
         // camera) carry no information and make the normal matrix singular: drop, re-solve.
         let weak = weak_points(&prob, &xx, opts.min_intersection_deg);
-        if !weak.is_empty() && round < opts.max_snooping_rounds + 5 {
+        if !weak.is_empty() && round < opts.max_snooping_rounds + opts.max_robust_rounds + 5 {
             warnings.push(format!("round {round}: {} point(s) left out after adjustment (rays meet at < {}° or a camera sees them behind it)", weak.len(), opts.min_intersection_deg));
             let keep: Vec<bool> = (0..work.points.len()).map(|p| !weak.contains(&p)).collect();
             let prev_points: Vec<Vec3> = prob.point_block.iter().map(|&b| xx.vec3(b)).collect();
@@ -334,19 +329,81 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
         })?;
         // Covariance and redundancy numbers once per round: snooping and the statistics share them.
         let cov = Cov::new(&lin, solver.reduced_dim(), opts.dense_covariance_max_dim);
-        let snooping = matches!(opts.snooping_critical, Some(_) if round < opts.max_snooping_rounds);
+        let snooping = opts.snooping_critical.is_some()
+            && if robust { robust_rounds < opts.max_robust_rounds } else { snooping_rounds < opts.max_snooping_rounds };
         let redund = (snooping || cov.dense.is_some()).then(|| redundancy_numbers(&prob, &solver, &cov, &xx));
-        // Baarda data snooping on image observations; done when nothing exceeds the critical
-        // value or the rounds are used up.
-        let snoop = match opts.snooping_critical {
-            Some(c) if round < opts.max_snooping_rounds => {
-                let w = normalized_image_residuals(&prob, &xx, redund.as_deref().expect("computed when snooping"));
+        let mut drop = HashSet::new();
+        if let (true, Some(crit), Some(rd)) = (snooping, opts.snooping_critical, redund.as_deref()) {
+            let w = normalized_image_residuals(&prob, &xx, rd);
+            if robust {
+                // Robust round: every observation beyond the critical value of the robust
+                // scale goes at once (the Huber solution is not smeared by the blunders).
+                let mut abs_w: Vec<f64> = w.iter().map(|(_, w, _)| *w).collect();
+                abs_w.sort_by(f64::total_cmp);
+                // w is the larger of an observation's two components: for standard normal
+                // components its median is 1.0518 (P(max ≤ t) = (2Φ(t) − 1)² = ½).
+                let scale = abs_w.get(abs_w.len() / 2).map_or(1.0, |m| m / 1.0518).max(1.0);
+                robust_scale = scale;
+                let limit = crit * scale;
+                for (k, wk, res) in &w {
+                    if *wk > limit {
+                        let o = &work.observations[*k];
+                        rejected.push(Rejected {
+                            image: work.images[o.image].name.clone(),
+                            point: work.points[o.point].name.clone(),
+                            residual_px: *res,
+                            w: *wk,
+                            round,
+                            reason: format!(
+                                "robust round {robust_rounds}: normalised residual {wk:.2} > {crit:.2} × robust scale {scale:.2}"
+                            ),
+                        });
+                        drop.insert(*k);
+                    }
+                }
+                robust_rounds += 1;
+                if drop.is_empty() {
+                    // Blunders are out: on to plain least squares and the w-test.
+                    robust = false;
+                    x = Some(xx.clone());
+                    initial = prob.point_block.iter().map(|&b| xx.vec3(b)).collect();
+                    round += 1;
+                    continue;
+                }
+            } else {
+                // Baarda data snooping: reject the observations above the critical value
+                // that are also within a factor 2 of the largest: the largest is the most
+                // likely blunder, and well-separated groups of blunders go in one round.
                 let wmax = w.iter().map(|(_, w, _)| *w).fold(0.0, f64::max);
-                (wmax > c).then_some((c, w, wmax))
+                if wmax > crit {
+                    for (k, wk, res) in &w {
+                        if *wk > crit && *wk > 0.5 * wmax {
+                            let o = &work.observations[*k];
+                            rejected.push(Rejected {
+                                image: work.images[o.image].name.clone(),
+                                point: work.points[o.point].name.clone(),
+                                residual_px: *res,
+                                w: *wk,
+                                round,
+                                reason: format!(
+                                    "normalised residual {wk:.2} > critical value {crit:.2} (Baarda w-test)"
+                                ),
+                            });
+                            drop.insert(*k);
+                        }
+                    }
+                }
+                snooping_rounds += 1;
             }
-            _ => None,
-        };
-        let Some((crit, w, wmax)) = snoop else {
+        } else if robust {
+            // No snooping configured: one robust solve, then plain least squares.
+            robust = false;
+            x = Some(xx.clone());
+            initial = prob.point_block.iter().map(|&b| xx.vec3(b)).collect();
+            round += 1;
+            continue;
+        }
+        if drop.is_empty() {
             return checked(finish(
                 &prob,
                 &solver,
@@ -361,34 +418,139 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 &iter_ms,
                 redund,
             ));
-        };
-        // Reject the observations above the critical value that are also within a factor 2 of
-        // the largest: the largest is the most likely blunder, and well-separated groups of
-        // blunders go in one round.
-        let mut drop = HashSet::new();
-        for (k, wk, res) in &w {
-            if *wk > crit && *wk > 0.5 * wmax {
-                let o = &work.observations[*k];
-                rejected.push(Rejected {
-                    image: work.images[o.image].name.clone(),
-                    point: work.points[o.point].name.clone(),
-                    residual_px: *res,
-                    w: *wk,
-                    round,
-                    reason: format!("normalised residual {wk:.2} > critical value {crit:.2} (Baarda w-test)"),
-                });
-                drop.insert(*k);
-            }
         }
         let prev_points: Vec<Vec3> = prob.point_block.iter().map(|&b| xx.vec3(b)).collect();
-        let next = remove_observations(&work, &drop);
+        let (next_block, kept_points) = remove_observations(&work, &drop);
         // Carry the solution over (points may drop out).
-        let (next_block, kept_points) = next;
         initial = kept_points.iter().map(|&p| prev_points[p]).collect();
         x = Some(xx.clone());
         work = next_block;
         round += 1;
     }
+}
+
+/// Which start points [`screen_start_points`] kept, and why it left the others out.
+struct StartScreen {
+    keep: Vec<bool>,
+    /// Start positions of the kept points, in order.
+    initial: Vec<Vec3>,
+    weak_angle: usize,
+    not_intersected: usize,
+    behind_camera: usize,
+    outside_height_range: usize,
+    rays_do_not_meet: usize,
+    too_far: usize,
+    min_intersection_deg: f64,
+}
+
+impl StartScreen {
+    fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        let mut say = |n: usize, why: String| {
+            if n > 0 {
+                w.push(format!("{n} tie point(s) {why} were left out before adjusting"));
+            }
+        };
+        say(self.weak_angle, format!("with rays meeting at less than {}°", self.min_intersection_deg));
+        say(self.not_intersected, "that could not be intersected from the POS (parallel rays)".into());
+        say(self.behind_camera, "intersected behind a camera".into());
+        say(self.outside_height_range, "intersected outside the terrain height range".into());
+        say(
+            self.rays_do_not_meet,
+            "whose rays do not meet (reprojection of the POS intersection ≫ the block's)".into(),
+        );
+        say(self.too_far, "intersected absurdly far from their cameras".into());
+        w
+    }
+}
+
+/// Start points by DG, screened for degenerate geometry: tie points whose rays meet at less
+/// than `min_intersection_deg`, that lie behind one of their cameras, outside
+/// `height_range_m`, more than 10× the block's median range from their cameras, or whose rays
+/// do not meet (DG reprojection RMS above 20 px and 10× the block's median) are left out.
+/// Control points stay (full control starts at its coordinates when not intersected).
+fn screen_start_points(
+    block: &Block,
+    poses: &[crate::geometry::CameraPose],
+    dgp: &[Option<dg::DgPoint>],
+    opts: &IsoOptions,
+) -> StartScreen {
+    let per_point = block.observations_per_point();
+    let mut out = StartScreen {
+        keep: vec![true; block.points.len()],
+        initial: Vec::new(),
+        weak_angle: 0,
+        not_intersected: 0,
+        behind_camera: 0,
+        outside_height_range: 0,
+        rays_do_not_meet: 0,
+        too_far: 0,
+        min_intersection_deg: opts.min_intersection_deg,
+    };
+    let median = |mut v: Vec<f64>| -> f64 {
+        v.retain(|x| x.is_finite());
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    let median_rms = median(dgp.iter().flatten().map(|d| d.residual_rms_px).collect());
+    let range = |p: usize, x: &Vec3| -> f64 {
+        per_point[p].iter().map(|&k| (x - poses[block.observations[k].image].center_m).norm()).fold(0.0, f64::max)
+    };
+    let median_range = median(dgp.iter().flatten().map(|d| range(d.point, &Vec3::from(d.position_m))).collect());
+    let cos_min = opts.min_intersection_deg.to_radians().cos();
+    for (p, pt) in block.points.iter().enumerate() {
+        let control_start = match &pt.control {
+            Some(c) if c.role == crate::io::control::ControlRole::Full => Some(c.position_m),
+            _ => None,
+        };
+        let Some(d) = &dgp[p] else {
+            match control_start {
+                Some(c) => out.initial.push(c),
+                None => {
+                    out.keep[p] = false;
+                    if pt.control.is_none() && per_point[p].len() >= 2 {
+                        out.not_intersected += 1;
+                    }
+                }
+            }
+            continue;
+        };
+        let xg = Vec3::from(d.position_m);
+        if pt.control.is_some() {
+            out.initial.push(xg);
+            continue;
+        }
+        let mut dirs = Vec::with_capacity(per_point[p].len());
+        let mut behind = false;
+        for &k in &per_point[p] {
+            let pose = &poses[block.observations[k].image];
+            let v = xg - pose.center_m;
+            behind |= (pose.cam_to_ground.transpose() * v)[2] >= 0.0;
+            dirs.push(v.normalize());
+        }
+        let strong = dirs.iter().enumerate().any(|(a, ua)| dirs[a + 1..].iter().any(|ub| ua.dot(ub) < cos_min));
+        let reason = if !strong {
+            Some(&mut out.weak_angle)
+        } else if behind {
+            Some(&mut out.behind_camera)
+        } else if opts.height_range_m.is_some_and(|[lo, hi]| !(xg[2] >= lo && xg[2] <= hi)) {
+            Some(&mut out.outside_height_range)
+        } else if median_range.is_finite() && range(p, &xg) > 10.0 * median_range {
+            Some(&mut out.too_far)
+        } else if median_rms.is_finite() && d.residual_rms_px > (10.0 * median_rms).max(20.0) {
+            Some(&mut out.rays_do_not_meet)
+        } else {
+            None
+        };
+        match reason {
+            Some(n) => {
+                *n += 1;
+                out.keep[p] = false;
+            }
+            None => out.initial.push(xg),
+        }
+    }
+    out
 }
 
 /// Builds start values for a problem from a previous solution with the same image/mounting
@@ -493,10 +655,19 @@ fn map_solve_error(prob: &IsoProblem, e: SolveError) -> IsoError {
             let p = prob.point_block.iter().position(|&b| b == block);
             IsoError::PointNotDetermined(p.map(|p| prob.block.points[p].name.clone()).unwrap_or_default())
         }
-        SolveError::SingularReduced { column } => IsoError::NotDetermined(vec![format!(
-            "the normal matrix is singular{}",
-            column.map(|c| format!(" (factorisation broke down at reduced column {c})")).unwrap_or_default()
-        )]),
+        SolveError::SingularReduced { column } => {
+            let (lo, hi) = prob
+                .block
+                .observations
+                .iter()
+                .fold((f64::INFINITY, 0.0f64), |(lo, hi), o| (lo.min(o.sigma_px), hi.max(o.sigma_px)));
+            IsoError::NotDetermined(vec![format!(
+                "the reduced normal matrix is not positive definite in floating point{}: either a parameter is \
+                 not determined (add control, POS or tie points), or the weights are too unbalanced for double \
+                 precision (image σ here from {lo:.3e} to {hi:.3e} px)",
+                column.map(|c| format!(" (factorisation broke down at reduced column {c})")).unwrap_or_default()
+            )])
+        }
         e => IsoError::Diverged(e.to_string()),
     }
 }
@@ -504,12 +675,16 @@ fn map_solve_error(prob: &IsoProblem, e: SolveError) -> IsoError {
 /// Before iterating: names the parameters the data cannot determine. Uses the eigenvectors of
 /// the Jacobi-scaled reduced normal matrix for blocks small enough for a dense analysis, and
 /// a sparse factorisation attempt above that.
-fn check_determinability(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: &Params) -> Result<(), IsoError> {
-    let values = solver.normal_values(x).map_err(|e| map_solve_error(prob, e))?;
+fn check_determinability(
+    prob: &IsoProblem,
+    solver: &mut Solver<IsoProblem>,
+    x: &Params,
+) -> Result<Vec<String>, IsoError> {
+    let (values, unreduced_diag) = solver.normal_values(x).map_err(|e| map_solve_error(prob, e))?;
     let n = solver.reduced_dim();
     if n > 2500 {
         return match solver.linearize(x, None) {
-            Ok(_) => Ok(()),
+            Ok(_) => Ok(Vec::new()),
             Err(SolveError::SingularReduced { .. }) => Err(IsoError::NotDetermined(vec![
                 "the reduced normal matrix is singular: fix mounting or IOP parameters, or add control".into(),
             ])),
@@ -518,21 +693,36 @@ fn check_determinability(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: 
     }
     let m = solver.dense_reduced(&values);
     let mut problems = Vec::new();
+    let mut lost = Vec::new();
     let mut scale = vec![0.0; n];
     for i in 0..n {
         let d = m[(i, i)];
-        if d <= 1e-300 {
-            let (b, c) = solver.block_of_reduced_column(i);
-            problems.push(format!(
+        let (b, c) = solver.block_of_reduced_column(i);
+        match classify_pivot(unreduced_diag[i], d) {
+            Pivot::Regular => {}
+            Pivot::NoObservation => problems.push(format!(
                 "{} is not determined (no observation depends on it): {}",
                 prob.param_name(b, c),
                 prob.param_hint(b, c)
-            ));
+            )),
+            Pivot::Lost => lost.push(format!(
+                "{} could not be checked before iterating: its observations give it weight {:.3e}, but after the \
+                 tie points are eliminated {:.3e} is left — a numerical breakdown (tie points of degenerate geometry \
+                 or of extreme weight absorb it), not a missing observation",
+                prob.param_name(b, c),
+                unreduced_diag[i],
+                d
+            )),
         }
         scale[i] = if d > 1e-300 { 1.0 / d.sqrt() } else { 0.0 };
     }
     if !problems.is_empty() {
         return Err(IsoError::NotDetermined(problems));
+    }
+    if !lost.is_empty() {
+        // The eigen-analysis below would only analyse rounding noise: the check is
+        // inconclusive, and the damped iterations go on (a real defect still shows there).
+        return Ok(lost);
     }
     let scaled = DMatrix::from_fn(n, n, |i, j| m[(i, j)] * scale[i] * scale[j]);
     let eig = scaled.symmetric_eigen();
@@ -581,7 +771,33 @@ fn check_determinability(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: 
     if !problems.is_empty() {
         return Err(IsoError::NotDetermined(problems));
     }
-    weakly_determined(prob, solver, x)
+    weakly_determined(prob, solver, x).map(|_| Vec::new())
+}
+
+/// What a diagonal entry of the reduced normal matrix says about its parameter.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pivot {
+    Regular,
+    /// No observation depends on the parameter (its column of the Jacobian is zero).
+    NoObservation,
+    /// Observations depend on it, but eliminating the points left (almost) nothing or a
+    /// negative value: cancellation, a numerical failure rather than a datum defect.
+    Lost,
+}
+
+/// Classifies a reduced diagonal entry `reduced` against the same entry before the points were
+/// eliminated (`unreduced`, Σ J² ≥ 0). Schur elimination can only lower a diagonal; in exact
+/// arithmetic what is left is ≥ 0, and it is below ~1e-13 of the original only through
+/// rounding (the loss of about 13 digits) or an exact dependence — both cases where the
+/// parameter is not free of the points, but neither means that nothing observes it.
+pub fn classify_pivot(unreduced: f64, reduced: f64) -> Pivot {
+    if !(unreduced > 1e-300) {
+        Pivot::NoObservation
+    } else if !(reduced > 1e-13 * unreduced) {
+        Pivot::Lost
+    } else {
+        Pivot::Regular
+    }
 }
 
 /// Numerically regular but practically undetermined: a calibration parameter whose a-priori
@@ -989,6 +1205,20 @@ fn finish(
     {
         warnings.push("non-finite values in the solution: the adjustment diverged".into());
     }
+    let mut quality_flags = Vec::new();
+    if sigma0 > SIGMA0_SUSPECT {
+        quality_flags.push(format!(
+            "σ̂0 = {sigma0:.2}: the residuals are {sigma0:.1}× the a-priori σ — the a-priori σ are too small or the data hold undetected blunders; the estimates of this run are suspect"
+        ));
+    }
+    let image_obs_before = block.observations.len() + rejected.len();
+    if rejected.len() as f64 > REJECTED_SUSPECT * image_obs_before as f64 {
+        quality_flags.push(format!(
+            "{} of {image_obs_before} image observations ({:.0}%) were rejected as blunders",
+            rejected.len(),
+            100.0 * rejected.len() as f64 / image_obs_before.max(1) as f64
+        ));
+    }
     IsoResult {
         method: prob.opts.method,
         sigma0,
@@ -1014,6 +1244,7 @@ fn finish(
         groups,
         rejected,
         warnings,
+        quality_flags,
         iterations,
         termination,
         solve_ms,

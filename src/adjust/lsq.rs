@@ -926,13 +926,15 @@ impl<'p, P: Problem> Solver<'p, P> {
         m
     }
 
-    /// Undamped normal matrix assembled at `x` without factorising (rank analysis).
-    pub fn normal_values(&mut self, x: &Params) -> Result<Vec<f64>, SolveError> {
+    /// Undamped reduced normal matrix assembled at `x` without factorising (rank analysis),
+    /// and the diagonal of the normal matrix of the reduced parameters *before* the points were
+    /// eliminated (`Σ J²` per column: zero only when no observation depends on the column).
+    pub fn normal_values(&mut self, x: &Params) -> Result<(Vec<f64>, Vec<f64>), SolveError> {
         let acc = self.assemble(x, None, None);
         if let Some(b) = acc.singular_point {
             return Err(SolveError::SingularPoint { block: b });
         }
-        Ok(acc.values)
+        Ok((acc.values, acc.diag))
     }
 
     /// Covariance (in units of the whitened residuals, i.e. σ0 = 1) of one point block,

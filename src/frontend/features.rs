@@ -74,6 +74,10 @@ pub struct FeatureConfig {
     pub sift_contrast_threshold: f64,
     /// AKAZE detector threshold (default 0.001).
     pub akaze_threshold: f32,
+    /// A frame giving fewer keypoints is detected again with the detector threshold halved,
+    /// up to three times (low-contrast frames: near-infrared fields early in the season, water,
+    /// haze); default 2000, 0 = never.
+    pub min_keypoints: usize,
 }
 
 impl Default for FeatureConfig {
@@ -86,6 +90,7 @@ impl Default for FeatureConfig {
             working_max_dim_px: 1600,
             sift_contrast_threshold: 0.02,
             akaze_threshold: 0.001,
+            min_keypoints: 2000,
         }
     }
 }
@@ -130,6 +135,14 @@ pub struct Features {
     pub keypoints: Vec<Keypoint>,
     /// `keypoints.len() × descriptor_len` bytes, row per keypoint.
     pub descriptors: Vec<u8>,
+}
+
+/// How a frame's detection went: the detector threshold that gave its keypoints (lowered
+/// from the configured one for a low-contrast frame).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DetectionInfo {
+    pub threshold: f64,
+    pub lowered: u32,
 }
 
 impl Features {
@@ -182,7 +195,32 @@ pub fn bucket(responses: &[f32], cells: &[usize], n_cells: usize, budget: usize)
 
 /// Detects and describes the features of one frame (see [`FeatureConfig`]).
 pub fn detect(path: &Path, cfg: &FeatureConfig) -> Result<Features, FrontendError> {
+    detect_adaptive(path, cfg).map(|(f, _)| f)
+}
+
+/// [`detect`], and which threshold it took: a frame with fewer than `min_keypoints` is
+/// detected again with the threshold halved, up to three times (ORB has no such threshold).
+pub fn detect_adaptive(path: &Path, cfg: &FeatureConfig) -> Result<(Features, DetectionInfo), FrontendError> {
     cfg.validate()?;
+    let adaptive = cfg.min_keypoints > 0 && cfg.detector != Detector::Orb;
+    let mut c = cfg.clone();
+    let mut lowered = 0;
+    loop {
+        let f = detect_once(path, &c)?;
+        let threshold = match c.detector {
+            Detector::Akaze => c.akaze_threshold as f64,
+            _ => c.sift_contrast_threshold,
+        };
+        if !adaptive || f.len() >= cfg.min_keypoints.min(cfg.max_keypoints) || lowered == 3 {
+            return Ok((f, DetectionInfo { threshold, lowered }));
+        }
+        c.sift_contrast_threshold *= 0.5;
+        c.akaze_threshold *= 0.5;
+        lowered += 1;
+    }
+}
+
+fn detect_once(path: &Path, cfg: &FeatureConfig) -> Result<Features, FrontendError> {
     let decoded =
         cv::decode_image(path).map_err(|e| FrontendError::Decode { file: path.to_path_buf(), message: e.0 })?;
     let (w, h) = (decoded.grey.width_px, decoded.grey.height_px);

@@ -68,6 +68,16 @@ pub struct MatchConfig {
     pub ransac_max_iters: u32,
     /// A pair with fewer inliers is not verified and gives no matches (default 15).
     pub min_inliers: usize,
+    /// Local parallax check of the verified matches (default true): a match whose position
+    /// along its epipolar segment (its height) disagrees with its neighbours' by more than
+    /// `parallax_tolerance_px` — and with fewer than two of them agreeing — is a wrong partner
+    /// on a repetitive pattern along the epipolar line, which the fundamental matrix cannot see.
+    pub parallax_check: bool,
+    /// Smallest tolerance of that check (px; the pair's own robust spread can raise it;
+    /// default 2).
+    pub parallax_tolerance_px: f64,
+    /// Neighbours each match is compared with (default 8).
+    pub parallax_neighbours: usize,
 }
 
 impl Default for MatchConfig {
@@ -86,6 +96,9 @@ impl Default for MatchConfig {
             ransac_confidence: 0.999,
             ransac_max_iters: 10_000,
             min_inliers: 15,
+            parallax_check: true,
+            parallax_tolerance_px: 2.0,
+            parallax_neighbours: 8,
         }
     }
 }
@@ -101,6 +114,12 @@ impl MatchConfig {
         }
         if !(self.ransac_threshold_px > 0.0) || !(self.ransac_confidence > 0.0 && self.ransac_confidence < 1.0) {
             return bad("matching.ransac_threshold_px must be > 0 and ransac_confidence in (0, 1)");
+        }
+        if !(self.parallax_tolerance_px > 0.0 && self.parallax_tolerance_px.is_finite()) {
+            return bad("matching.parallax_tolerance_px must be > 0");
+        }
+        if self.parallax_neighbours < 3 {
+            return bad("matching.parallax_neighbours must be ≥ 3");
         }
         Ok(())
     }
@@ -155,8 +174,15 @@ pub struct MatchStats {
     pub coarse_pass: CoarsePass,
     /// Heading hypothesis the matches were found under: (A, B) turned by 180°.
     pub heading_flipped: [bool; 2],
-    /// Median distance of the inliers from their (corrected) predicted segment, px.
-    pub median_segment_offset_px: f64,
+    /// Median distance of the inliers from their (corrected) predicted segment, px (`None`
+    /// without inliers).
+    pub median_segment_offset_px: Option<f64>,
+    /// Coarse-pass inliers of the best hypothesis that keeps the two frames' relative heading,
+    /// and of the best one that turns it by 180° (`None`: not tried, or no fit).
+    pub coarse_inliers_same: Option<usize>,
+    pub coarse_inliers_turned: Option<usize>,
+    /// Verified matches removed by the local parallax check.
+    pub parallax_rejected: usize,
 }
 
 impl MatchStats {
@@ -164,9 +190,40 @@ impl MatchStats {
     /// relative to each other: the heading hypothesis, and a half-turn left in the correction.
     pub fn relative_heading_flip(&self) -> Option<bool> {
         let c = self.prediction_correction?;
-        let turned = c[3].atan2(c[0]).abs() > std::f64::consts::FRAC_PI_2;
-        Some(self.heading_flipped[0] ^ self.heading_flipped[1] ^ turned)
+        Some(relative_flip(self.heading_flipped, &c))
     }
+
+    /// Whether the pair's relative heading is decided by a clear margin: the chosen state's
+    /// coarse inliers reach `confident` and at least twice those of the other state (or the
+    /// other state was not needed: the POS as given explained the pair confidently).
+    pub fn heading_decisive(&self, confident: usize) -> bool {
+        let Some(turned) = self.relative_heading_flip() else { return false };
+        let (chosen, other) = if turned {
+            (self.coarse_inliers_turned, self.coarse_inliers_same)
+        } else {
+            (self.coarse_inliers_same, self.coarse_inliers_turned)
+        };
+        let Some(chosen) = chosen else { return false };
+        chosen >= confident && other.is_none_or(|o| chosen >= HEADING_MARGIN * o)
+    }
+}
+
+/// A turned heading hypothesis must find this many times the coarse inliers of the POS as
+/// given (and of the other relative state) to be believed: on repetitive ground a wrong
+/// hypothesis always finds some.
+pub const HEADING_MARGIN: usize = 2;
+
+/// Coarse inliers from which the POS as given counts as explaining a pair (no other
+/// heading hypothesis is tried).
+pub fn confident_inliers(cfg: &MatchConfig) -> usize {
+    3 * cfg.min_inliers.max(8)
+}
+
+/// Relative heading state of a hypothesis and its correction: the frames' turns and a
+/// half-turn left in the affine map.
+fn relative_flip(flip: [bool; 2], c: &[f64; 6]) -> bool {
+    let turned = c[3].atan2(c[0]).abs() > std::f64::consts::FRAC_PI_2;
+    flip[0] ^ flip[1] ^ turned
 }
 
 /// Verified matches of one pair: `(keypoint in a, keypoint in b)`, sorted.
@@ -410,16 +467,18 @@ fn fit_correction(
     }))
 }
 
-/// A correction of a POS prediction is close to a rotation (scale between frames changes with
-/// flying height only a little): a fit that shrinks, stretches or mirrors is a chance
-/// alignment of wrong matches.
-fn plausible_correction(m: &[f64; 6]) -> bool {
+/// A correction of a POS prediction is close to a similarity: the prediction already holds the
+/// perspective of both frames, so what is left (attitude and position errors, a height error)
+/// rotates, shifts and scales a little but hardly shears. A fit that shrinks, stretches or
+/// mirrors is a chance alignment of wrong matches (on repetitive ground, under a wrong heading
+/// hypothesis, such fits reach 0.86 × 1.3 with shear).
+pub fn plausible_correction(m: &[f64; 6]) -> bool {
     let (a, b, c, d) = (m[0], m[1], m[3], m[4]);
     // Singular values of the 2×2 linear part.
     let q = (0.5 * (a + d)).hypot(0.5 * (c - b));
     let r = (0.5 * (a - d)).hypot(0.5 * (c + b));
     let (s_max, s_min) = (q + r, (q - r).abs());
-    a * d - b * c > 0.0 && s_min > 0.6 && s_max < 1.0 / 0.6
+    a * d - b * c > 0.0 && s_min > 0.7 && s_max < 1.0 / 0.7 && s_max < 1.2 * s_min
 }
 
 /// The coarse pass under one heading hypothesis: guided wide-radius search of a spread subset
@@ -497,22 +556,38 @@ pub fn match_pair_indexed(
     let mut radius = cfg.search_radius_px;
     if cfg.refine_prediction {
         // The POS as given explains the pair this well: its headings are not doubted.
-        let confident = 3 * cfg.min_inliers.max(8);
-        let mut best: Option<([bool; 2], CoarseFit)> = None;
+        let confident = confident_inliers(cfg);
+        let mut as_given: Option<CoarseFit> = None;
+        let mut best_turned: Option<([bool; 2], CoarseFit)> = None;
         let n_hypotheses = if cfg.try_heading_flips { HEADING_HYPOTHESES.len() } else { 1 };
         for flip in HEADING_HYPOTHESES.into_iter().take(n_hypotheses) {
             let (ga_t, gb_t) = (turned(ga, flip[0]), turned(gb, flip[1]));
             let fit = coarse_fit((fa, &ga_t), (fb, &gb_t, index_b), terrain, cfg, &mut stats.candidates_compared)?;
-            if let Some(fit) = fit {
-                let done = flip == [false, false] && fit.inliers >= confident;
-                if best.as_ref().is_none_or(|(_, b)| fit.inliers > b.inliers) {
-                    best = Some((flip, fit));
-                }
+            let Some(fit) = fit else { continue };
+            let slot = if relative_flip(flip, &fit.correction) {
+                &mut stats.coarse_inliers_turned
+            } else {
+                &mut stats.coarse_inliers_same
+            };
+            *slot = Some(slot.unwrap_or(0).max(fit.inliers));
+            if flip == [false, false] {
+                let done = fit.inliers >= confident;
+                as_given = Some(fit);
                 if done {
                     break;
                 }
+            } else if best_turned.as_ref().is_none_or(|(_, b)| fit.inliers > b.inliers) {
+                best_turned = Some((flip, fit));
             }
         }
+        // A turned hypothesis replaces the POS as given only with clearly more support.
+        let given_inliers = as_given.as_ref().map_or(0, |f| f.inliers);
+        let best = match best_turned {
+            Some((flip, fit)) if fit.inliers >= confident && fit.inliers >= HEADING_MARGIN * given_inliers => {
+                Some((flip, fit))
+            }
+            _ => as_given.map(|f| ([false, false], f)),
+        };
         if let Some((flip, fit)) = best {
             stats.coarse_pass = CoarsePass::Guided;
             stats.heading_flipped = flip;
@@ -582,15 +657,104 @@ pub fn match_pair_indexed(
             }
         }
     }
+    if cfg.parallax_check {
+        let along: Vec<Option<f64>> = matches
+            .iter()
+            .map(|&(i, j)| {
+                let (ka, kb) = (&fa.keypoints[i as usize], &fb.keypoints[j as usize]);
+                let (mut p, mut q) = predicted_segment(ga, gb, ka.col_px as f64, ka.row_px as f64, terrain)?;
+                if let Some(m) = &correction {
+                    p = apply_affine(m, p);
+                    q = apply_affine(m, q);
+                }
+                along_segment_px([kb.col_px as f64, kb.row_px as f64], p, q)
+            })
+            .collect();
+        let pos_a: Vec<[f64; 2]> = matches
+            .iter()
+            .map(|&(i, _)| [fa.keypoints[i as usize].col_px as f64, fa.keypoints[i as usize].row_px as f64])
+            .collect();
+        let reject = parallax_outliers(&pos_a, &along, cfg.parallax_neighbours, cfg.parallax_tolerance_px);
+        stats.parallax_rejected = reject.iter().filter(|&&r| r).count();
+        let mut k = 0;
+        matches.retain(|_| {
+            k += 1;
+            !reject[k - 1]
+        });
+        let mut k = 0;
+        offsets.retain(|_| {
+            k += 1;
+            !reject[k - 1]
+        });
+    }
     stats.inliers = matches.len();
     stats.verified = matches.len() >= cfg.min_inliers;
     if !stats.verified {
         matches.clear();
     }
     offsets.sort_by(f64::total_cmp);
-    stats.median_segment_offset_px = offsets.get(offsets.len() / 2).copied().unwrap_or(f64::NAN);
+    stats.median_segment_offset_px = offsets.get(offsets.len() / 2).copied();
     matches.sort_unstable();
     Ok(PairMatches { a: ia, b: ib, matches, stats })
+}
+
+/// Position of `p` along the line through `a`→`b` (px from `a`); `None` for a segment shorter
+/// than a hundredth of a pixel (no height information along it).
+fn along_segment_px(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> Option<f64> {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let len = dx.hypot(dy);
+    (len > 1e-2).then(|| ((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len)
+}
+
+/// The local parallax check (see [`MatchConfig::parallax_check`]): `along_px[k]` is match
+/// k's position along its epipolar segment, which on smooth ground varies smoothly over the
+/// image. A match is rejected when it differs from the median of its `neighbours` nearest
+/// matches (in frame A) by more than the tolerance — `min_tolerance_px`, or three times the
+/// pair's robust spread of those differences when larger — and fewer than two neighbours lie
+/// within the tolerance of it (a roof among ground points keeps its roof neighbours).
+pub fn parallax_outliers(
+    pos_a: &[[f64; 2]],
+    along_px: &[Option<f64>],
+    neighbours: usize,
+    min_tolerance_px: f64,
+) -> Vec<bool> {
+    let n = pos_a.len();
+    let mut reject = vec![false; n];
+    let usable: Vec<usize> = (0..n).filter(|&k| along_px[k].is_some_and(f64::is_finite)).collect();
+    if usable.len() < neighbours + 2 {
+        return reject;
+    }
+    let pts: Vec<[f64; 2]> = usable.iter().map(|&k| pos_a[k]).collect();
+    let index = PointIndex2::new(&pts);
+    let value = |u: usize| along_px[usable[u]].unwrap_or(0.0);
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let m = v.len() / 2;
+        if v.len() % 2 == 1 {
+            v[m]
+        } else {
+            0.5 * (v[m - 1] + v[m])
+        }
+    };
+    let near: Vec<Vec<usize>> = (0..usable.len())
+        .map(|u| index.nearest_n(pts[u], neighbours + 1).into_iter().filter(|&w| w != u).take(neighbours).collect())
+        .collect();
+    let dev: Vec<f64> = (0..usable.len())
+        .map(|u| {
+            let mut v: Vec<f64> = near[u].iter().map(|&w| value(w)).collect();
+            value(u) - median(&mut v)
+        })
+        .collect();
+    let mut abs_dev: Vec<f64> = dev.iter().map(|d| d.abs()).collect();
+    let spread = 1.4826 * median(&mut abs_dev);
+    let tol = min_tolerance_px.max(3.0 * spread);
+    for u in 0..usable.len() {
+        if dev[u].abs() > tol {
+            let agreeing = near[u].iter().filter(|&&w| (value(w) - value(u)).abs() <= tol).count();
+            reject[usable[u]] = agreeing < 2;
+        }
+    }
+    reject
 }
 
 /// Reverse search B→A for the keypoints in `subset`; `correction_in_a` maps A's uncorrected
@@ -743,7 +907,10 @@ pub fn match_pair_exhaustive(
         prediction_correction: None,
         coarse_pass: CoarsePass::Off,
         heading_flipped: [false, false],
-        median_segment_offset_px: f64::NAN,
+        median_segment_offset_px: None,
+        coarse_inliers_same: None,
+        coarse_inliers_turned: None,
+        parallax_rejected: 0,
     };
     if !stats.verified {
         matches.clear();

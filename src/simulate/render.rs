@@ -73,6 +73,16 @@ pub enum TextureSource {
     /// Multi-scale procedural texture, deterministic from the block seed.
     #[default]
     Procedural,
+    /// Agricultural fields: parallel crop rows and orchard grids of 2–6 m period in fields of
+    /// about 150 m, many of them aligned with one direction (a repetitive texture whose
+    /// repetitions lie along epipolar lines), with field paths and a little growth variation.
+    CropFields,
+    /// Early-season near-infrared fields: the procedural texture at a fifth of its contrast and
+    /// without its sharp-edged disks (a low-contrast texture).
+    LowContrast,
+    /// A shore: water (nearly uniform, with glints that differ from frame to frame) over part
+    /// of the block and sand with fine periodic ripples over the rest.
+    WaterSand,
     /// A photo (any format the `image` crate reads; used as grey), mirrored over the ground.
     Image {
         path: PathBuf,
@@ -103,6 +113,10 @@ pub struct RenderOptions {
     pub supersampling: u32,
     /// Diameter of the black disk of a target in pixels at the lowest exposure (default 4).
     pub target_diameter_px: f64,
+    /// Illumination change between frames (0 = none, default): each frame gets a gain of
+    /// `1 ± 0.5·s`, a brightness gradient across it and drifting cloud shadows of depth up to
+    /// `0.6·s`, all deterministic from the seed and the frame index.
+    pub illumination_change: f64,
 }
 
 impl Default for RenderOptions {
@@ -116,6 +130,7 @@ impl Default for RenderOptions {
             texture: TextureSource::Procedural,
             supersampling: 3,
             target_diameter_px: 4.0,
+            illumination_change: 0.0,
         }
     }
 }
@@ -139,6 +154,9 @@ impl RenderOptions {
         }
         if !(self.target_diameter_px > 0.0 && self.target_diameter_px.is_finite()) {
             bail!("target_diameter_px must be > 0, not {}", self.target_diameter_px);
+        }
+        if !(0.0..=1.0).contains(&self.illumination_change) {
+            bail!("illumination_change must be in [0, 1], not {}", self.illumination_change);
         }
         if let TextureSource::Image { metres_per_px: Some(m), .. } = &self.texture {
             if !(*m > 0.0 && m.is_finite()) {
@@ -249,10 +267,13 @@ struct Layer {
 
 impl Layer {
     /// Value in [0, 1], mean ½: sharpened gradient noise with, in a third of the cells of a
-    /// shifted lattice, a black or white disk.
-    fn value(&self, x: f64, y: f64) -> f64 {
+    /// shifted lattice, a black or white disk (when `disks`).
+    fn value(&self, x: f64, y: f64, disks: bool) -> f64 {
         let u = self.cos_l * x - self.sin_l * y + self.offset[0];
         let v = self.sin_l * x + self.cos_l * y + self.offset[1];
+        if !disks {
+            return smoothstep(0.5 + 1.8 * gradient_noise(self.seed, u, v));
+        }
         let (cu, cv) = (u + 0.37, v + 0.61);
         let (ci, cj) = (cu.floor(), cv.floor());
         let h = hash2(self.seed ^ 0xD15C, ci as i64, cj as i64);
@@ -272,12 +293,21 @@ impl Layer {
 struct Procedural {
     /// Coarse to fine.
     layers: Vec<Layer>,
+    /// Contrast of the octaves' sum around mid-grey.
+    amplitude: f64,
+    /// Sharp-edged disks in the octaves.
+    disks: bool,
 }
 
 impl Procedural {
     const COARSEST_M: f64 = 256.0;
     const OCTAVES: usize = 15;
     const AMPLITUDE: f64 = 0.17;
+
+    /// The low-contrast variant: a fifth of the contrast, no disks.
+    fn low_contrast(seed: u64) -> Self {
+        Self { amplitude: 0.2 * Self::AMPLITUDE, disks: false, ..Self::new(seed) }
+    }
 
     fn new(seed: u64) -> Self {
         let layers = (0..Self::OCTAVES)
@@ -294,7 +324,7 @@ impl Procedural {
                 }
             })
             .collect();
-        Self { layers }
+        Self { layers, amplitude: Self::AMPLITUDE, disks: true }
     }
 
     /// Albedo at `(x, y)` seen with a low-pass cut-off at wavelength `cutoff_m`.
@@ -305,9 +335,169 @@ impl Procedural {
             if w <= 0.0 {
                 break;
             }
-            g += w * (l.value(x, y) - 0.5);
+            g += w * (l.value(x, y, self.disks) - 0.5);
         }
-        0.06 + 0.88 * (0.5 + Self::AMPLITUDE * g).clamp(0.0, 1.0)
+        0.06 + 0.88 * (0.5 + self.amplitude * g).clamp(0.0, 1.0)
+    }
+}
+
+/// Weight of a periodic pattern of wavelength `period_m` under the low-pass cut-off
+/// `cutoff_m`: 0 at or below the cut-off, 1 from twice it (as the procedural octaves fade).
+fn band_weight(period_m: f64, cutoff_m: f64) -> f64 {
+    smoothstep(period_m / cutoff_m - 1.0)
+}
+
+/// Nearest and second-nearest site of a jittered lattice of spacing `cell_m` (a Voronoi
+/// partition): the nearest site's lattice cell hash and the distance of `(x, y)` to the
+/// border between the two sites (m).
+fn voronoi(seed: u64, x: f64, y: f64, cell_m: f64) -> (u64, f64) {
+    let (fi, fj) = ((x / cell_m).floor() as i64, (y / cell_m).floor() as i64);
+    let mut best: [(f64, u64, [f64; 2]); 2] = [(f64::INFINITY, 0, [0.0; 2]); 2];
+    for di in -1..=1 {
+        for dj in -1..=1 {
+            let (i, j) = (fi + di, fj + dj);
+            let h = hash2(seed, i, j);
+            let sx = (i as f64 + 0.15 + 0.7 * unit(mix(h ^ 1))) * cell_m;
+            let sy = (j as f64 + 0.15 + 0.7 * unit(mix(h ^ 2))) * cell_m;
+            let d2 = (x - sx).powi(2) + (y - sy).powi(2);
+            if d2 < best[0].0 {
+                best[1] = best[0];
+                best[0] = (d2, h, [sx, sy]);
+            } else if d2 < best[1].0 {
+                best[1] = (d2, h, [sx, sy]);
+            }
+        }
+    }
+    let (a, b) = (best[0].2, best[1].2);
+    let sep = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt().max(1e-9);
+    (best[0].1, (best[1].0 - best[0].0) / (2.0 * sep))
+}
+
+/// Crop rows and orchards in fields (see [`TextureSource::CropFields`]).
+struct CropFields {
+    seed: u64,
+    /// Growth variation inside a field.
+    growth: Procedural,
+    /// The direction most fields are aligned with (rad).
+    dominant_rad: f64,
+}
+
+impl CropFields {
+    const FIELD_M: f64 = 150.0;
+    const PATH_HALF_WIDTH_M: f64 = 1.2;
+
+    fn new(seed: u64) -> Self {
+        let s = mix(seed ^ 0xC209_F1E1);
+        Self { seed: s, growth: Procedural::low_contrast(s ^ 3), dominant_rad: std::f64::consts::PI * unit(mix(s ^ 4)) }
+    }
+
+    fn albedo(&self, x: f64, y: f64, cutoff_m: f64) -> f64 {
+        let (h, border_m) = voronoi(self.seed, x, y, Self::FIELD_M);
+        let growth = self.growth.albedo(x, y, cutoff_m.max(4.0)) - 0.5;
+        // Paths between fields: a light band, blurred to the cut-off.
+        let path = 1.0 - smoothstep((border_m - Self::PATH_HALF_WIDTH_M) / cutoff_m.max(0.3) + 0.5);
+        let kind = unit(mix(h ^ 10));
+        // Most fields run with the dominant direction or across it; some at any angle.
+        let angle = if unit(mix(h ^ 11)) < 0.75 {
+            let across = if unit(mix(h ^ 12)) < 0.5 { 0.0 } else { std::f64::consts::FRAC_PI_2 };
+            self.dominant_rad + across + 0.05 * (unit(mix(h ^ 13)) - 0.5)
+        } else {
+            std::f64::consts::PI * unit(mix(h ^ 13))
+        };
+        let period_m = 2.0 + 4.0 * unit(mix(h ^ 14));
+        let base = 0.25 + 0.45 * unit(mix(h ^ 15));
+        let contrast = 0.12 + 0.2 * unit(mix(h ^ 16));
+        let (c, s) = (angle.cos(), angle.sin());
+        let (u, v) = (c * x + s * y, -s * x + c * y);
+        let tau = std::f64::consts::TAU;
+        let pattern = if kind < 0.55 {
+            // Rows: a raised cosine with its second harmonic (narrow dark furrows).
+            let p = u / period_m + unit(mix(h ^ 17));
+            band_weight(period_m, cutoff_m) * 0.5 * (tau * p).cos()
+                + band_weight(0.5 * period_m, cutoff_m) * 0.2 * (2.0 * tau * p).cos()
+        } else if kind < 0.75 {
+            // An orchard: trees on a square grid.
+            let (pu, pv) = (u / period_m, v / period_m);
+            band_weight(period_m, cutoff_m) * 0.6 * (tau * pu).cos() * (tau * pv).cos()
+        } else {
+            0.0
+        };
+        let field = base + contrast * pattern + 0.6 * growth;
+        let g = (1.0 - path) * field + path * 0.8;
+        0.04 + 0.92 * g.clamp(0.0, 1.0)
+    }
+}
+
+/// A shore of water and rippled sand (see [`TextureSource::WaterSand`]).
+struct WaterSand {
+    seed: u64,
+    sand: Procedural,
+}
+
+impl WaterSand {
+    fn new(seed: u64) -> Self {
+        let s = mix(seed ^ 0x5A4D_0000);
+        Self { seed: s, sand: Procedural::low_contrast(s ^ 1) }
+    }
+
+    /// Signed distance-like coast function: negative on the water.
+    fn coast(&self, x: f64, y: f64) -> f64 {
+        let a = 2.0 * std::f64::consts::PI * unit(mix(self.seed ^ 7));
+        (a.cos() * x + a.sin() * y) - 150.0 + 120.0 * gradient_noise(self.seed ^ 9, x / 400.0, y / 400.0)
+    }
+
+    fn albedo(&self, x: f64, y: f64, cutoff_m: f64, frame: u64) -> f64 {
+        let shore = smoothstep(self.coast(x, y) / cutoff_m.max(1.0) + 0.5);
+        // Water: dark, nearly uniform, with glints that move from frame to frame.
+        let cell = 3.0;
+        let (ci, cj) = ((x / cell).floor() as i64, (y / cell).floor() as i64);
+        let gh = hash2(self.seed ^ mix(frame ^ 0x61), ci, cj);
+        let glint = if gh & 0xFF < 6 && cutoff_m < 2.0 * cell { 0.35 * band_weight(2.0 * cell, cutoff_m) } else { 0.0 };
+        let water = 0.1 + 0.02 * gradient_noise(self.seed ^ 5, x / 60.0, y / 60.0) + glint;
+        // Sand: bright, fine wind ripples (2–3 m) with a wavy crest line, little else.
+        let a = unit(mix(self.seed ^ 11)) * std::f64::consts::PI;
+        let (c, s) = (a.cos(), a.sin());
+        let period_m = 2.5;
+        let u = c * x + s * y + 3.0 * gradient_noise(self.seed ^ 13, x / 25.0, y / 25.0);
+        let ripple = band_weight(period_m, cutoff_m) * 0.06 * (std::f64::consts::TAU * u / period_m).cos();
+        let sand = 0.62 + ripple + 0.5 * (self.sand.albedo(x, y, cutoff_m) - 0.5);
+        let g = (1.0 - shore) * water + shore * sand;
+        0.04 + 0.92 * g.clamp(0.0, 1.0)
+    }
+}
+
+/// Per-frame illumination (see [`RenderOptions::illumination_change`]).
+struct Illumination {
+    gain: f64,
+    gradient: [f64; 2],
+    shadow_depth: f64,
+    /// Ground offset of the cloud-shadow field for this frame (wind drift, m).
+    drift_m: [f64; 2],
+    seed: u64,
+}
+
+impl Illumination {
+    fn new(seed: u64, frame: usize, strength: f64) -> Self {
+        let h = mix(seed ^ 0x111D ^ mix(frame as u64));
+        let wind = 2.0 * std::f64::consts::PI * unit(mix(seed ^ 0x3D));
+        let drift = 35.0 * frame as f64;
+        Self {
+            gain: 1.0 + 0.5 * strength * (2.0 * unit(mix(h ^ 1)) - 1.0),
+            gradient: [
+                0.3 * strength * (2.0 * unit(mix(h ^ 2)) - 1.0),
+                0.3 * strength * (2.0 * unit(mix(h ^ 3)) - 1.0),
+            ],
+            shadow_depth: 0.6 * strength,
+            drift_m: [drift * wind.cos(), drift * wind.sin()],
+            seed: mix(seed ^ 0xC10D),
+        }
+    }
+
+    /// Factor on the albedo at ground `(x, y)` seen at frame position `rho` (−1…1 per axis).
+    fn factor(&self, x: f64, y: f64, rho: [f64; 2]) -> f64 {
+        let cloud = gradient_noise(self.seed, (x - self.drift_m[0]) / 250.0, (y - self.drift_m[1]) / 250.0);
+        let shadow = 1.0 - self.shadow_depth * smoothstep(4.0 * cloud);
+        self.gain * (1.0 + self.gradient[0] * rho[0] + self.gradient[1] * rho[1]) * shadow
     }
 }
 
@@ -375,13 +565,18 @@ impl Photo {
 
 enum Texture {
     Procedural(Procedural),
+    CropFields(CropFields),
+    WaterSand(WaterSand),
     Photo(Photo),
 }
 
 impl Texture {
-    fn albedo(&self, x: f64, y: f64, cutoff_m: f64) -> f64 {
+    /// Albedo at ground `(x, y)` in frame `frame` (only water glints depend on it).
+    fn albedo(&self, x: f64, y: f64, cutoff_m: f64, frame: u64) -> f64 {
         match self {
             Texture::Procedural(p) => p.albedo(x, y, cutoff_m),
+            Texture::CropFields(p) => p.albedo(x, y, cutoff_m),
+            Texture::WaterSand(p) => p.albedo(x, y, cutoff_m, frame),
             Texture::Photo(p) => p.albedo(x, y, cutoff_m),
         }
     }
@@ -526,6 +721,9 @@ impl Renderer {
         let disk_radius_m = 0.5 * opts.target_diameter_px * gsd_min;
         let texture = match &opts.texture {
             TextureSource::Procedural => Texture::Procedural(Procedural::new(sim.truth.seed)),
+            TextureSource::LowContrast => Texture::Procedural(Procedural::low_contrast(sim.truth.seed)),
+            TextureSource::CropFields => Texture::CropFields(CropFields::new(sim.truth.seed)),
+            TextureSource::WaterSand => Texture::WaterSand(WaterSand::new(sim.truth.seed)),
             TextureSource::Image { path, metres_per_px } => {
                 Texture::Photo(Photo::load(path, metres_per_px.unwrap_or(0.5 * gsd_min))?)
             }
@@ -571,14 +769,14 @@ impl Renderer {
     }
 
     /// Albedo of the ground at `(x, y)`, targets included.
-    fn albedo(&self, targets: &[[f64; 2]], x: f64, y: f64, cutoff_m: f64) -> f64 {
+    fn albedo(&self, targets: &[[f64; 2]], x: f64, y: f64, cutoff_m: f64, frame: u64) -> f64 {
         for t in targets {
             let d2 = (x - t[0]).powi(2) + (y - t[1]).powi(2);
             if d2 < self.ring_radius_m * self.ring_radius_m {
                 return if d2 < self.disk_radius_m * self.disk_radius_m { 0.03 } else { 0.97 };
             }
         }
-        self.texture.albedo(x, y, cutoff_m)
+        self.texture.albedo(x, y, cutoff_m, frame)
     }
 
     /// Renders frame `i` (rows in parallel).
@@ -603,15 +801,22 @@ impl Renderer {
         let half_diag2 = (w as f64 / 2.0).powi(2) + (h as f64 / 2.0).powi(2);
         let noise_seed = mix(self.seed ^ 0x4E01_5E00) ^ mix(i as u64);
         let o = pose.center_m;
+        let light = (self.opts.illumination_change > 0.0)
+            .then(|| Illumination::new(self.seed, i, self.opts.illumination_change));
         let mut pixels = vec![0u8; w as usize * h as usize];
         pixels.par_chunks_mut(w as usize).enumerate().for_each(|(row, line)| {
             for (col, px) in line.iter_mut().enumerate() {
                 let (cc, rc) = (col as f64 + 0.5, row as f64 + 0.5);
                 let u = cam.ray(&pose.cam_to_ground, cc, rc);
+                let mut light_factor = 1.0;
                 let albedo = match intersect_terrain(&self.terrain, &o, &u, None) {
                     None => 0.9,
                     Some(t) => {
                         let g = o + u * t;
+                        if let Some(l) = &light {
+                            let rho = [2.0 * cc / w as f64 - 1.0, 2.0 * rc / h as f64 - 1.0];
+                            light_factor = l.factor(g[0], g[1], rho);
+                        }
                         let footprint = t * ps_over_f;
                         // Band-limited at the frame's Nyquist wavelength (two pixels), whatever `n`: averaging
                         // sub-samples is a box filter, which passes much of what lies beyond Nyquist;
@@ -633,7 +838,7 @@ impl Renderer {
                                 sum += match intersect_terrain(&self.terrain, &o, &us, Some(t)) {
                                     Some(ts) => {
                                         let gs = o + us * ts;
-                                        self.albedo(&targets, gs[0], gs[1], cutoff)
+                                        self.albedo(&targets, gs[0], gs[1], cutoff, i as u64)
                                     }
                                     None => 0.9,
                                 };
@@ -643,7 +848,7 @@ impl Renderer {
                     }
                 };
                 let rho2 = ((cc - w as f64 / 2.0).powi(2) + (rc - h as f64 / 2.0).powi(2)) / half_diag2;
-                let mut dn = 255.0 * albedo * (1.0 - self.opts.vignetting * rho2);
+                let mut dn = 255.0 * albedo * light_factor * (1.0 - self.opts.vignetting * rho2);
                 if self.opts.noise_sigma > 0.0 {
                     dn += self.opts.noise_sigma * gaussian(hash2(noise_seed, row as i64, col as i64));
                 }

@@ -201,8 +201,17 @@ pub struct BlockSpec {
     pub blunder_fraction: f64,
 }
 
-pub const PRESETS: [&str; 7] =
-    ["habib2010", "habib2010_control", "habib2010_one_direction", "small", "scale1000", "scale5000", "rendered_small"];
+pub const PRESETS: [&str; 9] = [
+    "habib2010",
+    "habib2010_control",
+    "habib2010_one_direction",
+    "small",
+    "scale1000",
+    "scale5000",
+    "rendered_small",
+    "hard36",
+    "hard_small",
+];
 
 /// Rollei P-65 (paper section 4).
 pub fn rollei_p65() -> Camera {
@@ -310,6 +319,51 @@ impl BlockSpec {
                 image_noise_px: 0.3,
                 ..base
             }),
+            // Blocks for the hard-imagery sets (render them with `--ground crops|nir|water_sand`):
+            // strips flown in alternating directions, each strip's exposures staggered by half
+            // a base against its neighbours' (short strip-end overlaps), 30% side lap, no cross
+            // strip. `hard36`: 6 strips × 6 exposures; `hard_small`: 3 strips × 4, for tests.
+            "hard36" | "hard_small" => {
+                let (nlines, per_line) = if name == "hard36" { (6, 6) } else { (3, 4) };
+                let base_m = 198.0;
+                let spacing_m = 259.0;
+                let length = (per_line - 1) as f64 * base_m;
+                let lines = (0..nlines)
+                    .map(|l| {
+                        let y = l as f64 * spacing_m;
+                        let x0 = if l % 2 == 1 { 0.5 * base_m } else { 0.0 };
+                        let east = l % 2 == 0;
+                        let (a, b) = ([x0, y], [x0 + length, y]);
+                        LineSpec {
+                            start_m: if east { a } else { b },
+                            end_m: if east { b } else { a },
+                            height_m: 550.0,
+                            spacing_m: Some(base_m),
+                        }
+                    })
+                    .collect();
+                let (xmax, ymax) = (length + 0.5 * base_m, (nlines - 1) as f64 * spacing_m);
+                let mut control: Vec<ControlSpec> =
+                    [[30.0, 30.0], [xmax - 30.0, 30.0], [30.0, ymax - 30.0], [xmax - 30.0, ymax - 30.0]]
+                        .iter()
+                        .map(|&at_m| ControlSpec { role: ControlRole::Full, at_m, sigma_m: 0.05 })
+                        .collect();
+                control.push(ControlSpec {
+                    role: ControlRole::Vertical,
+                    at_m: [0.5 * xmax, 0.5 * ymax],
+                    sigma_m: 0.05,
+                });
+                Some(BlockSpec {
+                    camera: Camera { k1: -5.0e-6, p1: 2.0e-6, ..rollei_p65() },
+                    lines,
+                    control,
+                    check_points: if name == "hard36" { 24 } else { 8 },
+                    tie_spacing_m: 40.0,
+                    image_noise_px: 0.3,
+                    terrain: Terrain::Waves { height_m: 0.0, amplitude_m: 3.0, wavelength_m: 700.0 },
+                    ..base
+                })
+            }
             "scale1000" | "scale5000" => {
                 let (nlines, per_line) = if name == "scale1000" { (20, 50) } else { (50, 100) };
                 let length = (per_line - 1) as f64 * 198.0;

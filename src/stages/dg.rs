@@ -110,7 +110,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let m = &ctx.cfg.config.mounting;
     let r = dg_run("dg_nominal", &block, &block.camera, m.lever_arm_m, m.boresight_deg, ctx.cfg.config.dg.min_rays);
     let mut artifacts = BTreeMap::new();
-    ctx.ws.write_artifact("dg", "dg_nominal.json", &serde_json::to_vec(&r)?, &mut artifacts)?;
+    ctx.ws.write_json_artifact("dg", "dg_nominal.json", &r, false, &mut artifacts)?;
     ctx.ws.write_artifact("dg", "dg_nominal_points.csv", &points_csv(&r), &mut artifacts)?;
     let report = serde_json::json!({
         "points": r.points.len(),

@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{Ctx, StageOutput};
 use crate::config::OnUnreadable;
-use crate::frontend::features::{decode_features, detect, encode_features, Features};
-use crate::frontend::matching::{match_pairs, MatchStats, PairMatches, TerrainRange};
+use crate::frontend::features::{decode_features, detect_adaptive, encode_features, Features};
+use crate::frontend::matching::{confident_inliers, match_pairs, MatchConfig, MatchStats, PairMatches, TerrainRange};
 use crate::frontend::pairs::{select_pairs, FrameGeometry, ImagePair};
 use crate::frontend::tracks::{build_tracks, to_observations};
 use crate::frontend::FrontendError;
@@ -100,12 +100,13 @@ pub fn features(ctx: &Ctx) -> Result<StageOutput> {
     // Frames are streamed: each task decodes, detects, encodes, writes and drops its frame, so
     // that peak memory does not grow with the number of frames.
     let dir = ctx.ws.stage_dir("features");
-    let results: Vec<(usize, Result<(String, String, usize), FrontendError>)> = inputs
+    type Detected = (String, String, usize, crate::frontend::features::DetectionInfo);
+    let results: Vec<(usize, Result<Detected, FrontendError>)> = inputs
         .frames
         .par_iter()
         .enumerate()
         .map(|(i, f)| {
-            let r = detect(&f.path, cfg).and_then(|mut feats| {
+            let r = detect_adaptive(&f.path, cfg).and_then(|(mut feats, info)| {
                 feats.image = f.name.clone();
                 let n = feats.keypoints.len();
                 let bytes = encode_features(&feats);
@@ -113,7 +114,7 @@ pub fn features(ctx: &Ctx) -> Result<StageOutput> {
                 let rel = format!("{i:05}.feat");
                 let path = dir.join(&rel);
                 crate::io::write_atomic(&path, &bytes).map_err(|e| FrontendError::Io { file: path, source: e })?;
-                Ok((rel, blake3::hash(&bytes).to_hex().to_string(), n))
+                Ok((rel, blake3::hash(&bytes).to_hex().to_string(), n, info))
             });
             (i, r)
         })
@@ -121,13 +122,17 @@ pub fn features(ctx: &Ctx) -> Result<StageOutput> {
     let mut artifacts = BTreeMap::new();
     let mut index = FeatureIndex { frames: Vec::new(), skipped: Vec::new() };
     let mut total = 0;
+    let mut lowered = Vec::new();
     for (i, r) in results {
         let f = &inputs.frames[i];
         match r {
-            Ok((rel, hash, n)) => {
+            Ok((rel, hash, n, info)) => {
                 artifacts.insert(rel.clone(), hash);
                 index.frames.push((f.name.clone(), rel, n));
                 total += n;
+                if info.lowered > 0 {
+                    lowered.push(serde_json::json!({ "frame": f.name, "threshold": info.threshold, "keypoints": n }));
+                }
             }
             Err(e @ FrontendError::Decode { .. }) => {
                 if ctx.cfg.config.frames.on_unreadable == OnUnreadable::Fail {
@@ -142,13 +147,14 @@ pub fn features(ctx: &Ctx) -> Result<StageOutput> {
     if index.frames.len() < 2 {
         bail!("fewer than 2 readable frames: nothing to match");
     }
-    ctx.ws.write_artifact("features", "frames.json", &serde_json::to_vec_pretty(&index)?, &mut artifacts)?;
+    ctx.ws.write_json_artifact("features", "frames.json", &index, true, &mut artifacts)?;
     let report = serde_json::json!({
         "frames": index.frames.len(),
         "skipped_unreadable": index.skipped,
         "keypoints": total,
         "keypoints_per_frame": total as f64 / index.frames.len() as f64,
         "detector": cfg.detector,
+        "frames_with_lowered_threshold": lowered,
         "detect_seconds": t0.elapsed().as_secs_f64(),
     });
     Ok(StageOutput { artifacts, report, skipped: false })
@@ -164,7 +170,7 @@ pub fn pairs(ctx: &Ctx) -> Result<StageOutput> {
         exhaustive_pairs: sel.exhaustive_pairs,
     };
     let mut artifacts = BTreeMap::new();
-    ctx.ws.write_artifact("pairs", "pairs.json", &serde_json::to_vec(&stored)?, &mut artifacts)?;
+    ctx.ws.write_json_artifact("pairs", "pairs.json", &stored, false, &mut artifacts)?;
     let no_fp: Vec<&str> = sel.frames_without_footprint.iter().map(|&i| frames[i].name.as_str()).collect();
     let report = serde_json::json!({
         "pairs": sel.pairs.len(),
@@ -188,6 +194,9 @@ fn stats_json(s: &MatchStats) -> serde_json::Value {
         "coarse_pass": s.coarse_pass,
         "heading_flipped": s.heading_flipped,
         "prediction_correction": s.prediction_correction,
+        "coarse_inliers_same": s.coarse_inliers_same,
+        "coarse_inliers_turned": s.coarse_inliers_turned,
+        "parallax_rejected": s.parallax_rejected,
     })
 }
 
@@ -211,12 +220,27 @@ pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
     let t0 = std::time::Instant::now();
     let res: Vec<PairMatches> = match_pairs(&feats, &frames, &pairs, &terrain, &ctx.cfg.config.matching)?;
     let secs = t0.elapsed().as_secs_f64();
-    let verified: Vec<&PairMatches> = res.iter().filter(|m| m.stats.verified).collect();
+    let flips = heading_flips(&frames, &res, &ctx.cfg.config.matching);
+    // Pairs matched under a relative heading that the frames turn out not to have are chance
+    // alignments: their matches are left out.
+    let disagreeing: Vec<bool> =
+        res.iter().map(|m| m.stats.verified && !pair_agrees_with_headings(m, &frames, &flips)).collect();
+    let verified: Vec<&PairMatches> =
+        res.iter().zip(&disagreeing).filter(|(m, d)| m.stats.verified && !**d).map(|(m, _)| m).collect();
     let out = StoredMatches { pairs: verified.iter().map(|m| (m.a, m.b, m.matches.clone())).collect() };
     let mut artifacts = BTreeMap::new();
-    ctx.ws.write_artifact("matches", "matches.json", &serde_json::to_vec(&out)?, &mut artifacts)?;
-    let flips = heading_flips(&frames, &res);
-    ctx.ws.write_artifact("matches", "heading_flips.json", &serde_json::to_vec_pretty(&flips)?, &mut artifacts)?;
+    ctx.ws.write_json_artifact("matches", "matches.json", &out, false, &mut artifacts)?;
+    ctx.ws.write_json_artifact("matches", "heading_flips.json", &flips, true, &mut artifacts)?;
+    if !flips.undecided.is_empty() {
+        crate::progress::warn(
+            ctx.quiet,
+            &format!(
+                "the pairs of {} frame(s) disagree about their heading; left as given: {}",
+                flips.undecided.len(),
+                flips.undecided.join(", ")
+            ),
+        );
+    }
     if !flips.flipped.is_empty() {
         crate::progress::warn(
             ctx.quiet,
@@ -231,16 +255,20 @@ pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
     let exhaustive: u64 = res.iter().map(|m| m.stats.exhaustive_comparisons).sum();
     let per_pair: Vec<serde_json::Value> = res
         .iter()
-        .map(|m| {
+        .zip(&disagreeing)
+        .map(|(m, d)| {
             let mut v = stats_json(&m.stats);
             v["a"] = frames[m.a].name.clone().into();
             v["b"] = frames[m.b].name.clone().into();
+            v["left_out_heading_disagrees"] = (*d).into();
             v
         })
         .collect();
     let report = serde_json::json!({
         "pairs": res.len(),
         "verified_pairs": verified.len(),
+        "pairs_left_out_heading_disagrees": disagreeing.iter().filter(|d| **d).count(),
+        "parallax_rejected_matches": res.iter().map(|m| m.stats.parallax_rejected).sum::<usize>(),
         "verified_matches": verified.iter().map(|m| m.matches.len()).sum::<usize>(),
         "descriptor_comparisons": compared,
         "exhaustive_descriptor_comparisons": exhaustive,
@@ -314,30 +342,46 @@ pub fn tracks(ctx: &Ctx) -> Result<StageOutput> {
 }
 
 /// Frames whose POS heading is off by about 180° (`matches/heading_flips.json`).
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct HeadingFlips {
+    /// Frames turned: the image content says so by a clear margin, consistently.
     pub flipped: Vec<String>,
-    /// Verified pairs whose prediction correction agrees / disagrees with the assignment.
+    /// Decisive pairs (see `MatchStats::heading_decisive`) that agree / disagree with the
+    /// frames' final states.
     pub consistent_pairs: usize,
     pub conflicting_pairs: usize,
+    /// Frames whose pairs disagree about their heading: left as given, named here.
+    #[serde(default)]
+    pub undecided: Vec<String>,
+    /// Verified pairs whose heading evidence was too weak to count (matches kept only when
+    /// they agree with the final states).
+    #[serde(default)]
+    pub weak_pairs: usize,
 }
 
-/// Reads each verified pair's heading hypothesis and affine correction of the POS prediction
-/// (`MatchStats::relative_heading_flip`): whether the two frames' POS headings differ from the
-/// truth by 180° relative to each other. A two-colouring
-/// of the pair graph gives each frame a flip state; the larger class is taken as right (the
-/// POS is mostly right), the other class is reported flipped.
-pub fn heading_flips(frames: &[FrameGeometry], res: &[PairMatches]) -> HeadingFlips {
+/// Decides which frames' POS headings are 180° off from the relative heading state of each
+/// verified pair (`MatchStats::relative_heading_flip`), using only pairs that decide it by a
+/// clear margin. Per connected component of those pairs, a two-colouring gives each frame a
+/// state; a component whose decisive pairs contradict each other is left as given (its frames
+/// listed as undecided). Otherwise the strictly smaller class is taken as turned (the POS is
+/// mostly right) — and only when at least two decisive pairs link it to the rest, so that one
+/// chance alignment on repetitive ground never turns a correct frame.
+pub fn heading_flips(frames: &[FrameGeometry], res: &[PairMatches], cfg: &MatchConfig) -> HeadingFlips {
     let n = frames.len();
+    let confident = confident_inliers(cfg);
     let mut adj: Vec<Vec<(usize, bool)>> = vec![Vec::new(); n];
+    let mut out = HeadingFlips::default();
     for m in res.iter().filter(|m| m.stats.verified) {
-        if let Some(flip) = m.stats.relative_heading_flip() {
-            adj[m.a].push((m.b, flip));
-            adj[m.b].push((m.a, flip));
+        match m.stats.relative_heading_flip() {
+            Some(flip) if m.stats.heading_decisive(confident) => {
+                adj[m.a].push((m.b, flip));
+                adj[m.b].push((m.a, flip));
+            }
+            _ => out.weak_pairs += 1,
         }
     }
     let mut state: Vec<Option<bool>> = vec![None; n];
-    let mut out = HeadingFlips::default();
+    let mut turned = vec![false; n];
     for start in 0..n {
         if state[start].is_some() || adj[start].is_empty() {
             continue;
@@ -346,29 +390,64 @@ pub fn heading_flips(frames: &[FrameGeometry], res: &[PairMatches]) -> HeadingFl
         let mut comp = vec![start];
         state[start] = Some(false);
         let mut k = 0;
+        let mut contradicted = false;
         while k < comp.len() {
             let u = comp[k];
             k += 1;
             for &(v, flip) in &adj[u] {
-                if state[v].is_none() {
-                    state[v] = Some(state[u].unwrap() ^ flip);
-                    comp.push(v);
+                let want = state[u].unwrap_or(false) ^ flip;
+                match state[v] {
+                    None => {
+                        state[v] = Some(want);
+                        comp.push(v);
+                    }
+                    Some(sv) => contradicted |= sv != want,
                 }
             }
         }
-        let flipped_count = comp.iter().filter(|&&u| state[u] == Some(true)).count();
-        let minority = flipped_count * 2 < comp.len();
-        for &u in &comp {
-            let is_flipped = state[u] == Some(minority);
-            if is_flipped {
-                out.flipped.push(frames[u].name.clone());
+        if contradicted {
+            let mut names: Vec<String> = comp.iter().map(|&u| frames[u].name.clone()).collect();
+            names.sort();
+            out.undecided.extend(names);
+            // Left as given: every frame keeps its POS heading.
+            for &u in &comp {
+                state[u] = Some(false);
             }
+            continue;
+        }
+        let minority_is_true = {
+            let t = comp.iter().filter(|&&u| state[u] == Some(true)).count();
+            match (2 * t).cmp(&comp.len()) {
+                std::cmp::Ordering::Less => Some(true),
+                std::cmp::Ordering::Greater => Some(false),
+                std::cmp::Ordering::Equal => None,
+            }
+        };
+        let Some(minority) = minority_is_true else {
+            // An even split: no majority to trust.
+            let mut names: Vec<String> = comp.iter().map(|&u| frames[u].name.clone()).collect();
+            names.sort();
+            out.undecided.extend(names);
+            for &u in &comp {
+                state[u] = Some(false);
+            }
+            continue;
+        };
+        let links = comp
+            .iter()
+            .filter(|&&u| state[u] == Some(minority))
+            .flat_map(|&u| adj[u].iter().filter(|(v, _)| state[*v] != Some(minority)))
+            .count();
+        for &u in &comp {
+            let t = state[u] == Some(minority);
+            turned[u] = t && links >= 2;
+            state[u] = Some(turned[u]);
         }
     }
     for (u, edges) in adj.iter().enumerate() {
         for &(v, flip) in edges {
             if u < v {
-                if (state[u] != state[v]) == flip {
+                if (turned[u] != turned[v]) == flip {
                     out.consistent_pairs += 1;
                 } else {
                     out.conflicting_pairs += 1;
@@ -376,12 +455,17 @@ pub fn heading_flips(frames: &[FrameGeometry], res: &[PairMatches]) -> HeadingFl
             }
         }
     }
-    // A heading state that many pairs contradict is not trusted.
-    if out.conflicting_pairs * 4 > out.consistent_pairs {
-        out.flipped.clear();
-    }
+    out.flipped = (0..n).filter(|&u| turned[u]).map(|u| frames[u].name.clone()).collect();
     out.flipped.sort();
+    out.undecided.sort();
     out
+}
+
+/// Whether a verified pair's matches agree with the frames' final heading states: a pair
+/// matched under a relative heading the frames do not have found chance alignments.
+pub fn pair_agrees_with_headings(m: &PairMatches, frames: &[FrameGeometry], flips: &HeadingFlips) -> bool {
+    let is_turned = |i: usize| flips.flipped.binary_search(&frames[i].name).is_ok();
+    m.stats.relative_heading_flip().is_none_or(|f| f == (is_turned(m.a) ^ is_turned(m.b)))
 }
 
 /// The flips found by the matches stage, when there is one.

@@ -110,12 +110,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
             let (r, details) =
                 crate::adjust::two_step::run_two_step(&block, &opts, ctx.cfg.config.iso.two_step_leave_out_strip_ends)
                     .context("two-step calibration")?;
-            ctx.ws.write_artifact(
-                "iso",
-                "two_step/two_step.json",
-                &serde_json::to_vec_pretty(&details)?,
-                &mut artifacts,
-            )?;
+            ctx.ws.write_json_artifact("iso", "two_step/two_step.json", &details, true, &mut artifacts)?;
             let cam = calibrated_camera(&block.camera, &r);
             let dgt = super::dg::dg_run(
                 "dg_two_step",
@@ -125,7 +120,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
                 r.boresight_deg,
                 ctx.cfg.config.dg.min_rays,
             );
-            ctx.ws.write_artifact("iso", "dg_two_step.json", &serde_json::to_vec(&dgt)?, &mut artifacts)?;
+            ctx.ws.write_json_artifact("iso", "dg_two_step.json", &dgt, false, &mut artifacts)?;
             ctx.ws.write_artifact("iso", "dg_two_step_points.csv", &super::dg::points_csv(&dgt), &mut artifacts)?;
             r
         } else {
@@ -135,7 +130,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
                     // Keep the last accepted state for inspection; the stage stays incomplete.
                     if let Some(lg) = e.last_good() {
                         let p = ctx.ws.iso_dir(k).join("last_good.json");
-                        crate::io::write_atomic(&p, &serde_json::to_vec_pretty(lg)?)?;
+                        crate::io::write_atomic(&p, &crate::io::json::to_json(lg, true)?)?;
                         return Err(anyhow::Error::new(e))
                             .with_context(|| format!("ISO {k} (last good state saved to {})", p.display()));
                     }
@@ -146,7 +141,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         for w in &r.warnings {
             crate::progress::warn(ctx.quiet, &format!("{k}: {w}"));
         }
-        ctx.ws.write_artifact("iso", &format!("{k}/result.json"), &serde_json::to_vec_pretty(&r)?, &mut artifacts)?;
+        ctx.ws.write_json_artifact("iso", &format!("{k}/result.json"), &r, true, &mut artifacts)?;
         ctx.ws.write_artifact("iso", &format!("{k}/eop.csv"), &eop_csv(&r), &mut artifacts)?;
         ctx.ws.write_artifact("iso", &format!("{k}/points.csv"), &points_csv(&r), &mut artifacts)?;
         summary.insert(
@@ -173,7 +168,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
             ctx.cfg.config.dg.min_rays,
         );
         dgc.name = format!("dg_calibrated ({})", r.method.key());
-        ctx.ws.write_artifact("iso", "dg_calibrated.json", &serde_json::to_vec(&dgc)?, &mut artifacts)?;
+        ctx.ws.write_json_artifact("iso", "dg_calibrated.json", &dgc, false, &mut artifacts)?;
         ctx.ws.write_artifact("iso", "dg_calibrated_points.csv", &super::dg::points_csv(&dgc), &mut artifacts)?;
     }
     Ok(StageOutput { artifacts, report: serde_json::Value::Object(summary), skipped: false })

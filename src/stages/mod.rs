@@ -212,7 +212,7 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
             m.insert("skipped".into(), out.skipped.into());
         }
         let mut artifacts = out.artifacts;
-        ctx.ws.write_artifact(stage, "report.json", &serde_json::to_vec_pretty(&report)?, &mut artifacts)?;
+        ctx.ws.write_json_artifact(stage, "report.json", &report, true, &mut artifacts)?;
         ctx.ws.finish_stage(stage, d, artifacts, out.skipped)?;
         runs.push(StageRun {
             stage: stage.into(),

@@ -31,6 +31,9 @@ pub struct RunSummary {
     pub points: usize,
     pub rays: usize,
     pub rejected_observations: usize,
+    /// Why the run's estimates are suspect (ISO quality flags); empty when it passed.
+    #[serde(default)]
+    pub flags: Vec<String>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -89,6 +92,7 @@ fn dg_summary(r: &DgRun, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSummary {
         points: r.points.len(),
         rays: r.rays,
         rejected_observations: 0,
+        flags: Vec::new(),
     }
 }
 
@@ -108,11 +112,13 @@ fn iso_summary(r: &IsoResult, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSumma
         check_count: n,
         mean_abs_correlation: r.mean_abs_correlation,
         largest_correlations: r.largest_correlations.iter().take(5).map(|c| (c.a.clone(), c.b.clone(), c.r)).collect(),
-        image_residual_rms_px: img.map(|g| (0.5 * (g.rms[0].powi(2) + g.rms[1].powi(2))).sqrt()).unwrap_or(f64::NAN),
+        // An ISO run always has image observations (it refuses a block without).
+        image_residual_rms_px: img.map(|g| (0.5 * (g.rms[0].powi(2) + g.rms[1].powi(2))).sqrt()).unwrap_or(0.0),
         y_parallax_rms_px: None,
         points: r.points.len(),
         rays: r.points.iter().map(|p| p.rays).sum(),
         rejected_observations: r.rejected.len(),
+        flags: r.quality_flags.clone(),
     }
 }
 
@@ -152,6 +158,12 @@ pub fn markdown(rep: &Report) -> String {
     s.push_str(&row("mean abs. correlation", &|r| {
         r.mean_abs_correlation.map(|c| format!("{c:.3}")).unwrap_or("–".into())
     }));
+    // A suspect run is said so under the table it would otherwise sit in silently.
+    for (n, r) in &runs {
+        for f in &r.flags {
+            s.push_str(&format!("\n**⚠ {n} is suspect:** {f}\n"));
+        }
+    }
     s.push_str("\n## Check points (Table 2 layout)\n\n| | ");
     s.push_str(&runs.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(" | "));
     s.push_str(" |\n|---|");
@@ -361,6 +373,8 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         ctx.ws.write_artifact("report", "export/eop_opk.csv", &eop, &mut artifacts)?;
         let _ = name;
     }
+    // Checked first: `to_value` would turn a non-finite number into null silently.
+    crate::io::json::to_json(&rep, false).context("report.json")?;
     let json = serde_json::to_value(&rep)?;
     // `report.json` (stage report) carries the same numbers: the runner adds stage keys to it.
     Ok(StageOutput { artifacts, report: json, skipped: false })
