@@ -350,6 +350,33 @@ fn strip_unknown(v: &mut toml::Value, known: &BTreeSet<String>, prefix: &str) {
     }
 }
 
+/// `given` laid over the serialised `default` (tables merged key by key, recursively; any other
+/// value replaces the default's).
+fn over_defaults<T: Serialize>(default: &T, given: &toml::Value) -> toml::Value {
+    fn lay(base: &mut toml::Value, given: &toml::Value) {
+        match (base, given) {
+            (toml::Value::Table(b), toml::Value::Table(g)) => {
+                for (k, v) in g {
+                    match b.get_mut(k) {
+                        Some(slot) => lay(slot, v),
+                        None => {
+                            b.insert(k.clone(), v.clone());
+                        }
+                    }
+                }
+            }
+            (slot, v) => *slot = v.clone(),
+        }
+    }
+    match toml::Value::try_from(default) {
+        Ok(mut base) => {
+            lay(&mut base, given);
+            base
+        }
+        Err(_) => given.clone(),
+    }
+}
+
 impl Config {
     /// Parses and validates config text; `path` is only used in messages.
     pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
@@ -364,10 +391,12 @@ impl Config {
         let table = value.as_table().cloned().unwrap_or_default();
         // Each section on its own, so type errors in several sections are all reported.
         let mut cfg = Config::default();
+        // A section given with some of its keys takes the defaults of the others: its keys are
+        // laid over the serialised default section, whatever serde attributes the type has.
         macro_rules! section {
             ($name:literal, $field:ident, $ty:ty) => {
                 if let Some(v) = table.get($name) {
-                    match <$ty>::deserialize(v.clone()) {
+                    match <$ty>::deserialize(over_defaults(&cfg.$field, v)) {
                         Ok(s) => cfg.$field = s,
                         Err(e) if !e.to_string().contains("unknown field") => violations
                             .push(Violation { key: $name.into(), message: e.to_string().trim().replace('\n', " ") }),
@@ -561,6 +590,37 @@ mod tests {
     fn shipped_file_equals_built_in_defaults() {
         let c = Config::parse(SHIPPED_PIPELINE_TOML, Path::new("pipeline.toml")).unwrap();
         assert_eq!(c, Config::default());
+    }
+
+    #[test]
+    fn a_section_with_some_keys_takes_the_defaults_of_the_others() {
+        // The case that failed: [pos_format] without angle_unit.
+        let c = Config::parse("[pos_format]\nposition = \"lat_lon_h\"\n", Path::new("p.toml")).unwrap();
+        assert_eq!(c.pos_format.position, crate::io::pos::PositionKind::LatLonH);
+        assert_eq!(c.pos_format.angle_unit, crate::io::pos::AngleUnit::Deg);
+        let c = Config::parse("[pos_format.columns]\nimage = \"photo\"\n", Path::new("p.toml")).unwrap();
+        assert_eq!(c.pos_format.columns.get("image").map(String::as_str), Some("photo"));
+        assert_eq!(c.pos_format.attitude, PosFormat::default().attitude);
+        // Every key of every section alone (at its default value) gives the defaults.
+        let defaults = toml::Value::try_from(Config::default()).unwrap();
+        let mut tried = 0;
+        for (section, table) in defaults.as_table().unwrap() {
+            let toml::Value::Table(table) = table else { continue };
+            for (key, value) in table {
+                let mut one = toml::map::Map::new();
+                one.insert(key.clone(), value.clone());
+                let mut doc = toml::map::Map::new();
+                doc.insert(section.clone(), toml::Value::Table(one));
+                let text = toml::to_string(&toml::Value::Table(doc)).unwrap();
+                let c = Config::parse(&text, Path::new("p.toml")).unwrap_or_else(|e| panic!("{section}.{key} alone: {e}"));
+                assert_eq!(c, Config::default(), "{section}.{key} alone");
+                tried += 1;
+            }
+        }
+        assert!(tried >= 40, "{tried}");
+        // [camera] has no defaults for its size and focal length: those stay required.
+        let e = Config::parse("[camera]\nwidth_px = 10\n", Path::new("p.toml")).err().unwrap().to_string();
+        assert!(e.contains("camera") && e.contains("height_px"), "{e}");
     }
 
     #[test]

@@ -36,15 +36,15 @@ pub enum AngleUnit {
     Rad,
 }
 
-/// How a POS file is laid out (the `[pos_format]` table of `pipeline.toml`).
+/// How a POS file is laid out (the `[pos_format]` table of `pipeline.toml`); a key left out
+/// takes its default.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct PosFormat {
     pub position: PositionKind,
     pub attitude: AttitudeKind,
     pub angle_unit: AngleUnit,
     /// Renames: canonical column name → the file's column name.
-    #[serde(default)]
     pub columns: BTreeMap<String, String>,
 }
 
