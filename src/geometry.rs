@@ -403,6 +403,14 @@ impl EnuFrame {
         let (lat, lon, h) = geodetic_from_ecef(&p);
         (lat.to_degrees(), lon.to_degrees(), h)
     }
+    /// `R_{this←local}`: turns vectors given in the local ENU frame at `(lat, lon)` into this
+    /// frame's axes. Attitude tags refer to the local level at each exposure, which departs from
+    /// the level at this frame's origin by about 32″ per km (meridian convergence and the turn
+    /// of the vertical).
+    pub fn rotation_from_enu_at(&self, lat_deg: f64, lon_deg: f64) -> Mat3 {
+        let local = EnuFrame { origin_lat_deg: lat_deg, origin_lon_deg: lon_deg, origin_h_m: 0.0 };
+        self.enu_from_ecef_rotation() * local.enu_from_ecef_rotation().transpose()
+    }
 }
 
 /// Multi-ray least-squares intersection: the point minimising the sum of squared
@@ -580,6 +588,24 @@ mod tests {
         assert!(n[1] > 100.0 && n[0].abs() < 0.01, "{n:?}");
         let u = f.enu_from_geodetic(10.0, 20.0, 12.5);
         assert!((u - Vec3::new(0.0, 0.0, 12.5)).norm() < 1e-6);
+    }
+
+    #[test]
+    fn local_level_rotation_follows_the_vertical() {
+        let f = EnuFrame { origin_lat_deg: 46.5, origin_lon_deg: 6.6, origin_h_m: 0.0 };
+        assert!((f.rotation_from_enu_at(46.5, 6.6) - Mat3::identity()).norm() < 1e-15);
+        // 1 km east: the local up is the direction from the origin's ellipsoid normal towards
+        // the point's, turned by ≈ 1 km / 6.4e6 m about north.
+        let (lat, lon, _) = f.geodetic_from_enu(&Vec3::new(1000.0, 0.0, 0.0));
+        let r = f.rotation_from_enu_at(lat, lon);
+        let up = r * Vec3::z();
+        assert!(up[0] > 1.4e-4 && up[0] < 1.7e-4 && up[1].abs() < 2e-6, "{up:?}");
+        assert!((r.transpose() * r - Mat3::identity()).norm() < 1e-12);
+        // The local up at the point is the ellipsoid normal there: the point 1 m above it
+        // lies along it.
+        let a = f.enu_from_geodetic(lat, lon, 0.0);
+        let b = f.enu_from_geodetic(lat, lon, 1.0);
+        assert!(((b - a) - up).norm() < 1e-6, "{:?} vs {up:?}", b - a);
     }
 
     #[test]

@@ -77,8 +77,12 @@ fn exif_and_xmp_match_the_independent_extraction() {
     let pos = pos.unwrap();
     assert_eq!(pos.records.len(), 18);
     let ground = exif::terrain_height_from_metadata(&metas).unwrap();
+    let frame = pos.frame.unwrap();
     for (r, m) in pos.records.iter().zip(&metas) {
-        let rph = rph_from_rotation(&r.body_to_ground);
+        // The tags refer to the local level at each exposure; the record is in the first
+        // frame's ENU.
+        let local = frame.rotation_from_enu_at(m.lat_deg.unwrap(), m.lon_deg.unwrap()).transpose() * r.body_to_ground;
+        let rph = rph_from_rotation(&local);
         assert!(rph[0].abs() < 1e-6 && (rph[1].to_degrees() - (m.xmp.gimbal.unwrap().pitch_deg + 90.0)).abs() < 1e-6);
         let dh = isopipe::geometry::wrap_pi(rph[2] - m.xmp.gimbal.unwrap().yaw_deg.to_radians());
         assert!(dh.abs() < 1e-6);
