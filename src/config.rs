@@ -174,6 +174,8 @@ pub enum OnUnreadable {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AttitudeSourceConfig {
+    /// Per frame the camera's (gimbal) attitude where present, else the airframe's.
+    Auto,
     Gimbal,
     Flight,
 }
@@ -186,7 +188,8 @@ pub struct FramesConfig {
     pub name_patterns: Vec<String>,
     pub case_sensitive: bool,
     pub on_unreadable: OnUnreadable,
-    /// With `[input] pos = "exif"`: the attitude the POS records take from XMP.
+    /// With `[input] pos = "exif"`: the attitude the POS records take from XMP (`auto`: the
+    /// camera's where present, else the airframe's).
     pub attitude_source: AttitudeSourceConfig,
     /// Mean terrain height (m) for footprints and guided matching; absent: from the frames'
     /// metadata, else the mean of the control points, else 0.
@@ -204,7 +207,7 @@ impl Default for FramesConfig {
             name_patterns: vec!["{stem}".into(), "{name}".into()],
             case_sensitive: true,
             on_unreadable: OnUnreadable::Skip,
-            attitude_source: AttitudeSourceConfig::Gimbal,
+            attitude_source: AttitudeSourceConfig::Auto,
             terrain_height_m: None,
             height_range_m: [-20.0, 30.0],
             fix_heading_flips: true,

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use super::exif::FrameMetadata;
 use super::FrontendError;
 use crate::io::pos::PosFile;
 
@@ -123,6 +124,113 @@ pub fn match_frames(frames: &[PathBuf], pos: &PosFile, cfg: &NameMatchConfig) ->
     Ok(out)
 }
 
+/// What tells one camera from another in the frames' metadata.
+#[derive(Clone, Debug, PartialEq, Eq, Hash, Serialize)]
+pub struct CameraKey {
+    pub make: Option<String>,
+    pub model: Option<String>,
+    /// EXIF BodySerialNumber.
+    pub serial: Option<String>,
+    pub width_px: u32,
+    pub height_px: u32,
+    /// EXIF FocalLength in µm (an integer, so that keys compare exactly).
+    pub focal_um: Option<i64>,
+}
+
+impl CameraKey {
+    pub fn of(m: &FrameMetadata) -> Self {
+        CameraKey {
+            make: m.make.clone(),
+            model: m.model.clone(),
+            serial: m.serial.clone(),
+            width_px: m.width_px,
+            height_px: m.height_px,
+            focal_um: m.focal_mm.map(|f| (f * 1000.0).round() as i64),
+        }
+    }
+    fn focal(&self) -> String {
+        self.focal_um.map(|f| format!("{:.2} mm", f as f64 / 1000.0)).unwrap_or_else(|| "unknown".into())
+    }
+    fn name(&self) -> String {
+        let s = [self.make.as_deref(), self.model.as_deref()].iter().flatten().copied().collect::<Vec<_>>().join(" ");
+        if s.is_empty() {
+            "unnamed camera".into()
+        } else {
+            s
+        }
+    }
+    /// One line: make model #serial W×H px f … mm.
+    pub fn describe(&self) -> String {
+        let serial = self.serial.as_deref().map(|s| format!(" #{s}")).unwrap_or_default();
+        format!("{}{serial} {}×{} px, focal length {}", self.name(), self.width_px, self.height_px, self.focal())
+    }
+    /// Why a frame of camera `self` is not one of `block`'s (the first attribute that differs).
+    pub fn difference(&self, block: &CameraKey) -> String {
+        if (self.width_px, self.height_px) != (block.width_px, block.height_px) {
+            format!(
+                "{}×{} px differs from the block camera {}×{} px",
+                self.width_px, self.height_px, block.width_px, block.height_px
+            )
+        } else if self.focal_um != block.focal_um {
+            format!("focal length {} differs from the block camera's {}", self.focal(), block.focal())
+        } else if (&self.make, &self.model) != (&block.make, &block.model) {
+            format!("camera {} differs from the block camera {}", self.name(), block.name())
+        } else {
+            format!(
+                "body serial {} differs from the block camera's {}",
+                self.serial.as_deref().unwrap_or("(none)"),
+                block.serial.as_deref().unwrap_or("(none)")
+            )
+        }
+    }
+}
+
+/// The frames grouped by camera. The block has one camera: the largest group (ties: the group
+/// of the earliest frame); the frames of the others are left out with a reason.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CameraGroups {
+    /// Groups with the indices of their frames (into the metadata list), largest first.
+    pub groups: Vec<(CameraKey, Vec<usize>)>,
+}
+
+impl CameraGroups {
+    pub fn block(&self) -> Option<&(CameraKey, Vec<usize>)> {
+        self.groups.first()
+    }
+    /// Indices of the block camera's frames (ascending).
+    pub fn block_members(&self) -> &[usize] {
+        self.groups.first().map(|g| g.1.as_slice()).unwrap_or(&[])
+    }
+    /// The frames of the other cameras with the reason, in frame order.
+    pub fn left_out(&self) -> Vec<(usize, String)> {
+        let Some((block, _)) = self.block() else { return Vec::new() };
+        let mut out: Vec<(usize, String)> =
+            self.groups[1..].iter().flat_map(|(k, m)| m.iter().map(|&i| (i, k.difference(block)))).collect();
+        out.sort_by_key(|o| o.0);
+        out
+    }
+    /// True when the two largest groups have the same size (the choice is then arbitrary).
+    pub fn tied(&self) -> bool {
+        self.groups.len() > 1 && self.groups[0].1.len() == self.groups[1].1.len()
+    }
+}
+
+/// Groups frames by (make, model, serial, width, height, focal length).
+pub fn group_by_camera(metas: &[FrameMetadata]) -> CameraGroups {
+    let mut groups: Vec<(CameraKey, Vec<usize>)> = Vec::new();
+    for (i, m) in metas.iter().enumerate() {
+        let k = CameraKey::of(m);
+        match groups.iter_mut().find(|g| g.0 == k) {
+            Some(g) => g.1.push(i),
+            None => groups.push((k, vec![i])),
+        }
+    }
+    // Largest first; among equals the one of the earliest frame (groups are in order of their
+    // first frame, and the sort is stable).
+    groups.sort_by(|a, b| b.1.len().cmp(&a.1.len()));
+    CameraGroups { groups }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -146,6 +254,46 @@ mod tests {
             frame: None,
             warnings: vec![],
         }
+    }
+
+    #[test]
+    fn the_block_camera_is_the_majority_not_the_first_frame() {
+        let cam = |name: &str, w, h, f| {
+            let mut m = FrameMetadata::bare(name.into(), w, h);
+            m.make = Some("DJI".into());
+            m.model = Some("FC6310".into());
+            m.focal_mm = Some(f);
+            m
+        };
+        let metas = vec![
+            cam("a.jpg", 3240, 2430, 8.8),
+            cam("b.jpg", 3600, 2700, 8.8),
+            cam("c.jpg", 3600, 2700, 8.8),
+            cam("d.jpg", 3600, 2700, 10.26),
+            cam("e.jpg", 3600, 2700, 8.8),
+            FrameMetadata { model: Some("FC300S".into()), ..cam("f.jpg", 3600, 2700, 8.8) },
+            FrameMetadata { serial: Some("X1".into()), ..cam("g.jpg", 3600, 2700, 8.8) },
+        ];
+        let g = group_by_camera(&metas);
+        assert_eq!(g.block_members(), &[1, 2, 4]);
+        assert!(!g.tied());
+        let left = g.left_out();
+        let reasons: Vec<(usize, &str)> = left.iter().map(|(i, r)| (*i, r.as_str())).collect();
+        assert_eq!(
+            reasons,
+            [
+                (0, "3240×2430 px differs from the block camera 3600×2700 px"),
+                (3, "focal length 10.26 mm differs from the block camera's 8.80 mm"),
+                (5, "camera DJI FC300S differs from the block camera DJI FC6310"),
+                (6, "body serial X1 differs from the block camera's (none)"),
+            ]
+        );
+        assert_eq!(g.block().unwrap().0.describe(), "DJI FC6310 3600×2700 px, focal length 8.80 mm");
+        // A tie goes to the group of the earliest frame, and says so.
+        let g = group_by_camera(&metas[..2]);
+        assert!(g.tied());
+        assert_eq!(g.block_members(), &[0]);
+        assert!(group_by_camera(&[]).left_out().is_empty());
     }
 
     #[test]

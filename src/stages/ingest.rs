@@ -17,6 +17,31 @@ pub struct FrameRecord {
     pub path: std::path::PathBuf,
 }
 
+/// A frame the block does not use, and why.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct LeftOutFrame {
+    pub file: std::path::PathBuf,
+    pub reason: String,
+}
+
+/// What the frames' metadata gave (for the ingest report; not stored).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct MetadataReport {
+    /// Per frame: the dialects of its position and attitude, its σ (`pos = "exif"` only).
+    pub frames_metadata: Vec<crate::frontend::exif::FrameSources>,
+    /// Frames per position / attitude dialect.
+    pub position_dialects: std::collections::BTreeMap<String, usize>,
+    pub attitude_dialects: std::collections::BTreeMap<String, usize>,
+    /// Some frame's attitude is the airframe's: the camera mounting is known only up to a
+    /// coarse rotation.
+    pub attitude_is_airframe: bool,
+    /// Camera groups found in the metadata (description and number of frames), block first.
+    pub camera_groups: Vec<(String, usize)>,
+    /// Where the camera came from.
+    pub camera_source: Option<String>,
+    pub terrain: Option<crate::frontend::exif::TerrainEstimate>,
+}
+
 /// Everything read from the input files.
 pub struct Inputs {
     pub pos: PosFile,
@@ -29,16 +54,53 @@ pub struct Inputs {
     /// Mean terrain height from the frames' metadata, when they carry one.
     pub metadata_terrain_m: Option<f64>,
     pub warnings: Vec<String>,
+    /// Frames left out (another camera); empty when loaded from the workspace.
+    pub left_out: Vec<LeftOutFrame>,
+    /// What the metadata gave; `None` when loaded from the workspace or not read.
+    pub metadata: Option<MetadataReport>,
 }
 
 /// `[input] pos = "exif"`: the POS comes from the frames' EXIF/XMP.
 pub const POS_FROM_EXIF: &str = "exif";
 
+/// Reads every frame's metadata in parallel. Unreadable frames stop the run under
+/// `[frames] on_unreadable = "fail"`; otherwise they are warned about and get no metadata (the
+/// features stage then skips them as unreadable, or they have no POS).
+fn read_all_metadata(
+    files: &[std::path::PathBuf],
+    on_unreadable: crate::config::OnUnreadable,
+    warnings: &mut Vec<String>,
+) -> Result<Vec<crate::frontend::exif::FrameMetadata>> {
+    use rayon::prelude::*;
+    let read: Vec<_> = files.par_iter().map(|f| crate::frontend::exif::read_metadata(f)).collect();
+    let mut metas = Vec::with_capacity(files.len());
+    for r in read {
+        match r {
+            Ok(m) => metas.push(m),
+            Err(e) if on_unreadable == crate::config::OnUnreadable::Fail => {
+                return Err(e).context("reading the frames' metadata ([frames] on_unreadable = \"fail\")")
+            }
+            Err(e) => warnings.push(format!("cannot read the metadata of a frame: {e}")),
+        }
+    }
+    Ok(metas)
+}
+
+/// Counts per value.
+fn histogram<'a>(it: impl Iterator<Item = &'a str>) -> std::collections::BTreeMap<String, usize> {
+    let mut h = std::collections::BTreeMap::new();
+    for k in it {
+        *h.entry(k.to_string()).or_default() += 1;
+    }
+    h
+}
+
 pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
     use crate::frontend::{exif, ingest};
     let c = &cfg.config;
     let mut warnings = Vec::new();
-    let frame_files = match &c.input.images {
+    let from_exif = c.input.pos == POS_FROM_EXIF;
+    let mut frame_files = match &c.input.images {
         Some(dir) => {
             let dir = cfg.resolve(dir);
             let f = ingest::list_frames(&dir)?;
@@ -47,33 +109,123 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
             }
             f
         }
+        None if from_exif => bail!("[input] pos = \"exif\" needs [input] images"),
         None => Vec::new(),
     };
-    let need_metadata = c.input.pos == POS_FROM_EXIF || (c.camera.is_none() && !frame_files.is_empty());
-    let metas: Vec<exif::FrameMetadata> = if need_metadata {
-        use rayon::prelude::*;
-        let files: Vec<_> = if c.input.pos == POS_FROM_EXIF { frame_files.clone() } else { frame_files[..1].to_vec() };
-        files.par_iter().map(|f| exif::read_metadata(f)).collect::<Result<_, _>>()?
+    // Every frame's metadata: the POS of each, and the camera of the block from all of them.
+    let need_metadata = from_exif || (c.camera.is_none() && !frame_files.is_empty());
+    let mut metas = if need_metadata {
+        read_all_metadata(&frame_files, c.frames.on_unreadable, &mut warnings)?
     } else {
         Vec::new()
     };
-    let pos = if c.input.pos == POS_FROM_EXIF {
-        if frame_files.is_empty() {
-            bail!("[input] pos = \"exif\" needs [input] images");
+    let mut report = MetadataReport::default();
+    let mut left_out = Vec::new();
+    let camera = match &c.camera {
+        Some(cam) => {
+            // The block has one camera: frames of another size cannot be its frames. Frames
+            // whose size cannot be read are left to the features stage (skipped as unreadable).
+            use rayon::prelude::*;
+            let sizes: Vec<Option<(u32, u32)>> = if need_metadata {
+                frame_files
+                    .iter()
+                    .map(|f| metas.iter().find(|m| &m.file == f).map(|m| (m.width_px, m.height_px)))
+                    .collect()
+            } else {
+                frame_files.par_iter().map(|f| image::image_dimensions(f).ok()).collect()
+            };
+            for (f, size) in frame_files.iter().zip(sizes) {
+                if let Some((w, h)) = size.filter(|s| *s != (cam.width_px, cam.height_px)) {
+                    left_out.push(LeftOutFrame {
+                        file: f.clone(),
+                        reason: format!("{w}×{h} px differs from [camera] {}×{} px", cam.width_px, cam.height_px),
+                    });
+                }
+            }
+            report.camera_source = Some("[camera]".into());
+            Some(cam.clone())
         }
+        None if !metas.is_empty() => {
+            let groups = ingest::group_by_camera(&metas);
+            for (i, reason) in groups.left_out() {
+                left_out.push(LeftOutFrame { file: metas[i].file.clone(), reason });
+            }
+            let (key, members) = groups.block().expect("frames with metadata form a group");
+            let (cam, note) = exif::group_camera_guess(&metas, members)
+                .map_err(|e| anyhow::anyhow!("{e}"))
+                .with_context(|| format!("{}: no [camera] section", cfg.path.display()))?;
+            let note = format!("from the EXIF of the {} frame(s) of {} ({note})", members.len(), key.describe());
+            if groups.tied() {
+                warnings.push(format!(
+                    "two cameras have {} frames each; the block camera is {}, the one of the earliest frame",
+                    members.len(),
+                    key.describe()
+                ));
+            }
+            warnings.push(format!("no [camera] section: first guess {note}"));
+            report.camera_groups = groups.groups.iter().map(|(k, m)| (k.describe(), m.len())).collect();
+            report.camera_source = Some(note);
+            Some(cam)
+        }
+        None => None,
+    };
+    if !left_out.is_empty() {
+        warnings.push(format!(
+            "{} frame(s) of another camera are left out (the block has one camera): {}",
+            left_out.len(),
+            left_out.iter().map(|l| format!("{} ({})", l.file.display(), l.reason)).collect::<Vec<_>>().join(", ")
+        ));
+        let out: std::collections::HashSet<&std::path::Path> = left_out.iter().map(|l| l.file.as_path()).collect();
+        frame_files.retain(|f| !out.contains(f.as_path()));
+        metas.retain(|m| !out.contains(m.file.as_path()));
+    }
+    let pos = if from_exif {
         let source = match c.frames.attitude_source {
+            crate::config::AttitudeSourceConfig::Auto => exif::AttitudeSource::Auto,
             crate::config::AttitudeSourceConfig::Gimbal => exif::AttitudeSource::Gimbal,
             crate::config::AttitudeSourceConfig::Flight => exif::AttitudeSource::Flight,
         };
-        let (pos, missing) = exif::pos_from_metadata(&metas, source);
-        if !missing.is_empty() {
+        let md = exif::pos_from_metadata_detailed(&metas, source);
+        if !md.without_position.is_empty() {
             warnings.push(format!(
-                "{} frame(s) lack GPS or attitude metadata and get no POS: {}",
-                missing.len(),
-                missing.join(", ")
+                "{} frame(s) carry no GPS position (EXIF GPS, drone-dji or sensefly XMP) and get no POS: {}",
+                md.without_position.len(),
+                md.without_position.join(", ")
             ));
         }
-        pos.context("no frame carries both GPS position and attitude metadata")?
+        if !md.level.is_empty() {
+            warnings.push(format!(
+                "{} frame(s) have a position but no attitude of the kind chosen ([frames] attitude_source): level, heading from the course or the neighbouring frames, σ {:.0}″: {}",
+                md.level.len(),
+                exif::LEVEL_ATTITUDE_SIGMA_ARCSEC,
+                md.level.join(", ")
+            ));
+        }
+        if !md.airframe.is_empty() {
+            warnings.push(format!(
+                "{} frame(s) carry only the airframe's attitude ({}): the camera is taken as fixed with the top of the image towards the nose, so the mounting is known only up to a coarse rotation",
+                md.airframe.len(),
+                histogram(md.frames.iter().filter(|f| f.attitude_is_airframe).filter_map(|f| f.attitude_source.as_deref()))
+                    .keys()
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+        }
+        let not_fixed: Vec<&str> =
+            md.frames.iter().filter(|f| matches!(f.rtk_flag, Some(x) if x != 50)).map(|f| f.image.as_str()).collect();
+        if !not_fixed.is_empty() {
+            warnings.push(format!(
+                "{} frame(s) without an RTK fixed solution (drone-dji RtkFlag ≠ 50): {}",
+                not_fixed.len(),
+                not_fixed.join(", ")
+            ));
+        }
+        report.position_dialects = histogram(md.frames.iter().filter_map(|f| f.position_source.as_deref()));
+        report.attitude_dialects = histogram(md.frames.iter().filter_map(|f| f.attitude_source.as_deref()));
+        report.attitude_is_airframe = !md.airframe.is_empty();
+        report.frames_metadata = md.frames;
+        md.pos.context("no frame carries a GPS position (EXIF GPS, drone-dji or sensefly XMP)")?
     } else {
         read_pos(&cfg.resolve(&c.input.pos), &c.pos_format)?
     };
@@ -105,18 +257,10 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
             .map(|f| FrameRecord { name: pos.records[f.pos_index].image.clone(), path: f.path.clone() })
             .collect();
     }
-    let camera = match (&c.camera, metas.first()) {
-        (Some(cam), _) => Some(cam.clone()),
-        (None, Some(meta)) => {
-            let (cam, note) = exif::first_guess_camera(meta)
-                .context("no [camera] section and the frames' EXIF lacks a focal length")?;
-            warnings.push(format!("no [camera] section: first guess from EXIF of {} ({note})", meta.file.display()));
-            Some(cam)
-        }
-        (None, None) => None,
-    };
-    let metadata_terrain_m =
-        if c.input.pos == POS_FROM_EXIF { exif::terrain_height_from_metadata(&metas) } else { None };
+    // Heights above take-off are in the height system of the metadata positions: only then.
+    let terrain = if from_exif { exif::terrain_from_metadata(&metas) } else { None };
+    let metadata_terrain_m = terrain.as_ref().map(|t| t.height_m);
+    report.terrain = terrain;
     let control = match &c.input.control {
         Some(p) => read_control(&cfg.resolve(p))?,
         None => Vec::new(),
@@ -131,21 +275,57 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
             observations.extend(read_observations(&p)?);
         }
     }
-    warnings.extend(height_plausibility(&pos, &control, metadata_terrain_m.or(c.frames.terrain_height_m)));
-    Ok(Inputs { pos, control, observations, frames, camera, metadata_terrain_m, warnings })
+    let assumed = match (c.frames.terrain_height_m, metadata_terrain_m) {
+        (Some(h), _) => Some((h, "frames.terrain_height_m")),
+        (None, Some(h)) => Some((h, "the frames' heights above take-off")),
+        _ => None,
+    };
+    warnings.extend(height_plausibility(&pos, &control, assumed));
+    Ok(Inputs {
+        pos,
+        control,
+        observations,
+        frames,
+        camera,
+        metadata_terrain_m,
+        warnings,
+        left_out,
+        metadata: need_metadata.then_some(report),
+    })
 }
 
-/// POS heights that do not fit the block: at or below the terrain, or far from the typical
-/// flying height (a wrong height datum or a unit mix-up in one record).
-fn height_plausibility(pos: &PosFile, control: &[ControlPoint], terrain_m: Option<f64>) -> Vec<String> {
-    let terrain = terrain_m.or_else(|| {
-        (!control.is_empty()).then(|| control.iter().map(|c| c.position_m[2]).sum::<f64>() / control.len() as f64)
+/// Plausible median height of a frame-camera block above the terrain (m): from a low drone
+/// flight to a high photogrammetric one.
+pub const PLAUSIBLE_FLYING_HEIGHT_M: [f64; 2] = [5.0, 3000.0];
+
+/// POS heights that do not fit the block. With a terrain height (given, from the metadata, else
+/// the mean of the control points): records at or below it, or far from the typical flying
+/// height (a wrong height datum or a unit mix-up in one record). Always: a median height above
+/// the terrain (above 0 when nothing is known) outside [`PLAUSIBLE_FLYING_HEIGHT_M`] (heights in
+/// feet, a geoid/ellipsoid or local datum mix-up, a wrong terrain height).
+fn height_plausibility(pos: &PosFile, control: &[ControlPoint], terrain_m: Option<(f64, &str)>) -> Vec<String> {
+    let known = terrain_m.or_else(|| {
+        (!control.is_empty()).then(|| {
+            (control.iter().map(|c| c.position_m[2]).sum::<f64>() / control.len() as f64, "the mean of the control points")
+        })
     });
-    let Some(terrain) = terrain else { return Vec::new() };
+    let (terrain, what) = known.unwrap_or((0.0, "0: no terrain height known"));
     let mut h: Vec<f64> = pos.records.iter().map(|r| r.position_m[2] - terrain).collect();
+    if h.is_empty() {
+        return Vec::new();
+    }
     h.sort_by(|a, b| a.total_cmp(b));
     let median = h[h.len() / 2];
     let mut out = Vec::new();
+    let [lo, hi] = PLAUSIBLE_FLYING_HEIGHT_M;
+    if !(lo..=hi).contains(&median) {
+        out.push(format!(
+            "the POS records' median height above the assumed terrain ({terrain:.1} m, {what}) is {median:.1} m, implausible for a frame-camera block ({lo:.0} m – {hi:.0} m): heights in feet, a mixed-up height datum, or a wrong terrain height? (set [frames] terrain_height_m)"
+        ));
+    }
+    if known.is_none() {
+        return out;
+    }
     for r in &pos.records {
         let hr = r.position_m[2] - terrain;
         if hr <= 0.0 || (median > 0.0 && (hr < 0.3 * median || hr > 3.0 * median)) {
@@ -200,18 +380,24 @@ pub fn run(ctx: &super::Ctx) -> Result<super::StageOutput> {
     for c in &inputs.control {
         *roles.entry(c.role.name()).or_default() += 1;
     }
-    let report = serde_json::json!({
+    let mut report = serde_json::json!({
         "pos_records": inputs.pos.records.len(),
         "local_frame": inputs.pos.frame,
         "control_points": roles,
         "operator_observations": inputs.observations.len(),
         "frames": inputs.frames.len(),
+        "frames_left_out": inputs.left_out,
         "camera": inputs.camera,
         "points": block.points.len(),
         "dropped_points": rep.dropped_points,
         "images_without_observations": rep.images_without_observations,
         "warnings": inputs.warnings.iter().chain(rep.warnings.iter()).collect::<Vec<_>>(),
     });
+    if let (Some(md), Some(obj)) = (&inputs.metadata, report.as_object_mut()) {
+        if let Ok(serde_json::Value::Object(m)) = serde_json::to_value(md) {
+            obj.extend(m);
+        }
+    }
     for w in inputs.warnings.iter().chain(rep.warnings.iter()) {
         crate::progress::warn(ctx.quiet, w);
     }
@@ -242,6 +428,8 @@ pub fn load_inputs(ws: &crate::workspace::Workspace) -> Result<Inputs> {
         camera: s.camera,
         metadata_terrain_m: s.metadata_terrain_m,
         warnings: Vec::new(),
+        left_out: Vec::new(),
+        metadata: None,
     })
 }
 
@@ -270,4 +458,58 @@ pub fn load_block(ctx: &super::Ctx) -> Result<(Block, AssemblyReport)> {
     let (block, mut rep) = assemble(ctx.cfg, &inputs, &extra)?;
     rep.warnings.splice(0..0, inputs.warnings);
     Ok((block, rep))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Mat3, Vec3};
+    use crate::io::pos::PosRecord;
+
+    fn pos(heights: &[f64]) -> PosFile {
+        PosFile {
+            records: heights
+                .iter()
+                .enumerate()
+                .map(|(i, h)| PosRecord {
+                    image: format!("f{i}"),
+                    line: i as u64 + 2,
+                    position_m: Vec3::new(i as f64 * 50.0, 0.0, *h),
+                    body_to_ground: Mat3::identity(),
+                    sigma_position_m: None,
+                    sigma_attitude_arcsec: None,
+                })
+                .collect(),
+            frame: None,
+            warnings: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn height_plausibility_with_and_without_a_terrain_height() {
+        // Terrain known: one record far below the others is named; the block itself is fine.
+        let w = height_plausibility(&pos(&[600.0, 610.0, 605.0, 150.0]), &[], Some((100.0, "frames.terrain_height_m")));
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(w[0].contains("`f3`") && w[0].contains("line 5"), "{w:?}");
+        // Nothing known: heights above 0 are judged as a whole only.
+        assert!(height_plausibility(&pos(&[550.0, 560.0, 120.0]), &[], None).is_empty());
+        // Feet written as metres over a 1 km high plateau: 9000 m above 0.
+        let w = height_plausibility(&pos(&[9000.0, 9010.0, 8990.0]), &[], None);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(w[0].contains("9000.0 m") && w[0].contains("no terrain height known") && w[0].contains("3000 m"), "{w:?}");
+        // A drone block whose heights are ellipsoidal while the terrain came as AMSL heights
+        // 48 m higher: 2 m above the assumed terrain.
+        let w = height_plausibility(&pos(&[150.0, 151.0, 149.0]), &[], Some((148.0, "the frames' heights above take-off")));
+        assert!(w.iter().any(|w| w.contains("median height") && w.contains("2.0 m") && w.contains("take-off")), "{w:?}");
+        // The mean of the control points stands in for the terrain.
+        let ctl = ControlPoint {
+            name: "g".into(),
+            line: 2,
+            position_m: Vec3::new(0.0, 0.0, 400.0),
+            sigma_m: Vec3::repeat(0.05),
+            role: crate::io::control::ControlRole::Full,
+        };
+        let w = height_plausibility(&pos(&[401.0, 402.0, 403.0]), &[ctl], None);
+        assert!(w.iter().any(|w| w.contains("control points") && w.contains("implausible")), "{w:?}");
+    }
 }
