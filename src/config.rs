@@ -615,7 +615,8 @@ mod tests {
                 let mut doc = toml::map::Map::new();
                 doc.insert(section.clone(), toml::Value::Table(one));
                 let text = toml::to_string(&toml::Value::Table(doc)).unwrap();
-                let c = Config::parse(&text, Path::new("p.toml")).unwrap_or_else(|e| panic!("{section}.{key} alone: {e}"));
+                let c =
+                    Config::parse(&text, Path::new("p.toml")).unwrap_or_else(|e| panic!("{section}.{key} alone: {e}"));
                 assert_eq!(c, Config::default(), "{section}.{key} alone");
                 tried += 1;
             }

@@ -438,7 +438,9 @@ pub fn parse_xmp(packet: &str) -> XmpTags {
     if let Some(g) = ypr(packet, "GimbalYawDegree", "GimbalPitchDegree", "GimbalRollDegree") {
         t.gimbal = Some(g);
         t.gimbal_source = Some("drone-dji");
-    } else if let (Some(yaw), Some(pitch)) = (xmp_number_in(packet, "Camera", "Yaw"), xmp_number_in(packet, "Camera", "Pitch")) {
+    } else if let (Some(yaw), Some(pitch)) =
+        (xmp_number_in(packet, "Camera", "Yaw"), xmp_number_in(packet, "Camera", "Pitch"))
+    {
         // senseFly / Pix4D camera namespace: pitch 0 = nadir.
         let roll = xmp_number_in(packet, "Camera", "Roll").unwrap_or(0.0);
         t.gimbal = Some(YawPitchRollDeg { yaw_deg: yaw, pitch_deg: pitch - 90.0, roll_deg: roll });
@@ -557,10 +559,11 @@ pub fn position_of(m: &FrameMetadata) -> Option<GeodeticPosition> {
 
 /// Height above the take-off point (m) and its tag.
 pub fn height_above_takeoff_of(m: &FrameMetadata) -> Option<(f64, &'static str)> {
-    m.xmp
-        .relative_altitude_m
-        .map(|h| (h, "drone-dji RelativeAltitude"))
-        .or(m.xmp.sensefly.height_m.map(|h| (h, "sensefly Height")))
+    m.xmp.relative_altitude_m.map(|h| (h, "drone-dji RelativeAltitude")).or(m
+        .xmp
+        .sensefly
+        .height_m
+        .map(|h| (h, "sensefly Height")))
 }
 
 /// Per-axis position σ (east, north, up; m) with its source, from the first accuracy tag found
@@ -596,7 +599,9 @@ pub struct FrameAttitude {
 fn camera_attitude(m: &FrameMetadata) -> Option<FrameAttitude> {
     let g = m.xmp.gimbal?;
     let (source, sigma_arcsec) = match m.xmp.gimbal_source {
-        Some("Camera") => ("Camera", m.xmp.camera_imu_accuracy_deg.map(|a| a.iter().fold(0.0f64, |s, v| s.max(*v)) * 3600.0)),
+        Some("Camera") => {
+            ("Camera", m.xmp.camera_imu_accuracy_deg.map(|a| a.iter().fold(0.0f64, |s, v| s.max(*v)) * 3600.0))
+        }
         _ => ("drone-dji gimbal", None),
     };
     Some(FrameAttitude { rph_rad: body_rph_from_gimbal(&g), kind: AttitudeKind::Camera, source, sigma_arcsec })
@@ -669,11 +674,11 @@ pub struct MetadataPos {
 /// are listed (never silently dropped); frames without attitude get a level one (module docs).
 pub fn pos_from_metadata_detailed(metas: &[FrameMetadata], source: AttitudeSource) -> MetadataPos {
     let positions: Vec<Option<GeodeticPosition>> = metas.iter().map(position_of).collect();
-    let frame = positions
-        .iter()
-        .flatten()
-        .next()
-        .map(|p| EnuFrame { origin_lat_deg: p.lat_deg, origin_lon_deg: p.lon_deg, origin_h_m: 0.0 });
+    let frame = positions.iter().flatten().next().map(|p| EnuFrame {
+        origin_lat_deg: p.lat_deg,
+        origin_lon_deg: p.lon_deg,
+        origin_h_m: 0.0,
+    });
     let enu: Vec<Option<Vec3>> = positions
         .iter()
         .map(|p| Some(frame?.enu_from_geodetic(p.as_ref()?.lat_deg, p.as_ref()?.lon_deg, p.as_ref()?.h_m)))
@@ -684,7 +689,13 @@ pub fn pos_from_metadata_detailed(metas: &[FrameMetadata], source: AttitudeSourc
     if order.iter().all(|&i| time(i).is_some()) {
         order.sort_by_key(|&i| (time(i), i));
     }
-    let mut out = MetadataPos { pos: None, frames: Vec::new(), without_position: Vec::new(), level: Vec::new(), airframe: Vec::new() };
+    let mut out = MetadataPos {
+        pos: None,
+        frames: Vec::new(),
+        without_position: Vec::new(),
+        level: Vec::new(),
+        airframe: Vec::new(),
+    };
     let mut records = Vec::new();
     for (i, m) in metas.iter().enumerate() {
         let name = m.name();
@@ -1132,7 +1143,9 @@ mod tests {
         let (s, src) = position_sigma_of(&m).unwrap();
         assert_eq!(src, "exif GPSDOP");
         assert!((s - Vec3::new(3.0, 3.0, 4.5)).norm() < 1e-12, "σ_h = 1.2 × 2.5 m, σ_v = 1.5 σ_h: {s:?}");
-        m.xmp = parse_xmp(r#"<x:xmpmeta drone-dji:RtkStdLon="0.02" drone-dji:RtkStdLat="0.02" drone-dji:RtkStdHgt="0.03"/>"#);
+        m.xmp = parse_xmp(
+            r#"<x:xmpmeta drone-dji:RtkStdLon="0.02" drone-dji:RtkStdLat="0.02" drone-dji:RtkStdHgt="0.03"/>"#,
+        );
         assert_eq!(position_sigma_of(&m).unwrap().1, "drone-dji RtkStd");
         m.xmp = XmpTags::default();
         m.gps_dop = None;
@@ -1176,7 +1189,16 @@ mod tests {
         }
         assert_eq!(pos.records[2].sigma_attitude_arcsec, None);
         let src: Vec<Option<&str>> = d.frames.iter().map(|f| f.attitude_source.as_deref()).collect();
-        assert_eq!(src, [Some("level (neighbours)"), Some("level (neighbours)"), Some("drone-dji gimbal"), Some("level (Course)"), None]);
+        assert_eq!(
+            src,
+            [
+                Some("level (neighbours)"),
+                Some("level (neighbours)"),
+                Some("drone-dji gimbal"),
+                Some("level (Course)"),
+                None
+            ]
+        );
         assert_eq!(d.frames[0].attitude_kind, Some(AttitudeKind::Level));
         // The gimbal frame 40 m east of the origin: its local level is turned by ≈ 40/6.4e6 rad
         // about north into the first frame's ENU.

@@ -306,7 +306,10 @@ pub const PLAUSIBLE_FLYING_HEIGHT_M: [f64; 2] = [5.0, 3000.0];
 fn height_plausibility(pos: &PosFile, control: &[ControlPoint], terrain_m: Option<(f64, &str)>) -> Vec<String> {
     let known = terrain_m.or_else(|| {
         (!control.is_empty()).then(|| {
-            (control.iter().map(|c| c.position_m[2]).sum::<f64>() / control.len() as f64, "the mean of the control points")
+            (
+                control.iter().map(|c| c.position_m[2]).sum::<f64>() / control.len() as f64,
+                "the mean of the control points",
+            )
         })
     });
     let (terrain, what) = known.unwrap_or((0.0, "0: no terrain height known"));
@@ -496,11 +499,18 @@ mod tests {
         // Feet written as metres over a 1 km high plateau: 9000 m above 0.
         let w = height_plausibility(&pos(&[9000.0, 9010.0, 8990.0]), &[], None);
         assert_eq!(w.len(), 1, "{w:?}");
-        assert!(w[0].contains("9000.0 m") && w[0].contains("no terrain height known") && w[0].contains("3000 m"), "{w:?}");
+        assert!(
+            w[0].contains("9000.0 m") && w[0].contains("no terrain height known") && w[0].contains("3000 m"),
+            "{w:?}"
+        );
         // A drone block whose heights are ellipsoidal while the terrain came as AMSL heights
         // 48 m higher: 2 m above the assumed terrain.
-        let w = height_plausibility(&pos(&[150.0, 151.0, 149.0]), &[], Some((148.0, "the frames' heights above take-off")));
-        assert!(w.iter().any(|w| w.contains("median height") && w.contains("2.0 m") && w.contains("take-off")), "{w:?}");
+        let w =
+            height_plausibility(&pos(&[150.0, 151.0, 149.0]), &[], Some((148.0, "the frames' heights above take-off")));
+        assert!(
+            w.iter().any(|w| w.contains("median height") && w.contains("2.0 m") && w.contains("take-off")),
+            "{w:?}"
+        );
         // The mean of the control points stands in for the terrain.
         let ctl = ControlPoint {
             name: "g".into(),
