@@ -2,6 +2,7 @@
 //! gives flight lines, camera, mounting, terrain, noise and control; the simulator produces the
 //! POS, control and observation CSVs, a ready-to-run `pipeline.toml` and `truth.json`.
 
+pub mod metadata;
 pub mod plan;
 pub mod render;
 pub mod spec;

@@ -103,6 +103,10 @@ pub struct RenderOptions {
     pub supersampling: u32,
     /// Diameter of the black disk of a target in pixels at the lowest exposure (default 4).
     pub target_diameter_px: f64,
+    /// Image metadata of a drone dialect written into every (JPEG) frame: the truth poses
+    /// (`simulate::metadata`). Default none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub metadata: Option<super::metadata::MetadataDialect>,
 }
 
 impl Default for RenderOptions {
@@ -116,6 +120,7 @@ impl Default for RenderOptions {
             texture: TextureSource::Procedural,
             supersampling: 3,
             target_diameter_px: 4.0,
+            metadata: None,
         }
     }
 }
@@ -488,6 +493,7 @@ pub struct Renderer {
     seed: u64,
     opts: RenderOptions,
     live: Arc<LiveCounter>,
+    metadata: Option<super::metadata::BlockMetadata>,
 }
 
 /// Ring radius of a target over its black-disk radius.
@@ -542,6 +548,7 @@ impl Renderer {
             seed: sim.truth.seed,
             opts: opts.clone(),
             live: Arc::new(LiveCounter::default()),
+            metadata: opts.metadata.map(|d| super::metadata::BlockMetadata::new(sim, d, opts.format)).transpose()?,
         })
     }
 
@@ -696,6 +703,10 @@ impl Renderer {
         for i in 0..self.len() {
             let frame = self.render(i);
             let encoded = self.encode(&frame)?;
+            let encoded = match &self.metadata {
+                Some(m) => m.embed(i, &encoded)?,
+                None => encoded,
+            };
             drop(frame);
             let path = dir.join(self.file_name(i));
             crate::io::write_atomic(&path, &encoded).with_context(|| format!("writing {}", path.display()))?;
