@@ -8,6 +8,7 @@ pub mod cv;
 pub mod dg;
 pub mod frontend;
 pub mod geometry;
+pub mod init;
 pub mod io;
 pub mod plot;
 pub mod progress;

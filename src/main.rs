@@ -47,6 +47,20 @@ enum Command {
         #[arg(long)]
         workspace: Option<PathBuf>,
     },
+    /// Write a pipeline.toml inferred from every frame's metadata (POS from EXIF/XMP, the block
+    /// camera, terrain height, σ, nominal mounting) and say what was found, guessed and must be
+    /// checked.
+    Init {
+        /// Folder of the frames.
+        #[arg(long)]
+        images: PathBuf,
+        /// The configuration file to write.
+        #[arg(short, long, default_value = "pipeline.toml")]
+        config: PathBuf,
+        /// Overwrite an existing configuration file.
+        #[arg(long)]
+        force: bool,
+    },
     /// Say per stage whether it is fresh, stale (and why) or missing.
     Status {
         #[arg(short, long, default_value = "pipeline.toml")]
@@ -107,6 +121,11 @@ enum Command {
         /// A photo to mirror over the ground as texture for --render (default: procedural).
         #[arg(long, requires = "render")]
         texture: Option<PathBuf>,
+        /// Write the truth poses into the frames' metadata in a drone dialect: dji, sensefly,
+        /// camera (Pix4D) or exif-gps (JPEG only); `isopipe init --images OUT/frames` reads
+        /// them back.
+        #[arg(long, requires = "render", value_name = "DIALECT")]
+        metadata: Option<String>,
     },
 }
 
@@ -141,6 +160,11 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Init { images, config, force } => {
+            let out = isopipe::init::init(&isopipe::init::InitOptions { images, config, force })?;
+            print!("{}", out.summary);
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Status { config, workspace } => {
             let cfg = load(&config, workspace)?;
             let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet: cli.quiet };
@@ -167,6 +191,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             jpeg_quality,
             supersampling,
             texture,
+            metadata,
         } => {
             let mut spec = match (&preset, &block) {
                 (Some(p), _) => BlockSpec::preset(p).with_context(|| {
@@ -211,6 +236,16 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
                         Some(path) => TextureSource::Image { path, metres_per_px: None },
                         None => TextureSource::Procedural,
                     },
+                    metadata: metadata
+                        .map(|m| {
+                            isopipe::simulate::metadata::MetadataDialect::parse(&m).with_context(|| {
+                                format!(
+                                    "unknown --metadata `{m}`: expected one of {}",
+                                    isopipe::simulate::metadata::MetadataDialect::NAMES.join(", ")
+                                )
+                            })
+                        })
+                        .transpose()?,
                     ..RenderOptions::default()
                 };
                 let spec = render::rendered_spec(&spec, &opts)?;
@@ -235,6 +270,13 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
                     out.display()
                 );
                 println!("run it: isopipe run -c {}", out.join("pipeline.toml").display());
+                if opts.metadata.is_some() {
+                    println!(
+                        "or from the frames' metadata alone: isopipe init --images {} --config {}",
+                        out.join(render::FRAMES_DIR).display(),
+                        out.join("from_metadata.toml").display()
+                    );
+                }
                 return Ok(ExitCode::SUCCESS);
             }
             let sim = simulate(&spec);
