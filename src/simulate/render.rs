@@ -117,6 +117,10 @@ pub struct RenderOptions {
     /// `1 ± 0.5·s`, a brightness gradient across it and drifting cloud shadows of depth up to
     /// `0.6·s`, all deterministic from the seed and the frame index.
     pub illumination_change: f64,
+    /// Image metadata of a drone dialect written into every (JPEG) frame: the truth poses
+    /// (`simulate::metadata`). Default none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub metadata: Option<super::metadata::MetadataDialect>,
 }
 
 impl Default for RenderOptions {
@@ -131,6 +135,7 @@ impl Default for RenderOptions {
             supersampling: 3,
             target_diameter_px: 4.0,
             illumination_change: 0.0,
+            metadata: None,
         }
     }
 }
@@ -683,6 +688,7 @@ pub struct Renderer {
     seed: u64,
     opts: RenderOptions,
     live: Arc<LiveCounter>,
+    metadata: Option<super::metadata::BlockMetadata>,
 }
 
 /// Ring radius of a target over its black-disk radius.
@@ -740,6 +746,7 @@ impl Renderer {
             seed: sim.truth.seed,
             opts: opts.clone(),
             live: Arc::new(LiveCounter::default()),
+            metadata: opts.metadata.map(|d| super::metadata::BlockMetadata::new(sim, d, opts.format)).transpose()?,
         })
     }
 
@@ -901,6 +908,10 @@ impl Renderer {
         for i in 0..self.len() {
             let frame = self.render(i);
             let encoded = self.encode(&frame)?;
+            let encoded = match &self.metadata {
+                Some(m) => m.embed(i, &encoded)?,
+                None => encoded,
+            };
             drop(frame);
             let path = dir.join(self.file_name(i));
             crate::io::write_atomic(&path, &encoded).with_context(|| format!("writing {}", path.display()))?;
