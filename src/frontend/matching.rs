@@ -138,6 +138,31 @@ impl TerrainRange {
     }
 }
 
+/// How far off the POS prediction of a pair can be: the a-priori σ of the POS (and of the
+/// nominal boresight, when it has one). The coarse pass searches at least three times the
+/// predicted error, so that consumer-grade attitudes (degrees) do not fail the pass that the
+/// default radius sizes for survey-grade ones.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PosPrior {
+    pub position_sigma_m: f64,
+    /// Attitude σ per frame, POS and mounting combined (rad).
+    pub attitude_sigma_rad: f64,
+}
+
+impl PosPrior {
+    /// 3σ of the relative prediction error between two frames (px): both frames' tilts move the
+    /// prediction by `f·σ`, their headings by `r·σ` at `r` from the centre (half the diagonal
+    /// at most), their positions by `f·σ/H` at height `H` above the terrain.
+    pub fn search_radius_px(&self, a: &FrameGeometry, b: &FrameGeometry, terrain_m: f64) -> f64 {
+        let f_px = a.camera.focal_mm / a.camera.pixel_size_mm;
+        let half_diag = 0.5 * (a.camera.width_px as f64).hypot(a.camera.height_px as f64);
+        let h = (0.5 * (a.pose.center_m[2] + b.pose.center_m[2]) - terrain_m).max(1.0);
+        let att = std::f64::consts::SQRT_2 * self.attitude_sigma_rad * (f_px + half_diag);
+        let pos = std::f64::consts::SQRT_2 * self.position_sigma_m * f_px / h;
+        3.0 * att.hypot(pos)
+    }
+}
+
 /// Outcome of the coarse pass that corrects the POS prediction of a pair.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -149,7 +174,7 @@ pub enum CoarsePass {
     Guided,
     /// The brute-force subset match found it.
     BruteForce,
-    /// Neither did: the fine pass searched the coarse radius around the raw prediction.
+    /// Neither did: the fine pass searched twice the fine radius around the raw prediction.
     Failed,
 }
 
@@ -183,6 +208,8 @@ pub struct MatchStats {
     pub coarse_inliers_turned: Option<usize>,
     /// Verified matches removed by the local parallax check.
     pub parallax_rejected: usize,
+    /// Search radius of the coarse pass (px): `coarse_radius_px`, or 3σ of the POS prediction.
+    pub coarse_radius_px: f64,
 }
 
 impl MatchStats {
@@ -194,9 +221,9 @@ impl MatchStats {
     }
 
     /// Whether the pair's relative heading is decided by a clear margin: the chosen state's
-    /// coarse inliers reach `confident` and at least twice those of the other state (or the
-    /// other state was not needed: the POS as given explained the pair confidently).
-    pub fn heading_decisive(&self, confident: usize) -> bool {
+    /// coarse inliers reach `decisive` ([`decisive_inliers`]) and at least twice those of the
+    /// other state (which counts as none when it found no fit or was not needed).
+    pub fn heading_decisive(&self, decisive: usize) -> bool {
         let Some(turned) = self.relative_heading_flip() else { return false };
         let (chosen, other) = if turned {
             (self.coarse_inliers_turned, self.coarse_inliers_same)
@@ -204,7 +231,7 @@ impl MatchStats {
             (self.coarse_inliers_same, self.coarse_inliers_turned)
         };
         let Some(chosen) = chosen else { return false };
-        chosen >= confident && other.is_none_or(|o| chosen >= HEADING_MARGIN * o)
+        chosen >= decisive && other.is_none_or(|o| chosen >= HEADING_MARGIN * o)
     }
 }
 
@@ -217,6 +244,13 @@ pub const HEADING_MARGIN: usize = 2;
 /// heading hypothesis is tried).
 pub fn confident_inliers(cfg: &MatchConfig) -> usize {
     3 * cfg.min_inliers.max(8)
+}
+
+/// Coarse inliers a heading state needs (besides the margin over the other state) to count
+/// as evidence: a turned hypothesis to replace the POS as given, a pair to vote on its frames'
+/// headings.
+pub fn decisive_inliers(cfg: &MatchConfig) -> usize {
+    2 * cfg.min_inliers.max(8)
 }
 
 /// Relative heading state of a hypothesis and its correction: the frames' turns and a
@@ -457,7 +491,8 @@ fn fit_correction(
         obs.push([kb.col_px as f64, kb.row_px as f64]);
     }
     // The residual of the affine fit includes the parallax of the relief (trees, buildings),
-    // so the threshold is loose; the fine pass searches the whole height range anyway.
+    // so the threshold is loose; the fine pass searches the whole height range anyway. It
+    // does not grow with a wider search: what is left after the affine map is not the POS error.
     let thr = (cfg.coarse_radius_px * 0.25).max(cfg.ransac_threshold_px);
     let fit = cv::estimate_affine(&pred, &obs, thr, 0.999, 5000)
         .map_err(|e| FrontendError::Geometry(format!("{} / {}: {}", fa.image, fb.image, e.0)))?;
@@ -487,16 +522,73 @@ fn coarse_fit(
     (fa, ga): (&Features, &FrameGeometry),
     (fb, gb, index_b): (&Features, &FrameGeometry, &PointIndex2),
     terrain: &TerrainRange,
-    cfg: &MatchConfig,
+    (cfg, radius): (&MatchConfig, f64),
     compared: &mut u64,
 ) -> Result<Option<CoarseFit>, FrontendError> {
-    let subset = spread_subset(fa.len(), cfg.coarse_keypoints);
-    let coarse =
-        guided_search(fa, ga, fb, gb, index_b, terrain, cfg.coarse_radius_px, cfg.ratio.min(0.75), None, Some(&subset));
+    // A search narrower than the default compares each keypoint with fewer candidates: more
+    // keypoints at the same cost (on repetitive ground few of them pass the ratio test).
+    let n = if radius < cfg.coarse_radius_px {
+        (cfg.coarse_keypoints as f64 * (cfg.coarse_radius_px / radius).min(4.0)) as usize
+    } else {
+        cfg.coarse_keypoints
+    };
+    let subset = spread_subset(fa.len(), n);
+    let coarse = guided_search(fa, ga, fb, gb, index_b, terrain, radius, cfg.ratio.min(0.75), None, Some(&subset));
     *compared += coarse.compared;
     let found: Vec<(usize, usize)> =
         subset.iter().filter_map(|&i| coarse.best[i].map(|(j, _)| (i, j as usize))).collect();
     fit_correction(fa, ga, fb, gb, terrain, &found, cfg)
+}
+
+/// The coarse pass at one radius under the heading hypotheses: the POS as given first, the
+/// turned ones when it is not confident. A turned hypothesis replaces a fit of the POS as
+/// given only with clearly more support ([`HEADING_MARGIN`]). Records each relative state's
+/// inliers.
+fn coarse_hypotheses(
+    (fa, ga): (&Features, &FrameGeometry),
+    (fb, gb, index_b): (&Features, &FrameGeometry, &PointIndex2),
+    terrain: &TerrainRange,
+    (cfg, radius): (&MatchConfig, f64),
+    stats: &mut MatchStats,
+) -> Result<Option<([bool; 2], CoarseFit)>, FrontendError> {
+    // The POS as given explains the pair this well: its headings are not doubted.
+    let confident = confident_inliers(cfg);
+    let decisive = decisive_inliers(cfg);
+    let mut as_given: Option<CoarseFit> = None;
+    let mut best_turned: Option<([bool; 2], CoarseFit)> = None;
+    let n_hypotheses = if cfg.try_heading_flips { HEADING_HYPOTHESES.len() } else { 1 };
+    for flip in HEADING_HYPOTHESES.into_iter().take(n_hypotheses) {
+        let (ga_t, gb_t) = (turned(ga, flip[0]), turned(gb, flip[1]));
+        let fit =
+            coarse_fit((fa, &ga_t), (fb, &gb_t, index_b), terrain, (cfg, radius), &mut stats.candidates_compared)?;
+        let Some(fit) = fit else { continue };
+        let slot = if relative_flip(flip, &fit.correction) {
+            &mut stats.coarse_inliers_turned
+        } else {
+            &mut stats.coarse_inliers_same
+        };
+        *slot = Some(slot.unwrap_or(0).max(fit.inliers));
+        if flip == [false, false] {
+            let done = fit.inliers >= confident;
+            as_given = Some(fit);
+            if done {
+                break;
+            }
+        } else if best_turned.as_ref().is_none_or(|(_, b)| fit.inliers > b.inliers) {
+            best_turned = Some((flip, fit));
+        }
+    }
+    // Where the POS as given fits nothing, the best turned fit is matched under (its matches
+    // are kept only if the frames' final headings agree with it, see the matches stage).
+    let given_inliers = as_given.as_ref().map_or(0, |f| f.inliers);
+    Ok(match best_turned {
+        Some((flip, fit))
+            if given_inliers == 0 || (fit.inliers >= decisive && fit.inliers >= HEADING_MARGIN * given_inliers) =>
+        {
+            Some((flip, fit))
+        }
+        _ => as_given.map(|f| ([false, false], f)),
+    })
 }
 
 /// Brute-force ratio-test matching of keypoint subsets: `(a, b)` pairs and the number of
@@ -536,6 +628,7 @@ pub fn match_pair_indexed(
     (ia, fa, ga, index_a): (usize, &Features, &FrameGeometry, &PointIndex2),
     (ib, fb, gb, index_b): (usize, &Features, &FrameGeometry, &PointIndex2),
     terrain: &TerrainRange,
+    prior: Option<&PosPrior>,
     cfg: &MatchConfig,
 ) -> Result<PairMatches, FrontendError> {
     if fa.detector != fb.detector {
@@ -554,40 +647,41 @@ pub fn match_pair_indexed(
     // (POS far off) from brute-force matching of keypoint subsets.
     let mut correction: Option<[f64; 6]> = None;
     let mut radius = cfg.search_radius_px;
+    // The coarse radius covers 3σ of the POS prediction error, up to a quarter of the frame's
+    // diagonal (beyond, the search is brute force and the half-turn hypotheses cover the rest).
+    let diag = (gb.camera.width_px as f64).hypot(gb.camera.height_px as f64);
+    let coarse_radius = prior
+        .map_or(cfg.coarse_radius_px, |p| p.search_radius_px(ga, gb, terrain.mean_m()))
+        .min(0.25 * diag)
+        .max(cfg.coarse_radius_px);
     if cfg.refine_prediction {
-        // The POS as given explains the pair this well: its headings are not doubted.
-        let confident = confident_inliers(cfg);
-        let mut as_given: Option<CoarseFit> = None;
-        let mut best_turned: Option<([bool; 2], CoarseFit)> = None;
-        let n_hypotheses = if cfg.try_heading_flips { HEADING_HYPOTHESES.len() } else { 1 };
-        for flip in HEADING_HYPOTHESES.into_iter().take(n_hypotheses) {
-            let (ga_t, gb_t) = (turned(ga, flip[0]), turned(gb, flip[1]));
-            let fit = coarse_fit((fa, &ga_t), (fb, &gb_t, index_b), terrain, cfg, &mut stats.candidates_compared)?;
-            let Some(fit) = fit else { continue };
-            let slot = if relative_flip(flip, &fit.correction) {
-                &mut stats.coarse_inliers_turned
-            } else {
-                &mut stats.coarse_inliers_same
-            };
-            *slot = Some(slot.unwrap_or(0).max(fit.inliers));
-            if flip == [false, false] {
-                let done = fit.inliers >= confident;
-                as_given = Some(fit);
-                if done {
-                    break;
+        // The default radius first (the POS is often better than its a-priori σ says); when
+        // nothing decisive came of it, the radius of 3σ of the POS prediction (a poor POS),
+        // then twice the fine radius: on repetitive ground (crop rows) a wide search finds
+        // each keypoint's pattern again and again and the ratio test keeps too few.
+        let mut radii = vec![cfg.coarse_radius_px];
+        if coarse_radius > 1.5 * cfg.coarse_radius_px {
+            radii.push(coarse_radius);
+        }
+        if 2.0 * cfg.search_radius_px < 0.75 * cfg.coarse_radius_px {
+            radii.push(2.0 * cfg.search_radius_px);
+        }
+        let mut best: Option<([bool; 2], CoarseFit)> = None;
+        for &r in &radii {
+            let found = coarse_hypotheses((fa, ga), (fb, gb, index_b), terrain, (cfg, r), &mut stats)?;
+            if let Some(f) = found {
+                if best.as_ref().is_none_or(|(_, b)| f.1.inliers > b.inliers) {
+                    stats.coarse_radius_px = r;
+                    best = Some(f);
                 }
-            } else if best_turned.as_ref().is_none_or(|(_, b)| fit.inliers > b.inliers) {
-                best_turned = Some((flip, fit));
+            }
+            if best.as_ref().is_some_and(|(_, f)| f.inliers >= decisive_inliers(cfg)) {
+                break;
             }
         }
-        // A turned hypothesis replaces the POS as given only with clearly more support.
-        let given_inliers = as_given.as_ref().map_or(0, |f| f.inliers);
-        let best = match best_turned {
-            Some((flip, fit)) if fit.inliers >= confident && fit.inliers >= HEADING_MARGIN * given_inliers => {
-                Some((flip, fit))
-            }
-            _ => as_given.map(|f| ([false, false], f)),
-        };
+        if best.is_none() {
+            stats.coarse_radius_px = *radii.last().unwrap_or(&cfg.coarse_radius_px);
+        }
         if let Some((flip, fit)) = best {
             stats.coarse_pass = CoarsePass::Guided;
             stats.heading_flipped = flip;
@@ -601,26 +695,78 @@ pub fn match_pair_indexed(
             correction = fit_correction(fa, ga, fb, gb, terrain, &found, cfg)?.map(|f| f.correction);
         }
         if correction.is_none() {
+            // No map from any search: the fine pass looks twice as far around the raw
+            // prediction (a full coarse radius with every keypoint cost 3 s per pair of dense
+            // 1 MP frames and found little the narrower one misses).
             stats.coarse_pass = CoarsePass::Failed;
-            radius = cfg.coarse_radius_px;
+            radius = (2.0 * cfg.search_radius_px).min(cfg.coarse_radius_px);
         }
     }
     // The fine pass runs under the heading hypothesis the coarse pass chose.
-    let (ga, gb) = (&*turned(ga, stats.heading_flipped[0]), &*turned(gb, stats.heading_flipped[1]));
+    let (ga_t, gb_t) = (turned(ga, stats.heading_flipped[0]), turned(gb, stats.heading_flipped[1]));
+    let mut fine = fine_pass((fa, &ga_t, index_a), (fb, &gb_t, index_b), terrain, (radius, correction.as_ref()), cfg)?;
+    stats.candidates_compared += fine.compared;
+    // On repetitive ground a coarse map can be consistently wrong (the whole field shifted by
+    // a row period): when its fine pass verifies nothing, the raw POS prediction at twice the
+    // fine radius gets its chance.
+    if fine.matches.len() < cfg.min_inliers && correction.is_some() {
+        let raw = fine_pass((fa, ga, index_a), (fb, gb, index_b), terrain, (2.0 * cfg.search_radius_px, None), cfg)?;
+        stats.candidates_compared += raw.compared;
+        if raw.matches.len() > fine.matches.len() {
+            fine = raw;
+            correction = None;
+            stats.heading_flipped = [false, false];
+            stats.coarse_pass = CoarsePass::Failed;
+        }
+    }
     stats.prediction_correction = correction;
-    let fwd = guided_search(fa, ga, fb, gb, index_b, terrain, radius, cfg.ratio, correction.as_ref(), None);
-    stats.candidates_compared += fwd.compared;
-    stats.predicted_in_b = fwd.predicted_inside;
+    stats.predicted_in_b = fine.predicted_inside;
+    stats.putative = fine.putative;
+    stats.parallax_rejected = fine.parallax_rejected;
+    let (mut matches, mut offsets) = (fine.matches, fine.offsets);
+    stats.inliers = matches.len();
+    stats.verified = matches.len() >= cfg.min_inliers;
+    if !stats.verified {
+        matches.clear();
+    }
+    offsets.sort_by(f64::total_cmp);
+    stats.median_segment_offset_px = offsets.get(offsets.len() / 2).copied();
+    matches.sort_unstable();
+    Ok(PairMatches { a: ia, b: ib, matches, stats })
+}
+
+/// What one fine pass found: verified matches (fundamental-matrix inliers that pass the
+/// parallax check) with their offsets from the predicted segment.
+struct FinePass {
+    matches: Vec<(u32, u32)>,
+    offsets: Vec<f64>,
+    putative: usize,
+    predicted_inside: usize,
+    parallax_rejected: usize,
+    compared: u64,
+}
+
+/// The fine pass: guided search of every keypoint around its (corrected) prediction, the
+/// ratio test, the mutual check, the fundamental matrix and the local parallax check.
+fn fine_pass(
+    (fa, ga, index_a): (&Features, &FrameGeometry, &PointIndex2),
+    (fb, gb, index_b): (&Features, &FrameGeometry, &PointIndex2),
+    terrain: &TerrainRange,
+    (radius, correction): (f64, Option<&[f64; 6]>),
+    cfg: &MatchConfig,
+) -> Result<FinePass, FrontendError> {
+    let fwd = guided_search(fa, ga, fb, gb, index_b, terrain, radius, cfg.ratio, correction, None);
+    let mut compared = fwd.compared;
     let mut putative: Vec<(u32, u32, f64)> = Vec::new();
     if cfg.mutual {
         // B→A: the prediction lives in A's uncorrected frame; correct by the inverse map.
-        let inv = correction.as_ref().and_then(invert_affine);
+        let inv = correction.and_then(invert_affine);
         // Only B keypoints that some A keypoint chose need the reverse search.
         let mut chosen: Vec<usize> = fwd.best.iter().flatten().map(|(j, _)| *j as usize).collect();
         chosen.sort_unstable();
         chosen.dedup();
         let back = guided_search_reverse(fb, gb, fa, ga, index_a, terrain, radius, cfg.ratio, inv.as_ref(), &chosen);
-        stats.candidates_compared += back.compared;
+        compared += back.compared;
         for (i, b) in fwd.best.iter().enumerate() {
             if let Some((j, off)) = b {
                 if back.best[*j as usize].map(|(i2, _)| i2 as usize) == Some(i) {
@@ -631,7 +777,6 @@ pub fn match_pair_indexed(
     } else {
         putative = fwd.best.iter().enumerate().filter_map(|(i, b)| b.map(|(j, off)| (i as u32, j, off))).collect();
     }
-    stats.putative = putative.len();
     let pa: Vec<[f64; 2]> = putative
         .iter()
         .map(|&(i, _, _)| [fa.keypoints[i as usize].col_px as f64, fa.keypoints[i as usize].row_px as f64])
@@ -657,13 +802,14 @@ pub fn match_pair_indexed(
             }
         }
     }
+    let mut parallax_rejected = 0;
     if cfg.parallax_check {
         let along: Vec<Option<f64>> = matches
             .iter()
             .map(|&(i, j)| {
                 let (ka, kb) = (&fa.keypoints[i as usize], &fb.keypoints[j as usize]);
                 let (mut p, mut q) = predicted_segment(ga, gb, ka.col_px as f64, ka.row_px as f64, terrain)?;
-                if let Some(m) = &correction {
+                if let Some(m) = correction {
                     p = apply_affine(m, p);
                     q = apply_affine(m, q);
                 }
@@ -675,27 +821,27 @@ pub fn match_pair_indexed(
             .map(|&(i, _)| [fa.keypoints[i as usize].col_px as f64, fa.keypoints[i as usize].row_px as f64])
             .collect();
         let reject = parallax_outliers(&pos_a, &along, cfg.parallax_neighbours, cfg.parallax_tolerance_px);
-        stats.parallax_rejected = reject.iter().filter(|&&r| r).count();
+        parallax_rejected = reject.iter().filter(|&&r| r).count();
+        let keep: Vec<bool> = reject.iter().map(|r| !r).collect();
         let mut k = 0;
         matches.retain(|_| {
             k += 1;
-            !reject[k - 1]
+            keep[k - 1]
         });
         let mut k = 0;
         offsets.retain(|_| {
             k += 1;
-            !reject[k - 1]
+            keep[k - 1]
         });
     }
-    stats.inliers = matches.len();
-    stats.verified = matches.len() >= cfg.min_inliers;
-    if !stats.verified {
-        matches.clear();
-    }
-    offsets.sort_by(f64::total_cmp);
-    stats.median_segment_offset_px = offsets.get(offsets.len() / 2).copied();
-    matches.sort_unstable();
-    Ok(PairMatches { a: ia, b: ib, matches, stats })
+    Ok(FinePass {
+        matches,
+        offsets,
+        putative: putative.len(),
+        predicted_inside: fwd.predicted_inside,
+        parallax_rejected,
+        compared,
+    })
 }
 
 /// Position of `p` along the line through `a`→`b` (px from `a`); `None` for a segment shorter
@@ -799,7 +945,7 @@ pub fn match_pair(
 ) -> Result<PairMatches, FrontendError> {
     cfg.validate()?;
     let (xa, xb) = (keypoint_index(fa), keypoint_index(fb));
-    match_pair_indexed((ia, fa, ga, &xa), (ib, fb, gb, &xb), terrain, cfg)
+    match_pair_indexed((ia, fa, ga, &xa), (ib, fb, gb, &xb), terrain, None, cfg)
 }
 
 /// Matches all selected pairs in parallel (keypoint indices built once per frame). Returns
@@ -809,6 +955,18 @@ pub fn match_pairs(
     frames: &[FrameGeometry],
     pairs: &[ImagePair],
     terrain: &TerrainRange,
+    cfg: &MatchConfig,
+) -> Result<Vec<PairMatches>, FrontendError> {
+    match_pairs_with_prior(features, frames, pairs, terrain, None, cfg)
+}
+
+/// [`match_pairs`] with the POS accuracy, which widens the coarse pass where the POS is poor.
+pub fn match_pairs_with_prior(
+    features: &[Features],
+    frames: &[FrameGeometry],
+    pairs: &[ImagePair],
+    terrain: &TerrainRange,
+    prior: Option<&PosPrior>,
     cfg: &MatchConfig,
 ) -> Result<Vec<PairMatches>, FrontendError> {
     cfg.validate()?;
@@ -824,6 +982,7 @@ pub fn match_pairs(
                 (p.a, &features[p.a], &frames[p.a], &indices[p.a]),
                 (p.b, &features[p.b], &frames[p.b], &indices[p.b]),
                 terrain,
+                prior,
                 cfg,
             )
         })
@@ -911,6 +1070,7 @@ pub fn match_pair_exhaustive(
         coarse_inliers_same: None,
         coarse_inliers_turned: None,
         parallax_rejected: 0,
+        coarse_radius_px: 0.0,
     };
     if !stats.verified {
         matches.clear();

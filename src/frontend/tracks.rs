@@ -1,6 +1,8 @@
-//! Tracks: union-find over the verified matches of all pairs. A track holding two different
-//! keypoints of one image is inconsistent and dropped (counted); so are tracks shorter than
-//! `min_track_length`. Tracks are numbered in a deterministic order (by their first
+//! Tracks: union-find over the verified matches of all pairs, strongest pairs first. A match
+//! that would join two tracks seen in the same image (two keypoints of one image in one track:
+//! one of the links is a wrong partner) is refused and counted per pair, so the tracks already
+//! built stay intact instead of the whole merged track being dropped. Tracks shorter than
+//! `min_track_length` are dropped. Tracks are numbered in a deterministic order (by their first
 //! `(image, keypoint)`), named `t000000`, `t000001`, ….
 
 use std::collections::BTreeMap;
@@ -40,20 +42,31 @@ pub struct Track {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct TrackSet {
     pub tracks: Vec<Track>,
-    /// Tracks dropped for holding two keypoints of one image.
+    /// Tracks dropped for holding two keypoints of one image (none since links that would
+    /// make one are refused; kept for the report's key).
     pub dropped_conflicting: usize,
     /// Tracks dropped for being shorter than `min_track_length`.
     pub dropped_short: usize,
+    /// Matches refused because they would join two tracks seen in the same image, per pair
+    /// (index into the `pairs` given to [`build_tracks`]).
+    pub refused_links: Vec<usize>,
 }
 
-struct UnionFind {
+/// Union-find whose sets remember the images they hold, so that a union putting two
+/// keypoints of one image into one track can be refused. Only merged sets keep a list; a
+/// singleton's image is its keypoint's.
+struct UnionFind<'a> {
     parent: Vec<u32>,
     rank: Vec<u8>,
+    image_of: &'a [u32],
+    /// Per root of a merged set: the images of its members, sorted.
+    images: std::collections::HashMap<u32, Vec<u32>>,
 }
 
-impl UnionFind {
-    fn new(n: usize) -> Self {
-        Self { parent: (0..n as u32).collect(), rank: vec![0; n] }
+impl<'a> UnionFind<'a> {
+    fn new(image_of: &'a [u32]) -> Self {
+        let n = image_of.len();
+        Self { parent: (0..n as u32).collect(), rank: vec![0; n], image_of, images: Default::default() }
     }
     fn find(&mut self, mut x: u32) -> u32 {
         while self.parent[x as usize] != x {
@@ -63,15 +76,44 @@ impl UnionFind {
         }
         x
     }
-    fn union(&mut self, a: u32, b: u32) {
+    fn take_images(&mut self, root: u32) -> Vec<u32> {
+        self.images.remove(&root).unwrap_or_else(|| vec![self.image_of[root as usize]])
+    }
+    /// Joins the sets of `a` and `b` unless they share an image; whether they are (now) one.
+    fn union_if_consistent(&mut self, a: u32, b: u32) -> bool {
         let (ra, rb) = (self.find(a), self.find(b));
         if ra == rb {
-            return;
+            return true;
+        }
+        let (ia, ib) = (self.take_images(ra), self.take_images(rb));
+        // Both sorted: one merge-walk finds a shared image or builds the union.
+        let mut merged = Vec::with_capacity(ia.len() + ib.len());
+        let (mut i, mut j) = (0, 0);
+        while i < ia.len() || j < ib.len() {
+            if j == ib.len() || (i < ia.len() && ia[i] < ib[j]) {
+                merged.push(ia[i]);
+                i += 1;
+            } else if i == ia.len() || ib[j] < ia[i] {
+                merged.push(ib[j]);
+                j += 1;
+            } else {
+                // A shared image: refused, both sets stay as they were.
+                self.put_back(ra, ia);
+                self.put_back(rb, ib);
+                return false;
+            }
         }
         let (ra, rb) = if self.rank[ra as usize] < self.rank[rb as usize] { (rb, ra) } else { (ra, rb) };
         self.parent[rb as usize] = ra;
         if self.rank[ra as usize] == self.rank[rb as usize] {
             self.rank[ra as usize] += 1;
+        }
+        self.images.insert(ra, merged);
+        true
+    }
+    fn put_back(&mut self, root: u32, images: Vec<u32>) {
+        if images.len() > 1 {
+            self.images.insert(root, images);
         }
     }
 }
@@ -91,9 +133,16 @@ pub fn build_tracks(
     if total > u32::MAX as usize {
         return Err(FrontendError::Config("more than 2³² keypoints in the block".into()));
     }
-    let mut uf = UnionFind::new(total);
+    let image_of_global: Vec<u32> =
+        (0..features.len()).flat_map(|im| std::iter::repeat_n(im as u32, features[im].len())).collect();
+    let mut uf = UnionFind::new(&image_of_global);
     let mut used = vec![false; total];
-    for p in pairs {
+    let mut refused_links = vec![0usize; pairs.len()];
+    // Strongest pairs first: where links conflict, the better-supported ones are kept.
+    let mut order: Vec<usize> = (0..pairs.len()).collect();
+    order.sort_by_key(|&k| (std::cmp::Reverse(pairs[k].matches.len()), pairs[k].a, pairs[k].b));
+    for &pk in &order {
+        let p = &pairs[pk];
         if p.a >= features.len() || p.b >= features.len() {
             return Err(FrontendError::Config(format!("pair ({}, {}) refers to a missing image", p.a, p.b)));
         }
@@ -105,9 +154,12 @@ pub fn build_tracks(
                 )));
             }
             let (ga, gb) = (offset[p.a] + i as usize, offset[p.b] + j as usize);
-            used[ga] = true;
-            used[gb] = true;
-            uf.union(ga as u32, gb as u32);
+            if uf.union_if_consistent(ga as u32, gb as u32) {
+                used[ga] = true;
+                used[gb] = true;
+            } else {
+                refused_links[pk] += 1;
+            }
         }
     }
     // Group in global-id order: deterministic whatever the union order.
@@ -125,7 +177,7 @@ pub fn build_tracks(
         }
         e.push(g);
     }
-    let mut out = TrackSet::default();
+    let mut out = TrackSet { refused_links, ..Default::default() };
     for r in first_seen {
         let members = &groups[&r];
         let obs: Vec<(usize, usize)> = members
@@ -228,29 +280,35 @@ mod tests {
             pm(0, 2, &[(4, 4), (0, 2)]),
         ];
         let t = build_tracks(&f, &pairs, &TrackConfig::default()).unwrap();
-        assert_eq!(t.dropped_conflicting, 1);
-        assert_eq!(t.tracks.len(), 2);
+        // The strongest pair (b–c, 3 matches) goes first, then a–b; a4–c4 would put a3 and a4
+        // into one track: that one link is refused, the track a3–b3–c4 stays.
+        assert_eq!(t.dropped_conflicting, 0);
+        assert_eq!(t.refused_links, vec![0, 0, 1]);
+        assert_eq!(t.tracks.len(), 3);
         assert_eq!(t.tracks[0].name, "t000000");
         assert_eq!(t.tracks[0].observations, vec![(0, 0), (1, 1), (2, 2)]);
         assert_eq!(t.tracks[0].rgb, [20, 0, 1], "mean colour (10+20+30)/3, (0+1+2)/3");
-        assert_eq!(t.tracks[1].observations, vec![(1, 4), (2, 0)]);
+        assert_eq!(t.tracks[1].observations, vec![(0, 3), (1, 3), (2, 4)]);
+        assert_eq!(t.tracks[2].observations, vec![(1, 4), (2, 0)]);
         let obs = to_observations(&t, &f, &TrackConfig { sigma_px: Some(0.5), ..Default::default() });
-        assert_eq!(obs.len(), 5);
+        assert_eq!(obs.len(), 8);
         assert_eq!((obs[1].image.as_str(), obs[1].point.as_str(), obs[1].col_px), ("b.jpg", "t000000", 1.5));
         // min track length 3 drops the two-image track.
         let t3 = build_tracks(&f, &pairs, &TrackConfig { min_track_length: 3, sigma_px: None }).unwrap();
-        assert_eq!((t3.tracks.len(), t3.dropped_short, t3.dropped_conflicting), (1, 1, 1));
-        // Same result whatever the order of the pairs.
+        assert_eq!((t3.tracks.len(), t3.dropped_short, t3.dropped_conflicting), (2, 1, 0));
+        // Same tracks whatever the order of the pairs (the refusals are counted per given pair).
         let mut rev = pairs.clone();
         rev.reverse();
-        assert_eq!(build_tracks(&f, &rev, &TrackConfig::default()).unwrap(), t);
+        let tr = build_tracks(&f, &rev, &TrackConfig::default()).unwrap();
+        assert_eq!(tr.tracks, t.tracks);
+        assert_eq!(tr.refused_links, vec![1, 0, 0]);
         // Observations round-trip through the observation CSV.
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("obs.csv");
         crate::io::observations::write_observations(&p, &obs).unwrap();
         let back = crate::io::observations::read_observations(&p).unwrap();
-        assert_eq!(back.len(), 5);
-        assert_eq!(back[4].point, "t000001");
+        assert_eq!(back.len(), 8);
+        assert_eq!(back[7].point, "t000002");
         write_track_colours(&d.path().join("c.csv"), &t).unwrap();
     }
 

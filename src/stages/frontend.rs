@@ -12,7 +12,9 @@ use serde::{Deserialize, Serialize};
 use super::{Ctx, StageOutput};
 use crate::config::OnUnreadable;
 use crate::frontend::features::{decode_features, detect_adaptive, encode_features, Features};
-use crate::frontend::matching::{confident_inliers, match_pairs, MatchConfig, MatchStats, PairMatches, TerrainRange};
+use crate::frontend::matching::{
+    decisive_inliers, match_pairs_with_prior, MatchConfig, MatchStats, PairMatches, PosPrior, TerrainRange,
+};
 use crate::frontend::pairs::{select_pairs, FrameGeometry, ImagePair};
 use crate::frontend::tracks::{build_tracks, to_observations};
 use crate::frontend::FrontendError;
@@ -197,6 +199,7 @@ fn stats_json(s: &MatchStats) -> serde_json::Value {
         "coarse_inliers_same": s.coarse_inliers_same,
         "coarse_inliers_turned": s.coarse_inliers_turned,
         "parallax_rejected": s.parallax_rejected,
+        "coarse_radius_px": s.coarse_radius_px,
     })
 }
 
@@ -218,7 +221,21 @@ pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
         terrain.z_max_m = terrain.z_max_m.min(z + 0.5 * (lowest_camera_m - z));
     }
     let t0 = std::time::Instant::now();
-    let res: Vec<PairMatches> = match_pairs(&feats, &frames, &pairs, &terrain, &ctx.cfg.config.matching)?;
+    // The POS accuracy sizes the coarse search: degrees of consumer-grade attitude need more
+    // than the default radius. The nominal boresight's σ adds when the mounting has a prior.
+    let sig = &ctx.cfg.config.sigma;
+    let boresight_rad = ctx
+        .cfg
+        .config
+        .mounting
+        .boresight_sigma_arcsec
+        .map_or(0.0, |s| s.iter().cloned().fold(0.0f64, f64::max) / crate::geometry::ARCSEC_PER_RAD);
+    let prior = PosPrior {
+        position_sigma_m: sig.pos_position_m,
+        attitude_sigma_rad: (sig.pos_attitude_arcsec / crate::geometry::ARCSEC_PER_RAD).hypot(boresight_rad),
+    };
+    let res: Vec<PairMatches> =
+        match_pairs_with_prior(&feats, &frames, &pairs, &terrain, Some(&prior), &ctx.cfg.config.matching)?;
     let secs = t0.elapsed().as_secs_f64();
     let flips = heading_flips(&frames, &res, &ctx.cfg.config.matching);
     // Pairs matched under a relative heading that the frames turn out not to have are chance
@@ -330,9 +347,31 @@ pub fn tracks(ctx: &Ctx) -> Result<StageOutput> {
     }
     let untied: Vec<&str> =
         per_image.iter().enumerate().filter(|(_, n)| **n == 0).map(|(i, _)| feats[i].image.as_str()).collect();
+    // Per pair and per frame: links refused because they would have joined two tracks seen in
+    // the same image (one of the two matches is a wrong partner).
+    let mut refused_per_image = vec![0usize; feats.len()];
+    let refused_pairs: Vec<serde_json::Value> = pairs
+        .iter()
+        .zip(&set.refused_links)
+        .filter(|(_, n)| **n > 0)
+        .map(|(p, n)| {
+            refused_per_image[p.a] += n;
+            refused_per_image[p.b] += n;
+            serde_json::json!({
+                "a": feats[p.a].image, "b": feats[p.b].image, "refused": n,
+                "share": *n as f64 / p.matches.len().max(1) as f64,
+            })
+        })
+        .collect();
+    let per_frame: Vec<serde_json::Value> = (0..feats.len())
+        .map(|i| serde_json::json!({ "frame": feats[i].image, "tie_points": per_image[i], "refused_links": refused_per_image[i] }))
+        .collect();
     let report = serde_json::json!({
         "tracks": set.tracks.len(),
         "observations": obs.len(),
+        "refused_links": set.refused_links.iter().sum::<usize>(),
+        "refused_links_per_pair": refused_pairs,
+        "per_frame": per_frame,
         "dropped_conflicting": set.dropped_conflicting,
         "dropped_short": set.dropped_short,
         "track_length_histogram": lengths,
@@ -368,12 +407,12 @@ pub struct HeadingFlips {
 /// chance alignment on repetitive ground never turns a correct frame.
 pub fn heading_flips(frames: &[FrameGeometry], res: &[PairMatches], cfg: &MatchConfig) -> HeadingFlips {
     let n = frames.len();
-    let confident = confident_inliers(cfg);
+    let decisive = decisive_inliers(cfg);
     let mut adj: Vec<Vec<(usize, bool)>> = vec![Vec::new(); n];
     let mut out = HeadingFlips::default();
     for m in res.iter().filter(|m| m.stats.verified) {
         match m.stats.relative_heading_flip() {
-            Some(flip) if m.stats.heading_decisive(confident) => {
+            Some(flip) if m.stats.heading_decisive(decisive) => {
                 adj[m.a].push((m.b, flip));
                 adj[m.b].push((m.a, flip));
             }

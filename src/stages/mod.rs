@@ -106,6 +106,10 @@ impl Ctx<'_> {
                 }
                 "matches" => {
                     d.config_value("matching", &c.matching);
+                    // The POS accuracy sizes the coarse search.
+                    d.config_value("sigma.pos_position_m", &c.sigma.pos_position_m);
+                    d.config_value("sigma.pos_attitude_arcsec", &c.sigma.pos_attitude_arcsec);
+                    d.config_value("mounting.boresight_sigma_arcsec", &c.mounting.boresight_sigma_arcsec);
                     up(&mut d, &["features", "pairs"]);
                 }
                 "tracks" => {
