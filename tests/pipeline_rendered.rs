@@ -154,3 +154,64 @@ fn a_truncated_frame_is_skipped_with_a_warning_or_stops_the_run_when_configured(
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("img0005"), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// Hard ground the tuning never saw in these exact frames: crop rows and orchards (repetitive
+/// along the epipolar lines) and low-contrast near-infrared fields, strips flown in alternating
+/// directions with staggered, short strip-end overlaps, illumination changing between frames,
+/// POS good to 0.1 m / 10″. Through every stage: no frame turned, σ̂0 within 1.3 of the
+/// a-priori image σ, every mounting parameter of both methods within 3σ of the truth, and at
+/// least 20 tie points in every frame.
+#[test]
+fn hard_ground_blocks_end_to_end() {
+    for (ground, scale) in [("crops", "10"), ("nir", "12")] {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().to_str().unwrap();
+        run(&[
+            "-q",
+            "simulate",
+            "--preset",
+            "hard_small",
+            "--render",
+            "--scale",
+            scale,
+            "--ground",
+            ground,
+            "--illumination",
+            "0.3",
+            "--out",
+            dir,
+        ]);
+        run(&["run", "-q", "-c", d.path().join("pipeline.toml").to_str().unwrap()]);
+        let ws = d.path().join("work");
+        let json =
+            |p: &str| -> serde_json::Value { serde_json::from_slice(&std::fs::read(ws.join(p)).unwrap()).unwrap() };
+        let truth: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(d.path().join("truth.json")).unwrap()).unwrap();
+        let flips = json("matches/heading_flips.json");
+        assert!(flips["flipped"].as_array().unwrap().is_empty(), "{ground}: correct POS turned: {flips}");
+        let tracks = json("tracks/report.json");
+        for f in tracks["per_frame"].as_array().unwrap() {
+            assert!(f["tie_points"].as_u64().unwrap() >= 20, "{ground}: {f}");
+        }
+        for m in ["method1", "method2"] {
+            let r = json(&format!("iso/{m}/result.json"));
+            let s0 = r["sigma0"].as_f64().unwrap();
+            assert!(s0 <= 1.3, "{ground} {m}: σ̂0 {s0}");
+            assert!(r["quality_flags"].as_array().unwrap().is_empty(), "{ground} {m}: {}", r["quality_flags"]);
+            for a in 0..3 {
+                let (e, s, t) = (
+                    r["lever_arm_m"][a].as_f64().unwrap(),
+                    r["lever_arm_sigma_m"][a].as_f64().unwrap(),
+                    truth["lever_arm_m"][a].as_f64().unwrap(),
+                );
+                assert!((e - t).abs() < 3.0 * s, "{ground} {m} lever arm[{a}] {e} ± {s} vs {t}");
+                let (e, s, t) = (
+                    r["boresight_deg"][a].as_f64().unwrap(),
+                    r["boresight_sigma_arcsec"][a].as_f64().unwrap(),
+                    truth["boresight_deg"][a].as_f64().unwrap(),
+                );
+                assert!(((e - t) * 3600.0).abs() < 3.0 * s, "{ground} {m} boresight[{a}] {e} ± {s}\" vs {t}");
+            }
+        }
+    }
+}

@@ -512,3 +512,69 @@ pub fn load_heading_flips(ws: &crate::workspace::Workspace) -> Option<HeadingFli
     let p = ws.stage_dir("matches").join("heading_flips.json");
     serde_json::from_slice(&std::fs::read(p).ok()?).ok()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Camera, Mat3};
+
+    fn frames(n: usize) -> Vec<FrameGeometry> {
+        (0..n)
+            .map(|i| FrameGeometry {
+                name: format!("f{i}"),
+                camera: Camera::pinhole(100, 100, 0.01, 10.0),
+                pose: CameraPose { center_m: Vec3::new(i as f64, 0.0, 100.0), cam_to_ground: Mat3::identity() },
+            })
+            .collect()
+    }
+
+    /// A verified pair whose coarse pass found the relative heading `turned` with `inliers`
+    /// (the other state with `other`).
+    fn pair(a: usize, b: usize, turned: bool, inliers: usize, other: Option<usize>) -> PairMatches {
+        let mut stats = MatchStats { verified: true, ..Default::default() };
+        stats.prediction_correction = Some([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
+        stats.heading_flipped = [false, turned];
+        if turned {
+            (stats.coarse_inliers_turned, stats.coarse_inliers_same) = (Some(inliers), other);
+        } else {
+            (stats.coarse_inliers_same, stats.coarse_inliers_turned) = (Some(inliers), other);
+        }
+        PairMatches { a, b, matches: vec![(0, 0); 20], stats }
+    }
+
+    #[test]
+    fn a_frame_is_turned_only_with_consistent_evidence_from_two_pairs() {
+        let cfg = MatchConfig::default(); // decisive from 30 coarse inliers, margin 2×
+        let f = frames(6);
+        let chain: Vec<PairMatches> = (0..4).map(|i| pair(i, i + 1, false, 100, None)).collect();
+        // One chance alignment on repetitive ground says f5 is turned: not enough.
+        let mut res = chain.clone();
+        res.push(pair(4, 5, true, 80, None));
+        let h = heading_flips(&f, &res, &cfg);
+        assert!(h.flipped.is_empty() && h.undecided.is_empty(), "{h:?}");
+        // A second independent pair agrees: f5 is turned, and both pairs are consistent.
+        res.push(pair(3, 5, true, 60, Some(10)));
+        let h = heading_flips(&f, &res, &cfg);
+        assert_eq!(h.flipped, ["f5"]);
+        assert_eq!((h.consistent_pairs, h.conflicting_pairs), (6, 0));
+        // Weak pairs (below 30 inliers, or without a 2× margin over the other state) do not vote.
+        let mut weak = chain.clone();
+        weak.push(pair(4, 5, true, 29, None));
+        weak.push(pair(3, 5, true, 60, Some(31)));
+        let h = heading_flips(&f, &weak, &cfg);
+        assert!(h.flipped.is_empty() && h.weak_pairs == 2, "{h:?}");
+        // Contradicting decisive pairs: the component is left as given and named.
+        let mut bad = res.clone();
+        bad.push(pair(0, 2, true, 90, None));
+        let h = heading_flips(&f, &bad, &cfg);
+        assert!(h.flipped.is_empty(), "{h:?}");
+        assert_eq!(h.undecided, ["f0", "f1", "f2", "f3", "f4", "f5"]);
+        // An even split has no majority to trust.
+        let h = heading_flips(&frames(2), &[pair(0, 1, true, 200, None)], &cfg);
+        assert!(h.flipped.is_empty() && h.undecided == ["f0", "f1"], "{h:?}");
+        // Matches of a pair matched under a relative heading the frames do not have are left out.
+        let flips = heading_flips(&f, &res, &cfg);
+        assert!(pair_agrees_with_headings(&res[5], &f, &flips));
+        assert!(!pair_agrees_with_headings(&pair(1, 2, true, 40, None), &f, &flips));
+    }
+}

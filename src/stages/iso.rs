@@ -144,12 +144,19 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         ctx.ws.write_json_artifact("iso", &format!("{k}/result.json"), &r, true, &mut artifacts)?;
         ctx.ws.write_artifact("iso", &format!("{k}/eop.csv"), &eop_csv(&r), &mut artifacts)?;
         ctx.ws.write_artifact("iso", &format!("{k}/points.csv"), &points_csv(&r), &mut artifacts)?;
+        // Per frame: the image observations rejected, by the test that removed them.
+        let mut per_image: BTreeMap<&str, BTreeMap<&str, usize>> = BTreeMap::new();
+        for x in &r.rejected {
+            let why = if x.reason.contains("robust round") { "robust" } else { "w_test" };
+            *per_image.entry(x.image.as_str()).or_default().entry(why).or_default() += 1;
+        }
         summary.insert(
             k.into(),
             serde_json::json!({
                 "sigma0": r.sigma0, "dof": r.dof, "iterations": r.iterations, "termination": r.termination,
-                "rejected": r.rejected.len(), "solve_ms": r.solve_ms, "ms_per_iteration": r.ms_per_iteration,
-                "warnings": r.warnings,
+                "rejected": r.rejected.len(), "rejected_per_image": per_image,
+                "solve_ms": r.solve_ms, "ms_per_iteration": r.ms_per_iteration,
+                "warnings": r.warnings, "quality_flags": r.quality_flags,
             }),
         );
         if first.is_none() && iso_method != crate::config::IsoMethod::TwoStep {
