@@ -80,7 +80,7 @@ fn frame_geometry(ctx: &Ctx, index: &FeatureIndex) -> Result<(Vec<FrameGeometry>
 }
 
 /// Mean terrain height: configured, from metadata, from the control points, else 0.
-fn terrain_height(ctx: &Ctx, inputs: &super::ingest::Inputs) -> (f64, &'static str) {
+pub fn terrain_height(ctx: &Ctx, inputs: &super::ingest::Inputs) -> (f64, &'static str) {
     if let Some(h) = ctx.cfg.config.frames.terrain_height_m {
         return (h, "frames.terrain_height_m");
     }

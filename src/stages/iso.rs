@@ -99,12 +99,24 @@ pub fn calibrated_camera(base: &crate::geometry::Camera, r: &IsoResult) -> crate
 
 pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let (block, _) = super::ingest::load_block(ctx)?;
+    // Tie points from the frames were matched inside the terrain range: one intersected well
+    // outside it (10 m, or a fifth of the range, beyond) is a wrong match.
+    let height_range_m = if ctx.has_images() {
+        let inputs = super::ingest::load_inputs(&ctx.ws)?;
+        let (z, source) = super::frontend::terrain_height(ctx, &inputs);
+        let [below, above] = ctx.cfg.config.frames.height_range_m;
+        let margin = (0.2 * (above - below)).max(10.0);
+        (source != "default 0").then_some([z + below - margin, z + above + margin])
+    } else {
+        None
+    };
     let mut artifacts = BTreeMap::new();
     let mut summary = serde_json::Map::new();
     let mut first: Option<IsoResult> = None;
     for &iso_method in &ctx.cfg.config.iso.methods {
         let mut opts = iso_options(&ctx.cfg.config, iso_method.formulation());
         opts.verbose = std::env::var_os("ISOPIPE_VERBOSE").is_some();
+        opts.height_range_m = height_range_m;
         let k = iso_method.key();
         let r = if iso_method == crate::config::IsoMethod::TwoStep {
             let (r, details) =

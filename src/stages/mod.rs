@@ -127,6 +127,9 @@ impl Ctx<'_> {
                 }
                 "iso" => {
                     d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
+                    // The terrain range screens the start points of frame tie points.
+                    d.config_value("frames.terrain_height_m", &c.frames.terrain_height_m);
+                    d.config_value("frames.height_range_m", &c.frames.height_range_m);
                     d.config_value("camera", &c.camera);
                     d.config_value("sigma", &c.sigma);
                     d.config_value("mounting", &c.mounting);
