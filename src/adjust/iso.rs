@@ -347,17 +347,10 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 let limit = crit * scale;
                 for (k, wk, res) in &w {
                     if *wk > limit {
-                        let o = &work.observations[*k];
-                        rejected.push(Rejected {
-                            image: work.images[o.image].name.clone(),
-                            point: work.points[o.point].name.clone(),
-                            residual_px: *res,
-                            w: *wk,
-                            round,
-                            reason: format!(
-                                "robust round {robust_rounds}: normalised residual {wk:.2} > {crit:.2} × robust scale {scale:.2}"
-                            ),
-                        });
+                        let why = format!(
+                            "robust round {robust_rounds}: normalised residual {wk:.2} > {crit:.2} × robust scale {scale:.2}"
+                        );
+                        rejected.push(rejection(&work, *k, *wk, *res, round, why));
                         drop.insert(*k);
                     }
                 }
@@ -378,17 +371,8 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 if wmax > crit {
                     for (k, wk, res) in &w {
                         if *wk > crit && *wk > 0.5 * wmax {
-                            let o = &work.observations[*k];
-                            rejected.push(Rejected {
-                                image: work.images[o.image].name.clone(),
-                                point: work.points[o.point].name.clone(),
-                                residual_px: *res,
-                                w: *wk,
-                                round,
-                                reason: format!(
-                                    "normalised residual {wk:.2} > critical value {crit:.2} (Baarda w-test)"
-                                ),
-                            });
+                            let why = format!("normalised residual {wk:.2} > critical value {crit:.2} (Baarda w-test)");
+                            rejected.push(rejection(&work, *k, *wk, *res, round, why));
                             drop.insert(*k);
                         }
                     }
@@ -426,6 +410,19 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
         x = Some(xx.clone());
         work = next_block;
         round += 1;
+    }
+}
+
+/// The record of image observation `k` of `block` rejected in `round`.
+fn rejection(block: &Block, k: usize, w: f64, residual_px: [f64; 2], round: usize, reason: String) -> Rejected {
+    let o = &block.observations[k];
+    Rejected {
+        image: block.images[o.image].name.clone(),
+        point: block.points[o.point].name.clone(),
+        residual_px,
+        w,
+        round,
+        reason,
     }
 }
 

@@ -444,16 +444,6 @@ pub fn heading_flips(frames: &[FrameGeometry], res: &[PairMatches], cfg: &MatchC
                 }
             }
         }
-        if contradicted {
-            let mut names: Vec<String> = comp.iter().map(|&u| frames[u].name.clone()).collect();
-            names.sort();
-            out.undecided.extend(names);
-            // Left as given: every frame keeps its POS heading.
-            for &u in &comp {
-                state[u] = Some(false);
-            }
-            continue;
-        }
         let minority_is_true = {
             let t = comp.iter().filter(|&&u| state[u] == Some(true)).count();
             match (2 * t).cmp(&comp.len()) {
@@ -462,15 +452,14 @@ pub fn heading_flips(frames: &[FrameGeometry], res: &[PairMatches], cfg: &MatchC
                 std::cmp::Ordering::Equal => None,
             }
         };
-        let Some(minority) = minority_is_true else {
-            // An even split: no majority to trust.
-            let mut names: Vec<String> = comp.iter().map(|&u| frames[u].name.clone()).collect();
-            names.sort();
-            out.undecided.extend(names);
-            for &u in &comp {
-                state[u] = Some(false);
+        // Contradicting pairs, or an even split (no majority to trust): the component is left
+        // as given, every frame keeping its POS heading, and named.
+        let minority = match minority_is_true {
+            Some(m) if !contradicted => m,
+            _ => {
+                out.undecided.extend(comp.iter().map(|&u| frames[u].name.clone()));
+                continue;
             }
-            continue;
         };
         let links = comp
             .iter()
