@@ -21,7 +21,8 @@ fn main() -> anyhow::Result<()> {
         rep.warnings
     );
     for m in [Method::Method1, Method::Method2] {
-        let mut o = iso::iso_options(&cfg.config, m);
+        let mut o =
+            iso::iso_options(&cfg.config, (cfg.config.mounting.lever_arm_m, cfg.config.mounting.boresight_deg), m);
         o.verbose = std::env::var("V").is_ok();
         let t = std::time::Instant::now();
         let r = run_iso(&block, &o)?;

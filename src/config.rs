@@ -106,6 +106,22 @@ pub struct MountingConfig {
     pub boresight_sigma_arcsec: Option<[f64; 3]>,
     pub estimate_lever_arm: bool,
     pub estimate_boresight: bool,
+    /// Whether the camera's turn in its mount (κ in quarter turns) found from a few unguided
+    /// pairs is applied to the nominal boresight (`frontend::probe`).
+    pub detect_turn: DetectTurn,
+}
+
+/// `[mounting] detect_turn`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DetectTurn {
+    /// Applied when some frame's attitude is the airframe's or missing (level): the mount is
+    /// then known only up to a coarse rotation. Otherwise a disagreement is only warned about.
+    Auto,
+    /// Always applied (a camera fixed to an airframe whose attitude a CSV POS gives).
+    On,
+    /// Never applied; the probe's finding is still reported.
+    Off,
 }
 
 impl Default for MountingConfig {
@@ -117,6 +133,7 @@ impl Default for MountingConfig {
             boresight_sigma_arcsec: None,
             estimate_lever_arm: true,
             estimate_boresight: true,
+            detect_turn: DetectTurn::Auto,
         }
     }
 }

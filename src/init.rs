@@ -136,6 +136,7 @@ pub fn init(opts: &InitOptions) -> Result<InitOutcome> {
         );
     }
     let terrain = exif::terrain_from_metadata(&block);
+    let airframe = !md.airframe.is_empty();
 
     // σ: the frames' own σ where tagged (they are used per record), else consumer values.
     let horizontal: Vec<f64> =
@@ -206,8 +207,15 @@ pub fn init(opts: &InitOptions) -> Result<InitOutcome> {
         num(boresight[1]),
         num(boresight[2])
     ));
-    t.push_str("estimate_lever_arm = false   # no control points: the mounting cannot be determined;\n");
-    t.push_str("estimate_boresight = false   # add [input] control and set both to true to calibrate it\n\n");
+    t.push_str("estimate_lever_arm = false   # no control points: the lever arm cannot be determined;\n");
+    if airframe {
+        // The camera's attitude is the airframe's plus the boresight: ISO estimates it from the
+        // tie points and the POS positions (they fix the block's rotation).
+        t.push_str("estimate_boresight = true    # the attitude is the airframe's: the camera's boresight to it is estimated\n");
+        t.push_str("detect_turn = \"auto\"        # the camera's quarter turn in its mount is found from a few image pairs\n\n");
+    } else {
+        t.push_str("estimate_boresight = false   # add [input] control and set both to true to calibrate it\n\n");
+    }
     t.push_str("[frames]\n");
     t.push_str("attitude_source = \"auto\"   # the camera's (gimbal) attitude where tagged, else the airframe's\n");
     if let Some(tr) = &terrain {
@@ -245,7 +253,9 @@ pub fn init(opts: &InitOptions) -> Result<InitOutcome> {
         Some(tr) => {
             s.push_str(&format!("  terrain height {:.2} m from {} ({} frame(s))\n", tr.height_m, tr.source, tr.frames))
         }
-        None => s.push_str("  terrain height: no height above take-off in the metadata; the run assumes 0\n"),
+        None => s.push_str(
+            "  terrain height: no height above take-off in the metadata; the pairs stage intersects a few image pairs for it\n",
+        ),
     }
     s.push_str(&format!(
         "  σ: position {} m ({pos_sigma_note}), attitude {}″ ({att_sigma_note}), image {} px\n",
@@ -254,17 +264,24 @@ pub fn init(opts: &InitOptions) -> Result<InitOutcome> {
         num(FIRST_GUESS_IMAGE_SIGMA_PX)
     ));
     s.push_str(&format!(
-        "  mounting: zero lever arm, nadir camera boresight [{}, {}, {}]°, both held fixed\n",
+        "  mounting: zero lever arm, nadir camera boresight [{}, {}, {}]°, {}\n",
         num(boresight[0]),
         num(boresight[1]),
-        num(boresight[2])
+        num(boresight[2]),
+        if airframe {
+            "the lever arm held fixed, the boresight estimated (airframe attitude), its quarter turn found from the images"
+        } else {
+            "both held fixed"
+        }
     ));
     s.push_str("check:\n");
     s.push_str("  - the camera is a first guess: give [camera] from a calibration, or estimate the IOP ([iso] estimate_iop) with control\n");
-    s.push_str("  - the mounting is nominal and held fixed: add control points ([input] control) to calibrate it\n");
+    s.push_str(
+        "  - the lever arm is nominal and held fixed: add control points ([input] control) to calibrate the mounting\n",
+    );
     if !md.airframe.is_empty() {
         s.push_str(&format!(
-            "  - {} frame(s) carry only the airframe's attitude: the camera is taken as fixed with the top of the image towards the nose; the true mounting may differ by a quarter or half turn\n",
+            "  - {} frame(s) carry only the airframe's attitude: the camera is taken as fixed with the top of the image towards the nose; a quarter or half turn in its mount is found from the images (pairs/report.json mount_turn_deg)\n",
             md.airframe.len()
         ));
     }

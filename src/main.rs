@@ -133,6 +133,10 @@ enum Command {
         /// them back.
         #[arg(long, requires = "render", value_name = "DIALECT")]
         metadata: Option<String>,
+        /// With --metadata sensefly or dji: the camera is turned by DEG about its optical axis
+        /// in a mount fixed to the airframe (the airframe attitude written differs by it).
+        #[arg(long, requires = "metadata", value_name = "DEG", default_value_t = 0.0, allow_hyphen_values = true)]
+        mount_turn: f64,
     },
 }
 
@@ -201,6 +205,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             ground,
             illumination,
             metadata,
+            mount_turn,
         } => {
             let mut spec = match (&preset, &block) {
                 (Some(p), _) => BlockSpec::preset(p).with_context(|| {
@@ -262,6 +267,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
                             })
                         })
                         .transpose()?,
+                    mount_turn_deg: mount_turn,
                     ..RenderOptions::default()
                 };
                 let spec = render::rendered_spec(&spec, &opts)?;

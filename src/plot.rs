@@ -4,7 +4,6 @@
 use std::fmt::Write;
 
 use crate::block::Block;
-use crate::config::MountingConfig;
 use crate::geometry::{rotation_opk, CameraPose, Vec3};
 use crate::io::control::ControlRole;
 
@@ -36,19 +35,14 @@ fn header(w: f64, h: f64) -> String {
 
 /// Footprints on the mean point height (from POS and nominal mounting), image centres,
 /// control and check points.
-pub fn block_layout(block: &Block, mounting: &MountingConfig) -> String {
-    let bs = Vec3::new(
-        mounting.boresight_deg[0].to_radians(),
-        mounting.boresight_deg[1].to_radians(),
-        mounting.boresight_deg[2].to_radians(),
-    );
-    let r_cb = rotation_opk(&bs);
+pub fn block_layout(block: &Block, (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3])) -> String {
+    let r_cb = rotation_opk(&Vec3::from(boresight_deg.map(f64::to_radians)));
     let cam = &block.camera;
     let z = block.points.iter().filter_map(|p| p.control.as_ref().map(|c| c.position_m[2])).next().unwrap_or(0.0);
     let mut polys = Vec::new();
     let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
     for im in &block.images {
-        let pose = CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &Vec3::from(mounting.lever_arm_m), &r_cb);
+        let pose = CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &Vec3::from(lever_arm_m), &r_cb);
         let corners = [
             (0.0, 0.0),
             (cam.width_px as f64, 0.0),

@@ -55,8 +55,9 @@
 //! camera body, i.e. the camera is assumed fixed with the top of the image towards the nose:
 //! the true mounting is then only known up to a coarse rotation (a quarter or half turn), and
 //! such frames are flagged `attitude_is_airframe`. A frame with a position and no attitude gets
-//! a level attitude (heading from senseFly's `Course`, else from the direction between its
-//! neighbours in time, else file order) with σ = [`LEVEL_ATTITUDE_SIGMA_ARCSEC`].
+//! a level attitude (heading from senseFly's `Course`, else the direction of travel between its
+//! neighbours in time, else file order, taking the leg along the flight line at a line's ends)
+//! with σ = [`LEVEL_ATTITUDE_SIGMA_ARCSEC`].
 //!
 //! Each tag refers to the local level at its own exposure; the records are turned into the
 //! ENU frame at the first frame ([`EnuFrame::rotation_from_enu_at`]).
@@ -761,20 +762,44 @@ pub fn pos_from_metadata_detailed(metas: &[FrameMetadata], source: AttitudeSourc
 }
 
 /// Heading (rad, NED: clockwise from north) of a frame without attitude: senseFly's `Course`,
-/// else the direction from its previous to its next neighbour in `order` (one-sided at the
-/// ends), else 0.
+/// else the direction of travel through it in `order`. Inside a flight line that is the
+/// direction from its previous to its next neighbour; where the two legs turn by more than
+/// 30° (the frame ends or starts a line) it is the leg that continues a straight run of the
+/// line (the leg before, or the one after), else the shorter leg; one-sided at the ends of
+/// the order; else 0.
 fn level_heading(m: &FrameMetadata, i: usize, order: &[usize], enu: &[Option<Vec3>]) -> (f64, &'static str) {
     if let Some(c) = m.xmp.sensefly.course_deg {
         return (c.to_radians(), "level (Course)");
     }
     let k = order.iter().position(|&j| j == i).expect("a positioned frame is in the order");
-    let at = |k: usize| enu[order[k]].expect("ordered frames have positions");
-    let prev = if k > 0 { at(k - 1) } else { at(k) };
-    let next = if k + 1 < order.len() { at(k + 1) } else { at(k) };
-    let d = next - prev;
-    if d.xy().norm() < 1e-3 {
-        return (0.0, "level");
-    }
+    let at = |k: usize| enu[order[k]].expect("ordered frames have positions").xy();
+    // Leg from order position a to b, when both exist and differ.
+    let leg = |a: Option<usize>, b: Option<usize>| -> Option<nalgebra::Vector2<f64>> {
+        let (a, b) = (a?, b?);
+        (b < order.len()).then(|| at(b) - at(a)).filter(|d| d.norm() > 1e-3)
+    };
+    let before = |n: usize| k.checked_sub(n);
+    let after = |n: usize| Some(k + n);
+    let turn = |a: &nalgebra::Vector2<f64>, b: &nalgebra::Vector2<f64>| {
+        (a.dot(b) / (a.norm() * b.norm())).clamp(-1.0, 1.0).acos().to_degrees()
+    };
+    let (prev, next) = (leg(before(1), Some(k)), leg(Some(k), after(1)));
+    let d = match (prev, next) {
+        (Some(p), Some(n)) if turn(&p, &n) <= 30.0 => p + n,
+        (Some(p), Some(n)) => {
+            let straight_before = leg(before(2), before(1)).is_some_and(|q| turn(&q, &p) <= 20.0);
+            let straight_after = leg(after(1), after(2)).is_some_and(|q| turn(&n, &q) <= 20.0);
+            match (straight_before, straight_after) {
+                (true, false) => p,
+                (false, true) => n,
+                _ if p.norm() <= n.norm() => p,
+                _ => n,
+            }
+        }
+        (Some(p), None) => p,
+        (None, Some(n)) => n,
+        (None, None) => return (0.0, "level"),
+    };
     (d[0].atan2(d[1]), "level (neighbours)")
 }
 

@@ -10,6 +10,7 @@ pub mod features;
 pub mod ingest;
 pub mod matching;
 pub mod pairs;
+pub mod probe;
 pub mod tracks;
 
 use std::path::{Path, PathBuf};

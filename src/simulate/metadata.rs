@@ -12,7 +12,8 @@
 //! `Camera:Yaw/Pitch/Roll` (pitch 0 = nadir), and as airframe attitude (DJI `Flight*`,
 //! senseFly legacy `RollAngle/PitchAngle/Heading`) the roll, pitch and heading of the nadir
 //! camera body: the simulated airframe carries the camera with the top of the image towards
-//! its nose. The lever arm and boresight of the simulation belong to `pos.csv` only: read from
+//! its nose, unless `mount_turn_deg` turns it about its optical axis (`R_c^b = R_nadir ·
+//! R_z(turn)`, the convention of `frontend::probe`). The lever arm and boresight of the simulation belong to `pos.csv` only: read from
 //! these tags the mounting is zero lever arm and the nadir camera boresight, exactly.
 
 use anyhow::{bail, Result};
@@ -91,6 +92,9 @@ pub struct BlockMetadata {
     pub frames: Vec<FrameTruth>,
     /// σ written as RTK / Pix4D horizontal accuracy (m); vertical 1.5×.
     pub sigma_position_m: f64,
+    /// The camera's turn about its optical axis in the airframe's mount (deg): the airframe
+    /// attitude written is that of the nadir camera body turned back by it.
+    pub mount_turn_deg: f64,
 }
 
 impl BlockMetadata {
@@ -137,7 +141,14 @@ impl BlockMetadata {
             camera: truth.camera.clone(),
             frames,
             sigma_position_m: sim.spec.pos_position_sigma_m.max(0.01),
+            mount_turn_deg: 0.0,
         })
+    }
+
+    /// The same tags with the camera turned by `turn_deg` in the airframe's mount.
+    pub fn with_mount_turn(mut self, turn_deg: f64) -> Self {
+        self.mount_turn_deg = turn_deg;
+        self
     }
 
     /// The EXIF block (TIFF bytes) of frame `i`.
@@ -184,7 +195,9 @@ impl BlockMetadata {
     pub fn xmp(&self, i: usize) -> Option<String> {
         let f = &self.frames[i];
         let g = meta::gimbal_from_camera_rotation(&f.cam_to_local);
-        let body = rph_from_rotation(&(f.cam_to_local * nadir_camera_to_body().transpose()));
+        // R_c^b = R_nadir · R_z(turn): the airframe is the camera turned back in its mount.
+        let cam_to_body = nadir_camera_to_body() * crate::geometry::rot_z(self.mount_turn_deg.to_radians());
+        let body = rph_from_rotation(&(f.cam_to_local * cam_to_body.transpose()));
         let (roll, pitch, heading) = (body[0].to_degrees(), body[1].to_degrees(), wrap_two_pi(body[2]).to_degrees());
         let s = self.sigma_position_m;
         let (ns, attrs) = match self.dialect {

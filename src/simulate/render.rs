@@ -121,6 +121,15 @@ pub struct RenderOptions {
     /// (`simulate::metadata`). Default none.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub metadata: Option<super::metadata::MetadataDialect>,
+    /// With airframe-attitude metadata (`sensefly`, DJI `Flight*`): the camera is turned by
+    /// this angle (deg) about its optical axis in a mount fixed to the airframe, so the
+    /// airframe's attitude differs from the camera's by it. Default 0.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub mount_turn_deg: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Default for RenderOptions {
@@ -136,6 +145,7 @@ impl Default for RenderOptions {
             target_diameter_px: 4.0,
             illumination_change: 0.0,
             metadata: None,
+            mount_turn_deg: 0.0,
         }
     }
 }
@@ -746,7 +756,13 @@ impl Renderer {
             seed: sim.truth.seed,
             opts: opts.clone(),
             live: Arc::new(LiveCounter::default()),
-            metadata: opts.metadata.map(|d| super::metadata::BlockMetadata::new(sim, d, opts.format)).transpose()?,
+            metadata: opts
+                .metadata
+                .map(|d| {
+                    super::metadata::BlockMetadata::new(sim, d, opts.format)
+                        .map(|m| m.with_mount_turn(opts.mount_turn_deg))
+                })
+                .transpose()?,
         })
     }
 

@@ -107,8 +107,8 @@ pub fn points_csv(run: &DgRun) -> Vec<u8> {
 
 pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let (block, _) = super::ingest::load_block(ctx)?;
-    let m = &ctx.cfg.config.mounting;
-    let r = dg_run("dg_nominal", &block, &block.camera, m.lever_arm_m, m.boresight_deg, ctx.cfg.config.dg.min_rays);
+    let (lever_arm_m, boresight_deg) = super::frontend::nominal_mounting(ctx)?;
+    let r = dg_run("dg_nominal", &block, &block.camera, lever_arm_m, boresight_deg, ctx.cfg.config.dg.min_rays);
     let mut artifacts = BTreeMap::new();
     ctx.ws.write_json_artifact("dg", "dg_nominal.json", &r, false, &mut artifacts)?;
     ctx.ws.write_artifact("dg", "dg_nominal_points.csv", &points_csv(&r), &mut artifacts)?;

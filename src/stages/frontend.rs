@@ -10,12 +10,13 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{Ctx, StageOutput};
-use crate::config::OnUnreadable;
+use crate::config::{DetectTurn, OnUnreadable};
 use crate::frontend::features::{decode_features, detect_adaptive, encode_features, Features};
 use crate::frontend::matching::{
     decisive_inliers, match_pairs_with_prior, MatchConfig, MatchStats, PairMatches, PosPrior, TerrainRange,
 };
 use crate::frontend::pairs::{select_pairs, FrameGeometry, ImagePair};
+use crate::frontend::probe::{probe_block, probe_pairs, turn_mounting, Probe, ProbeConfig, MOUNT_TURNS_DEG};
 use crate::frontend::tracks::{build_tracks, to_observations};
 use crate::frontend::FrontendError;
 use crate::geometry::{rotation_opk, CameraPose, Vec3};
@@ -57,14 +58,17 @@ fn load_features(ctx: &Ctx, index: &FeatureIndex) -> Result<Vec<Features>> {
         .collect()
 }
 
-/// Frame geometry from the POS and the nominal mounting, for the indexed frames.
-fn frame_geometry(ctx: &Ctx, index: &FeatureIndex) -> Result<(Vec<FrameGeometry>, super::ingest::Inputs)> {
-    let inputs = super::ingest::load_inputs(&ctx.ws)?;
+/// Frame geometry from the POS and a nominal mounting `(lever_arm_m, boresight_deg)`, for
+/// the indexed frames.
+fn frame_geometry(
+    index: &FeatureIndex,
+    inputs: &super::ingest::Inputs,
+    (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3]),
+) -> Result<Vec<FrameGeometry>> {
     let camera = inputs.camera.clone().context("no camera: add [camera] to the configuration")?;
-    let m = &ctx.cfg.config.mounting;
-    let r_cb = rotation_opk(&Vec3::from(m.boresight_deg.map(f64::to_radians)));
+    let r_cb = rotation_opk(&Vec3::from(boresight_deg.map(f64::to_radians)));
     let by_name = inputs.pos.index();
-    let frames = index
+    index
         .frames
         .iter()
         .map(|(name, _, _)| {
@@ -72,26 +76,166 @@ fn frame_geometry(ctx: &Ctx, index: &FeatureIndex) -> Result<(Vec<FrameGeometry>
             Ok(FrameGeometry {
                 name: name.clone(),
                 camera: camera.clone(),
-                pose: CameraPose::from_pos(&rec.position_m, &rec.body_to_ground, &Vec3::from(m.lever_arm_m), &r_cb),
+                pose: CameraPose::from_pos(&rec.position_m, &rec.body_to_ground, &Vec3::from(lever_arm_m), &r_cb),
             })
         })
-        .collect::<Result<Vec<_>>>()?;
-    Ok((frames, inputs))
+        .collect()
 }
 
-/// Mean terrain height: configured, from metadata, from the control points, else 0.
-pub fn terrain_height(ctx: &Ctx, inputs: &super::ingest::Inputs) -> (f64, &'static str) {
+/// `pairs/priors.json`: what the pairs stage settles before the POS predicts anything — the
+/// nominal mounting (with the camera's turn in its mount, `frontend::probe`) and the terrain
+/// height — with the probe that found them. The later image stages, DG and ISO take the
+/// nominal mounting and the terrain height from here when the block has frames.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BlockPriors {
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
+    /// Turn applied to the configured mounting (deg about the optical axis).
+    pub mount_turn_deg: f64,
+    pub mount_turn_from: String,
+    pub terrain_height_m: f64,
+    pub terrain_height_from: String,
+    /// False when nothing gave a terrain height (then 0).
+    pub terrain_known: bool,
+    pub probe: Option<Probe>,
+    pub warnings: Vec<String>,
+}
+
+/// The priors of the pairs stage (`pairs/priors.json`).
+pub fn load_priors(ws: &crate::workspace::Workspace) -> Result<BlockPriors> {
+    let p = ws.stage_dir("pairs").join("priors.json");
+    let bytes =
+        std::fs::read(&p).with_context(|| format!("reading {}; rerun `isopipe run --from pairs`", p.display()))?;
+    serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: damaged; rerun `isopipe run --from pairs`", p.display()))
+}
+
+/// The nominal mounting `(lever_arm_m, boresight_deg)`: the configured one, turned as the pairs
+/// stage found when the block has frames.
+pub fn nominal_mounting(ctx: &Ctx) -> Result<([f64; 3], [f64; 3])> {
+    let m = &ctx.cfg.config.mounting;
+    if ctx.has_images() {
+        let p = load_priors(&ctx.ws)?;
+        return Ok((p.lever_arm_m, p.boresight_deg));
+    }
+    Ok((m.lever_arm_m, m.boresight_deg))
+}
+
+/// Mean terrain height and where it came from: configured, from metadata (heights above
+/// take-off), from the images (`from_images`: the probe's intersections), from the control
+/// points; else 0 (the `bool` is false then).
+pub fn terrain_height(
+    ctx: &Ctx,
+    inputs: &super::ingest::Inputs,
+    from_images: Option<(f64, String)>,
+) -> (f64, String, bool) {
     if let Some(h) = ctx.cfg.config.frames.terrain_height_m {
-        return (h, "frames.terrain_height_m");
+        return (h, "frames.terrain_height_m".into(), true);
     }
     if let Some(h) = inputs.metadata_terrain_m {
-        return (h, "frame metadata");
+        return (h, "frame metadata".into(), true);
+    }
+    if let Some((h, how)) = from_images {
+        return (h, how, true);
     }
     if !inputs.control.is_empty() {
         let z = inputs.control.iter().map(|c| c.position_m[2]).sum::<f64>() / inputs.control.len() as f64;
-        return (z, "mean of the control points");
+        return (z, "mean of the control points".into(), true);
     }
-    (0.0, "default 0")
+    (0.0, "default 0".into(), false)
+}
+
+/// Settles the block priors: probes a few unguided pairs, then decides the mount turn
+/// (`[mounting] detect_turn`) and the terrain height, warning where the images disagree with
+/// what is configured.
+fn settle_priors(ctx: &Ctx, index: &FeatureIndex, inputs: &super::ingest::Inputs) -> Result<BlockPriors> {
+    let m = &ctx.cfg.config.mounting;
+    let given = (m.lever_arm_m, m.boresight_deg);
+    let frames = frame_geometry(index, inputs, given)?;
+    let cfg = ProbeConfig::default();
+    let pairs = probe_pairs(&frames, cfg.pairs);
+    // Only the probed frames' features are read.
+    let mut used: Vec<usize> = pairs.iter().flat_map(|&(a, b)| [a, b]).collect();
+    used.sort_unstable();
+    used.dedup();
+    let sub_index =
+        FeatureIndex { frames: used.iter().map(|&i| index.frames[i].clone()).collect(), skipped: Vec::new() };
+    let feats = load_features(ctx, &sub_index)?;
+    let sub_frames: Vec<FrameGeometry> = used.iter().map(|&i| frames[i].clone()).collect();
+    let at = |i: usize| used.binary_search(&i).expect("probed frame");
+    let sub_pairs: Vec<(usize, usize)> = pairs.iter().map(|&(a, b)| (at(a), at(b))).collect();
+    let probe = probe_block(&feats, &sub_frames, &sub_pairs, &cfg, &ctx.cfg.config.matching)?;
+    let mut warnings = Vec::new();
+    let votes = |t: f64| {
+        let k = MOUNT_TURNS_DEG.iter().position(|x| *x == t).unwrap_or(0);
+        format!("{} of {} probe pairs", probe.votes[k], probe.pairs.len())
+    };
+    let apply = match m.detect_turn {
+        DetectTurn::On => true,
+        DetectTurn::Off => false,
+        DetectTurn::Auto => inputs.mount_unknown,
+    };
+    let (turn, turn_from) = match probe.turn_deg {
+        Some(t) if apply => (t, format!("images ({})", votes(t))),
+        Some(t) => {
+            if t != 0.0 {
+                warnings.push(format!(
+                    "the images say the camera is turned {t:.0}° in its mount relative to the POS attitude ({}), not applied ([mounting] detect_turn = {:?}, the attitude is the camera's): check [mounting] boresight_deg",
+                    votes(t),
+                    m.detect_turn
+                ));
+            }
+            (0.0, "configuration".into())
+        }
+        None => {
+            if apply {
+                warnings.push(format!(
+                    "the camera's turn in its mount is not determined by the images (votes for 0/90/180/270°: {:?} of {} probe pairs): the configured boresight is kept",
+                    probe.votes,
+                    probe.pairs.len()
+                ));
+            }
+            (0.0, "configuration".into())
+        }
+    };
+    let (lever_arm_m, boresight_deg) = turn_mounting(m.lever_arm_m, m.boresight_deg, turn);
+    if turn != 0.0 {
+        warnings.push(format!(
+            "the camera is turned {turn:.0}° in its mount ({turn_from}): nominal boresight [{:.4}, {:.4}, {:.4}]° (ω φ κ), which ISO estimates from; put it in [mounting] boresight_deg to skip the detection",
+            boresight_deg[0], boresight_deg[1], boresight_deg[2]
+        ));
+    }
+    // The probe's terrain is under the turn it used: the decided one, else 0.
+    let images_terrain = probe.terrain_m.filter(|_| probe.turn_deg.unwrap_or(0.0) == turn).map(|h| {
+        let n = probe.pairs.iter().filter(|p| p.terrain_m.is_some()).count();
+        (h, format!("images: median of {n} probe pairs ({} points intersected)", probe.terrain_points))
+    });
+    let (z, z_from, known) = terrain_height(ctx, inputs, images_terrain.clone());
+    if let Some((hi, _)) = images_terrain {
+        if !z_from.starts_with("images") {
+            // Disagreement beyond 10 m or a fifth of the flying height: a wrong height datum
+            // or terrain height makes footprints and predictions wrong by that fraction.
+            let mut heights: Vec<f64> = frames.iter().map(|f| f.pose.center_m[2]).collect();
+            heights.sort_by(f64::total_cmp);
+            let flying = heights.get(heights.len() / 2).map_or(0.0, |h| h - hi);
+            if (z - hi).abs() > (0.2 * flying).max(10.0) {
+                warnings.push(format!(
+                    "terrain height {z:.1} m ({z_from}) disagrees with {hi:.1} m intersected from the images (frames ≈ {flying:.0} m above it): check [frames] terrain_height_m and the POS height datum"
+                ));
+            }
+        }
+    }
+    Ok(BlockPriors {
+        lever_arm_m,
+        boresight_deg,
+        mount_turn_deg: turn,
+        mount_turn_from: turn_from,
+        terrain_height_m: z,
+        terrain_height_from: z_from,
+        terrain_known: known,
+        probe: Some(probe),
+        warnings,
+    })
 }
 
 pub fn features(ctx: &Ctx) -> Result<StageOutput> {
@@ -164,8 +308,13 @@ pub fn features(ctx: &Ctx) -> Result<StageOutput> {
 
 pub fn pairs(ctx: &Ctx) -> Result<StageOutput> {
     let index = load_index(ctx)?;
-    let (frames, inputs) = frame_geometry(ctx, &index)?;
-    let (z, source) = terrain_height(ctx, &inputs);
+    let inputs = super::ingest::load_inputs(&ctx.ws)?;
+    let priors = settle_priors(ctx, &index, &inputs)?;
+    for w in &priors.warnings {
+        crate::progress::warn(ctx.quiet, w);
+    }
+    let frames = frame_geometry(&index, &inputs, (priors.lever_arm_m, priors.boresight_deg))?;
+    let z = priors.terrain_height_m;
     let sel = select_pairs(&frames, z, &ctx.cfg.config.pairs);
     let stored = StoredPairs {
         pairs: sel.pairs.iter().map(|p| (p.a, p.b, p.overlap)).collect(),
@@ -173,13 +322,19 @@ pub fn pairs(ctx: &Ctx) -> Result<StageOutput> {
     };
     let mut artifacts = BTreeMap::new();
     ctx.ws.write_json_artifact("pairs", "pairs.json", &stored, false, &mut artifacts)?;
+    ctx.ws.write_json_artifact("pairs", "priors.json", &priors, true, &mut artifacts)?;
     let no_fp: Vec<&str> = sel.frames_without_footprint.iter().map(|&i| frames[i].name.as_str()).collect();
     let report = serde_json::json!({
         "pairs": sel.pairs.len(),
         "exhaustive_pairs": sel.exhaustive_pairs,
         "pair_fraction_of_exhaustive": sel.pairs.len() as f64 / sel.exhaustive_pairs.max(1) as f64,
         "terrain_height_m": z,
-        "terrain_height_from": source,
+        "terrain_height_from": priors.terrain_height_from,
+        "mount_turn_deg": priors.mount_turn_deg,
+        "mount_turn_from": priors.mount_turn_from,
+        "nominal_boresight_deg": priors.boresight_deg,
+        "probe": priors.probe,
+        "warnings": priors.warnings,
         "frames_without_footprint": no_fp,
     });
     Ok(StageOutput { artifacts, report, skipped: false })
@@ -206,8 +361,10 @@ fn stats_json(s: &MatchStats) -> serde_json::Value {
 pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
     let index = load_index(ctx)?;
     let feats = load_features(ctx, &index)?;
-    let (frames, inputs) = frame_geometry(ctx, &index)?;
-    let (z, _) = terrain_height(ctx, &inputs);
+    let inputs = super::ingest::load_inputs(&ctx.ws)?;
+    let priors = load_priors(&ctx.ws)?;
+    let frames = frame_geometry(&index, &inputs, (priors.lever_arm_m, priors.boresight_deg))?;
+    let z = priors.terrain_height_m;
     let [below, above] = ctx.cfg.config.frames.height_range_m;
     let p = ctx.ws.pairs_json();
     let stored: StoredPairs =

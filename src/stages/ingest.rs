@@ -53,6 +53,9 @@ pub struct Inputs {
     pub camera: Option<crate::geometry::Camera>,
     /// Mean terrain height from the frames' metadata, when they carry one.
     pub metadata_terrain_m: Option<f64>,
+    /// Some frame's attitude is the airframe's or missing (`pos = "exif"`): the camera's turn
+    /// in its mount is unknown (`[mounting] detect_turn = "auto"` then applies the probe's).
+    pub mount_unknown: bool,
     pub warnings: Vec<String>,
     /// Frames left out (another camera); empty when loaded from the workspace.
     pub left_out: Vec<LeftOutFrame>,
@@ -179,6 +182,7 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         frame_files.retain(|f| !out.contains(f.as_path()));
         metas.retain(|m| !out.contains(m.file.as_path()));
     }
+    let mut mount_unknown = false;
     let pos = if from_exif {
         let source = match c.frames.attitude_source {
             crate::config::AttitudeSourceConfig::Auto => exif::AttitudeSource::Auto,
@@ -224,6 +228,7 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         report.position_dialects = histogram(md.frames.iter().filter_map(|f| f.position_source.as_deref()));
         report.attitude_dialects = histogram(md.frames.iter().filter_map(|f| f.attitude_source.as_deref()));
         report.attitude_is_airframe = !md.airframe.is_empty();
+        mount_unknown = !md.airframe.is_empty() || !md.level.is_empty();
         report.frames_metadata = md.frames;
         md.pos.context("no frame carries a GPS position (EXIF GPS, drone-dji or sensefly XMP)")?
     } else {
@@ -288,6 +293,7 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         frames,
         camera,
         metadata_terrain_m,
+        mount_unknown,
         warnings,
         left_out,
         metadata: need_metadata.then_some(report),
@@ -377,6 +383,7 @@ pub fn run(ctx: &super::Ctx) -> Result<super::StageOutput> {
         frames: inputs.frames.clone(),
         camera: inputs.camera.clone(),
         metadata_terrain_m: inputs.metadata_terrain_m,
+        mount_unknown: inputs.mount_unknown,
     };
     ctx.ws.write_json_artifact("ingest", "inputs.json", &stored, false, &mut artifacts)?;
     let mut roles = std::collections::BTreeMap::<&str, usize>::new();
@@ -415,6 +422,8 @@ struct StoredInputs {
     frames: Vec<FrameRecord>,
     camera: Option<crate::geometry::Camera>,
     metadata_terrain_m: Option<f64>,
+    #[serde(default)]
+    mount_unknown: bool,
 }
 
 /// The inputs as stored by the ingest stage.
@@ -430,6 +439,7 @@ pub fn load_inputs(ws: &crate::workspace::Workspace) -> Result<Inputs> {
         frames: s.frames,
         camera: s.camera,
         metadata_terrain_m: s.metadata_terrain_m,
+        mount_unknown: s.mount_unknown,
         warnings: Vec::new(),
         left_out: Vec::new(),
         metadata: None,

@@ -5,17 +5,15 @@ use crate::adjust::model::{Method, ModelOptions};
 use crate::config::Config;
 use crate::geometry::{Vec3, ARCSEC_PER_RAD};
 
-/// Adjustment options for one method from the configuration.
-pub fn iso_options(cfg: &Config, method: Method) -> IsoOptions {
+/// Adjustment options for one method from the configuration and the nominal mounting
+/// `(lever_arm_m, boresight_deg)` (the configured one, or as the pairs stage turned it:
+/// `stages::frontend::nominal_mounting`).
+pub fn iso_options(cfg: &Config, (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3]), method: Method) -> IsoOptions {
     let m = &cfg.mounting;
     let model = ModelOptions {
         method,
-        lever_arm_m: Vec3::from(m.lever_arm_m),
-        boresight_rad: Vec3::new(
-            m.boresight_deg[0].to_radians(),
-            m.boresight_deg[1].to_radians(),
-            m.boresight_deg[2].to_radians(),
-        ),
+        lever_arm_m: Vec3::from(lever_arm_m),
+        boresight_rad: Vec3::from(boresight_deg.map(f64::to_radians)),
         estimate_lever_arm: m.estimate_lever_arm,
         estimate_boresight: m.estimate_boresight,
         lever_arm_sigma_m: m.lever_arm_sigma_m.map(Vec3::from),
@@ -97,24 +95,60 @@ pub fn calibrated_camera(base: &crate::geometry::Camera, r: &IsoResult) -> crate
     cam
 }
 
+/// σ of the height of a tie point intersected from the POS alone (the start point the terrain
+/// range screens): two neighbouring frames' relative attitude error, √2·σ_att, moves it by
+/// ≈ √2·σ_att·H²/B — H the median flying height above `terrain_m`, B the median distance to
+/// the nearest frame. Metres for survey-grade attitude, tens to hundreds for frames without
+/// attitude tags (10°).
+pub fn pos_intersection_sigma_z_m(block: &crate::block::Block, terrain_m: f64) -> f64 {
+    let ims = &block.images;
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied()
+    };
+    let h = median(ims.iter().map(|im| im.pos_m[2] - terrain_m).collect());
+    // Nearest-frame distances of at most 200 frames spread over the block (O(200·n)).
+    let step = (ims.len() / 200).max(1);
+    let b = median(
+        ims.iter()
+            .enumerate()
+            .step_by(step)
+            .filter_map(|(i, a)| {
+                ims.iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != i)
+                    .map(|(_, o)| (o.pos_m - a.pos_m).norm())
+                    .filter(|d| *d > 0.0)
+                    .min_by(f64::total_cmp)
+            })
+            .collect(),
+    );
+    let att = median(ims.iter().map(|im| im.sigma_att_rad).collect());
+    match (h, b, att) {
+        (Some(h), Some(b), Some(att)) if h > 0.0 && b > 0.0 => std::f64::consts::SQRT_2 * att * h * h / b,
+        _ => 0.0,
+    }
+}
+
 pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let (block, _) = super::ingest::load_block(ctx)?;
     // Tie points from the frames were matched inside the terrain range: one intersected well
     // outside it (10 m, or a fifth of the range, beyond) is a wrong match.
     let height_range_m = if ctx.has_images() {
-        let inputs = super::ingest::load_inputs(&ctx.ws)?;
-        let (z, source) = super::frontend::terrain_height(ctx, &inputs);
+        let priors = super::frontend::load_priors(&ctx.ws)?;
+        let z = priors.terrain_height_m;
         let [below, above] = ctx.cfg.config.frames.height_range_m;
-        let margin = (0.2 * (above - below)).max(10.0);
-        (source != "default 0").then_some([z + below - margin, z + above + margin])
+        let margin = (0.2 * (above - below)).max(10.0).max(3.0 * pos_intersection_sigma_z_m(&block, z));
+        priors.terrain_known.then_some([z + below - margin, z + above + margin])
     } else {
         None
     };
+    let nominal = super::frontend::nominal_mounting(ctx)?;
     let mut artifacts = BTreeMap::new();
     let mut summary = serde_json::Map::new();
     let mut first: Option<IsoResult> = None;
     for &iso_method in &ctx.cfg.config.iso.methods {
-        let mut opts = iso_options(&ctx.cfg.config, iso_method.formulation());
+        let mut opts = iso_options(&ctx.cfg.config, nominal, iso_method.formulation());
         opts.verbose = std::env::var_os("ISOPIPE_VERBOSE").is_some();
         opts.height_range_m = height_range_m;
         let k = iso_method.key();

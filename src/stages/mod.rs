@@ -102,6 +102,9 @@ impl Ctx<'_> {
                     d.config_value("pairs", &c.pairs);
                     d.config_value("mounting.lever_arm_m", &c.mounting.lever_arm_m);
                     d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
+                    d.config_value("mounting.detect_turn", &c.mounting.detect_turn);
+                    // The probe's unguided matching (mount turn, terrain height).
+                    d.config_value("matching", &c.matching);
                     up(&mut d, &["ingest", "features"]);
                 }
                 "matches" => {
@@ -123,6 +126,8 @@ impl Ctx<'_> {
                     d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
                     d.config_value("dg", &c.dg);
                     d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
+                    // With frames, the nominal mounting comes from the pairs stage's priors
+                    // (upstream of tracks).
                     up(&mut d, &["ingest", "tracks"]);
                 }
                 "iso" => {

@@ -291,7 +291,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     ctx.ws.write_artifact(
         "report",
         "block_layout.svg",
-        crate::plot::block_layout(&block, &ctx.cfg.config.mounting).as_bytes(),
+        crate::plot::block_layout(&block, super::frontend::nominal_mounting(ctx)?).as_bytes(),
         &mut artifacts,
     )?;
     ctx.ws.write_artifact(
