@@ -107,7 +107,9 @@ pub struct MountingConfig {
     pub estimate_lever_arm: bool,
     pub estimate_boresight: bool,
     /// Whether the camera's turn in its mount (κ in quarter turns) found from a few unguided
-    /// pairs is applied to the nominal boresight (`frontend::probe`).
+    /// pairs is applied to the nominal boresight (`frontend::probe`). Not written when it is
+    /// the default (configurations written before the key existed stay byte-identical).
+    #[serde(skip_serializing_if = "DetectTurn::is_auto")]
     pub detect_turn: DetectTurn,
 }
 
@@ -122,6 +124,12 @@ pub enum DetectTurn {
     On,
     /// Never applied; the probe's finding is still reported.
     Off,
+}
+
+impl DetectTurn {
+    pub fn is_auto(&self) -> bool {
+        *self == DetectTurn::Auto
+    }
 }
 
 impl Default for MountingConfig {
@@ -310,6 +318,7 @@ fn known_keys() -> BTreeSet<String> {
     full.mounting.boresight_sigma_arcsec = Some([1.0; 3]);
     full.frames.terrain_height_m = Some(0.0);
     full.tracks.sigma_px = Some(1.0);
+    full.mounting.detect_turn = DetectTurn::On;
     let v = toml::Value::try_from(&full).expect("config serialises");
     let mut keys = BTreeSet::new();
     fn walk(prefix: &str, v: &toml::Value, keys: &mut BTreeSet<String>) {

@@ -354,7 +354,7 @@ fn compare(a: &Path, b: &Path, tol_m: f64, tol_arcsec: f64) -> Result<ExitCode> 
             row(format!("lever_arm_m[{i}]"), x.lever_arm_m[i], y.lever_arm_m[i], tol_m, 1.0);
         }
         for i in 0..3 {
-            row(format!("boresight (arcsec) [{i}]"), x.boresight_deg[i], y.boresight_deg[i], tol_arcsec, 3600.0);
+            row(format!("boresight_deg[{i}] (diff ″)"), x.boresight_deg[i], y.boresight_deg[i], tol_arcsec, 3600.0);
         }
         for i in 0..3 {
             row(format!("check_rmse_m[{i}]"), x.check_rmse_m[i], y.check_rmse_m[i], tol_m, 1.0);

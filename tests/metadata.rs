@@ -331,7 +331,8 @@ fn init_then_run_on_rendered_blocks_with_metadata() {
             truth["images"][i]["center_m"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
         assert!((sim - Vec3::new(t[0], t[1], t[2])).norm() < 0.3, "{}: {sim:?} vs {t:?}", &f[col("image")]);
     }
-    // senseFly legacy: airframe attitude only, flagged; the image stages run to the tracks.
+    // senseFly legacy: airframe attitude only, flagged, with the camera turned a quarter turn
+    // in its mount: the pairs stage finds the turn, ISO estimates the boresight from there.
     let blk = d.path().join("sensefly");
     let b = blk.to_str().unwrap();
     ok(&isopipe(&[
@@ -343,6 +344,8 @@ fn init_then_run_on_rendered_blocks_with_metadata() {
         "20",
         "--metadata",
         "sensefly",
+        "--mount-turn",
+        "90",
         "--out",
         b,
         "-q",
@@ -351,13 +354,135 @@ fn init_then_run_on_rendered_blocks_with_metadata() {
     let summary =
         ok(&isopipe(&["init", "--images", blk.join("frames").to_str().unwrap(), "--config", cfg.to_str().unwrap()]));
     assert!(summary.contains("11 sensefly") && summary.contains("airframe"), "{summary}");
-    assert!(summary.contains("sensefly Height"), "{summary}");
-    ok(&isopipe(&["run", "-q", "-c", cfg.to_str().unwrap(), "--until", "tracks"]));
-    let ingest = json(&blk.join("work/ingest/report.json"));
+    assert!(summary.contains("sensefly Height") && summary.contains("the boresight estimated"), "{summary}");
+    ok(&isopipe(&["run", "-q", "-c", cfg.to_str().unwrap()]));
+    let ws = blk.join("work");
+    let ingest = json(&ws.join("ingest/report.json"));
     assert_eq!(ingest["attitude_is_airframe"], true);
     assert_eq!(ingest["frames_metadata"][3]["attitude_source"], "sensefly");
     assert!(ingest["warnings"].as_array().unwrap().iter().any(|w| w.as_str().unwrap().contains("coarse rotation")));
-    let tracks = json(&blk.join("work/tracks/report.json"));
+    let pairs = json(&ws.join("pairs/report.json"));
+    assert_eq!(pairs["mount_turn_deg"], 90.0, "{}", pairs["probe"]);
+    let votes: Vec<u64> = pairs["probe"]["votes"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+    assert!(votes[1] >= 4 && votes[0] + votes[2] + votes[3] == 0, "votes {votes:?}");
+    let tracks = json(&ws.join("tracks/report.json"));
     assert!(tracks["tracks"].as_u64().unwrap() > 1000, "{tracks}");
     assert!(tracks["frames_without_tie_points"].as_array().unwrap().is_empty(), "{tracks}");
+    let iso = json(&ws.join("iso/report.json"));
+    let report = json(&ws.join("report/report.json"));
+    let truth_cam_to_body = exif::nadir_camera_to_body() * isopipe::geometry::rot_z(90f64.to_radians());
+    for m in ["method1", "method2"] {
+        let s0 = iso[m]["sigma0"].as_f64().unwrap();
+        assert!(s0 < 1.5, "{m}: σ̂0 {s0}");
+        let run = &report["runs"][format!("iso_{m}")];
+        let bs: Vec<f64> = run["boresight_deg"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        let sg: Vec<f64> = run["boresight_sigma_arcsec"]
+            .as_array()
+            .expect("boresight estimated")
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let err_deg =
+            angle_deg(&rotation_opk(&Vec3::new(bs[0], bs[1], bs[2]).map(f64::to_radians)), &truth_cam_to_body);
+        let sigma_deg = sg.iter().cloned().fold(0.0, f64::max) / 3600.0;
+        assert!(
+            sigma_deg > 0.0 && err_deg < 3.0 * sigma_deg.max(0.05),
+            "{m}: boresight {bs:?} off by {err_deg}° (σ {sg:?}″)"
+        );
+    }
+
+    // Pix4D `Camera:` tags: no height above take-off; the terrain height comes from the images
+    // (the POS heights are ellipsoidal: the ground lies ≈ 400 m above the local frame's origin).
+    let blk = d.path().join("camera");
+    let b = blk.to_str().unwrap();
+    ok(&isopipe(&[
+        "simulate",
+        "--preset",
+        "rendered_small",
+        "--render",
+        "--scale",
+        "20",
+        "--metadata",
+        "camera",
+        "--out",
+        b,
+        "-q",
+    ]));
+    let cfg = blk.join("from_metadata.toml");
+    let c = cfg.to_str().unwrap();
+    let summary = ok(&isopipe(&["init", "--images", blk.join("frames").to_str().unwrap(), "--config", c]));
+    assert!(summary.contains("intersects a few image pairs"), "{summary}");
+    ok(&isopipe(&["run", "-q", "-c", c]));
+    let ws = blk.join("work");
+    let ingest = json(&ws.join("ingest/report.json"));
+    let frame: EnuFrame = serde_json::from_value(ingest["local_frame"].clone()).unwrap();
+    // Truth: the simulated terrain under the frames, in the local frame.
+    let spec = BlockSpec::preset("rendered_small").unwrap();
+    let truth = json(&blk.join("truth.json"));
+    let mut ground: Vec<f64> = truth["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|im| {
+            let c: Vec<f64> = im["center_m"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            let g = Vec3::new(c[0], c[1], spec.terrain.height(c[0], c[1]));
+            let (lat, lon, h) = SIM_ORIGIN.geodetic_from_enu(&g);
+            frame.enu_from_geodetic(lat, lon, h)[2]
+        })
+        .collect();
+    ground.sort_by(f64::total_cmp);
+    let truth_z = ground[ground.len() / 2];
+    assert!(truth_z > 390.0, "the local frame's origin is on the ellipsoid: {truth_z}");
+    let pairs = json(&ws.join("pairs/report.json"));
+    let z = pairs["terrain_height_m"].as_f64().unwrap();
+    assert!(pairs["terrain_height_from"].as_str().unwrap().starts_with("images"), "{pairs}");
+    assert!((z - truth_z).abs() < 5.0, "terrain from the images {z} m, truth {truth_z} m");
+    assert_eq!(pairs["mount_turn_deg"], 0.0);
+    let iso = json(&ws.join("iso/report.json"));
+    assert!(iso["method1"]["sigma0"].as_f64().unwrap() < 1.5, "{iso}");
+    // A terrain height configured 200 m off is kept (the user said so) but warned about.
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("[frames]\n", &format!("[frames]\nterrain_height_m = {}\n", truth_z - 200.0));
+    let wrong = blk.join("wrong_terrain.toml");
+    std::fs::write(&wrong, text).unwrap();
+    let out = isopipe(&["run", "-c", wrong.to_str().unwrap(), "--until", "pairs"]);
+    ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("disagrees with") && err.contains("intersected from the images"), "{err}");
+
+    // EXIF GPS only: no attitude at all (level, heading from the direction of travel). The
+    // simulated camera has the top of the image towards the right wing (κ ≈ 180° flying
+    // east), so the images find it turned by 270° from the nose; the block runs through ISO.
+    let blk = d.path().join("exif_gps");
+    let b = blk.to_str().unwrap();
+    ok(&isopipe(&[
+        "simulate",
+        "--preset",
+        "rendered_small",
+        "--render",
+        "--scale",
+        "20",
+        "--metadata",
+        "exif-gps",
+        "--out",
+        b,
+        "-q",
+    ]));
+    let cfg = blk.join("from_metadata.toml");
+    let c = cfg.to_str().unwrap();
+    ok(&isopipe(&["init", "--images", blk.join("frames").to_str().unwrap(), "--config", c]));
+    ok(&isopipe(&["run", "-q", "-c", c]));
+    let ws = blk.join("work");
+    let pairs = json(&ws.join("pairs/report.json"));
+    assert_eq!(pairs["mount_turn_deg"], 270.0, "{}", pairs["probe"]);
+    let z = pairs["terrain_height_m"].as_f64().unwrap();
+    assert!((z - truth_z).abs() < 5.0, "terrain from the images {z} m, truth {truth_z} m (level frames)");
+    let tracks = json(&ws.join("tracks/report.json"));
+    assert!(tracks["frames_without_tie_points"].as_array().unwrap().is_empty(), "{tracks}");
+    let iso = json(&ws.join("iso/report.json"));
+    let s0 = iso["method1"]["sigma0"].as_f64().unwrap();
+    assert!(s0 < 1.5, "σ̂0 {s0}");
+    let eop = isopipe::io::Table::read(&ws.join("iso/method1/eop.csv")).unwrap();
+    assert_eq!(eop.rows.len(), 11, "every frame oriented");
 }

@@ -338,27 +338,42 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         let point_index: BTreeMap<&str, usize> =
             block.points.iter().enumerate().map(|(i, p)| (p.name.as_str(), i)).collect();
         let per_point = block.observations_per_point();
+        let cam = super::iso::calibrated_camera(&block.camera, r);
+        // Observations the adjustment rejected stay out of the exported tracks; each point's
+        // error is its mean reprojection error over the kept ones (COLMAP's ERROR column).
+        let rejected: std::collections::BTreeSet<(&str, &str)> =
+            r.rejected.iter().map(|x| (x.image.as_str(), x.point.as_str())).collect();
         let points: Vec<crate::io::colmap::ExportPoint> = r
             .points
             .iter()
             .filter_map(|p| {
                 let bp = *point_index.get(p.point.as_str())?;
-                let track = per_point[bp]
+                let x = crate::geometry::Vec3::from(p.position_m);
+                let mut errors = Vec::new();
+                let track: Vec<(usize, f64, f64)> = per_point[bp]
                     .iter()
                     .filter_map(|&k| {
                         let o = &block.observations[k];
-                        Some((*img_index.get(block.images[o.image].name.as_str())?, o.col_px, o.row_px))
+                        let name = block.images[o.image].name.as_str();
+                        if rejected.contains(&(name, p.point.as_str())) {
+                            return None;
+                        }
+                        let i = *img_index.get(name)?;
+                        let im = &images[i];
+                        if let Some((c, rw)) = cam.project(&im.center_m, &im.cam_to_ground, &x) {
+                            errors.push((c - o.col_px).hypot(rw - o.row_px));
+                        }
+                        Some((i, o.col_px, o.row_px))
                     })
                     .collect();
-                Some(crate::io::colmap::ExportPoint {
-                    position_m: crate::geometry::Vec3::from(p.position_m),
+                (track.len() >= 2).then(|| crate::io::colmap::ExportPoint {
+                    position_m: x,
                     rgb: colours.get(&p.point).copied().unwrap_or([128, 128, 128]),
                     track,
-                    error_px: 0.0,
+                    error_px: if errors.is_empty() { 0.0 } else { errors.iter().sum::<f64>() / errors.len() as f64 },
                 })
             })
             .collect();
-        let cam = super::iso::calibrated_camera(&block.camera, r);
         let (c, i, p) = crate::io::colmap::colmap_text(&cam, &images, &points);
         ctx.ws.write_artifact("report", "export/colmap/cameras.txt", c.as_bytes(), &mut artifacts)?;
         ctx.ws.write_artifact("report", "export/colmap/images.txt", i.as_bytes(), &mut artifacts)?;
