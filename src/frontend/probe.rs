@@ -13,11 +13,16 @@
 //! degrees of attitude error) and ≈ 90° or 180° for the others. The test needs no terrain
 //! height and holds for any relative heading of the two frames.
 //!
-//! **The terrain height.** Under the chosen turn, frame b's rotation is first corrected so that
-//! the rays are coplanar with the POS baseline ([`coplanar_rotation`]: a relative attitude
-//! error δ would move the heights by ≈ δ·h²/B, 27 m per degree at h = 550 m, B = 200 m); then
-//! each match is intersected from the POS positions (least squares on `h_a`, `h_b`), and the
-//! median over the probe pairs of their points' median height is the block's terrain height.
+//! **The terrain height.** Under the chosen turn each match is intersected from the POS
+//! (least squares on `h_a`, `h_b`); the median over the probe pairs of their points' median
+//! height is the block's terrain height. A relative attitude error δ of the pair moves it by
+//! ≈ δ·h²/B (27 m per degree at h = 550 m, B = 200 m), so a pair with a frame without attitude
+//! tags (level, σ 10°) is first relatively oriented from its matches with the POS baseline's
+//! length ([`relative_orientation`]). That is not done for tagged attitudes: in a pair, radial
+//! distortion the camera model lacks makes the same y-parallax as a relative pitch
+//! (`k1·y·(x_a² − x_b²)` against `x·y·δφ/c`), so the relative orientation trades one for the
+//! other — with `k1 = −5·10⁻⁶ mm⁻²` and c = 60 mm, 0.7° of pitch and +18 m of height on a
+//! 550 m flight whose POS rotations were exact.
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -63,6 +68,10 @@ pub struct PairProbe {
     pub vote_deg: Option<f64>,
     /// Median height of its intersected points under the block's chosen turn (m).
     pub terrain_m: Option<f64>,
+    /// Intersected after [`relative_orientation`] (a frame without attitude), not from the
+    /// POS rotations.
+    #[serde(default)]
+    pub relatively_oriented: bool,
 }
 
 /// The block-level outcome.
@@ -239,69 +248,87 @@ fn median_parallax_angle(
     median(&mut angles)
 }
 
-/// The rotation `R` that makes the matched rays of frame b coplanar with the POS baseline and
-/// frame a's rays (`R_c^G,b ← R · R_c^G,b`): Gauss–Newton on the normalised coplanarity
-/// residuals `n̂·(R d_b)`, `n̂ = (B × d_a)/|B × d_a|`, reweighted by Huber's function at 1.5× the
-/// robust scale. This is relative orientation with the baseline from the POS: the POS
-/// attitudes (degrees off for frames without attitude tags) then no longer move the
-/// intersected heights, only the baseline does (by its relative error).
-pub fn coplanar_rotation(
+/// Relative orientation of frame b to frame a with the POS baseline's length: the baseline
+/// direction `t` (unit, ground axes, started from the POS) and a rotation `R` of frame b
+/// (`R_c^G,b ← R · R_c^G,b`) that make every matched ray pair coplanar with the baseline.
+/// Gauss–Newton on the normalised coplanarity residuals `t·(d_a × R d_b) / |t × d_a|` (5
+/// unknowns: `t` on its tangent plane, `R` as a rotation vector), reweighted by Huber's function
+/// at 1.5× the robust scale. Frame a's rotation stays as the POS gives it.
+///
+/// Why `t` is free: with the POS attitudes degrees off (frames without attitude tags), frame
+/// a's error tilts the baseline as seen from its camera, and a fixed baseline would push that
+/// error into frame b's pitch — which moves the intersected heights by ≈ h²/B per radian (27 m
+/// per degree at h = 550 m, B = 200 m).
+pub fn relative_orientation(
     ga: &FrameGeometry,
     ra: &Mat3,
     gb: &FrameGeometry,
     rb: &Mat3,
     pts: &[([f64; 2], [f64; 2])],
-) -> Mat3 {
+) -> (Mat3, Vec3) {
     let base = gb.pose.center_m - ga.pose.center_m;
-    let rays: Vec<(Vec3, Vec3)> = pts
-        .iter()
-        .filter_map(|&(pa, pb)| {
-            let n = base.cross(&ga.camera.ray(ra, pa[0], pa[1]));
-            (n.norm() > 1e-6 * base.norm()).then(|| (n.normalize(), gb.camera.ray(rb, pb[0], pb[1])))
-        })
-        .collect();
+    let mut t = base.normalize();
     let mut r = Mat3::identity();
-    if rays.len() < 8 {
-        return r;
+    let rays: Vec<(Vec3, Vec3)> =
+        pts.iter().map(|&(pa, pb)| (ga.camera.ray(ra, pa[0], pa[1]), gb.camera.ray(rb, pb[0], pb[1]))).collect();
+    if rays.len() < 12 || !t.iter().all(|x| x.is_finite()) {
+        return (r, t);
     }
-    for _ in 0..8 {
-        let res: Vec<(f64, Vec3)> = rays
+    for _ in 0..10 {
+        // Tangent basis of the unit baseline.
+        let helper = if t[2].abs() < 0.9 { Vec3::z() } else { Vec3::x() };
+        let u1 = t.cross(&helper).normalize();
+        let u2 = t.cross(&u1);
+        let res: Vec<(f64, nalgebra::Vector5<f64>)> = rays
             .iter()
-            .map(|(n, d)| {
-                let v = r * d;
-                (n.dot(&v), v.cross(n))
+            .filter_map(|(da, db)| {
+                let v = r * db;
+                let n = t.cross(da);
+                let norm = n.norm();
+                if norm < 1e-6 {
+                    return None;
+                }
+                let m = da.cross(&v);
+                let e = t.dot(&m) / norm;
+                let jt = m / norm;
+                let jr = v.cross(&n) / norm;
+                Some((e, nalgebra::Vector5::new(jt.dot(&u1), jt.dot(&u2), jr[0], jr[1], jr[2])))
             })
             .collect();
+        if res.len() < 12 {
+            break;
+        }
         let mut abs: Vec<f64> = res.iter().map(|(e, _)| e.abs()).collect();
-        let scale = 1.4826 * median(&mut abs).unwrap_or(0.0);
-        let k = (1.5 * scale).max(1e-9);
-        let (mut h, mut g) = (Mat3::zeros(), Vec3::zeros());
+        let k = (1.5 * 1.4826 * median(&mut abs).unwrap_or(0.0)).max(1e-12);
+        let (mut h, mut g) = (nalgebra::Matrix5::<f64>::zeros(), nalgebra::Vector5::<f64>::zeros());
         for (e, j) in &res {
             let w = if e.abs() <= k { 1.0 } else { k / e.abs() };
             h += w * j * j.transpose();
             g += w * *e * j;
         }
         let Some(step) = h.cholesky().map(|c| -c.solve(&g)) else { break };
-        r = crate::geometry::exp_so3(&step) * r;
-        if step.norm() < 1e-9 {
+        t = (t + step[0] * u1 + step[1] * u2).normalize();
+        r = crate::geometry::exp_so3(&Vec3::new(step[2], step[3], step[4])) * r;
+        if step.norm() < 1e-10 {
             break;
         }
     }
-    r
+    (r, t)
 }
 
-/// Heights (m) of the matches intersected from the POS centres with the camera rotations
-/// `ra`, `rb`: least squares on the depths in `C_a + h_a u_a = C_b + h_b u_b`, kept when both
-/// depths are positive.
+/// Heights (m) of the matches intersected from frame a's POS centre and the baseline `base`
+/// (`C_b = C_a + base`) with the camera rotations `ra`, `rb`: least squares on the depths in
+/// `C_a + h_a u_a = C_b + h_b u_b`, kept when both depths are positive.
 fn intersected_heights(
     ga: &FrameGeometry,
     ra: &Mat3,
     gb: &FrameGeometry,
     rb: &Mat3,
+    base: &Vec3,
     pts: &[([f64; 2], [f64; 2])],
 ) -> Vec<f64> {
-    let (ca, cb) = (ga.pose.center_m, gb.pose.center_m);
-    let base = cb - ca;
+    let ca = ga.pose.center_m;
+    let (cb, base) = (ca + base, *base);
     pts.iter()
         .filter_map(|&(pa, pb)| {
             let (ua, ub) = unit_depth_rays(ga, ra, pa, gb, rb, pb)?;
@@ -320,11 +347,12 @@ fn intersected_heights(
 }
 
 /// Probes the block on `pairs` (see [`probe_pairs`]): unguided matches, the mount-turn votes,
-/// and the terrain height under the decided turn (or 0° when undecided). `features[i]`
-/// belongs to `frames[i]`.
+/// and the terrain height under the decided turn (or 0° when undecided). `features[i]` and
+/// `attitude_unknown[i]` (no attitude tags: a level attitude of σ 10°) belong to `frames[i]`.
 pub fn probe_block(
     features: &[Features],
     frames: &[FrameGeometry],
+    attitude_unknown: &[bool],
     pairs: &[(usize, usize)],
     cfg: &ProbeConfig,
     matching: &MatchConfig,
@@ -365,6 +393,7 @@ pub fn probe_block(
             median_angle_deg: angles,
             vote_deg: vote.map(|k| MOUNT_TURNS_DEG[k]),
             terrain_m: None,
+            relatively_oriented: false,
         });
     }
     let total: usize = out.votes.iter().sum();
@@ -381,8 +410,17 @@ pub fn probe_block(
         let (ga, gb) = (&frames[a], &frames[b]);
         let (ra, rb) =
             (turned(&ga.pose.cam_to_ground, used.to_radians()), turned(&gb.pose.cam_to_ground, used.to_radians()));
-        let rb = coplanar_rotation(ga, &ra, gb, &rb, pts) * rb;
-        let mut h = intersected_heights(ga, &ra, gb, &rb, pts);
+        // Frames without attitude: relatively oriented from the images (biased by what the
+        // camera model lacks, see the module docs); otherwise the POS rays are better.
+        let base = gb.pose.center_m - ga.pose.center_m;
+        let (rb, base) = if attitude_unknown[a] || attitude_unknown[b] {
+            let (corr, t) = relative_orientation(ga, &ra, gb, &rb, pts);
+            out.pairs[k].relatively_oriented = true;
+            (corr * rb, base.norm() * t)
+        } else {
+            (rb, base)
+        };
+        let mut h = intersected_heights(ga, &ra, gb, &rb, &base, pts);
         out.terrain_points += h.len();
         out.pairs[k].terrain_m = median(&mut h);
         pair_medians.extend(out.pairs[k].terrain_m);
@@ -459,19 +497,19 @@ mod tests {
                 turned(&frames[0].pose.cam_to_ground, truth.to_radians()),
                 turned(&frames[1].pose.cam_to_ground, truth.to_radians()),
             );
-            let mut h = intersected_heights(&frames[0], &ra, &frames[1], &rb, &pts);
+            let base = frames[1].pose.center_m - frames[0].pose.center_m;
+            let mut h = intersected_heights(&frames[0], &ra, &frames[1], &rb, &base, &pts);
             let m = median(&mut h).unwrap();
             assert!((m - 23.0).abs() < 2.0, "median height {m}");
-            // Frame b's POS attitude 2° off: the coplanarity correction restores the heights.
-            let off = crate::geometry::exp_so3(&Vec3::new(0.02, -0.03, 0.01));
-            let rb_off = off * rb;
-            let bad = median(&mut intersected_heights(&frames[0], &ra, &frames[1], &rb_off, &pts)).unwrap();
-            let fix = coplanar_rotation(&frames[0], &ra, &frames[1], &rb_off, &pts);
-            let good = median(&mut intersected_heights(&frames[0], &ra, &frames[1], &(fix * rb_off), &pts)).unwrap();
-            assert!(
-                (bad - m).abs() > 5.0 && (good - m).abs() < 0.01,
-                "heights: off {bad}, corrected {good}, truth {m}"
-            );
+            // Both POS attitudes off by 1–2°, differently: the relative orientation restores
+            // the heights to within a few decimetres (frame a's own tilt remains).
+            let ra_off = crate::geometry::exp_so3(&Vec3::new(-0.01, 0.02, 0.0)) * ra;
+            let rb_off = crate::geometry::exp_so3(&Vec3::new(0.02, -0.03, 0.01)) * rb;
+            let bad = median(&mut intersected_heights(&frames[0], &ra_off, &frames[1], &rb_off, &base, &pts)).unwrap();
+            let (fix, t) = relative_orientation(&frames[0], &ra_off, &frames[1], &rb_off, &pts);
+            let fixed = intersected_heights(&frames[0], &ra_off, &frames[1], &(fix * rb_off), &(base.norm() * t), &pts);
+            let good = median(&mut fixed.clone()).unwrap();
+            assert!((bad - m).abs() > 5.0 && (good - m).abs() < 0.5, "heights: off {bad}, corrected {good}, truth {m}");
         }
     }
 

@@ -170,7 +170,19 @@ fn settle_priors(ctx: &Ctx, index: &FeatureIndex, inputs: &super::ingest::Inputs
     let sub_frames: Vec<FrameGeometry> = used.iter().map(|&i| frames[i].clone()).collect();
     let at = |i: usize| used.binary_search(&i).expect("probed frame");
     let sub_pairs: Vec<(usize, usize)> = pairs.iter().map(|&(a, b)| (at(a), at(b))).collect();
-    let probe = probe_block(&feats, &sub_frames, &sub_pairs, &cfg, &ctx.cfg.config.matching)?;
+    // Frames without attitude tags carry the level attitude's σ.
+    let by_name = inputs.pos.index();
+    let attitude_unknown: Vec<bool> = used
+        .iter()
+        .map(|&i| {
+            by_name.get(index.frames[i].0.as_str()).is_some_and(|&r| {
+                inputs.pos.records[r]
+                    .sigma_attitude_arcsec
+                    .is_some_and(|s| s >= crate::frontend::exif::LEVEL_ATTITUDE_SIGMA_ARCSEC)
+            })
+        })
+        .collect();
+    let probe = probe_block(&feats, &sub_frames, &attitude_unknown, &sub_pairs, &cfg, &ctx.cfg.config.matching)?;
     let mut warnings = Vec::new();
     let votes = |t: f64| {
         let k = MOUNT_TURNS_DEG.iter().position(|x| *x == t).unwrap_or(0);
