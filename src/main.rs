@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 use isopipe::config::Config;
 use isopipe::simulate::{simulate, BlockSpec};
 use isopipe::stages::{self, report, Ctx, Selection};
-use isopipe::workspace::{StageState, Workspace};
+use isopipe::workspace::{StageId, StageState, Workspace};
 
 #[derive(Parser)]
 #[command(
@@ -32,14 +32,14 @@ enum Command {
         #[arg(short, long, default_value = "pipeline.toml")]
         config: PathBuf,
         /// Run only this stage (its upstream stages must be fresh).
-        #[arg(long, value_name = "STAGE")]
-        only: Option<String>,
+        #[arg(long, value_name = "STAGE", value_enum)]
+        only: Option<StageId>,
         /// Start at this stage.
-        #[arg(long, value_name = "STAGE")]
-        from: Option<String>,
+        #[arg(long, value_name = "STAGE", value_enum)]
+        from: Option<StageId>,
         /// Stop after this stage.
-        #[arg(long, value_name = "STAGE")]
-        until: Option<String>,
+        #[arg(long, value_name = "STAGE", value_enum)]
+        until: Option<StageId>,
         /// Run the selected stages even when fresh.
         #[arg(long)]
         force: bool,
@@ -180,10 +180,12 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             let cfg = load(&config, workspace)?;
             let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet: cli.quiet };
             for (stage, state) in stages::status(&ctx)? {
+                let stage = stage.name();
                 match state {
                     StageState::Fresh => println!("{stage:8} fresh"),
                     StageState::Missing => println!("{stage:8} missing"),
                     StageState::Stale(why) => println!("{stage:8} stale: {}", why.join("; ")),
+                    StageState::Waiting(why) => println!("{stage:8} waiting: {}", why.join("; ")),
                 }
             }
             Ok(ExitCode::SUCCESS)

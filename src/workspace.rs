@@ -20,11 +20,76 @@ use serde::{Deserialize, Serialize};
 
 use crate::io::write_atomic;
 
-/// Stages in run order.
-pub const STAGES: [&str; 8] = ["ingest", "features", "pairs", "matches", "tracks", "dg", "iso", "report"];
+/// The pipeline's stages, in run order. Each has a folder `WORKSPACE/<name>/`; its upstream
+/// stages are the ones whose artifacts it reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, clap::ValueEnum)]
+#[value(rename_all = "snake_case")]
+pub enum StageId {
+    Ingest,
+    Features,
+    Pairs,
+    Matches,
+    Tracks,
+    Dg,
+    Iso,
+    Report,
+}
 
-/// Stages that need frames.
-pub const IMAGE_STAGES: [&str; 4] = ["features", "pairs", "matches", "tracks"];
+impl StageId {
+    pub const ALL: [StageId; 8] = [
+        StageId::Ingest,
+        StageId::Features,
+        StageId::Pairs,
+        StageId::Matches,
+        StageId::Tracks,
+        StageId::Dg,
+        StageId::Iso,
+        StageId::Report,
+    ];
+
+    /// The stage's folder and CLI name.
+    pub fn name(self) -> &'static str {
+        match self {
+            StageId::Ingest => "ingest",
+            StageId::Features => "features",
+            StageId::Pairs => "pairs",
+            StageId::Matches => "matches",
+            StageId::Tracks => "tracks",
+            StageId::Dg => "dg",
+            StageId::Iso => "iso",
+            StageId::Report => "report",
+        }
+    }
+
+    /// The image front end: skipped (with a manifest) when the block has no frames.
+    pub fn needs_frames(self) -> bool {
+        matches!(self, StageId::Features | StageId::Pairs | StageId::Matches | StageId::Tracks)
+    }
+
+    /// The stages whose artifacts this one reads (its fingerprint holds their artifacts'
+    /// digest, so it reruns when their output changes, not merely because they reran).
+    pub fn upstream(self) -> &'static [StageId] {
+        use StageId::*;
+        match self {
+            Ingest => &[],
+            Features => &[Ingest],
+            Pairs => &[Ingest, Features],
+            Matches => &[Ingest, Features, Pairs],
+            Tracks => &[Features, Matches],
+            // The block: inputs, tie points, heading flips; the nominal mounting and terrain
+            // from the pairs stage's priors.
+            Dg => &[Ingest, Pairs, Matches, Tracks],
+            Iso => &[Ingest, Pairs, Matches, Tracks],
+            Report => &[Ingest, Pairs, Matches, Tracks, Dg, Iso],
+        }
+    }
+}
+
+impl std::fmt::Display for StageId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 pub const TOOL_VERSION: &str = env!("CARGO_PKG_VERSION");
 
@@ -41,7 +106,8 @@ pub struct Dependencies {
     pub config: BTreeMap<String, String>,
     /// Input file path → content hash.
     pub inputs: BTreeMap<String, String>,
-    /// Upstream stage → its fingerprint.
+    /// Upstream stage → digest of the artifacts its manifest lists (its `report.json` aside),
+    /// `missing` without one.
     pub upstream: BTreeMap<String, String>,
 }
 
@@ -126,6 +192,9 @@ pub enum StageState {
     Fresh,
     Stale(Vec<String>),
     Missing,
+    /// Its own keys and inputs are unchanged, but an upstream stage is stale or missing: that
+    /// one reruns first, and this one only if the upstream output changes.
+    Waiting(Vec<String>),
 }
 
 impl Workspace {
@@ -213,15 +282,52 @@ impl Workspace {
         }
     }
 
-    /// Starts a stage: removes its manifest first, so a crash mid-stage leaves it incomplete.
+    /// The manifest as written, without re-hashing the artifacts (for digests and listings;
+    /// [`Workspace::state`] verifies).
+    fn manifest_unverified(&self, stage: &str) -> Option<Manifest> {
+        serde_json::from_slice(&std::fs::read(self.manifest_path(stage)).ok()?).ok()
+    }
+
+    /// Digest of a stage's output: the artifacts its manifest lists with their hashes, its
+    /// `report.json` (timings, wording) aside; `missing` without a manifest.
+    pub fn output_digest(&self, stage: &str) -> String {
+        match self.manifest_unverified(stage) {
+            None => "missing".into(),
+            Some(m) => {
+                let mut h = blake3::Hasher::new();
+                h.update(if m.skipped { b"skipped\n" } else { b"ran\n" });
+                for (rel, hash) in m.artifacts.iter().filter(|(rel, _)| rel.as_str() != "report.json") {
+                    h.update(rel.as_bytes());
+                    h.update(b" ");
+                    h.update(hash.as_bytes());
+                    h.update(b"\n");
+                }
+                h.finalize().to_hex().to_string()
+            }
+        }
+    }
+
+    /// Whether the stage's manifest lists artifact `rel`: a downstream stage reads only what
+    /// its upstream wrote in its last complete run.
+    pub fn lists(&self, stage: &str, rel: &str) -> bool {
+        self.manifest_unverified(stage).is_some_and(|m| m.artifacts.contains_key(rel))
+    }
+
+    /// Starts a stage: empties its folder (no artifact of an earlier configuration survives,
+    /// and the manifest goes first, so a crash mid-stage leaves the stage incomplete).
     pub fn begin_stage(&self, stage: &str) -> std::io::Result<PathBuf> {
         let dir = self.stage_dir(stage);
-        std::fs::create_dir_all(&dir)?;
         match std::fs::remove_file(self.manifest_path(stage)) {
             Ok(()) => {}
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
             Err(e) => return Err(e),
         }
+        match std::fs::remove_dir_all(&dir) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e),
+        }
+        std::fs::create_dir_all(&dir)?;
         Ok(dir)
     }
 
@@ -296,8 +402,24 @@ mod tests {
         // A tampered artifact makes the stage incomplete.
         std::fs::write(ws.stage_dir("dg").join("a.csv"), b"other").unwrap();
         assert!(matches!(ws.state("dg", &deps), StageState::Stale(_)));
-        // Beginning a stage invalidates it until it finishes.
+        // Beginning a stage invalidates it until it finishes, and empties its folder.
+        std::fs::write(ws.stage_dir("dg").join("old_method.json"), b"{}").unwrap();
         ws.begin_stage("dg").unwrap();
         assert_eq!(ws.state("dg", &deps), StageState::Missing);
+        assert_eq!(std::fs::read_dir(ws.stage_dir("dg")).unwrap().count(), 0);
+        assert_eq!(ws.output_digest("dg"), "missing");
+        // The output digest follows the artifacts, not the report or the fingerprint.
+        let mut arts = BTreeMap::new();
+        ws.write_artifact("dg", "a.csv", b"x,y\n", &mut arts).unwrap();
+        ws.write_artifact("dg", "report.json", b"{\"wall_seconds\": 1}", &mut arts).unwrap();
+        ws.finish_stage("dg", deps.clone(), arts.clone(), false).unwrap();
+        let first = ws.output_digest("dg");
+        ws.write_artifact("dg", "report.json", b"{\"wall_seconds\": 2}", &mut arts).unwrap();
+        ws.finish_stage("dg", changed.clone(), arts.clone(), false).unwrap();
+        assert_eq!(ws.output_digest("dg"), first);
+        assert!(ws.lists("dg", "a.csv") && !ws.lists("dg", "b.csv"));
+        ws.write_artifact("dg", "a.csv", b"x,y\n1,2\n", &mut arts).unwrap();
+        ws.finish_stage("dg", changed, arts, false).unwrap();
+        assert_ne!(ws.output_digest("dg"), first);
     }
 }

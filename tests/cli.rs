@@ -187,7 +187,8 @@ fn errors_exit_2_and_name_the_problem() {
     // Unknown stage names are refused.
     let out = isopipe(&["run", "-c", cfg.to_str().unwrap(), "--only", "bundle"]);
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown stage `bundle`"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("invalid value 'bundle'") && err.contains("possible values"), "{err}");
 }
 
 #[test]
@@ -414,4 +415,139 @@ fn artifacts_of_a_run_with_degenerate_points_all_read_back() {
     for p in ["deg_single", "deg_parallel", "deg_skew"] {
         assert!(!r.points.iter().any(|x| x.point == p), "{p} adjusted");
     }
+}
+
+/// The stage states `status` prints, by stage.
+fn states(status: &str) -> std::collections::BTreeMap<String, String> {
+    status
+        .lines()
+        .filter_map(|l| {
+            let mut it = l.split_whitespace();
+            Some((it.next()?.to_string(), it.next()?.trim_end_matches(':').to_string()))
+        })
+        .collect()
+}
+
+#[test]
+fn no_artifact_of_an_earlier_configuration_reaches_the_report_or_stays_on_disk() {
+    let d = tempfile::tempdir().unwrap();
+    ok(&isopipe(&["simulate", "--preset", "habib2010_control", "--out", d.path().to_str().unwrap()]));
+    let cfg = d.path().join("pipeline.toml");
+    let c = cfg.to_str().unwrap();
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let methods = "methods = [\"method1\", \"method2\"]";
+    assert!(text.contains(methods), "{text}");
+    std::fs::write(&cfg, text.replace(methods, "methods = [\"method1\"]")).unwrap();
+    ok(&isopipe(&["run", "-q", "-c", c]));
+    let ws = d.path().join("work");
+    let report = |ws: &Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(ws.join("report/report.json")).unwrap()).unwrap()
+    };
+    assert!(report(&ws)["runs"].get("dg_calibrated").is_some());
+    assert!(ws.join("iso/method1/result.json").exists());
+    // Switch to the two-step baseline: the single-step DG-calibrated run and method1's folder
+    // are gone, from the report and from the disk.
+    std::fs::write(&cfg, text.replace(methods, "methods = [\"two_step\"]")).unwrap();
+    let status = states(&ok(&isopipe(&["status", "-c", c])));
+    assert_eq!(status["ingest"], "fresh", "{status:?}");
+    assert_eq!(status["dg"], "fresh", "{status:?}");
+    assert_eq!(status["iso"], "stale", "{status:?}");
+    assert_eq!(status["report"], "stale", "{status:?}");
+    ok(&isopipe(&["run", "-q", "-c", c]));
+    let runs = report(&ws)["runs"].as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+    assert_eq!(runs, ["dg_nominal", "dg_two_step", "iso_two_step"], "{runs:?}");
+    assert!(!ws.join("iso/method1").exists() && !ws.join("iso/dg_calibrated.json").exists());
+    // A key only the adjustment stages read: ingest stays fresh, dg, iso and report are stale.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, text.replace("max_iterations = 50", "max_iterations = 40")).unwrap();
+    let status = states(&ok(&isopipe(&["status", "-c", c])));
+    assert_eq!((status["ingest"].as_str(), status["dg"].as_str(), status["iso"].as_str()), ("fresh", "fresh", "stale"));
+    assert_eq!(status["report"], "waiting", "{status:?}");
+}
+
+#[test]
+fn the_terrain_height_leaves_features_fresh_and_switching_to_external_tracks_drops_the_frame_ties() {
+    let d = tempfile::tempdir().unwrap();
+    let b = d.path().join("blk");
+    ok(&isopipe(&[
+        "simulate",
+        "--preset",
+        "rendered_small",
+        "--render",
+        "--scale",
+        "25",
+        "--out",
+        b.to_str().unwrap(),
+        "-q",
+    ]));
+    let cfg = b.join("pipeline.toml");
+    let c = cfg.to_str().unwrap();
+    ok(&isopipe(&["run", "-q", "-c", c]));
+    let ws = b.join("work");
+    assert!(ws.join("tracks/observations.csv").exists());
+    // One key per stage: that stage is stale, its upstream stays fresh, the stages after it wait.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let order = ["ingest", "features", "pairs", "matches", "tracks", "dg", "iso", "report"];
+    for (from, to, stage) in [
+        ("max_keypoints = 16000", "max_keypoints = 15000", "features"),
+        ("min_overlap = 0.2", "min_overlap = 0.25", "pairs"),
+        ("search_radius_px = 40.0", "search_radius_px = 30.0", "matches"),
+        ("min_track_length = 2", "min_track_length = 3", "tracks"),
+        ("min_rays = 2", "min_rays = 3", "dg"),
+        ("max_iterations = 50", "max_iterations = 40", "iso"),
+    ] {
+        assert!(text.contains(from), "{from}");
+        std::fs::write(&cfg, text.replace(from, to)).unwrap();
+        let status = states(&ok(&isopipe(&["status", "-c", c])));
+        let k = order.iter().position(|s| *s == stage).unwrap();
+        for (i, s) in order.iter().enumerate() {
+            let want = if i < k {
+                "fresh"
+            } else if i == k {
+                "stale"
+            } else {
+                status[*s].as_str()
+            };
+            assert_eq!(status[*s], want, "{from} → {to}: {status:?}");
+        }
+        // dg and iso both read [dg]; every other later stage waits on the changed one.
+        assert!(order[k + 1..].iter().all(|s| status[*s] == "waiting" || (stage == "dg" && *s == "iso")), "{status:?}");
+    }
+    std::fs::write(&cfg, &text).unwrap();
+    // [frames] terrain_height_m is read by ingest (plausibility warnings), pairs and — through
+    // the pairs' priors — later stages; features does not read it.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    assert!(text.contains("terrain_height_m = 0.0\n"), "{text}");
+    std::fs::write(&cfg, text.replace("terrain_height_m = 0.0\n", "terrain_height_m = 3.0\n")).unwrap();
+    let status = states(&ok(&isopipe(&["status", "-c", c])));
+    assert_eq!(status["ingest"], "stale", "{status:?}");
+    assert_eq!(status["features"], "waiting", "{status:?}");
+    assert_eq!(status["pairs"], "stale", "{status:?}");
+    let a = actions(&ok(&isopipe(&["run", "-q", "-c", c])));
+    assert_eq!(
+        (action(&a, "ingest"), action(&a, "features"), action(&a, "pairs")),
+        ("ran".into(), "fresh".into(), "ran".into())
+    );
+    // Frames → external observations only: the image stages are skipped, their folders emptied,
+    // and the block holds only the operator observations.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, text.replace("images = \"frames\"\n", "")).unwrap();
+    ok(&isopipe(&["run", "-q", "-c", c]));
+    assert!(!ws.join("tracks/observations.csv").exists());
+    assert!(!ws.join("features").read_dir().unwrap().any(|e| e
+        .unwrap()
+        .path()
+        .extension()
+        .is_some_and(|x| x == "feat")));
+    let ops = std::fs::read_to_string(b.join("control_observations.csv")).unwrap().lines().count() - 1;
+    let iso: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ws.join("iso/method1/result.json")).unwrap()).unwrap();
+    let used: usize = iso["groups"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|g| g["group"] == "image")
+        .map(|g| g["count"].as_u64().unwrap() as usize)
+        .sum();
+    assert!(used > 0 && used <= ops, "image observations in ISO {used}, operator rows {ops}");
 }

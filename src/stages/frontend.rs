@@ -743,6 +743,9 @@ pub fn pair_agrees_with_headings(m: &PairMatches, frames: &[FrameGeometry], flip
 
 /// The flips found by the matches stage, when there is one.
 pub fn load_heading_flips(ws: &crate::workspace::Workspace) -> Option<HeadingFlips> {
+    if !ws.lists("matches", "heading_flips.json") {
+        return None;
+    }
     let p = ws.stage_dir("matches").join("heading_flips.json");
     serde_json::from_slice(&std::fs::read(p).ok()?).ok()
 }

@@ -466,8 +466,9 @@ pub fn load_block(ctx: &super::Ctx) -> Result<(Block, AssemblyReport)> {
             }
         }
     }
+    // Tie points only as the tracks stage's last complete run listed them.
     let tracks = ctx.ws.tracks_csv();
-    let extra = if tracks.exists() { read_observations(&tracks)? } else { Vec::new() };
+    let extra = if ctx.ws.lists("tracks", "observations.csv") { read_observations(&tracks)? } else { Vec::new() };
     let (block, mut rep) = assemble(ctx.cfg, &inputs, &extra)?;
     rep.warnings.splice(0..0, inputs.warnings);
     Ok((block, rep))

@@ -1,8 +1,9 @@
 //! The pipeline stages, one module each, and the runner that decides which are stale.
 //!
-//! A stage is fresh when its manifest's fingerprint (its configuration keys, its input files,
-//! its upstream stages' fingerprints and the tool version) matches; `run` redoes only stale
-//! or missing stages unless told otherwise.
+//! A stage is fresh when its manifest's fingerprint (the configuration keys it reads, the input
+//! files it reads itself, its upstream stages' output digests and the tool version) matches;
+//! `run` redoes only stale or missing stages unless told otherwise, and a stage whose upstream
+//! reran with the same output stays fresh.
 
 pub mod dg;
 pub mod frontend;
@@ -17,7 +18,8 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use crate::config::LoadedConfig;
-use crate::workspace::{Dependencies, StageState, Workspace, IMAGE_STAGES, STAGES};
+pub use crate::workspace::StageId;
+use crate::workspace::{Dependencies, StageState, Workspace};
 
 /// What a stage produced: artifacts (for the manifest) and its report.
 pub struct StageOutput {
@@ -36,17 +38,10 @@ pub struct Ctx<'a> {
 /// Which stages to run.
 #[derive(Clone, Debug, Default)]
 pub struct Selection {
-    pub only: Option<String>,
-    pub from: Option<String>,
-    pub until: Option<String>,
+    pub only: Option<StageId>,
+    pub from: Option<StageId>,
+    pub until: Option<StageId>,
     pub force: bool,
-}
-
-fn stage_index(name: &str) -> Result<usize> {
-    STAGES
-        .iter()
-        .position(|s| *s == name)
-        .with_context(|| format!("unknown stage `{name}`: expected one of {}", STAGES.join(", ")))
 }
 
 impl Ctx<'_> {
@@ -54,101 +49,131 @@ impl Ctx<'_> {
         self.cfg.config.input.images.is_some()
     }
 
-    /// Dependencies of every stage from the current configuration and inputs.
-    pub fn dependencies(&self) -> Result<BTreeMap<&'static str, Dependencies>> {
+    /// What `stage` depends on now: the configuration keys it reads, the input files it reads
+    /// itself, and its upstream stages' output digests as they are on disk (so that after an
+    /// upstream stage reran, only a change of its output makes this one stale).
+    pub fn dependencies(&self, stage: StageId) -> Result<Dependencies> {
         let c = &self.cfg.config;
-        let mut all: BTreeMap<&'static str, Dependencies> = BTreeMap::new();
-        let mut fp: BTreeMap<&'static str, String> = BTreeMap::new();
-        for &stage in STAGES.iter() {
-            let mut d = Dependencies::default();
-            let up = |d: &mut Dependencies, names: &[&'static str]| {
-                for n in names {
-                    d.upstream.insert(n.to_string(), fp[n].clone());
+        let mut d = Dependencies::default();
+        match stage {
+            StageId::Ingest => {
+                d.config_value("input.images", &c.input.images);
+                d.config_value("input.pos", &c.input.pos);
+                d.config_value("pos_format", &c.pos_format);
+                d.config_value("camera", &c.camera);
+                // Name matching, unreadable frames, attitude source; the terrain height only
+                // for the height-plausibility warnings (the inputs it stores do not hold it).
+                d.config_value("frames", &c.frames);
+                if c.input.pos != ingest::POS_FROM_EXIF {
+                    let pos = self.cfg.resolve(&c.input.pos);
+                    d.input_file(&pos).with_context(|| format!("reading POS file {}", pos.display()))?;
                 }
-            };
-            match stage {
-                "ingest" => {
-                    d.config_value("input.images", &c.input.images);
-                    d.config_value("input.pos", &c.input.pos);
-                    d.config_value("pos_format", &c.pos_format);
-                    d.config_value("camera", &c.camera);
-                    d.config_value("frames", &c.frames);
-                    if c.input.pos != ingest::POS_FROM_EXIF {
-                        let pos = self.cfg.resolve(&c.input.pos);
-                        d.input_file(&pos).with_context(|| format!("reading POS file {}", pos.display()))?;
-                    }
-                    if let Some(dir) = &c.input.images {
-                        d.frame_files(&self.cfg.resolve(dir))?;
-                    }
-                    if let Some(p) = &c.input.control {
-                        let p = self.cfg.resolve(p);
-                        d.input_file(&p).with_context(|| format!("reading control file {}", p.display()))?;
-                    }
-                    for p in &c.input.observations {
-                        let p = self.cfg.resolve(p);
-                        let files =
-                            if p.is_dir() { vec![p.join("images.txt"), p.join("points3D.txt")] } else { vec![p] };
-                        for f in files {
-                            d.input_file(&f).with_context(|| format!("reading observation file {}", f.display()))?;
-                        }
+                if let Some(dir) = &c.input.images {
+                    d.frame_files(&self.cfg.resolve(dir))?;
+                }
+                if let Some(p) = &c.input.control {
+                    let p = self.cfg.resolve(p);
+                    d.input_file(&p).with_context(|| format!("reading control file {}", p.display()))?;
+                }
+                for p in &c.input.observations {
+                    let p = self.cfg.resolve(p);
+                    let files = if p.is_dir() { vec![p.join("images.txt"), p.join("points3D.txt")] } else { vec![p] };
+                    for f in files {
+                        d.input_file(&f).with_context(|| format!("reading observation file {}", f.display()))?;
                     }
                 }
-                "features" => {
-                    d.config_value("features", &c.features);
-                    d.config_value("frames.on_unreadable", &c.frames.on_unreadable);
-                    up(&mut d, &["ingest"]);
-                }
-                "pairs" => {
-                    d.config_value("pairs", &c.pairs);
-                    d.config_value("mounting.lever_arm_m", &c.mounting.lever_arm_m);
-                    d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
-                    d.config_value("mounting.detect_turn", &c.mounting.detect_turn);
-                    // The probe's unguided matching (mount turn, terrain height).
-                    d.config_value("matching", &c.matching);
-                    up(&mut d, &["ingest", "features"]);
-                }
-                "matches" => {
-                    d.config_value("matching", &c.matching);
-                    // The POS accuracy sizes the coarse search.
-                    d.config_value("sigma.pos_position_m", &c.sigma.pos_position_m);
-                    d.config_value("sigma.pos_attitude_arcsec", &c.sigma.pos_attitude_arcsec);
-                    d.config_value("mounting.boresight_sigma_arcsec", &c.mounting.boresight_sigma_arcsec);
-                    up(&mut d, &["features", "pairs"]);
-                }
-                "tracks" => {
-                    d.config_value("tracks", &c.tracks);
-                    up(&mut d, &["features", "matches"]);
-                }
-                "dg" => {
-                    d.config_value("camera", &c.camera);
-                    d.config_value("sigma", &c.sigma);
-                    d.config_value("mounting.lever_arm_m", &c.mounting.lever_arm_m);
-                    d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
-                    d.config_value("dg", &c.dg);
-                    d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
-                    // With frames, the nominal mounting comes from the pairs stage's priors
-                    // (upstream of tracks).
-                    up(&mut d, &["ingest", "tracks"]);
-                }
-                "iso" => {
-                    d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
-                    // The terrain range screens the start points of frame tie points.
-                    d.config_value("frames.terrain_height_m", &c.frames.terrain_height_m);
-                    d.config_value("frames.height_range_m", &c.frames.height_range_m);
-                    d.config_value("camera", &c.camera);
-                    d.config_value("sigma", &c.sigma);
-                    d.config_value("mounting", &c.mounting);
-                    d.config_value("iso", &c.iso);
-                    d.config_value("dg", &c.dg);
-                    up(&mut d, &["ingest", "tracks"]);
-                }
-                "report" => up(&mut d, &["ingest", "dg", "iso"]),
-                _ => unreachable!("stage list"),
             }
-            fp.insert(stage, d.fingerprint(stage));
-            all.insert(stage, d);
+            StageId::Features => {
+                d.config_value("features", &c.features);
+                d.config_value("frames.on_unreadable", &c.frames.on_unreadable);
+                // It decodes the frames itself.
+                if let Some(dir) = &c.input.images {
+                    d.frame_files(&self.cfg.resolve(dir))?;
+                }
+            }
+            StageId::Pairs => {
+                d.config_value("pairs", &c.pairs);
+                d.config_value("mounting.lever_arm_m", &c.mounting.lever_arm_m);
+                d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
+                d.config_value("mounting.detect_turn", &c.mounting.detect_turn);
+                d.config_value("frames.terrain_height_m", &c.frames.terrain_height_m);
+                // The probe's unguided matching (mount turn, terrain height).
+                let m = &c.matching;
+                d.config_value("matching.ratio", &m.ratio);
+                d.config_value("matching.mutual", &m.mutual);
+                d.config_value("matching.verify", &m.verify);
+                d.config_value("matching.ransac_threshold_px", &m.ransac_threshold_px);
+                d.config_value("matching.ransac_confidence", &m.ransac_confidence);
+                d.config_value("matching.ransac_max_iters", &m.ransac_max_iters);
+                d.config_value("matching.min_inliers", &m.min_inliers);
+            }
+            StageId::Matches => {
+                d.config_value("matching", &c.matching);
+                d.config_value("frames.height_range_m", &c.frames.height_range_m);
+                // The POS accuracy sizes the coarse search.
+                d.config_value("sigma.pos_position_m", &c.sigma.pos_position_m);
+                d.config_value("sigma.pos_attitude_arcsec", &c.sigma.pos_attitude_arcsec);
+                d.config_value("mounting.boresight_sigma_arcsec", &c.mounting.boresight_sigma_arcsec);
+            }
+            StageId::Tracks => {
+                d.config_value("tracks", &c.tracks);
+            }
+            StageId::Dg => {
+                d.config_value("camera", &c.camera);
+                d.config_value("sigma", &c.sigma);
+                d.config_value("mounting.lever_arm_m", &c.mounting.lever_arm_m);
+                d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
+                d.config_value("dg", &c.dg);
+                d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
+            }
+            StageId::Iso => {
+                d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
+                // The terrain range screens the start points of frame tie points.
+                d.config_value("frames.height_range_m", &c.frames.height_range_m);
+                d.config_value("camera", &c.camera);
+                d.config_value("sigma", &c.sigma);
+                d.config_value("mounting", &c.mounting);
+                d.config_value("iso", &c.iso);
+                d.config_value("dg", &c.dg);
+            }
+            StageId::Report => {
+                // The block (layout plot) and which runs to tabulate.
+                d.config_value("camera", &c.camera);
+                d.config_value("sigma", &c.sigma);
+                d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
+                d.config_value("iso.methods", &c.iso.methods);
+            }
         }
-        Ok(all)
+        for up in stage.upstream() {
+            d.upstream.insert(up.name().to_string(), self.ws.output_digest(up.name()));
+        }
+        Ok(d)
+    }
+
+    /// A stage's state given its upstream stages' (`known`): its own fingerprint against its
+    /// manifest; a fresh stage whose upstream is not fresh is `Waiting` (that one reruns first).
+    fn state_given(&self, stage: StageId, known: &BTreeMap<StageId, StageState>) -> Result<StageState> {
+        let own = self.ws.state(stage.name(), &self.dependencies(stage)?);
+        if own != StageState::Fresh {
+            return Ok(own);
+        }
+        let pending: Vec<String> = stage
+            .upstream()
+            .iter()
+            .filter(|up| known.get(up).is_some_and(|s| *s != StageState::Fresh))
+            .map(|up| format!("upstream `{up}` runs first; this stage reruns if its output changes"))
+            .collect();
+        Ok(if pending.is_empty() { StageState::Fresh } else { StageState::Waiting(pending) })
+    }
+
+    /// Every stage's state, in run order (each manifest verified once).
+    pub fn states(&self) -> Result<BTreeMap<StageId, StageState>> {
+        let mut known = BTreeMap::new();
+        for s in StageId::ALL {
+            let st = self.state_given(s, &known)?;
+            known.insert(s, st);
+        }
+        Ok(known)
     }
 }
 
@@ -159,75 +184,77 @@ pub struct StageRun {
     pub seconds: f64,
 }
 
-/// Runs the pipeline: stale stages in the selection, in order.
+/// Runs the pipeline: stale stages in the selection, in order. Each stage's dependencies are
+/// taken when its turn comes, after its upstream stages ran.
 pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
     guard_inputs(ctx)?;
-    let (lo, hi) = match (&sel.only, &sel.from, &sel.until) {
+    let (lo, hi) = match (sel.only, sel.from, sel.until) {
         (Some(_), Some(_), _) | (Some(_), _, Some(_)) => {
             bail!("--only cannot be combined with --from or --until")
         }
-        (Some(o), _, _) => {
-            let i = stage_index(o)?;
-            (i, i)
-        }
-        (None, f, u) => (
-            f.as_deref().map(stage_index).transpose()?.unwrap_or(0),
-            u.as_deref().map(stage_index).transpose()?.unwrap_or(STAGES.len() - 1),
-        ),
+        (Some(o), _, _) => (o, o),
+        (None, f, u) => (f.unwrap_or(StageId::Ingest), u.unwrap_or(StageId::Report)),
     };
     if lo > hi {
-        bail!("--from {} comes after --until {}", STAGES[lo], STAGES[hi]);
+        bail!("--from {lo} comes after --until {hi}");
     }
-    let deps = ctx.dependencies()?;
-    let bar = crate::progress::stage_bar(ctx.quiet, (hi - lo + 1) as u64);
+    let selected: Vec<StageId> = StageId::ALL.iter().copied().filter(|s| (lo..=hi).contains(s)).collect();
+    let bar = crate::progress::stage_bar(ctx.quiet, selected.len() as u64);
     let mut runs = Vec::new();
-    for (i, &stage) in STAGES.iter().enumerate() {
-        if i < lo || i > hi {
-            continue;
-        }
-        bar.set_message(stage);
-        let d = deps[stage].clone();
-        let state = ctx.ws.state(stage, &d);
+    // States of the stages before the selection; the selected ones become fresh as they run.
+    let mut known: BTreeMap<StageId, StageState> = BTreeMap::new();
+    for s in StageId::ALL.into_iter().filter(|s| *s < lo) {
+        let st = ctx.state_given(s, &known)?;
+        known.insert(s, st);
+    }
+    for stage in selected {
+        let name = stage.name();
+        bar.set_message(name);
+        let d = ctx.dependencies(stage)?;
+        let state = ctx.ws.state(name, &d);
         let forced = sel.force || sel.only.is_some();
         if state == StageState::Fresh && !forced {
-            runs.push(StageRun { stage: stage.into(), action: "fresh".into(), seconds: 0.0 });
+            runs.push(StageRun { stage: name.into(), action: "fresh".into(), seconds: 0.0 });
+            known.insert(stage, StageState::Fresh);
             bar.inc(1);
             continue;
         }
         // Upstream stages must be complete and fresh.
-        for up in d.upstream.keys() {
-            let ud = &deps[up.as_str()];
-            if ctx.ws.state(up, ud) != StageState::Fresh {
+        for &up in stage.upstream() {
+            if known.get(&up) != Some(&StageState::Fresh) {
                 bail!("stage `{stage}` needs stage `{up}`, which is not complete and fresh: run `isopipe run --from {up}` first (or without --only)");
             }
         }
         let t0 = Instant::now();
-        ctx.ws.begin_stage(stage).with_context(|| format!("preparing {}", ctx.ws.stage_dir(stage).display()))?;
-        let out = match stage {
-            "ingest" => ingest::run(ctx),
-            s if IMAGE_STAGES.contains(&s) && !ctx.has_images() => Ok(skipped_image_stage()),
-            "features" => frontend::features(ctx),
-            "pairs" => frontend::pairs(ctx),
-            "matches" => frontend::matches(ctx),
-            "tracks" => frontend::tracks(ctx),
-            "dg" => dg::run(ctx),
-            "iso" => iso::run(ctx),
-            "report" => report::run(ctx),
-            _ => unreachable!("stage list"),
+        ctx.ws.begin_stage(name).with_context(|| format!("preparing {}", ctx.ws.stage_dir(name).display()))?;
+        let out = if stage.needs_frames() && !ctx.has_images() {
+            Ok(skipped_image_stage())
+        } else {
+            match stage {
+                StageId::Ingest => ingest::run(ctx),
+                StageId::Features => frontend::features(ctx),
+                StageId::Pairs => frontend::pairs(ctx),
+                StageId::Matches => frontend::matches(ctx),
+                StageId::Tracks => frontend::tracks(ctx),
+                StageId::Dg => dg::run(ctx),
+                StageId::Iso => iso::run(ctx),
+                StageId::Report => report::run(ctx),
+            }
         }
         .with_context(|| format!("stage `{stage}` failed"))?;
         let seconds = t0.elapsed().as_secs_f64();
         let mut report = out.report;
         if let serde_json::Value::Object(m) = &mut report {
-            m.insert("stage".into(), stage.into());
+            m.insert("stage".into(), name.into());
             m.insert("wall_seconds".into(), seconds.into());
             m.insert("skipped".into(), out.skipped.into());
         }
         let mut artifacts = out.artifacts;
-        ctx.ws.write_json_artifact(stage, "report.json", &report, true, &mut artifacts)?;
-        ctx.ws.finish_stage(stage, d, artifacts, out.skipped)?;
+        ctx.ws.write_json_artifact(name, "report.json", &report, true, &mut artifacts)?;
+        ctx.ws.finish_stage(name, d, artifacts, out.skipped)?;
+        known.insert(stage, StageState::Fresh);
         runs.push(StageRun {
-            stage: stage.into(),
+            stage: name.into(),
             action: if out.skipped { "skipped".into() } else { "ran".into() },
             seconds,
         });
@@ -251,7 +278,7 @@ fn skipped_image_stage() -> StageOutput {
 fn guard_inputs(ctx: &Ctx) -> Result<()> {
     let c = &ctx.cfg.config;
     let ws = ctx.ws.root.canonicalize().unwrap_or_else(|_| ctx.ws.root.clone());
-    let stage_dirs: Vec<std::path::PathBuf> = STAGES.iter().map(|s| ws.join(s)).collect();
+    let stage_dirs: Vec<std::path::PathBuf> = StageId::ALL.iter().map(|s| ws.join(s.name())).collect();
     let mut inputs: Vec<std::path::PathBuf> = Vec::new();
     if c.input.pos != ingest::POS_FROM_EXIF {
         inputs.push(ctx.cfg.resolve(&c.input.pos));
@@ -275,7 +302,6 @@ fn guard_inputs(ctx: &Ctx) -> Result<()> {
 }
 
 /// Per-stage state for `isopipe status`.
-pub fn status(ctx: &Ctx) -> Result<Vec<(String, StageState)>> {
-    let deps = ctx.dependencies()?;
-    Ok(STAGES.iter().map(|s| (s.to_string(), ctx.ws.state(s, &deps[s]))).collect())
+pub fn status(ctx: &Ctx) -> Result<Vec<(StageId, StageState)>> {
+    Ok(ctx.states()?.into_iter().collect())
 }

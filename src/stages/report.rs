@@ -222,14 +222,16 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     runs.insert("dg_nominal".to_string(), dg_summary(&dgn, &surveyed));
     order.push("dg_nominal".to_string());
     dg_runs.push(("dg_nominal".into(), dgn));
-    if ctx.ws.dg_calibrated_json().exists() {
+    if ctx.ws.lists("iso", "dg_calibrated.json") {
         let dgc: DgRun = serde_json::from_slice(&read(ctx.ws.dg_calibrated_json())?)?;
         runs.insert("dg_calibrated".to_string(), dg_summary(&dgc, &surveyed));
         order.push("dg_calibrated".to_string());
         dg_runs.push(("dg_calibrated".into(), dgc));
     }
     let dgt_path = ctx.ws.stage_dir("iso").join("dg_two_step.json");
-    if ctx.cfg.config.iso.methods.contains(&crate::config::IsoMethod::TwoStep) && dgt_path.exists() {
+    if ctx.cfg.config.iso.methods.contains(&crate::config::IsoMethod::TwoStep)
+        && ctx.ws.lists("iso", "dg_two_step.json")
+    {
         let dgt: DgRun = serde_json::from_slice(&read(dgt_path)?)?;
         runs.insert("dg_two_step".to_string(), dg_summary(&dgt, &surveyed));
         order.push("dg_two_step".to_string());
