@@ -15,9 +15,11 @@ build: deps
 demo: deps
 	$(CARGO) run --release --quiet -- run -c fixtures/habib2010/pipeline.toml --workspace $(DEMO_WS)
 
-# The whole test suite.
+# The whole test suite, then the adjustment, simulator and CLI tests built without OpenCV (the
+# image stages behind the default `opencv` feature must stay optional).
 test: deps
 	$(CARGO) test --all-targets
+	$(CARGO) test --no-default-features --lib --test cli --test iso_simulated --test two_step --test parsers_fuzz
 
 # Benchmarks (not tests): BAL side by side with Ceres and the scaling of the ISO solver.
 bench: deps

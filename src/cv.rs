@@ -1,5 +1,7 @@
 //! Image decoding and the OpenCV calls of the front end. This is the only module that uses
-//! the `opencv` crate (its API changes between releases; keep that churn here).
+//! the `opencv` crate (its API changes between releases; keep that churn here). The crate is
+//! behind the default-on cargo feature `opencv`; without it the OpenCV calls return an error
+//! and everything else builds and runs.
 //!
 //! Coordinates returned by this module are in **OpenCV's** pixel convention: pixel centres
 //! at integer coordinates, `x` = column, `y` = row, in the pixel grid of the image that was
@@ -8,7 +10,9 @@
 
 use std::path::Path;
 
+#[cfg(feature = "opencv")]
 use opencv::core::{self as cvcore, KeyPoint, KeyPointTraitConst, Mat, MatTraitConst, Point2f, Vector};
+#[cfg(feature = "opencv")]
 use opencv::prelude::*;
 
 /// An OpenCV or decoding failure, as text (the caller adds the file name).
@@ -16,6 +20,7 @@ use opencv::prelude::*;
 #[error("{0}")]
 pub struct CvError(pub String);
 
+#[cfg(feature = "opencv")]
 impl From<opencv::Error> for CvError {
     fn from(e: opencv::Error) -> Self {
         CvError(format!("OpenCV: {}", e.message))
@@ -83,6 +88,7 @@ pub fn decode_image(path: &Path) -> Result<DecodedImage, CvError> {
     Ok(DecodedImage { grey: GreyImage { width_px: w, height_px: h, pixels: grey }, rgb })
 }
 
+#[cfg(feature = "opencv")]
 fn mat_of(img: &GreyImage) -> Result<opencv::boxed_ref::BoxedRef<'_, Mat>, CvError> {
     if img.pixels.len() != img.width_px as usize * img.height_px as usize {
         return Err(CvError(format!(
@@ -95,6 +101,7 @@ fn mat_of(img: &GreyImage) -> Result<opencv::boxed_ref::BoxedRef<'_, Mat>, CvErr
     Ok(Mat::new_rows_cols_with_data(img.height_px as i32, img.width_px as i32, &img.pixels)?)
 }
 
+#[cfg(feature = "opencv")]
 /// Area-averaging downscale (OpenCV `INTER_AREA`) to exactly `width_px × height_px`.
 /// OpenCV's resize maps pixel corners to pixel corners, so a point at project coordinate `u`
 /// in the source is at `u · width_px / src_width` in the result.
@@ -232,6 +239,7 @@ pub struct CvKeypoint {
     pub class_id: i32,
 }
 
+#[cfg(feature = "opencv")]
 fn to_cv_keypoints(kps: &[CvKeypoint]) -> Result<Vector<KeyPoint>, CvError> {
     let mut v = Vector::<KeyPoint>::with_capacity(kps.len());
     for k in kps {
@@ -240,6 +248,7 @@ fn to_cv_keypoints(kps: &[CvKeypoint]) -> Result<Vector<KeyPoint>, CvError> {
     Ok(v)
 }
 
+#[cfg(feature = "opencv")]
 fn from_cv_keypoints(v: &Vector<KeyPoint>) -> Vec<CvKeypoint> {
     v.iter()
         .map(|k| {
@@ -257,12 +266,14 @@ fn from_cv_keypoints(v: &Vector<KeyPoint>) -> Vec<CvKeypoint> {
         .collect()
 }
 
+#[cfg(feature = "opencv")]
 enum Engine {
     Sift(cvcore::Ptr<opencv::features2d::SIFT>),
     Orb(cvcore::Ptr<opencv::features2d::ORB>),
     Akaze(cvcore::Ptr<opencv::features2d::AKAZE>),
 }
 
+#[cfg(feature = "opencv")]
 fn engine(p: &DetectorParams) -> Result<Engine, CvError> {
     Ok(match p.kind {
         DetectorKind::Sift => Engine::Sift(opencv::features2d::SIFT::create_with_descriptor_type(
@@ -292,6 +303,7 @@ fn engine(p: &DetectorParams) -> Result<Engine, CvError> {
     })
 }
 
+#[cfg(feature = "opencv")]
 /// Detects keypoints (no descriptors) in `img`.
 pub fn detect_keypoints(img: &GreyImage, params: &DetectorParams) -> Result<Vec<CvKeypoint>, CvError> {
     let m = mat_of(img)?;
@@ -305,6 +317,7 @@ pub fn detect_keypoints(img: &GreyImage, params: &DetectorParams) -> Result<Vec<
     Ok(from_cv_keypoints(&kps))
 }
 
+#[cfg(feature = "opencv")]
 /// Descriptors for given keypoints. OpenCV may drop keypoints it cannot describe (near the
 /// border); the keypoints returned are the ones the rows of the descriptor matrix belong to.
 /// Returns `(keypoints, descriptor bytes, bytes per descriptor)`.
@@ -364,6 +377,7 @@ pub struct Fundamental {
     pub inliers: Vec<bool>,
 }
 
+#[cfg(feature = "opencv")]
 /// Robust fundamental matrix from correspondences `a[i] ↔ b[i]` (any consistent pixel frame).
 /// `None` when fewer than 8 correspondences are given or OpenCV finds no model.
 pub fn find_fundamental(
@@ -413,6 +427,7 @@ pub fn find_fundamental(
     Ok(Some(Fundamental { f: fm, inliers: flags.iter().map(|&m| m != 0).collect() }))
 }
 
+#[cfg(feature = "opencv")]
 /// A robust 2-D affine map `b ≈ M·[a; 1]` (`M` 2×3, row-major) from correspondences, with
 /// RANSAC inlier flags. `None` when fewer than 3 correspondences or no model is found.
 pub fn estimate_affine(
@@ -455,12 +470,60 @@ pub fn estimate_affine(
     Ok(Some((out, flags.iter().map(|&f| f != 0).collect())))
 }
 
+#[cfg(feature = "opencv")]
 /// Limits OpenCV's own thread pool (call with 1 when the caller parallelises over images).
 pub fn set_opencv_threads(n: usize) {
     let _ = cvcore::set_num_threads(n.min(i32::MAX as usize) as i32);
 }
 
-#[cfg(test)]
+
+/// Without the `opencv` cargo feature: the image stages' OpenCV calls fail with a clear error
+/// (the adjustment, the simulator and the CLI on given observations need none of them).
+#[cfg(not(feature = "opencv"))]
+mod without_opencv {
+    use super::*;
+
+    fn unavailable() -> CvError {
+        CvError("isopipe was built without OpenCV (cargo feature `opencv`): the image stages need it".into())
+    }
+    pub fn resize_grey(_: &GreyImage, _: u32, _: u32) -> Result<GreyImage, CvError> {
+        Err(unavailable())
+    }
+    pub fn detect_keypoints(_: &GreyImage, _: &DetectorParams) -> Result<Vec<CvKeypoint>, CvError> {
+        Err(unavailable())
+    }
+    pub fn describe(
+        _: &GreyImage,
+        _: &[CvKeypoint],
+        _: &DetectorParams,
+    ) -> Result<(Vec<CvKeypoint>, Vec<u8>, usize), CvError> {
+        Err(unavailable())
+    }
+    pub fn find_fundamental(
+        _: &[[f64; 2]],
+        _: &[[f64; 2]],
+        _: FundamentalMethod,
+        _: f64,
+        _: f64,
+        _: u32,
+    ) -> Result<Option<Fundamental>, CvError> {
+        Err(unavailable())
+    }
+    pub fn estimate_affine(
+        _: &[[f64; 2]],
+        _: &[[f64; 2]],
+        _: f64,
+        _: f64,
+        _: u32,
+    ) -> Result<Option<([f64; 6], Vec<bool>)>, CvError> {
+        Err(unavailable())
+    }
+    pub fn set_opencv_threads(_: usize) {}
+}
+#[cfg(not(feature = "opencv"))]
+pub use without_opencv::*;
+
+#[cfg(all(test, feature = "opencv"))]
 mod tests {
     use super::*;
 

@@ -466,6 +466,7 @@ fn no_artifact_of_an_earlier_configuration_reaches_the_report_or_stays_on_disk()
 }
 
 #[test]
+#[cfg_attr(not(feature = "opencv"), ignore = "the image stages need OpenCV")]
 fn the_terrain_height_leaves_features_fresh_and_switching_to_external_tracks_drops_the_frame_ties() {
     let d = tempfile::tempdir().unwrap();
     let b = d.path().join("blk");

@@ -1,5 +1,6 @@
 //! Front end on real data: `../shared/data/brighton_beach` (18 DJI FC300S frames). Skips with
 //! a note when the data is not there.
+#![cfg(feature = "opencv")] // the image stages need OpenCV
 
 use std::path::PathBuf;
 

@@ -272,6 +272,7 @@ fn a_folder_with_two_cameras_keeps_the_majority_and_lists_the_others() {
 }
 
 #[test]
+#[cfg_attr(not(feature = "opencv"), ignore = "the image stages need OpenCV")]
 fn init_then_run_on_rendered_blocks_with_metadata() {
     let d = tempfile::tempdir().unwrap();
     // DJI: the whole pipeline from the frames alone.

@@ -1,6 +1,7 @@
 //! The whole pipeline on real frames: 8 DJI frames of shared/data/brighton_beach (strip 1 and
 //! the first two frames of strip 2, whose recorded gimbal heading is 180° off), POS and camera
 //! from EXIF/XMP, downscaled detection to keep the test fast.
+#![cfg(feature = "opencv")] // the image stages need OpenCV
 
 use std::path::Path;
 use std::process::Command;

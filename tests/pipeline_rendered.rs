@@ -1,6 +1,7 @@
 //! The whole pipeline on the rendered fixture block (frames with truth): image stages, ISO
 //! recovering the mounting parameters, and a re-run after one key changes that redoes only the
 //! stages downstream of it (asserted through the run summary and the manifests).
+#![cfg(feature = "opencv")] // the image stages need OpenCV
 
 use std::path::Path;
 use std::process::Command;

@@ -264,6 +264,7 @@ fn front_end_accuracy(dir: &Path, sim: &isopipe::simulate::Simulated, opts: &Ren
 }
 
 #[test]
+#[cfg_attr(not(feature = "opencv"), ignore = "the image stages need OpenCV")]
 fn front_end_ties_the_fixture_within_a_pixel() {
     let opts = fixture_options();
     let sim = simulate(&rendered_spec(&BlockSpec::preset("rendered_small").unwrap(), &opts).unwrap());
