@@ -506,6 +506,7 @@ mod tests {
     }
 
     #[test]
+    #[cfg_attr(not(feature = "opencv"), ignore = "needs OpenCV")]
     fn detect_on_a_synthetic_png_rescales_to_full_frame() {
         // Blobs at known full-frame positions in a 16-bit grey PNG; detect at half size.
         // (AKAZE misses blobs within ~60 px of the top edge at this scale: keep them inside.)
