@@ -476,7 +476,6 @@ pub fn set_opencv_threads(n: usize) {
     let _ = cvcore::set_num_threads(n.min(i32::MAX as usize) as i32);
 }
 
-
 /// Without the `opencv` cargo feature: the image stages' OpenCV calls fail with a clear error
 /// (the adjustment, the simulator and the CLI on given observations need none of them).
 #[cfg(not(feature = "opencv"))]

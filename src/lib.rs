@@ -2,6 +2,7 @@
 //! blocks flown with a GNSS/INS (POS). See README.md for the architecture.
 
 pub mod adjust;
+pub mod artifacts;
 pub mod block;
 pub mod config;
 pub mod cv;

@@ -387,8 +387,7 @@ fn artifacts_of_a_run_with_degenerate_points_all_read_back() {
                     serde_json::from_slice(&bytes).unwrap_or_else(|e| panic!("{rel}: not JSON: {e}"));
                 assert!(v.is_object() || v.is_array(), "{rel}");
                 if rel.starts_with("dg/dg_nominal.json") || rel == "iso/dg_calibrated.json" {
-                    serde_json::from_slice::<isopipe::stages::dg::DgRun>(&bytes)
-                        .unwrap_or_else(|e| panic!("{rel}: {e}"));
+                    serde_json::from_slice::<isopipe::dg::DgRun>(&bytes).unwrap_or_else(|e| panic!("{rel}: {e}"));
                     typed += 1;
                 } else if rel.ends_with("/result.json") {
                     serde_json::from_slice::<isopipe::adjust::iso::IsoResult>(&bytes)

@@ -1248,3 +1248,14 @@ fn finish(
         ms_per_iteration: if iter_ms.is_empty() { 0.0 } else { iter_ms.iter().sum::<f64>() / iter_ms.len() as f64 },
     }
 }
+
+/// The camera with the IOP an ISO run estimated.
+pub fn calibrated_camera(base: &crate::geometry::Camera, r: &IsoResult) -> crate::geometry::Camera {
+    let mut cam = base.clone();
+    let mut v = cam.iop_vector();
+    for (i, (_, value, _)) in r.iop.iter().enumerate().take(8) {
+        v[i] = *value;
+    }
+    cam.set_iop_vector(&v);
+    cam
+}

@@ -7,6 +7,7 @@
 
 pub mod exif;
 pub mod features;
+pub mod headings;
 pub mod ingest;
 pub mod matching;
 pub mod pairs;

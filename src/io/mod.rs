@@ -6,6 +6,7 @@ pub mod control;
 pub mod json;
 pub mod observations;
 pub mod pos;
+pub mod results;
 
 use std::path::{Path, PathBuf};
 

@@ -10,13 +10,13 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{Ctx, StageOutput};
+use crate::artifacts::{BlockPriors, Inputs};
 use crate::config::{DetectTurn, OnUnreadable};
 use crate::frontend::features::{decode_features, detect_adaptive, encode_features, Features};
-use crate::frontend::matching::{
-    decisive_inliers, match_pairs_with_prior, MatchConfig, MatchStats, PairMatches, PosPrior, TerrainRange,
-};
+use crate::frontend::headings::{heading_flips, pair_agrees_with_headings};
+use crate::frontend::matching::{match_pairs_with_prior, MatchStats, PairMatches, PosPrior, TerrainRange};
 use crate::frontend::pairs::{select_pairs, FrameGeometry, ImagePair};
-use crate::frontend::probe::{probe_block, probe_pairs, turn_mounting, Probe, ProbeConfig, MOUNT_TURNS_DEG};
+use crate::frontend::probe::{probe_block, probe_pairs, turn_mounting, ProbeConfig, MOUNT_TURNS_DEG};
 use crate::frontend::tracks::{build_tracks, to_observations};
 use crate::frontend::FrontendError;
 use crate::geometry::{rotation_opk, CameraPose, Vec3};
@@ -68,7 +68,7 @@ fn load_features(ctx: &Ctx, index: &FeatureIndex) -> Result<Vec<Features>> {
 /// the indexed frames.
 fn frame_geometry(
     index: &FeatureIndex,
-    inputs: &super::ingest::Inputs,
+    inputs: &Inputs,
     (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3]),
 ) -> Result<Vec<FrameGeometry>> {
     let camera = inputs.camera.clone().context("no camera: add [camera] to the configuration")?;
@@ -88,53 +88,10 @@ fn frame_geometry(
         .collect()
 }
 
-/// `pairs/priors.json`: what the pairs stage settles before the POS predicts anything — the
-/// nominal mounting (with the camera's turn in its mount, `frontend::probe`) and the terrain
-/// height — with the probe that found them. The later image stages, DG and ISO take the
-/// nominal mounting and the terrain height from here when the block has frames.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct BlockPriors {
-    pub lever_arm_m: [f64; 3],
-    pub boresight_deg: [f64; 3],
-    /// Turn applied to the configured mounting (deg about the optical axis).
-    pub mount_turn_deg: f64,
-    pub mount_turn_from: String,
-    pub terrain_height_m: f64,
-    pub terrain_height_from: String,
-    /// False when nothing gave a terrain height (then 0).
-    pub terrain_known: bool,
-    pub probe: Option<Probe>,
-    pub warnings: Vec<String>,
-}
-
-/// The priors of the pairs stage (`pairs/priors.json`).
-pub fn load_priors(ws: &crate::workspace::Workspace) -> Result<BlockPriors> {
-    let p = ws.stage_dir("pairs").join("priors.json");
-    let bytes =
-        std::fs::read(&p).with_context(|| format!("reading {}; rerun `isopipe run --from pairs`", p.display()))?;
-    serde_json::from_slice(&bytes)
-        .with_context(|| format!("{}: damaged; rerun `isopipe run --from pairs`", p.display()))
-}
-
-/// The nominal mounting `(lever_arm_m, boresight_deg)`: the configured one, turned as the pairs
-/// stage found when the block has frames.
-pub fn nominal_mounting(ctx: &Ctx) -> Result<([f64; 3], [f64; 3])> {
-    let m = &ctx.cfg.config.mounting;
-    if ctx.has_images() {
-        let p = load_priors(&ctx.ws)?;
-        return Ok((p.lever_arm_m, p.boresight_deg));
-    }
-    Ok((m.lever_arm_m, m.boresight_deg))
-}
-
 /// Mean terrain height and where it came from: configured, from metadata (heights above
 /// take-off), from the images (`from_images`: the probe's intersections), from the control
 /// points; else 0 (the `bool` is false then).
-pub fn terrain_height(
-    ctx: &Ctx,
-    inputs: &super::ingest::Inputs,
-    from_images: Option<(f64, String)>,
-) -> (f64, String, bool) {
+pub fn terrain_height(ctx: &Ctx, inputs: &Inputs, from_images: Option<(f64, String)>) -> (f64, String, bool) {
     if let Some(h) = ctx.cfg.config.frames.terrain_height_m {
         return (h, "frames.terrain_height_m".into(), true);
     }
@@ -154,7 +111,7 @@ pub fn terrain_height(
 /// Settles the block priors: probes a few unguided pairs, then decides the mount turn
 /// (`[mounting] detect_turn`) and the terrain height, warning where the images disagree with
 /// what is configured.
-fn settle_priors(ctx: &Ctx, index: &FeatureIndex, inputs: &super::ingest::Inputs) -> Result<BlockPriors> {
+fn settle_priors(ctx: &Ctx, index: &FeatureIndex, inputs: &Inputs) -> Result<BlockPriors> {
     let m = &ctx.cfg.config.mounting;
     let given = (m.lever_arm_m, m.boresight_deg);
     let frames = frame_geometry(index, inputs, given)?;
@@ -257,7 +214,7 @@ fn settle_priors(ctx: &Ctx, index: &FeatureIndex, inputs: &super::ingest::Inputs
 }
 
 pub fn features(ctx: &Ctx) -> Result<StageOutput> {
-    let inputs = super::ingest::load_inputs(&ctx.ws)?;
+    let inputs = ctx.ws.load_inputs()?;
     let cfg = &ctx.cfg.config.features;
     crate::cv::set_opencv_threads(1);
     let t0 = std::time::Instant::now();
@@ -326,7 +283,7 @@ pub fn features(ctx: &Ctx) -> Result<StageOutput> {
 
 pub fn pairs(ctx: &Ctx) -> Result<StageOutput> {
     let index = load_index(ctx)?;
-    let inputs = super::ingest::load_inputs(&ctx.ws)?;
+    let inputs = ctx.ws.load_inputs()?;
     let priors = settle_priors(ctx, &index, &inputs)?;
     for w in &priors.warnings {
         crate::progress::warn(ctx.quiet, w);
@@ -340,7 +297,7 @@ pub fn pairs(ctx: &Ctx) -> Result<StageOutput> {
     };
     let mut artifacts = BTreeMap::new();
     ctx.ws.write_json_artifact("pairs", "pairs.json", &stored, false, &mut artifacts)?;
-    ctx.ws.write_json_artifact("pairs", "priors.json", &priors, true, &mut artifacts)?;
+    ctx.ws.save_priors(&priors, &mut artifacts)?;
     let no_fp: Vec<&str> = sel.frames_without_footprint.iter().map(|&i| frames[i].name.as_str()).collect();
     let report = serde_json::json!({
         "pairs": sel.pairs.len(),
@@ -379,8 +336,8 @@ fn stats_json(s: &MatchStats) -> serde_json::Value {
 pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
     let index = load_index(ctx)?;
     let feats = load_features(ctx, &index)?;
-    let inputs = super::ingest::load_inputs(&ctx.ws)?;
-    let priors = load_priors(&ctx.ws)?;
+    let inputs = ctx.ws.load_inputs()?;
+    let priors = ctx.ws.load_priors()?;
     let frames = frame_geometry(&index, &inputs, (priors.lever_arm_m, priors.boresight_deg))?;
     let z = priors.terrain_height_m;
     let [below, above] = ctx.cfg.config.frames.height_range_m;
@@ -625,145 +582,9 @@ pub fn few_ties(
         .collect()
 }
 
-/// Frames whose POS heading is off by about 180° (`matches/heading_flips.json`).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct HeadingFlips {
-    /// Frames turned: the image content says so by a clear margin, consistently.
-    pub flipped: Vec<String>,
-    /// Decisive pairs (see `MatchStats::heading_decisive`) that agree / disagree with the
-    /// frames' final states.
-    pub consistent_pairs: usize,
-    pub conflicting_pairs: usize,
-    /// Frames whose pairs disagree about their heading: left as given, named here.
-    #[serde(default)]
-    pub undecided: Vec<String>,
-    /// Verified pairs whose heading evidence was too weak to count (matches kept only when
-    /// they agree with the final states).
-    #[serde(default)]
-    pub weak_pairs: usize,
-}
-
-/// Decides which frames' POS headings are 180° off from the relative heading state of each
-/// verified pair (`MatchStats::relative_heading_flip`), using only pairs that decide it by a
-/// clear margin. Per connected component of those pairs, a two-colouring gives each frame a
-/// state; a component whose decisive pairs contradict each other is left as given (its frames
-/// listed as undecided). Otherwise the strictly smaller class is taken as turned (the POS is
-/// mostly right) — and only when at least two decisive pairs link it to the rest, so that one
-/// chance alignment on repetitive ground never turns a correct frame.
-pub fn heading_flips(frames: &[FrameGeometry], res: &[PairMatches], cfg: &MatchConfig) -> HeadingFlips {
-    let n = frames.len();
-    let decisive = decisive_inliers(cfg);
-    let mut adj: Vec<Vec<(usize, bool)>> = vec![Vec::new(); n];
-    let mut out = HeadingFlips::default();
-    for m in res.iter().filter(|m| m.stats.verified) {
-        match m.stats.relative_heading_flip() {
-            Some(flip) if m.stats.heading_decisive(decisive) => {
-                adj[m.a].push((m.b, flip));
-                adj[m.b].push((m.a, flip));
-            }
-            _ => out.weak_pairs += 1,
-        }
-    }
-    let mut state: Vec<Option<bool>> = vec![None; n];
-    let mut turned = vec![false; n];
-    for start in 0..n {
-        if state[start].is_some() || adj[start].is_empty() {
-            continue;
-        }
-        // Breadth-first two-colouring of one connected component.
-        let mut comp = vec![start];
-        state[start] = Some(false);
-        let mut k = 0;
-        let mut contradicted = false;
-        while k < comp.len() {
-            let u = comp[k];
-            k += 1;
-            for &(v, flip) in &adj[u] {
-                let want = state[u].unwrap_or(false) ^ flip;
-                match state[v] {
-                    None => {
-                        state[v] = Some(want);
-                        comp.push(v);
-                    }
-                    Some(sv) => contradicted |= sv != want,
-                }
-            }
-        }
-        let minority_is_true = {
-            let t = comp.iter().filter(|&&u| state[u] == Some(true)).count();
-            match (2 * t).cmp(&comp.len()) {
-                std::cmp::Ordering::Less => Some(true),
-                std::cmp::Ordering::Greater => Some(false),
-                std::cmp::Ordering::Equal => None,
-            }
-        };
-        // Contradicting pairs, or an even split (no majority to trust): the component is left
-        // as given, every frame keeping its POS heading, and named.
-        let minority = match minority_is_true {
-            Some(m) if !contradicted => m,
-            _ => {
-                out.undecided.extend(comp.iter().map(|&u| frames[u].name.clone()));
-                continue;
-            }
-        };
-        let links = comp
-            .iter()
-            .filter(|&&u| state[u] == Some(minority))
-            .flat_map(|&u| adj[u].iter().filter(|(v, _)| state[*v] != Some(minority)))
-            .count();
-        for &u in &comp {
-            let t = state[u] == Some(minority);
-            turned[u] = t && links >= 2;
-            state[u] = Some(turned[u]);
-        }
-    }
-    for (u, edges) in adj.iter().enumerate() {
-        for &(v, flip) in edges {
-            if u < v {
-                if (turned[u] != turned[v]) == flip {
-                    out.consistent_pairs += 1;
-                } else {
-                    out.conflicting_pairs += 1;
-                }
-            }
-        }
-    }
-    out.flipped = (0..n).filter(|&u| turned[u]).map(|u| frames[u].name.clone()).collect();
-    out.flipped.sort();
-    out.undecided.sort();
-    out
-}
-
-/// Whether a verified pair's matches agree with the frames' final heading states: a pair
-/// matched under a relative heading the frames do not have found chance alignments.
-pub fn pair_agrees_with_headings(m: &PairMatches, frames: &[FrameGeometry], flips: &HeadingFlips) -> bool {
-    let is_turned = |i: usize| flips.flipped.binary_search(&frames[i].name).is_ok();
-    m.stats.relative_heading_flip().is_none_or(|f| f == (is_turned(m.a) ^ is_turned(m.b)))
-}
-
-/// The flips found by the matches stage, when there is one.
-pub fn load_heading_flips(ws: &crate::workspace::Workspace) -> Option<HeadingFlips> {
-    if !ws.lists("matches", "heading_flips.json") {
-        return None;
-    }
-    let p = ws.stage_dir("matches").join("heading_flips.json");
-    serde_json::from_slice(&std::fs::read(p).ok()?).ok()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::{Camera, Mat3};
-
-    fn frames(n: usize) -> Vec<FrameGeometry> {
-        (0..n)
-            .map(|i| FrameGeometry {
-                name: format!("f{i}"),
-                camera: Camera::pinhole(100, 100, 0.01, 10.0),
-                pose: CameraPose { center_m: Vec3::new(i as f64, 0.0, 100.0), cam_to_ground: Mat3::identity() },
-            })
-            .collect()
-    }
 
     /// A verified pair whose coarse pass found the relative heading `turned` with `inliers`
     /// (the other state with `other`).
@@ -777,42 +598,6 @@ mod tests {
             (stats.coarse_inliers_same, stats.coarse_inliers_turned) = (Some(inliers), other);
         }
         PairMatches { a, b, matches: vec![(0, 0); 20], stats }
-    }
-
-    #[test]
-    fn a_frame_is_turned_only_with_consistent_evidence_from_two_pairs() {
-        let cfg = MatchConfig::default(); // decisive from 30 coarse inliers, margin 2×
-        let f = frames(6);
-        let chain: Vec<PairMatches> = (0..4).map(|i| pair(i, i + 1, false, 100, None)).collect();
-        // One chance alignment on repetitive ground says f5 is turned: not enough.
-        let mut res = chain.clone();
-        res.push(pair(4, 5, true, 80, None));
-        let h = heading_flips(&f, &res, &cfg);
-        assert!(h.flipped.is_empty() && h.undecided.is_empty(), "{h:?}");
-        // A second independent pair agrees: f5 is turned, and both pairs are consistent.
-        res.push(pair(3, 5, true, 60, Some(10)));
-        let h = heading_flips(&f, &res, &cfg);
-        assert_eq!(h.flipped, ["f5"]);
-        assert_eq!((h.consistent_pairs, h.conflicting_pairs), (6, 0));
-        // Weak pairs (below 30 inliers, or without a 2× margin over the other state) do not vote.
-        let mut weak = chain.clone();
-        weak.push(pair(4, 5, true, 29, None));
-        weak.push(pair(3, 5, true, 60, Some(31)));
-        let h = heading_flips(&f, &weak, &cfg);
-        assert!(h.flipped.is_empty() && h.weak_pairs == 2, "{h:?}");
-        // Contradicting decisive pairs: the component is left as given and named.
-        let mut bad = res.clone();
-        bad.push(pair(0, 2, true, 90, None));
-        let h = heading_flips(&f, &bad, &cfg);
-        assert!(h.flipped.is_empty(), "{h:?}");
-        assert_eq!(h.undecided, ["f0", "f1", "f2", "f3", "f4", "f5"]);
-        // An even split has no majority to trust.
-        let h = heading_flips(&frames(2), &[pair(0, 1, true, 200, None)], &cfg);
-        assert!(h.flipped.is_empty() && h.undecided == ["f0", "f1"], "{h:?}");
-        // Matches of a pair matched under a relative heading the frames do not have are left out.
-        let flips = heading_flips(&f, &res, &cfg);
-        assert!(pair_agrees_with_headings(&res[5], &f, &flips));
-        assert!(!pair_agrees_with_headings(&pair(1, 2, true, 40, None), &f, &flips));
     }
 
     #[test]

@@ -3,65 +3,12 @@
 
 use anyhow::{bail, Context, Result};
 
-use crate::block::{AssemblyReport, Block, DefaultSigmas};
 use crate::config::LoadedConfig;
 use crate::io::control::{read_control, ControlPoint};
-use crate::io::observations::{read_observations, ImageObservation};
+use crate::io::observations::read_observations;
 use crate::io::pos::{read_pos, PosFile};
 
-/// A frame matched to its POS record.
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
-pub struct FrameRecord {
-    /// The POS `image` name.
-    pub name: String,
-    pub path: std::path::PathBuf,
-}
-
-/// A frame the block does not use, and why.
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct LeftOutFrame {
-    pub file: std::path::PathBuf,
-    pub reason: String,
-}
-
-/// What the frames' metadata gave (for the ingest report; not stored).
-#[derive(Clone, Debug, Default, serde::Serialize)]
-pub struct MetadataReport {
-    /// Per frame: the dialects of its position and attitude, its σ (`pos = "exif"` only).
-    pub frames_metadata: Vec<crate::frontend::exif::FrameSources>,
-    /// Frames per position / attitude dialect.
-    pub position_dialects: std::collections::BTreeMap<String, usize>,
-    pub attitude_dialects: std::collections::BTreeMap<String, usize>,
-    /// Some frame's attitude is the airframe's: the camera mounting is known only up to a
-    /// coarse rotation.
-    pub attitude_is_airframe: bool,
-    /// Camera groups found in the metadata (description and number of frames), block first.
-    pub camera_groups: Vec<(String, usize)>,
-    /// Where the camera came from.
-    pub camera_source: Option<String>,
-    pub terrain: Option<crate::frontend::exif::TerrainEstimate>,
-}
-
-/// Everything read from the input files.
-pub struct Inputs {
-    pub pos: PosFile,
-    pub control: Vec<ControlPoint>,
-    pub observations: Vec<ImageObservation>,
-    /// Frames matched to POS records (empty without `[input] images`).
-    pub frames: Vec<FrameRecord>,
-    /// The camera from `[camera]`, or a first guess from EXIF.
-    pub camera: Option<crate::geometry::Camera>,
-    /// Mean terrain height from the frames' metadata, when they carry one.
-    pub metadata_terrain_m: Option<f64>,
-    /// Some frame's attitude is the airframe's or missing (`pos = "exif"`): the camera's turn
-    /// in its mount is unknown (`[mounting] detect_turn = "auto"` then applies the probe's).
-    pub mount_unknown: bool,
-    pub warnings: Vec<String>,
-    /// Frames left out (another camera); empty when loaded from the workspace.
-    pub left_out: Vec<LeftOutFrame>,
-    /// What the metadata gave; `None` when loaded from the workspace or not read.
-    pub metadata: Option<MetadataReport>,
-}
+use crate::artifacts::{FrameRecord, Inputs, LeftOutFrame, MetadataReport};
 
 /// `[input] pos = "exif"`: the POS comes from the frames' EXIF/XMP.
 pub const POS_FROM_EXIF: &str = "exif";
@@ -347,45 +294,18 @@ fn height_plausibility(pos: &PosFile, control: &[ControlPoint], terrain_m: Optio
     out
 }
 
-/// Assembles the block from inputs plus extra observations (automatic tie points).
-pub fn assemble(cfg: &LoadedConfig, inputs: &Inputs, extra: &[ImageObservation]) -> Result<(Block, AssemblyReport)> {
-    let c = &cfg.config;
-    let Some(camera) = inputs.camera.clone() else {
-        bail!("{}: no [camera] section, and no frames to guess it from: add [camera] with width_px, height_px, pixel_size_mm, focal_mm", cfg.path.display());
-    };
-    let sig = DefaultSigmas {
-        image_px: c.sigma.image_px,
-        pos_position_m: c.sigma.pos_position_m,
-        pos_attitude_arcsec: c.sigma.pos_attitude_arcsec,
-    };
-    let mut all = inputs.observations.clone();
-    all.extend_from_slice(extra);
-    let (block, report) =
-        Block::assemble(camera, &inputs.pos, &inputs.control, &all, sig).context("assembling the block")?;
-    Ok((block, report))
-}
-
 /// Stage entry: validates the inputs and stores them in the workspace.
 pub fn run(ctx: &super::Ctx) -> Result<super::StageOutput> {
     let inputs = read_inputs(ctx.cfg)?;
     // Assemble once to surface every input error now, not in a later stage.
-    let (block, mut rep) = assemble(ctx.cfg, &inputs, &[])?;
+    let (block, mut rep) = super::assemble(ctx.cfg, &inputs, &[])?;
     if !inputs.frames.is_empty() {
         // Tie points come later from the frames: an image without operator measurements is
         // normal here, and points with one ray may gain more from the tracks.
         rep.warnings.retain(|w| !w.contains("have no observations") && !w.contains("fewer than 2 images"));
     }
     let mut artifacts = std::collections::BTreeMap::new();
-    let stored = StoredInputs {
-        pos: inputs.pos.clone(),
-        control: inputs.control.clone(),
-        observations: inputs.observations.clone(),
-        frames: inputs.frames.clone(),
-        camera: inputs.camera.clone(),
-        metadata_terrain_m: inputs.metadata_terrain_m,
-        mount_unknown: inputs.mount_unknown,
-    };
-    ctx.ws.write_json_artifact("ingest", "inputs.json", &stored, false, &mut artifacts)?;
+    ctx.ws.save_inputs(&inputs, &mut artifacts)?;
     let mut roles = std::collections::BTreeMap::<&str, usize>::new();
     for c in &inputs.control {
         *roles.entry(c.role.name()).or_default() += 1;
@@ -412,66 +332,6 @@ pub fn run(ctx: &super::Ctx) -> Result<super::StageOutput> {
         crate::progress::warn(ctx.quiet, w);
     }
     Ok(super::StageOutput { artifacts, report, skipped: false })
-}
-
-#[derive(serde::Serialize, serde::Deserialize)]
-struct StoredInputs {
-    pos: PosFile,
-    control: Vec<ControlPoint>,
-    observations: Vec<ImageObservation>,
-    frames: Vec<FrameRecord>,
-    camera: Option<crate::geometry::Camera>,
-    metadata_terrain_m: Option<f64>,
-    #[serde(default)]
-    mount_unknown: bool,
-}
-
-/// The inputs as stored by the ingest stage.
-pub fn load_inputs(ws: &crate::workspace::Workspace) -> Result<Inputs> {
-    let p = ws.inputs_json();
-    let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-    let s: StoredInputs = serde_json::from_slice(&bytes)
-        .with_context(|| format!("{}: damaged; rerun `isopipe run --from ingest`", p.display()))?;
-    Ok(Inputs {
-        pos: s.pos,
-        control: s.control,
-        observations: s.observations,
-        frames: s.frames,
-        camera: s.camera,
-        metadata_terrain_m: s.metadata_terrain_m,
-        mount_unknown: s.mount_unknown,
-        warnings: Vec::new(),
-        left_out: Vec::new(),
-        metadata: None,
-    })
-}
-
-/// The adjustment block: stored inputs plus the automatic tie points, if any.
-pub fn load_block(ctx: &super::Ctx) -> Result<(Block, AssemblyReport)> {
-    let mut inputs = load_inputs(&ctx.ws)?;
-    if ctx.cfg.config.frames.fix_heading_flips && ctx.has_images() {
-        if let Some(flips) = super::frontend::load_heading_flips(&ctx.ws) {
-            // A POS heading 180° off is a blunder of the POS record, not noise: turn the body
-            // about the vertical and say so.
-            let rz = crate::geometry::rot_z(std::f64::consts::PI);
-            for r in inputs.pos.records.iter_mut().filter(|r| flips.flipped.contains(&r.image)) {
-                r.body_to_ground = rz * r.body_to_ground;
-            }
-            if !flips.flipped.is_empty() {
-                inputs.warnings.push(format!(
-                    "POS heading turned by 180° for {} frame(s) (frames.fix_heading_flips): {}",
-                    flips.flipped.len(),
-                    flips.flipped.join(", ")
-                ));
-            }
-        }
-    }
-    // Tie points only as the tracks stage's last complete run listed them.
-    let tracks = ctx.ws.tracks_csv();
-    let extra = if ctx.ws.lists("tracks", "observations.csv") { read_observations(&tracks)? } else { Vec::new() };
-    let (block, mut rep) = assemble(ctx.cfg, &inputs, &extra)?;
-    rep.warnings.splice(0..0, inputs.warnings);
-    Ok((block, rep))
 }
 
 #[cfg(test)]

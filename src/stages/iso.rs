@@ -7,7 +7,7 @@ use crate::geometry::{Vec3, ARCSEC_PER_RAD};
 
 /// Adjustment options for one method from the configuration and the nominal mounting
 /// `(lever_arm_m, boresight_deg)` (the configured one, or as the pairs stage turned it:
-/// `stages::frontend::nominal_mounting`).
+/// `stages::Ctx::nominal_mounting`).
 pub fn iso_options(cfg: &Config, (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3]), method: Method) -> IsoOptions {
     let m = &cfg.mounting;
     let model = ModelOptions {
@@ -34,66 +34,9 @@ use std::collections::BTreeMap;
 use anyhow::{Context, Result};
 
 use super::{Ctx, StageOutput};
-use crate::adjust::iso::{run_iso, IsoResult};
-
-/// EOPs as an omega-phi-kappa CSV (the form photogrammetric suites import).
-pub fn eop_csv(r: &IsoResult) -> Vec<u8> {
-    let mut w = csv::Writer::from_writer(Vec::new());
-    w.write_record([
-        "image",
-        "x",
-        "y",
-        "z",
-        "omega",
-        "phi",
-        "kappa",
-        "sx",
-        "sy",
-        "sz",
-        "s_omega_arcsec",
-        "s_phi_arcsec",
-        "s_kappa_arcsec",
-    ])
-    .expect("in-memory CSV");
-    for im in &r.images {
-        let mut row = vec![im.image.clone()];
-        row.extend(im.center_m.iter().map(|v| format!("{v:.4}")));
-        row.extend(im.opk_deg.iter().map(|v| format!("{v:.7}")));
-        // σ of the EOP are the unknowns' σ in Method 1; in Method 2 the unknowns are the POS.
-        let (sp, sa) = match r.method {
-            Method::Method1 => (im.sigma_position_m, im.sigma_attitude_arcsec),
-            Method::Method2 => (None, None),
-        };
-        row.extend((0..3).map(|i| sp.map(|s| format!("{:.4}", s[i])).unwrap_or_default()));
-        row.extend((0..3).map(|i| sa.map(|s| format!("{:.2}", s[i])).unwrap_or_default()));
-        w.write_record(&row).expect("in-memory CSV");
-    }
-    w.into_inner().expect("in-memory CSV")
-}
-
-pub fn points_csv(r: &IsoResult) -> Vec<u8> {
-    let mut w = csv::Writer::from_writer(Vec::new());
-    w.write_record(["point", "role", "x", "y", "z", "sx", "sy", "sz", "rays"]).expect("in-memory CSV");
-    for p in &r.points {
-        let mut row = vec![p.point.clone(), p.role.clone()];
-        row.extend(p.position_m.iter().map(|v| format!("{v:.4}")));
-        row.extend((0..3).map(|i| p.sigma_m.map(|s| format!("{:.4}", s[i])).unwrap_or_default()));
-        row.push(p.rays.to_string());
-        w.write_record(&row).expect("in-memory CSV");
-    }
-    w.into_inner().expect("in-memory CSV")
-}
-
-/// The camera with the IOP an ISO run estimated.
-pub fn calibrated_camera(base: &crate::geometry::Camera, r: &IsoResult) -> crate::geometry::Camera {
-    let mut cam = base.clone();
-    let mut v = cam.iop_vector();
-    for (i, (_, value, _)) in r.iop.iter().enumerate().take(8) {
-        v[i] = *value;
-    }
-    cam.set_iop_vector(&v);
-    cam
-}
+use crate::adjust::iso::{calibrated_camera, run_iso, IsoResult};
+use crate::dg::dg_run;
+use crate::io::results::{dg_points_csv, iso_eop_csv, iso_points_csv};
 
 /// σ of the height of a tie point intersected from the POS alone (the start point the terrain
 /// range screens): two neighbouring frames' relative attitude error, √2·σ_att, moves it by
@@ -131,11 +74,11 @@ pub fn pos_intersection_sigma_z_m(block: &crate::block::Block, terrain_m: f64) -
 }
 
 pub fn run(ctx: &Ctx) -> Result<StageOutput> {
-    let (block, _) = super::ingest::load_block(ctx)?;
+    let (block, _) = ctx.load_block()?;
     // Tie points from the frames were matched inside the terrain range: one intersected well
     // outside it (10 m, or a fifth of the range, beyond) is a wrong match.
     let height_range_m = if ctx.has_images() {
-        let priors = super::frontend::load_priors(&ctx.ws)?;
+        let priors = ctx.ws.load_priors()?;
         let z = priors.terrain_height_m;
         let [below, above] = ctx.cfg.config.frames.height_range_m;
         let margin = (0.2 * (above - below)).max(10.0).max(3.0 * pos_intersection_sigma_z_m(&block, z));
@@ -143,7 +86,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     } else {
         None
     };
-    let nominal = super::frontend::nominal_mounting(ctx)?;
+    let nominal = ctx.nominal_mounting()?;
     let mut artifacts = BTreeMap::new();
     let mut summary = serde_json::Map::new();
     let mut first: Option<IsoResult> = None;
@@ -158,16 +101,9 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
                     .context("two-step calibration")?;
             ctx.ws.write_json_artifact("iso", "two_step/two_step.json", &details, true, &mut artifacts)?;
             let cam = calibrated_camera(&block.camera, &r);
-            let dgt = super::dg::dg_run(
-                "dg_two_step",
-                &block,
-                &cam,
-                r.lever_arm_m,
-                r.boresight_deg,
-                ctx.cfg.config.dg.min_rays,
-            );
+            let dgt = dg_run("dg_two_step", &block, &cam, r.lever_arm_m, r.boresight_deg, ctx.cfg.config.dg.min_rays);
             ctx.ws.write_json_artifact("iso", "dg_two_step.json", &dgt, false, &mut artifacts)?;
-            ctx.ws.write_artifact("iso", "dg_two_step_points.csv", &super::dg::points_csv(&dgt), &mut artifacts)?;
+            ctx.ws.write_artifact("iso", "dg_two_step_points.csv", &dg_points_csv(&dgt), &mut artifacts)?;
             r
         } else {
             match run_iso(&block, &opts) {
@@ -188,8 +124,8 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
             crate::progress::warn(ctx.quiet, &format!("{k}: {w}"));
         }
         ctx.ws.write_json_artifact("iso", &format!("{k}/result.json"), &r, true, &mut artifacts)?;
-        ctx.ws.write_artifact("iso", &format!("{k}/eop.csv"), &eop_csv(&r), &mut artifacts)?;
-        ctx.ws.write_artifact("iso", &format!("{k}/points.csv"), &points_csv(&r), &mut artifacts)?;
+        ctx.ws.write_artifact("iso", &format!("{k}/eop.csv"), &iso_eop_csv(&r), &mut artifacts)?;
+        ctx.ws.write_artifact("iso", &format!("{k}/points.csv"), &iso_points_csv(&r), &mut artifacts)?;
         // Per frame: the image observations rejected, by the test that removed them.
         let mut per_image: BTreeMap<&str, BTreeMap<&str, usize>> = BTreeMap::new();
         for x in &r.rejected {
@@ -212,17 +148,10 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     // DG with the calibrated mounting parameters (and IOP) of the first method.
     if let Some(r) = &first {
         let cam = calibrated_camera(&block.camera, r);
-        let mut dgc = super::dg::dg_run(
-            "dg_calibrated",
-            &block,
-            &cam,
-            r.lever_arm_m,
-            r.boresight_deg,
-            ctx.cfg.config.dg.min_rays,
-        );
+        let mut dgc = dg_run("dg_calibrated", &block, &cam, r.lever_arm_m, r.boresight_deg, ctx.cfg.config.dg.min_rays);
         dgc.name = format!("dg_calibrated ({})", r.method.key());
         ctx.ws.write_json_artifact("iso", "dg_calibrated.json", &dgc, false, &mut artifacts)?;
-        ctx.ws.write_artifact("iso", "dg_calibrated_points.csv", &super::dg::points_csv(&dgc), &mut artifacts)?;
+        ctx.ws.write_artifact("iso", "dg_calibrated_points.csv", &dg_points_csv(&dgc), &mut artifacts)?;
     }
     Ok(StageOutput { artifacts, report: serde_json::Value::Object(summary), skipped: false })
 }

@@ -17,6 +17,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
+use crate::block::{AssemblyReport, Block, DefaultSigmas};
 use crate::config::LoadedConfig;
 pub use crate::workspace::StageId;
 use crate::workspace::{Dependencies, StageState, Workspace};
@@ -174,6 +175,68 @@ impl Ctx<'_> {
             known.insert(s, st);
         }
         Ok(known)
+    }
+}
+
+/// Assembles the block from inputs plus extra observations (automatic tie points).
+pub fn assemble(
+    cfg: &LoadedConfig,
+    inputs: &crate::artifacts::Inputs,
+    extra: &[crate::io::observations::ImageObservation],
+) -> Result<(Block, AssemblyReport)> {
+    let c = &cfg.config;
+    let Some(camera) = inputs.camera.clone() else {
+        bail!("{}: no [camera] section, and no frames to guess it from: add [camera] with width_px, height_px, pixel_size_mm, focal_mm", cfg.path.display());
+    };
+    let sig = DefaultSigmas {
+        image_px: c.sigma.image_px,
+        pos_position_m: c.sigma.pos_position_m,
+        pos_attitude_arcsec: c.sigma.pos_attitude_arcsec,
+    };
+    let mut all = inputs.observations.clone();
+    all.extend_from_slice(extra);
+    let (block, report) =
+        Block::assemble(camera, &inputs.pos, &inputs.control, &all, sig).context("assembling the block")?;
+    Ok((block, report))
+}
+
+impl Ctx<'_> {
+    /// The adjustment block: stored inputs (POS headings turned where the matches stage found
+    /// them 180° off) plus the automatic tie points, if any.
+    pub fn load_block(&self) -> Result<(crate::block::Block, crate::block::AssemblyReport)> {
+        let mut inputs = self.ws.load_inputs()?;
+        if self.cfg.config.frames.fix_heading_flips && self.has_images() {
+            if let Some(flips) = self.ws.load_heading_flips() {
+                // A POS heading 180° off is a blunder of the POS record, not noise: turn the
+                // body about the vertical and say so.
+                let rz = crate::geometry::rot_z(std::f64::consts::PI);
+                for r in inputs.pos.records.iter_mut().filter(|r| flips.flipped.contains(&r.image)) {
+                    r.body_to_ground = rz * r.body_to_ground;
+                }
+                if !flips.flipped.is_empty() {
+                    inputs.warnings.push(format!(
+                        "POS heading turned by 180° for {} frame(s) (frames.fix_heading_flips): {}",
+                        flips.flipped.len(),
+                        flips.flipped.join(", ")
+                    ));
+                }
+            }
+        }
+        let extra = self.ws.load_tie_observations()?;
+        let (block, mut rep) = assemble(self.cfg, &inputs, &extra)?;
+        rep.warnings.splice(0..0, inputs.warnings);
+        Ok((block, rep))
+    }
+
+    /// The nominal mounting `(lever_arm_m, boresight_deg)`: the configured one, turned as the
+    /// pairs stage found when the block has frames.
+    pub fn nominal_mounting(&self) -> Result<([f64; 3], [f64; 3])> {
+        if self.has_images() {
+            let p = self.ws.load_priors()?;
+            return Ok((p.lever_arm_m, p.boresight_deg));
+        }
+        let m = &self.cfg.config.mounting;
+        Ok((m.lever_arm_m, m.boresight_deg))
     }
 }
 

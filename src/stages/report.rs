@@ -7,9 +7,9 @@ use std::collections::BTreeMap;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use super::dg::DgRun;
 use super::{Ctx, StageOutput};
 use crate::adjust::iso::IsoResult;
+use crate::dg::DgRun;
 use crate::io::control::ControlRole;
 
 /// One run's numbers in `report.json` (`runs.<name>`). Key names are a stable interface.
@@ -205,7 +205,7 @@ pub fn markdown(rep: &Report) -> String {
 }
 
 pub fn run(ctx: &Ctx) -> Result<StageOutput> {
-    let inputs = super::ingest::load_inputs(&ctx.ws)?;
+    let inputs = ctx.ws.load_inputs()?;
     let surveyed: BTreeMap<String, [f64; 3]> = inputs
         .control
         .iter()
@@ -289,11 +289,11 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     }
     ctx.ws.write_artifact("report", "check_points.csv", &w.into_inner()?, &mut artifacts)?;
     // Plots.
-    let (block, _) = super::ingest::load_block(ctx)?;
+    let (block, _) = ctx.load_block()?;
     ctx.ws.write_artifact(
         "report",
         "block_layout.svg",
-        crate::plot::block_layout(&block, super::frontend::nominal_mounting(ctx)?).as_bytes(),
+        crate::plot::block_layout(&block, ctx.nominal_mounting()?).as_bytes(),
         &mut artifacts,
     )?;
     ctx.ws.write_artifact(
@@ -340,7 +340,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         let point_index: BTreeMap<&str, usize> =
             block.points.iter().enumerate().map(|(i, p)| (p.name.as_str(), i)).collect();
         let per_point = block.observations_per_point();
-        let cam = super::iso::calibrated_camera(&block.camera, r);
+        let cam = crate::adjust::iso::calibrated_camera(&block.camera, r);
         // Observations the adjustment rejected stay out of the exported tracks; each point's
         // error is its mean reprojection error over the kept ones (COLMAP's ERROR column).
         let rejected: std::collections::BTreeSet<(&str, &str)> =
@@ -386,7 +386,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
             crate::io::colmap::ply(&points).as_bytes(),
             &mut artifacts,
         )?;
-        let eop = super::iso::eop_csv(r);
+        let eop = crate::io::results::iso_eop_csv(r);
         ctx.ws.write_artifact("report", "export/eop_opk.csv", &eop, &mut artifacts)?;
         let _ = name;
     }

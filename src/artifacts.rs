@@ -1,0 +1,176 @@
+//! The artifacts the stages hand each other, with their typed loaders and savers on the
+//! [`Workspace`]: a stage reads what an upstream stage wrote only through here, never through
+//! another stage's module.
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::frontend::headings::HeadingFlips;
+use crate::frontend::probe::Probe;
+use crate::io::control::ControlPoint;
+use crate::io::observations::ImageObservation;
+use crate::io::pos::PosFile;
+use crate::workspace::Workspace;
+
+/// A frame matched to its POS record.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct FrameRecord {
+    /// The POS `image` name.
+    pub name: String,
+    pub path: std::path::PathBuf,
+}
+
+/// A frame the block does not use, and why.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct LeftOutFrame {
+    pub file: std::path::PathBuf,
+    pub reason: String,
+}
+
+/// What the frames' metadata gave (for the ingest report; not stored).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct MetadataReport {
+    /// Per frame: the dialects of its position and attitude, its σ (`pos = "exif"` only).
+    pub frames_metadata: Vec<crate::frontend::exif::FrameSources>,
+    /// Frames per position / attitude dialect.
+    pub position_dialects: std::collections::BTreeMap<String, usize>,
+    pub attitude_dialects: std::collections::BTreeMap<String, usize>,
+    /// Some frame's attitude is the airframe's: the camera mounting is known only up to a
+    /// coarse rotation.
+    pub attitude_is_airframe: bool,
+    /// Camera groups found in the metadata (description and number of frames), block first.
+    pub camera_groups: Vec<(String, usize)>,
+    /// Where the camera came from.
+    pub camera_source: Option<String>,
+    pub terrain: Option<crate::frontend::exif::TerrainEstimate>,
+}
+
+/// Everything read from the input files.
+pub struct Inputs {
+    pub pos: PosFile,
+    pub control: Vec<ControlPoint>,
+    pub observations: Vec<ImageObservation>,
+    /// Frames matched to POS records (empty without `[input] images`).
+    pub frames: Vec<FrameRecord>,
+    /// The camera from `[camera]`, or a first guess from EXIF.
+    pub camera: Option<crate::geometry::Camera>,
+    /// Mean terrain height from the frames' metadata, when they carry one.
+    pub metadata_terrain_m: Option<f64>,
+    /// Some frame's attitude is the airframe's or missing (`pos = "exif"`): the camera's turn
+    /// in its mount is unknown (`[mounting] detect_turn = "auto"` then applies the probe's).
+    pub mount_unknown: bool,
+    pub warnings: Vec<String>,
+    /// Frames left out (another camera); empty when loaded from the workspace.
+    pub left_out: Vec<LeftOutFrame>,
+    /// What the metadata gave; `None` when loaded from the workspace or not read.
+    pub metadata: Option<MetadataReport>,
+}
+
+/// `ingest/inputs.json`: what [`Inputs`] keeps for the later stages.
+#[derive(Serialize, Deserialize)]
+struct StoredInputs {
+    pos: PosFile,
+    control: Vec<ControlPoint>,
+    observations: Vec<ImageObservation>,
+    frames: Vec<FrameRecord>,
+    camera: Option<crate::geometry::Camera>,
+    metadata_terrain_m: Option<f64>,
+    #[serde(default)]
+    mount_unknown: bool,
+}
+
+/// `pairs/priors.json`: what the pairs stage settles before the POS predicts anything — the
+/// nominal mounting (with the camera's turn in its mount, `frontend::probe`) and the terrain
+/// height — with the probe that found them. The later image stages, DG and ISO take the
+/// nominal mounting and the terrain height from here when the block has frames.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BlockPriors {
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
+    /// Turn applied to the configured mounting (deg about the optical axis).
+    pub mount_turn_deg: f64,
+    pub mount_turn_from: String,
+    pub terrain_height_m: f64,
+    pub terrain_height_from: String,
+    /// False when nothing gave a terrain height (then 0).
+    pub terrain_known: bool,
+    pub probe: Option<Probe>,
+    pub warnings: Vec<String>,
+}
+
+impl Workspace {
+    /// Writes `ingest/inputs.json`.
+    pub fn save_inputs(
+        &self,
+        inputs: &Inputs,
+        artifacts: &mut std::collections::BTreeMap<String, String>,
+    ) -> std::io::Result<()> {
+        let stored = StoredInputs {
+            pos: inputs.pos.clone(),
+            control: inputs.control.clone(),
+            observations: inputs.observations.clone(),
+            frames: inputs.frames.clone(),
+            camera: inputs.camera.clone(),
+            metadata_terrain_m: inputs.metadata_terrain_m,
+            mount_unknown: inputs.mount_unknown,
+        };
+        self.write_json_artifact("ingest", "inputs.json", &stored, false, artifacts)
+    }
+
+    /// The inputs as the ingest stage stored them (no warnings, no metadata report).
+    pub fn load_inputs(&self) -> Result<Inputs> {
+        let p = self.inputs_json();
+        let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+        let s: StoredInputs = serde_json::from_slice(&bytes)
+            .with_context(|| format!("{}: damaged; rerun `isopipe run --from ingest`", p.display()))?;
+        Ok(Inputs {
+            pos: s.pos,
+            control: s.control,
+            observations: s.observations,
+            frames: s.frames,
+            camera: s.camera,
+            metadata_terrain_m: s.metadata_terrain_m,
+            mount_unknown: s.mount_unknown,
+            warnings: Vec::new(),
+            left_out: Vec::new(),
+            metadata: None,
+        })
+    }
+
+    /// Writes `pairs/priors.json`.
+    pub fn save_priors(
+        &self,
+        priors: &BlockPriors,
+        artifacts: &mut std::collections::BTreeMap<String, String>,
+    ) -> std::io::Result<()> {
+        self.write_json_artifact("pairs", "priors.json", priors, true, artifacts)
+    }
+
+    /// The priors of the pairs stage (`pairs/priors.json`).
+    pub fn load_priors(&self) -> Result<BlockPriors> {
+        let p = self.stage_dir("pairs").join("priors.json");
+        let bytes =
+            std::fs::read(&p).with_context(|| format!("reading {}; rerun `isopipe run --from pairs`", p.display()))?;
+        serde_json::from_slice(&bytes)
+            .with_context(|| format!("{}: damaged; rerun `isopipe run --from pairs`", p.display()))
+    }
+
+    /// The heading flips the matches stage found (`matches/heading_flips.json`), when its last
+    /// complete run wrote them.
+    pub fn load_heading_flips(&self) -> Option<HeadingFlips> {
+        if !self.lists("matches", "heading_flips.json") {
+            return None;
+        }
+        let p = self.stage_dir("matches").join("heading_flips.json");
+        serde_json::from_slice(&std::fs::read(p).ok()?).ok()
+    }
+
+    /// The automatic tie points as the tracks stage's last complete run listed them (none
+    /// without frames).
+    pub fn load_tie_observations(&self) -> Result<Vec<ImageObservation>> {
+        if !self.lists("tracks", "observations.csv") {
+            return Ok(Vec::new());
+        }
+        Ok(crate::io::observations::read_observations(&self.tracks_csv())?)
+    }
+}
