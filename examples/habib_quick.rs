@@ -2,7 +2,7 @@ use isopipe::adjust::iso::run_iso;
 use isopipe::adjust::model::Method;
 use isopipe::config::Config;
 use isopipe::simulate::{simulate, BlockSpec};
-use isopipe::stages::{ingest, iso};
+use isopipe::stages::{assemble, ingest, iso};
 
 fn main() -> anyhow::Result<()> {
     let name = std::env::args().nth(1).unwrap_or("habib2010".into());
@@ -12,7 +12,7 @@ fn main() -> anyhow::Result<()> {
     sim.write(d.path())?;
     let cfg = Config::load(&d.path().join("pipeline.toml"))?;
     let inputs = ingest::read_inputs(&cfg)?;
-    let (block, rep) = ingest::assemble(&cfg, &inputs, &[])?;
+    let (block, rep) = assemble(&cfg, &inputs, &[])?;
     println!(
         "images {} points {} obs {} warnings {:?}",
         block.images.len(),
