@@ -66,6 +66,39 @@ pub struct Inputs {
     pub metadata: Option<MetadataReport>,
 }
 
+/// `features/frames.json`: the frames that have features, in ingest order.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FeatureIndex {
+    /// (POS name, feature file relative to the stage folder, keypoints)
+    pub frames: Vec<(String, String, usize)>,
+    pub skipped: Vec<(String, String)>,
+}
+
+/// `pairs/pairs.json`: the frame pairs selected from the POS footprints (indices into the
+/// feature index, overlap fraction).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct StoredPairs {
+    pub pairs: Vec<(usize, usize, f64)>,
+    pub exhaustive_pairs: usize,
+}
+
+/// `matches/matches.json`: the verified matches per pair (keypoint indices).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct StoredMatches {
+    pub pairs: Vec<(usize, usize, Vec<(u32, u32)>)>,
+}
+
+type Artifacts = std::collections::BTreeMap<String, String>;
+
+/// Reads a JSON artifact of `stage`, naming the file and the stage to rerun when it is missing
+/// or damaged.
+fn read_json<T: serde::de::DeserializeOwned>(path: &std::path::Path, stage: &str) -> Result<T> {
+    let bytes = std::fs::read(path)
+        .with_context(|| format!("reading {}; rerun `isopipe run --from {stage}`", path.display()))?;
+    serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: damaged; rerun `isopipe run --from {stage}`", path.display()))
+}
+
 /// `ingest/inputs.json`: what [`Inputs`] keeps for the later stages.
 #[derive(Serialize, Deserialize)]
 struct StoredInputs {
@@ -99,12 +132,61 @@ pub struct BlockPriors {
 }
 
 impl Workspace {
+    pub fn save_feature_index(&self, index: &FeatureIndex, artifacts: &mut Artifacts) -> std::io::Result<()> {
+        self.write_json_artifact("features", "frames.json", index, true, artifacts)
+    }
+
+    pub fn load_feature_index(&self) -> Result<FeatureIndex> {
+        read_json(&self.features_index(), "features")
+    }
+
+    /// The feature files of the indexed frames, in index order (decoded in parallel).
+    pub fn load_features(&self, index: &FeatureIndex) -> Result<Vec<crate::frontend::features::Features>> {
+        use rayon::prelude::*;
+        index
+            .frames
+            .par_iter()
+            .map(|(_, file, _)| {
+                let p = self.stage_dir("features").join(file);
+                let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+                Ok(crate::frontend::features::decode_features(&bytes, &p)?)
+            })
+            .collect()
+    }
+
+    pub fn save_pairs(&self, pairs: &StoredPairs, artifacts: &mut Artifacts) -> std::io::Result<()> {
+        self.write_json_artifact("pairs", "pairs.json", pairs, false, artifacts)
+    }
+
+    pub fn load_pairs(&self) -> Result<StoredPairs> {
+        read_json(&self.pairs_json(), "pairs")
+    }
+
+    pub fn save_matches(&self, matches: &StoredMatches, artifacts: &mut Artifacts) -> std::io::Result<()> {
+        self.write_json_artifact("matches", "matches.json", matches, false, artifacts)
+    }
+
+    pub fn load_matches(&self) -> Result<StoredMatches> {
+        read_json(&self.matches_json(), "matches")
+    }
+
+    /// A DG run written by the `dg` stage (`dg_nominal`) or the `iso` stage (`dg_calibrated`,
+    /// `dg_two_step`); `None` when that stage's last complete run did not write it.
+    pub fn load_dg_run(&self, stage: &str, name: &str) -> Result<Option<crate::dg::DgRun>> {
+        let rel = format!("{name}.json");
+        if !self.lists(stage, &rel) {
+            return Ok(None);
+        }
+        read_json(&self.stage_dir(stage).join(rel), stage).map(Some)
+    }
+
+    /// The result of one ISO method (`iso/<method>/result.json`).
+    pub fn load_iso_result(&self, method: &str) -> Result<crate::adjust::iso::IsoResult> {
+        read_json(&self.iso_result_json(method), "iso")
+    }
+
     /// Writes `ingest/inputs.json`.
-    pub fn save_inputs(
-        &self,
-        inputs: &Inputs,
-        artifacts: &mut std::collections::BTreeMap<String, String>,
-    ) -> std::io::Result<()> {
+    pub fn save_inputs(&self, inputs: &Inputs, artifacts: &mut Artifacts) -> std::io::Result<()> {
         let stored = StoredInputs {
             pos: inputs.pos.clone(),
             control: inputs.control.clone(),
@@ -119,10 +201,7 @@ impl Workspace {
 
     /// The inputs as the ingest stage stored them (no warnings, no metadata report).
     pub fn load_inputs(&self) -> Result<Inputs> {
-        let p = self.inputs_json();
-        let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-        let s: StoredInputs = serde_json::from_slice(&bytes)
-            .with_context(|| format!("{}: damaged; rerun `isopipe run --from ingest`", p.display()))?;
+        let s: StoredInputs = read_json(&self.inputs_json(), "ingest")?;
         Ok(Inputs {
             pos: s.pos,
             control: s.control,
@@ -138,21 +217,13 @@ impl Workspace {
     }
 
     /// Writes `pairs/priors.json`.
-    pub fn save_priors(
-        &self,
-        priors: &BlockPriors,
-        artifacts: &mut std::collections::BTreeMap<String, String>,
-    ) -> std::io::Result<()> {
+    pub fn save_priors(&self, priors: &BlockPriors, artifacts: &mut Artifacts) -> std::io::Result<()> {
         self.write_json_artifact("pairs", "priors.json", priors, true, artifacts)
     }
 
     /// The priors of the pairs stage (`pairs/priors.json`).
     pub fn load_priors(&self) -> Result<BlockPriors> {
-        let p = self.stage_dir("pairs").join("priors.json");
-        let bytes =
-            std::fs::read(&p).with_context(|| format!("reading {}; rerun `isopipe run --from pairs`", p.display()))?;
-        serde_json::from_slice(&bytes)
-            .with_context(|| format!("{}: damaged; rerun `isopipe run --from pairs`", p.display()))
+        read_json(&self.stage_dir("pairs").join("priors.json"), "pairs")
     }
 
     /// The heading flips the matches stage found (`matches/heading_flips.json`), when its last

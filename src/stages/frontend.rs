@@ -7,12 +7,12 @@ use std::collections::BTreeMap;
 
 use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use super::{Ctx, StageOutput};
-use crate::artifacts::{BlockPriors, Inputs};
+use crate::artifacts::{BlockPriors, FeatureIndex, Inputs, StoredMatches, StoredPairs};
 use crate::config::{DetectTurn, OnUnreadable};
-use crate::frontend::features::{decode_features, detect_adaptive, encode_features, Features};
+use crate::frontend::features::{detect_adaptive, encode_features, Features};
 use crate::frontend::headings::{heading_flips, pair_agrees_with_headings};
 use crate::frontend::matching::{match_pairs_with_prior, MatchStats, PairMatches, PosPrior, TerrainRange};
 use crate::frontend::pairs::{select_pairs, FrameGeometry, ImagePair};
@@ -20,49 +20,6 @@ use crate::frontend::probe::{probe_block, probe_pairs, turn_mounting, ProbeConfi
 use crate::frontend::tracks::{build_tracks, to_observations};
 use crate::frontend::FrontendError;
 use crate::geometry::{rotation_opk, CameraPose, Vec3};
-
-/// `features/frames.json`: the frames that have features, in ingest order.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct FeatureIndex {
-    /// (POS name, feature file relative to the stage folder, keypoints)
-    pub frames: Vec<(String, String, usize)>,
-    pub skipped: Vec<(String, String)>,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-struct StoredPairs {
-    pairs: Vec<(usize, usize, f64)>,
-    exhaustive_pairs: usize,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-struct StoredMatches {
-    pairs: Vec<(usize, usize, Vec<(u32, u32)>)>,
-}
-
-fn load_index(ctx: &Ctx) -> Result<FeatureIndex> {
-    let p = ctx.ws.features_index();
-    serde_json::from_slice(&std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?)
-        .with_context(|| format!("{}: damaged; rerun `isopipe run --from features`", p.display()))
-}
-
-fn load_pairs(ctx: &Ctx) -> Result<StoredPairs> {
-    let p = ctx.ws.pairs_json();
-    serde_json::from_slice(&std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?)
-        .with_context(|| format!("{}: damaged; rerun `isopipe run --from pairs`", p.display()))
-}
-
-fn load_features(ctx: &Ctx, index: &FeatureIndex) -> Result<Vec<Features>> {
-    index
-        .frames
-        .par_iter()
-        .map(|(_, file, _)| {
-            let p = ctx.ws.stage_dir("features").join(file);
-            let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-            Ok(decode_features(&bytes, &p)?)
-        })
-        .collect()
-}
 
 /// Frame geometry from the POS and a nominal mounting `(lever_arm_m, boresight_deg)`, for
 /// the indexed frames.
@@ -123,7 +80,7 @@ fn settle_priors(ctx: &Ctx, index: &FeatureIndex, inputs: &Inputs) -> Result<Blo
     used.dedup();
     let sub_index =
         FeatureIndex { frames: used.iter().map(|&i| index.frames[i].clone()).collect(), skipped: Vec::new() };
-    let feats = load_features(ctx, &sub_index)?;
+    let feats = ctx.ws.load_features(&sub_index)?;
     let sub_frames: Vec<FrameGeometry> = used.iter().map(|&i| frames[i].clone()).collect();
     let at = |i: usize| used.binary_search(&i).expect("probed frame");
     let sub_pairs: Vec<(usize, usize)> = pairs.iter().map(|&(a, b)| (at(a), at(b))).collect();
@@ -268,7 +225,7 @@ pub fn features(ctx: &Ctx) -> Result<StageOutput> {
     if index.frames.len() < 2 {
         bail!("fewer than 2 readable frames: nothing to match");
     }
-    ctx.ws.write_json_artifact("features", "frames.json", &index, true, &mut artifacts)?;
+    ctx.ws.save_feature_index(&index, &mut artifacts)?;
     let report = serde_json::json!({
         "frames": index.frames.len(),
         "skipped_unreadable": index.skipped,
@@ -282,7 +239,7 @@ pub fn features(ctx: &Ctx) -> Result<StageOutput> {
 }
 
 pub fn pairs(ctx: &Ctx) -> Result<StageOutput> {
-    let index = load_index(ctx)?;
+    let index = ctx.ws.load_feature_index()?;
     let inputs = ctx.ws.load_inputs()?;
     let priors = settle_priors(ctx, &index, &inputs)?;
     for w in &priors.warnings {
@@ -296,7 +253,7 @@ pub fn pairs(ctx: &Ctx) -> Result<StageOutput> {
         exhaustive_pairs: sel.exhaustive_pairs,
     };
     let mut artifacts = BTreeMap::new();
-    ctx.ws.write_json_artifact("pairs", "pairs.json", &stored, false, &mut artifacts)?;
+    ctx.ws.save_pairs(&stored, &mut artifacts)?;
     ctx.ws.save_priors(&priors, &mut artifacts)?;
     let no_fp: Vec<&str> = sel.frames_without_footprint.iter().map(|&i| frames[i].name.as_str()).collect();
     let report = serde_json::json!({
@@ -334,14 +291,14 @@ fn stats_json(s: &MatchStats) -> serde_json::Value {
 }
 
 pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
-    let index = load_index(ctx)?;
-    let feats = load_features(ctx, &index)?;
+    let index = ctx.ws.load_feature_index()?;
+    let feats = ctx.ws.load_features(&index)?;
     let inputs = ctx.ws.load_inputs()?;
     let priors = ctx.ws.load_priors()?;
     let frames = frame_geometry(&index, &inputs, (priors.lever_arm_m, priors.boresight_deg))?;
     let z = priors.terrain_height_m;
     let [below, above] = ctx.cfg.config.frames.height_range_m;
-    let stored = load_pairs(ctx)?;
+    let stored = ctx.ws.load_pairs()?;
     let pairs: Vec<ImagePair> = stored.pairs.iter().map(|&(a, b, overlap)| ImagePair { a, b, overlap }).collect();
     // A range top near or above a camera would send its rays past the plane (no prediction):
     // it is kept at most half way from the terrain up to the lowest camera.
@@ -376,7 +333,7 @@ pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
         res.iter().zip(&disagreeing).filter(|(m, d)| m.stats.verified && !**d).map(|(m, _)| m).collect();
     let out = StoredMatches { pairs: verified.iter().map(|m| (m.a, m.b, m.matches.clone())).collect() };
     let mut artifacts = BTreeMap::new();
-    ctx.ws.write_json_artifact("matches", "matches.json", &out, false, &mut artifacts)?;
+    ctx.ws.save_matches(&out, &mut artifacts)?;
     ctx.ws.write_json_artifact("matches", "heading_flips.json", &flips, true, &mut artifacts)?;
     if !flips.undecided.is_empty() {
         crate::progress::warn(
@@ -429,11 +386,9 @@ pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
 }
 
 pub fn tracks(ctx: &Ctx) -> Result<StageOutput> {
-    let index = load_index(ctx)?;
-    let feats = load_features(ctx, &index)?;
-    let p = ctx.ws.matches_json();
-    let stored: StoredMatches =
-        serde_json::from_slice(&std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?)?;
+    let index = ctx.ws.load_feature_index()?;
+    let feats = ctx.ws.load_features(&index)?;
+    let stored = ctx.ws.load_matches()?;
     let pairs: Vec<PairMatches> = stored
         .pairs
         .into_iter()
@@ -477,7 +432,7 @@ pub fn tracks(ctx: &Ctx) -> Result<StageOutput> {
     }
     let untied: Vec<&str> =
         per_image.iter().enumerate().filter(|(_, n)| **n == 0).map(|(i, _)| feats[i].image.as_str()).collect();
-    let candidates = load_pairs(ctx)?;
+    let candidates = ctx.ws.load_pairs()?;
     let few = few_ties(&feats, &per_image, &candidates.pairs, &pairs);
     if !few.is_empty() {
         crate::progress::warn(

@@ -212,34 +212,31 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         .filter(|c| c.role == ControlRole::Check)
         .map(|c| (c.name.clone(), [c.position_m[0], c.position_m[1], c.position_m[2]]))
         .collect();
-    let read = |p: std::path::PathBuf| -> Result<Vec<u8>> {
-        std::fs::read(&p).with_context(|| format!("reading {}", p.display()))
-    };
     let mut runs = BTreeMap::new();
     let mut order = Vec::new();
     let mut dg_runs: Vec<(String, DgRun)> = Vec::new();
-    let dgn: DgRun = serde_json::from_slice(&read(ctx.ws.dg_nominal_json())?)?;
+    let dgn = ctx
+        .ws
+        .load_dg_run("dg", "dg_nominal")?
+        .context("dg/dg_nominal.json is not listed: rerun `isopipe run --from dg`")?;
     runs.insert("dg_nominal".to_string(), dg_summary(&dgn, &surveyed));
     order.push("dg_nominal".to_string());
     dg_runs.push(("dg_nominal".into(), dgn));
-    if ctx.ws.lists("iso", "dg_calibrated.json") {
-        let dgc: DgRun = serde_json::from_slice(&read(ctx.ws.dg_calibrated_json())?)?;
+    if let Some(dgc) = ctx.ws.load_dg_run("iso", "dg_calibrated")? {
         runs.insert("dg_calibrated".to_string(), dg_summary(&dgc, &surveyed));
         order.push("dg_calibrated".to_string());
         dg_runs.push(("dg_calibrated".into(), dgc));
     }
-    let dgt_path = ctx.ws.stage_dir("iso").join("dg_two_step.json");
-    if ctx.cfg.config.iso.methods.contains(&crate::config::IsoMethod::TwoStep)
-        && ctx.ws.lists("iso", "dg_two_step.json")
-    {
-        let dgt: DgRun = serde_json::from_slice(&read(dgt_path)?)?;
-        runs.insert("dg_two_step".to_string(), dg_summary(&dgt, &surveyed));
-        order.push("dg_two_step".to_string());
-        dg_runs.push(("dg_two_step".into(), dgt));
+    if ctx.cfg.config.iso.methods.contains(&crate::config::IsoMethod::TwoStep) {
+        if let Some(dgt) = ctx.ws.load_dg_run("iso", "dg_two_step")? {
+            runs.insert("dg_two_step".to_string(), dg_summary(&dgt, &surveyed));
+            order.push("dg_two_step".to_string());
+            dg_runs.push(("dg_two_step".into(), dgt));
+        }
     }
     let mut iso_runs: Vec<(String, IsoResult)> = Vec::new();
     for m in &ctx.cfg.config.iso.methods {
-        let r: IsoResult = serde_json::from_slice(&read(ctx.ws.iso_result_json(m.key()))?)?;
+        let r = ctx.ws.load_iso_result(m.key())?;
         let name = format!("iso_{}", m.key());
         runs.insert(name.clone(), iso_summary(&r, &surveyed));
         order.push(name.clone());
