@@ -40,6 +40,14 @@ fn render(dir: &Path, scale: u32, dialect: MetadataDialect) -> (Simulated, Rende
     (sim, opts)
 }
 
+/// `isopipe simulate --preset rendered_small --render --scale 20 --metadata DIALECT` into `out`.
+fn simulate_rendered_small(out: &Path, dialect: &str, extra: &[&str]) {
+    let mut args = vec!["simulate", "--preset", "rendered_small", "--render", "--scale", "20", "--metadata", dialect];
+    args.extend_from_slice(extra);
+    args.extend(["--out", out.to_str().unwrap(), "-q"]);
+    ok(&isopipe(&args));
+}
+
 /// Rotation angle between two rotations (deg).
 fn angle_deg(a: &Mat3, b: &Mat3) -> f64 {
     log_so3(&(a.transpose() * b)).norm().to_degrees()
@@ -277,20 +285,7 @@ fn init_then_run_on_rendered_blocks_with_metadata() {
     let d = tempfile::tempdir().unwrap();
     // DJI: the whole pipeline from the frames alone.
     let blk = d.path().join("dji");
-    let b = blk.to_str().unwrap();
-    ok(&isopipe(&[
-        "simulate",
-        "--preset",
-        "rendered_small",
-        "--render",
-        "--scale",
-        "20",
-        "--metadata",
-        "dji",
-        "--out",
-        b,
-        "-q",
-    ]));
+    simulate_rendered_small(&blk, "dji", &[]);
     let cfg = blk.join("from_metadata.toml");
     let c = cfg.to_str().unwrap();
     let summary = ok(&isopipe(&["init", "--images", blk.join("frames").to_str().unwrap(), "--config", c]));
@@ -335,22 +330,7 @@ fn init_then_run_on_rendered_blocks_with_metadata() {
     // senseFly legacy: airframe attitude only, flagged, with the camera turned a quarter turn
     // in its mount: the pairs stage finds the turn, ISO estimates the boresight from there.
     let blk = d.path().join("sensefly");
-    let b = blk.to_str().unwrap();
-    ok(&isopipe(&[
-        "simulate",
-        "--preset",
-        "rendered_small",
-        "--render",
-        "--scale",
-        "20",
-        "--metadata",
-        "sensefly",
-        "--mount-turn",
-        "90",
-        "--out",
-        b,
-        "-q",
-    ]));
+    simulate_rendered_small(&blk, "sensefly", &["--mount-turn", "90"]);
     let cfg = blk.join("from_metadata.toml");
     let summary =
         ok(&isopipe(&["init", "--images", blk.join("frames").to_str().unwrap(), "--config", cfg.to_str().unwrap()]));
@@ -395,20 +375,7 @@ fn init_then_run_on_rendered_blocks_with_metadata() {
     // Pix4D `Camera:` tags: no height above take-off; the terrain height comes from the images
     // (the POS heights are ellipsoidal: the ground lies ≈ 400 m above the local frame's origin).
     let blk = d.path().join("camera");
-    let b = blk.to_str().unwrap();
-    ok(&isopipe(&[
-        "simulate",
-        "--preset",
-        "rendered_small",
-        "--render",
-        "--scale",
-        "20",
-        "--metadata",
-        "camera",
-        "--out",
-        b,
-        "-q",
-    ]));
+    simulate_rendered_small(&blk, "camera", &[]);
     let cfg = blk.join("from_metadata.toml");
     let c = cfg.to_str().unwrap();
     let summary = ok(&isopipe(&["init", "--images", blk.join("frames").to_str().unwrap(), "--config", c]));
@@ -456,20 +423,7 @@ fn init_then_run_on_rendered_blocks_with_metadata() {
     // simulated camera has the top of the image towards the right wing (κ ≈ 180° flying
     // east), so the images find it turned by 270° from the nose; the block runs through ISO.
     let blk = d.path().join("exif_gps");
-    let b = blk.to_str().unwrap();
-    ok(&isopipe(&[
-        "simulate",
-        "--preset",
-        "rendered_small",
-        "--render",
-        "--scale",
-        "20",
-        "--metadata",
-        "exif-gps",
-        "--out",
-        b,
-        "-q",
-    ]));
+    simulate_rendered_small(&blk, "exif-gps", &[]);
     let cfg = blk.join("from_metadata.toml");
     let c = cfg.to_str().unwrap();
     ok(&isopipe(&["init", "--images", blk.join("frames").to_str().unwrap(), "--config", c]));

@@ -124,7 +124,7 @@ pub fn pair_agrees_with_headings(m: &PairMatches, frames: &[FrameGeometry], flip
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::frontend::matching::MatchStats;
     use crate::geometry::{Camera, CameraPose, Mat3, Vec3};
@@ -141,7 +141,7 @@ mod tests {
 
     /// A verified pair whose coarse pass found the relative heading `turned` with `inliers`
     /// (the other state with `other`).
-    fn pair(a: usize, b: usize, turned: bool, inliers: usize, other: Option<usize>) -> PairMatches {
+    pub(crate) fn pair(a: usize, b: usize, turned: bool, inliers: usize, other: Option<usize>) -> PairMatches {
         let mut stats = MatchStats { verified: true, ..Default::default() };
         stats.prediction_correction = Some([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
         stats.heading_flipped = [false, turned];

@@ -540,20 +540,7 @@ pub fn few_ties(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// A verified pair whose coarse pass found the relative heading `turned` with `inliers`
-    /// (the other state with `other`).
-    fn pair(a: usize, b: usize, turned: bool, inliers: usize, other: Option<usize>) -> PairMatches {
-        let mut stats = MatchStats { verified: true, ..Default::default() };
-        stats.prediction_correction = Some([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
-        stats.heading_flipped = [false, turned];
-        if turned {
-            (stats.coarse_inliers_turned, stats.coarse_inliers_same) = (Some(inliers), other);
-        } else {
-            (stats.coarse_inliers_same, stats.coarse_inliers_turned) = (Some(inliers), other);
-        }
-        PairMatches { a, b, matches: vec![(0, 0); 20], stats }
-    }
+    use crate::frontend::headings::tests::pair;
 
     #[test]
     fn frames_with_few_ties_are_listed_with_the_first_reason_that_applies() {
