@@ -166,10 +166,10 @@ impl Default for IsoConfig {
         Self {
             methods: vec![IsoMethod::Method1, IsoMethod::Method2],
             estimate_iop: Vec::new(),
-            max_iterations: 50,
-            huber_sigma: 3.0,
-            snooping_critical: 3.29,
-            max_snooping_rounds: 10,
+            max_iterations: crate::adjust::iso::DEFAULT_MAX_ITERATIONS,
+            huber_sigma: crate::adjust::iso::DEFAULT_HUBER_SIGMA,
+            snooping_critical: crate::adjust::iso::DEFAULT_SNOOPING_CRITICAL,
+            max_snooping_rounds: crate::adjust::iso::DEFAULT_MAX_SNOOPING_ROUNDS,
             two_step_leave_out_strip_ends: true,
         }
     }

@@ -44,10 +44,10 @@ impl IsoOptions {
     pub fn new(model: ModelOptions) -> Self {
         Self {
             model,
-            max_iterations: 50,
-            huber_sigma: Some(3.0),
-            snooping_critical: Some(3.29),
-            max_snooping_rounds: 10,
+            max_iterations: DEFAULT_MAX_ITERATIONS,
+            huber_sigma: Some(DEFAULT_HUBER_SIGMA),
+            snooping_critical: Some(DEFAULT_SNOOPING_CRITICAL),
+            max_snooping_rounds: DEFAULT_MAX_SNOOPING_ROUNDS,
             dense_covariance_max_dim: 2500,
             min_intersection_deg: 2.0,
             apriori_sigma0: false,
@@ -57,6 +57,15 @@ impl IsoOptions {
         }
     }
 }
+
+/// Defaults of the adjustment, the one source of them (`config::IsoConfig::default` and
+/// `pipeline.toml` take theirs from here).
+pub const DEFAULT_MAX_ITERATIONS: usize = 50;
+/// Huber threshold of the first, robust solve (σ).
+pub const DEFAULT_HUBER_SIGMA: f64 = 3.0;
+/// Critical value of Baarda's w-test (α = 0.001, two-sided).
+pub const DEFAULT_SNOOPING_CRITICAL: f64 = 3.29;
+pub const DEFAULT_MAX_SNOOPING_ROUNDS: usize = 10;
 
 #[derive(Debug, thiserror::Error)]
 pub enum IsoError {
