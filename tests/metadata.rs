@@ -346,9 +346,20 @@ fn init_then_run_on_rendered_blocks_with_metadata() {
     assert_eq!(pairs["mount_turn_deg"], 90.0, "{}", pairs["probe"]);
     let votes: Vec<u64> = pairs["probe"]["votes"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
     assert!(votes[1] >= 4 && votes[0] + votes[2] + votes[3] == 0, "votes {votes:?}");
+    // The nominal boresight the later stages start from: the nadir body turned a quarter turn.
+    let nominal: Vec<f64> =
+        pairs["nominal_boresight_deg"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let nominal_r = rotation_opk(&Vec3::new(nominal[0], nominal[1], nominal[2]).map(f64::to_radians));
+    assert!(
+        angle_deg(&nominal_r, &(exif::nadir_camera_to_body() * isopipe::geometry::rot_z(90f64.to_radians()))) < 1e-6
+    );
+    for p in pairs["probe"]["pairs"].as_array().unwrap() {
+        assert_eq!(p["median_angle_deg"].as_array().unwrap().len(), 4, "{p}");
+    }
     let tracks = json(&ws.join("tracks/report.json"));
     assert!(tracks["tracks"].as_u64().unwrap() > 1000, "{tracks}");
     assert!(tracks["frames_without_tie_points"].as_array().unwrap().is_empty(), "{tracks}");
+    assert!(tracks["frames_with_few_tie_points"].as_array().unwrap().is_empty(), "{tracks}");
     let iso = json(&ws.join("iso/report.json"));
     let report = json(&ws.join("report/report.json"));
     let truth_cam_to_body = exif::nadir_camera_to_body() * isopipe::geometry::rot_z(90f64.to_radians());
