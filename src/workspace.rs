@@ -75,7 +75,8 @@ impl StageId {
             Features => &[Ingest],
             Pairs => &[Ingest, Features],
             Matches => &[Ingest, Features, Pairs],
-            Tracks => &[Features, Matches],
+            // The pairs for the few-tie-point reasons (candidate pairs per frame).
+            Tracks => &[Features, Pairs, Matches],
             // The block: inputs, tie points, heading flips; the nominal mounting and terrain
             // from the pairs stage's priors.
             Dg => &[Ingest, Pairs, Matches, Tracks],
@@ -226,17 +227,11 @@ impl Workspace {
     pub fn tracks_csv(&self) -> PathBuf {
         self.stage_dir("tracks").join("observations.csv")
     }
-    pub fn dg_nominal_json(&self) -> PathBuf {
-        self.stage_dir("dg").join("dg_nominal.json")
-    }
     pub fn iso_dir(&self, method: &str) -> PathBuf {
         self.stage_dir("iso").join(method)
     }
     pub fn iso_result_json(&self, method: &str) -> PathBuf {
         self.iso_dir(method).join("result.json")
-    }
-    pub fn dg_calibrated_json(&self) -> PathBuf {
-        self.stage_dir("iso").join("dg_calibrated.json")
     }
     pub fn report_dir(&self) -> PathBuf {
         self.stage_dir("report")
