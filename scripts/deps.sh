@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Installs the system packages isopipe needs (Debian): OpenCV 4.6 for the opencv crate, and
-# libclang/clang for its binding generator. As root it installs what is missing with apt-get;
-# otherwise it says exactly what to install.
+# Installs the system packages isopipe needs (Debian): OpenCV 4.6 for the opencv crate,
+# libclang/clang for the binding generators, PROJ 9 for the [crs] conversions. As root it
+# installs what is missing with apt-get; otherwise it says exactly what to install.
 set -eu
 need=()
-for p in libopencv-dev libclang-dev clang pkg-config; do
+for p in libopencv-dev libproj-dev libclang-dev clang pkg-config; do
   dpkg -s "$p" >/dev/null 2>&1 || need+=("$p")
 done
 if ! command -v cargo >/dev/null 2>&1; then

@@ -9,6 +9,123 @@ use crate::io::observations::ImageObservation;
 use crate::io::pos::PosFile;
 use crate::io::InputError;
 
+/// The a-priori σ of a three-component observation (a position in the ground frame, a
+/// rotation vector in the body frame): per axis, or a full covariance with its whitening.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Sigma3 {
+    Axes(Vec3),
+    /// `whiten = L⁻¹` for `cov = L·Lᵀ`, so that `whiten·v` has unit covariance.
+    Full {
+        cov: Mat3,
+        whiten: Mat3,
+    },
+}
+
+impl Sigma3 {
+    pub fn isotropic(s: f64) -> Self {
+        Sigma3::Axes(Vec3::repeat(s))
+    }
+    /// Per-axis σ `s` along the columns of `axes` (a rotation, or the body axes of three
+    /// angles): `axes·diag(s²)·axesᵀ`. Stays per axis where that is exact (equal σ under a
+    /// rotation, identity axes). `None` when the result is not positive definite or the axes
+    /// are within 0.06° of gimbal lock.
+    pub fn along(s: Vec3, axes: &Mat3) -> Option<Self> {
+        let rotation = (axes.transpose() * axes - Mat3::identity()).norm() < 1e-12;
+        if *axes == Mat3::identity() || (rotation && s[0] == s[1] && s[1] == s[2]) {
+            return Some(Sigma3::Axes(s));
+        }
+        // Near gimbal lock (an Euler angle of ±90°, |det| = cos of it) two angles turn about
+        // nearly one axis: their σ say nothing about the third.
+        if axes.determinant().abs() < 1e-3 {
+            return None;
+        }
+        let cov = axes * Mat3::from_diagonal(&s.component_mul(&s)) * axes.transpose();
+        let l = nalgebra::Cholesky::new(cov)?.l();
+        Some(Sigma3::Full { cov, whiten: l.try_inverse()? })
+    }
+    /// `v` in units of its σ.
+    pub fn whiten(&self, v: &Vec3) -> Vec3 {
+        match self {
+            Sigma3::Axes(s) => v.component_div(s),
+            Sigma3::Full { whiten, .. } => whiten * v,
+        }
+    }
+    /// Whitens a Jacobian of three rows stored row-major, `width` columns each.
+    pub fn whiten_rows(&self, jac: &mut [f64], width: usize) {
+        match self {
+            Sigma3::Axes(s) => {
+                for a in 0..3 {
+                    jac[a * width..(a + 1) * width].iter_mut().for_each(|v| *v /= s[a]);
+                }
+            }
+            Sigma3::Full { whiten, .. } => {
+                for c in 0..width {
+                    let col = Vec3::new(jac[c], jac[width + c], jac[2 * width + c]);
+                    let w = whiten * col;
+                    for a in 0..3 {
+                        jac[a * width + c] = w[a];
+                    }
+                }
+            }
+        }
+    }
+    /// Inverse of [`Sigma3::whiten`]: a whitened residual back in the observation's units.
+    pub fn unwhiten(&self, r: &Vec3) -> Vec3 {
+        match self {
+            Sigma3::Axes(s) => r.component_mul(s),
+            Sigma3::Full { whiten, .. } => whiten.try_inverse().expect("a whitening is invertible") * r,
+        }
+    }
+    pub fn cov(&self) -> Mat3 {
+        match self {
+            Sigma3::Axes(s) => Mat3::from_diagonal(&s.component_mul(s)),
+            Sigma3::Full { cov, .. } => *cov,
+        }
+    }
+    /// σ per axis (the square roots of the covariance's diagonal).
+    pub fn sigmas(&self) -> Vec3 {
+        self.cov().diagonal().map(f64::sqrt)
+    }
+    /// The root mean square of the three σ: one figure for summaries and search sizes.
+    pub fn rms(&self) -> f64 {
+        (self.cov().trace() / 3.0).sqrt()
+    }
+    /// The same σ in units `d` times larger (arcsec → rad: `d` = arcsec per rad).
+    pub fn divided(&self, d: f64) -> Self {
+        match self {
+            Sigma3::Axes(s) => Sigma3::Axes(s / d),
+            Sigma3::Full { cov, whiten } => Sigma3::Full { cov: cov / (d * d), whiten: whiten * d },
+        }
+    }
+}
+
+/// `[sigma] pos_attitude_arcsec`: one σ about each body axis, or the σ of each of the POS's
+/// three angles (roll, pitch, heading or ω, φ, κ, as `pos_format.attitude` says).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(untagged)]
+pub enum AttitudeSigma {
+    One(f64),
+    PerAngle([f64; 3]),
+}
+
+impl AttitudeSigma {
+    pub fn values(&self) -> [f64; 3] {
+        match *self {
+            AttitudeSigma::One(s) => [s; 3],
+            AttitudeSigma::PerAngle(a) => a,
+        }
+    }
+    pub fn max_arcsec(&self) -> f64 {
+        self.values().into_iter().fold(0.0, f64::max)
+    }
+}
+
+impl From<f64> for AttitudeSigma {
+    fn from(s: f64) -> Self {
+        AttitudeSigma::One(s)
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct BlockImage {
     pub name: String,
@@ -16,8 +133,10 @@ pub struct BlockImage {
     pub pos_m: Vec3,
     /// POS attitude `R_b^G`.
     pub body_to_ground: Mat3,
-    pub sigma_pos_m: Vec3,
-    pub sigma_att_rad: f64,
+    /// σ of the POS position (m, ground frame).
+    pub sigma_pos: Sigma3,
+    /// σ of the POS attitude: of the body-frame rotation vector of its error (rad).
+    pub sigma_att: Sigma3,
 }
 
 #[derive(Clone, Debug)]
@@ -59,7 +178,7 @@ pub struct Block {
 pub struct DefaultSigmas {
     pub image_px: f64,
     pub pos_position_m: f64,
-    pub pos_attitude_arcsec: f64,
+    pub pos_attitude_arcsec: AttitudeSigma,
 }
 
 #[derive(Debug, Default)]
@@ -82,17 +201,35 @@ impl Block {
     ) -> Result<(Block, AssemblyReport), InputError> {
         let mut report = AssemblyReport::default();
         report.warnings.extend(pos.warnings.iter().cloned());
-        let images: Vec<BlockImage> = pos
-            .records
-            .iter()
-            .map(|r| BlockImage {
+        let mut images: Vec<BlockImage> = Vec::with_capacity(pos.records.len());
+        for r in &pos.records {
+            let bad = |what: &str| {
+                InputError::Line {
+                file: "POS record".into(),
+                line: r.line,
+                message: format!(
+                    "image `{}`: the {what} σ cannot be turned into the ground or body frame (an angle at ±90° makes the three dependent)",
+                    r.image
+                ),
+            }
+            };
+            let sp = r.sigma_position_m.unwrap_or(Vec3::repeat(sig.pos_position_m));
+            let sigma_pos = Sigma3::along(sp, &r.sigma_frame_to_ground).ok_or_else(|| bad("position"))?;
+            let sigma_att = match (r.sigma_angles_arcsec, r.sigma_attitude_arcsec, sig.pos_attitude_arcsec) {
+                (Some(a), _, _) | (None, None, AttitudeSigma::PerAngle(a)) => {
+                    Sigma3::along(Vec3::from(a), &r.angle_axes_body).ok_or_else(|| bad("attitude"))?
+                }
+                (None, Some(s), _) | (None, None, AttitudeSigma::One(s)) => Sigma3::isotropic(s),
+            }
+            .divided(ARCSEC_PER_RAD);
+            images.push(BlockImage {
                 name: r.image.clone(),
                 pos_m: r.position_m,
                 body_to_ground: r.body_to_ground,
-                sigma_pos_m: r.sigma_position_m.unwrap_or(Vec3::repeat(sig.pos_position_m)),
-                sigma_att_rad: r.sigma_attitude_arcsec.unwrap_or(sig.pos_attitude_arcsec) / ARCSEC_PER_RAD,
-            })
-            .collect();
+                sigma_pos,
+                sigma_att,
+            });
+        }
         let image_index: HashMap<&str, usize> =
             images.iter().enumerate().map(|(i, im)| (im.name.as_str(), i)).collect();
         let control_index: HashMap<&str, &ControlPoint> = control.iter().map(|c| (c.name.as_str(), c)).collect();
@@ -211,5 +348,37 @@ impl Block {
             v[o.point].push(k);
         }
         v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{rotation_opk, rph_angle_axes_body};
+
+    #[test]
+    fn sigma3_whitens_to_unit_covariance_and_stays_per_axis_where_exact() {
+        let axes = rph_angle_axes_body(0.3, 0.5);
+        let s = Sigma3::along(Vec3::new(0.1, 0.2, 0.5), &axes).unwrap();
+        let Sigma3::Full { cov, whiten } = &s else { panic!("tilted angle axes give a full covariance") };
+        assert!((whiten * cov * whiten.transpose() - Mat3::identity()).norm() < 1e-12);
+        let v = Vec3::new(0.3, -0.1, 0.7);
+        assert!((s.unwhiten(&s.whiten(&v)) - v).norm() < 1e-12);
+        // Whitening a 3-row Jacobian equals whitening each of its columns.
+        let mut jac: Vec<f64> = (0..12).map(|i| i as f64 * 0.1 - 0.5).collect();
+        let col1 = Vec3::new(jac[1], jac[5], jac[9]);
+        s.whiten_rows(&mut jac, 4);
+        assert!((Vec3::new(jac[1], jac[5], jac[9]) - s.whiten(&col1)).norm() < 1e-12);
+        // Equal σ under a rotation and any σ along the identity stay per axis.
+        let r = rotation_opk(&Vec3::new(0.1, 0.2, 0.3));
+        assert_eq!(Sigma3::along(Vec3::repeat(0.1), &r), Some(Sigma3::Axes(Vec3::repeat(0.1))));
+        assert_eq!(
+            Sigma3::along(Vec3::new(0.1, 0.2, 0.3), &Mat3::identity()),
+            Some(Sigma3::Axes(Vec3::new(0.1, 0.2, 0.3)))
+        );
+        // Pitch 90°: roll and heading turn about the same axis, no covariance of full rank.
+        assert!(Sigma3::along(Vec3::repeat(1.0), &rph_angle_axes_body(0.0, std::f64::consts::FRAC_PI_2)).is_none());
+        assert!((s.rms() - (s.cov().trace() / 3.0).sqrt()).abs() < 1e-15);
+        assert!((s.divided(2.0).sigmas() - s.sigmas() / 2.0).norm() < 1e-12);
     }
 }

@@ -37,6 +37,7 @@ impl IsoMethod {
         }
     }
 }
+use crate::block::AttitudeSigma;
 use crate::frontend::features::FeatureConfig;
 use crate::frontend::matching::MatchConfig;
 use crate::frontend::pairs::PairConfig;
@@ -86,12 +87,44 @@ impl Default for InputConfig {
 pub struct SigmaConfig {
     pub image_px: f64,
     pub pos_position_m: f64,
-    pub pos_attitude_arcsec: f64,
+    /// One σ about each body axis, or `[σ1, σ2, σ3]`: the σ of each POS angle (roll, pitch,
+    /// heading or ω, φ, κ as `pos_format.attitude` says).
+    pub pos_attitude_arcsec: AttitudeSigma,
 }
 
 impl Default for SigmaConfig {
     fn default() -> Self {
-        Self { image_px: 0.5, pos_position_m: 0.1, pos_attitude_arcsec: 10.0 }
+        Self { image_px: 0.5, pos_position_m: 0.1, pos_attitude_arcsec: AttitudeSigma::One(10.0) }
+    }
+}
+
+/// The CRSs of the user's files (the `[crs]` table): EPSG codes (`EPSG:32632`), PROJ strings
+/// or WKT. Heights are ellipsoidal. Without the table, `x,y,z` are local Cartesian coordinates
+/// and `lat,lon,h` WGS84.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct CrsConfig {
+    /// The POS positions' CRS.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pos: Option<String>,
+    /// The control file's CRS; absent: as `pos`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub control: Option<String>,
+    /// The CRS of the result tables written besides the local ones (`*_crs.csv`); absent: as
+    /// `pos`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub output: Option<String>,
+}
+
+impl CrsConfig {
+    pub fn is_empty(&self) -> bool {
+        *self == CrsConfig::default()
+    }
+    pub fn control(&self) -> Option<&str> {
+        self.control.as_deref().or(self.pos.as_deref())
+    }
+    pub fn output(&self) -> Option<&str> {
+        self.output.as_deref().or(self.pos.as_deref())
     }
 }
 
@@ -247,6 +280,8 @@ pub struct Config {
     pub input: InputConfig,
     #[serde(default)]
     pub pos_format: PosFormat,
+    #[serde(default, skip_serializing_if = "CrsConfig::is_empty")]
+    pub crs: CrsConfig,
     /// Absent: a first guess from the frames' EXIF.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera: Option<Camera>,
@@ -319,6 +354,8 @@ fn known_keys() -> BTreeSet<String> {
     full.frames.terrain_height_m = Some(0.0);
     full.tracks.sigma_px = Some(1.0);
     full.mounting.detect_turn = DetectTurn::On;
+    full.crs = CrsConfig { pos: Some(String::new()), control: Some(String::new()), output: Some(String::new()) };
+    full.pos_format.attitude_frame = crate::io::pos::AttitudeFrame::Grid;
     let v = toml::Value::try_from(&full).expect("config serialises");
     let mut keys = BTreeSet::new();
     fn walk(prefix: &str, v: &toml::Value, keys: &mut BTreeSet<String>) {
@@ -436,6 +473,7 @@ impl Config {
         }
         section!("input", input, InputConfig);
         section!("pos_format", pos_format, PosFormat);
+        section!("crs", crs, CrsConfig);
         section!("sigma", sigma, SigmaConfig);
         section!("mounting", mounting, MountingConfig);
         section!("iso", iso, IsoConfig);
@@ -498,13 +536,28 @@ impl Config {
                 }
             }
         }
-        for (k, x) in [
-            ("sigma.image_px", self.sigma.image_px),
-            ("sigma.pos_position_m", self.sigma.pos_position_m),
-            ("sigma.pos_attitude_arcsec", self.sigma.pos_attitude_arcsec),
-        ] {
+        for (k, x) in [("sigma.image_px", self.sigma.image_px), ("sigma.pos_position_m", self.sigma.pos_position_m)]
+            .into_iter()
+            .chain(self.sigma.pos_attitude_arcsec.values().map(|v| ("sigma.pos_attitude_arcsec", v)))
+        {
             if !positive(x) {
                 bad(k, format!("a standard deviation must be > 0, found {x}"));
+            }
+        }
+        for (k, v) in [("crs.pos", &self.crs.pos), ("crs.control", &self.crs.control), ("crs.output", &self.crs.output)]
+        {
+            if let Some(d) = v {
+                if let Err(e) = crate::crs::Crs::parse(d) {
+                    bad(k, e);
+                }
+            }
+        }
+        let local_pos = self.crs.pos.is_none()
+            && self.pos_format.position == crate::io::pos::PositionKind::Xyz
+            && self.input.pos != crate::stages::ingest::POS_FROM_EXIF;
+        for (k, v) in [("crs.control", &self.crs.control), ("crs.output", &self.crs.output)] {
+            if v.is_some() && local_pos {
+                bad(k, "the block's frame comes from the POS, whose x, y, z are local (no [crs] pos): this CRS needs geodetic POS positions (pos_format.position = \"lat_lon_h\", [crs] pos, or pos = \"exif\")".into());
             }
         }
         if let Some(s) = self.mounting.lever_arm_sigma_m {

@@ -126,8 +126,8 @@ mod tests {
                     name: format!("i{i}"),
                     pos_m: Vec3::new(i as f64 * base_m, 0.0, 500.0),
                     body_to_ground: crate::geometry::rot_x(tilt * i as f64),
-                    sigma_pos_m: Vec3::repeat(0.1),
-                    sigma_att_rad: 1e-4,
+                    sigma_pos: crate::block::Sigma3::isotropic(0.1),
+                    sigma_att: crate::block::Sigma3::isotropic(1e-4),
                 })
                 .collect();
             let block = Block {

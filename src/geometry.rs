@@ -100,6 +100,25 @@ pub fn rotation_rph(roll: f64, pitch: f64, heading: f64) -> Mat3 {
     enu_from_ned() * rot_z(heading) * rot_y(pitch) * rot_x(roll)
 }
 
+/// Body-frame axes of the three angle rotations of [`rotation_opk`] (columns for ω, φ, κ):
+/// `R(a + δa) ≈ R(a)·exp([J·δa]×)`. Turns per-angle σ into the covariance of the body-frame
+/// rotation vector that the attitude residual uses: `Σ = J·diag(σ²)·Jᵀ`.
+pub fn opk_angle_axes_body(opk: &Vec3) -> Mat3 {
+    let (ry, rz) = (rot_y(opk[1]), rot_z(opk[2]));
+    let c0 = rz.transpose() * ry.transpose() * Vec3::x();
+    let c1 = rz.transpose() * Vec3::y();
+    Mat3::from_columns(&[c0, c1, Vec3::z()])
+}
+
+/// Body-frame axes of the three angle rotations of [`rotation_rph`] (columns for roll, pitch,
+/// heading), as [`opk_angle_axes_body`].
+pub fn rph_angle_axes_body(roll: f64, pitch: f64) -> Mat3 {
+    let (rx, ry) = (rot_x(roll), rot_y(pitch));
+    let c1 = rx.transpose() * Vec3::y();
+    let c2 = rx.transpose() * ry.transpose() * Vec3::z();
+    Mat3::from_columns(&[Vec3::x(), c1, c2])
+}
+
 /// Inverse of [`rotation_rph`].
 pub fn rph_from_rotation(r: &Mat3) -> Vec3 {
     // Rz(h)Ry(p)Rx(r) = T^T R; standard ZYX extraction.
@@ -464,6 +483,30 @@ mod tests {
                 assert!(close(r[(i, j)], expected[i][j], 1e-12), "R[{i}{j}] = {}", r[(i, j)]);
             }
         }
+    }
+
+    #[test]
+    fn angle_axes_are_the_derivatives_of_the_body_rotation_vector() {
+        // R(a)ᵀ·R(a + h·e_i) = exp(h·J·e_i + O(h²)): central differences of the log map.
+        let h = 1e-6;
+        let a = Vec3::new(0.3, -1.1, 2.4);
+        let j = opk_angle_axes_body(&a);
+        let rph = |v: &Vec3| rotation_rph(v[0], v[1], v[2]);
+        let jr = rph_angle_axes_body(a[0], a[1]);
+        for i in 0..3 {
+            let mut d = Vec3::zeros();
+            d[i] = h;
+            let fd = (log_so3(&(rotation_opk(&a).transpose() * rotation_opk(&(a + d))))
+                - log_so3(&(rotation_opk(&a).transpose() * rotation_opk(&(a - d)))))
+                / (2.0 * h);
+            assert!((fd - j.column(i)).norm() < 1e-8, "opk column {i}: {fd:?} vs {:?}", j.column(i));
+            let fd = (log_so3(&(rph(&a).transpose() * rph(&(a + d))))
+                - log_so3(&(rph(&a).transpose() * rph(&(a - d)))))
+                / (2.0 * h);
+            assert!((fd - jr.column(i)).norm() < 1e-8, "rph column {i}: {fd:?} vs {:?}", jr.column(i));
+        }
+        // Level: the axes are the body axes (heading about body z, down).
+        assert!((rph_angle_axes_body(0.0, 0.0) - Mat3::identity()).norm() < 1e-15);
     }
 
     #[test]

@@ -5,6 +5,7 @@ pub mod adjust;
 pub mod artifacts;
 pub mod block;
 pub mod config;
+pub mod crs;
 pub mod cv;
 pub mod dg;
 pub mod frontend;

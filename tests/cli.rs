@@ -551,3 +551,261 @@ fn the_terrain_height_leaves_features_fresh_and_switching_to_external_tracks_dro
         .sum();
     assert!(used > 0 && used <= ops, "image observations in ISO {used}, operator rows {ops}");
 }
+
+/// Geodesy, written here independently of `isopipe::geometry` and `isopipe::crs`: WGS84 by its
+/// defining constants, ECEF ↔ geodetic by Heikkinen's closed form, the ENU axes at a point.
+mod wgs84 {
+    pub type M3 = [[f64; 3]; 3];
+    const A: f64 = 6_378_137.0;
+    const F: f64 = 1.0 / 298.257_223_563;
+
+    pub fn ecef(lat: f64, lon: f64, h: f64) -> [f64; 3] {
+        let e2 = F * (2.0 - F);
+        let n = A / (1.0 - e2 * lat.sin().powi(2)).sqrt();
+        [(n + h) * lat.cos() * lon.cos(), (n + h) * lat.cos() * lon.sin(), (n * (1.0 - e2) + h) * lat.sin()]
+    }
+
+    /// Heikkinen (1982), exact closed form: latitude, longitude (rad), ellipsoidal height.
+    pub fn geodetic(p: [f64; 3]) -> (f64, f64, f64) {
+        let b = A * (1.0 - F);
+        let e2 = F * (2.0 - F);
+        let ep2 = (A * A - b * b) / (b * b);
+        let r = p[0].hypot(p[1]);
+        let ff = 54.0 * b * b * p[2] * p[2];
+        let g = r * r + (1.0 - e2) * p[2] * p[2] - e2 * (A * A - b * b);
+        let c = e2 * e2 * ff * r * r / (g * g * g);
+        let s = (1.0 + c + (c * c + 2.0 * c).sqrt()).cbrt();
+        let pp = ff / (3.0 * (s + 1.0 / s + 1.0).powi(2) * g * g);
+        let q = (1.0 + 2.0 * e2 * e2 * pp).sqrt();
+        let r0 = -(pp * e2 * r) / (1.0 + q)
+            + (0.5 * A * A * (1.0 + 1.0 / q) - pp * (1.0 - e2) * p[2] * p[2] / (q * (1.0 + q)) - 0.5 * pp * r * r)
+                .sqrt();
+        let u = ((r - e2 * r0).powi(2) + p[2] * p[2]).sqrt();
+        let v = ((r - e2 * r0).powi(2) + (1.0 - e2) * p[2] * p[2]).sqrt();
+        let z0 = b * b * p[2] / (A * v);
+        let h = u * (1.0 - b * b / (A * v));
+        ((p[2] + ep2 * z0).atan2(r), p[1].atan2(p[0]), h)
+    }
+
+    /// Columns: east, north, up at (lat, lon) in ECEF.
+    pub fn ecef_from_enu(lat: f64, lon: f64) -> M3 {
+        let (sl, cl) = lat.sin_cos();
+        let (so, co) = lon.sin_cos();
+        [[-so, -sl * co, cl * co], [co, -sl * so, cl * so], [0.0, cl, sl]]
+    }
+
+    pub fn mul(a: &M3, b: &M3) -> M3 {
+        let mut m = [[0.0; 3]; 3];
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] = (0..3).map(|k| a[i][k] * b[k][j]).sum();
+            }
+        }
+        m
+    }
+    pub fn apply(a: &M3, v: [f64; 3]) -> [f64; 3] {
+        [0, 1, 2].map(|i| (0..3).map(|k| a[i][k] * v[k]).sum())
+    }
+    pub fn t(a: &M3) -> M3 {
+        [0, 1, 2].map(|i| [0, 1, 2].map(|j| a[j][i]))
+    }
+    /// R(ω,φ,κ) = Rx·Ry·Rz (the convention the POS file documents).
+    pub fn opk(o: f64, p: f64, k: f64) -> M3 {
+        let rx = [[1.0, 0.0, 0.0], [0.0, o.cos(), -o.sin()], [0.0, o.sin(), o.cos()]];
+        let ry = [[p.cos(), 0.0, p.sin()], [0.0, 1.0, 0.0], [-p.sin(), 0.0, p.cos()]];
+        let rz = [[k.cos(), -k.sin(), 0.0], [k.sin(), k.cos(), 0.0], [0.0, 0.0, 1.0]];
+        mul(&mul(&rx, &ry), &rz)
+    }
+    /// Roll, pitch, heading of a rotation from the body into the local ENU frame, the body
+    /// taken as NED-like: R = T_ENU←NED·Rz(h)·Ry(p)·Rx(r).
+    pub fn rph(r_enu: &M3) -> [f64; 3] {
+        let t_ned: M3 = [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]];
+        let m = mul(&t(&t_ned), r_enu);
+        [m[2][1].atan2(m[2][2]), (-m[2][0]).clamp(-1.0, 1.0).asin(), m[1][0].atan2(m[0][0])]
+    }
+}
+
+/// A 10 km long block written in a flat frame, then as WGS84 latitude, longitude, ellipsoidal
+/// height with roll, pitch, heading in the local level at each exposure (the simulator's
+/// frame taken as the ENU tangent plane at `ORIGIN`), with a first POS record 22 km away.
+fn write_geographic_block(flat: &Path, geo: &Path) -> isopipe::simulate::Simulated {
+    use isopipe::simulate::{simulate, BlockSpec, LineSpec};
+    let mut spec = BlockSpec::preset("habib2010").unwrap();
+    let line = |y: f64, east: bool, h: f64, shift: f64| LineSpec {
+        start_m: if east { [shift, y] } else { [10_000.0 - shift, y] },
+        end_m: if east { [10_000.0, y] } else { [0.0, y] },
+        height_m: h,
+        spacing_m: None,
+    };
+    spec.lines = vec![
+        line(0.0, true, 550.0, 0.0),
+        line(185.0, false, 550.0, 0.0),
+        line(92.0, true, 1200.0, 0.0),
+        line(92.0, false, 1200.0, 215.0),
+    ];
+    spec.tie_spacing_m = 80.0;
+    spec.check_points = 60;
+    let sim = simulate(&spec);
+    sim.write(flat).unwrap();
+    std::fs::create_dir_all(geo).unwrap();
+    let (lat0, lon0) = (46.52f64.to_radians(), 6.57f64.to_radians());
+    let o = wgs84::ecef(lat0, lon0, 0.0);
+    let r0 = wgs84::ecef_from_enu(lat0, lon0);
+    let geodetic = |p: [f64; 3]| {
+        let d = wgs84::apply(&r0, p);
+        wgs84::geodetic([o[0] + d[0], o[1] + d[1], o[2] + d[2]])
+    };
+    let read = |name: &str| {
+        let mut rd = csv::Reader::from_path(flat.join(name)).unwrap();
+        let rows: Vec<Vec<String>> = rd.records().map(|r| r.unwrap().iter().map(str::to_string).collect()).collect();
+        rows
+    };
+    let num = |s: &str| s.parse::<f64>().unwrap();
+    let mut pos = String::from("image,lat,lon,h,roll,pitch,heading\n");
+    // The take-off, 22 km from the block, first in the file as real POS files have it.
+    let (la, lo, h) = geodetic([-12_000.0, 18_000.0, 0.0]);
+    pos.push_str(&format!("takeoff,{:.11},{:.11},{h:.4},0,0,0\n", la.to_degrees(), lo.to_degrees()));
+    for r in read("pos.csv") {
+        let p = [num(&r[1]), num(&r[2]), num(&r[3])];
+        let (la, lo, h) = geodetic(p);
+        let r_flat = wgs84::opk(num(&r[4]).to_radians(), num(&r[5]).to_radians(), num(&r[6]).to_radians());
+        let r_local = wgs84::mul(&wgs84::t(&wgs84::ecef_from_enu(la, lo)), &wgs84::mul(&r0, &r_flat));
+        let a = wgs84::rph(&r_local).map(f64::to_degrees);
+        pos.push_str(&format!(
+            "{},{:.11},{:.11},{h:.4},{:.9},{:.9},{:.9}\n",
+            r[0],
+            la.to_degrees(),
+            lo.to_degrees(),
+            a[0],
+            a[1],
+            a[2]
+        ));
+    }
+    std::fs::write(geo.join("pos.csv"), pos).unwrap();
+    let mut ctl = String::from("point,lat,lon,h,sx,sy,sz,role\n");
+    for r in read("control.csv") {
+        let (la, lo, h) = geodetic([num(&r[1]), num(&r[2]), num(&r[3])]);
+        ctl.push_str(&format!(
+            "{},{:.11},{:.11},{h:.4},{},{},{},{}\n",
+            r[0],
+            la.to_degrees(),
+            lo.to_degrees(),
+            r[4],
+            r[5],
+            r[6],
+            r[7]
+        ));
+    }
+    std::fs::write(geo.join("control.csv"), ctl).unwrap();
+    std::fs::copy(flat.join("observations.csv"), geo.join("observations.csv")).unwrap();
+    sim
+}
+
+fn report_runs(cfg: &Path) -> serde_json::Value {
+    let ws = cfg.parent().unwrap().join("work");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(ws.join("report/report.json")).unwrap()).unwrap();
+    r["runs"].clone()
+}
+
+#[test]
+fn a_geographic_block_with_local_level_attitudes_adjusts_as_the_flat_one() {
+    let d = tempfile::tempdir().unwrap();
+    let (flat, geo, old) = (d.path().join("flat"), d.path().join("geo"), d.path().join("old"));
+    let sim = write_geographic_block(&flat, &geo);
+    let base = std::fs::read_to_string(flat.join("pipeline.toml")).unwrap();
+    let geo_toml = |extra: &str| {
+        format!(
+            "{}\n[crs]\ncontrol = \"EPSG:4979\"\n",
+            base.replace(
+                "position = \"xyz\"\nattitude = \"omega_phi_kappa\"\n",
+                &format!("position = \"lat_lon_h\"\nattitude = \"roll_pitch_heading\"\n{extra}")
+            )
+        )
+    };
+    assert!(base.contains("[pos_format]\nposition = \"xyz\"\nattitude = \"omega_phi_kappa\"\n"), "{base}");
+    std::fs::write(geo.join("pipeline.toml"), geo_toml("")).unwrap();
+    std::fs::create_dir_all(&old).unwrap();
+    for f in ["pos.csv", "control.csv", "observations.csv"] {
+        std::fs::copy(geo.join(f), old.join(f)).unwrap();
+    }
+    // The handling before local levels: the angles taken in the block's frame.
+    std::fs::write(old.join("pipeline.toml"), geo_toml("attitude_frame = \"ground\"\n")).unwrap();
+    for dir in [&flat, &geo, &old] {
+        ok(&isopipe(&["run", "-c", dir.join("pipeline.toml").to_str().unwrap(), "--quiet"]));
+    }
+    let ingest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(geo.join("work/ingest/report.json")).unwrap()).unwrap();
+    let frames = &ingest["reference_frames"];
+    assert_eq!(frames["attitude"], "local_level", "{frames}");
+    assert!(frames["adjustment"].as_str().unwrap().starts_with("topocentric ENU"), "{frames}");
+    // The origin is the median exposure, not the take-off 22 km away.
+    let lon = ingest["local_frame"]["origin_lon_deg"].as_f64().unwrap();
+    assert!((lon - 6.57).abs() > 0.03 && (lon - 6.57 - 0.0653).abs() < 0.01, "origin {lon}");
+
+    let (rf, rg, ro) = (
+        report_runs(&flat.join("pipeline.toml")),
+        report_runs(&geo.join("pipeline.toml")),
+        report_runs(&old.join("pipeline.toml")),
+    );
+    let v3 = |v: &serde_json::Value| [0, 1, 2].map(|i| v[i].as_f64().unwrap());
+    let mut worst = [0.0f64; 3];
+    for run in ["iso_method1", "iso_method2"] {
+        let (f, g) = (&rf[run], &rg[run]);
+        for a in 0..3 {
+            let dl = (v3(&f["lever_arm_m"])[a] - v3(&g["lever_arm_m"])[a]).abs();
+            let db = (v3(&f["boresight_deg"])[a] - v3(&g["boresight_deg"])[a]).abs() * 3600.0;
+            let dc = (v3(&f["check_rmse_m"])[a] - v3(&g["check_rmse_m"])[a]).abs();
+            assert!(
+                dl < 1e-3 && db < 0.1 && dc < 1e-3,
+                "{run} axis {a}: lever arm {dl} m, boresight {db}″, check RMSE {dc} m"
+            );
+            worst = [worst[0].max(dl), worst[1].max(db), worst[2].max(dc)];
+        }
+    }
+    eprintln!(
+        "geographic − flat, worst of both methods: lever arm {:.2e} m, boresight {:.2e}″, check RMSE {:.2e} m",
+        worst[0], worst[1], worst[2]
+    );
+    // The truth of the lever arm and boresight, and what the old handling made of them.
+    let truth = (sim.spec.lever_arm_m, sim.spec.boresight_deg);
+    for run in ["iso_method1", "iso_method2"] {
+        let (g, o) = (&rg[run], &ro[run]);
+        let (gb, ob, bs) = (v3(&g["boresight_deg"]), v3(&o["boresight_deg"]), v3(&g["boresight_sigma_arcsec"]));
+        let (gl, ls) = (v3(&g["lever_arm_m"]), v3(&g["lever_arm_sigma_m"]));
+        for a in 0..3 {
+            assert!(
+                ((gb[a] - truth.1[a]) * 3600.0).abs() < 3.0 * bs[a],
+                "{run} boresight {a}: {} vs {}",
+                gb[a],
+                truth.1[a]
+            );
+            assert!((gl[a] - truth.0[a]).abs() < 3.0 * ls[a], "{run} lever arm {a}: {} vs {}", gl[a], truth.0[a]);
+        }
+        let (gc, oc) = (v3(&g["check_rmse_m"]), v3(&o["check_rmse_m"]));
+        eprintln!("{run}: check RMSE local level {gc:?} m, angles in the block frame {oc:?} m; boresight {ob:?}° (truth {:?})", truth.1);
+        let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        assert!(norm(oc) > 2.0 * norm(gc), "{run}: the old handling shows no bias: {oc:?} vs {gc:?}");
+    }
+    // The points in the output CRS (WGS84 here) land on the truth.
+    let mut rd = csv::Reader::from_path(geo.join("work/iso/method1/points_crs.csv")).unwrap();
+    assert_eq!(rd.headers().unwrap().iter().take(5).collect::<Vec<_>>(), ["point", "role", "lat", "lon", "h"]);
+    let (lat0, lon0) = (46.52f64.to_radians(), 6.57f64.to_radians());
+    let (o, r0) = (wgs84::ecef(lat0, lon0, 0.0), wgs84::ecef_from_enu(lat0, lon0));
+    let mut n = 0;
+    for r in rd.records().map(Result::unwrap) {
+        if &r[1] != "check" {
+            continue;
+        }
+        let p = wgs84::ecef(
+            r[2].parse::<f64>().unwrap().to_radians(),
+            r[3].parse::<f64>().unwrap().to_radians(),
+            r[4].parse().unwrap(),
+        );
+        let flat_xyz = wgs84::apply(&wgs84::t(&r0), [p[0] - o[0], p[1] - o[1], p[2] - o[2]]);
+        let t = sim.truth.points.iter().find(|t| t.point == r[0]).unwrap();
+        let e = [0, 1, 2].map(|a| flat_xyz[a] - t.position_m[a]);
+        assert!(e[0].abs() < 0.3 && e[1].abs() < 0.3 && e[2].abs() < 1.0, "check point {}: {e:?} m", &r[0]);
+        n += 1;
+    }
+    assert!(n >= 50, "{n} check points");
+}

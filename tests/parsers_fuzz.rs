@@ -29,11 +29,11 @@ fn parse_all_csv(name: &str, bytes: &[u8]) -> Vec<String> {
         Err(e) => errors.push(e.to_string()),
         Ok(t) => {
             for fmt in all_pos_formats() {
-                if let Err(e) = parse_pos(&t, &fmt) {
+                if let Err(e) = parse_pos(&t, &fmt, None) {
                     errors.push(e.to_string());
                 }
             }
-            if let Err(e) = parse_control(&t) {
+            if let Err(e) = parse_control(&t, None) {
                 errors.push(e.to_string());
             }
             if let Err(e) = parse_observations(&t) {
@@ -89,8 +89,10 @@ fn corpus_replays_to_errors() {
             let t = Table::parse(&p, &bytes);
             let err = match t {
                 Err(e) => Some(e.to_string()),
-                Ok(t) if name.starts_with("pos_") => parse_pos(&t, &PosFormat::default()).err().map(|e| e.to_string()),
-                Ok(t) if name.starts_with("control_") => match parse_control(&t) {
+                Ok(t) if name.starts_with("pos_") => {
+                    parse_pos(&t, &PosFormat::default(), None).err().map(|e| e.to_string())
+                }
+                Ok(t) if name.starts_with("control_") => match parse_control(&t, None) {
                     // An empty control file is valid (no points); the zero σ must fail.
                     Ok(v) if v.is_empty() && name.contains("empty") => None,
                     r => r.err().map(|e| e.to_string()),

@@ -813,8 +813,8 @@ fn weakly_determined(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: &Par
     let lin = solver.linearize(x, None).map_err(|e| map_solve_error(prob, e))?;
     let n = solver.reduced_dim();
     let imgs = &prob.block.images;
-    let pos_sigma = imgs.iter().map(|i| i.sigma_pos_m.mean()).sum::<f64>() / imgs.len().max(1) as f64;
-    let att_sigma = imgs.iter().map(|i| i.sigma_att_rad).sum::<f64>() / imgs.len().max(1) as f64;
+    let pos_sigma = imgs.iter().map(|i| i.sigma_pos.sigmas().mean()).sum::<f64>() / imgs.len().max(1) as f64;
+    let att_sigma = imgs.iter().map(|i| i.sigma_att.rms()).sum::<f64>() / imgs.len().max(1) as f64;
     let mut problems = Vec::new();
     for (b, limit, unit, scale) in [
         (prob.lever_block, 10.0 * pos_sigma, "m", 1.0),
@@ -1170,12 +1170,12 @@ fn finish(
                 acc("image", "px", k, vec![r[0] * s, r[1] * s], 2)
             }
             ResidualKind::PosPosition { image } => {
-                let s = block.images[*image].sigma_pos_m;
-                acc("pos_position", "m", k, vec![r[0] * s[0], r[1] * s[1], r[2] * s[2]], 3)
+                let v = block.images[*image].sigma_pos.unwhiten(&Vec3::new(r[0], r[1], r[2]));
+                acc("pos_position", "m", k, vec![v[0], v[1], v[2]], 3)
             }
             ResidualKind::PosAttitude { image } => {
-                let s = block.images[*image].sigma_att_rad * ARCSEC_PER_RAD;
-                acc("pos_attitude", "arcsec", k, vec![r[0] * s, r[1] * s, r[2] * s], 3)
+                let v = block.images[*image].sigma_att.unwhiten(&Vec3::new(r[0], r[1], r[2])) * ARCSEC_PER_RAD;
+                acc("pos_attitude", "arcsec", k, vec![v[0], v[1], v[2]], 3)
             }
             ResidualKind::Control { point } => {
                 let c = block.points[*point].control.as_ref().unwrap();

@@ -413,12 +413,9 @@ impl<'b> IsoProblem<'b> {
         let implied = if m1 { ra * r_cb.transpose() } else { ra };
         let e = im.body_to_ground.transpose() * implied;
         let phi = log_so3(&e);
-        let inv = 1.0 / im.sigma_att_rad;
-        for a in 0..3 {
-            r[a] = phi[a] * inv;
-        }
+        r[..3].copy_from_slice(im.sigma_att.whiten(&phi).as_slice());
         let Some(jac) = jac else { return };
-        let jinv = so3_right_jacobian_inv(&phi) * inv;
+        let jinv = so3_right_jacobian_inv(&phi);
         let with_bs = m1 && self.boresight_block.is_some();
         let width = if with_bs { 9 } else { 6 };
         let derivs = rotation_opk_derivatives(&angles);
@@ -441,6 +438,7 @@ impl<'b> IsoProblem<'b> {
                 }
             }
         }
+        im.sigma_att.whiten_rows(jac, width);
     }
 
     fn position_residual(&self, image: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
@@ -454,32 +452,31 @@ impl<'b> IsoProblem<'b> {
         let la = self.lever_arm(x);
         let rc = rotation_opk(&angles);
         let model = if m1 { t + rc * la } else { t };
-        for a in 0..3 {
-            r[a] = (model[a] - im.pos_m[a]) / im.sigma_pos_m[a];
-        }
+        r[..3].copy_from_slice(im.sigma_pos.whiten(&(model - im.pos_m)).as_slice());
         let Some(jac) = jac else { return };
         let with_la = m1 && self.lever_block.is_some();
         let width = if with_la { 9 } else { 6 };
         jac.iter_mut().for_each(|v| *v = 0.0);
         for a in 0..3 {
-            jac[a * width + a] = 1.0 / im.sigma_pos_m[a];
+            jac[a * width + a] = 1.0;
         }
         if m1 {
             let derivs = rotation_opk_derivatives(&angles);
             for (j, dr) in derivs.iter().enumerate() {
                 let g = dr * la;
                 for a in 0..3 {
-                    jac[a * width + 3 + j] = g[a] / im.sigma_pos_m[a];
+                    jac[a * width + 3 + j] = g[a];
                 }
             }
             if with_la {
                 for a in 0..3 {
                     for c in 0..3 {
-                        jac[a * width + 6 + c] = rc[(a, c)] / im.sigma_pos_m[a];
+                        jac[a * width + 6 + c] = rc[(a, c)];
                     }
                 }
             }
         }
+        im.sigma_pos.whiten_rows(jac, width);
     }
 }
 
@@ -585,8 +582,26 @@ mod tests {
                     name: format!("i{s}{k}"),
                     pos_m: pos,
                     body_to_ground: rb,
-                    sigma_pos_m: Vec3::repeat(0.1),
-                    sigma_att_rad: 10.0 / crate::geometry::ARCSEC_PER_RAD,
+                    // Half the images with full covariances (σ along a turned frame and along
+                    // the body axes of tilted angles), so that the whitening is checked too.
+                    sigma_pos: if k == 1 {
+                        crate::block::Sigma3::along(
+                            Vec3::new(0.05, 0.08, 0.2),
+                            &rotation_opk(&Vec3::new(0.3, -0.2, 0.9)),
+                        )
+                        .unwrap()
+                    } else {
+                        crate::block::Sigma3::isotropic(0.1)
+                    },
+                    sigma_att: if k == 1 {
+                        crate::block::Sigma3::along(
+                            Vec3::new(5.0, 8.0, 30.0) / crate::geometry::ARCSEC_PER_RAD,
+                            &crate::geometry::rph_angle_axes_body(0.2, 0.4),
+                        )
+                        .unwrap()
+                    } else {
+                        crate::block::Sigma3::isotropic(10.0 / crate::geometry::ARCSEC_PER_RAD)
+                    },
                 });
             }
         }

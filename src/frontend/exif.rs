@@ -72,7 +72,7 @@ use super::FrontendError;
 use crate::geometry::{
     enu_from_ned, rot_x, rot_y, rot_z, rotation_rph, rph_from_rotation, Camera, EnuFrame, Mat3, Vec3,
 };
-use crate::io::pos::{PosFile, PosRecord};
+use crate::io::pos::{AttitudeFrame, PosFile, PosRecord};
 
 /// Yaw/pitch/roll in degrees as written in the metadata.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -746,17 +746,15 @@ pub fn pos_from_metadata_detailed(metas: &[FrameMetadata], source: AttitudeSourc
             s
         });
         records.push(PosRecord {
-            image: name,
-            line: i as u64 + 1,
-            position_m: xyz,
-            body_to_ground,
             sigma_position_m,
             sigma_attitude_arcsec: sigma_att,
+            ..PosRecord::in_ground_frame(name, i as u64 + 1, xyz, body_to_ground)
         });
         out.frames.push(row);
     }
     if !records.is_empty() {
-        out.pos = Some(PosFile { records, frame, warnings: Vec::new() });
+        // The attitudes were turned from each exposure's local level above.
+        out.pos = Some(PosFile { records, frame, attitude_frame: AttitudeFrame::LocalLevel, warnings: Vec::new() });
     }
     out
 }

@@ -242,16 +242,10 @@ mod tests {
             records: names
                 .iter()
                 .enumerate()
-                .map(|(i, n)| PosRecord {
-                    image: n.to_string(),
-                    line: i as u64 + 2,
-                    position_m: Vec3::zeros(),
-                    body_to_ground: Mat3::identity(),
-                    sigma_position_m: None,
-                    sigma_attitude_arcsec: None,
-                })
+                .map(|(i, n)| PosRecord::in_ground_frame(n.to_string(), i as u64 + 2, Vec3::zeros(), Mat3::identity()))
                 .collect(),
             frame: None,
+            attitude_frame: crate::io::pos::AttitudeFrame::Ground,
             warnings: vec![],
         }
     }

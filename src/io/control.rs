@@ -1,4 +1,8 @@
 //! Control CSV: `point,x,y,z,sx,sy,sz,role` with role `full|horizontal|vertical|check`.
+//! With a geographic `[crs] control` the coordinates are `lat,lon,h` (degrees, ellipsoidal m);
+//! with a projected one `x,y,z` are easting, northing, ellipsoidal height. Either goes to the
+//! block's ENU frame; σ stay along the local east, north, up (which turn from the block's axes
+//! by 32″ per km from its centre).
 //! A check point's coordinates never enter the adjustment; a vertical point constrains z only,
 //! a horizontal one x and y. σ columns may be empty for components the role does not use.
 
@@ -8,7 +12,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::{InputError, Table};
-use crate::geometry::Vec3;
+use crate::crs::Crs;
+use crate::geometry::{EnuFrame, Vec3};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -64,13 +69,25 @@ mod nan_as_null {
     }
 }
 
-pub fn read_control(file: &Path) -> Result<Vec<ControlPoint>, InputError> {
-    parse_control(&Table::read(file)?)
+/// Where control coordinates go: `None` keeps them as given (the block's own frame).
+pub type ControlCrs<'a> = Option<(&'a Crs, &'a EnuFrame)>;
+
+pub fn read_control(file: &Path, crs: ControlCrs) -> Result<Vec<ControlPoint>, InputError> {
+    parse_control(&Table::read(file)?, crs)
 }
 
-pub fn parse_control(t: &Table) -> Result<Vec<ControlPoint>, InputError> {
+pub fn parse_control(t: &Table, crs: ControlCrs) -> Result<Vec<ControlPoint>, InputError> {
     let cp = t.require("point", "point name")?;
-    let cx = [t.require("x", "coordinate (m)")?, t.require("y", "coordinate (m)")?, t.require("z", "coordinate (m)")?];
+    let names = match crs {
+        Some((c, _)) if c.is_geographic() => ["lat", "lon", "h"],
+        _ => ["x", "y", "z"],
+    };
+    let what = match crs {
+        Some((c, _)) if c.is_geographic() => format!("coordinate of [crs] control = `{}` (degrees, m)", c.definition),
+        Some((c, _)) => format!("coordinate of [crs] control = `{}` (easting, northing, height in m)", c.definition),
+        None => "coordinate (m)".to_string(),
+    };
+    let cx = [t.require(names[0], &what)?, t.require(names[1], &what)?, t.require(names[2], &what)?];
     let cs = [t.column("sx"), t.column("sy"), t.column("sz")];
     let cr = t.require("role", "full|horizontal|vertical|check")?;
     let mut out = Vec::with_capacity(t.rows.len());
@@ -112,6 +129,10 @@ pub fn parse_control(t: &Table) -> Result<Vec<ControlPoint>, InputError> {
                 None => {}
             }
         }
+        if let Some((c, frame)) = crs {
+            let (lat, lon) = c.to_wgs84(p[0], p[1]).map_err(|e| t.field_error(line, cx[0], e))?;
+            p = frame.enu_from_geodetic(lat, lon, p[2]);
+        }
         out.push(ControlPoint { name, line, position_m: p, sigma_m: s, role });
     }
     Ok(out)
@@ -122,7 +143,7 @@ mod tests {
     use super::*;
 
     fn parse(text: &str) -> Result<Vec<ControlPoint>, InputError> {
-        parse_control(&Table::parse(Path::new("control.csv"), text.as_bytes()).unwrap())
+        parse_control(&Table::parse(Path::new("control.csv"), text.as_bytes()).unwrap(), None)
     }
 
     #[test]
@@ -151,5 +172,23 @@ mod tests {
         let e = parse("point,x,y,z,sx,sy,sz,role\np,1,2,3,,,,check\np,1,2,3,,,,check\n").err().unwrap();
         assert!(e.to_string().contains("already defined on line 2"));
         assert!(parse("point,x,y,sx,sy,sz,role\n").is_err());
+    }
+
+    #[test]
+    fn geographic_control_goes_to_the_block_frame() {
+        let frame = EnuFrame { origin_lat_deg: 46.5, origin_lon_deg: 6.6, origin_h_m: 0.0 };
+        let wgs = Crs::wgs84();
+        let t = Table::parse(
+            Path::new("control.csv"),
+            b"point,lat,lon,h,sx,sy,sz,role\ng,46.501,6.6,400,0.02,0.02,0.05,full\n",
+        )
+        .unwrap();
+        let c = parse_control(&t, Some((&wgs, &frame))).unwrap();
+        assert!((c[0].position_m - frame.enu_from_geodetic(46.501, 6.6, 400.0)).norm() < 1e-9);
+        assert!((c[0].position_m[1] - 111.2).abs() < 0.5, "{:?}", c[0].position_m);
+        // x,y,z columns under a geographic CRS are named as missing lat.
+        let t = Table::parse(Path::new("control.csv"), b"point,x,y,z,sx,sy,sz,role\ng,1,2,3,,,,check\n").unwrap();
+        let e = parse_control(&t, Some((&wgs, &frame))).err().unwrap();
+        assert!(e.to_string().contains("missing column `lat`") && e.to_string().contains("EPSG:4979"), "{e}");
     }
 }

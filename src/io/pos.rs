@@ -1,9 +1,16 @@
 //! POS CSV: one record per exposure with the GNSS/INS position and attitude.
 //!
-//! Columns by (configurable) name: `image`; position `x,y,z` (m) or `lat,lon,h` (degrees,
-//! ellipsoidal m, converted to a local ENU frame at the first record, height origin 0);
-//! attitude `omega,phi,kappa` (R_b^G = R(ω,φ,κ)) or `roll,pitch,heading` (NED body in ENU);
-//! optional per-record σ: `sx,sy,sz` (m) and `s_att` (arcsec).
+//! Columns by (configurable) name: `image`; position `x,y,z` (m: local, or easting, northing,
+//! ellipsoidal height of the projected `[crs] pos`) or `lat,lon,h` (degrees, ellipsoidal m;
+//! WGS84 unless `[crs] pos` names another geographic CRS); attitude `omega,phi,kappa`
+//! (R_b = R(ω,φ,κ)) or `roll,pitch,heading` (a NED body in ENU); optional per-record σ:
+//! `sx,sy,sz` (m), `s_att` (arcsec, about each body axis) or the σ of each angle
+//! (`s_omega,s_phi,s_kappa` or `s_roll,s_pitch,s_heading`, arcsec).
+//!
+//! Geodetic or projected positions go to the block's topocentric ENU frame
+//! ([`crate::crs::block_frame`]). Their attitudes refer to the local level at each exposure (or,
+//! for ω,φ,κ with a projected CRS, to the map grid there) and are turned into that frame one
+//! by one (`pos_format.attitude_frame`).
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -11,14 +18,15 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::{InputError, Table};
-use crate::geometry::{rotation_opk, rotation_rph, EnuFrame, Mat3, Vec3};
+use crate::crs::Crs;
+use crate::geometry::{opk_angle_axes_body, rotation_opk, rotation_rph, rph_angle_axes_body, EnuFrame, Mat3, Vec3};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PositionKind {
-    /// Projected or local `x,y,z` in metres.
+    /// Local `x,y,z`, or easting, northing, height of the projected `[crs] pos` (m).
     Xyz,
-    /// Geodetic `lat,lon,h` (WGS84 degrees, ellipsoidal metres).
+    /// Geodetic `lat,lon,h` (degrees, ellipsoidal metres; WGS84 unless `[crs] pos` says).
     LatLonH,
 }
 
@@ -27,6 +35,30 @@ pub enum PositionKind {
 pub enum AttitudeKind {
     OmegaPhiKappa,
     RollPitchHeading,
+}
+
+/// The frame the POS angles refer to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum AttitudeFrame {
+    /// `local_level` for geodetic or projected positions, except ω,φ,κ with a projected CRS
+    /// (`grid`); `ground` for local positions.
+    #[default]
+    Auto,
+    /// The local level (ENU; NED for roll, pitch, heading) at each exposure: what an INS gives.
+    LocalLevel,
+    /// The map grid at each exposure (x east, y grid north, z up): ω,φ,κ exported by mapping
+    /// software in a projected CRS.
+    Grid,
+    /// The block's ground frame itself (local positions; for geodetic ones, the frame the
+    /// block is adjusted in).
+    Ground,
+}
+
+impl AttitudeFrame {
+    pub fn is_auto(&self) -> bool {
+        *self == AttitudeFrame::Auto
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -44,6 +76,9 @@ pub struct PosFormat {
     pub position: PositionKind,
     pub attitude: AttitudeKind,
     pub angle_unit: AngleUnit,
+    /// Which frame the angles refer to (default `auto`; written only when set).
+    #[serde(skip_serializing_if = "AttitudeFrame::is_auto")]
+    pub attitude_frame: AttitudeFrame,
     /// Renames: canonical column name → the file's column name.
     pub columns: BTreeMap<String, String>,
 }
@@ -54,14 +89,42 @@ impl Default for PosFormat {
             position: PositionKind::Xyz,
             attitude: AttitudeKind::OmegaPhiKappa,
             angle_unit: AngleUnit::Deg,
+            attitude_frame: AttitudeFrame::Auto,
             columns: BTreeMap::new(),
         }
     }
 }
 
 /// Canonical POS column names (keys allowed in `[pos_format.columns]`).
-pub const POS_COLUMNS: [&str; 14] =
-    ["image", "x", "y", "z", "lat", "lon", "h", "omega", "phi", "kappa", "roll", "pitch", "heading", "s_att"];
+pub const POS_COLUMNS: [&str; 20] = [
+    "image",
+    "x",
+    "y",
+    "z",
+    "lat",
+    "lon",
+    "h",
+    "omega",
+    "phi",
+    "kappa",
+    "roll",
+    "pitch",
+    "heading",
+    "s_att",
+    "s_omega",
+    "s_phi",
+    "s_kappa",
+    "s_roll",
+    "s_pitch",
+    "s_heading",
+];
+
+fn identity() -> Mat3 {
+    Mat3::identity()
+}
+fn is_identity(m: &Mat3) -> bool {
+    *m == Mat3::identity()
+}
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PosRecord {
@@ -71,15 +134,48 @@ pub struct PosRecord {
     pub position_m: Vec3,
     /// `R_b^G`: body (IMU) frame to ground frame.
     pub body_to_ground: Mat3,
+    /// σ of the position (m) along the axes of the frame the record was given in (the local
+    /// level or grid at the exposure; [`PosRecord::sigma_frame_to_ground`] turns them).
     pub sigma_position_m: Option<Vec3>,
+    /// σ of a rotation about each body axis (arcsec), `s_att`.
     pub sigma_attitude_arcsec: Option<f64>,
+    /// σ of each of the record's three angles (arcsec), in the order of its attitude kind.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_angles_arcsec: Option<[f64; 3]>,
+    /// Body-frame axes of the record's three angles: per-angle σ become the covariance of the
+    /// body rotation `J·diag(σ²)·Jᵀ` ([`crate::geometry::opk_angle_axes_body`]).
+    #[serde(default = "identity", skip_serializing_if = "is_identity")]
+    pub angle_axes_body: Mat3,
+    /// Rotation from the frame the record's σ refer to into the ground frame.
+    #[serde(default = "identity", skip_serializing_if = "is_identity")]
+    pub sigma_frame_to_ground: Mat3,
+}
+
+impl PosRecord {
+    /// A record given in the ground frame itself, σ isotropic or absent.
+    pub fn in_ground_frame(image: String, line: u64, position_m: Vec3, body_to_ground: Mat3) -> PosRecord {
+        PosRecord {
+            image,
+            line,
+            position_m,
+            body_to_ground,
+            sigma_position_m: None,
+            sigma_attitude_arcsec: None,
+            sigma_angles_arcsec: None,
+            angle_axes_body: Mat3::identity(),
+            sigma_frame_to_ground: Mat3::identity(),
+        }
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct PosFile {
     pub records: Vec<PosRecord>,
-    /// Set when positions were geodetic: the local ENU frame they were converted to.
+    /// Set when positions were geodetic or projected: the block's ENU frame they went to.
     pub frame: Option<EnuFrame>,
+    /// The frame the angles were taken to refer to (`ground` for local positions).
+    #[serde(default = "ground_frame")]
+    pub attitude_frame: AttitudeFrame,
     /// Plausibility warnings (values that look wrong but are not errors).
     pub warnings: Vec<String>,
 }
@@ -90,25 +186,85 @@ impl PosFile {
     }
 }
 
-pub fn read_pos(file: &Path, fmt: &PosFormat) -> Result<PosFile, InputError> {
-    let table = Table::read(file)?;
-    parse_pos(&table, fmt)
+fn ground_frame() -> AttitudeFrame {
+    AttitudeFrame::Ground
 }
 
-pub fn parse_pos(table: &Table, fmt: &PosFormat) -> Result<PosFile, InputError> {
+/// Reads a POS file; `crs`: the `[crs] pos` CRS, if any.
+pub fn read_pos(file: &Path, fmt: &PosFormat, crs: Option<&Crs>) -> Result<PosFile, InputError> {
+    let table = Table::read(file)?;
+    parse_pos(&table, fmt, crs)
+}
+
+/// One POS row as given.
+struct Row {
+    image: String,
+    line: u64,
+    position: [f64; 3],
+    /// Radians.
+    angles: [f64; 3],
+    sigma_position_m: Option<Vec3>,
+    sigma_attitude_arcsec: Option<f64>,
+    sigma_angles_arcsec: Option<[f64; 3]>,
+}
+
+pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<PosFile, InputError> {
     let col = |canon: &str| fmt.columns.get(canon).map(String::as_str).unwrap_or(canon).to_string();
     let ci = table.require(&col("image"), "image name")?;
     let (pnames, pwhat) = match fmt.position {
         PositionKind::Xyz => (["x", "y", "z"], "position in metres (pos_format.position = \"xyz\")"),
         PositionKind::LatLonH => (["lat", "lon", "h"], "geodetic position (pos_format.position = \"lat_lon_h\")"),
     };
-    let (anames, awhat) = match fmt.attitude {
-        AttitudeKind::OmegaPhiKappa => {
-            (["omega", "phi", "kappa"], "attitude (pos_format.attitude = \"omega_phi_kappa\")")
+    let (anames, awhat, snames) = match fmt.attitude {
+        AttitudeKind::OmegaPhiKappa => (
+            ["omega", "phi", "kappa"],
+            "attitude (pos_format.attitude = \"omega_phi_kappa\")",
+            ["s_omega", "s_phi", "s_kappa"],
+        ),
+        AttitudeKind::RollPitchHeading => (
+            ["roll", "pitch", "heading"],
+            "attitude (pos_format.attitude = \"roll_pitch_heading\")",
+            ["s_roll", "s_pitch", "s_heading"],
+        ),
+    };
+    // The CRS the positions are in: none (local), WGS84 for lat/lon without [crs], or the
+    // [crs] pos CRS, whose kind must fit the columns.
+    let wgs84 = Crs::wgs84();
+    let geo: Option<&Crs> = match (fmt.position, crs) {
+        (PositionKind::Xyz, None) => None,
+        (PositionKind::LatLonH, None) => Some(&wgs84),
+        (PositionKind::LatLonH, Some(c)) if c.is_geographic() => Some(c),
+        (PositionKind::Xyz, Some(c)) if !c.is_geographic() => Some(c),
+        (PositionKind::LatLonH, Some(c)) => {
+            return Err(InputError::file(
+                &table.file,
+                format!("[crs] pos = `{}` is a projected CRS: its positions are x (easting), y (northing), z; set pos_format.position = \"xyz\"", c.definition),
+            ))
         }
-        AttitudeKind::RollPitchHeading => {
-            (["roll", "pitch", "heading"], "attitude (pos_format.attitude = \"roll_pitch_heading\")")
+        (PositionKind::Xyz, Some(c)) => {
+            return Err(InputError::file(
+                &table.file,
+                format!("[crs] pos = `{}` is a geographic CRS: set pos_format.position = \"lat_lon_h\"", c.definition),
+            ))
         }
+    };
+    let attitude_frame = match (fmt.attitude_frame, geo) {
+        (AttitudeFrame::Auto, None) => AttitudeFrame::Ground,
+        (AttitudeFrame::Auto, Some(c)) if !c.is_geographic() && fmt.attitude == AttitudeKind::OmegaPhiKappa => {
+            AttitudeFrame::Grid
+        }
+        (AttitudeFrame::Auto, Some(_)) => AttitudeFrame::LocalLevel,
+        (f @ (AttitudeFrame::LocalLevel | AttitudeFrame::Grid), None) => {
+            return Err(InputError::file(
+                &table.file,
+                format!(
+                    "pos_format.attitude_frame = \"{}\" needs geodetic positions (pos_format.position = \"lat_lon_h\") or a projected [crs] pos",
+                    if f == AttitudeFrame::Grid { "grid" } else { "local_level" }
+                ),
+            ))
+        }
+        (f, Some(_)) => f,
+        (f, None) => f,
     };
     let mut pc = [0; 3];
     let mut ac = [0; 3];
@@ -118,15 +274,14 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat) -> Result<PosFile, InputError> 
     }
     let sc = [table.column(&col("sx")), table.column(&col("sy")), table.column(&col("sz"))];
     let satt = table.column(&col("s_att"));
+    let sang = snames.map(|n| table.column(&col(n)));
     let to_rad = match fmt.angle_unit {
         AngleUnit::Deg => std::f64::consts::PI / 180.0,
         AngleUnit::Rad => 1.0,
     };
 
-    let mut records = Vec::with_capacity(table.rows.len());
+    let mut rows = Vec::with_capacity(table.rows.len());
     let mut seen: HashMap<String, u64> = HashMap::new();
-    let mut frame = None;
-    let mut raw_angles: Vec<[f64; 3]> = Vec::new();
     for (line, f) in &table.rows {
         let line = *line;
         let image = table.name(line, f, ci)?;
@@ -137,65 +292,95 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat) -> Result<PosFile, InputError> 
                 format!("image `{image}` already has a POS record on line {first}"),
             ));
         }
-        let mut p = [0.0; 3];
-        let mut a = [0.0; 3];
+        let mut position = [0.0; 3];
+        let mut angles = [0.0; 3];
         for i in 0..3 {
-            p[i] = table.number(line, f, pc[i])?;
-            a[i] = table.number(line, f, ac[i])?;
+            position[i] = table.number(line, f, pc[i])?;
+            angles[i] = table.number(line, f, ac[i])? * to_rad;
         }
-        let position_m = match fmt.position {
-            PositionKind::Xyz => Vec3::new(p[0], p[1], p[2]),
-            PositionKind::LatLonH => {
-                if !(-90.0..=90.0).contains(&p[0]) {
-                    return Err(table.field_error(
-                        line,
-                        pc[0],
-                        format!("latitude must be within ±90°, found {}", p[0]),
-                    ));
-                }
-                if !(-180.0..=360.0).contains(&p[1]) {
-                    return Err(table.field_error(
-                        line,
-                        pc[1],
-                        format!("longitude must be within ±180°, found {}", p[1]),
-                    ));
-                }
-                let fr = *frame.get_or_insert(EnuFrame { origin_lat_deg: p[0], origin_lon_deg: p[1], origin_h_m: 0.0 });
-                fr.enu_from_geodetic(p[0], p[1], p[2])
-            }
-        };
-        raw_angles.push(a);
-        let body_to_ground = match fmt.attitude {
-            AttitudeKind::OmegaPhiKappa => rotation_opk(&Vec3::new(a[0] * to_rad, a[1] * to_rad, a[2] * to_rad)),
-            AttitudeKind::RollPitchHeading => rotation_rph(a[0] * to_rad, a[1] * to_rad, a[2] * to_rad),
+        let all_or_none = |v: [Option<f64>; 3], names: &str| match v {
+            [Some(a), Some(b), Some(c)] => Ok(Some([a, b, c])),
+            [None, None, None] => Ok(None),
+            _ => Err(InputError::Line {
+                file: table.file.clone(),
+                line,
+                message: format!("give all three of {names} or none"),
+            }),
         };
         let mut sig = [None; 3];
+        let mut sa = [None; 3];
         for i in 0..3 {
             sig[i] = table.sigma(line, f, sc[i])?;
+            sa[i] = table.sigma(line, f, sang[i])?;
         }
-        let sigma_position_m = match sig {
-            [Some(a), Some(b), Some(c)] => Some(Vec3::new(a, b, c)),
-            [None, None, None] => None,
-            _ => {
-                return Err(InputError::Line {
-                    file: table.file.clone(),
-                    line,
-                    message: "give all three of sx, sy, sz or none".into(),
-                })
-            }
-        };
+        let sigma_position_m = all_or_none(sig, "sx, sy, sz")?.map(Vec3::from);
+        let sigma_angles_arcsec = all_or_none(sa, &snames.join(", "))?;
         let sigma_attitude_arcsec = table.sigma(line, f, satt)?;
-        records.push(PosRecord { image, line, position_m, body_to_ground, sigma_position_m, sigma_attitude_arcsec });
+        if sigma_angles_arcsec.is_some() && sigma_attitude_arcsec.is_some() {
+            return Err(InputError::Line {
+                file: table.file.clone(),
+                line,
+                message: format!("give either s_att or {}, not both", snames.join(", ")),
+            });
+        }
+        rows.push(Row { image, line, position, angles, sigma_position_m, sigma_attitude_arcsec, sigma_angles_arcsec });
     }
-    if records.is_empty() {
+    if rows.is_empty() {
         return Err(InputError::file(&table.file, "no POS records"));
     }
+    // WGS84 latitude and longitude of each record, then the block frame at their median.
+    let lat_lon: Vec<(f64, f64)> = match geo {
+        None => Vec::new(),
+        Some(c) => rows
+            .iter()
+            .map(|r| c.to_wgs84(r.position[0], r.position[1]).map_err(|e| table.field_error(r.line, pc[0], e)))
+            .collect::<Result<_, _>>()?,
+    };
+    let frame = crate::crs::block_frame(&lat_lon);
+    let mut records = Vec::with_capacity(rows.len());
+    for (i, r) in rows.iter().enumerate() {
+        let a = r.angles;
+        let (native, angle_axes_body) = match fmt.attitude {
+            AttitudeKind::OmegaPhiKappa => {
+                let v = Vec3::new(a[0], a[1], a[2]);
+                (rotation_opk(&v), opk_angle_axes_body(&v))
+            }
+            AttitudeKind::RollPitchHeading => (rotation_rph(a[0], a[1], a[2]), rph_angle_axes_body(a[0], a[1])),
+        };
+        let (position_m, to_ground) = match (frame, geo) {
+            (Some(fr), Some(c)) => {
+                let (lat, lon) = lat_lon[i];
+                let local_level = fr.rotation_from_enu_at(lat, lon);
+                let to_ground = match attitude_frame {
+                    AttitudeFrame::Ground | AttitudeFrame::Auto => Mat3::identity(),
+                    AttitudeFrame::LocalLevel => local_level,
+                    AttitudeFrame::Grid => {
+                        local_level
+                            * c.local_level_from_grid(lat, lon).map_err(|e| table.field_error(r.line, pc[0], e))?
+                    }
+                };
+                (fr.enu_from_geodetic(lat, lon, r.position[2]), to_ground)
+            }
+            _ => (Vec3::from(r.position), Mat3::identity()),
+        };
+        records.push(PosRecord {
+            image: r.image.clone(),
+            line: r.line,
+            position_m,
+            body_to_ground: to_ground * native,
+            sigma_position_m: r.sigma_position_m,
+            sigma_attitude_arcsec: r.sigma_attitude_arcsec,
+            sigma_angles_arcsec: r.sigma_angles_arcsec,
+            angle_axes_body,
+            sigma_frame_to_ground: to_ground,
+        });
+    }
     let mut warnings = Vec::new();
-    if fmt.angle_unit == AngleUnit::Deg && records.len() >= 3 {
+    if fmt.angle_unit == AngleUnit::Deg && rows.len() >= 3 {
         // Headings of a block vary over tens of degrees; all within ±π with a spread looks
         // like radians written into a degree column.
         for (i, name) in anames.iter().enumerate() {
-            let vals: Vec<f64> = raw_angles.iter().map(|a| a[i]).collect();
+            let vals: Vec<f64> = rows.iter().map(|r| r.angles[i] / to_rad).collect();
             let max_abs = vals.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             let spread = vals.iter().cloned().fold(f64::MIN, f64::max) - vals.iter().cloned().fold(f64::MAX, f64::min);
             if *name != "omega"
@@ -214,7 +399,7 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat) -> Result<PosFile, InputError> 
             }
         }
     }
-    Ok(PosFile { records, frame, warnings })
+    Ok(PosFile { records, frame, attitude_frame, warnings })
 }
 
 #[cfg(test)]
@@ -223,7 +408,7 @@ mod tests {
     use crate::geometry::opk_from_rotation;
 
     fn parse(text: &str, fmt: &PosFormat) -> Result<PosFile, InputError> {
-        parse_pos(&Table::parse(Path::new("pos.csv"), text.as_bytes()).unwrap(), fmt)
+        parse_pos(&Table::parse(Path::new("pos.csv"), text.as_bytes()).unwrap(), fmt, None)
     }
 
     #[test]
@@ -250,12 +435,65 @@ mod tests {
     }
 
     #[test]
-    fn geodetic_positions_go_to_enu_at_first_record() {
+    fn geodetic_positions_go_to_enu_at_the_block_centre() {
         let fmt = PosFormat { position: PositionKind::LatLonH, ..Default::default() };
-        let p = parse("image,lat,lon,h,omega,phi,kappa\na,50.0,8.0,300,0,0,0\nb,50.001,8.0,300,0,0,0\n", &fmt).unwrap();
-        assert_eq!(p.frame.unwrap().origin_lat_deg, 50.0);
-        assert!((p.records[0].position_m - Vec3::new(0.0, 0.0, 300.0)).norm() < 1e-6);
-        assert!((p.records[1].position_m[1] - 111.2).abs() < 0.5);
+        let p = parse(
+            "image,lat,lon,h,omega,phi,kappa\ntakeoff,50.09,8.0,0,0,0,0\na,50.0,8.0,300,0,0,0\nb,50.001,8.0,300,0,0,0\n",
+            &fmt,
+        )
+        .unwrap();
+        // The median, not the far first record (the take-off 10 km away).
+        assert_eq!(p.frame.unwrap().origin_lat_deg, 50.001);
+        assert!((p.records[2].position_m - Vec3::new(0.0, 0.0, 300.0)).norm() < 1e-6);
+        assert!((p.records[1].position_m[1] + 111.2).abs() < 0.5);
+        assert_eq!(p.attitude_frame, AttitudeFrame::LocalLevel);
+    }
+
+    #[test]
+    fn local_level_attitudes_turn_with_the_exposure() {
+        // Two level frames heading north, 0.14° of longitude apart (10 km) at 50°: in the block
+        // frame their headings differ by the meridian convergence Δλ·sin φ (≈ 386″) and their
+        // verticals by the arc between them (≈ 324″).
+        let fmt = PosFormat {
+            position: PositionKind::LatLonH,
+            attitude: AttitudeKind::RollPitchHeading,
+            ..Default::default()
+        };
+        let p = parse("image,lat,lon,h,roll,pitch,heading\na,50,8.0,300,0,0,0\nb,50,8.14,300,0,0,0\n", &fmt).unwrap();
+        let rel = p.records[0].body_to_ground.transpose() * p.records[1].body_to_ground;
+        let rel_in_ground = p.records[0].body_to_ground * crate::geometry::log_so3(&rel);
+        let arcsec = |v: f64| v * crate::geometry::ARCSEC_PER_RAD;
+        let convergence = 0.14f64.to_radians() * 50f64.to_radians().sin();
+        assert!((arcsec(rel_in_ground[2]) - arcsec(convergence)).abs() < 1.0, "{rel_in_ground:?}");
+        let arc = 10_000.0 / 6_383_000.0;
+        assert!((arcsec(rel_in_ground[1]).abs() - arcsec(arc)).abs() < 5.0, "{rel_in_ground:?}");
+        // Taken as angles in the block frame (the handling before local levels): no turn at all.
+        let old = PosFormat { attitude_frame: AttitudeFrame::Ground, ..fmt.clone() };
+        let p = parse("image,lat,lon,h,roll,pitch,heading\na,50,8.0,300,0,0,0\nb,50,8.14,300,0,0,0\n", &old).unwrap();
+        assert!((p.records[0].body_to_ground - p.records[1].body_to_ground).norm() < 1e-15);
+    }
+
+    #[test]
+    fn per_angle_sigmas_and_frame_mismatches() {
+        let fmt = PosFormat { attitude: AttitudeKind::RollPitchHeading, ..Default::default() };
+        let p =
+            parse("image,x,y,z,roll,pitch,heading,s_roll,s_pitch,s_heading\na,0,0,0,0,10,30,5,5,20\n", &fmt).unwrap();
+        let r = &p.records[0];
+        assert_eq!(r.sigma_angles_arcsec, Some([5.0, 5.0, 20.0]));
+        assert!((r.angle_axes_body - rph_angle_axes_body(0.0, 10f64.to_radians())).norm() < 1e-15);
+        let e = parse("image,x,y,z,roll,pitch,heading,s_roll,s_pitch\na,0,0,0,0,0,0,5,5\n", &fmt).err().unwrap();
+        assert!(e.to_string().contains("pos.csv:2: give all three of s_roll, s_pitch, s_heading"), "{e}");
+        let e = parse("image,x,y,z,roll,pitch,heading,s_att,s_roll,s_pitch,s_heading\na,0,0,0,0,0,0,5,5,5,5\n", &fmt)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("either s_att or"), "{e}");
+        let ll = PosFormat { attitude_frame: AttitudeFrame::LocalLevel, ..Default::default() };
+        let e = parse("image,x,y,z,omega,phi,kappa\na,0,0,0,0,0,0\n", &ll).err().unwrap();
+        assert!(e.to_string().contains("attitude_frame = \"local_level\" needs geodetic positions"), "{e}");
+        let wgs = Crs::wgs84();
+        let t = Table::parse(Path::new("pos.csv"), b"image,x,y,z,omega,phi,kappa\na,0,0,0,0,0,0\n").unwrap();
+        let e = parse_pos(&t, &PosFormat::default(), Some(&wgs)).err().unwrap();
+        assert!(e.to_string().contains("is a geographic CRS: set pos_format.position = \"lat_lon_h\""), "{e}");
     }
 
     #[test]

@@ -69,3 +69,70 @@ pub fn dg_points_csv(run: &DgRun) -> Vec<u8> {
     }
     w.into_inner().expect("in-memory CSV")
 }
+
+/// The output CRS of the `*_crs.csv` tables and the block frame the results are in.
+pub struct OutputCrs<'a> {
+    pub crs: &'a crate::crs::Crs,
+    pub frame: &'a crate::geometry::EnuFrame,
+}
+
+impl OutputCrs<'_> {
+    /// The two horizontal coordinates in the output CRS (latitude, longitude or easting,
+    /// northing) and the ellipsoidal height of a block-frame position.
+    fn coords(&self, p: &[f64; 3]) -> Result<[f64; 3], String> {
+        let (lat, lon, h) = self.frame.geodetic_from_enu(&crate::geometry::Vec3::from(*p));
+        let (a, b) = self.crs.from_wgs84(lat, lon)?;
+        Ok([a, b, h])
+    }
+    fn header(&self) -> [&'static str; 3] {
+        let [a, b] = self.crs.axis_names();
+        [a, b, "h"]
+    }
+    fn format(&self, v: &[f64; 3]) -> [String; 3] {
+        if self.crs.is_geographic() {
+            [format!("{:.9}", v[0]), format!("{:.9}", v[1]), format!("{:.4}", v[2])]
+        } else {
+            v.map(|x| format!("{x:.4}"))
+        }
+    }
+}
+
+/// Points (ISO or DG) in the output CRS: `point, role, lat, lon, h` or `point, role, easting,
+/// northing, h`; σ stay in metres along the block's east, north, up.
+pub fn points_crs_csv<'a>(
+    points: impl Iterator<Item = (&'a str, &'a str, [f64; 3], Option<[f64; 3]>)>,
+    out: &OutputCrs,
+) -> Result<Vec<u8>, String> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    let [a, b, h] = out.header();
+    w.write_record(["point", "role", a, b, h, "sx", "sy", "sz"]).expect("in-memory CSV");
+    for (name, role, p, s) in points {
+        let mut row = vec![name.to_string(), role.to_string()];
+        row.extend(out.format(&out.coords(&p)?));
+        row.extend((0..3).map(|i| s.map(|s| format!("{:.4}", s[i])).unwrap_or_default()));
+        w.write_record(&row).expect("in-memory CSV");
+    }
+    Ok(w.into_inner().expect("in-memory CSV"))
+}
+
+/// ISO exterior orientations in the output CRS: the perspective centre, and ω, φ, κ of the
+/// camera (`R(ω,φ,κ)` as everywhere) relative to the local level at the exposure for a
+/// geographic CRS, or to the map grid there for a projected one: the attitude a POS file in
+/// that CRS gives with `pos_format.attitude_frame = "auto"`.
+pub fn iso_eop_crs_csv(r: &IsoResult, out: &OutputCrs) -> Result<Vec<u8>, String> {
+    use crate::geometry::{opk_from_rotation, rotation_opk, Vec3};
+    let mut w = csv::Writer::from_writer(Vec::new());
+    let [a, b, h] = out.header();
+    w.write_record(["image", a, b, h, "omega", "phi", "kappa"]).expect("in-memory CSV");
+    for im in &r.images {
+        let (lat, lon, _) = out.frame.geodetic_from_enu(&Vec3::from(im.center_m));
+        let to_ground = out.frame.rotation_from_enu_at(lat, lon) * out.crs.local_level_from_grid(lat, lon)?;
+        let r_c = rotation_opk(&Vec3::from(im.opk_deg.map(f64::to_radians)));
+        let opk = opk_from_rotation(&(to_ground.transpose() * r_c));
+        let mut row = vec![im.image.clone()];
+        row.extend(out.format(&out.coords(&im.center_m)?));
+        row.extend(opk.iter().map(|v| format!("{:.7}", v.to_degrees())));
+        w.write_record(&row).expect("in-memory CSV");
+    }
+    Ok(w.into_inner().expect("in-memory CSV"))
+}

@@ -303,21 +303,21 @@ impl Simulated {
     ) -> anyhow::Result<crate::block::Block> {
         use crate::io::control::ControlPoint;
         use crate::io::observations::ImageObservation;
-        use crate::io::pos::{PosFile, PosRecord};
+        use crate::io::pos::{AttitudeFrame, PosFile, PosRecord};
         let records = self
             .pos_rows
             .iter()
             .enumerate()
-            .map(|(i, (n, v))| PosRecord {
-                image: n.clone(),
-                line: i as u64 + 2,
-                position_m: Vec3::new(v[0], v[1], v[2]),
-                body_to_ground: rotation_opk(&Vec3::new(v[3].to_radians(), v[4].to_radians(), v[5].to_radians())),
-                sigma_position_m: None,
-                sigma_attitude_arcsec: None,
+            .map(|(i, (n, v))| {
+                PosRecord::in_ground_frame(
+                    n.clone(),
+                    i as u64 + 2,
+                    Vec3::new(v[0], v[1], v[2]),
+                    rotation_opk(&Vec3::new(v[3].to_radians(), v[4].to_radians(), v[5].to_radians())),
+                )
             })
             .collect();
-        let pos = PosFile { records, frame: None, warnings: Vec::new() };
+        let pos = PosFile { records, frame: None, attitude_frame: AttitudeFrame::Ground, warnings: Vec::new() };
         let control: Vec<ControlPoint> = self
             .control_rows
             .iter()
@@ -342,7 +342,8 @@ impl Simulated {
                 source: "simulation".into(),
             })
             .collect();
-        let sig = crate::block::DefaultSigmas { image_px, pos_position_m, pos_attitude_arcsec };
+        let sig =
+            crate::block::DefaultSigmas { image_px, pos_position_m, pos_attitude_arcsec: pos_attitude_arcsec.into() };
         Ok(crate::block::Block::assemble(self.truth.camera.clone(), &pos, &control, &obs, sig)?.0)
     }
 
@@ -430,7 +431,7 @@ impl Simulated {
         cfg.camera = Some(c.clone());
         cfg.sigma.image_px = s.image_noise_px.max(0.01);
         cfg.sigma.pos_position_m = s.pos_position_sigma_m.max(1e-4);
-        cfg.sigma.pos_attitude_arcsec = s.pos_attitude_sigma_arcsec.max(0.01);
+        cfg.sigma.pos_attitude_arcsec = s.pos_attitude_sigma_arcsec.max(0.01).into();
         cfg.mounting.lever_arm_m = s.nominal_lever_arm_m;
         cfg.mounting.boresight_deg = s.nominal_boresight_deg;
         cfg.mounting.lever_arm_sigma_m = None;

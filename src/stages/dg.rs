@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 
 use super::{Ctx, StageOutput};
 use crate::dg::dg_run;
-use crate::io::results::dg_points_csv;
+use crate::io::results::{dg_points_csv, points_crs_csv, OutputCrs};
 use anyhow::Result;
 
 pub fn run(ctx: &Ctx) -> Result<StageOutput> {
@@ -14,6 +14,12 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let mut artifacts = BTreeMap::new();
     ctx.ws.write_json_artifact("dg", "dg_nominal.json", &r, false, &mut artifacts)?;
     ctx.ws.write_artifact("dg", "dg_nominal_points.csv", &dg_points_csv(&r), &mut artifacts)?;
+    if let (Some(crs), Some(frame)) = (ctx.output_crs(&block)?, block.frame.as_ref()) {
+        let pts = r.points.iter().map(|p| (p.point.as_str(), p.role.as_str(), p.position_m, Some(p.sigma_m)));
+        let bytes = points_crs_csv(pts, &OutputCrs { crs: &crs, frame })
+            .map_err(|e| anyhow::anyhow!("DG points in {}: {e}", crs.definition))?;
+        ctx.ws.write_artifact("dg", "dg_nominal_points_crs.csv", &bytes, &mut artifacts)?;
+    }
     let report = serde_json::json!({
         "points": r.points.len(),
         "not_intersected": r.not_intersected,

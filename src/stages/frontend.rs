@@ -319,7 +319,8 @@ pub fn matches(ctx: &Ctx) -> Result<StageOutput> {
         .map_or(0.0, |s| s.iter().cloned().fold(0.0f64, f64::max) / crate::geometry::ARCSEC_PER_RAD);
     let prior = PosPrior {
         position_sigma_m: sig.pos_position_m,
-        attitude_sigma_rad: (sig.pos_attitude_arcsec / crate::geometry::ARCSEC_PER_RAD).hypot(boresight_rad),
+        attitude_sigma_rad: (sig.pos_attitude_arcsec.max_arcsec() / crate::geometry::ARCSEC_PER_RAD)
+            .hypot(boresight_rad),
     };
     let res: Vec<PairMatches> =
         match_pairs_with_prior(&feats, &frames, &pairs, &terrain, Some(&prior), &ctx.cfg.config.matching)?;

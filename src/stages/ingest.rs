@@ -4,6 +4,7 @@
 use anyhow::{bail, Context, Result};
 
 use crate::config::LoadedConfig;
+use crate::crs::Crs;
 use crate::io::control::{read_control, ControlPoint};
 use crate::io::observations::read_observations;
 use crate::io::pos::{read_pos, PosFile};
@@ -179,7 +180,8 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         report.frames_metadata = md.frames;
         md.pos.context("no frame carries a GPS position (EXIF GPS, drone-dji or sensefly XMP)")?
     } else {
-        read_pos(&cfg.resolve(&c.input.pos), &c.pos_format)?
+        let crs = c.crs.pos.as_deref().map(Crs::parse).transpose().map_err(|e| anyhow::anyhow!("[crs] pos: {e}"))?;
+        read_pos(&cfg.resolve(&c.input.pos), &c.pos_format, crs.as_ref())?
     };
     let mut frames = Vec::new();
     if !frame_files.is_empty() {
@@ -213,8 +215,19 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
     let terrain = if from_exif { exif::terrain_from_metadata(&metas) } else { None };
     let metadata_terrain_m = terrain.as_ref().map(|t| t.height_m);
     report.terrain = terrain;
+    let control_crs = c.crs.control().map(Crs::parse).transpose().map_err(|e| anyhow::anyhow!("[crs] control: {e}"))?;
     let control = match &c.input.control {
-        Some(p) => read_control(&cfg.resolve(p))?,
+        Some(p) => {
+            let to_block = match (&control_crs, &pos.frame) {
+                (Some(crs), Some(frame)) => Some((crs, frame)),
+                (Some(crs), None) => bail!(
+                    "[crs] control = `{}`: the POS positions are local x,y,z, so there is no geodetic frame to put the control points in (give the POS in a CRS too)",
+                    crs.definition
+                ),
+                (None, _) => None,
+            };
+            read_control(&cfg.resolve(p), to_block)?
+        }
         None => Vec::new(),
     };
     let mut observations = Vec::new();
@@ -294,6 +307,33 @@ fn height_plausibility(pos: &PosFile, control: &[ControlPoint], terrain_m: Optio
     out
 }
 
+/// The reference frames the inputs were read in and the block is adjusted in
+/// (`ingest/report.json` `reference_frames`).
+fn reference_frames(cfg: &LoadedConfig, inputs: &Inputs) -> serde_json::Value {
+    let c = &cfg.config;
+    let geodetic = inputs.pos.frame.is_some();
+    let pos = match (&c.crs.pos, c.input.pos == POS_FROM_EXIF, geodetic) {
+        (Some(d), _, _) => d.clone(),
+        (None, true, _) => "EPSG:4979 (WGS84 from the frames' EXIF/XMP)".into(),
+        (None, false, true) => "EPSG:4979 (WGS84 lat, lon, ellipsoidal h)".into(),
+        (None, false, false) => "local Cartesian x, y, z (no [crs])".into(),
+    };
+    let adjustment = match inputs.pos.frame {
+        Some(f) => format!(
+            "topocentric ENU (x east, y north, z up) at latitude {:.8}°, longitude {:.8}°, origin on the WGS84 ellipsoid",
+            f.origin_lat_deg, f.origin_lon_deg
+        ),
+        None => "the POS file's x, y, z".into(),
+    };
+    serde_json::json!({
+        "pos": pos,
+        "control": c.crs.control().map(str::to_string).unwrap_or_else(|| "the adjustment frame (no [crs] control)".into()),
+        "output": c.crs.output(),
+        "adjustment": adjustment,
+        "attitude": inputs.pos.attitude_frame,
+    })
+}
+
 /// Stage entry: validates the inputs and stores them in the workspace.
 pub fn run(ctx: &super::Ctx) -> Result<super::StageOutput> {
     let inputs = read_inputs(ctx.cfg)?;
@@ -313,6 +353,7 @@ pub fn run(ctx: &super::Ctx) -> Result<super::StageOutput> {
     let mut report = serde_json::json!({
         "pos_records": inputs.pos.records.len(),
         "local_frame": inputs.pos.frame,
+        "reference_frames": reference_frames(ctx.cfg, &inputs),
         "control_points": roles,
         "operator_observations": inputs.observations.len(),
         "frames": inputs.frames.len(),
@@ -345,16 +386,17 @@ mod tests {
             records: heights
                 .iter()
                 .enumerate()
-                .map(|(i, h)| PosRecord {
-                    image: format!("f{i}"),
-                    line: i as u64 + 2,
-                    position_m: Vec3::new(i as f64 * 50.0, 0.0, *h),
-                    body_to_ground: Mat3::identity(),
-                    sigma_position_m: None,
-                    sigma_attitude_arcsec: None,
+                .map(|(i, h)| {
+                    PosRecord::in_ground_frame(
+                        format!("f{i}"),
+                        i as u64 + 2,
+                        Vec3::new(i as f64 * 50.0, 0.0, *h),
+                        Mat3::identity(),
+                    )
                 })
                 .collect(),
             frame: None,
+            attitude_frame: crate::io::pos::AttitudeFrame::Ground,
             warnings: Vec::new(),
         }
     }

@@ -36,7 +36,7 @@ use anyhow::{Context, Result};
 use super::{Ctx, StageOutput};
 use crate::adjust::iso::{calibrated_camera, run_iso, IsoResult};
 use crate::dg::dg_run;
-use crate::io::results::{dg_points_csv, iso_eop_csv, iso_points_csv};
+use crate::io::results::{dg_points_csv, iso_eop_crs_csv, iso_eop_csv, iso_points_csv, points_crs_csv, OutputCrs};
 
 /// σ of the height of a tie point intersected from the POS alone (the start point the terrain
 /// range screens): two neighbouring frames' relative attitude error, √2·σ_att, moves it by
@@ -66,7 +66,7 @@ pub fn pos_intersection_sigma_z_m(block: &crate::block::Block, terrain_m: f64) -
             })
             .collect(),
     );
-    let att = median(ims.iter().map(|im| im.sigma_att_rad).collect());
+    let att = median(ims.iter().map(|im| im.sigma_att.rms()).collect());
     match (h, b, att) {
         (Some(h), Some(b), Some(att)) if h > 0.0 && b > 0.0 => std::f64::consts::SQRT_2 * att * h * h / b,
         _ => 0.0,
@@ -87,6 +87,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         None
     };
     let nominal = ctx.nominal_mounting()?;
+    let output_crs = ctx.output_crs(&block)?;
     let mut artifacts = BTreeMap::new();
     let mut summary = serde_json::Map::new();
     let mut first: Option<IsoResult> = None;
@@ -126,6 +127,16 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
         ctx.ws.write_json_artifact("iso", &format!("{k}/result.json"), &r, true, &mut artifacts)?;
         ctx.ws.write_artifact("iso", &format!("{k}/eop.csv"), &iso_eop_csv(&r), &mut artifacts)?;
         ctx.ws.write_artifact("iso", &format!("{k}/points.csv"), &iso_points_csv(&r), &mut artifacts)?;
+        if let Some(crs) = &output_crs {
+            let out = OutputCrs { crs, frame: block.frame.as_ref().expect("an output CRS needs a geodetic frame") };
+            let pts = r.points.iter().map(|p| (p.point.as_str(), p.role.as_str(), p.position_m, p.sigma_m));
+            let bytes =
+                points_crs_csv(pts, &out).map_err(|e| anyhow::anyhow!("ISO {k} points in {}: {e}", crs.definition))?;
+            ctx.ws.write_artifact("iso", &format!("{k}/points_crs.csv"), &bytes, &mut artifacts)?;
+            let bytes =
+                iso_eop_crs_csv(&r, &out).map_err(|e| anyhow::anyhow!("ISO {k} EOP in {}: {e}", crs.definition))?;
+            ctx.ws.write_artifact("iso", &format!("{k}/eop_crs.csv"), &bytes, &mut artifacts)?;
+        }
         // Per frame: the image observations rejected, by the test that removed them.
         let mut per_image: BTreeMap<&str, BTreeMap<&str, usize>> = BTreeMap::new();
         for x in &r.rejected {

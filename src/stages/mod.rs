@@ -61,6 +61,8 @@ impl Ctx<'_> {
                 d.config_value("input.images", &c.input.images);
                 d.config_value("input.pos", &c.input.pos);
                 d.config_value("pos_format", &c.pos_format);
+                d.config_value("crs.pos", &c.crs.pos);
+                d.config_value("crs.control", &c.crs.control());
                 d.config_value("camera", &c.camera);
                 // Name matching, unreadable frames, attitude source; the terrain height only
                 // for the height-plausibility warnings (the inputs it stores do not hold it).
@@ -126,6 +128,7 @@ impl Ctx<'_> {
                 d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
                 d.config_value("dg", &c.dg);
                 d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
+                d.config_value("crs.output", &c.crs.output());
             }
             StageId::Iso => {
                 d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
@@ -136,6 +139,7 @@ impl Ctx<'_> {
                 d.config_value("mounting", &c.mounting);
                 d.config_value("iso", &c.iso);
                 d.config_value("dg", &c.dg);
+                d.config_value("crs.output", &c.crs.output());
             }
             StageId::Report => {
                 // The block (layout plot) and which runs to tabulate.
@@ -226,6 +230,18 @@ impl Ctx<'_> {
         let (block, mut rep) = assemble(self.cfg, &inputs, &extra)?;
         rep.warnings.splice(0..0, inputs.warnings);
         Ok((block, rep))
+    }
+
+    /// The CRS of the `*_crs.csv` tables: `[crs] output` (or `pos`), else WGS84 where the
+    /// block's frame is geodetic; `None` for a block in local coordinates.
+    pub fn output_crs(&self, block: &Block) -> Result<Option<crate::crs::Crs>> {
+        let c = &self.cfg.config.crs;
+        let def = match (c.output(), block.frame) {
+            (_, None) => return Ok(None),
+            (Some(d), Some(_)) => d.to_string(),
+            (None, Some(_)) => "EPSG:4979".to_string(),
+        };
+        crate::crs::Crs::parse(&def).map(Some).map_err(|e| anyhow::anyhow!("[crs] output: {e}"))
     }
 
     /// The nominal mounting `(lever_arm_m, boresight_deg)`: the configured one, turned as the
