@@ -616,6 +616,18 @@ mod wgs84 {
         let rz = [[k.cos(), -k.sin(), 0.0], [k.sin(), k.cos(), 0.0], [0.0, 0.0, 1.0]];
         mul(&mul(&rx, &ry), &rz)
     }
+    /// T_ENU←NED·Rz(h)·Ry(p)·Rx(r).
+    pub fn from_rph(r: f64, p: f64, h: f64) -> M3 {
+        let t_ned: M3 = [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]];
+        let rz = [[h.cos(), -h.sin(), 0.0], [h.sin(), h.cos(), 0.0], [0.0, 0.0, 1.0]];
+        let ry = [[p.cos(), 0.0, p.sin()], [0.0, 1.0, 0.0], [-p.sin(), 0.0, p.cos()]];
+        let rx = [[1.0, 0.0, 0.0], [0.0, r.cos(), -r.sin()], [0.0, r.sin(), r.cos()]];
+        mul(&t_ned, &mul(&rz, &mul(&ry, &rx)))
+    }
+    /// ω, φ, κ of R = Rx·Ry·Rz.
+    pub fn to_opk(m: &M3) -> [f64; 3] {
+        [(-m[1][2]).atan2(m[2][2]), m[0][2].clamp(-1.0, 1.0).asin(), (-m[0][1]).atan2(m[0][0])]
+    }
     /// Roll, pitch, heading of a rotation from the body into the local ENU frame, the body
     /// taken as NED-like: R = T_ENU←NED·Rz(h)·Ry(p)·Rx(r).
     pub fn rph(r_enu: &M3) -> [f64; 3] {
@@ -786,6 +798,8 @@ fn a_geographic_block_with_local_level_attitudes_adjusts_as_the_flat_one() {
         let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
         assert!(norm(oc) > 2.0 * norm(gc), "{run}: the old handling shows no bias: {oc:?} vs {gc:?}");
     }
+    #[cfg(feature = "proj")]
+    the_same_block_in_utm_equals_the_geographic_one(d.path(), &geo, &base);
     // The points in the output CRS (WGS84 here) land on the truth.
     let mut rd = csv::Reader::from_path(geo.join("work/iso/method1/points_crs.csv")).unwrap();
     assert_eq!(rd.headers().unwrap().iter().take(5).collect::<Vec<_>>(), ["point", "role", "lat", "lon", "h"]);
@@ -808,4 +822,87 @@ fn a_geographic_block_with_local_level_attitudes_adjusts_as_the_flat_one() {
         n += 1;
     }
     assert!(n >= 50, "{n} check points");
+}
+
+/// The geographic block as UTM zone 32N easting, northing (PROJ), once with the roll, pitch,
+/// heading as they were (true north) and once with ω, φ, κ in the map grid (turned by the grid
+/// convergence of the textbook series): both adjust as the geographic block.
+#[cfg(feature = "proj")]
+fn the_same_block_in_utm_equals_the_geographic_one(root: &Path, geo: &Path, base: &str) {
+    let utm = proj::Proj::new_known_crs("EPSG:4326", "EPSG:32632", None).unwrap();
+    let mut rd = csv::Reader::from_path(geo.join("pos.csv")).unwrap();
+    let (mut rph_rows, mut opk_rows) =
+        (String::from("image,x,y,z,roll,pitch,heading\n"), String::from("image,x,y,z,omega,phi,kappa\n"));
+    for r in rd.records().map(Result::unwrap) {
+        let v: Vec<f64> = (1..7).map(|i| r[i].parse().unwrap()).collect();
+        let (e, n) = utm.convert((v[1], v[0])).unwrap();
+        rph_rows.push_str(&format!("{},{e:.5},{n:.5},{:.4},{},{},{}\n", &r[0], v[2], &r[4], &r[5], &r[6]));
+        // γ = Δλ·sin φ·(1 + Δλ²cos²φ(1 + 3η² + 2η⁴)/3 + Δλ⁴cos⁴φ(2 − tan²φ)/15): the azimuth of
+        // grid north; the grid frame is the local level turned by −γ, so R_grid = Rz(γ)·R_local.
+        let (phi, dl) = (v[0].to_radians(), (v[1] - 9.0).to_radians());
+        let eta2 = 6.694_379_990_14e-3 / (1.0 - 6.694_379_990_14e-3) * phi.cos().powi(2);
+        let c2 = dl * dl * phi.cos().powi(2);
+        let gamma = dl
+            * phi.sin()
+            * (1.0 + c2 * (1.0 + 3.0 * eta2 + 2.0 * eta2 * eta2) / 3.0 + c2 * c2 * (2.0 - phi.tan().powi(2)) / 15.0);
+        let rz = [[gamma.cos(), -gamma.sin(), 0.0], [gamma.sin(), gamma.cos(), 0.0], [0.0, 0.0, 1.0]];
+        let local = wgs84::from_rph(v[3].to_radians(), v[4].to_radians(), v[5].to_radians());
+        let o = wgs84::to_opk(&wgs84::mul(&rz, &local)).map(f64::to_degrees);
+        opk_rows.push_str(&format!("{},{e:.5},{n:.5},{:.4},{:.9},{:.9},{:.9}\n", &r[0], v[2], o[0], o[1], o[2]));
+    }
+    let mut results = Vec::new();
+    for (name, rows, attitude) in
+        [("utm_rph", &rph_rows, "roll_pitch_heading"), ("utm_opk", &opk_rows, "omega_phi_kappa")]
+    {
+        let dir = root.join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("pos.csv"), rows).unwrap();
+        for f in ["control.csv", "observations.csv"] {
+            std::fs::copy(geo.join(f), dir.join(f)).unwrap();
+        }
+        let toml = format!(
+            "{}\n[crs]\npos = \"EPSG:32632\"\ncontrol = \"EPSG:4979\"\noutput = \"EPSG:4979\"\n",
+            base.replace("attitude = \"omega_phi_kappa\"\n", &format!("attitude = \"{attitude}\"\n"))
+        );
+        std::fs::write(dir.join("pipeline.toml"), toml).unwrap();
+        ok(&isopipe(&["run", "-c", dir.join("pipeline.toml").to_str().unwrap(), "--quiet"]));
+        results.push((name, dir));
+    }
+    let load = |dir: &Path, m: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.join(format!("work/iso/{m}/result.json"))).unwrap()).unwrap()
+    };
+    let ingest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(root.join("utm_opk/work/ingest/report.json")).unwrap()).unwrap();
+    assert_eq!(ingest["reference_frames"]["attitude"], "grid", "{}", ingest["reference_frames"]);
+    assert_eq!(ingest["reference_frames"]["pos"], "EPSG:32632");
+    for (name, dir) in &results {
+        for m in ["method1", "method2"] {
+            let (g, u) = (load(geo, m), load(dir, m));
+            let f = |v: &serde_json::Value, k: &str, i: usize| v[k][i].as_f64().unwrap();
+            let mut worst = [0.0f64; 3];
+            for a in 0..3 {
+                let dl = (f(&g, "lever_arm_m", a) - f(&u, "lever_arm_m", a)).abs();
+                let db = (f(&g, "boresight_deg", a) - f(&u, "boresight_deg", a)).abs() * 3600.0;
+                assert!(dl < 1e-3 && db < 0.1, "{name} {m} axis {a}: lever arm {dl} m, boresight {db}″");
+                worst[0] = worst[0].max(dl);
+                worst[1] = worst[1].max(db);
+            }
+            // The same block frame to well below a millimetre, so the points compare directly.
+            let gp = g["points"].as_array().unwrap();
+            let up = u["points"].as_array().unwrap();
+            assert_eq!(gp.len(), up.len());
+            for (p, q) in gp.iter().zip(up) {
+                assert_eq!(p["point"], q["point"]);
+                for a in 0..3 {
+                    let dp = (p["position_m"][a].as_f64().unwrap() - q["position_m"][a].as_f64().unwrap()).abs();
+                    assert!(dp < 1e-3, "{name} {m} point {}: {dp} m", p["point"]);
+                    worst[2] = worst[2].max(dp);
+                }
+            }
+            eprintln!(
+                "{name} − geographic, {m}: lever arm {:.2e} m, boresight {:.2e}″, points {:.2e} m",
+                worst[0], worst[1], worst[2]
+            );
+        }
+    }
 }
