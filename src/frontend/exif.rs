@@ -60,7 +60,7 @@
 //! with σ = [`LEVEL_ATTITUDE_SIGMA_ARCSEC`].
 //!
 //! Each tag refers to the local level at its own exposure; the records are turned into the
-//! ENU frame at the first frame ([`EnuFrame::rotation_from_enu_at`]).
+//! block's ENU frame at the median position ([`EnuFrame::rotation_from_enu_at`]).
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -69,9 +69,7 @@ use exif::{In, Tag, Value};
 use serde::Serialize;
 
 use super::FrontendError;
-use crate::geometry::{
-    enu_from_ned, rot_x, rot_y, rot_z, rotation_rph, rph_from_rotation, Camera, EnuFrame, Mat3, Vec3,
-};
+use crate::geometry::{enu_from_ned, rot_x, rot_y, rot_z, rotation_rph, rph_from_rotation, Camera, Mat3, Vec3};
 use crate::io::pos::{AttitudeFrame, PosFile, PosRecord};
 
 /// Yaw/pitch/roll in degrees as written in the metadata.
@@ -668,18 +666,15 @@ pub struct MetadataPos {
     pub airframe: Vec<String>,
 }
 
-/// POS records from metadata: positions converted to local ENU at the first frame with a
-/// position (height origin 0, as `io::pos` does for `lat,lon,h`), attitude as `R_b^G` of the
+/// POS records from metadata: positions converted to the block's ENU frame at the median
+/// position ([`crate::crs::block_frame`], as `io::pos` does for `lat,lon,h`), attitude as `R_b^G` of the
 /// nadir camera body ([`body_rph_from_gimbal`]) or the airframe taken as it, turned from each
 /// exposure's local level into that frame. `image` is the file name. Frames without a position
 /// are listed (never silently dropped); frames without attitude get a level one (module docs).
 pub fn pos_from_metadata_detailed(metas: &[FrameMetadata], source: AttitudeSource) -> MetadataPos {
     let positions: Vec<Option<GeodeticPosition>> = metas.iter().map(position_of).collect();
-    let frame = positions.iter().flatten().next().map(|p| EnuFrame {
-        origin_lat_deg: p.lat_deg,
-        origin_lon_deg: p.lon_deg,
-        origin_h_m: 0.0,
-    });
+    let lat_lon: Vec<(f64, f64)> = positions.iter().flatten().map(|p| (p.lat_deg, p.lon_deg)).collect();
+    let frame = crate::crs::block_frame(&lat_lon);
     let enu: Vec<Option<Vec3>> = positions
         .iter()
         .map(|p| Some(frame?.enu_from_geodetic(p.as_ref()?.lat_deg, p.as_ref()?.lon_deg, p.as_ref()?.h_m)))
@@ -1178,7 +1173,7 @@ mod tests {
     #[test]
     fn frames_without_attitude_are_level_and_kept() {
         // Four frames flying east then one without position; frame c has a gimbal attitude.
-        let f = EnuFrame { origin_lat_deg: 46.5, origin_lon_deg: 6.6, origin_h_m: 0.0 };
+        let f = crate::geometry::EnuFrame { origin_lat_deg: 46.5, origin_lon_deg: 6.6, origin_h_m: 0.0 };
         let at = |e: f64| {
             let (lat, lon, h) = f.geodetic_from_enu(&Vec3::new(e, 0.0, 300.0));
             Some((lat, lon, h))
@@ -1202,12 +1197,14 @@ mod tests {
         assert_eq!(pos.records.len(), 4, "frames without attitude are not dropped");
         let heading = |i: usize| rph_from_rotation(&pos.records[i].body_to_ground)[2].to_degrees();
         // a: first in time, towards c (east); b: last in time, from d (at 60 m) back west to 20 m.
-        assert!((heading(0) - 90.0).abs() < 1e-6, "{}", heading(0));
-        assert!((heading(1) + 90.0).abs() < 1e-6, "{}", heading(1));
-        assert!((heading(3) - 10.0).abs() < 1e-9, "senseFly Course wins: {}", heading(3));
+        // (To 1e-3°: the block frame's origin is the median frame, whose meridian and level
+        // depart from the others' by ≈ 1″ over these 60 m.)
+        assert!((heading(0) - 90.0).abs() < 1e-3, "{}", heading(0));
+        assert!((heading(1) + 90.0).abs() < 1e-3, "{}", heading(1));
+        assert!((heading(3) - 10.0).abs() < 1e-3, "senseFly Course wins: {}", heading(3));
         for i in [0, 1, 3] {
             let rph = rph_from_rotation(&pos.records[i].body_to_ground);
-            assert!(rph[0].abs() < 1e-12 && rph[1].abs() < 1e-12);
+            assert!(rph[0].abs() < 1e-12 && rph[1].abs() < 1e-12, "level in the block frame: {rph:?}");
             assert_eq!(pos.records[i].sigma_attitude_arcsec, Some(LEVEL_ATTITUDE_SIGMA_ARCSEC));
         }
         assert_eq!(pos.records[2].sigma_attitude_arcsec, None);
@@ -1223,9 +1220,10 @@ mod tests {
             ]
         );
         assert_eq!(d.frames[0].attitude_kind, Some(AttitudeKind::Level));
-        // The gimbal frame 40 m east of the origin: its local level is turned by ≈ 40/6.4e6 rad
-        // about north into the first frame's ENU.
+        // The gimbal frame x m east of the block frame's origin (the median frame): its local
+        // level is turned by ≈ x/6.38e6 rad about north into the block frame.
+        let x = pos.records[2].position_m[0];
         let up = pos.records[2].body_to_ground * -Vec3::z();
-        assert!(up[0] > 5.0e-6 && up[0] < 7.5e-6, "{up:?}");
+        assert!(x.abs() > 5.0 && (up[0] - x / 6.38e6).abs() < 0.1 * (x / 6.38e6).abs(), "{up:?} at x = {x} m");
     }
 }
