@@ -87,7 +87,7 @@ fn main() -> anyhow::Result<()> {
                 attitude: if rph { AttitudeKind::RollPitchHeading } else { AttitudeKind::OmegaPhiKappa },
                 ..Default::default()
             };
-            read_pos(p, &fmt)?
+            read_pos(p, &fmt, None)?
         }
         None => {
             let (pos, missing) = exif::pos_from_metadata(&metas, AttitudeSource::Gimbal);
