@@ -90,6 +90,13 @@ impl Sigma3 {
     pub fn rms(&self) -> f64 {
         (self.cov().trace() / 3.0).sqrt()
     }
+    /// σ `k` times larger.
+    pub fn scaled_by(&self, k: f64) -> Self {
+        match self {
+            Sigma3::Axes(s) => Sigma3::Axes(s * k),
+            Sigma3::Full { cov, whiten } => Sigma3::Full { cov: cov * (k * k), whiten: whiten / k },
+        }
+    }
     /// The same σ in units `d` times larger (arcsec → rad: `d` = arcsec per rad).
     pub fn divided(&self, d: f64) -> Self {
         match self {

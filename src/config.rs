@@ -192,6 +192,11 @@ pub struct IsoConfig {
     pub max_snooping_rounds: usize,
     /// Two-step: leave the images at the ends of the strips out of the average.
     pub two_step_leave_out_strip_ends: bool,
+    /// Estimate the σ of each observation group (image, POS position, POS attitude, control)
+    /// before the outlier test, which is then Pope's τ with the estimated σ.
+    pub variance_components: bool,
+    /// `baarda` (a-priori σ) or `pope` (a-posteriori σ̂0).
+    pub outlier_test: crate::adjust::iso::OutlierTest,
 }
 
 impl Default for IsoConfig {
@@ -204,6 +209,8 @@ impl Default for IsoConfig {
             snooping_critical: crate::adjust::iso::DEFAULT_SNOOPING_CRITICAL,
             max_snooping_rounds: crate::adjust::iso::DEFAULT_MAX_SNOOPING_ROUNDS,
             two_step_leave_out_strip_ends: true,
+            variance_components: false,
+            outlier_test: crate::adjust::iso::OutlierTest::Baarda,
         }
     }
 }

@@ -358,3 +358,121 @@ fn a_cancelled_reduced_pivot_is_not_reported_as_a_missing_observation() {
         }
     }
 }
+
+/// With the POS attitude σ given 5× too small (2″ for 10″ of noise) and the image σ 2× too
+/// small (0.25 px for 0.5 px), variance components find both factors, and Pope's τ-test on the
+/// clean block then rejects what its significance lets through by chance: α·n within the
+/// binomial 3σ. Baarda's w-test with the wrong σ rejects far more. The large-block path
+/// (stochastic traces) is checked against the exact one.
+#[test]
+fn variance_components_find_a_wrong_attitude_sigma_and_pope_rejects_at_its_rate() {
+    use isopipe::adjust::iso::OutlierTest;
+    use isopipe::adjust::vce::ObsGroup;
+    let mut spec = BlockSpec::preset("habib2010").unwrap();
+    spec.seed = 11;
+    let sim = isopipe::simulate::simulate(&spec);
+    let wrong = sim.block(0.5 * spec.image_noise_px, spec.pos_position_sigma_m, 2.0).unwrap();
+    let mut opts = options(&spec, Method::Method1);
+    opts.huber_sigma = None;
+    opts.variance_components = true;
+    let r = run_iso(&wrong, &opts).unwrap();
+    assert_eq!(r.outlier_test, OutlierTest::Pope);
+    let vc = |r: &IsoResult, g: ObsGroup| r.variance_components.iter().find(|v| v.group == g).cloned().unwrap();
+    let att = vc(&r, ObsGroup::PosAttitude);
+    assert_eq!(att.redundancy_method, "exact");
+    // σ̂ relative to the a-priori σ has a relative σ of 1/√(2r).
+    let tol = 3.0 / (2.0 * att.redundancy).sqrt();
+    assert!(
+        (att.sigma_factor / 5.0 - 1.0).abs() < tol,
+        "attitude factor {} (r {:.1})",
+        att.sigma_factor,
+        att.redundancy
+    );
+    for (g, truth) in [(ObsGroup::Image, 2.0), (ObsGroup::PosPosition, 1.0)] {
+        let v = vc(&r, g);
+        let tol = 3.0 / (2.0 * v.redundancy).sqrt();
+        assert!((v.sigma_factor / truth - 1.0).abs() < tol, "{g:?} factor {} (r {:.1})", v.sigma_factor, v.redundancy);
+    }
+    assert!((r.sigma0 - 1.0).abs() < 0.02, "σ̂0 after the variance components: {}", r.sigma0);
+    // Clean data: rejections by chance only. w is the larger of an observation's two
+    // components, so α per observation is 1 − (1 − α₁)² with α₁ the two-sided tail at the
+    // τ critical value (≈ the normal one at this redundancy).
+    let n = wrong.observations.len() as f64;
+    let z = isopipe::adjust::vce::tau_critical(3.29, r.dof as f64);
+    let tail = 2.0 * (1.0 - normal_cdf(z));
+    let alpha = 1.0 - (1.0 - tail).powi(2);
+    let expected = alpha * n;
+    let band = 3.0 * (n * alpha * (1.0 - alpha)).sqrt();
+    let k = r.rejected.len() as f64;
+    eprintln!(
+        "Pope after VCE: {k} of {n} rejected, expected {expected:.1} ± {band:.1}; (group, factor, redundancy) {:?}",
+        r.variance_components.iter().map(|v| (v.group, v.sigma_factor, v.redundancy)).collect::<Vec<_>>()
+    );
+    assert!((k - expected).abs() <= band.max(1.0), "{k} rejected, expected {expected:.1} ± {band:.1}");
+    // Baarda with the wrong σ, for the record.
+    let mut baarda = options(&spec, Method::Method1);
+    baarda.huber_sigma = None;
+    let rb = run_iso(&wrong, &baarda).unwrap();
+    eprintln!("Baarda with the wrong σ: {} rejected, σ̂0 {:.3}", rb.rejected.len(), rb.sigma0);
+    assert!(rb.rejected.len() as f64 > 10.0 * expected, "Baarda: {} rejected", rb.rejected.len());
+    // Pope with σ̂0 alone (no variance components) also rejects at its rate here: the image
+    // group, whose σ is 2× off, dominates σ̂0.
+    let mut pope = baarda.clone();
+    pope.outlier_test = OutlierTest::Pope;
+    let rp = run_iso(&wrong, &pope).unwrap();
+    eprintln!("Pope with σ̂0 only: {} rejected, σ̂0 {:.3}", rp.rejected.len(), rp.sigma0);
+    assert!((rp.rejected.len() as f64 - expected).abs() <= band.max(1.0), "Pope: {} rejected", rp.rejected.len());
+    // The large-block path: the same groups from stochastic traces (Σ over the groups = dof).
+    let mut sparse = opts.clone();
+    sparse.dense_covariance_max_dim = 10;
+    let rs = run_iso(&wrong, &sparse).unwrap();
+    for g in [ObsGroup::Image, ObsGroup::PosPosition, ObsGroup::PosAttitude] {
+        let (d, s) = (vc(&r, g), vc(&rs, g));
+        assert_eq!(s.redundancy_method, "stochastic");
+        assert!(
+            (d.redundancy - s.redundancy).abs() < 0.05 * d.redundancy.max(20.0),
+            "{g:?} redundancy: exact {} vs stochastic {}",
+            d.redundancy,
+            s.redundancy
+        );
+        assert!(
+            (d.sigma_factor / s.sigma_factor - 1.0).abs() < 0.05,
+            "{g:?}: {} vs {}",
+            d.sigma_factor,
+            s.sigma_factor
+        );
+    }
+    let total: f64 = rs.variance_components.iter().map(|v| v.redundancy).sum();
+    assert!((total - rs.dof as f64).abs() < 1e-6 * rs.dof as f64, "Σ r_g {total} vs dof {}", rs.dof);
+}
+
+/// Φ by the complementary error function (Abramowitz & Stegun 7.1.26 is too coarse in the
+/// tail; this is W. J. Cody's rational form through `erfc` of libm-quality series).
+fn normal_cdf(z: f64) -> f64 {
+    0.5 * erfc(-z / std::f64::consts::SQRT_2)
+}
+
+/// erfc by its continued fraction (x > 2) or series (x ≤ 2), to 1e-12.
+fn erfc(x: f64) -> f64 {
+    if x < 0.0 {
+        return 2.0 - erfc(-x);
+    }
+    if x < 2.0 {
+        // erf series: 2/√π Σ (−1)ⁿ x^(2n+1) / (n! (2n+1)).
+        let mut sum = 0.0;
+        let mut term = x;
+        let mut n = 0.0;
+        while term.abs() > 1e-17 {
+            sum += term / (2.0 * n + 1.0);
+            n += 1.0;
+            term *= -x * x / n;
+        }
+        return 1.0 - 2.0 / std::f64::consts::PI.sqrt() * sum;
+    }
+    // Lentz's continued fraction for √π·e^{x²}·erfc(x) = 1/(x + (1/2)/(x + 1/(x + (3/2)/(x + …)))).
+    let mut f = x;
+    for k in (1..60).rev() {
+        f = x + (k as f64 / 2.0) / f;
+    }
+    (-x * x).exp() / (f * std::f64::consts::PI.sqrt())
+}

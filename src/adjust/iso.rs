@@ -10,9 +10,11 @@ use serde::{Deserialize, Serialize};
 
 use super::lsq::{Linearization, Params, Problem, SolveError, Solver, SolverOptions};
 use super::model::{IsoProblem, Method, ModelOptions, ResidualKind};
+use super::vce::{self, GroupSums, ObsGroup};
 use crate::block::Block;
 use crate::dg;
 use crate::geometry::{opk_from_rotation, wrap_two_pi, Vec3, ARCSEC_PER_RAD, IOP_NAMES};
+use std::collections::BTreeMap;
 
 #[derive(Clone, Debug)]
 pub struct IsoOptions {
@@ -37,7 +39,24 @@ pub struct IsoOptions {
     /// the image observations whose normalised residual exceeds the critical value times the
     /// robust scale of all of them, until a round removes none (or this many rounds ran).
     pub max_robust_rounds: usize,
+    /// Estimate the variance of each observation group before testing for outliers
+    /// ([`super::vce`]); the outlier test is then Pope's τ with the groups' a-posteriori σ.
+    pub variance_components: bool,
+    /// The outlier test of the image observations (`variance_components` implies Pope).
+    pub outlier_test: OutlierTest,
     pub verbose: bool,
+}
+
+/// How normalised residuals are tested for outliers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutlierTest {
+    /// Baarda's w-test: residuals in units of the a-priori σ, normal critical value.
+    #[default]
+    Baarda,
+    /// Pope's τ-test: residuals in units of the a-posteriori σ (σ̂0, or each group's σ̂ after
+    /// variance component estimation), critical value of the τ distribution.
+    Pope,
 }
 
 impl IsoOptions {
@@ -53,6 +72,8 @@ impl IsoOptions {
             apriori_sigma0: false,
             height_range_m: None,
             max_robust_rounds: 10,
+            variance_components: false,
+            outlier_test: OutlierTest::Baarda,
             verbose: false,
         }
     }
@@ -230,6 +251,13 @@ pub struct IsoResult {
     pub termination: String,
     pub solve_ms: f64,
     pub ms_per_iteration: f64,
+    /// The outlier test that ran on the image observations.
+    #[serde(default)]
+    pub outlier_test: OutlierTest,
+    /// Per observation group, with `[iso] variance_components`: the factor its a-priori σ were
+    /// multiplied by, and its redundancy; empty otherwise.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub variance_components: Vec<super::vce::VarianceComponent>,
 }
 
 /// σ̂0 above which a run is flagged as suspect: 1.5 is far outside the χ² band of any block
@@ -274,6 +302,11 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
     let mut robust_rounds = 0;
     let mut snooping_rounds = 0;
     let mut robust_scale = 1.0f64;
+    // Variance components: the σ multipliers so far, the last estimate, and the steps taken.
+    let mut vce_totals: BTreeMap<ObsGroup, f64> = BTreeMap::new();
+    let mut vce_last: Option<(BTreeMap<ObsGroup, GroupSums>, bool)> = None;
+    let mut vce_steps = 0;
+    let pope = opts.variance_components || opts.outlier_test == OutlierTest::Pope;
     loop {
         let prob = IsoProblem::new(&work, opts.model.clone());
         let mut solver = Solver::new(&prob).map_err(|e| map_solve_error(&prob, e))?;
@@ -341,6 +374,29 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
         let snooping = opts.snooping_critical.is_some()
             && if robust { robust_rounds < opts.max_robust_rounds } else { snooping_rounds < opts.max_snooping_rounds };
         let redund = (snooping || cov.dense.is_some()).then(|| redundancy_numbers(&prob, &solver, &cov, &xx));
+        // Variance components first (after the robust phase): rescale the groups and adjust
+        // again until the factors settle; then the outlier test uses the a-posteriori σ.
+        if opts.variance_components && !robust {
+            let exact = redund.as_deref().filter(|_| cov.dense.is_some());
+            let (sums, was_exact) = group_sums(&prob, &solver, &lin, &xx, exact);
+            let (step, converged) = vce::update(&sums, &mut vce_totals);
+            vce_last = Some((sums, was_exact));
+            if !converged && vce_steps < vce::MAX_ITERATIONS {
+                vce_steps += 1;
+                x = Some(xx.clone());
+                initial = prob.point_block.iter().map(|&b| xx.vec3(b)).collect();
+                work = vce::rescale(&work, &step);
+                round += 1;
+                continue;
+            }
+            if !converged {
+                warnings.push(format!(
+                    "variance components did not settle in {} re-adjustments (a group's factor still moves by more than {:.0} %)",
+                    vce::MAX_ITERATIONS,
+                    100.0 * vce::CONVERGED
+                ));
+            }
+        }
         let mut drop = HashSet::new();
         if let (true, Some(crit), Some(rd)) = (snooping, opts.snooping_critical, redund.as_deref()) {
             let w = normalized_image_residuals(&prob, &xx, rd);
@@ -373,15 +429,31 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                     continue;
                 }
             } else {
-                // Baarda data snooping: reject the observations above the critical value
-                // that are also within a factor 2 of the largest: the largest is the most
-                // likely blunder, and well-separated groups of blunders go in one round.
-                let wmax = w.iter().map(|(_, w, _)| *w).fold(0.0, f64::max);
-                if wmax > crit {
+                // Data snooping: reject the observations above the critical value that are
+                // also within a factor 2 of the largest: the largest is the most likely
+                // blunder, and well-separated groups of blunders go in one round. Baarda: in
+                // units of the a-priori σ. Pope: of the a-posteriori σ (σ̂0, or each group's
+                // after the variance components, which leave σ̂0 ≈ 1), against τ's quantile.
+                let dof = (prob.residual_blocks().iter().map(|r| r.dim).sum::<usize>() as f64
+                    - prob.param_dims().iter().sum::<usize>() as f64)
+                    .max(1.0);
+                let (scale, limit, test) = if pope {
+                    let s0 = if opts.variance_components {
+                        1.0
+                    } else {
+                        (solver.cost(&xx, None).unwrap_or(dof) / dof).sqrt().max(1e-12)
+                    };
+                    (s0, vce::tau_critical(crit, dof), "Pope τ-test")
+                } else {
+                    (1.0, crit, "Baarda w-test")
+                };
+                let wmax = w.iter().map(|(_, w, _)| *w / scale).fold(0.0, f64::max);
+                if wmax > limit {
                     for (k, wk, res) in &w {
-                        if *wk > crit && *wk > 0.5 * wmax {
-                            let why = format!("normalised residual {wk:.2} > critical value {crit:.2} (Baarda w-test)");
-                            rejected.push(rejection(&work, *k, *wk, *res, round, why));
+                        let wk = *wk / scale;
+                        if wk > limit && wk > 0.5 * wmax {
+                            let why = format!("normalised residual {wk:.2} > critical value {limit:.2} ({test})");
+                            rejected.push(rejection(&work, *k, wk, *res, round, why));
                             drop.insert(*k);
                         }
                     }
@@ -397,7 +469,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             continue;
         }
         if drop.is_empty() {
-            return checked(finish(
+            let mut r = finish(
                 &prob,
                 &solver,
                 &cov,
@@ -410,7 +482,22 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 t0,
                 &iter_ms,
                 redund,
-            ));
+            );
+            r.outlier_test = if pope { OutlierTest::Pope } else { OutlierTest::Baarda };
+            if let Some((sums, exact)) = vce_last {
+                r.variance_components = sums
+                    .iter()
+                    .map(|(g, s)| vce::VarianceComponent {
+                        group: *g,
+                        count: s.count,
+                        redundancy: s.redundancy,
+                        sigma_factor: vce_totals.get(g).copied().unwrap_or(1.0),
+                        estimated: s.redundancy >= vce::MIN_REDUNDANCY,
+                        redundancy_method: if exact { "exact" } else { "stochastic" }.into(),
+                    })
+                    .collect();
+            }
+            return checked(r);
         }
         let prev_points: Vec<Vec3> = prob.point_block.iter().map(|&b| xx.vec3(b)).collect();
         let (next_block, kept_points) = remove_observations(&work, &drop);
@@ -887,6 +974,120 @@ fn normalized_image_residuals(prob: &IsoProblem, x: &Params, redund: &[Vec<f64>]
     out
 }
 
+/// The variance group of a residual block (priors on the mounting belong to none).
+fn obs_group(kind: &ResidualKind) -> Option<ObsGroup> {
+    match kind {
+        ResidualKind::Image { .. } => Some(ObsGroup::Image),
+        ResidualKind::PosPosition { .. } => Some(ObsGroup::PosPosition),
+        ResidualKind::PosAttitude { .. } => Some(ObsGroup::PosAttitude),
+        ResidualKind::Control { .. } => Some(ObsGroup::Control),
+        ResidualKind::LeverArmPrior | ResidualKind::BoresightPrior => None,
+    }
+}
+
+/// Random ±1 probes of the stochastic trace estimate.
+const TRACE_PROBES: usize = 64;
+
+/// Per variance group at `x`: scalar count, weighted square sum of residuals and redundancy.
+/// With the dense covariance the redundancy numbers are exact and summed. Otherwise (large
+/// blocks) the groups whose residuals touch only reduced parameters (POS, mounting priors) get
+/// `r_g = n_g − tr(J_g S⁻¹ J_gᵀ)` by Hutchinson's estimator with [`TRACE_PROBES`] probes, the
+/// control group exactly from its points' covariances, and the image group the rest:
+/// `Σ_g tr(J_g Q J_gᵀ)` over all groups is the number of unknowns. Returns whether exact.
+fn group_sums(
+    prob: &IsoProblem,
+    solver: &Solver<IsoProblem>,
+    lin: &Linearization,
+    x: &Params,
+    redund: Option<&[Vec<f64>]>,
+) -> (BTreeMap<ObsGroup, GroupSums>, bool) {
+    use rand::{Rng, SeedableRng};
+    let rbs = prob.residual_blocks();
+    let dims = prob.param_dims();
+    let mut sums: BTreeMap<ObsGroup, GroupSums> = BTreeMap::new();
+    let mut residuals = Vec::with_capacity(rbs.len());
+    for (k, rb) in rbs.iter().enumerate() {
+        let mut r = vec![0.0; rb.dim];
+        prob.evaluate(k, x, &mut r, None);
+        if let Some(g) = obs_group(&prob.kinds[k]) {
+            let s = sums.entry(g).or_default();
+            s.count += rb.dim;
+            s.square_sum += r.iter().map(|v| v * v).sum::<f64>();
+            if let Some(rd) = redund {
+                s.redundancy += rd[k].iter().sum::<f64>();
+            }
+        }
+        residuals.push(r);
+    }
+    if redund.is_some() {
+        return (sums, true);
+    }
+    // tr(J_g Q J_gᵀ) per group, with the priors' share for the identity.
+    let n = solver.reduced_dim();
+    let mut trace: BTreeMap<Option<ObsGroup>, f64> = BTreeMap::new();
+    let reduced_only = |k: usize| rbs[k].params.iter().all(|&b| solver.reduced_offset_of_block(b).is_some());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
+    for group in [Some(ObsGroup::PosPosition), Some(ObsGroup::PosAttitude), None] {
+        let blocks: Vec<usize> =
+            (0..rbs.len()).filter(|&k| obs_group(&prob.kinds[k]) == group && reduced_only(k)).collect();
+        if blocks.is_empty() {
+            continue;
+        }
+        // b = Jᵀ z per probe, column-major n × TRACE_PROBES.
+        let mut b = vec![0.0; n * TRACE_PROBES];
+        for &k in &blocks {
+            let rb = &rbs[k];
+            let width: usize = rb.params.iter().map(|&p| dims[p]).sum();
+            let mut r = vec![0.0; rb.dim];
+            let mut jac = vec![0.0; rb.dim * width];
+            prob.evaluate(k, x, &mut r, Some(&mut jac));
+            let cols: Vec<usize> = rb
+                .params
+                .iter()
+                .flat_map(|&p| {
+                    let o = solver.reduced_offset_of_block(p).expect("reduced");
+                    (0..dims[p]).map(move |c| o + c)
+                })
+                .collect();
+            for probe in 0..TRACE_PROBES {
+                for row in 0..rb.dim {
+                    let z: f64 = if rng.random::<bool>() { 1.0 } else { -1.0 };
+                    for (j, &c) in cols.iter().enumerate() {
+                        b[probe * n + c] += z * jac[row * width + j];
+                    }
+                }
+            }
+        }
+        let mut y = b.clone();
+        lin.factor.solve_many_in_place(&mut y, TRACE_PROBES);
+        let t = b.iter().zip(&y).map(|(u, v)| u * v).sum::<f64>() / TRACE_PROBES as f64;
+        trace.insert(group, t);
+    }
+    // Control: exact, from each control point's covariance (three solves each).
+    let mut t_control = 0.0;
+    for (k, kind) in prob.kinds.iter().enumerate() {
+        if let ResidualKind::Control { point } = kind {
+            let rb = &rbs[k];
+            let mut r = vec![0.0; rb.dim];
+            let mut jac = vec![0.0; rb.dim * 3];
+            prob.evaluate(k, x, &mut r, Some(&mut jac));
+            let q = solver.point_covariance_solve(prob.point_block[*point], lin);
+            for row in 0..rb.dim {
+                let j = Vec3::new(jac[row * 3], jac[row * 3 + 1], jac[row * 3 + 2]);
+                t_control += j.dot(&(q * j));
+            }
+        }
+    }
+    trace.insert(Some(ObsGroup::Control), t_control);
+    let unknowns: usize = dims.iter().sum();
+    let others: f64 = trace.values().sum();
+    trace.insert(Some(ObsGroup::Image), unknowns as f64 - others);
+    for (g, s) in sums.iter_mut() {
+        s.redundancy = s.count as f64 - trace.get(&Some(*g)).copied().unwrap_or(0.0);
+    }
+    (sums, false)
+}
+
 /// Redundancy numbers (per scalar residual) of every residual block.
 fn redundancy_numbers(prob: &IsoProblem, solver: &Solver<IsoProblem>, cov: &Cov, x: &Params) -> Vec<Vec<f64>> {
     let dims = prob.param_dims();
@@ -1255,6 +1456,8 @@ fn finish(
         termination,
         solve_ms,
         ms_per_iteration: if iter_ms.is_empty() { 0.0 } else { iter_ms.iter().sum::<f64>() / iter_ms.len() as f64 },
+        outlier_test: OutlierTest::Baarda,
+        variance_components: Vec::new(),
     }
 }
 

@@ -1,7 +1,9 @@
 //! The adjustment engine: a generic sparse LM/Schur solver ([`lsq`]), the ISO residual blocks
-//! of both methods ([`model`]) and the driver with statistics ([`iso`]).
+//! of both methods ([`model`]), the driver with statistics ([`iso`]) and the variance
+//! components of its observation groups ([`vce`]).
 pub mod bal;
 pub mod iso;
 pub mod lsq;
 pub mod model;
 pub mod two_step;
+pub mod vce;

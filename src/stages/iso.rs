@@ -26,6 +26,8 @@ pub fn iso_options(cfg: &Config, (lever_arm_m, boresight_deg): ([f64; 3], [f64; 
     o.huber_sigma = (cfg.iso.huber_sigma > 0.0).then_some(cfg.iso.huber_sigma);
     o.snooping_critical = (cfg.iso.snooping_critical > 0.0).then_some(cfg.iso.snooping_critical);
     o.max_snooping_rounds = cfg.iso.max_snooping_rounds;
+    o.variance_components = cfg.iso.variance_components;
+    o.outlier_test = cfg.iso.outlier_test;
     o
 }
 
