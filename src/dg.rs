@@ -1,6 +1,10 @@
 //! Direct georeferencing: every point intersected from POS + mounting parameters alone, with
-//! no adjustment (the paper's DG). Per point: coordinates, σ from the ray geometry, number of
-//! rays and the image-space residuals that remain (the y-parallax of DG models).
+//! no adjustment (the paper's DG). Per point: coordinates, σ, number of rays and the
+//! image-space residuals that remain (the y-parallax of DG models).
+//!
+//! A DG point's σ holds what DG depends on: the image measurements (the ray geometry), each
+//! ray's POS position and attitude, and the mounting (where its covariance is known), each
+//! propagated through the intersection by central differences.
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -14,6 +18,9 @@ pub struct DgPoint {
     pub position_m: [f64; 3],
     /// σ per axis from the ray geometry and the image σ (m).
     pub sigma_m: [f64; 3],
+    /// Weighted rays `(image, col, row, weight)` of the intersection, for the propagation.
+    #[serde(skip)]
+    pub rays_used: Vec<(usize, f64, f64, f64)>,
     pub rays: usize,
     /// RMS of the reprojection residuals over its rays (px).
     pub residual_rms_px: f64,
@@ -82,10 +89,19 @@ pub fn intersect_all(block: &Block, camera: &Camera, poses: &[CameraPose]) -> Ve
                 sum2_y += e * e;
                 count += 1;
             }
+            let rays_used = obs
+                .iter()
+                .zip(&weighted)
+                .map(|(&k, w)| {
+                    let o = &block.observations[k];
+                    (o.image, o.col_px, o.row_px, w.2)
+                })
+                .collect();
             let d = DgPoint {
                 point: p,
                 position_m: [x[0], x[1], x[2]],
                 sigma_m: [cov[(0, 0)].sqrt(), cov[(1, 1)].sqrt(), cov[(2, 2)].sqrt()],
+                rays_used,
                 rays: rays.len(),
                 residual_rms_px: (sum2 / (2 * count) as f64).sqrt(),
                 y_parallax_rms_px: (sum2_y / count as f64).sqrt(),
@@ -159,6 +175,85 @@ mod tests {
     }
 }
 
+/// Covariance of a DG point's position from the POS of its rays and from the mounting
+/// (`[lever arm m, boresight rad]`, if known): `Σ Jᵢ Σ_POS,i Jᵢᵀ + J_m Σ_m J_mᵀ`, the Jacobians
+/// of the weighted intersection by central differences (the weights held).
+pub fn pos_and_mounting_cov(
+    block: &Block,
+    camera: &Camera,
+    d: &DgPoint,
+    lever_arm_m: &Vec3,
+    boresight_rad: &Vec3,
+    mounting_cov: Option<&nalgebra::Matrix6<f64>>,
+) -> Option<Mat3> {
+    use crate::geometry::exp_so3;
+    let intersect = |pos: &dyn Fn(usize) -> (Vec3, Mat3), la: &Vec3, bs: &Vec3| -> Option<Vec3> {
+        let r_cb = rotation_opk(bs);
+        let rays: Vec<(Vec3, Vec3, f64)> = d
+            .rays_used
+            .iter()
+            .map(|&(i, c, r, w)| {
+                let (p, rb) = pos(i);
+                let pose = CameraPose::from_pos(&p, &rb, la, &r_cb);
+                (pose.center_m, camera.ray(&pose.cam_to_ground, c, r), w)
+            })
+            .collect();
+        intersect_rays(&rays).map(|(x, _)| x)
+    };
+    let nominal = |i: usize| (block.images[i].pos_m, block.images[i].body_to_ground);
+    let (hp, ha) = (1e-3, 1e-6);
+    let mut cov = Mat3::zeros();
+    for &(img, ..) in &d.rays_used {
+        let im = &block.images[img];
+        // Columns: position x y z, then the attitude's body-frame rotation vector.
+        let mut j = nalgebra::Matrix3x6::<f64>::zeros();
+        for a in 0..6 {
+            let shifted = |sign: f64| {
+                move |i: usize| {
+                    let (mut p, mut rb) = nominal(i);
+                    if i == img {
+                        if a < 3 {
+                            p[a] += sign * hp;
+                        } else {
+                            let mut v = Vec3::zeros();
+                            v[a - 3] = sign * ha;
+                            rb *= exp_so3(&v);
+                        }
+                    }
+                    (p, rb)
+                }
+            };
+            let h = if a < 3 { hp } else { ha };
+            let xp = intersect(&shifted(1.0), lever_arm_m, boresight_rad)?;
+            let xm = intersect(&shifted(-1.0), lever_arm_m, boresight_rad)?;
+            j.set_column(a, &((xp - xm) / (2.0 * h)));
+        }
+        let mut s = nalgebra::Matrix6::<f64>::zeros();
+        s.fixed_view_mut::<3, 3>(0, 0).copy_from(&im.sigma_pos.cov());
+        s.fixed_view_mut::<3, 3>(3, 3).copy_from(&im.sigma_att.cov());
+        cov += j * s * j.transpose();
+    }
+    if let Some(m) = mounting_cov {
+        let mut j = nalgebra::Matrix3x6::<f64>::zeros();
+        for a in 0..6 {
+            let h = if a < 3 { hp } else { ha };
+            let (mut lp, mut lm, mut bp, mut bm) = (*lever_arm_m, *lever_arm_m, *boresight_rad, *boresight_rad);
+            if a < 3 {
+                lp[a] += h;
+                lm[a] -= h;
+            } else {
+                bp[a - 3] += h;
+                bm[a - 3] -= h;
+            }
+            let xp = intersect(&nominal, &lp, &bp)?;
+            let xm = intersect(&nominal, &lm, &bm)?;
+            j.set_column(a, &((xp - xm) / (2.0 * h)));
+        }
+        cov += j * m * j.transpose();
+    }
+    cov.iter().all(|v| v.is_finite()).then_some(cov)
+}
+
 /// One DG run: mounting used and every intersected point.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DgRun {
@@ -181,13 +276,18 @@ pub struct DgRunPoint {
     pub point: String,
     pub role: String,
     pub position_m: [f64; 3],
+    /// σ per axis (m): image measurements, POS and (where known) mounting.
     pub sigma_m: [f64; 3],
+    /// The part of `sigma_m` from the image measurements alone (the ray geometry).
+    #[serde(default)]
+    pub sigma_from_rays_m: [f64; 3],
     pub rays: usize,
     pub residual_rms_px: f64,
     pub y_parallax_rms_px: f64,
 }
 
-/// DG of a block with given mounting parameters and camera.
+/// DG of a block with given mounting parameters and camera; `mounting_cov` (lever arm m,
+/// boresight rad) enters the points' σ where known.
 pub fn dg_run(
     name: &str,
     block: &Block,
@@ -195,10 +295,16 @@ pub fn dg_run(
     lever_arm_m: [f64; 3],
     boresight_deg: [f64; 3],
     min_rays: usize,
+    mounting_cov: Option<&nalgebra::Matrix6<f64>>,
 ) -> DgRun {
     let bs = Vec3::new(boresight_deg[0].to_radians(), boresight_deg[1].to_radians(), boresight_deg[2].to_radians());
     let poses = poses_from_pos(block, &Vec3::from(lever_arm_m), &bs);
     let pts: Vec<Option<DgPoint>> = intersect_all(block, camera, &poses);
+    let la = Vec3::from(lever_arm_m);
+    let extra: Vec<Option<Mat3>> = pts
+        .par_iter()
+        .map(|d| d.as_ref().and_then(|d| pos_and_mounting_cov(block, camera, d, &la, &bs, mounting_cov)))
+        .collect();
     let mut points = Vec::new();
     let (mut ss, mut ssy, mut rays, mut redundancy, mut missing) = (0.0, 0.0, 0usize, 0usize, 0usize);
     let sigma_px = block.observations.iter().map(|o| o.sigma_px).sum::<f64>() / block.observations.len().max(1) as f64;
@@ -212,11 +318,13 @@ pub fn dg_run(
         ssy += d.y_parallax_rms_px.powi(2) * d.rays as f64;
         rays += d.rays;
         redundancy += 2 * d.rays - 3;
+        let total = extra[p].map_or(d.sigma_m, |c| [0, 1, 2].map(|a| (d.sigma_m[a].powi(2) + c[(a, a)]).sqrt()));
         points.push(DgRunPoint {
             point: bp.name.clone(),
             role: bp.control.as_ref().map(|c| c.role.name()).unwrap_or("tie").into(),
             position_m: d.position_m,
-            sigma_m: d.sigma_m,
+            sigma_m: total,
+            sigma_from_rays_m: d.sigma_m,
             rays: d.rays,
             residual_rms_px: d.residual_rms_px,
             y_parallax_rms_px: d.y_parallax_rms_px,

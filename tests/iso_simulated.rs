@@ -217,33 +217,93 @@ fn ten_percent_wrong_matches_on_the_epipolar_line_leave_the_mounting_unchanged()
 
 #[test]
 fn monte_carlo_spread_matches_reported_sigma() {
-    // 40 seeds of the small block: the empirical spread of the estimates against the mean
-    // reported σ, for each mounting parameter (within ±25%; deterministic seeds).
+    // 40 seeds of the small block, both methods: the empirical spread of the mounting
+    // estimates against the mean reported σ, and the RMS of the normalised errors (error / σ)
+    // of the Method 1 EOPs, of the check points of both methods, and of DG at the true mounting
+    // (σ from the rays and the POS) — each within [0.8, 1.25] (deterministic seeds).
     let base = BlockSpec::preset("small").unwrap();
-    let mut est: Vec<[f64; 6]> = Vec::new();
-    let mut sig: Vec<[f64; 6]> = Vec::new();
+    let methods = [Method::Method1, Method::Method2];
+    let mut est: Vec<Vec<[f64; 6]>> = vec![Vec::new(); 2];
+    let mut sig: Vec<Vec<[f64; 6]>> = vec![Vec::new(); 2];
+    // Σ z², count: EOP (Method 1) position and angles, ISO points per method, DG points, and DG
+    // points with the rays' σ alone.
+    let mut z2 = [[0.0f64; 2]; 6];
+    let add = |acc: &mut [f64; 2], e: f64, s: f64| {
+        acc[0] += (e / s).powi(2);
+        acc[1] += 1.0;
+    };
     for seed in 0..40 {
         let mut spec = base.clone();
         spec.seed = 1000 + seed;
-        let (block, _) = block_of(&spec);
-        let mut o = options(&spec, Method::Method2);
-        o.snooping_critical = None;
-        o.huber_sigma = None;
-        o.dense_covariance_max_dim = 0;
-        let r = run_iso(&block, &o).unwrap();
-        let (l, ls) = (r.lever_arm_m, r.lever_arm_sigma_m.unwrap());
-        let (b, bs) = (r.boresight_deg, r.boresight_sigma_arcsec.unwrap());
-        est.push([l[0], l[1], l[2], b[0] * 3600.0, b[1] * 3600.0, b[2] * 3600.0]);
-        sig.push([ls[0], ls[1], ls[2], bs[0], bs[1], bs[2]]);
+        let (block, sim) = block_of(&spec);
+        for (mi, &m) in methods.iter().enumerate() {
+            let mut o = options(&spec, m);
+            o.snooping_critical = None;
+            o.huber_sigma = None;
+            // Method 2 through the large-block covariance path (columns only), Method 1 dense
+            // (which gives the EOP σ).
+            if m == Method::Method2 {
+                o.dense_covariance_max_dim = 0;
+            }
+            let r = run_iso(&block, &o).unwrap();
+            let (l, ls) = (r.lever_arm_m, r.lever_arm_sigma_m.unwrap());
+            let (b, bs) = (r.boresight_deg, r.boresight_sigma_arcsec.unwrap());
+            est[mi].push([l[0], l[1], l[2], b[0] * 3600.0, b[1] * 3600.0, b[2] * 3600.0]);
+            sig[mi].push([ls[0], ls[1], ls[2], bs[0], bs[1], bs[2]]);
+            for p in r.points.iter().filter(|p| p.role == "check") {
+                let t = sim.truth.points.iter().find(|t| t.point == p.point).unwrap();
+                for a in 0..3 {
+                    add(&mut z2[2 + mi], p.position_m[a] - t.position_m[a], p.sigma_m.unwrap()[a]);
+                }
+            }
+            if m == Method::Method1 {
+                for im in &r.images {
+                    let t = sim.truth.images.iter().find(|t| t.image == im.image).unwrap();
+                    let (sp, sa) = (im.sigma_position_m.unwrap(), im.sigma_attitude_arcsec.unwrap());
+                    for a in 0..3 {
+                        add(&mut z2[0], im.center_m[a] - t.center_m[a], sp[a]);
+                    }
+                    // Angle errors as the rotation between estimate and truth, in the
+                    // estimate's ω, φ, κ parametrisation (small angles).
+                    let d = [0, 1, 2].map(|a| (im.opk_deg[a] - t.opk_deg[a] + 540.0).rem_euclid(360.0) - 180.0);
+                    for a in 0..3 {
+                        add(&mut z2[1], d[a] * 3600.0, sa[a]);
+                    }
+                }
+            }
+        }
+        let dg = isopipe::dg::dg_run("truth", &block, &block.camera, spec.lever_arm_m, spec.boresight_deg, 2, None);
+        for p in dg.points.iter().filter(|p| p.role == "check") {
+            let t = sim.truth.points.iter().find(|t| t.point == p.point).unwrap();
+            for a in 0..3 {
+                add(&mut z2[4], p.position_m[a] - t.position_m[a], p.sigma_m[a]);
+                add(&mut z2[5], p.position_m[a] - t.position_m[a], p.sigma_from_rays_m[a]);
+            }
+        }
     }
-    let n = est.len() as f64;
-    for k in 0..6 {
-        let mean = est.iter().map(|e| e[k]).sum::<f64>() / n;
-        let spread = (est.iter().map(|e| (e[k] - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
-        let reported = (sig.iter().map(|s| s[k] * s[k]).sum::<f64>() / n).sqrt();
-        let ratio = spread / reported;
-        assert!((0.75..=1.25).contains(&ratio), "parameter {k}: spread {spread} vs σ {reported} (ratio {ratio:.2})");
+    for (mi, m) in methods.iter().enumerate() {
+        let n = est[mi].len() as f64;
+        for k in 0..6 {
+            let mean = est[mi].iter().map(|e| e[k]).sum::<f64>() / n;
+            let spread = (est[mi].iter().map(|e| (e[k] - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+            let reported = (sig[mi].iter().map(|s| s[k] * s[k]).sum::<f64>() / n).sqrt();
+            let ratio = spread / reported;
+            eprintln!("{m:?} mounting parameter {k}: spread / σ {ratio:.3}");
+            assert!(
+                (0.8..=1.25).contains(&ratio),
+                "{m:?} parameter {k}: spread {spread} vs σ {reported} (ratio {ratio:.2})"
+            );
+        }
     }
+    let rms = |a: [f64; 2]| (a[0] / a[1]).sqrt();
+    let names = ["M1 EOP position", "M1 EOP angles", "M1 check points", "M2 check points", "DG check points"];
+    for (i, name) in names.iter().enumerate() {
+        eprintln!("{name}: RMS of error/σ {:.3} over {}", rms(z2[i]), z2[i][1]);
+        assert!((0.8..=1.25).contains(&rms(z2[i])), "{name}: RMS of error/σ {:.3}", rms(z2[i]));
+    }
+    // The rays' σ alone (what DG reported before) leave the POS errors out.
+    eprintln!("DG check points, rays' σ only: RMS of error/σ {:.3}", rms(z2[5]));
+    assert!(rms(z2[5]) > 1.5, "{:.3}", rms(z2[5]));
 }
 
 #[test]

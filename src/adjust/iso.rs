@@ -1462,6 +1462,36 @@ fn finish(
 }
 
 /// The camera with the IOP an ISO run estimated.
+/// Covariance of the mounting `[lever arm x y z (m), boresight Δω Δφ Δκ (rad)]` of a result,
+/// from its σ and the correlation matrix of its calibration parameters; zero rows for
+/// parameters held fixed. For propagating the calibration into DG.
+pub fn mounting_covariance(r: &IsoResult) -> nalgebra::Matrix6<f64> {
+    let mut sigma = [0.0; 6];
+    let mut at: [Option<usize>; 6] = [None; 6];
+    let names = ["lever arm x", "lever arm y", "lever arm z", "boresight Δω", "boresight Δφ", "boresight Δκ"];
+    for (i, n) in names.iter().enumerate() {
+        at[i] = r.calibration_names.iter().position(|c| c == n);
+        sigma[i] = match i {
+            0..=2 => r.lever_arm_sigma_m.map_or(0.0, |s| s[i]),
+            _ => r.boresight_sigma_arcsec.map_or(0.0, |s| s[i - 3] / ARCSEC_PER_RAD),
+        };
+    }
+    let mut m = nalgebra::Matrix6::zeros();
+    for i in 0..6 {
+        for j in 0..6 {
+            let rho = match (at[i], at[j]) {
+                _ if i == j => 1.0,
+                (Some(a), Some(b)) => {
+                    r.calibration_correlation.get(a).and_then(|row| row.get(b)).copied().unwrap_or(0.0)
+                }
+                _ => 0.0,
+            };
+            m[(i, j)] = sigma[i] * sigma[j] * if rho.is_finite() { rho } else { 0.0 };
+        }
+    }
+    m
+}
+
 pub fn calibrated_camera(base: &crate::geometry::Camera, r: &IsoResult) -> crate::geometry::Camera {
     let mut cam = base.clone();
     let mut v = cam.iop_vector();

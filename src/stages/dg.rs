@@ -10,7 +10,29 @@ use anyhow::Result;
 pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let (block, _) = ctx.load_block()?;
     let (lever_arm_m, boresight_deg) = ctx.nominal_mounting()?;
-    let r = dg_run("dg_nominal", &block, &block.camera, lever_arm_m, boresight_deg, ctx.cfg.config.dg.min_rays);
+    // The nominal mounting's σ where the configuration gives them ([mounting] *_sigma_*).
+    let m = &ctx.cfg.config.mounting;
+    let cov = (m.lever_arm_sigma_m.is_some() || m.boresight_sigma_arcsec.is_some()).then(|| {
+        let la = m.lever_arm_sigma_m.unwrap_or([0.0; 3]);
+        let bs = m.boresight_sigma_arcsec.unwrap_or([0.0; 3]).map(|s| s / crate::geometry::ARCSEC_PER_RAD);
+        nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(
+            la[0] * la[0],
+            la[1] * la[1],
+            la[2] * la[2],
+            bs[0] * bs[0],
+            bs[1] * bs[1],
+            bs[2] * bs[2],
+        ))
+    });
+    let r = dg_run(
+        "dg_nominal",
+        &block,
+        &block.camera,
+        lever_arm_m,
+        boresight_deg,
+        ctx.cfg.config.dg.min_rays,
+        cov.as_ref(),
+    );
     let mut artifacts = BTreeMap::new();
     ctx.ws.write_json_artifact("dg", "dg_nominal.json", &r, false, &mut artifacts)?;
     ctx.ws.write_artifact("dg", "dg_nominal_points.csv", &dg_points_csv(&r), &mut artifacts)?;

@@ -36,7 +36,7 @@ use std::collections::BTreeMap;
 use anyhow::{Context, Result};
 
 use super::{Ctx, StageOutput};
-use crate::adjust::iso::{calibrated_camera, run_iso, IsoResult};
+use crate::adjust::iso::{calibrated_camera, mounting_covariance, run_iso, IsoResult};
 use crate::dg::dg_run;
 use crate::io::results::{dg_points_csv, iso_eop_crs_csv, iso_eop_csv, iso_points_csv, points_crs_csv, OutputCrs};
 
@@ -104,7 +104,16 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
                     .context("two-step calibration")?;
             ctx.ws.write_json_artifact("iso", "two_step/two_step.json", &details, true, &mut artifacts)?;
             let cam = calibrated_camera(&block.camera, &r);
-            let dgt = dg_run("dg_two_step", &block, &cam, r.lever_arm_m, r.boresight_deg, ctx.cfg.config.dg.min_rays);
+            let cov = mounting_covariance(&r);
+            let dgt = dg_run(
+                "dg_two_step",
+                &block,
+                &cam,
+                r.lever_arm_m,
+                r.boresight_deg,
+                ctx.cfg.config.dg.min_rays,
+                Some(&cov),
+            );
             ctx.ws.write_json_artifact("iso", "dg_two_step.json", &dgt, false, &mut artifacts)?;
             ctx.ws.write_artifact("iso", "dg_two_step_points.csv", &dg_points_csv(&dgt), &mut artifacts)?;
             r
@@ -161,7 +170,16 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     // DG with the calibrated mounting parameters (and IOP) of the first method.
     if let Some(r) = &first {
         let cam = calibrated_camera(&block.camera, r);
-        let mut dgc = dg_run("dg_calibrated", &block, &cam, r.lever_arm_m, r.boresight_deg, ctx.cfg.config.dg.min_rays);
+        let cov = mounting_covariance(r);
+        let mut dgc = dg_run(
+            "dg_calibrated",
+            &block,
+            &cam,
+            r.lever_arm_m,
+            r.boresight_deg,
+            ctx.cfg.config.dg.min_rays,
+            Some(&cov),
+        );
         dgc.name = format!("dg_calibrated ({})", r.method.key());
         ctx.ws.write_json_artifact("iso", "dg_calibrated.json", &dgc, false, &mut artifacts)?;
         ctx.ws.write_artifact("iso", "dg_calibrated_points.csv", &dg_points_csv(&dgc), &mut artifacts)?;
