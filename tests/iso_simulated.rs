@@ -536,3 +536,77 @@ fn erfc(x: f64) -> f64 {
     }
     (-x * x).exp() / (f * std::f64::consts::PI.sqrt())
 }
+
+/// External reliability, checked by doing it: the POS attitude error of MDB size that moves
+/// the boresight κ most (as `result.json` predicts it) is put into that observation, and the
+/// adjusted boresight κ moves by the predicted amount. Every group has an MDB.
+#[test]
+fn an_undetected_pos_error_of_mdb_size_shifts_the_mounting_as_predicted() {
+    use isopipe::geometry::{exp_so3, Vec3};
+    let spec = BlockSpec::preset("habib2010").unwrap();
+    let (block, _) = block_of(&spec);
+    let mut o = options(&spec, Method::Method1);
+    o.snooping_critical = None;
+    o.huber_sigma = None;
+    let r = run_iso(&block, &o).unwrap();
+    let rel = r.reliability.as_ref().expect("dense covariance: reliability");
+    for g in &rel.groups {
+        assert!(g.mdb_median > 0.0 && g.mdb_max >= g.mdb_median && g.mdb_max.is_finite(), "{g:?}");
+    }
+    let img = rel.groups.iter().find(|g| g.group == "image").unwrap();
+    // δ0·σ/√r with σ 0.5 px and image redundancy numbers of 0.6–0.9.
+    assert!(img.mdb_median > 2.0 && img.mdb_median < 3.0, "{img:?}");
+    let eff = rel.mounting_effect.iter().find(|e| e.parameter == "boresight Δκ").unwrap();
+    let (name, kind, comp) = ["position", "attitude"]
+        .iter()
+        .find_map(|k| eff.observation.split_once(&format!(" {k} component ")).map(|(n, c)| (n, *k, c)))
+        .expect("a POS observation");
+    let comp: usize = comp.parse().unwrap();
+    let i = block.images.iter().position(|im| im.name == name).unwrap();
+    let sigma = if kind == "position" {
+        block.images[i].sigma_pos.sigmas()[comp]
+    } else {
+        block.images[i].sigma_att.sigmas()[comp]
+    };
+    let bias = |blk: &mut Block, b: f64| {
+        if kind == "position" {
+            blk.images[i].pos_m[comp] += b;
+        } else {
+            let mut v = Vec3::zeros();
+            v[comp] = b;
+            blk.images[i].body_to_ground = blk.images[i].body_to_ground * exp_so3(&v);
+        }
+    };
+    let shift_of = |b: f64| {
+        let mut blk = block.clone();
+        bias(&mut blk, b);
+        let rb = run_iso(&blk, &o).unwrap();
+        let adjusted = rb.images.iter().find(|im| im.image == name).unwrap().pos_m[comp] - r.images[i].pos_m[comp];
+        ((rb.boresight_deg[2] - r.boresight_deg[2]) * 3600.0, adjusted)
+    };
+    // Linear in the bias b: the adjusted POS follows by (1 − r)·b, which measures the
+    // observation's redundancy number r, and so its MDB δ0·σ/√r; the boresight moves by
+    // b times a sensitivity. The prediction must be MDB × sensitivity.
+    let b = sigma;
+    let (shift, adjusted) = shift_of(b);
+    if kind == "position" {
+        let r_i = 1.0 - adjusted / b;
+        let mdb = isopipe::adjust::iso::RELIABILITY_DELTA0 * sigma / r_i.sqrt();
+        let expected = shift / b * mdb;
+        eprintln!(
+            "boresight κ: predicted shift {:.3}″ ({:.2} σ) from {}; measured r {r_i:.3}, MDB {mdb:.4} m, shift {expected:.3}″",
+            eff.shift, eff.shift_over_sigma, eff.observation
+        );
+        assert!(
+            (expected.abs() - eff.shift.abs()).abs() < 0.02 * eff.shift.abs(),
+            "{expected}″ vs predicted {}″",
+            eff.shift
+        );
+    } else {
+        // Attitude: the measured shift per unit bias must make the predicted shift a bias of at
+        // least δ0·σ (r ≤ 1).
+        let mdb = eff.shift.abs() / (shift / b).abs();
+        eprintln!("boresight κ: predicted {:.3}″ from {}; implied MDB {mdb:.3e} rad", eff.shift, eff.observation);
+        assert!(mdb > isopipe::adjust::iso::RELIABILITY_DELTA0 * sigma * 0.98, "MDB {mdb}, σ {sigma}");
+    }
+}

@@ -258,6 +258,45 @@ pub struct IsoResult {
     /// multiplied by, and its redundancy; empty otherwise.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub variance_components: Vec<super::vce::VarianceComponent>,
+    /// Internal and external reliability (with the dense covariance; `None` above it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reliability: Option<Reliability>,
+}
+
+/// Non-centrality of the outlier test: α0 = 0.1 % two-sided, power β = 80 %.
+pub const RELIABILITY_DELTA0: f64 = 4.13;
+
+/// Reliability of the adjustment (`result.json` `reliability`): how large a single gross error
+/// must be to be found, and what one just below that does to the mounting.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Reliability {
+    /// The test's non-centrality δ0 (4.13: α0 = 0.1 %, β = 80 %).
+    pub delta0: f64,
+    pub groups: Vec<GroupReliability>,
+    /// Per mounting parameter, the largest shift one undetected POS error of MDB size causes.
+    pub mounting_effect: Vec<MountingEffect>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct GroupReliability {
+    pub group: String,
+    pub unit: String,
+    /// Minimal detectable bias `δ0·σ/√r` of the group's scalar observations: median, largest.
+    pub mdb_median: f64,
+    pub mdb_max: f64,
+    /// Scalar observations with a redundancy number below 0.1: hardly checked by the others.
+    pub poorly_controlled: usize,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MountingEffect {
+    pub parameter: String,
+    /// The shift (m for the lever arm, arcsec for the boresight) and its ratio to the
+    /// parameter's σ.
+    pub shift: f64,
+    pub shift_over_sigma: f64,
+    /// The POS observation: `image` and component.
+    pub observation: String,
 }
 
 /// σ̂0 above which a run is flagged as suspect: 1.5 is far outside the χ² band of any block
@@ -1088,6 +1127,118 @@ fn group_sums(
     (sums, false)
 }
 
+/// Internal reliability per group (MDB of each scalar observation, in the group's unit) and the
+/// external reliability of the POS observations on the mounting: `∇x = Q Jᵀ ∇ℓ` for a bias of
+/// MDB size in one whitened component, with `Q`'s mounting columns (`calib_cols`).
+fn reliability(
+    prob: &IsoProblem,
+    solver: &Solver<IsoProblem>,
+    x: &Params,
+    redund: &[Vec<f64>],
+    calib: &[(String, usize, usize)],
+    calib_cols: &[Vec<f64>],
+) -> Reliability {
+    let d0 = RELIABILITY_DELTA0;
+    let dims = prob.param_dims();
+    let rbs = prob.residual_blocks();
+    let mut mdb: BTreeMap<&'static str, (&'static str, Vec<f64>, usize)> = BTreeMap::new();
+    let mut effect: Vec<(f64, String)> = vec![(0.0, String::new()); calib.len()];
+    for (k, kind) in prob.kinds.iter().enumerate() {
+        let rb = &rbs[k];
+        let (name, unit): (&'static str, &'static str) = match kind {
+            ResidualKind::Image { .. } => ("image", "px"),
+            ResidualKind::PosPosition { .. } => ("pos_position", "m"),
+            ResidualKind::PosAttitude { .. } => ("pos_attitude", "arcsec"),
+            ResidualKind::Control { .. } => ("control", "m"),
+            _ => continue,
+        };
+        let e = mdb.entry(name).or_insert((unit, Vec::new(), 0));
+        let width: usize = rb.params.iter().map(|&b| dims[b]).sum();
+        let mut r = vec![0.0; rb.dim];
+        let mut jac = vec![0.0; rb.dim * width];
+        let pos = matches!(kind, ResidualKind::PosPosition { .. } | ResidualKind::PosAttitude { .. });
+        if pos {
+            prob.evaluate(k, x, &mut r, Some(&mut jac));
+        }
+        for i in 0..rb.dim {
+            let ri = redund[k][i];
+            if ri < 0.1 {
+                e.2 += 1;
+            }
+            let w = d0 / ri.max(1e-6).sqrt(); // whitened units
+            let in_unit = match kind {
+                ResidualKind::Image { obs } => w * prob.block.observations[*obs].sigma_px,
+                ResidualKind::PosPosition { image } => {
+                    let mut v = Vec3::zeros();
+                    v[i] = w;
+                    prob.block.images[*image].sigma_pos.unwhiten(&v).norm()
+                }
+                ResidualKind::PosAttitude { image } => {
+                    let mut v = Vec3::zeros();
+                    v[i] = w;
+                    prob.block.images[*image].sigma_att.unwhiten(&v).norm() * ARCSEC_PER_RAD
+                }
+                ResidualKind::Control { point } => {
+                    let c = prob.block.points[*point].control.as_ref().expect("control");
+                    let axis = (0..3).filter(|&a| c.role.constrained_axes()[a]).nth(i).unwrap_or(0);
+                    w * c.sigma_m[axis]
+                }
+                _ => continue,
+            };
+            e.1.push(in_unit);
+            if !pos {
+                continue;
+            }
+            // ∇x_m = Σ_j Q[m, col_j] J[i, j] w over the block's (reduced) parameters.
+            let mut cols = Vec::with_capacity(width);
+            for &b in &rb.params {
+                let o = solver.reduced_offset_of_block(b).expect("POS residuals touch reduced parameters");
+                cols.extend((0..dims[b]).map(|c| o + c));
+            }
+            for (m, col) in calib_cols.iter().enumerate() {
+                let shift: f64 = cols.iter().enumerate().map(|(j, &c)| col[c] * jac[i * width + j]).sum::<f64>() * w;
+                if shift.abs() > effect[m].0.abs() {
+                    let img = match kind {
+                        ResidualKind::PosPosition { image } | ResidualKind::PosAttitude { image } => *image,
+                        _ => unreachable!("POS kinds only"),
+                    };
+                    let what = if matches!(kind, ResidualKind::PosPosition { .. }) { "position" } else { "attitude" };
+                    effect[m] = (shift, format!("{} {what} component {i}", prob.block.images[img].name));
+                }
+            }
+        }
+    }
+    let groups = mdb
+        .into_iter()
+        .map(|(g, (unit, mut v, poor))| {
+            v.sort_by(f64::total_cmp);
+            GroupReliability {
+                group: g.into(),
+                unit: unit.into(),
+                mdb_median: v.get(v.len() / 2).copied().unwrap_or(0.0),
+                mdb_max: v.last().copied().unwrap_or(0.0),
+                poorly_controlled: poor,
+            }
+        })
+        .collect();
+    let mounting_effect = calib
+        .iter()
+        .zip(&effect)
+        .zip(calib_cols)
+        .filter(|(((name, ..), _), _)| name.starts_with("lever arm") || name.starts_with("boresight"))
+        .map(|(((name, c, _), (shift, obs)), col)| {
+            let scale = if name.starts_with("boresight") { ARCSEC_PER_RAD } else { 1.0 };
+            MountingEffect {
+                parameter: name.clone(),
+                shift: shift * scale,
+                shift_over_sigma: shift / col[*c].max(1e-300).sqrt(),
+                observation: obs.clone(),
+            }
+        })
+        .collect();
+    Reliability { delta0: d0, groups, mounting_effect }
+}
+
 /// Redundancy numbers (per scalar residual) of every residual block.
 fn redundancy_numbers(prob: &IsoProblem, solver: &Solver<IsoProblem>, cov: &Cov, x: &Params) -> Vec<Vec<f64>> {
     let dims = prob.param_dims();
@@ -1339,6 +1490,7 @@ fn finish(
     // Residual groups.
     // Group redundancies only where they are exact (dense covariance).
     let redund = redund.filter(|_| cov.dense.is_some());
+    let reliability = redund.as_deref().map(|rd| reliability(prob, solver, x, rd, &calib, &calib_cols));
     let mut groups: Vec<GroupStats> = Vec::new();
     let mut acc = |name: &str, unit: &str, k: usize, vals: Vec<f64>, dimn: usize| {
         let g = match groups.iter_mut().position(|g| g.group == name) {
@@ -1458,6 +1610,7 @@ fn finish(
         ms_per_iteration: if iter_ms.is_empty() { 0.0 } else { iter_ms.iter().sum::<f64>() / iter_ms.len() as f64 },
         outlier_test: OutlierTest::Baarda,
         variance_components: Vec::new(),
+        reliability,
     }
 }
 
