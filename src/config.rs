@@ -193,10 +193,17 @@ pub struct IsoConfig {
     /// Two-step: leave the images at the ends of the strips out of the average.
     pub two_step_leave_out_strip_ends: bool,
     /// Estimate the σ of each observation group (image, POS position, POS attitude, control)
-    /// before the outlier test, which is then Pope's τ with the estimated σ.
+    /// before the outlier test, which is then Pope's τ with the estimated σ. (Written only
+    /// when set, so that configurations written before stay byte-identical.)
+    #[serde(skip_serializing_if = "is_false")]
     pub variance_components: bool,
-    /// `baarda` (a-priori σ) or `pope` (a-posteriori σ̂0).
+    /// `baarda` (a-priori σ) or `pope` (a-posteriori σ̂0); written only when not the default.
+    #[serde(skip_serializing_if = "crate::adjust::iso::OutlierTest::is_baarda")]
     pub outlier_test: crate::adjust::iso::OutlierTest,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 impl Default for IsoConfig {
@@ -361,6 +368,8 @@ fn known_keys() -> BTreeSet<String> {
     full.frames.terrain_height_m = Some(0.0);
     full.tracks.sigma_px = Some(1.0);
     full.mounting.detect_turn = DetectTurn::On;
+    full.iso.variance_components = true;
+    full.iso.outlier_test = crate::adjust::iso::OutlierTest::Pope;
     full.crs = CrsConfig { pos: Some(String::new()), control: Some(String::new()), output: Some(String::new()) };
     full.pos_format.attitude_frame = crate::io::pos::AttitudeFrame::Grid;
     let v = toml::Value::try_from(&full).expect("config serialises");
@@ -711,6 +720,34 @@ mod tests {
         // [camera] has no defaults for its size and focal length: those stay required.
         let e = Config::parse("[camera]\nwidth_px = 10\n", Path::new("p.toml")).err().unwrap().to_string();
         assert!(e.contains("camera") && e.contains("height_px"), "{e}");
+    }
+
+    #[test]
+    fn crs_per_angle_sigma_and_statistics_keys() {
+        let c = Config::parse(
+            "[pos_format]\nposition = \"lat_lon_h\"\nattitude_frame = \"local_level\"\n[crs]\ncontrol = \"EPSG:4979\"\n[sigma]\npos_attitude_arcsec = [5.0, 5.0, 20.0]\n[iso]\nvariance_components = true\noutlier_test = \"pope\"\n",
+            Path::new("p.toml"),
+        )
+        .unwrap();
+        assert_eq!(c.sigma.pos_attitude_arcsec, AttitudeSigma::PerAngle([5.0, 5.0, 20.0]));
+        assert_eq!(c.crs.control(), Some("EPSG:4979"));
+        assert_eq!(c.crs.output(), None);
+        assert!(c.iso.variance_components);
+        // Written back only where they differ from the defaults.
+        assert!(!toml::to_string(&Config::default()).unwrap().contains("variance_components"));
+        let e = Config::parse(
+            "[crs]\noutput = \"WGS84\"\n[sigma]\npos_attitude_arcsec = [5.0, -1.0, 2.0]\n",
+            Path::new("p.toml"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("crs.output: the block's frame comes from the POS"), "{e}");
+        assert!(e.contains("sigma.pos_attitude_arcsec: a standard deviation must be > 0, found -1"), "{e}");
+        #[cfg(feature = "proj")]
+        {
+            let e = Config::parse("[crs]\npos = \"EPSG:999999\"\n", Path::new("p.toml")).unwrap_err().to_string();
+            assert!(e.contains("crs.pos: PROJ does not know the CRS `EPSG:999999`"), "{e}");
+        }
     }
 
     #[test]

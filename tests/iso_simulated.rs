@@ -454,6 +454,9 @@ fn variance_components_find_a_wrong_attitude_sigma_and_pope_rejects_at_its_rate(
         assert!((v.sigma_factor / truth - 1.0).abs() < tol, "{g:?} factor {} (r {:.1})", v.sigma_factor, v.redundancy);
     }
     assert!((r.sigma0 - 1.0).abs() < 0.02, "σ̂0 after the variance components: {}", r.sigma0);
+    // Exact redundancy numbers: their sum over the groups is the degrees of freedom.
+    let total: f64 = r.variance_components.iter().map(|v| v.redundancy).sum();
+    assert!((total - r.dof as f64).abs() < 1e-6, "Σ r_g {total} vs dof {}", r.dof);
     // Clean data: rejections by chance only. w is the larger of an observation's two
     // components, so α per observation is 1 − (1 − α₁)² with α₁ the two-sided tail at the
     // τ critical value (≈ the normal one at this redundancy).

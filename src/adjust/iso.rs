@@ -59,6 +59,12 @@ pub enum OutlierTest {
     Pope,
 }
 
+impl OutlierTest {
+    pub fn is_baarda(&self) -> bool {
+        *self == OutlierTest::Baarda
+    }
+}
+
 impl IsoOptions {
     pub fn new(model: ModelOptions) -> Self {
         Self {
