@@ -104,6 +104,42 @@ fn rank_deficiency_is_named_before_iterating() {
         Err(e) => e.to_string(),
     };
     assert!(e.contains("lever arm") && e.contains("not determined"), "{e}");
+    // The same above the dense size: inverse iteration with the factor finds the defect.
+    let mut o = options(&spec, Method::Method2);
+    o.dense_covariance_max_dim = 0;
+    let e = match run_iso(&block, &o) {
+        Ok(r) => panic!("adjusted an undetermined block (large path): lever arm σ {:?}", r.lever_arm_sigma_m),
+        Err(e) => e.to_string(),
+    };
+    eprintln!("large path: {e}");
+    assert!(e.contains("not determined") && (e.contains("lever arm") || e.contains("boresight")), "{e}");
+    // A free datum (no POS, no control): 7 null directions over all images.
+    let spec = BlockSpec::preset("habib2010").unwrap();
+    let (mut block, _) = block_of(&spec);
+    for p in &mut block.points {
+        p.control = None;
+    }
+    let mut o = options(&spec, Method::Method1);
+    o.model.use_pos = false;
+    o.model.estimate_lever_arm = false;
+    o.model.estimate_boresight = false;
+    for dense in [2500, 0] {
+        o.dense_covariance_max_dim = dense;
+        let e = match run_iso(&block, &o) {
+            Ok(_) => panic!("adjusted a block without datum (dense limit {dense})"),
+            Err(e) => e.to_string(),
+        };
+        eprintln!("free datum, dense limit {dense}: {e}");
+        // (The null vector the inverse iteration finds mixes the 7 free directions; it names
+        // the parameters it moves most, as the dense path's first message does.)
+        assert!(e.contains("is not determined") && e.contains("image img"), "{e}");
+    }
+    // And a determined block passes it (no false "not determined").
+    let spec = BlockSpec::preset("habib2010").unwrap();
+    let (block, _) = block_of(&spec);
+    let mut o = options(&spec, Method::Method1);
+    o.dense_covariance_max_dim = 0;
+    run_iso(&block, &o).expect("habib2010 is determined");
 }
 
 #[test]

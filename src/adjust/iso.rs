@@ -365,7 +365,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             if n_obs <= n_unk {
                 return Err(IsoError::NoRedundancy { observations: n_obs, unknowns: n_unk });
             }
-            warnings.extend(check_determinability(&prob, &mut solver, &xx)?);
+            warnings.extend(check_determinability(&prob, &mut solver, &xx, opts.dense_covariance_max_dim)?);
         }
         // The Huber threshold follows the robust scale of the residuals, so that a too small
         // a-priori σ does not turn the robust loss into an L1 fit of everything.
@@ -817,24 +817,16 @@ fn check_determinability(
     prob: &IsoProblem,
     solver: &mut Solver<IsoProblem>,
     x: &Params,
+    dense_max: usize,
 ) -> Result<Vec<String>, IsoError> {
     let (values, unreduced_diag) = solver.normal_values(x).map_err(|e| map_solve_error(prob, e))?;
     let n = solver.reduced_dim();
-    if n > 2500 {
-        return match solver.linearize(x, None) {
-            Ok(_) => Ok(Vec::new()),
-            Err(SolveError::SingularReduced { .. }) => Err(IsoError::NotDetermined(vec![
-                "the reduced normal matrix is singular: fix mounting or IOP parameters, or add control".into(),
-            ])),
-            Err(e) => Err(map_solve_error(prob, e)),
-        };
-    }
-    let m = solver.dense_reduced(&values);
+    let diag = solver.reduced_diagonal(&values);
     let mut problems = Vec::new();
     let mut lost = Vec::new();
     let mut scale = vec![0.0; n];
     for i in 0..n {
-        let d = m[(i, i)];
+        let d = diag[i];
         let (b, c) = solver.block_of_reduced_column(i);
         match classify_pivot(unreduced_diag[i], d) {
             Pivot::Regular => {}
@@ -862,6 +854,10 @@ fn check_determinability(
         // inconclusive, and the damped iterations go on (a real defect still shows there).
         return Ok(lost);
     }
+    if n > dense_max {
+        return check_determinability_large(prob, solver, x, &values, &scale);
+    }
+    let m = solver.dense_reduced(&values);
     let scaled = DMatrix::from_fn(n, n, |i, j| m[(i, j)] * scale[i] * scale[j]);
     let eig = scaled.symmetric_eigen();
     let max = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
@@ -870,44 +866,102 @@ fn check_determinability(
         if ev >= 1e-10 * max {
             continue;
         }
-        let v = eig.eigenvectors.column(k);
-        let mut comps: Vec<(usize, f64)> = (0..n).map(|i| (i, v[i].abs())).collect();
-        comps.sort_by(|a, b| b.1.total_cmp(&a.1));
-        let names: Vec<String> = comps
-            .iter()
-            .take(4)
-            .map(|(i, _)| {
-                let (b, c) = solver.block_of_reduced_column(*i);
-                prob.param_name(b, c)
-            })
-            .collect();
-        let msg = if comps[0].1 < 0.2 {
-            // Spread over many images: a free shift, rotation or scale of the whole block.
-            format!(
-                "the datum is not determined: the whole block can move (shift, rotation or scale of all images, e.g. {}): add control points (full, or horizontal and vertical) or POS observations",
-                names.join(", ")
-            )
-        } else {
-            let (b, c) = solver.block_of_reduced_column(comps[0].0);
-            let others: Vec<&str> =
-                names[1..].iter().zip(&comps[1..]).filter(|(_, c)| c.1 > 0.2).map(|(n, _)| n.as_str()).collect();
-            format!(
-                "{} is not determined{}: {}",
-                names[0],
-                if others.is_empty() {
-                    String::new()
-                } else {
-                    format!(" (it trades off against {})", others.join(", "))
-                },
-                prob.param_hint(b, c)
-            )
-        };
-        if named.insert(names[0].clone()) {
+        let v: Vec<f64> = eig.eigenvectors.column(k).iter().cloned().collect();
+        let (first, msg) = name_defect(prob, solver, &v);
+        if named.insert(first) {
             problems.push(msg);
         }
     }
     if !problems.is_empty() {
         return Err(IsoError::NotDetermined(problems));
+    }
+    weakly_determined(prob, solver, x).map(|_| Vec::new())
+}
+
+/// The parameters a null vector `v` of the scaled reduced normal matrix moves: its first
+/// parameter's name and the message naming the defect.
+fn name_defect(prob: &IsoProblem, solver: &Solver<IsoProblem>, v: &[f64]) -> (String, String) {
+    let norm = v.iter().map(|a| a * a).sum::<f64>().sqrt().max(1e-300);
+    let mut comps: Vec<(usize, f64)> = v.iter().enumerate().map(|(i, a)| (i, a.abs() / norm)).collect();
+    comps.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let names: Vec<String> = comps
+        .iter()
+        .take(4)
+        .map(|(i, _)| {
+            let (b, c) = solver.block_of_reduced_column(*i);
+            prob.param_name(b, c)
+        })
+        .collect();
+    let msg = if comps[0].1 < 0.2 {
+        // Spread over many images: a free shift, rotation or scale of the whole block.
+        format!(
+            "the datum is not determined: the whole block can move (shift, rotation or scale of all images, e.g. {}): add control points (full, or horizontal and vertical) or POS observations",
+            names.join(", ")
+        )
+    } else {
+        let (b, c) = solver.block_of_reduced_column(comps[0].0);
+        let others: Vec<&str> =
+            names[1..].iter().zip(&comps[1..]).filter(|(_, c)| c.1 > 0.2).map(|(n, _)| n.as_str()).collect();
+        format!(
+            "{} is not determined{}: {}",
+            names[0],
+            if others.is_empty() { String::new() } else { format!(" (it trades off against {})", others.join(", ")) },
+            prob.param_hint(b, c)
+        )
+    };
+    (names[0].clone(), msg)
+}
+
+/// Inverse iterations for the smallest eigenvalue of the Jacobi-scaled reduced normal matrix.
+const RANK_ITERATIONS: usize = 40;
+/// The shift of the scaled matrix that lets a singular one factorise (`D S D + τ I`).
+const RANK_SHIFT: f64 = 1e-9;
+
+/// The rank check above the dense size: `D S D + τI` (the Jacobi-scaled reduced normal matrix,
+/// unit diagonal, so its largest eigenvalue is ≥ 1, shifted by [`RANK_SHIFT`] so that a
+/// singular one factorises) is factorised, and inverse iteration with the factor finds its
+/// smallest eigenvalue: below 1e-10 the parameters of its eigenvector are named, as the dense
+/// eigen-analysis does.
+fn check_determinability_large(
+    prob: &IsoProblem,
+    solver: &mut Solver<IsoProblem>,
+    x: &Params,
+    values: &[f64],
+    scale: &[f64],
+) -> Result<Vec<String>, IsoError> {
+    use rand::{Rng, SeedableRng};
+    let factor = match solver.factorize_shifted(values, RANK_SHIFT) {
+        Ok(f) => f,
+        Err(SolveError::SingularReduced { .. }) => {
+            return Err(IsoError::NotDetermined(vec![
+                "the reduced normal matrix is not positive semi-definite (a numerical breakdown): fix mounting or IOP parameters, or add control".into(),
+            ]))
+        }
+        Err(e) => return Err(map_solve_error(prob, e)),
+    };
+    let n = scale.len();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0xdef);
+    let mut v: Vec<f64> = (0..n).map(|_| rng.random::<f64>() - 0.5).collect();
+    let mut lambda = f64::INFINITY;
+    for _ in 0..RANK_ITERATIONS {
+        let nv = v.iter().map(|a| a * a).sum::<f64>().sqrt();
+        v.iter_mut().for_each(|a| *a /= nv);
+        // y = (D S D)⁻¹ v = D⁻¹ S⁻¹ D⁻¹ v, D = diag(scale).
+        let mut y: Vec<f64> = v.iter().zip(scale).map(|(a, s)| a / s).collect();
+        factor.solve_in_place(&mut y);
+        y.iter_mut().zip(scale).for_each(|(a, s)| *a /= s);
+        let mu = v.iter().zip(&y).map(|(a, b)| a * b).sum::<f64>();
+        let next = 1.0 / mu - RANK_SHIFT;
+        let settled = (next - lambda).abs() <= 1e-6 * next.abs();
+        lambda = next;
+        v = y;
+        if settled || !lambda.is_finite() {
+            break;
+        }
+    }
+    if !(lambda >= 1e-10) {
+        let (_, msg) = name_defect(prob, solver, &v);
+        return Err(IsoError::NotDetermined(vec![msg]));
     }
     weakly_determined(prob, solver, x).map(|_| Vec::new())
 }

@@ -905,7 +905,26 @@ impl<'p, P: Problem> Solver<'p, P> {
         Ok(Linearization { values, factor })
     }
 
+    /// The diagonal of the reduced normal matrix held in `values` (any size).
+    pub fn reduced_diagonal(&self, values: &[f64]) -> Vec<f64> {
+        self.diag_value_index.iter().map(|&i| values[i]).collect()
+    }
+
+    /// `S + rel·diag(S)` factorised, `S` the reduced normal matrix in `values`: a positive
+    /// semi-definite `S` of any rank factorises, for the rank analysis of large blocks.
+    pub fn factorize_shifted(&mut self, values: &[f64], rel: f64) -> Result<CholeskyFactor, SolveError> {
+        let mut v = values.to_vec();
+        for &i in &self.diag_value_index {
+            v[i] += rel * values[i];
+        }
+        self.chol.factorize(&v).map_err(|e| match e {
+            FactorError::NotPositiveDefinite { index } => SolveError::SingularReduced { column: index },
+            e => SolveError::Factor(e),
+        })
+    }
+
     /// Dense copy of the reduced normal matrix (small problems: rank analysis).
+
     pub fn dense_reduced(&self, values: &[f64]) -> nalgebra::DMatrix<f64> {
         let n = self.reduced_dim;
         let mut m = nalgebra::DMatrix::zeros(n, n);
