@@ -253,11 +253,21 @@ fn ten_percent_wrong_matches_on_the_epipolar_line_leave_the_mounting_unchanged()
 
 #[test]
 fn monte_carlo_spread_matches_reported_sigma() {
-    // 40 seeds of the small block, both methods: the empirical spread of the mounting
-    // estimates against the mean reported σ, and the RMS of the normalised errors (error / σ)
-    // of the Method 1 EOPs, of the check points of both methods, and of DG at the true mounting
-    // (σ from the rays and the POS) — each within [0.8, 1.25] (deterministic seeds).
-    let base = BlockSpec::preset("small").unwrap();
+    monte_carlo("small", 40);
+}
+
+/// The same on the paper's block, 100 seeds (the spread of 30 would scatter by ±13 %).
+#[test]
+fn monte_carlo_on_habib2010() {
+    monte_carlo("habib2010", 100);
+}
+
+/// `seeds` seeds of a preset, both methods: the empirical spread of the mounting estimates
+/// against the mean reported σ, and the RMS of the normalised errors (error / σ) of the
+/// Method 1 EOPs, of the check points of both methods, and of DG at the true mounting (σ from
+/// the rays and the POS) — each within [0.8, 1.25] (deterministic seeds).
+fn monte_carlo(preset: &str, seeds: u64) {
+    let base = BlockSpec::preset(preset).unwrap();
     let methods = [Method::Method1, Method::Method2];
     let mut est: Vec<Vec<[f64; 6]>> = vec![Vec::new(); 2];
     let mut sig: Vec<Vec<[f64; 6]>> = vec![Vec::new(); 2];
@@ -268,7 +278,7 @@ fn monte_carlo_spread_matches_reported_sigma() {
         acc[0] += (e / s).powi(2);
         acc[1] += 1.0;
     };
-    for seed in 0..40 {
+    for seed in 0..seeds {
         let mut spec = base.clone();
         spec.seed = 1000 + seed;
         let (block, sim) = block_of(&spec);
@@ -324,7 +334,7 @@ fn monte_carlo_spread_matches_reported_sigma() {
             let spread = (est[mi].iter().map(|e| (e[k] - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
             let reported = (sig[mi].iter().map(|s| s[k] * s[k]).sum::<f64>() / n).sqrt();
             let ratio = spread / reported;
-            eprintln!("{m:?} mounting parameter {k}: spread / σ {ratio:.3}");
+            eprintln!("{preset} {m:?} mounting parameter {k}: spread / σ {ratio:.3}");
             assert!(
                 (0.8..=1.25).contains(&ratio),
                 "{m:?} parameter {k}: spread {spread} vs σ {reported} (ratio {ratio:.2})"
@@ -334,11 +344,11 @@ fn monte_carlo_spread_matches_reported_sigma() {
     let rms = |a: [f64; 2]| (a[0] / a[1]).sqrt();
     let names = ["M1 EOP position", "M1 EOP angles", "M1 check points", "M2 check points", "DG check points"];
     for (i, name) in names.iter().enumerate() {
-        eprintln!("{name}: RMS of error/σ {:.3} over {}", rms(z2[i]), z2[i][1]);
+        eprintln!("{preset} {name}: RMS of error/σ {:.3} over {}", rms(z2[i]), z2[i][1]);
         assert!((0.8..=1.25).contains(&rms(z2[i])), "{name}: RMS of error/σ {:.3}", rms(z2[i]));
     }
     // The rays' σ alone (what DG reported before) leave the POS errors out.
-    eprintln!("DG check points, rays' σ only: RMS of error/σ {:.3}", rms(z2[5]));
+    eprintln!("{preset} DG check points, rays' σ only: RMS of error/σ {:.3}", rms(z2[5]));
     assert!(rms(z2[5]) > 1.5, "{:.3}", rms(z2[5]));
 }
 
