@@ -114,6 +114,32 @@ pub struct CrsConfig {
     /// `pos`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub output: Option<String>,
+    /// A geoid grid (GTX) for heights above the geoid (`H`, with `h = H + N`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub geoid: Option<String>,
+    /// The POS heights: `ellipsoidal` (default) or `geoid` (above `geoid`).
+    #[serde(skip_serializing_if = "HeightSystem::is_ellipsoidal")]
+    pub pos_heights: HeightSystem,
+    /// The control heights; absent: as `pos_heights`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub control_heights: Option<HeightSystem>,
+}
+
+/// What the heights of a file are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum HeightSystem {
+    /// Above the ellipsoid.
+    #[default]
+    Ellipsoidal,
+    /// Above the geoid of `[crs] geoid`.
+    Geoid,
+}
+
+impl HeightSystem {
+    pub fn is_ellipsoidal(&self) -> bool {
+        *self == HeightSystem::Ellipsoidal
+    }
 }
 
 impl CrsConfig {
@@ -125,6 +151,9 @@ impl CrsConfig {
     }
     pub fn output(&self) -> Option<&str> {
         self.output.as_deref().or(self.pos.as_deref())
+    }
+    pub fn control_heights(&self) -> HeightSystem {
+        self.control_heights.unwrap_or(self.pos_heights)
     }
 }
 
@@ -370,7 +399,14 @@ fn known_keys() -> BTreeSet<String> {
     full.mounting.detect_turn = DetectTurn::On;
     full.iso.variance_components = true;
     full.iso.outlier_test = crate::adjust::iso::OutlierTest::Pope;
-    full.crs = CrsConfig { pos: Some(String::new()), control: Some(String::new()), output: Some(String::new()) };
+    full.crs = CrsConfig {
+        pos: Some(String::new()),
+        control: Some(String::new()),
+        output: Some(String::new()),
+        geoid: Some(String::new()),
+        pos_heights: HeightSystem::Geoid,
+        control_heights: Some(HeightSystem::Geoid),
+    };
     full.pos_format.attitude_frame = crate::io::pos::AttitudeFrame::Grid;
     let v = toml::Value::try_from(&full).expect("config serialises");
     let mut keys = BTreeSet::new();
@@ -571,6 +607,17 @@ impl Config {
         let local_pos = self.crs.pos.is_none()
             && self.pos_format.position == crate::io::pos::PositionKind::Xyz
             && self.input.pos != crate::stages::ingest::POS_FROM_EXIF;
+        if self.crs.geoid.is_none()
+            && (!self.crs.pos_heights.is_ellipsoidal() || !self.crs.control_heights().is_ellipsoidal())
+        {
+            bad("crs.geoid", "heights above the geoid ([crs] pos_heights or control_heights = \"geoid\") need a geoid grid: set [crs] geoid = \"<file>.gtx\"".into());
+        }
+        if self.input.pos == crate::stages::ingest::POS_FROM_EXIF && !self.crs.pos_heights.is_ellipsoidal() {
+            bad("crs.pos_heights", "the frames' EXIF/XMP heights do not go through the geoid yet: leave pos_heights ellipsoidal (control_heights may be \"geoid\")".into());
+        }
+        if local_pos && !self.crs.pos_heights.is_ellipsoidal() {
+            bad("crs.pos_heights", "local POS x, y, z have no geoid: give the POS in a CRS".into());
+        }
         for (k, v) in [("crs.control", &self.crs.control), ("crs.output", &self.crs.output)] {
             if v.is_some() && local_pos {
                 bad(k, "the block's frame comes from the POS, whose x, y, z are local (no [crs] pos): this CRS needs geodetic POS positions (pos_format.position = \"lat_lon_h\", [crs] pos, or pos = \"exif\")".into());

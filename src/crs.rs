@@ -6,8 +6,8 @@
 //! into one topocentric ENU frame at the block centre ([`block_frame`]), where the adjustment
 //! runs. Results go back the same way.
 //!
-//! Heights pass through unchanged: they must be ellipsoidal (a geoid grid is not applied yet).
-//! WGS84 itself (`EPSG:4326`, `EPSG:4979`, `WGS84`, `OGC:CRS84`) needs nothing else. Every
+//! Heights are ellipsoidal, or above the geoid of a GTX grid attached to the CRS
+//! ([`Crs::with_geoid`], `[crs] geoid`): vertical CRSs of PROJ are not read. WGS84 itself (`EPSG:4326`, `EPSG:4979`, `WGS84`, `OGC:CRS84`) needs nothing else. Every
 //! other CRS goes through PROJ (cargo feature `proj`, default on). This is the only module
 //! that names the `proj` crates.
 
@@ -27,6 +27,8 @@ pub enum CrsKind {
 pub struct Crs {
     pub definition: String,
     pub kind: CrsKind,
+    /// The heights of this file are above this geoid (`h = H + N`); `None`: ellipsoidal.
+    pub geoid: Option<std::sync::Arc<crate::io::geoid::GeoidGrid>>,
     /// PROJ's conversions to and from WGS84 (normalised order: longitude/easting first);
     /// `None` for WGS84 itself.
     #[cfg(feature = "proj")]
@@ -48,6 +50,7 @@ impl Crs {
         Crs {
             definition: "EPSG:4979".into(),
             kind: CrsKind::Geographic,
+            geoid: None,
             #[cfg(feature = "proj")]
             proj: None,
         }
@@ -82,7 +85,7 @@ impl Crs {
             .map_err(|e| format!("PROJ cannot convert `{d}` to WGS84: {e}"))?;
         let from = proj::Proj::new_known_crs("EPSG:4326", d, None)
             .map_err(|e| format!("PROJ cannot convert WGS84 to `{d}`: {e}"))?;
-        Ok(Crs { definition: d.to_string(), kind, proj: Some((to, from)) })
+        Ok(Crs { definition: d.to_string(), kind, geoid: None, proj: Some((to, from)) })
     }
 
     #[cfg(not(feature = "proj"))]
@@ -95,6 +98,33 @@ impl Crs {
 
     pub fn is_geographic(&self) -> bool {
         self.kind == CrsKind::Geographic
+    }
+
+    /// The same CRS with heights above `geoid`.
+    pub fn with_geoid(mut self, geoid: Option<std::sync::Arc<crate::io::geoid::GeoidGrid>>) -> Crs {
+        self.geoid = geoid;
+        self
+    }
+
+    /// WGS84 latitude, longitude (degrees) and ellipsoidal height of a position in this CRS
+    /// ([`Crs::to_wgs84`] for the first two; the height through the geoid where there is one).
+    pub fn to_wgs84_3d(&self, first: f64, second: f64, height: f64) -> Result<(f64, f64, f64), String> {
+        let (lat, lon) = self.to_wgs84(first, second)?;
+        let n = match &self.geoid {
+            Some(g) => g.undulation_m(lat, lon)?,
+            None => 0.0,
+        };
+        Ok((lat, lon, height + n))
+    }
+
+    /// Inverse of [`Crs::to_wgs84_3d`]: the two coordinates and the height of this CRS.
+    pub fn from_wgs84_3d(&self, lat_deg: f64, lon_deg: f64, h_m: f64) -> Result<(f64, f64, f64), String> {
+        let (a, b) = self.from_wgs84(lat_deg, lon_deg)?;
+        let n = match &self.geoid {
+            Some(g) => g.undulation_m(lat_deg, lon_deg)?,
+            None => 0.0,
+        };
+        Ok((a, b, h_m - n))
     }
 
     /// The names of this CRS's two horizontal coordinates, in the order files give them.

@@ -800,6 +800,7 @@ fn a_geographic_block_with_local_level_attitudes_adjusts_as_the_flat_one() {
     }
     #[cfg(feature = "proj")]
     the_same_block_in_utm_equals_the_geographic_one(d.path(), &geo, &base);
+    control_heights_above_a_geoid_give_the_same_block(d.path(), &geo);
     // The points in the output CRS (WGS84 here) land on the truth.
     let mut rd = csv::Reader::from_path(geo.join("work/iso/method1/points_crs.csv")).unwrap();
     assert_eq!(rd.headers().unwrap().iter().take(5).collect::<Vec<_>>(), ["point", "role", "lat", "lon", "h"]);
@@ -904,5 +905,69 @@ fn the_same_block_in_utm_equals_the_geographic_one(root: &Path, geo: &Path, base
                 worst[0], worst[1], worst[2]
             );
         }
+    }
+}
+
+/// The geographic block's control heights given above a geoid (a GTX grid whose undulation is
+/// a plane, 45–55 m over the block, so that the test's own value of N is exact) adjusts as
+/// with ellipsoidal heights; the points in the output CRS carry `H = h − N`.
+fn control_heights_above_a_geoid_give_the_same_block(root: &Path, geo: &Path) {
+    let dir = root.join("geoid");
+    std::fs::create_dir_all(&dir).unwrap();
+    let n_of = |lat: f64, lon: f64| 45.0 + 20.0 * (lat - 46.4) + 30.0 * (lon - 6.4);
+    let (lat0, lon0, step, rows, cols) = (46.4, 6.4, 0.05, 7, 11);
+    let values: Vec<f32> = (0..rows * cols)
+        .map(|k| n_of(lat0 + step * (k / cols) as f64, lon0 + step * (k % cols) as f64) as f32)
+        .collect();
+    std::fs::write(dir.join("geoid.gtx"), isopipe::io::geoid::gtx_bytes(lat0, lon0, step, step, rows, cols, &values))
+        .unwrap();
+    let mut rd = csv::Reader::from_path(geo.join("control.csv")).unwrap();
+    let mut ctl = String::from("point,lat,lon,h,sx,sy,sz,role\n");
+    for r in rd.records().map(Result::unwrap) {
+        let (lat, lon, h): (f64, f64, f64) = (r[1].parse().unwrap(), r[2].parse().unwrap(), r[3].parse().unwrap());
+        // f32 nodes: N as the grid stores it (the plane rounded to f32 at the nodes is no
+        // longer exactly a plane, by < 4e-6 m).
+        ctl.push_str(&format!(
+            "{},{},{},{:.4},{},{},{},{}\n",
+            &r[0],
+            &r[1],
+            &r[2],
+            h - n_of(lat, lon),
+            &r[4],
+            &r[5],
+            &r[6],
+            &r[7]
+        ));
+    }
+    std::fs::write(dir.join("control.csv"), ctl).unwrap();
+    for f in ["pos.csv", "observations.csv"] {
+        std::fs::copy(geo.join(f), dir.join(f)).unwrap();
+    }
+    let toml = std::fs::read_to_string(geo.join("pipeline.toml")).unwrap().replace(
+        "[crs]\ncontrol = \"EPSG:4979\"\n",
+        "[crs]\ncontrol = \"EPSG:4979\"\ngeoid = \"geoid.gtx\"\ncontrol_heights = \"geoid\"\n",
+    );
+    assert!(toml.contains("control_heights"), "{toml}");
+    std::fs::write(dir.join("pipeline.toml"), toml).unwrap();
+    ok(&isopipe(&["run", "-c", dir.join("pipeline.toml").to_str().unwrap(), "--quiet"]));
+    let (g, h) = (report_runs(&geo.join("pipeline.toml")), report_runs(&dir.join("pipeline.toml")));
+    for run in ["iso_method1", "iso_method2"] {
+        for k in ["lever_arm_m", "check_rmse_m"] {
+            for a in 0..3 {
+                let d = (g[run][k][a].as_f64().unwrap() - h[run][k][a].as_f64().unwrap()).abs();
+                assert!(d < 1e-3, "{run} {k}[{a}]: {d}");
+            }
+        }
+        for a in 0..3 {
+            let d = (g[run]["boresight_deg"][a].as_f64().unwrap() - h[run]["boresight_deg"][a].as_f64().unwrap()).abs();
+            assert!(d * 3600.0 < 0.1, "{run} boresight[{a}]: {}″", d * 3600.0);
+        }
+    }
+    let mut rd = csv::Reader::from_path(dir.join("work/iso/method1/points_crs.csv")).unwrap();
+    assert_eq!(rd.headers().unwrap().iter().take(6).collect::<Vec<_>>(), ["point", "role", "lat", "lon", "h", "H"]);
+    for r in rd.records().map(Result::unwrap).take(20) {
+        let (lat, lon, h, big_h): (f64, f64, f64, f64) =
+            (r[2].parse().unwrap(), r[3].parse().unwrap(), r[4].parse().unwrap(), r[5].parse().unwrap());
+        assert!((h - big_h - n_of(lat, lon)).abs() < 1e-3, "point {}: h {h} H {big_h} N {}", &r[0], n_of(lat, lon));
     }
 }

@@ -130,8 +130,8 @@ pub fn parse_control(t: &Table, crs: ControlCrs) -> Result<Vec<ControlPoint>, In
             }
         }
         if let Some((c, frame)) = crs {
-            let (lat, lon) = c.to_wgs84(p[0], p[1]).map_err(|e| t.field_error(line, cx[0], e))?;
-            p = frame.enu_from_geodetic(lat, lon, p[2]);
+            let (lat, lon, h) = c.to_wgs84_3d(p[0], p[1], p[2]).map_err(|e| t.field_error(line, cx[0], e))?;
+            p = frame.enu_from_geodetic(lat, lon, h);
         }
         out.push(ControlPoint { name, line, position_m: p, sigma_m: s, role });
     }

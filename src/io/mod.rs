@@ -3,6 +3,7 @@
 
 pub mod colmap;
 pub mod control;
+pub mod geoid;
 pub mod json;
 pub mod observations;
 pub mod pos;

@@ -328,14 +328,19 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
     if rows.is_empty() {
         return Err(InputError::file(&table.file, "no POS records"));
     }
-    // WGS84 latitude and longitude of each record, then the block frame at their median.
-    let lat_lon: Vec<(f64, f64)> = match geo {
+    // WGS84 latitude, longitude and ellipsoidal height of each record, then the block frame at
+    // their median.
+    let geodetic: Vec<(f64, f64, f64)> = match geo {
         None => Vec::new(),
         Some(c) => rows
             .iter()
-            .map(|r| c.to_wgs84(r.position[0], r.position[1]).map_err(|e| table.field_error(r.line, pc[0], e)))
+            .map(|r| {
+                c.to_wgs84_3d(r.position[0], r.position[1], r.position[2])
+                    .map_err(|e| table.field_error(r.line, pc[0], e))
+            })
             .collect::<Result<_, _>>()?,
     };
+    let lat_lon: Vec<(f64, f64)> = geodetic.iter().map(|g| (g.0, g.1)).collect();
     let frame = crate::crs::block_frame(&lat_lon);
     let mut records = Vec::with_capacity(rows.len());
     for (i, r) in rows.iter().enumerate() {
@@ -359,7 +364,7 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
                             * c.local_level_from_grid(lat, lon).map_err(|e| table.field_error(r.line, pc[0], e))?
                     }
                 };
-                (fr.enu_from_geodetic(lat, lon, r.position[2]), to_ground)
+                (fr.enu_from_geodetic(lat, lon, geodetic[i].2), to_ground)
             }
             _ => (Vec3::from(r.position), Mat3::identity()),
         };

@@ -79,33 +79,44 @@ pub struct OutputCrs<'a> {
 impl OutputCrs<'_> {
     /// The two horizontal coordinates in the output CRS (latitude, longitude or easting,
     /// northing) and the ellipsoidal height of a block-frame position.
-    fn coords(&self, p: &[f64; 3]) -> Result<[f64; 3], String> {
+    /// The two coordinates, the ellipsoidal height and, with a geoid, the height above it.
+    fn coords(&self, p: &[f64; 3]) -> Result<Vec<f64>, String> {
         let (lat, lon, h) = self.frame.geodetic_from_enu(&crate::geometry::Vec3::from(*p));
-        let (a, b) = self.crs.from_wgs84(lat, lon)?;
-        Ok([a, b, h])
-    }
-    fn header(&self) -> [&'static str; 3] {
-        let [a, b] = self.crs.axis_names();
-        [a, b, "h"]
-    }
-    fn format(&self, v: &[f64; 3]) -> [String; 3] {
-        if self.crs.is_geographic() {
-            [format!("{:.9}", v[0]), format!("{:.9}", v[1]), format!("{:.4}", v[2])]
-        } else {
-            v.map(|x| format!("{x:.4}"))
+        let (a, b, big_h) = self.crs.from_wgs84_3d(lat, lon, h)?;
+        let mut v = vec![a, b, h];
+        if self.crs.geoid.is_some() {
+            v.push(big_h);
         }
+        Ok(v)
+    }
+    fn header(&self) -> Vec<&'static str> {
+        let [a, b] = self.crs.axis_names();
+        let mut v = vec![a, b, "h"];
+        if self.crs.geoid.is_some() {
+            v.push("H");
+        }
+        v
+    }
+    fn format(&self, v: &[f64]) -> Vec<String> {
+        v.iter()
+            .enumerate()
+            .map(|(i, x)| if i < 2 && self.crs.is_geographic() { format!("{x:.9}") } else { format!("{x:.4}") })
+            .collect()
     }
 }
 
 /// Points (ISO or DG) in the output CRS: `point, role, lat, lon, h` or `point, role, easting,
-/// northing, h`; σ stay in metres along the block's east, north, up.
+/// northing, h`, then `H` (above the geoid) when `[crs] geoid` is given; σ stay in metres along
+/// the block's east, north, up.
 pub fn points_crs_csv<'a>(
     points: impl Iterator<Item = (&'a str, &'a str, [f64; 3], Option<[f64; 3]>)>,
     out: &OutputCrs,
 ) -> Result<Vec<u8>, String> {
     let mut w = csv::Writer::from_writer(Vec::new());
-    let [a, b, h] = out.header();
-    w.write_record(["point", "role", a, b, h, "sx", "sy", "sz"]).expect("in-memory CSV");
+    let mut header = vec!["point", "role"];
+    header.extend(out.header());
+    header.extend(["sx", "sy", "sz"]);
+    w.write_record(&header).expect("in-memory CSV");
     for (name, role, p, s) in points {
         let mut row = vec![name.to_string(), role.to_string()];
         row.extend(out.format(&out.coords(&p)?));
@@ -122,8 +133,10 @@ pub fn points_crs_csv<'a>(
 pub fn iso_eop_crs_csv(r: &IsoResult, out: &OutputCrs) -> Result<Vec<u8>, String> {
     use crate::geometry::{opk_from_rotation, rotation_opk, Vec3};
     let mut w = csv::Writer::from_writer(Vec::new());
-    let [a, b, h] = out.header();
-    w.write_record(["image", a, b, h, "omega", "phi", "kappa"]).expect("in-memory CSV");
+    let mut header = vec!["image"];
+    header.extend(out.header());
+    header.extend(["omega", "phi", "kappa"]);
+    w.write_record(&header).expect("in-memory CSV");
     for im in &r.images {
         let (lat, lon, _) = out.frame.geodetic_from_enu(&Vec3::from(im.center_m));
         let to_ground = out.frame.rotation_from_enu_at(lat, lon) * out.crs.local_level_from_grid(lat, lon)?;

@@ -4,7 +4,6 @@
 use anyhow::{bail, Context, Result};
 
 use crate::config::LoadedConfig;
-use crate::crs::Crs;
 use crate::io::control::{read_control, ControlPoint};
 use crate::io::observations::read_observations;
 use crate::io::pos::{read_pos, PosFile};
@@ -131,6 +130,7 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         metas.retain(|m| !out.contains(m.file.as_path()));
     }
     let mut mount_unknown = false;
+    let geoid = super::load_geoid(cfg)?;
     let pos = if from_exif {
         let source = match c.frames.attitude_source {
             crate::config::AttitudeSourceConfig::Auto => exif::AttitudeSource::Auto,
@@ -180,7 +180,7 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         report.frames_metadata = md.frames;
         md.pos.context("no frame carries a GPS position (EXIF GPS, drone-dji or sensefly XMP)")?
     } else {
-        let crs = c.crs.pos.as_deref().map(Crs::parse).transpose().map_err(|e| anyhow::anyhow!("[crs] pos: {e}"))?;
+        let crs = super::file_crs(c.crs.pos.as_deref(), c.crs.pos_heights, &geoid, "[crs] pos")?;
         read_pos(&cfg.resolve(&c.input.pos), &c.pos_format, crs.as_ref())?
     };
     let mut frames = Vec::new();
@@ -215,7 +215,7 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
     let terrain = if from_exif { exif::terrain_from_metadata(&metas) } else { None };
     let metadata_terrain_m = terrain.as_ref().map(|t| t.height_m);
     report.terrain = terrain;
-    let control_crs = c.crs.control().map(Crs::parse).transpose().map_err(|e| anyhow::anyhow!("[crs] control: {e}"))?;
+    let control_crs = super::file_crs(c.crs.control(), c.crs.control_heights(), &geoid, "[crs] control")?;
     let control = match &c.input.control {
         Some(p) => {
             let to_block = match (&control_crs, &pos.frame) {

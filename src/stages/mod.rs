@@ -63,6 +63,12 @@ impl Ctx<'_> {
                 d.config_value("pos_format", &c.pos_format);
                 d.config_value("crs.pos", &c.crs.pos);
                 d.config_value("crs.control", &c.crs.control());
+                d.config_value("crs.pos_heights", &c.crs.pos_heights);
+                d.config_value("crs.control_heights", &c.crs.control_heights());
+                if let Some(g) = &c.crs.geoid {
+                    let g = self.cfg.resolve(g);
+                    d.input_file(&g).with_context(|| format!("reading geoid grid {}", g.display()))?;
+                }
                 d.config_value("camera", &c.camera);
                 // Name matching, unreadable frames, attitude source; the terrain height only
                 // for the height-plausibility warnings (the inputs it stores do not hold it).
@@ -129,6 +135,7 @@ impl Ctx<'_> {
                 d.config_value("dg", &c.dg);
                 d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
                 d.config_value("crs.output", &c.crs.output());
+                d.config_value("crs.geoid", &c.crs.geoid);
             }
             StageId::Iso => {
                 d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
@@ -140,6 +147,7 @@ impl Ctx<'_> {
                 d.config_value("iso", &c.iso);
                 d.config_value("dg", &c.dg);
                 d.config_value("crs.output", &c.crs.output());
+                d.config_value("crs.geoid", &c.crs.geoid);
             }
             StageId::Report => {
                 // The block (layout plot) and which runs to tabulate.
@@ -180,6 +188,31 @@ impl Ctx<'_> {
         }
         Ok(known)
     }
+}
+
+/// The geoid grid of `[crs] geoid`, read once per call.
+pub fn load_geoid(cfg: &LoadedConfig) -> Result<Option<std::sync::Arc<crate::io::geoid::GeoidGrid>>> {
+    match &cfg.config.crs.geoid {
+        Some(p) => Ok(Some(std::sync::Arc::new(crate::io::geoid::GeoidGrid::read(&cfg.resolve(p))?))),
+        None => Ok(None),
+    }
+}
+
+/// The CRS of a file from its `[crs]` key (`what` names it in errors) and its height system:
+/// heights above the geoid without a CRS are WGS84 latitude and longitude.
+pub fn file_crs(
+    def: Option<&str>,
+    heights: crate::config::HeightSystem,
+    geoid: &Option<std::sync::Arc<crate::io::geoid::GeoidGrid>>,
+    what: &str,
+) -> Result<Option<crate::crs::Crs>> {
+    let above_geoid = heights == crate::config::HeightSystem::Geoid;
+    let crs = match def {
+        Some(d) => Some(crate::crs::Crs::parse(d).map_err(|e| anyhow::anyhow!("{what}: {e}"))?),
+        None if above_geoid => Some(crate::crs::Crs::wgs84()),
+        None => None,
+    };
+    Ok(crs.map(|c| c.with_geoid(if above_geoid { geoid.clone() } else { None })))
 }
 
 /// Assembles the block from inputs plus extra observations (automatic tie points).
@@ -241,7 +274,9 @@ impl Ctx<'_> {
             (Some(d), Some(_)) => d.to_string(),
             (None, Some(_)) => "EPSG:4979".to_string(),
         };
-        crate::crs::Crs::parse(&def).map(Some).map_err(|e| anyhow::anyhow!("[crs] output: {e}"))
+        // With a geoid the tables carry the height above it (`H`) besides `h`.
+        let crs = crate::crs::Crs::parse(&def).map_err(|e| anyhow::anyhow!("[crs] output: {e}"))?;
+        Ok(Some(crs.with_geoid(load_geoid(self.cfg)?)))
     }
 
     /// The nominal mounting `(lever_arm_m, boresight_deg)`: the configured one, turned as the
