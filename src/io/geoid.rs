@@ -82,9 +82,12 @@ impl GeoidGrid {
                 self.lon0 + self.dlon * (self.cols - 1) as f64
             )
         };
-        if !(fr >= 0.0 && fc >= 0.0 && fr <= (self.rows - 1) as f64 && fc <= (self.cols - 1) as f64) {
+        // A point on the grid's edge is inside (to rounding: 46.6 − 46.4 is not 0.2 × 1).
+        let (last_r, last_c) = ((self.rows - 1) as f64, (self.cols - 1) as f64);
+        if !(fr >= -1e-9 && fc >= -1e-9 && fr <= last_r + 1e-9 && fc <= last_c + 1e-9) {
             return Err(outside());
         }
+        let (fr, fc) = (fr.clamp(0.0, last_r), fc.clamp(0.0, last_c));
         let (r0, c0) = ((fr.floor() as usize).min(self.rows - 2), (fc.floor() as usize).min(self.cols - 2));
         let (tr, tc) = (fr - r0 as f64, fc - c0 as f64);
         let v = |r: usize, c: usize| self.values[r * self.cols + c];

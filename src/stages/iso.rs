@@ -75,6 +75,12 @@ pub fn pos_intersection_sigma_z_m(block: &crate::block::Block, terrain_m: f64) -
     }
 }
 
+/// DG with the mounting and IOP of an ISO result; its mounting covariance enters the points' σ.
+fn dg_with_calibration(name: &str, block: &crate::block::Block, r: &IsoResult, min_rays: usize) -> crate::dg::DgRun {
+    let cam = calibrated_camera(&block.camera, r);
+    dg_run(name, block, &cam, r.lever_arm_m, r.boresight_deg, min_rays, Some(&mounting_covariance(r)))
+}
+
 pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     let (block, _) = ctx.load_block()?;
     // Tie points from the frames were matched inside the terrain range: one intersected well
@@ -103,17 +109,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
                 crate::adjust::two_step::run_two_step(&block, &opts, ctx.cfg.config.iso.two_step_leave_out_strip_ends)
                     .context("two-step calibration")?;
             ctx.ws.write_json_artifact("iso", "two_step/two_step.json", &details, true, &mut artifacts)?;
-            let cam = calibrated_camera(&block.camera, &r);
-            let cov = mounting_covariance(&r);
-            let dgt = dg_run(
-                "dg_two_step",
-                &block,
-                &cam,
-                r.lever_arm_m,
-                r.boresight_deg,
-                ctx.cfg.config.dg.min_rays,
-                Some(&cov),
-            );
+            let dgt = dg_with_calibration("dg_two_step", &block, &r, ctx.cfg.config.dg.min_rays);
             ctx.ws.write_json_artifact("iso", "dg_two_step.json", &dgt, false, &mut artifacts)?;
             ctx.ws.write_artifact("iso", "dg_two_step_points.csv", &dg_points_csv(&dgt), &mut artifacts)?;
             r
@@ -169,17 +165,7 @@ pub fn run(ctx: &Ctx) -> Result<StageOutput> {
     }
     // DG with the calibrated mounting parameters (and IOP) of the first method.
     if let Some(r) = &first {
-        let cam = calibrated_camera(&block.camera, r);
-        let cov = mounting_covariance(r);
-        let mut dgc = dg_run(
-            "dg_calibrated",
-            &block,
-            &cam,
-            r.lever_arm_m,
-            r.boresight_deg,
-            ctx.cfg.config.dg.min_rays,
-            Some(&cov),
-        );
+        let mut dgc = dg_with_calibration("dg_calibrated", &block, r, ctx.cfg.config.dg.min_rays);
         dgc.name = format!("dg_calibrated ({})", r.method.key());
         ctx.ws.write_json_artifact("iso", "dg_calibrated.json", &dgc, false, &mut artifacts)?;
         ctx.ws.write_artifact("iso", "dg_calibrated_points.csv", &dg_points_csv(&dgc), &mut artifacts)?;
