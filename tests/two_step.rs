@@ -30,8 +30,9 @@ fn two_step_on_a_control_field_and_its_weakness_with_a_wrong_principal_distance(
             two.lever_arm_m[a]
         );
         // The AT's datum error (5 control points ±5 cm over 1 km ≈ 10") is common to all images:
-        // the per-image estimates share it, so their spread understates the error (the EOP
-        // correlations the two-step procedure ignores). Bound the error, not the ratio.
+        // the per-image estimates share it, so their spread alone understates the error. The
+        // reported σ now add it from the AT's EOP covariance (checked over 40 seeds below);
+        // here the error is bounded.
         let db = ((two.boresight_deg[a] - spec.boresight_deg[a]) * 3600.0).abs();
         assert!(db < 30.0, "two-step boresight[{a}] off by {db}\"");
     }
@@ -56,4 +57,46 @@ fn two_step_without_control_says_what_to_add() {
     let block = sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec).unwrap();
     let e = run_two_step(&block, &options(&spec, Method::Method1), true).unwrap_err().to_string();
     assert!(e.contains("not determined") && e.contains("full control points"), "{e}");
+}
+
+/// The two-step σ hold the AT's datum error: over 40 seeds of the control-field flight the
+/// spread of the two-step estimates matches the reported σ (the spread of the per-image
+/// estimates / √n alone, what was reported before, is far below it for the boresight).
+#[test]
+fn two_step_sigma_includes_the_datum_error_monte_carlo() {
+    let base = BlockSpec::preset("habib2010_control").unwrap();
+    let mut est = Vec::new();
+    let mut sig = Vec::new();
+    let mut spread_only = Vec::new();
+    for seed in 0..40 {
+        let mut spec = base.clone();
+        spec.seed = 500 + seed;
+        let sim = simulate(&spec);
+        let block = sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec).unwrap();
+        let mut o = options(&spec, Method::Method1);
+        o.snooping_critical = None;
+        o.huber_sigma = None;
+        let (r, d) = run_two_step(&block, &o, true).unwrap();
+        let (l, ls) = (r.lever_arm_m, r.lever_arm_sigma_m.unwrap());
+        let (b, bs) = (r.boresight_deg, r.boresight_sigma_arcsec.unwrap());
+        est.push([l[0], l[1], l[2], b[0] * 3600.0, b[1] * 3600.0, b[2] * 3600.0]);
+        sig.push([ls[0], ls[1], ls[2], bs[0], bs[1], bs[2]]);
+        let n = d.per_image.iter().filter(|p| p.used).count() as f64;
+        let (sl, sb) = (d.lever_arm_spread_m, d.boresight_spread_arcsec);
+        spread_only.push([sl[0], sl[1], sl[2], sb[0], sb[1], sb[2]].map(|s| s / n.sqrt()));
+        assert!(d.boresight_datum_sigma_arcsec.is_some());
+    }
+    let n = est.len() as f64;
+    for k in 0..6 {
+        let mean = est.iter().map(|e| e[k]).sum::<f64>() / n;
+        let spread = (est.iter().map(|e| (e[k] - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+        let rms = |v: &[[f64; 6]]| (v.iter().map(|s| s[k] * s[k]).sum::<f64>() / n).sqrt();
+        let (reported, before) = (rms(&sig), rms(&spread_only));
+        eprintln!(
+            "two-step parameter {k}: spread / σ {:.2} (spread / σ of the spread alone {:.2})",
+            spread / reported,
+            spread / before
+        );
+        assert!((0.75..=1.33).contains(&(spread / reported)), "parameter {k}: spread {spread} vs σ {reported}");
+    }
 }

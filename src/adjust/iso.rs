@@ -44,6 +44,8 @@ pub struct IsoOptions {
     pub variance_components: bool,
     /// The outlier test of the image observations (`variance_components` implies Pope).
     pub outlier_test: OutlierTest,
+    /// Return the joint covariance of the image unknowns (dense size only).
+    pub keep_eop_covariance: bool,
     pub verbose: bool,
 }
 
@@ -80,6 +82,7 @@ impl IsoOptions {
             max_robust_rounds: 10,
             variance_components: false,
             outlier_test: OutlierTest::Baarda,
+            keep_eop_covariance: false,
             verbose: false,
         }
     }
@@ -267,6 +270,18 @@ pub struct IsoResult {
     /// Internal and external reliability (with the dense covariance; `None` above it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reliability: Option<Reliability>,
+    /// With [`IsoOptions::keep_eop_covariance`] and the dense covariance: the joint covariance
+    /// of the image unknowns (not written).
+    #[serde(skip)]
+    pub eop_covariance: Option<EopCovariance>,
+}
+
+/// The joint covariance of the image unknowns `[X, Y, Z (m), ω, φ, κ (rad)]` of `images`, in
+/// that order, scaled by σ̂0².
+#[derive(Clone, Debug)]
+pub struct EopCovariance {
+    pub images: Vec<String>,
+    pub cov: DMatrix<f64>,
 }
 
 /// Non-centrality of the outlier test: α0 = 0.1 % two-sided, power β = 80 %.
@@ -1496,12 +1511,14 @@ fn finish(
     };
     // Images.
     let mut images = Vec::new();
+    let mut image_offsets = Vec::new();
     let r_cb = crate::geometry::rotation_opk(&bs);
     for (i, b) in prob.image_block.iter().enumerate() {
         let Some(b) = *b else { continue };
         let (center, rc) = prob.camera_pose(b, x);
         let (pos, rb) = crate::geometry::CameraPose { center_m: center, cam_to_ground: rc }.to_pos(&la, &r_cb);
         let o = solver.reduced_offset_of_block(b).unwrap();
+        image_offsets.push(o);
         let (sp, sa) = match &cov.dense {
             Some(m) => {
                 let s = |c: usize| s0 * m[(o + c, o + c)].max(0.0).sqrt();
@@ -1521,6 +1538,18 @@ fn finish(
             pos_opk_deg: [popk[0].to_degrees(), popk[1].to_degrees(), popk[2].to_degrees()],
         });
     }
+    // The joint covariance of all image unknowns, when asked for (the two-step calibration's
+    // datum error).
+    let eop_covariance = match (&cov.dense, opts.keep_eop_covariance) {
+        (Some(m), true) => {
+            let n6 = 6 * image_offsets.len();
+            let c = DMatrix::from_fn(n6, n6, |i, j| {
+                s0 * s0 * m[(image_offsets[i / 6] + i % 6, image_offsets[j / 6] + j % 6)]
+            });
+            Some(EopCovariance { images: images.iter().map(|im| im.image.clone()).collect(), cov: c })
+        }
+        _ => None,
+    };
     // Points (σ for all points when dense, for check and control points otherwise).
     let per_point = block.observations_per_point();
     let points: Vec<PointResult> = prob
@@ -1671,6 +1700,7 @@ fn finish(
         outlier_test: OutlierTest::Baarda,
         variance_components: Vec::new(),
         reliability,
+        eop_covariance,
     }
 }
 
