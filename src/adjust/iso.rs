@@ -1119,7 +1119,6 @@ fn group_sums(
     let rbs = prob.residual_blocks();
     let dims = prob.param_dims();
     let mut sums: BTreeMap<ObsGroup, GroupSums> = BTreeMap::new();
-    let mut residuals = Vec::with_capacity(rbs.len());
     for (k, rb) in rbs.iter().enumerate() {
         let mut r = vec![0.0; rb.dim];
         prob.evaluate(k, x, &mut r, None);
@@ -1131,7 +1130,6 @@ fn group_sums(
                 s.redundancy += rd[k].iter().sum::<f64>();
             }
         }
-        residuals.push(r);
     }
     if redund.is_some() {
         return (sums, true);

@@ -52,6 +52,17 @@ impl Ctx<'_> {
 
     /// What `stage` depends on now: the configuration keys it reads, the input files it reads
     /// itself, and its upstream stages' output digests as they are on disk (so that after an
+    /// The geoid grid (its key and its content) for the stages that read it: ingest (heights
+    /// above it) and the stages writing `H` into the `*_crs.csv` tables.
+    fn geoid_file(&self, d: &mut Dependencies) -> Result<()> {
+        d.config_value("crs.geoid", &self.cfg.config.crs.geoid);
+        if let Some(g) = &self.cfg.config.crs.geoid {
+            let g = self.cfg.resolve(g);
+            d.input_file(&g).with_context(|| format!("reading geoid grid {}", g.display()))?;
+        }
+        Ok(())
+    }
+
     /// upstream stage reran, only a change of its output makes this one stale).
     pub fn dependencies(&self, stage: StageId) -> Result<Dependencies> {
         let c = &self.cfg.config;
@@ -65,10 +76,7 @@ impl Ctx<'_> {
                 d.config_value("crs.control", &c.crs.control());
                 d.config_value("crs.pos_heights", &c.crs.pos_heights);
                 d.config_value("crs.control_heights", &c.crs.control_heights());
-                if let Some(g) = &c.crs.geoid {
-                    let g = self.cfg.resolve(g);
-                    d.input_file(&g).with_context(|| format!("reading geoid grid {}", g.display()))?;
-                }
+                self.geoid_file(&mut d)?;
                 d.config_value("camera", &c.camera);
                 // Name matching, unreadable frames, attitude source; the terrain height only
                 // for the height-plausibility warnings (the inputs it stores do not hold it).
@@ -132,10 +140,13 @@ impl Ctx<'_> {
                 d.config_value("sigma", &c.sigma);
                 d.config_value("mounting.lever_arm_m", &c.mounting.lever_arm_m);
                 d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
+                // The nominal mounting's σ enter the DG points' σ.
+                d.config_value("mounting.lever_arm_sigma_m", &c.mounting.lever_arm_sigma_m);
+                d.config_value("mounting.boresight_sigma_arcsec", &c.mounting.boresight_sigma_arcsec);
                 d.config_value("dg", &c.dg);
                 d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
                 d.config_value("crs.output", &c.crs.output());
-                d.config_value("crs.geoid", &c.crs.geoid);
+                self.geoid_file(&mut d)?;
             }
             StageId::Iso => {
                 d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
@@ -147,7 +158,7 @@ impl Ctx<'_> {
                 d.config_value("iso", &c.iso);
                 d.config_value("dg", &c.dg);
                 d.config_value("crs.output", &c.crs.output());
-                d.config_value("crs.geoid", &c.crs.geoid);
+                self.geoid_file(&mut d)?;
             }
             StageId::Report => {
                 // The block (layout plot) and which runs to tabulate.
