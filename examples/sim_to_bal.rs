@@ -21,9 +21,9 @@ fn main() -> anyhow::Result<()> {
     let sim = simulate(&spec);
     let block = sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec)?;
     let bs = Vec3::from(spec.nominal_boresight_deg.map(f64::to_radians));
-    let poses = poses_from_pos(&block, &Vec3::from(spec.nominal_lever_arm_m), &bs);
-    let pts = intersect_all(&block, &block.camera, &poses);
-    let cam = &block.camera;
+    let poses = poses_from_pos(&block, &[(Vec3::from(spec.nominal_lever_arm_m), bs)]);
+    let pts = intersect_all(&block, &block.cameras, &poses);
+    let cam = block.camera();
     let f_px = cam.focal_mm / cam.pixel_size_mm;
     let keep: Vec<Option<usize>> = {
         let mut n = 0;

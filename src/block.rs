@@ -4,7 +4,7 @@
 use crate::warnings::{Warning, WarningKind};
 use std::collections::{HashMap, HashSet};
 
-use crate::geometry::{Camera, EnuFrame, Mat3, Vec3, ARCSEC_PER_RAD};
+use crate::geometry::{log_so3, Camera, EnuFrame, Mat3, Vec3, ARCSEC_PER_RAD};
 use crate::io::control::{ControlPoint, ControlRole};
 use crate::io::observations::ImageObservation;
 use crate::io::pos::PosFile;
@@ -145,6 +145,11 @@ pub struct BlockImage {
     pub sigma_pos: Sigma3,
     /// σ of the POS attitude: of the body-frame rotation vector of its error (rad).
     pub sigma_att: Sigma3,
+    /// Index into [`Block::cameras`]: the camera of the rig that took the frame.
+    pub camera: usize,
+    /// The exposure event: frames of one event of a rig share one body pose (and one POS
+    /// observation); a frame without an event is an exposure of its own.
+    pub exposure: usize,
 }
 
 #[derive(Clone, Debug)]
@@ -174,7 +179,10 @@ pub struct BlockObservation {
 
 #[derive(Clone, Debug)]
 pub struct Block {
-    pub camera: Camera,
+    /// The cameras of the rig, the reference camera first; one for a single-camera block.
+    pub cameras: Vec<Camera>,
+    /// Their `[[camera]]` names (empty for the single camera of `[camera]`).
+    pub camera_names: Vec<String>,
     pub images: Vec<BlockImage>,
     pub points: Vec<BlockPoint>,
     pub observations: Vec<BlockObservation>,
@@ -197,9 +205,21 @@ pub struct AssemblyReport {
 }
 
 impl Block {
-    /// Builds the block. Observations of images without POS, duplicate measurements and
-    /// measurements outside the frame are errors naming their source; points seen in fewer
-    /// than two images (and not full control) are dropped with a warning.
+    /// The reference camera: the only one of a single-camera block.
+    pub fn camera(&self) -> &Camera {
+        &self.cameras[0]
+    }
+
+    /// The camera that took image `i`.
+    pub fn camera_of(&self, i: usize) -> &Camera {
+        &self.cameras[self.images[i].camera]
+    }
+
+    pub fn is_rig(&self) -> bool {
+        self.cameras.len() > 1
+    }
+
+    /// A single-camera block ([`Block::assemble_rig`] with one unnamed camera).
     pub fn assemble(
         camera: Camera,
         pos: &PosFile,
@@ -207,10 +227,83 @@ impl Block {
         observations: &[ImageObservation],
         sig: DefaultSigmas,
     ) -> Result<(Block, AssemblyReport), InputError> {
+        Self::assemble_rig(&[(String::new(), camera)], pos, control, observations, sig)
+    }
+
+    /// Builds the block. Observations of images without POS, duplicate measurements and
+    /// measurements outside the frame are errors naming their source; points seen in fewer
+    /// than two images (and not full control) are dropped with a warning.
+    ///
+    /// `cameras`: the rig's `(name, camera)`, the reference first. With more than one, every
+    /// POS record names its camera (column `camera`); frames sharing an `event` form one
+    /// exposure and must carry the same POS values and come from different cameras.
+    pub fn assemble_rig(
+        cameras: &[(String, Camera)],
+        pos: &PosFile,
+        control: &[ControlPoint],
+        observations: &[ImageObservation],
+        sig: DefaultSigmas,
+    ) -> Result<(Block, AssemblyReport), InputError> {
+        assert!(!cameras.is_empty(), "a block has at least one camera");
         let mut report = AssemblyReport::default();
         report.warnings.extend(pos.warnings.iter().cloned());
         let mut images: Vec<BlockImage> = Vec::with_capacity(pos.records.len());
+        let camera_index: HashMap<&str, usize> =
+            cameras.iter().enumerate().map(|(i, (n, _))| (n.as_str(), i)).collect();
+        let mut events: HashMap<&str, (usize, usize)> = HashMap::new();
         for r in &pos.records {
+            let line_error = |message: String| InputError::Line { file: "POS record".into(), line: r.line, message };
+            let camera = match (&r.camera, cameras.len()) {
+                (None, 1) => 0,
+                (None, _) => {
+                    return Err(line_error(format!(
+                        "image `{}`: a rig of {} cameras needs the POS column `camera` naming each frame's camera",
+                        r.image,
+                        cameras.len()
+                    )))
+                }
+                (Some(c), n) => match camera_index.get(c.as_str()) {
+                    Some(&i) => i,
+                    None if n == 1 => 0,
+                    None => {
+                        return Err(line_error(format!(
+                            "image `{}`: camera `{c}` is not one of the [[camera]] entries ({})",
+                            r.image,
+                            cameras.iter().map(|c| c.0.as_str()).collect::<Vec<_>>().join(", ")
+                        )))
+                    }
+                },
+            };
+            let exposure = match &r.event {
+                None => images.len(),
+                Some(e) => match events.get(e.as_str()) {
+                    None => {
+                        events.insert(e.as_str(), (images.len(), images.len()));
+                        images.len()
+                    }
+                    Some(&(exposure, first)) => {
+                        let f = &images[first];
+                        if f.camera == camera {
+                            return Err(line_error(format!(
+                                "image `{}`: event `{e}` already has a frame of camera `{}` (`{}`)",
+                                r.image, cameras[camera].0, f.name
+                            )));
+                        }
+                        // One event is one POS observation: its frames must repeat it.
+                        let dp = (f.pos_m - r.position_m).norm();
+                        let da = log_so3(&(f.body_to_ground.transpose() * r.body_to_ground)).norm();
+                        if dp > 1e-3 || da * ARCSEC_PER_RAD > 0.1 {
+                            return Err(line_error(format!(
+                                "image `{}`: event `{e}` has another POS than `{}` ({dp:.3} m, {:.1}\" apart); frames of one event share one POS record",
+                                r.image,
+                                f.name,
+                                da * ARCSEC_PER_RAD
+                            )));
+                        }
+                        exposure
+                    }
+                },
+            };
             let bad = |what: &str| {
                 InputError::Line {
                 file: "POS record".into(),
@@ -236,6 +329,8 @@ impl Block {
                 body_to_ground: r.body_to_ground,
                 sigma_pos,
                 sigma_att,
+                camera,
+                exposure,
             });
         }
         let image_index: HashMap<&str, usize> =
@@ -256,6 +351,7 @@ impl Block {
                     ),
                 });
             };
+            let camera = &cameras[images[image].camera].1;
             if !camera.contains_pixel(o.col_px, o.row_px) {
                 return Err(InputError::File {
                     file: o.source.clone().into(),
@@ -353,7 +449,17 @@ impl Block {
                 ),
             ));
         }
-        Ok((Block { camera, images, points: kept, observations: obs, frame: pos.frame }, report))
+        Ok((
+            Block {
+                cameras: cameras.iter().map(|c| c.1.clone()).collect(),
+                camera_names: cameras.iter().map(|c| c.0.clone()).collect(),
+                images,
+                points: kept,
+                observations: obs,
+                frame: pos.frame,
+            },
+            report,
+        ))
     }
 
     pub fn observations_per_point(&self) -> Vec<Vec<usize>> {

@@ -370,6 +370,50 @@ impl Default for FramesConfig {
     }
 }
 
+/// One `[[camera]]` of a rig: its name, which frames are its, its IOP (`[camera.iop]`, the
+/// keys of `[camera]`) and its nominal mounting on the rig's POS. Keys left out take the
+/// `[mounting]` values.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RigCameraConfig {
+    pub name: String,
+    /// Frames whose file or POS name matches (`*` any run of characters) are this camera's,
+    /// where the POS has no `camera` column.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_pattern: Option<String>,
+    pub iop: Camera,
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lever_arm_sigma_m: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub boresight_sigma_arcsec: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimate_lever_arm: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimate_boresight: Option<bool>,
+}
+
+/// Whether `name` matches `pattern`, where `*` stands for any run of characters.
+pub fn matches_pattern(pattern: &str, name: &str) -> bool {
+    let parts: Vec<&str> = pattern.split('*').collect();
+    if parts.len() == 1 {
+        return pattern == name;
+    }
+    let (first, last) = (parts[0], parts[parts.len() - 1]);
+    if !name.starts_with(first) || name.len() < first.len() + last.len() || !name.ends_with(last) {
+        return false;
+    }
+    let mut rest = &name[first.len()..name.len() - last.len()];
+    for p in &parts[1..parts.len() - 1] {
+        match rest.find(p) {
+            Some(i) => rest = &rest[i + p.len()..],
+            None => return false,
+        }
+    }
+    true
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
@@ -382,6 +426,10 @@ pub struct Config {
     /// Absent: a first guess from the frames' EXIF.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera: Option<Camera>,
+    /// `[[camera]]`: the cameras of a rig on one POS, the reference first (instead of
+    /// `[camera]`). Read by [`Config::parse`], which also takes `camera` as an array.
+    #[serde(rename = "camera", skip_deserializing, skip_serializing_if = "Vec::is_empty")]
+    pub rig: Vec<RigCameraConfig>,
     #[serde(default)]
     pub sigma: SigmaConfig,
     #[serde(default)]
@@ -592,13 +640,25 @@ impl Config {
         section!("pairs", pairs, PairConfig);
         section!("matching", matching, MatchConfig);
         section!("tracks", tracks, TrackConfig);
-        if let Some(v) = table.get("camera") {
-            match Camera::deserialize(v.clone()) {
+        match table.get("camera") {
+            Some(toml::Value::Array(entries)) => {
+                for (i, v) in entries.iter().enumerate() {
+                    match RigCameraConfig::deserialize(v.clone()) {
+                        Ok(c) => cfg.rig.push(c),
+                        Err(e) => violations.push(Violation {
+                            key: format!("camera[{i}]"),
+                            message: e.to_string().trim().replace('\n', " "),
+                        }),
+                    }
+                }
+            }
+            Some(v) => match Camera::deserialize(v.clone()) {
                 Ok(c) => cfg.camera = Some(c),
                 Err(e) if !e.to_string().contains("unknown field") => violations
                     .push(Violation { key: "camera".into(), message: e.to_string().trim().replace('\n', " ") }),
                 Err(_) => {}
-            }
+            },
+            None => {}
         }
         violations.extend(cfg.validate());
         if violations.is_empty() {
@@ -622,6 +682,27 @@ impl Config {
         let mut v = Vec::new();
         let mut bad = |key: &str, message: String| v.push(Violation { key: key.into(), message });
         let positive = |x: f64| x.is_finite() && x > 0.0;
+        let mut names = std::collections::HashSet::new();
+        for (i, r) in self.rig.iter().enumerate() {
+            if r.name.trim().is_empty() || !names.insert(r.name.as_str()) {
+                bad(
+                    &format!("camera[{i}].name"),
+                    format!("each [[camera]] needs its own non-empty name, found `{}`", r.name),
+                );
+            }
+            let c = &r.iop;
+            if c.width_px == 0 || c.height_px == 0 || !positive(c.pixel_size_mm) || !positive(c.focal_mm) {
+                bad(&format!("camera[{i}].iop"), "frame size, pixel size and focal length must be > 0".into());
+            }
+            let finite = r.lever_arm_m.iter().chain(&r.boresight_deg).all(|v| v.is_finite());
+            let sig_ok = r.lever_arm_sigma_m.iter().chain(&r.boresight_sigma_arcsec).flatten().all(|v| positive(*v));
+            if !finite || !sig_ok {
+                bad(&format!("camera[{i}]"), "mounting values must be finite and σ > 0".into());
+            }
+        }
+        if !self.rig.is_empty() && self.input.images.is_some() {
+            bad("camera", "rigs ([[camera]]) run from observation files so far; the image stages take one camera (leave [input] images out)".into());
+        }
         if let Some(c) = &self.camera {
             if c.width_px == 0 || c.height_px == 0 {
                 bad("camera.width_px", format!("frame size must be positive, found {}×{}", c.width_px, c.height_px));

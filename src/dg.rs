@@ -28,15 +28,33 @@ pub struct DgPoint {
     pub y_parallax_rms_px: f64,
 }
 
-/// Poses of all images from POS and mounting parameters (paper Eq. 2–3, inverted).
-pub fn poses_from_pos(block: &Block, lever_arm_m: &Vec3, boresight_rad: &Vec3) -> Vec<CameraPose> {
-    let r_cb = rotation_opk(boresight_rad);
-    block.images.iter().map(|im| CameraPose::from_pos(&im.pos_m, &im.body_to_ground, lever_arm_m, &r_cb)).collect()
+/// One camera's mounting: lever arm (m) and boresight ω, φ, κ (rad).
+pub type Mounting = (Vec3, Vec3);
+
+/// The entry of camera `c` in a per-camera list; a single entry serves every camera.
+pub fn of_camera<T>(list: &[T], c: usize) -> &T {
+    &list[c.min(list.len() - 1)]
 }
 
-/// Multi-ray least-squares intersection of every point of the block. Points whose rays are
-/// (nearly) parallel or behind a camera are left out (`None`).
-pub fn intersect_all(block: &Block, camera: &Camera, poses: &[CameraPose]) -> Vec<Option<DgPoint>> {
+/// Poses of all images from POS and each camera's mounting parameters (paper Eq. 2–3,
+/// inverted).
+pub fn poses_from_pos(block: &Block, mountings: &[Mounting]) -> Vec<CameraPose> {
+    let r_cb: Vec<Mat3> = mountings.iter().map(|m| rotation_opk(&m.1)).collect();
+    block
+        .images
+        .iter()
+        .map(|im| {
+            let (la, _) = of_camera(mountings, im.camera);
+            CameraPose::from_pos(&im.pos_m, &im.body_to_ground, la, of_camera(&r_cb, im.camera))
+        })
+        .collect()
+}
+
+/// Multi-ray least-squares intersection of every point of the block; `cameras`: per camera
+/// of the block (one serves all). Points whose rays are (nearly) parallel or behind a camera
+/// are left out (`None`).
+pub fn intersect_all(block: &Block, cameras: &[Camera], poses: &[CameraPose]) -> Vec<Option<DgPoint>> {
+    let cam = |i: usize| of_camera(cameras, block.images[i].camera);
     let per_point = block.observations_per_point();
     per_point
         .par_iter()
@@ -46,7 +64,7 @@ pub fn intersect_all(block: &Block, camera: &Camera, poses: &[CameraPose]) -> Ve
             for &k in obs {
                 let o = &block.observations[k];
                 let pose = &poses[o.image];
-                let u = camera.ray(&pose.cam_to_ground, o.col_px, o.row_px);
+                let u = cam(o.image).ray(&pose.cam_to_ground, o.col_px, o.row_px);
                 rays.push((pose.center_m, u, o.sigma_px, o.image));
             }
             if rays.len() < 2 {
@@ -59,6 +77,7 @@ pub fn intersect_all(block: &Block, camera: &Camera, poses: &[CameraPose]) -> Ve
                 .iter()
                 .map(|r| {
                     let range = (x0 - r.0).norm().max(1e-3);
+                    let camera = cam(r.3);
                     let sigma_ang = r.2 * camera.pixel_size_mm / camera.focal_mm;
                     (r.0, r.1, 1.0 / (range * sigma_ang).powi(2))
                 })
@@ -71,7 +90,7 @@ pub fn intersect_all(block: &Block, camera: &Camera, poses: &[CameraPose]) -> Ve
             for (i, &k) in obs.iter().enumerate() {
                 let o = &block.observations[k];
                 let pose = &poses[rays[i].3];
-                let (c, r) = camera.project(&pose.center_m, &pose.cam_to_ground, &x)?;
+                let (c, r) = cam(rays[i].3).project(&pose.center_m, &pose.cam_to_ground, &x)?;
                 let (dc, dr) = (c - o.col_px, r - o.row_px);
                 sum2 += dc * dc + dr * dr;
                 // Across-base component: the base of an aerial pair runs along the flight, which
@@ -144,10 +163,13 @@ mod tests {
                     body_to_ground: crate::geometry::rot_x(tilt * i as f64),
                     sigma_pos: crate::block::Sigma3::isotropic(0.1),
                     sigma_att: crate::block::Sigma3::isotropic(1e-4),
+                    camera: 0,
+                    exposure: i,
                 })
                 .collect();
             let block = Block {
-                camera: camera.clone(),
+                cameras: vec![camera.clone()],
+                camera_names: vec![String::new()],
                 images,
                 points: vec![BlockPoint { name: "p".into(), control: None }],
                 observations: (0..2)
@@ -161,8 +183,8 @@ mod tests {
                     .collect(),
                 frame: None,
             };
-            let poses = poses_from_pos(&block, &Vec3::zeros(), &Vec3::zeros());
-            match &intersect_all(&block, &camera, &poses)[0] {
+            let poses = poses_from_pos(&block, &[(Vec3::zeros(), Vec3::zeros())]);
+            match &intersect_all(&block, &block.cameras, &poses)[0] {
                 Some(d) => {
                     seen[0] += 1;
                     let all = d.position_m.iter().chain(&d.sigma_m).chain([&d.residual_rms_px, &d.y_parallax_rms_px]);
@@ -177,25 +199,30 @@ mod tests {
 
 /// Covariance of a DG point's position from the POS of its rays and from the mounting
 /// (`[lever arm m, boresight rad]`, if known): `Σ Jᵢ Σ_POS,i Jᵢᵀ + J_m Σ_m J_mᵀ`, the Jacobians
-/// of the weighted intersection by central differences (the weights held).
+/// of the weighted intersection by central differences (the weights held). `cameras` and
+/// `mountings` per camera of the block (one serves all); `mounting_cov` is that of the
+/// reference camera's mounting and enters only a single-camera block.
 pub fn pos_and_mounting_cov(
     block: &Block,
-    camera: &Camera,
+    cameras: &[Camera],
     d: &DgPoint,
-    lever_arm_m: &Vec3,
-    boresight_rad: &Vec3,
+    mountings: &[Mounting],
     mounting_cov: Option<&nalgebra::Matrix6<f64>>,
 ) -> Option<Mat3> {
     use crate::geometry::exp_so3;
+    let (lever_arm_m, boresight_rad) = &mountings[0];
+    let mounting_cov = mounting_cov.filter(|_| !block.is_rig());
+    // With `(la, bs)` the single camera's mounting replaced (single-camera blocks only).
     let intersect = |pos: &dyn Fn(usize) -> (Vec3, Mat3), la: &Vec3, bs: &Vec3| -> Option<Vec3> {
-        let r_cb = rotation_opk(bs);
         let rays: Vec<(Vec3, Vec3, f64)> = d
             .rays_used
             .iter()
             .map(|&(i, c, r, w)| {
                 let (p, rb) = pos(i);
-                let pose = CameraPose::from_pos(&p, &rb, la, &r_cb);
-                (pose.center_m, camera.ray(&pose.cam_to_ground, c, r), w)
+                let cam = block.images[i].camera;
+                let (la, bs) = if block.is_rig() { of_camera(mountings, cam) } else { &(*la, *bs) };
+                let pose = CameraPose::from_pos(&p, &rb, la, &rotation_opk(bs));
+                (pose.center_m, of_camera(cameras, cam).ray(&pose.cam_to_ground, c, r), w)
             })
             .collect();
         intersect_rays(&rays).map(|(x, _)| x)
@@ -258,9 +285,13 @@ pub fn pos_and_mounting_cov(
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DgRun {
     pub name: String,
+    /// The mounting and camera used (of the reference camera of a rig).
     pub lever_arm_m: [f64; 3],
     pub boresight_deg: [f64; 3],
     pub camera: Camera,
+    /// A rig's cameras, each with the mounting used; empty for a single camera.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<DgCamera>,
     pub points: Vec<DgRunPoint>,
     /// σ̂0 of the intersections (image residuals over their redundancy), unitless and in mm.
     pub sigma0: f64,
@@ -286,6 +317,22 @@ pub struct DgRunPoint {
     pub y_parallax_rms_px: f64,
 }
 
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DgCamera {
+    pub camera: String,
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
+    pub calibration: Camera,
+}
+
+/// One camera's setup for DG: its IOP, lever arm (m) and boresight ω, φ, κ (deg).
+#[derive(Clone, Debug)]
+pub struct DgSetup {
+    pub camera: Camera,
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
+}
+
 /// DG of a block with given mounting parameters and camera; `mounting_cov` (lever arm m,
 /// boresight rad) enters the points' σ where known.
 pub fn dg_run(
@@ -297,13 +344,29 @@ pub fn dg_run(
     min_rays: usize,
     mounting_cov: Option<&nalgebra::Matrix6<f64>>,
 ) -> DgRun {
-    let bs = Vec3::new(boresight_deg[0].to_radians(), boresight_deg[1].to_radians(), boresight_deg[2].to_radians());
-    let poses = poses_from_pos(block, &Vec3::from(lever_arm_m), &bs);
-    let pts: Vec<Option<DgPoint>> = intersect_all(block, camera, &poses);
-    let la = Vec3::from(lever_arm_m);
+    let setup = DgSetup { camera: camera.clone(), lever_arm_m, boresight_deg };
+    dg_run_rig(name, block, std::slice::from_ref(&setup), min_rays, mounting_cov)
+}
+
+/// DG of a block with each camera's setup (one entry serves every camera); `mounting_cov`
+/// (the reference camera's lever arm m, boresight rad) enters the points' σ of a
+/// single-camera block.
+pub fn dg_run_rig(
+    name: &str,
+    block: &Block,
+    setups: &[DgSetup],
+    min_rays: usize,
+    mounting_cov: Option<&nalgebra::Matrix6<f64>>,
+) -> DgRun {
+    let mountings: Vec<Mounting> =
+        setups.iter().map(|s| (Vec3::from(s.lever_arm_m), Vec3::from(s.boresight_deg.map(f64::to_radians)))).collect();
+    let cameras: Vec<Camera> = setups.iter().map(|s| s.camera.clone()).collect();
+    let (camera, lever_arm_m, boresight_deg) = (&setups[0].camera, setups[0].lever_arm_m, setups[0].boresight_deg);
+    let poses = poses_from_pos(block, &mountings);
+    let pts: Vec<Option<DgPoint>> = intersect_all(block, &cameras, &poses);
     let extra: Vec<Option<Mat3>> = pts
         .par_iter()
-        .map(|d| d.as_ref().and_then(|d| pos_and_mounting_cov(block, camera, d, &la, &bs, mounting_cov)))
+        .map(|d| d.as_ref().and_then(|d| pos_and_mounting_cov(block, &cameras, d, &mountings, mounting_cov)))
         .collect();
     let mut points = Vec::new();
     let (mut ss, mut ssy, mut rays, mut redundancy, mut missing) = (0.0, 0.0, 0usize, 0usize, 0usize);
@@ -336,6 +399,21 @@ pub fn dg_run(
         lever_arm_m,
         boresight_deg,
         camera: camera.clone(),
+        cameras: if block.is_rig() {
+            (0..block.cameras.len())
+                .map(|c| {
+                    let s = of_camera(setups, c);
+                    DgCamera {
+                        camera: block.camera_names[c].clone(),
+                        lever_arm_m: s.lever_arm_m,
+                        boresight_deg: s.boresight_deg,
+                        calibration: s.camera.clone(),
+                    }
+                })
+                .collect()
+        } else {
+            Vec::new()
+        },
         points,
         sigma0,
         sigma0_mm: sigma0 * sigma_px * camera.pixel_size_mm,

@@ -66,13 +66,34 @@ pub fn rotation_opk_derivatives(opk: &Vec3) -> [Mat3; 3] {
 }
 
 /// Inverse of [`rotation_opk`]: angles with φ in [−90°, 90°] and ω, κ in (−180°, 180°].
+/// At φ = ±90° only ω ± κ is defined: κ = 0 there, so that the angles still give `r`.
 pub fn opk_from_rotation(r: &Mat3) -> Vec3 {
     // R = Rx Ry Rz: r02 = sin φ, r12 = −sin ω cos φ, r22 = cos ω cos φ,
     // r01 = −cos φ sin κ, r00 = cos φ cos κ.
+    let cos_phi = r[(0, 0)].hypot(r[(0, 1)]);
     let phi = r[(0, 2)].clamp(-1.0, 1.0).asin();
+    if cos_phi < 1e-12 {
+        // Gimbal lock: with κ = 0, r11 = cos ω and r21 = sin ω for either sign of φ.
+        return Vec3::new(r[(2, 1)].atan2(r[(1, 1)]), phi, 0.0);
+    }
     let omega = (-r[(1, 2)]).atan2(r[(2, 2)]);
     let kappa = (-r[(0, 1)]).atan2(r[(0, 0)]);
     Vec3::new(omega, phi, kappa)
+}
+
+/// `∂(ω,φ,κ)/∂δ` at the angles `opk`, for a right perturbation `R(ω,φ,κ)·exp(δ)`: turns the
+/// covariance of a rotation estimated on the manifold into that of its three angles. `None`
+/// within 0.06° of gimbal lock (φ = ±90°), where the angles have no σ of their own.
+pub fn opk_from_right_perturbation(opk: &Vec3) -> Option<Mat3> {
+    let r = rotation_opk(opk);
+    let d = rotation_opk_derivatives(opk);
+    // Column j: the right perturbation that a unit change of angle j makes.
+    let m =
+        Mat3::from_columns(&[vee(&(r.transpose() * d[0])), vee(&(r.transpose() * d[1])), vee(&(r.transpose() * d[2]))]);
+    if m.determinant().abs() < 1e-3 {
+        return None;
+    }
+    m.try_inverse()
 }
 
 /// Wraps an angle to (−π, π].
@@ -533,6 +554,29 @@ mod tests {
         assert!(close(wrap_pi(3.0 * std::f64::consts::PI), std::f64::consts::PI, 1e-12));
         assert!(close(wrap_pi(-0.1), -0.1, 1e-15));
         assert!(close(wrap_two_pi(-0.1), 2.0 * std::f64::consts::PI - 0.1, 1e-12));
+    }
+
+    #[test]
+    fn gimbal_lock_angles_still_give_the_rotation_and_angle_rates_match_differences() {
+        // φ = ±90°: only ω ± κ is defined; the angles returned must rebuild the rotation.
+        for phi in [std::f64::consts::FRAC_PI_2, -std::f64::consts::FRAC_PI_2] {
+            let r = rotation_opk(&Vec3::new(0.3, phi, -0.7));
+            let a = opk_from_rotation(&r);
+            assert!((rotation_opk(&a) - r).norm() < 1e-12, "{a:?}");
+        }
+        // ∂(ω,φ,κ)/∂δ against central differences of the angles of R·exp(δ).
+        let a = Vec3::new(0.4, 0.7, 2.9);
+        let t = opk_from_right_perturbation(&a).unwrap();
+        let h = 1e-6;
+        for j in 0..3 {
+            let mut d = Vec3::zeros();
+            d[j] = h;
+            let ap = opk_from_rotation(&(rotation_opk(&a) * exp_so3(&d)));
+            let am = opk_from_rotation(&(rotation_opk(&a) * exp_so3(&-d)));
+            let fd = (ap - am) / (2.0 * h);
+            assert!((fd - t.column(j)).norm() < 1e-6, "column {j}: {fd:?} vs {:?}", t.column(j));
+        }
+        assert!(opk_from_right_perturbation(&Vec3::new(0.1, std::f64::consts::FRAC_PI_2, 0.2)).is_none());
     }
 
     proptest! {

@@ -312,6 +312,9 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             let out = out.context("give --out DIR")?;
             guard_output(&out)?;
+            if render && !spec.rig.is_empty() {
+                bail!("--render takes one camera so far; block `{}` is a rig of {} cameras (simulate it without --render)", spec.name, spec.rig.len() + 1);
+            }
             if render {
                 use isopipe::simulate::render::{self, FrameFormat, RenderOptions, TextureSource};
                 let opts = RenderOptions {
@@ -418,7 +421,7 @@ fn export(ctx: &Ctx, format: isopipe::io::export::ExportFormat, run: ExportRun, 
         format!("no ISO result `{key}` in the workspace: run `isopipe run` with \"{key}\" in [iso] methods")
     })?;
     let crs = ctx.output_crs(&block)?;
-    let oriented = isopipe::io::export::OrientedBlock::from_iso(&block.camera, &result, block.frame);
+    let oriented = isopipe::io::export::OrientedBlock::from_iso(block.camera(), &result, block.frame);
     println!("{}", isopipe::io::export::write_export(format, &oriented, crs.as_ref(), out)?);
     Ok(ExitCode::SUCCESS)
 }

@@ -49,7 +49,7 @@ fn header(w: f64, h: f64) -> String {
 /// control and check points.
 pub fn block_layout(block: &Block, (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3])) -> String {
     let r_cb = rotation_opk(&Vec3::from(boresight_deg.map(f64::to_radians)));
-    let cam = &block.camera;
+    let cam = block.camera();
     let z = block.points.iter().filter_map(|p| p.control.as_ref().map(|c| c.position_m[2])).next().unwrap_or(0.0);
     let mut polys = Vec::new();
     let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);

@@ -150,7 +150,7 @@ pub fn layout(block: &Block, nominal: ([f64; 3], [f64; 3]), iso: Option<(&str, &
     let all: Vec<f64> = iso.map(|(_, r)| r.points.iter().map(|p| p.position_m[2]).collect()).unwrap_or_default();
     let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
     let z = mean(&control).or_else(|| mean(&all)).unwrap_or(0.0);
-    let cam = &block.camera;
+    let cam = block.camera();
     let (poses, poses_from): (Vec<(String, CameraPose)>, String) = match iso {
         Some((name, r)) => (r.images.iter().map(|im| (im.image.clone(), im.pose())).collect(), name.to_string()),
         None => {
@@ -278,7 +278,17 @@ pub fn check_errors(
 
 /// The figures of one ISO run.
 pub fn run_figures(run: &str, block: &Block, r: &IsoResult) -> RunFigures {
-    let cam = calibrated_camera(&block.camera, r);
+    // Each frame's camera with the run's IOP (a rig's per camera).
+    let cams: Vec<crate::geometry::Camera> = if block.is_rig() {
+        block
+            .cameras
+            .iter()
+            .zip(&r.cameras)
+            .map(|(c, k)| crate::adjust::iso::calibrated_camera_from(c, &k.iop))
+            .collect()
+    } else {
+        vec![calibrated_camera(block.camera(), r)]
+    };
     let poses: BTreeMap<&str, CameraPose> = r.images.iter().map(|im| (im.image.as_str(), im.pose())).collect();
     let points: BTreeMap<&str, Vec3> = r.points.iter().map(|p| (p.point.as_str(), Vec3::from(p.position_m))).collect();
     let rejected: HashSet<(&str, &str)> = r.rejected.iter().map(|x| (x.image.as_str(), x.point.as_str())).collect();
@@ -291,6 +301,7 @@ pub fn run_figures(run: &str, block: &Block, r: &IsoResult) -> RunFigures {
             continue;
         }
         let (Some(pose), Some(x)) = (poses.get(image), points.get(point)) else { continue };
+        let cam = crate::dg::of_camera(&cams, block.images[o.image].camera);
         let Some((pc, pr)) = cam.project(&pose.center_m, &pose.cam_to_ground, x) else { continue };
         let v = [o.col_px - pc, o.row_px - pr];
         if !(v[0].is_finite() && v[1].is_finite()) {
@@ -336,7 +347,7 @@ pub fn run_figures(run: &str, block: &Block, r: &IsoResult) -> RunFigures {
     RunFigures {
         run: run.to_string(),
         residual_rms_per_frame_px,
-        image_plane: ImagePlaneField { width_px: cam.width_px, height_px: cam.height_px, cols, rows, cells },
+        image_plane: ImagePlaneField { width_px: cams[0].width_px, height_px: cams[0].height_px, cols, rows, cells },
         correlation: CorrelationMatrix {
             names: r.calibration_names.clone(),
             matrix: r.calibration_correlation.clone(),

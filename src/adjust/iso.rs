@@ -129,14 +129,15 @@ pub struct LastGood {
 }
 
 fn last_good(prob: &IsoProblem, x: &Params, round: usize, iterations: usize) -> LastGood {
-    let la = prob.lever_arm(x);
-    let bs = prob.boresight(x);
+    let la = prob.lever_arm(0, x);
+    let bs = prob.boresight(0, x);
     let images = prob
         .image_block
         .iter()
         .enumerate()
         .filter_map(|(i, b)| {
-            let (c, r) = prob.camera_pose((*b)?, x);
+            b.as_ref()?;
+            let (c, r) = prob.camera_pose(i, x);
             let a = opk_from_rotation(&r);
             Some((
                 prob.block.images[i].name.clone(),
@@ -277,6 +278,13 @@ pub struct IsoResult {
     pub boresight_deg: [f64; 3],
     pub boresight_sigma_arcsec: Option<[f64; 3]>,
     pub iop: Vec<(String, f64, Option<f64>)>,
+    /// A rig's cameras, the reference first (whose values the keys above repeat); empty for a
+    /// single camera.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<CameraCalibration>,
+    /// Each other camera of a rig relative to the reference camera, with σ.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub relative_orientation: Vec<RelativeOrientation>,
     /// Names and correlation matrix of mounting parameters and IOP.
     pub calibration_names: Vec<String>,
     pub calibration_correlation: Vec<Vec<f64>>,
@@ -309,6 +317,32 @@ pub struct IsoResult {
     /// of the image unknowns (not written).
     #[serde(skip)]
     pub eop_covariance: Option<EopCovariance>,
+}
+
+/// One camera's calibration: mounting (lever arm m, boresight ω φ κ of `R_c^b` deg) and IOP,
+/// with σ (m, arcsec, IOP units) where estimated.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CameraCalibration {
+    pub camera: String,
+    pub lever_arm_m: [f64; 3],
+    pub lever_arm_sigma_m: Option<[f64; 3]>,
+    pub boresight_deg: [f64; 3],
+    pub boresight_sigma_arcsec: Option<[f64; 3]>,
+    pub iop: Vec<(String, f64, Option<f64>)>,
+}
+
+/// Camera `camera` of a rig relative to camera `reference`: `R = B_refᵀ·B_cam` (the camera's
+/// axes in the reference camera's frame) as ω, φ, κ, and the camera's perspective centre in
+/// the reference camera's frame, `P_ref − R·P_cam` (m), with σ propagated from the joint
+/// covariance of the two mountings (`None` when both are fixed).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RelativeOrientation {
+    pub camera: String,
+    pub reference: String,
+    pub rotation_deg: [f64; 3],
+    pub rotation_sigma_arcsec: Option<[f64; 3]>,
+    pub offset_m: [f64; 3],
+    pub offset_sigma_m: Option<[f64; 3]>,
 }
 
 /// The joint covariance of the image unknowns `[X, Y, Z (m), ω, φ, κ (rad)]` of `images`, in
@@ -379,8 +413,11 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
     // Initial points by DG with the initial mounting parameters; points whose start is
     // degenerate are left out before any check (they would only make the normal matrix
     // singular or pull the first iterations astray).
-    let poses = dg::poses_from_pos(block, &opts.model.lever_arm_m, &opts.model.boresight_rad);
-    let dgp = dg::intersect_all(block, &block.camera, &poses);
+    let mountings: Vec<dg::Mounting> = (0..block.cameras.len())
+        .map(|c| (opts.model.mount(c).lever_arm_m, opts.model.mount(c).boresight_rad))
+        .collect();
+    let poses = dg::poses_from_pos(block, &mountings);
+    let dgp = dg::intersect_all(block, &block.cameras, &poses);
     let screen = screen_start_points(block, &poses, &dgp, opts);
     warnings.extend(screen.warnings());
     let mut initial = screen.initial;
@@ -786,8 +823,7 @@ fn weak_points(prob: &IsoProblem, x: &Params, min_deg: f64) -> HashSet<usize> {
         let mut dirs = Vec::with_capacity(obs.len());
         let mut behind = false;
         for &k in obs {
-            let b = prob.image_block[block.observations[k].image].expect("observed image");
-            let (c, r) = prob.camera_pose(b, x);
+            let (c, r) = prob.camera_pose(block.observations[k].image, x);
             let v = xg - c;
             behind |= (r.transpose() * v)[2] >= 0.0;
             dirs.push(v.normalize());
@@ -1068,15 +1104,18 @@ fn weakly_determined(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: &Par
     let pos_sigma = imgs.iter().map(|i| i.sigma_pos.sigmas().mean()).sum::<f64>() / imgs.len().max(1) as f64;
     let att_sigma = imgs.iter().map(|i| i.sigma_att.rms()).sum::<f64>() / imgs.len().max(1) as f64;
     let mut problems = Vec::new();
-    for (b, limit, unit, scale) in [
-        (prob.lever_block, 10.0 * pos_sigma, "m", 1.0),
-        (prob.boresight_block, 100.0 * att_sigma * ARCSEC_PER_RAD, "\"", ARCSEC_PER_RAD),
-        (prob.iop_block, 0.5, "mm", 1.0),
-    ] {
+    let per_camera = (0..prob.block.cameras.len()).flat_map(|cam| {
+        [
+            (prob.lever_block[cam], 10.0 * pos_sigma, "m", 1.0, None),
+            (prob.boresight_block[cam], 100.0 * att_sigma * ARCSEC_PER_RAD, "\"", ARCSEC_PER_RAD, None),
+            (prob.iop_block[cam], 0.5, "mm", 1.0, Some(cam)),
+        ]
+    });
+    for (b, limit, unit, scale, iop_of) in per_camera {
         let Some(b) = b else { continue };
         let o = solver.reduced_offset_of_block(b).expect("reduced block");
         for c in 0..prob.param_dims()[b] {
-            if Some(b) == prob.iop_block && prob.iop_free[c] > 2 {
+            if iop_of.is_some_and(|cam| prob.iop_free[cam][c] > 2) {
                 continue; // distortion coefficients have no natural bound
             }
             let q = lin.inverse_column(n, o + c)[o + c];
@@ -1146,7 +1185,7 @@ fn obs_group(kind: &ResidualKind) -> Option<ObsGroup> {
         ResidualKind::PosPosition { .. } => Some(ObsGroup::PosPosition),
         ResidualKind::PosAttitude { .. } => Some(ObsGroup::PosAttitude),
         ResidualKind::Control { .. } => Some(ObsGroup::Control),
-        ResidualKind::LeverArmPrior | ResidualKind::BoresightPrior => None,
+        ResidualKind::LeverArmPrior { .. } | ResidualKind::BoresightPrior { .. } => None,
     }
 }
 
@@ -1261,6 +1300,7 @@ fn reliability(
     redund: &[Vec<f64>],
     calib: &[(String, usize, usize)],
     calib_cols: &[Vec<f64>],
+    calib_var: &[f64],
 ) -> Reliability {
     let d0 = RELIABILITY_DELTA0;
     let dims = prob.param_dims();
@@ -1348,14 +1388,14 @@ fn reliability(
     let mounting_effect = calib
         .iter()
         .zip(&effect)
-        .zip(calib_cols)
+        .zip(calib_var)
         .filter(|(((name, ..), _), _)| name.starts_with("lever arm") || name.starts_with("boresight"))
-        .map(|(((name, c, _), (shift, obs)), col)| {
+        .map(|(((name, ..), (shift, obs)), var)| {
             let scale = if name.starts_with("boresight") { ARCSEC_PER_RAD } else { 1.0 };
             MountingEffect {
                 parameter: name.clone(),
                 shift: shift * scale,
-                shift_over_sigma: shift / col[*c].max(1e-300).sqrt(),
+                shift_over_sigma: shift / var.max(1e-300).sqrt(),
                 observation: obs.clone(),
             }
         })
@@ -1460,82 +1500,123 @@ fn finish(
         .sum();
     let sigma0 = if dof > 0 { (cost / dof as f64).sqrt() } else { f64::NAN };
     let s0 = if opts.apriori_sigma0 || !sigma0.is_finite() { 1.0 } else { sigma0 };
-    let sigma_img_mm = block.observations.iter().map(|o| o.sigma_px).sum::<f64>() / block.observations.len() as f64
-        * block.camera.pixel_size_mm;
+    let sigma_img_mm =
+        block.observations.iter().map(|o| o.sigma_px * block.camera_of(o.image).pixel_size_mm).sum::<f64>()
+            / block.observations.len() as f64;
     let n = solver.reduced_dim();
-    // Calibration parameters: mounting + IOP columns.
+    let n_cam = block.cameras.len();
+    // Rotations are estimated on the manifold; their covariance is turned into that of ω, φ, κ
+    // by T = ∂(ω,φ,κ)/∂δ at the estimate (identity within 0.06° of gimbal lock).
+    let rotations = rotation_transforms(prob, solver, x);
+    // Calibration parameters: mounting + IOP columns, camera by camera.
     let mut calib: Vec<(String, usize, usize)> = Vec::new();
-    for b in [prob.lever_block, prob.boresight_block, prob.iop_block].into_iter().flatten() {
-        let o = solver.reduced_offset_of_block(b).unwrap();
-        for c in 0..dims[b] {
-            calib.push((prob.param_name(b, c), o + c, b));
+    for cam in 0..n_cam {
+        for b in [prob.lever_block[cam], prob.boresight_block[cam], prob.iop_block[cam]].into_iter().flatten() {
+            let o = solver.reduced_offset_of_block(b).unwrap();
+            for c in 0..dims[b] {
+                calib.push((prob.param_name(b, c), o + c, b));
+            }
         }
     }
-    let calib_cols: Vec<Vec<f64>> = calib.iter().map(|(_, c, _)| cov.column(*c)).collect();
-    let sd = |c: usize, col: &[f64]| s0 * col[c].max(0.0).sqrt();
-    let la = prob.lever_arm(x);
-    let bs = prob.boresight(x);
-    let mut lever_arm_sigma_m = None;
-    let mut boresight_sigma_arcsec = None;
-    if let Some(b) = prob.lever_block {
-        let o = solver.reduced_offset_of_block(b).unwrap();
-        let i0 = calib.iter().position(|c| c.1 == o).unwrap();
-        lever_arm_sigma_m =
-            Some([sd(o, &calib_cols[i0]), sd(o + 1, &calib_cols[i0 + 1]), sd(o + 2, &calib_cols[i0 + 2])]);
+    let k_cal = calib.len();
+    let local_cols: Vec<Vec<f64>> = calib.iter().map(|(_, c, _)| cov.column(*c)).collect();
+    let mut t_cal = DMatrix::<f64>::identity(k_cal, k_cal);
+    for (o, t) in &rotations {
+        if let Some(i0) = calib.iter().position(|c| c.1 == *o) {
+            t_cal.view_mut((i0, i0), (3, 3)).copy_from(t);
+        }
     }
-    if let Some(b) = prob.boresight_block {
-        let o = solver.reduced_offset_of_block(b).unwrap();
-        let i0 = calib.iter().position(|c| c.1 == o).unwrap();
-        boresight_sigma_arcsec = Some([
-            sd(o, &calib_cols[i0]) * ARCSEC_PER_RAD,
-            sd(o + 1, &calib_cols[i0 + 1]) * ARCSEC_PER_RAD,
-            sd(o + 2, &calib_cols[i0 + 2]) * ARCSEC_PER_RAD,
-        ]);
-    }
-    let iopv = prob.iop(x);
-    let mut iop = Vec::new();
-    for (k, name) in IOP_NAMES.iter().enumerate() {
-        let sigma = prob.iop_block.and_then(|b| {
-            let j = prob.iop_free.iter().position(|&f| f == k)?;
-            let o = solver.reduced_offset_of_block(b).unwrap() + j;
-            let i = calib.iter().position(|c| c.1 == o).unwrap();
-            Some(sd(o, &calib_cols[i]))
-        });
-        iop.push((name.to_string(), iopv[k], sigma));
-    }
-    let calibration_correlation: Vec<Vec<f64>> = (0..calib.len())
+    let q_local = DMatrix::from_fn(k_cal, k_cal, |i, j| local_cols[i][calib[j].1]);
+    let q_cal = &t_cal * &q_local * t_cal.transpose();
+    // Columns of the covariance of the calibration parameters (ω, φ, κ for boresights) with
+    // every reduced parameter (in the solver's coordinates): what reliability projects.
+    let calib_cols: Vec<Vec<f64>> = (0..k_cal)
         .map(|i| {
-            (0..calib.len())
-                .map(|j| {
-                    let (ci, cj) = (calib[i].1, calib[j].1);
-                    calib_cols[i][cj] / (calib_cols[i][ci] * calib_cols[j][cj]).sqrt()
-                })
-                .collect()
+            let mut v = vec![0.0; n];
+            for j in 0..k_cal {
+                let w = t_cal[(i, j)];
+                if w != 0.0 {
+                    v.iter_mut().zip(&local_cols[j]).for_each(|(a, b)| *a += w * b);
+                }
+            }
+            v
         })
         .collect();
+    let calib_var: Vec<f64> = (0..k_cal).map(|i| q_cal[(i, i)]).collect();
+    let sd = |i: usize| s0 * q_cal[(i, i)].max(0.0).sqrt();
+    let at = |b: usize| calib.iter().position(|c| c.2 == b).unwrap();
+    let mut cameras: Vec<CameraCalibration> = Vec::with_capacity(n_cam);
+    for cam in 0..n_cam {
+        let la = prob.lever_arm(cam, x);
+        let bs = prob.boresight(cam, x);
+        let lever_arm_sigma_m = prob.lever_block[cam].map(|b| [0, 1, 2].map(|a| sd(at(b) + a)));
+        let boresight_sigma_arcsec =
+            prob.boresight_block[cam].map(|b| [0, 1, 2].map(|a| sd(at(b) + a) * ARCSEC_PER_RAD));
+        let iopv = prob.iop(cam, x);
+        let iop = IOP_NAMES
+            .iter()
+            .enumerate()
+            .map(|(k, name)| {
+                let sigma = prob.iop_block[cam].and_then(|b| {
+                    let j = prob.iop_free[cam].iter().position(|&f| f == k)?;
+                    Some(sd(at(b) + j))
+                });
+                (name.to_string(), iopv[k], sigma)
+            })
+            .collect();
+        cameras.push(CameraCalibration {
+            camera: block.camera_names[cam].clone(),
+            lever_arm_m: [la[0], la[1], la[2]],
+            lever_arm_sigma_m,
+            boresight_deg: [bs[0].to_degrees(), bs[1].to_degrees(), wrap_two_pi(bs[2]).to_degrees()],
+            boresight_sigma_arcsec,
+            iop,
+        });
+    }
+    let calibration_correlation: Vec<Vec<f64>> = (0..k_cal)
+        .map(|i| (0..k_cal).map(|j| q_cal[(i, j)] / (q_cal[(i, i)] * q_cal[(j, j)]).sqrt()).collect())
+        .collect();
     // Weak parameters.
-    if let Some(s) = lever_arm_sigma_m {
-        for (a, v) in s.iter().enumerate() {
-            if *v > 1.0 {
-                warnings.push(Warning::new(
-                    WarningKind::PoorlyDetermined,
-                    format!("lever arm {} is poorly determined (σ = {v:.2} m)", ["x", "y", "z"][a]),
-                ));
+    for (cam, cal) in cameras.iter().enumerate() {
+        let of = if block.is_rig() { format!(" of camera `{}`", block.camera_names[cam]) } else { String::new() };
+        if let Some(s) = cal.lever_arm_sigma_m {
+            for (a, v) in s.iter().enumerate() {
+                if *v > 1.0 {
+                    warnings.push(Warning::new(
+                        WarningKind::PoorlyDetermined,
+                        format!("lever arm {}{of} is poorly determined (σ = {v:.2} m)", ["x", "y", "z"][a]),
+                    ));
+                }
+            }
+        }
+        if let Some(s) = cal.boresight_sigma_arcsec {
+            for (a, v) in s.iter().enumerate() {
+                if *v > 600.0 {
+                    warnings.push(Warning::new(
+                        WarningKind::PoorlyDetermined,
+                        format!("boresight {}{of} is poorly determined (σ = {v:.0}\")", ["Δω", "Δφ", "Δκ"][a]),
+                    ));
+                }
             }
         }
     }
-    if let Some(s) = boresight_sigma_arcsec {
-        for (a, v) in s.iter().enumerate() {
-            if *v > 600.0 {
-                warnings.push(Warning::new(
-                    WarningKind::PoorlyDetermined,
-                    format!("boresight {} is poorly determined (σ = {v:.0}\")", ["Δω", "Δφ", "Δκ"][a]),
-                ));
-            }
+    let relative_orientation =
+        if block.is_rig() { relative_orientations(prob, x, &calib, &q_local, s0) } else { Vec::new() };
+    // The dense covariance with rotations as ω, φ, κ.
+    let dense_opk = cov.dense.as_ref().map(|m| {
+        let mut m = m.clone();
+        for (o, t) in &rotations {
+            let rows = t * m.rows(*o, 3);
+            m.rows_mut(*o, 3).copy_from(&rows);
         }
-    }
+        for (o, t) in &rotations {
+            let cols = m.columns(*o, 3) * t.transpose();
+            m.columns_mut(*o, 3).copy_from(&cols);
+        }
+        m
+    });
     // Correlations among all reduced parameters (dense only).
-    let (mean_abs_correlation, largest_correlations) = match &cov.dense {
+    let (mean_abs_correlation, largest_correlations) = match &dense_opk {
         Some(m) => {
             let mut sum = 0.0;
             let mut cnt = 0usize;
@@ -1567,14 +1648,13 @@ fn finish(
     // Images.
     let mut images = Vec::new();
     let mut image_offsets = Vec::new();
-    let r_cb = crate::geometry::rotation_opk(&bs);
     for (i, b) in prob.image_block.iter().enumerate() {
         let Some(b) = *b else { continue };
-        let (center, rc) = prob.camera_pose(b, x);
-        let (pos, rb) = crate::geometry::CameraPose { center_m: center, cam_to_ground: rc }.to_pos(&la, &r_cb);
+        let (center, rc) = prob.camera_pose(i, x);
+        let (pos, rb) = prob.body_pose(i, x);
         let o = solver.reduced_offset_of_block(b).unwrap();
         image_offsets.push(o);
-        let (sp, sa) = match &cov.dense {
+        let (sp, sa) = match &dense_opk {
             Some(m) => {
                 let s = |c: usize| s0 * m[(o + c, o + c)].max(0.0).sqrt();
                 (Some([s(0), s(1), s(2)]), Some([s(3) * ARCSEC_PER_RAD, s(4) * ARCSEC_PER_RAD, s(5) * ARCSEC_PER_RAD]))
@@ -1595,7 +1675,7 @@ fn finish(
     }
     // The joint covariance of all image unknowns, when asked for (the two-step calibration's
     // datum error).
-    let eop_covariance = match (&cov.dense, opts.keep_eop_covariance) {
+    let eop_covariance = match (&dense_opk, opts.keep_eop_covariance) {
         (Some(m), true) => {
             let n6 = 6 * image_offsets.len();
             let c = DMatrix::from_fn(n6, n6, |i, j| {
@@ -1634,7 +1714,7 @@ fn finish(
     // Residual groups.
     // Group redundancies only where they are exact (dense covariance).
     let redund = redund.filter(|_| cov.dense.is_some());
-    let reliability = redund.as_deref().map(|rd| reliability(prob, solver, x, rd, &calib, &calib_cols));
+    let reliability = redund.as_deref().map(|rd| reliability(prob, solver, x, rd, &calib, &calib_cols, &calib_var));
     let mut groups: Vec<GroupStats> = Vec::new();
     let mut acc = |name: &str, unit: &str, k: usize, vals: Vec<f64>, dimn: usize| {
         let g = match groups.iter_mut().position(|g| g.group == name) {
@@ -1683,8 +1763,8 @@ fn finish(
                 }
                 acc("control", "m", k, v, 3)
             }
-            ResidualKind::LeverArmPrior => acc("lever_arm_prior", "σ", k, r.clone(), 3),
-            ResidualKind::BoresightPrior => acc("boresight_prior", "σ", k, r.clone(), 3),
+            ResidualKind::LeverArmPrior { .. } => acc("lever_arm_prior", "σ", k, r.clone(), 3),
+            ResidualKind::BoresightPrior { .. } => acc("boresight_prior", "σ", k, r.clone(), 3),
         }
     }
     for g in &mut groups {
@@ -1701,8 +1781,7 @@ fn finish(
     let solve_ms = t0.elapsed().as_secs_f64() * 1e3;
     let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
     if !finite(&[sigma0])
-        || !finite(la.as_slice())
-        || !finite(bs.as_slice())
+        || cameras.iter().any(|c| !finite(&c.lever_arm_m) || !finite(&c.boresight_deg))
         || points.iter().any(|p| !finite(&p.position_m))
         || images.iter().any(|i| !finite(&i.center_m) || !finite(&i.opk_deg))
     {
@@ -1734,11 +1813,13 @@ fn finish(
         chi2_lower: lo,
         chi2_upper: hi,
         chi2_pass: chi2 >= lo && chi2 <= hi,
-        lever_arm_m: [la[0], la[1], la[2]],
-        lever_arm_sigma_m,
-        boresight_deg: [bs[0].to_degrees(), bs[1].to_degrees(), wrap_two_pi(bs[2]).to_degrees()],
-        boresight_sigma_arcsec,
-        iop,
+        lever_arm_m: cameras[0].lever_arm_m,
+        lever_arm_sigma_m: cameras[0].lever_arm_sigma_m,
+        boresight_deg: cameras[0].boresight_deg,
+        boresight_sigma_arcsec: cameras[0].boresight_sigma_arcsec,
+        iop: cameras[0].iop.clone(),
+        cameras: if block.is_rig() { cameras } else { Vec::new() },
+        relative_orientation,
         calibration_names: calib.iter().map(|c| c.0.clone()).collect(),
         calibration_correlation,
         mean_abs_correlation,
@@ -1758,6 +1839,110 @@ fn finish(
         reliability,
         eop_covariance,
     }
+}
+
+/// Per rotation block (exposures and boresights): the reduced offset of its rotation vector
+/// and `T = ∂(ω,φ,κ)/∂δ` at `x` (identity within 0.06° of gimbal lock).
+fn rotation_transforms(
+    prob: &IsoProblem,
+    solver: &Solver<IsoProblem>,
+    x: &Params,
+) -> Vec<(usize, nalgebra::Matrix3<f64>)> {
+    (0..prob.param_dims().len())
+        .filter_map(|b| {
+            let ro = prob.rotation_offset(b)?;
+            let o = solver.reduced_offset_of_block(b)?;
+            let opk = opk_from_rotation(&prob.rotation(b, x));
+            let t = crate::geometry::opk_from_right_perturbation(&opk).unwrap_or_else(nalgebra::Matrix3::identity);
+            Some((o + ro, t))
+        })
+        .collect()
+}
+
+/// The relative orientation of every other camera of a rig to the reference camera, its σ by
+/// central differences through the mountings and their covariance `q_local` (in the solver's
+/// coordinates, rows and columns as `calib`), scaled by `s0`.
+fn relative_orientations(
+    prob: &IsoProblem,
+    x: &Params,
+    calib: &[(String, usize, usize)],
+    q_local: &DMatrix<f64>,
+    s0: f64,
+) -> Vec<RelativeOrientation> {
+    use crate::geometry::{exp_so3, log_so3};
+    let block = prob.block;
+    let relative = |p0: Vec3, b0: nalgebra::Matrix3<f64>, pc: Vec3, bc: nalgebra::Matrix3<f64>| {
+        let r = b0.transpose() * bc;
+        (r, p0 - r * pc)
+    };
+    let used = |c: usize| block.images.iter().zip(&prob.image_block).any(|(im, b)| im.camera == c && b.is_some());
+    let mut out = Vec::new();
+    for cam in 1..block.cameras.len() {
+        if !used(cam) || !used(0) {
+            continue;
+        }
+        let (p0, b0, pc, bc) = (
+            prob.lever_arm(0, x),
+            prob.boresight_rotation(0, x),
+            prob.lever_arm(cam, x),
+            prob.boresight_rotation(cam, x),
+        );
+        let (r, off) = relative(p0, b0, pc, bc);
+        // The estimated components: (calib index, which of the four, axis).
+        let mut free = Vec::new();
+        for (which, b) in
+            [prob.lever_block[0], prob.boresight_block[0], prob.lever_block[cam], prob.boresight_block[cam]]
+                .iter()
+                .enumerate()
+        {
+            if let Some(b) = b {
+                let i0 = calib.iter().position(|c| c.2 == *b).expect("calibration block");
+                free.extend((0..3).map(|a| (i0 + a, which, a)));
+            }
+        }
+        let (mut rot_sigma, mut off_sigma) = (None, None);
+        if !free.is_empty() {
+            let h = 1e-6;
+            let mut jac = DMatrix::<f64>::zeros(6, free.len());
+            for (j, &(_, which, a)) in free.iter().enumerate() {
+                let eval = |sign: f64| {
+                    let mut v = Vec3::zeros();
+                    v[a] = sign * h;
+                    let (mut q0, mut c0, mut qc, mut cc) = (p0, b0, pc, bc);
+                    match which {
+                        0 => q0 += v,
+                        1 => c0 *= exp_so3(&v),
+                        2 => qc += v,
+                        _ => cc *= exp_so3(&v),
+                    }
+                    let (rr, oo) = relative(q0, c0, qc, cc);
+                    (log_so3(&(r.transpose() * rr)), oo)
+                };
+                let ((rp, op), (rm, om)) = (eval(1.0), eval(-1.0));
+                for i in 0..3 {
+                    jac[(i, j)] = (rp[i] - rm[i]) / (2.0 * h);
+                    jac[(3 + i, j)] = (op[i] - om[i]) / (2.0 * h);
+                }
+            }
+            let q = DMatrix::from_fn(free.len(), free.len(), |i, j| q_local[(free[i].0, free[j].0)]);
+            let c = &jac * q * jac.transpose() * (s0 * s0);
+            let t = crate::geometry::opk_from_right_perturbation(&opk_from_rotation(&r))
+                .unwrap_or_else(nalgebra::Matrix3::identity);
+            let c_rot = t * c.fixed_view::<3, 3>(0, 0) * t.transpose();
+            rot_sigma = Some([0, 1, 2].map(|a| c_rot[(a, a)].max(0.0).sqrt() * ARCSEC_PER_RAD));
+            off_sigma = Some([0, 1, 2].map(|a| c[(3 + a, 3 + a)].max(0.0).sqrt()));
+        }
+        let a = opk_from_rotation(&r);
+        out.push(RelativeOrientation {
+            camera: block.camera_names[cam].clone(),
+            reference: block.camera_names[0].clone(),
+            rotation_deg: [a[0].to_degrees(), a[1].to_degrees(), a[2].to_degrees()],
+            rotation_sigma_arcsec: rot_sigma,
+            offset_m: [off[0], off[1], off[2]],
+            offset_sigma_m: off_sigma,
+        });
+    }
+    out
 }
 
 /// The camera with the IOP an ISO run estimated.
@@ -1792,9 +1977,17 @@ pub fn mounting_covariance(r: &IsoResult) -> nalgebra::Matrix6<f64> {
 }
 
 pub fn calibrated_camera(base: &crate::geometry::Camera, r: &IsoResult) -> crate::geometry::Camera {
+    calibrated_camera_from(base, &r.iop)
+}
+
+/// `base` with the IOP values of `iop` (as in [`IsoResult::iop`]).
+pub fn calibrated_camera_from(
+    base: &crate::geometry::Camera,
+    iop: &[(String, f64, Option<f64>)],
+) -> crate::geometry::Camera {
     let mut cam = base.clone();
     let mut v = cam.iop_vector();
-    for (i, (_, value, _)) in r.iop.iter().enumerate().take(8) {
+    for (i, (_, value, _)) in iop.iter().enumerate().take(8) {
         v[i] = *value;
     }
     cam.set_iop_vector(&v);

@@ -39,6 +39,13 @@ pub trait Problem: Sync {
     /// Writes the whitened residuals of block `k` to `r` and, when asked, its Jacobian: for each
     /// of its parameter blocks in order, a `dim × param_dim` row-major matrix, concatenated.
     fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>);
+    /// Moves the values of (non-eliminated) block `b` by the step `delta`, in the coordinates
+    /// the Jacobians are taken in: plain addition unless the block lives on a manifold (a
+    /// rotation composed with `exp(δ)`).
+    fn retract(&self, b: usize, values: &mut [f64], delta: &[f64]) {
+        let _ = b;
+        values.iter_mut().zip(delta).for_each(|(v, d)| *v += d);
+    }
 }
 
 /// Parameter values, stored flat with block offsets.
@@ -737,9 +744,8 @@ impl<'p, P: Problem> Solver<'p, P> {
         x_new.values.copy_from_slice(&x.values);
         for (r, &b) in self.reduced_blocks.iter().enumerate() {
             let o = self.reduced_offsets[r];
-            for (i, v) in x_new.block_mut(b).iter_mut().enumerate() {
-                *v += dr[o + i];
-            }
+            let n = x_new.block(b).len();
+            self.problem.retract(b, x_new.block_mut(b), &dr[o..o + n]);
         }
         let dims = self.problem.param_dims();
         let (reduced_blocks, reduced_offsets) = (&self.reduced_blocks, &self.reduced_offsets);

@@ -1,18 +1,32 @@
-//! Residual blocks of Integrated Sensor Orientation (paper Eq. 1–4), with analytic Jacobians.
+//! Residual blocks of Integrated Sensor Orientation (paper Eq. 1–4), with analytic Jacobians,
+//! for one camera or a rig of several on one GNSS/INS.
 //!
-//! * Method 1: image unknowns are the EOP `[X_o, ω, φ, κ]` of the camera; collinearity
-//!   (Eq. 1) for every observation; POS position (Eq. 2) and attitude (Eq. 3) as weighted
-//!   observation equations tying EOP, lever arm and boresight together.
-//! * Method 2: image unknowns are the POS `[X_pos, ω_b, φ_b, κ_b]` of the body with direct
-//!   weighted observations; collinearity written through POS, lever arm and boresight (Eq. 4).
+//! * Method 1: the unknowns of an exposure are the EOP `[X_o, R_c]` of its lead frame (the
+//!   frame of its lowest-numbered camera); collinearity (Eq. 1) for every observation; POS
+//!   position (Eq. 2) and attitude (Eq. 3) as weighted observation equations tying that EOP
+//!   and the lead camera's lever arm and boresight together. The other frames of a rig's
+//!   exposure follow through the mountings: `R_c' = R_c·B_ℓᵀ·B_c'`,
+//!   `X_o' = X_o + R_c·P_ℓ − R_c'·P_c'`.
+//! * Method 2: the unknowns of an exposure are the POS `[X_pos, R_b]` of the body with direct
+//!   weighted observations; collinearity written through POS and each camera's lever arm and
+//!   boresight (Eq. 4).
 //!
-//! Attitude residuals are rotation vectors `log(R_obsᵀ R)`, so κ near ±180° cannot wrap.
+//! Both are the same model in two parametrisations, so their minima coincide.
+//!
+//! Rotations are unknowns on the manifold: a parameter block holds the rotation vector `r` of
+//! `R = R_ref·exp(r)` about a fixed reference (its start), a step `δ` composes on the right,
+//! `R·exp(δ)` ([`Problem::retract`]), and Jacobians are taken with respect to `δ`. No attitude
+//! is singular (a side-looking camera has φ = ±90°); ω, φ, κ are only an input and output
+//! format. Attitude residuals are rotation vectors `log(R_obsᵀ R)`, so κ near ±180° cannot
+//! wrap.
+
+use nalgebra::SMatrix;
 
 use super::lsq::{Params, Problem, ResidualBlock};
 use crate::block::Block;
 use crate::geometry::{
-    distortion, distortion_derivatives, log_so3, rotation_opk, rotation_opk_derivatives, so3_right_jacobian_inv, vee,
-    Mat3, Vec3,
+    distortion, distortion_derivatives, exp_so3, log_so3, opk_from_rotation, rotation_opk, skew,
+    so3_right_jacobian_inv, Mat3, Vec3,
 };
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -38,32 +52,75 @@ pub struct Prior3 {
     pub sigma: Vec3,
 }
 
-/// How the mounting parameters and IOP enter.
+/// How one camera's mounting parameters and IOP enter.
 #[derive(Clone, Debug)]
-pub struct ModelOptions {
-    pub method: Method,
+pub struct Mount {
+    /// Nominal lever arm (m, camera frame: from the perspective centre to the POS reference
+    /// point) and boresight ω, φ, κ of `R_c^b` (rad): the start, and the prior's value.
     pub lever_arm_m: Vec3,
     pub boresight_rad: Vec3,
     pub estimate_lever_arm: bool,
     pub estimate_boresight: bool,
     /// σ (m) of a lever-arm prior; `None` = free.
     pub lever_arm_sigma_m: Option<Vec3>,
-    /// σ (rad) of a boresight prior; `None` = free.
+    /// σ (rad) of a boresight prior (a rotation about each camera axis); `None` = free.
     pub boresight_sigma_rad: Option<Vec3>,
     /// Which of `[c, xp, yp, k1, k2, k3, p1, p2]` are unknowns.
     pub estimate_iop: [bool; 8],
+}
+
+/// How the mounting parameters and IOP enter.
+#[derive(Clone, Debug)]
+pub struct ModelOptions {
+    pub method: Method,
+    /// One per camera of the block, the reference camera first; a single entry serves every
+    /// camera.
+    pub mounts: Vec<Mount>,
     /// Whether POS observations enter at all (false: classical AT for two-step calibration).
     pub use_pos: bool,
 }
 
+impl ModelOptions {
+    pub fn single(method: Method, mount: Mount) -> Self {
+        Self { method, mounts: vec![mount], use_pos: true }
+    }
+    /// The mounting options of camera `c`.
+    pub fn mount(&self, c: usize) -> &Mount {
+        &self.mounts[c.min(self.mounts.len() - 1)]
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ResidualKind {
-    Image { obs: usize },
-    PosPosition { image: usize },
-    PosAttitude { image: usize },
-    Control { point: usize },
-    LeverArmPrior,
-    BoresightPrior,
+    Image {
+        obs: usize,
+    },
+    /// POS of an exposure, given with its lead frame `image`.
+    PosPosition {
+        image: usize,
+    },
+    PosAttitude {
+        image: usize,
+    },
+    Control {
+        point: usize,
+    },
+    LeverArmPrior {
+        camera: usize,
+    },
+    BoresightPrior {
+        camera: usize,
+    },
+}
+
+type M36 = SMatrix<f64, 3, 6>;
+
+/// How a frame's pose moves with one parameter block `block`: `∂X_o/∂θ` and `∂ω/∂θ`, where
+/// `R_c·exp(ω)` is the perturbed rotation (the first `dims[block]` columns are used).
+struct PosePart {
+    block: usize,
+    d_center: M36,
+    d_rotation: M36,
 }
 
 /// The ISO least-squares problem over a block.
@@ -74,65 +131,148 @@ pub struct IsoProblem<'b> {
     elim: Vec<bool>,
     residuals: Vec<ResidualBlock>,
     pub kinds: Vec<ResidualKind>,
-    /// Image index → parameter block (None: image not adjusted).
+    /// Image index → the parameter block of its exposure (None: image not adjusted).
     pub image_block: Vec<Option<usize>>,
+    /// Image index → the lead image of its exposure (Method 1's EOP are the lead frame's).
+    pub lead_image: Vec<Option<usize>>,
     pub point_block: Vec<usize>,
-    pub lever_block: Option<usize>,
-    pub boresight_block: Option<usize>,
-    pub iop_block: Option<usize>,
-    /// Indices into `[c, xp, yp, k1..p2]` of the IOP block's components.
-    pub iop_free: Vec<usize>,
+    /// Per camera.
+    pub lever_block: Vec<Option<usize>>,
+    pub boresight_block: Vec<Option<usize>>,
+    pub iop_block: Vec<Option<usize>>,
+    /// Per camera: indices into `[c, xp, yp, k1..p2]` of its IOP block's components.
+    pub iop_free: Vec<Vec<usize>>,
+    /// Per parameter block: where its rotation vector starts, and its reference rotation.
+    rotation_at: Vec<Option<usize>>,
+    rotation_ref: Vec<Mat3>,
     /// Control axes used per point.
     control_axes: Vec<Vec<usize>>,
 }
 
 impl<'b> IsoProblem<'b> {
     pub fn new(block: &'b Block, opts: ModelOptions) -> Self {
+        assert!(!opts.mounts.is_empty(), "model options need a mount");
+        let n_cam = block.cameras.len();
         let mut dims = Vec::new();
         let mut elim = Vec::new();
+        let mut rotation_at = Vec::new();
+        let mut rotation_ref = Vec::new();
         let mut observed = vec![false; block.images.len()];
         for o in &block.observations {
             observed[o.image] = true;
         }
-        let mut image_block = vec![None; block.images.len()];
-        for (i, &seen) in observed.iter().enumerate() {
-            if seen {
-                image_block[i] = Some(dims.len());
-                dims.push(6);
-                elim.push(false);
+        // Exposures in order of their first observed frame; the lead is the frame of the
+        // lowest-numbered camera.
+        let mut exposure_lead: std::collections::BTreeMap<usize, usize> = Default::default();
+        let mut exposure_order = Vec::new();
+        for (i, im) in block.images.iter().enumerate() {
+            if !observed[i] {
+                continue;
+            }
+            match exposure_lead.get_mut(&im.exposure) {
+                None => {
+                    exposure_lead.insert(im.exposure, i);
+                    exposure_order.push(im.exposure);
+                }
+                Some(lead) if block.images[*lead].camera > im.camera => *lead = i,
+                Some(_) => {}
             }
         }
-        let add = |d: usize, e: bool, dims: &mut Vec<usize>, elim: &mut Vec<bool>| {
+        let mut image_block = vec![None; block.images.len()];
+        let mut lead_image = vec![None; block.images.len()];
+        let mut exposure_block = std::collections::HashMap::new();
+        for e in &exposure_order {
+            let lead = exposure_lead[e];
+            let im = &block.images[lead];
+            let m = opts.mount(im.camera);
+            let reference = match opts.method {
+                Method::Method1 => im.body_to_ground * rotation_opk(&m.boresight_rad),
+                Method::Method2 => im.body_to_ground,
+            };
+            exposure_block.insert(*e, dims.len());
+            dims.push(6);
+            elim.push(false);
+            rotation_at.push(Some(3));
+            rotation_ref.push(reference);
+        }
+        for (i, im) in block.images.iter().enumerate() {
+            if observed[i] {
+                image_block[i] = Some(exposure_block[&im.exposure]);
+                lead_image[i] = Some(exposure_lead[&im.exposure]);
+            }
+        }
+        let mut add = |d: usize, rot: Option<Mat3>| {
             dims.push(d);
-            elim.push(e);
+            elim.push(false);
+            rotation_at.push(rot.map(|_| 0));
+            rotation_ref.push(rot.unwrap_or_else(Mat3::identity));
             dims.len() - 1
         };
-        let lever_block = opts.estimate_lever_arm.then(|| add(3, false, &mut dims, &mut elim));
-        let boresight_block = opts.estimate_boresight.then(|| add(3, false, &mut dims, &mut elim));
-        let iop_free: Vec<usize> = (0..8).filter(|&k| opts.estimate_iop[k]).collect();
-        let iop_block = (!iop_free.is_empty()).then(|| add(iop_free.len(), false, &mut dims, &mut elim));
-        let point_block: Vec<usize> = (0..block.points.len()).map(|_| add(3, true, &mut dims, &mut elim)).collect();
+        // Cameras without a frame in the block get no unknowns.
+        let mut used = vec![false; n_cam];
+        for (i, im) in block.images.iter().enumerate() {
+            used[im.camera] |= observed[i];
+        }
+        let mut lever_block = vec![None; n_cam];
+        let mut boresight_block = vec![None; n_cam];
+        let mut iop_block = vec![None; n_cam];
+        let mut iop_free = vec![Vec::new(); n_cam];
+        for c in 0..n_cam {
+            if !used[c] {
+                continue;
+            }
+            let m = opts.mount(c);
+            lever_block[c] = m.estimate_lever_arm.then(|| add(3, None));
+            boresight_block[c] = m.estimate_boresight.then(|| add(3, Some(rotation_opk(&m.boresight_rad))));
+            iop_free[c] = (0..8).filter(|&k| m.estimate_iop[k]).collect();
+            let free = iop_free[c].len();
+            iop_block[c] = (free > 0).then(|| add(free, None));
+        }
+        let point_block: Vec<usize> = (0..block.points.len()).map(|_| add(3, None)).collect();
+        for &b in &point_block {
+            elim[b] = true;
+        }
 
+        let mut prob = Self {
+            block,
+            opts,
+            dims,
+            elim,
+            residuals: Vec::new(),
+            kinds: Vec::new(),
+            image_block,
+            lead_image,
+            point_block,
+            lever_block,
+            boresight_block,
+            iop_block,
+            iop_free,
+            rotation_at,
+            rotation_ref,
+            control_axes: vec![Vec::new(); block.points.len()],
+        };
         let mut residuals = Vec::new();
         let mut kinds = Vec::new();
         for (k, o) in block.observations.iter().enumerate() {
-            let mut params = vec![image_block[o.image].unwrap(), point_block[o.point]];
-            if opts.method == Method::Method2 {
-                params.extend(lever_block);
-                params.extend(boresight_block);
-            }
-            params.extend(iop_block);
+            let b = prob.image_block[o.image].expect("observed image");
+            let mut params = vec![b, prob.point_block[o.point]];
+            params.extend(prob.pose_blocks(o.image));
+            params.extend(prob.iop_block[block.images[o.image].camera]);
             residuals.push(ResidualBlock { dim: 2, params, robust: true });
             kinds.push(ResidualKind::Image { obs: k });
         }
-        if opts.use_pos {
-            for (i, b) in image_block.iter().enumerate() {
-                let Some(b) = *b else { continue };
+        if prob.opts.use_pos {
+            for (i, lead) in prob.lead_image.iter().enumerate() {
+                if *lead != Some(i) {
+                    continue;
+                }
+                let b = prob.image_block[i].unwrap();
+                let c = block.images[i].camera;
                 let mut pp = vec![b];
                 let mut pa = vec![b];
-                if opts.method == Method::Method1 {
-                    pp.extend(lever_block);
-                    pa.extend(boresight_block);
+                if prob.opts.method == Method::Method1 {
+                    pp.extend(prob.lever_block[c]);
+                    pa.extend(prob.boresight_block[c]);
                 }
                 residuals.push(ResidualBlock { dim: 3, params: pp, robust: false });
                 kinds.push(ResidualKind::PosPosition { image: i });
@@ -140,105 +280,228 @@ impl<'b> IsoProblem<'b> {
                 kinds.push(ResidualKind::PosAttitude { image: i });
             }
         }
-        let mut control_axes = vec![Vec::new(); block.points.len()];
         for (p, pt) in block.points.iter().enumerate() {
             if let Some(c) = &pt.control {
                 let axes: Vec<usize> = (0..3).filter(|&a| c.role.constrained_axes()[a]).collect();
                 if !axes.is_empty() {
-                    residuals.push(ResidualBlock { dim: axes.len(), params: vec![point_block[p]], robust: false });
+                    residuals.push(ResidualBlock { dim: axes.len(), params: vec![prob.point_block[p]], robust: false });
                     kinds.push(ResidualKind::Control { point: p });
-                    control_axes[p] = axes;
+                    prob.control_axes[p] = axes;
                 }
             }
         }
-        if let (Some(b), Some(_)) = (lever_block, opts.lever_arm_sigma_m) {
-            residuals.push(ResidualBlock { dim: 3, params: vec![b], robust: false });
-            kinds.push(ResidualKind::LeverArmPrior);
+        for c in 0..n_cam {
+            let m = prob.opts.mount(c);
+            if let (Some(b), Some(_)) = (prob.lever_block[c], m.lever_arm_sigma_m) {
+                residuals.push(ResidualBlock { dim: 3, params: vec![b], robust: false });
+                kinds.push(ResidualKind::LeverArmPrior { camera: c });
+            }
+            if let (Some(b), Some(_)) = (prob.boresight_block[c], m.boresight_sigma_rad) {
+                residuals.push(ResidualBlock { dim: 3, params: vec![b], robust: false });
+                kinds.push(ResidualKind::BoresightPrior { camera: c });
+            }
         }
-        if let (Some(b), Some(_)) = (boresight_block, opts.boresight_sigma_rad) {
-            residuals.push(ResidualBlock { dim: 3, params: vec![b], robust: false });
-            kinds.push(ResidualKind::BoresightPrior);
-        }
-        Self {
-            block,
-            opts,
-            dims,
-            elim,
-            residuals,
-            kinds,
-            image_block,
-            point_block,
-            lever_block,
-            boresight_block,
-            iop_block,
-            iop_free,
-            control_axes,
+        prob.residuals = residuals;
+        prob.kinds = kinds;
+        prob
+    }
+
+    /// The mounting blocks a frame's pose depends on besides its exposure's, in the order of
+    /// its residual's parameters: Method 2 its camera's; Method 1 none for the lead frame,
+    /// else the lead camera's, then its own.
+    fn pose_blocks(&self, image: usize) -> Vec<usize> {
+        let c = self.block.images[image].camera;
+        let own = [self.lever_block[c], self.boresight_block[c]];
+        match self.opts.method {
+            Method::Method2 => own.into_iter().flatten().collect(),
+            Method::Method1 => {
+                let lead = self.lead_image[image].expect("observed image");
+                if lead == image {
+                    return Vec::new();
+                }
+                let l = self.block.images[lead].camera;
+                [self.lever_block[l], self.boresight_block[l]].into_iter().chain(own).flatten().collect()
+            }
         }
     }
 
-    pub fn lever_arm(&self, x: &Params) -> Vec3 {
-        self.lever_block.map(|b| x.vec3(b)).unwrap_or(self.opts.lever_arm_m)
+    /// The rotation of parameter block `b` at `x`.
+    pub fn rotation(&self, b: usize, x: &Params) -> Mat3 {
+        let o = self.rotation_at[b].expect("a rotation block");
+        let s = x.block(b);
+        self.rotation_ref[b] * exp_so3(&Vec3::new(s[o], s[o + 1], s[o + 2]))
     }
-    pub fn boresight(&self, x: &Params) -> Vec3 {
-        self.boresight_block.map(|b| x.vec3(b)).unwrap_or(self.opts.boresight_rad)
+
+    /// Lever arm of camera `c` (m).
+    pub fn lever_arm(&self, c: usize, x: &Params) -> Vec3 {
+        self.lever_block[c].map(|b| x.vec3(b)).unwrap_or(self.opts.mount(c).lever_arm_m)
     }
-    pub fn iop(&self, x: &Params) -> [f64; 8] {
-        let mut v = self.block.camera.iop_vector();
-        if let Some(b) = self.iop_block {
-            for (j, &k) in self.iop_free.iter().enumerate() {
+    /// Boresight `R_c^b` of camera `c`.
+    pub fn boresight_rotation(&self, c: usize, x: &Params) -> Mat3 {
+        match self.boresight_block[c] {
+            Some(b) => self.rotation(b, x),
+            None => rotation_opk(&self.opts.mount(c).boresight_rad),
+        }
+    }
+    /// Boresight ω, φ, κ of camera `c` (rad).
+    pub fn boresight(&self, c: usize, x: &Params) -> Vec3 {
+        match self.boresight_block[c] {
+            Some(_) => opk_from_rotation(&self.boresight_rotation(c, x)),
+            None => self.opts.mount(c).boresight_rad,
+        }
+    }
+    pub fn iop(&self, c: usize, x: &Params) -> [f64; 8] {
+        let mut v = self.block.cameras[c].iop_vector();
+        if let Some(b) = self.iop_block[c] {
+            for (j, &k) in self.iop_free[c].iter().enumerate() {
                 v[k] = x.block(b)[j];
             }
         }
         v
     }
 
-    /// Camera pose (X_o, R_c^G) of image block `b` at `x`.
-    pub fn camera_pose(&self, b: usize, x: &Params) -> (Vec3, Mat3) {
+    /// Translation and rotation of exposure block `b`: the lead frame's `(X_o, R_c)` (Method 1)
+    /// or the body's `(X_pos, R_b)` (Method 2).
+    pub fn exposure_pose(&self, b: usize, x: &Params) -> (Vec3, Mat3) {
         let s = x.block(b);
-        let t = Vec3::new(s[0], s[1], s[2]);
-        let r = rotation_opk(&Vec3::new(s[3], s[4], s[5]));
+        (Vec3::new(s[0], s[1], s[2]), self.rotation(b, x))
+    }
+
+    /// Camera pose `(X_o, R_c^G)` of image `image` (adjusted) at `x`.
+    pub fn camera_pose(&self, image: usize, x: &Params) -> (Vec3, Mat3) {
+        let (xc, rc, _) = self.frame_pose(image, x, false);
+        (xc, rc)
+    }
+
+    /// The body's POS `(X_pos, R_b^G)` of image `image`'s exposure at `x`.
+    pub fn body_pose(&self, image: usize, x: &Params) -> (Vec3, Mat3) {
+        let b = self.image_block[image].expect("adjusted image");
+        let (t, r) = self.exposure_pose(b, x);
         match self.opts.method {
-            Method::Method1 => (t, r),
-            Method::Method2 => {
-                let rc = r * rotation_opk(&self.boresight(x));
-                (t - rc * self.lever_arm(x), rc)
+            Method::Method2 => (t, r),
+            Method::Method1 => {
+                let l = self.block.images[self.lead_image[image].unwrap()].camera;
+                (t + r * self.lever_arm(l, x), r * self.boresight_rotation(l, x).transpose())
             }
         }
     }
 
-    /// Initial parameter vector: images from POS and the initial mounting (Method 1 via DG),
-    /// points from `points_m`, mounting and IOP from the options.
+    /// A frame's `(X_o, R_c)` and, with `jac`, how they move with each block they depend on
+    /// (the exposure's first, then [`Self::pose_blocks`], fixed blocks left out).
+    fn frame_pose(&self, image: usize, x: &Params, jac: bool) -> (Vec3, Mat3, Vec<PosePart>) {
+        let b = self.image_block[image].expect("adjusted image");
+        let c = self.block.images[image].camera;
+        let (t, r) = self.exposure_pose(b, x);
+        let mut parts = Vec::new();
+        let block3 = |m: &Mat3| {
+            let mut out = M36::zeros();
+            out.fixed_view_mut::<3, 3>(0, 0).copy_from(m);
+            out
+        };
+        let exposure = |d_center_rot: Mat3, d_rotation: Mat3| {
+            let mut dc = M36::zeros();
+            dc.fixed_view_mut::<3, 3>(0, 0).copy_from(&Mat3::identity());
+            dc.fixed_view_mut::<3, 3>(0, 3).copy_from(&d_center_rot);
+            let mut dw = M36::zeros();
+            dw.fixed_view_mut::<3, 3>(0, 3).copy_from(&d_rotation);
+            PosePart { block: b, d_center: dc, d_rotation: dw }
+        };
+        match self.opts.method {
+            Method::Method2 => {
+                // R_c = R_b·B, X_o = X_pos − R_c·P.
+                let bm = self.boresight_rotation(c, x);
+                let p = self.lever_arm(c, x);
+                let rc = r * bm;
+                let xc = t - rc * p;
+                if jac {
+                    parts.push(exposure(r * skew(&(bm * p)), bm.transpose()));
+                    if let Some(lb) = self.lever_block[c] {
+                        parts.push(PosePart { block: lb, d_center: block3(&-rc), d_rotation: M36::zeros() });
+                    }
+                    if let Some(bb) = self.boresight_block[c] {
+                        parts.push(PosePart {
+                            block: bb,
+                            d_center: block3(&(rc * skew(&p))),
+                            d_rotation: block3(&Mat3::identity()),
+                        });
+                    }
+                }
+                (xc, rc, parts)
+            }
+            Method::Method1 => {
+                let lead = self.lead_image[image].unwrap();
+                if lead == image {
+                    if jac {
+                        parts.push(exposure(Mat3::zeros(), Mat3::identity()));
+                    }
+                    return (t, r, parts);
+                }
+                // Through the lead frame ℓ: R_b = R_ℓ·B_ℓᵀ, X_pos = X_ℓ + R_ℓ·P_ℓ,
+                // R_c = R_b·B_c, X_o = X_pos − R_c·P_c.
+                let l = self.block.images[lead].camera;
+                let (bl, pl) = (self.boresight_rotation(l, x), self.lever_arm(l, x));
+                let (bc, pc) = (self.boresight_rotation(c, x), self.lever_arm(c, x));
+                let rel = bc.transpose() * bl;
+                let rc = r * bl.transpose() * bc;
+                let xc = t + r * pl - rc * pc;
+                if jac {
+                    parts.push(exposure(-r * skew(&pl) + rc * skew(&pc) * rel, rel));
+                    if let Some(lb) = self.lever_block[l] {
+                        parts.push(PosePart { block: lb, d_center: block3(&r), d_rotation: M36::zeros() });
+                    }
+                    if let Some(bb) = self.boresight_block[l] {
+                        parts.push(PosePart {
+                            block: bb,
+                            d_center: block3(&(-rc * skew(&pc) * rel)),
+                            d_rotation: block3(&-rel),
+                        });
+                    }
+                    if let Some(lb) = self.lever_block[c] {
+                        parts.push(PosePart { block: lb, d_center: block3(&-rc), d_rotation: M36::zeros() });
+                    }
+                    if let Some(bb) = self.boresight_block[c] {
+                        parts.push(PosePart {
+                            block: bb,
+                            d_center: block3(&(rc * skew(&pc))),
+                            d_rotation: block3(&Mat3::identity()),
+                        });
+                    }
+                }
+                (xc, rc, parts)
+            }
+        }
+    }
+
+    /// Initial parameter vector: exposures from POS and the nominal mounting (Method 1 by DG
+    /// of the lead frame), points from `points_m`, mounting and IOP from the options.
     pub fn initial_params(&self, points_m: &[Vec3]) -> Params {
         let mut x = Params::new(&self.dims);
-        let r_cb = rotation_opk(&self.opts.boresight_rad);
-        for (i, b) in self.image_block.iter().enumerate() {
-            let Some(b) = *b else { continue };
+        for (i, lead) in self.lead_image.iter().enumerate() {
+            if *lead != Some(i) {
+                continue;
+            }
+            let b = self.image_block[i].unwrap();
             let im = &self.block.images[i];
-            let (t, r) = match self.opts.method {
+            let t = match self.opts.method {
                 Method::Method1 => {
-                    let pose = crate::geometry::CameraPose::from_pos(
-                        &im.pos_m,
-                        &im.body_to_ground,
-                        &self.opts.lever_arm_m,
-                        &r_cb,
-                    );
-                    (pose.center_m, pose.cam_to_ground)
+                    let m = self.opts.mount(im.camera);
+                    let r_cb = rotation_opk(&m.boresight_rad);
+                    crate::geometry::CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &m.lever_arm_m, &r_cb).center_m
                 }
-                Method::Method2 => (im.pos_m, im.body_to_ground),
+                Method::Method2 => im.pos_m,
             };
-            let a = crate::geometry::opk_from_rotation(&r);
-            x.block_mut(b).copy_from_slice(&[t[0], t[1], t[2], a[0], a[1], a[2]]);
+            // The rotation starts at its reference: r = 0.
+            x.block_mut(b).copy_from_slice(&[t[0], t[1], t[2], 0.0, 0.0, 0.0]);
         }
-        if let Some(b) = self.lever_block {
-            x.block_mut(b).copy_from_slice(self.opts.lever_arm_m.as_slice());
-        }
-        if let Some(b) = self.boresight_block {
-            x.block_mut(b).copy_from_slice(self.opts.boresight_rad.as_slice());
-        }
-        if let Some(b) = self.iop_block {
-            let v = self.block.camera.iop_vector();
-            for (j, &k) in self.iop_free.iter().enumerate() {
-                x.block_mut(b)[j] = v[k];
+        for c in 0..self.block.cameras.len() {
+            if let Some(b) = self.lever_block[c] {
+                x.block_mut(b).copy_from_slice(self.opts.mount(c).lever_arm_m.as_slice());
+            }
+            if let Some(b) = self.iop_block[c] {
+                let v = self.block.cameras[c].iop_vector();
+                for (j, &k) in self.iop_free[c].iter().enumerate() {
+                    x.block_mut(b)[j] = v[k];
+                }
             }
         }
         for (p, &b) in self.point_block.iter().enumerate() {
@@ -247,18 +510,43 @@ impl<'b> IsoProblem<'b> {
         x
     }
 
+    /// The camera whose mounting or IOP block `block` is, and which of them it is.
+    fn calibration_of(&self, block: usize) -> Option<(usize, &'static str)> {
+        (0..self.block.cameras.len()).find_map(|c| {
+            if self.lever_block[c] == Some(block) {
+                Some((c, "lever"))
+            } else if self.boresight_block[c] == Some(block) {
+                Some((c, "boresight"))
+            } else if self.iop_block[c] == Some(block) {
+                Some((c, "iop"))
+            } else {
+                None
+            }
+        })
+    }
+
+    /// ` (camera)` after a calibration parameter's name in a rig; nothing for one camera.
+    fn camera_suffix(&self, c: usize) -> String {
+        if self.block.is_rig() {
+            format!(" ({})", self.block.camera_names[c])
+        } else {
+            String::new()
+        }
+    }
+
     /// Human name of one scalar parameter, for messages and correlation tables.
     pub fn param_name(&self, block: usize, comp: usize) -> String {
-        if Some(block) == self.lever_block {
-            return format!("lever arm {}", ["x", "y", "z"][comp]);
+        if let Some((c, what)) = self.calibration_of(block) {
+            let suffix = self.camera_suffix(c);
+            return match what {
+                "lever" => format!("lever arm {}{suffix}", ["x", "y", "z"][comp]),
+                "boresight" => format!("boresight {}{suffix}", ["Δω", "Δφ", "Δκ"][comp]),
+                _ => format!("IOP {}{suffix}", crate::geometry::IOP_NAMES[self.iop_free[c][comp]]),
+            };
         }
-        if Some(block) == self.boresight_block {
-            return format!("boresight {}", ["Δω", "Δφ", "Δκ"][comp]);
-        }
-        if Some(block) == self.iop_block {
-            return format!("IOP {}", crate::geometry::IOP_NAMES[self.iop_free[comp]]);
-        }
-        if let Some(i) = self.image_block.iter().position(|b| *b == Some(block)) {
+        if let Some(i) =
+            self.lead_image.iter().enumerate().position(|(i, l)| *l == Some(i) && self.image_block[i] == Some(block))
+        {
             let names = match self.opts.method {
                 Method::Method1 => ["Xo", "Yo", "Zo", "ω", "φ", "κ"],
                 Method::Method2 => ["X_pos", "Y_pos", "Z_pos", "ω_b", "φ_b", "κ_b"],
@@ -273,44 +561,32 @@ impl<'b> IsoProblem<'b> {
 
     /// What a user can do about an undetermined parameter.
     pub fn param_hint(&self, block: usize, comp: usize) -> &'static str {
-        if Some(block) == self.lever_block {
-            return if comp == 2 {
-                "add a vertical control point or fix it"
-            } else {
-                "fly strips in opposite directions, add horizontal control, or fix it"
-            };
+        match self.calibration_of(block) {
+            Some((_, "lever")) if comp == 2 => "add a vertical control point or fix it",
+            Some((_, "lever")) => "fly strips in opposite directions, add horizontal control, or fix it",
+            Some((_, "boresight")) => "fly strips in opposite directions and at two heights, or fix it",
+            Some(_) => "fix it, or fly at two heights with control",
+            None => "add observations or control",
         }
-        if Some(block) == self.boresight_block {
-            return "fly strips in opposite directions and at two heights, or fix it";
-        }
-        if Some(block) == self.iop_block {
-            return "fix it, or fly at two heights with control";
-        }
-        "add observations or control"
+    }
+
+    /// Whether parameter block `b` holds a rotation vector from `offset` on (exposures: 3,
+    /// boresights: 0), whose covariance is about the rotated frame's axes.
+    pub fn rotation_offset(&self, b: usize) -> Option<usize> {
+        self.rotation_at[b]
     }
 
     fn image_residual(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
         let o = &self.block.observations[k];
-        let cam = &self.block.camera;
-        let b_img = self.image_block[o.image].unwrap();
-        let s = x.block(b_img);
-        let t = Vec3::new(s[0], s[1], s[2]);
-        let angles = Vec3::new(s[3], s[4], s[5]);
-        let r_img = rotation_opk(&angles);
+        let cam_index = self.block.images[o.image].camera;
+        let cam = &self.block.cameras[cam_index];
+        let (xc, rc, parts) = self.frame_pose(o.image, x, jac.is_some());
         let xg = x.vec3(self.point_block[o.point]);
-        let iop = self.iop(x);
+        let iop = self.iop(cam_index, x);
         let c = iop[0];
-        let (r_c, d, p_cam) = match self.opts.method {
-            Method::Method1 => (r_img, r_img.transpose() * (xg - t), None),
-            Method::Method2 => {
-                let r_cb = rotation_opk(&self.boresight(x));
-                let rc = r_img * r_cb;
-                let la = self.lever_arm(x);
-                (rc, rc.transpose() * (xg - t) + la, Some(r_cb))
-            }
-        };
+        let d = rc.transpose() * (xg - xc);
         // Measured photo coordinates, relative to the principal point, corrected (Eq. 1).
-        let (xc, yc) = crate::geometry::photo_from_pixel(
+        let (xm, ym) = crate::geometry::photo_from_pixel(
             cam.width_px,
             cam.height_px,
             cam.pixel_size_mm,
@@ -319,7 +595,7 @@ impl<'b> IsoProblem<'b> {
             o.col_px,
             o.row_px,
         );
-        let (xb, yb) = (xc - iop[1], yc - iop[2]);
+        let (xb, yb) = (xm - iop[1], ym - iop[2]);
         let (dx, dy) = distortion(&iop, xb, yb);
         let sigma_mm = o.sigma_px * cam.pixel_size_mm;
         let inv = 1.0 / sigma_mm;
@@ -327,151 +603,113 @@ impl<'b> IsoProblem<'b> {
         r[1] = (yb - dy + c * d[1] / d[2]) * inv;
         let Some(jac) = jac else { return };
         // ∂r/∂d
-        let dr_dd = [
-            [c / d[2] * inv, 0.0, -c * d[0] / (d[2] * d[2]) * inv],
-            [0.0, c / d[2] * inv, -c * d[1] / (d[2] * d[2]) * inv],
-        ];
+        let dr_dd = SMatrix::<f64, 2, 3>::new(
+            c / d[2] * inv,
+            0.0,
+            -c * d[0] / (d[2] * d[2]) * inv,
+            0.0,
+            c / d[2] * inv,
+            -c * d[1] / (d[2] * d[2]) * inv,
+        );
         let width: usize = self.residuals[k].params.iter().map(|&b| self.dims[b]).sum();
-        let mut put = |row: usize, col: usize, v: f64| jac[row * width + col] = v;
-        let mul = |m: &Mat3, row: usize, col: usize| -> f64 {
-            // (∂r/∂d · M)[row, col]
-            dr_dd[row][0] * m[(0, col)] + dr_dd[row][1] * m[(1, col)] + dr_dd[row][2] * m[(2, col)]
-        };
-        let rct = r_c.transpose();
-        let mut col = 0;
-        // Image block.
-        let derivs = rotation_opk_derivatives(&angles);
-        let v = xg - t;
-        for row in 0..2 {
-            for a in 0..3 {
-                put(row, col + a, -mul(&rct, row, a));
-            }
-        }
-        for (j, dr) in derivs.iter().enumerate() {
-            let dd = match p_cam {
-                None => dr.transpose() * v,
-                Some(r_cb) => (dr * r_cb).transpose() * v,
-            };
+        jac[..2 * width].iter_mut().for_each(|v| *v = 0.0);
+        let mut put = |col: usize, j: &SMatrix<f64, 2, 3>, n: usize| {
             for row in 0..2 {
-                put(row, col + 3 + j, dr_dd[row][0] * dd[0] + dr_dd[row][1] * dd[1] + dr_dd[row][2] * dd[2]);
+                for a in 0..n {
+                    jac[row * width + col + a] = j[(row, a)];
+                }
             }
-        }
+        };
+        let rct = rc.transpose();
+        let d_skew = skew(&d);
+        // d = R_cᵀ(X − X_o): ∂d/∂X_o = −R_cᵀ, ∂d/∂ω = [d]× (R_c·exp(ω)), ∂d/∂X = R_cᵀ.
+        let part_cols = |part: &PosePart, col: usize, put: &mut dyn FnMut(usize, &SMatrix<f64, 2, 3>, usize)| {
+            let n = self.dims[part.block];
+            let dd: M36 = -rct * part.d_center + d_skew * part.d_rotation;
+            let j = dr_dd * dd;
+            put(col, &j.fixed_view::<2, 3>(0, 0).into_owned(), n.min(3));
+            if n > 3 {
+                put(col + 3, &j.fixed_view::<2, 3>(0, 3).into_owned(), n - 3);
+            }
+        };
+        let mut col = 0;
+        part_cols(&parts[0], col, &mut put);
         col += 6;
-        // Point block.
-        for row in 0..2 {
-            for a in 0..3 {
-                put(row, col + a, mul(&rct, row, a));
-            }
-        }
+        put(col, &(dr_dd * rct), 3);
         col += 3;
-        if self.opts.method == Method::Method2 {
-            if self.lever_block.is_some() {
-                for row in 0..2 {
-                    for a in 0..3 {
-                        put(row, col + a, dr_dd[row][a]);
-                    }
-                }
-                col += 3;
-            }
-            if self.boresight_block.is_some() {
-                let bd = rotation_opk_derivatives(&self.boresight(x));
-                for (j, dr) in bd.iter().enumerate() {
-                    let dd = (r_img * dr).transpose() * v;
-                    for row in 0..2 {
-                        put(row, col + j, dr_dd[row][0] * dd[0] + dr_dd[row][1] * dd[1] + dr_dd[row][2] * dd[2]);
-                    }
-                }
-                col += 3;
-            }
+        for part in &parts[1..] {
+            part_cols(part, col, &mut put);
+            col += self.dims[part.block];
         }
-        if self.iop_block.is_some() {
+        if self.iop_block[cam_index].is_some() {
             let (dxy, dcoef) = distortion_derivatives(&iop, xb, yb);
-            for (j, &kk) in self.iop_free.iter().enumerate() {
+            for (j, &kk) in self.iop_free[cam_index].iter().enumerate() {
                 let (gx, gy) = match kk {
                     0 => (d[0] / d[2], d[1] / d[2]),
                     1 => (-1.0 + dxy[0][0], dxy[1][0]),
                     2 => (dxy[0][1], -1.0 + dxy[1][1]),
                     _ => (-dcoef[0][kk - 3], -dcoef[1][kk - 3]),
                 };
-                put(0, col + j, gx * inv);
-                put(1, col + j, gy * inv);
+                jac[col + j] = gx * inv;
+                jac[width + col + j] = gy * inv;
             }
         }
     }
 
-    /// Rotation residual `log(R_obsᵀ · A(θ) · B)` / σ, where the image rotation `A` depends on
-    /// the image angles and `B` on the boresight (Method 1: `B = R_cbᵀ`).
+    /// Rotation residual `log(R_obsᵀ · R_b)` / σ of an exposure's body attitude (Method 1:
+    /// `R_b = R_ℓ·B_ℓᵀ` through the lead camera's boresight).
     fn attitude_residual(&self, image: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
         let im = &self.block.images[image];
         let b = self.image_block[image].unwrap();
-        let s = x.block(b);
-        let angles = Vec3::new(s[3], s[4], s[5]);
-        let ra = rotation_opk(&angles);
+        let (_, ra) = self.exposure_pose(b, x);
         let m1 = self.opts.method == Method::Method1;
-        let beta = self.boresight(x);
-        let r_cb = rotation_opk(&beta);
-        let implied = if m1 { ra * r_cb.transpose() } else { ra };
-        let e = im.body_to_ground.transpose() * implied;
-        let phi = log_so3(&e);
+        let bl = self.boresight_rotation(im.camera, x);
+        let implied = if m1 { ra * bl.transpose() } else { ra };
+        let phi = log_so3(&(im.body_to_ground.transpose() * implied));
         r[..3].copy_from_slice(im.sigma_att.whiten(&phi).as_slice());
         let Some(jac) = jac else { return };
         let jinv = so3_right_jacobian_inv(&phi);
-        let with_bs = m1 && self.boresight_block.is_some();
+        let with_bs = m1 && self.boresight_block[im.camera].is_some();
         let width = if with_bs { 9 } else { 6 };
-        let derivs = rotation_opk_derivatives(&angles);
-        // Right perturbation: Eᵀ dE = (implied)ᵀ d(implied).
-        for (j, dr) in derivs.iter().enumerate() {
-            let d_implied = if m1 { dr * r_cb.transpose() } else { *dr };
-            let g = jinv * vee(&(implied.transpose() * d_implied));
-            for a in 0..3 {
-                jac[a * width + j] = 0.0;
-                jac[a * width + 3 + j] = g[a];
-            }
-        }
-        if with_bs {
-            let bd = rotation_opk_derivatives(&beta);
-            for (j, dr) in bd.iter().enumerate() {
-                let d_implied = ra * dr.transpose();
-                let g = jinv * vee(&(implied.transpose() * d_implied));
-                for a in 0..3 {
-                    jac[a * width + 6 + j] = g[a];
+        jac[..3 * width].iter_mut().for_each(|v| *v = 0.0);
+        // R_ℓ·exp(δ)·B_ℓᵀ = implied·exp(B_ℓ·δ); B_ℓ·exp(δ) gives implied·exp(−B_ℓ·δ).
+        let g = if m1 { jinv * bl } else { jinv };
+        for a in 0..3 {
+            for j in 0..3 {
+                jac[a * width + 3 + j] = g[(a, j)];
+                if with_bs {
+                    jac[a * width + 6 + j] = -g[(a, j)];
                 }
             }
         }
         im.sigma_att.whiten_rows(jac, width);
     }
 
+    /// Position residual of an exposure's POS: Method 1 `X_ℓ + R_ℓ·P_ℓ − X_pos` (Eq. 2),
+    /// Method 2 `X_pos(unknown) − X_pos(observed)`.
     fn position_residual(&self, image: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
         let im = &self.block.images[image];
         let b = self.image_block[image].unwrap();
-        let s = x.block(b);
-        let t = Vec3::new(s[0], s[1], s[2]);
-        let angles = Vec3::new(s[3], s[4], s[5]);
+        let (t, rc) = self.exposure_pose(b, x);
         let m1 = self.opts.method == Method::Method1;
-        // Method 1: X_o + R_c P − X_pos (Eq. 2); Method 2: X_pos(unknown) − X_pos(observed).
-        let la = self.lever_arm(x);
-        let rc = rotation_opk(&angles);
+        let la = self.lever_arm(im.camera, x);
         let model = if m1 { t + rc * la } else { t };
         r[..3].copy_from_slice(im.sigma_pos.whiten(&(model - im.pos_m)).as_slice());
         let Some(jac) = jac else { return };
-        let with_la = m1 && self.lever_block.is_some();
+        let with_la = m1 && self.lever_block[im.camera].is_some();
         let width = if with_la { 9 } else { 6 };
-        jac.iter_mut().for_each(|v| *v = 0.0);
+        jac[..3 * width].iter_mut().for_each(|v| *v = 0.0);
         for a in 0..3 {
             jac[a * width + a] = 1.0;
         }
         if m1 {
-            let derivs = rotation_opk_derivatives(&angles);
-            for (j, dr) in derivs.iter().enumerate() {
-                let g = dr * la;
-                for a in 0..3 {
-                    jac[a * width + 3 + j] = g[a];
-                }
-            }
-            if with_la {
-                for a in 0..3 {
-                    for c in 0..3 {
-                        jac[a * width + 6 + c] = rc[(a, c)];
+            // R_ℓ·exp(δ)·P ≈ R_ℓ·P − R_ℓ·[P]×·δ
+            let g = -rc * skew(&la);
+            for a in 0..3 {
+                for j in 0..3 {
+                    jac[a * width + 3 + j] = g[(a, j)];
+                    if with_la {
+                        jac[a * width + 6 + j] = rc[(a, j)];
                     }
                 }
             }
@@ -489,6 +727,21 @@ impl Problem for IsoProblem<'_> {
     }
     fn residual_blocks(&self) -> &[ResidualBlock] {
         &self.residuals
+    }
+    /// Rotation vectors compose on the right (`log(exp(r)·exp(δ))`); everything else adds.
+    fn retract(&self, b: usize, values: &mut [f64], delta: &[f64]) {
+        match self.rotation_at[b] {
+            None => values.iter_mut().zip(delta).for_each(|(v, d)| *v += d),
+            Some(o) => {
+                for i in 0..o {
+                    values[i] += delta[i];
+                }
+                let r = Vec3::new(values[o], values[o + 1], values[o + 2]);
+                let d = Vec3::new(delta[o], delta[o + 1], delta[o + 2]);
+                let n = log_so3(&(exp_so3(&r) * exp_so3(&d)));
+                values[o..o + 3].copy_from_slice(n.as_slice());
+            }
+        }
     }
     fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
         match self.kinds[k] {
@@ -509,11 +762,12 @@ impl Problem for IsoProblem<'_> {
                     }
                 }
             }
-            ResidualKind::LeverArmPrior => {
-                let s = self.opts.lever_arm_sigma_m.unwrap();
-                let la = self.lever_arm(x);
+            ResidualKind::LeverArmPrior { camera } => {
+                let m = self.opts.mount(camera);
+                let s = m.lever_arm_sigma_m.unwrap();
+                let la = self.lever_arm(camera, x);
                 for a in 0..3 {
-                    r[a] = (la[a] - self.opts.lever_arm_m[a]) / s[a];
+                    r[a] = (la[a] - m.lever_arm_m[a]) / s[a];
                 }
                 if let Some(jac) = jac {
                     jac.iter_mut().for_each(|v| *v = 0.0);
@@ -522,22 +776,19 @@ impl Problem for IsoProblem<'_> {
                     }
                 }
             }
-            ResidualKind::BoresightPrior => {
-                let s = self.opts.boresight_sigma_rad.unwrap();
-                let beta = self.boresight(x);
-                let r_cb = rotation_opk(&beta);
-                let e = rotation_opk(&self.opts.boresight_rad).transpose() * r_cb;
+            ResidualKind::BoresightPrior { camera } => {
+                let m = self.opts.mount(camera);
+                let s = m.boresight_sigma_rad.unwrap();
+                let e = rotation_opk(&m.boresight_rad).transpose() * self.boresight_rotation(camera, x);
                 let phi = log_so3(&e);
                 for a in 0..3 {
                     r[a] = phi[a] / s[a];
                 }
                 if let Some(jac) = jac {
                     let jinv = so3_right_jacobian_inv(&phi);
-                    let bd = rotation_opk_derivatives(&beta);
-                    for (j, dr) in bd.iter().enumerate() {
-                        let g = jinv * vee(&(r_cb.transpose() * dr));
-                        for a in 0..3 {
-                            jac[a * 3 + j] = g[a] / s[a];
+                    for a in 0..3 {
+                        for j in 0..3 {
+                            jac[a * 3 + j] = jinv[(a, j)] / s[a];
                         }
                     }
                 }
@@ -553,9 +804,8 @@ mod tests {
     use crate::geometry::{Camera, CameraPose};
     use crate::io::control::{ControlPoint, ControlRole};
 
-    /// A small two-strip block with distortion, noise-free observations, perturbed start.
-    fn small_block() -> Block {
-        let camera = Camera {
+    fn lens() -> Camera {
+        Camera {
             width_px: 3000,
             height_px: 2000,
             pixel_size_mm: 0.01,
@@ -567,9 +817,23 @@ mod tests {
             k3: 1e-12,
             p1: 3e-6,
             p2: -2e-6,
-        };
-        let la = Vec3::new(0.5, 0.5, 1.0);
-        let bs = rotation_opk(&Vec3::new(0.5f64.to_radians(), 0.5f64.to_radians(), 181f64.to_radians()));
+        }
+    }
+
+    /// True mounting of camera `c` of [`rig_block`]: a nadir camera, a forward oblique at 45°
+    /// and a side-looking camera whose boresight has φ = 90° (gimbal lock of ω, φ, κ).
+    fn true_mount(c: usize) -> (Vec3, Vec3) {
+        let d = f64::to_radians;
+        match c {
+            0 => (Vec3::new(0.5, 0.5, 1.0), Vec3::new(d(0.5), d(0.5), d(181.0))),
+            1 => (Vec3::new(0.3, -0.2, 0.9), Vec3::new(d(45.0), d(0.3), d(179.0))),
+            _ => (Vec3::new(-0.4, 0.1, 1.1), Vec3::new(d(0.2), d(90.0), d(180.0))),
+        }
+    }
+
+    /// A two-strip block with distortion, noise-free observations: with `cameras` = 1 the
+    /// single camera; with 3 a rig whose frames of one exposure share one POS event.
+    fn rig_block(cameras: usize) -> Block {
         let mut images = Vec::new();
         let mut poses = Vec::new();
         for s in 0..2 {
@@ -577,39 +841,50 @@ mod tests {
                 let heading: f64 = if s == 0 { 0.0 } else { std::f64::consts::PI };
                 let rb = rotation_opk(&Vec3::new(0.01 * k as f64, -0.01, heading + 0.02 * k as f64));
                 let pos = Vec3::new(100.0 * k as f64, 150.0 * s as f64, 800.0 + 10.0 * s as f64);
-                poses.push(CameraPose::from_pos(&pos, &rb, &la, &bs));
-                images.push(BlockImage {
-                    name: format!("i{s}{k}"),
-                    pos_m: pos,
-                    body_to_ground: rb,
-                    // Half the images with full covariances (σ along a turned frame and along
-                    // the body axes of tilted angles), so that the whitening is checked too.
-                    sigma_pos: if k == 1 {
-                        crate::block::Sigma3::along(
-                            Vec3::new(0.05, 0.08, 0.2),
-                            &rotation_opk(&Vec3::new(0.3, -0.2, 0.9)),
-                        )
+                // Half the images with full covariances (σ along a turned frame and along
+                // the body axes of tilted angles), so that the whitening is checked too.
+                let sigma_pos = if k == 1 {
+                    crate::block::Sigma3::along(Vec3::new(0.05, 0.08, 0.2), &rotation_opk(&Vec3::new(0.3, -0.2, 0.9)))
                         .unwrap()
-                    } else {
-                        crate::block::Sigma3::isotropic(0.1)
-                    },
-                    sigma_att: if k == 1 {
-                        crate::block::Sigma3::along(
-                            Vec3::new(5.0, 8.0, 30.0) / crate::geometry::ARCSEC_PER_RAD,
-                            &crate::geometry::rph_angle_axes_body(0.2, 0.4),
-                        )
-                        .unwrap()
-                    } else {
-                        crate::block::Sigma3::isotropic(10.0 / crate::geometry::ARCSEC_PER_RAD)
-                    },
-                });
+                } else {
+                    crate::block::Sigma3::isotropic(0.1)
+                };
+                let sigma_att = if k == 1 {
+                    crate::block::Sigma3::along(
+                        Vec3::new(5.0, 8.0, 30.0) / crate::geometry::ARCSEC_PER_RAD,
+                        &crate::geometry::rph_angle_axes_body(0.2, 0.4),
+                    )
+                    .unwrap()
+                } else {
+                    crate::block::Sigma3::isotropic(10.0 / crate::geometry::ARCSEC_PER_RAD)
+                };
+                let exposure = images.len();
+                for c in 0..cameras {
+                    let (la, bs) = true_mount(c);
+                    poses.push(CameraPose::from_pos(&pos, &rb, &la, &rotation_opk(&bs)));
+                    images.push(BlockImage {
+                        name: format!("i{s}{k}c{c}"),
+                        pos_m: pos,
+                        body_to_ground: rb,
+                        sigma_pos: sigma_pos.clone(),
+                        sigma_att: sigma_att.clone(),
+                        camera: c,
+                        exposure,
+                    });
+                }
             }
         }
+        let cams: Vec<Camera> = (0..cameras).map(|c| Camera { focal_mm: 35.0 + 5.0 * c as f64, ..lens() }).collect();
         let mut points = Vec::new();
         let mut observations = Vec::new();
-        for gx in 0..5 {
-            for gy in 0..4 {
-                let p = Vec3::new(-50.0 + 60.0 * gx as f64, -40.0 + 60.0 * gy as f64, 5.0 * (gx as f64).sin());
+        // Ground points on a grid, and (gx = 100, 101) points on two façades west and east of
+        // the block, which the side-looking camera sees.
+        let ground = (-3..8).flat_map(|gx| (-14..18).map(move |gy| (gx, gy)));
+        let facades =
+            [100, 101].into_iter().flat_map(|gx| (-3..7).flat_map(move |gy| (0..4).map(move |k| (gx, gy * 4 + k))));
+        for (gx, gy) in ground.chain(facades) {
+            {
+                let p = truth_point(gx as f64, gy as f64);
                 let pi = points.len();
                 let control = (gx == 2 && gy == 1).then(|| ControlPoint {
                     name: "v".into(),
@@ -618,49 +893,87 @@ mod tests {
                     sigma_m: Vec3::new(0.1, 0.1, 0.1),
                     role: ControlRole::Full,
                 });
-                points.push(BlockPoint { name: format!("p{pi}"), control });
+                let mut seen = Vec::new();
                 for (i, pose) in poses.iter().enumerate() {
-                    if let Some((c, r)) = camera.project(&pose.center_m, &pose.cam_to_ground, &p) {
-                        if camera.contains_pixel(c, r) {
-                            observations.push(BlockObservation {
-                                image: i,
-                                point: pi,
-                                col_px: c,
-                                row_px: r,
-                                sigma_px: 0.5,
-                            });
+                    let cam = &cams[images[i].camera];
+                    if let Some((c, r)) = cam.project(&pose.center_m, &pose.cam_to_ground, &p) {
+                        if cam.contains_pixel(c, r) {
+                            seen.push(BlockObservation { image: i, point: pi, col_px: c, row_px: r, sigma_px: 0.5 });
                         }
                     }
                 }
+                if seen.len() >= 2 {
+                    points.push(BlockPoint { name: format!("{gx} {gy}"), control });
+                    observations.extend(seen);
+                }
             }
         }
-        Block { camera, images, points, observations, frame: None }
+        let camera_names =
+            if cameras == 1 { vec![String::new()] } else { (0..cameras).map(|c| format!("cam{c}")).collect() };
+        Block { cameras: cams, camera_names, images, points, observations, frame: None }
     }
 
-    fn opts(method: Method) -> ModelOptions {
-        ModelOptions {
-            method,
-            lever_arm_m: Vec3::new(0.3, 0.6, 0.8),
-            boresight_rad: Vec3::new(0.4f64.to_radians(), 0.6f64.to_radians(), 180.9f64.to_radians()),
-            estimate_lever_arm: true,
-            estimate_boresight: true,
-            lever_arm_sigma_m: Some(Vec3::repeat(1.0)),
-            boresight_sigma_rad: Some(Vec3::repeat(0.01)),
-            estimate_iop: [true; 8],
-            use_pos: true,
+    /// The true position of the test point `(gx, gy)` of [`rig_block`].
+    fn truth_point(gx: f64, gy: f64) -> Vec3 {
+        match gx as i32 {
+            100 => Vec3::new(-700.0, -40.0 + 15.0 * gy, 700.0 + 12.0 * (gy % 4.0)),
+            101 => Vec3::new(900.0, -40.0 + 15.0 * gy, 700.0 + 12.0 * (gy % 4.0)),
+            _ => Vec3::new(-50.0 + 60.0 * gx, -40.0 + 60.0 * gy, 5.0 * gx.sin()),
         }
     }
 
-    fn check_jacobians(method: Method) {
-        let block = small_block();
-        let prob = IsoProblem::new(&block, opts(method));
-        let pts: Vec<Vec3> = (0..block.points.len())
-            .map(|p| Vec3::new(-50.0 + 60.0 * (p / 4) as f64, -40.0 + 60.0 * (p % 4) as f64, 1.0))
+    fn opts(method: Method, cameras: usize) -> ModelOptions {
+        let mounts = (0..cameras)
+            .map(|c| {
+                let (la, bs) = true_mount(c);
+                Mount {
+                    lever_arm_m: la + Vec3::new(-0.2, 0.1, -0.2),
+                    boresight_rad: bs + Vec3::new(-0.1f64.to_radians(), 0.1f64.to_radians(), -0.1f64.to_radians()),
+                    estimate_lever_arm: true,
+                    estimate_boresight: true,
+                    lever_arm_sigma_m: Some(Vec3::repeat(1.0)),
+                    boresight_sigma_rad: Some(Vec3::repeat(0.01)),
+                    estimate_iop: [true; 8],
+                }
+            })
             .collect();
-        let mut x = prob.initial_params(&pts);
-        // Move away from the initial point so every term is exercised.
-        for (i, v) in x.values.iter_mut().enumerate() {
-            *v += 1e-3 * ((i * 7919 % 13) as f64 - 6.0) * v.abs().max(1e-3) * 1e-2;
+        ModelOptions { method, mounts, use_pos: true }
+    }
+
+    fn start_points(block: &Block, prob: &IsoProblem) -> Vec<Vec3> {
+        let poses: Vec<crate::geometry::CameraPose> = (0..block.images.len())
+            .map(|i| {
+                let m = prob.opts.mount(block.images[i].camera);
+                let im = &block.images[i];
+                CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &m.lever_arm_m, &rotation_opk(&m.boresight_rad))
+            })
+            .collect();
+        let mut rays = vec![Vec::new(); block.points.len()];
+        for o in &block.observations {
+            let cam = block.camera_of(o.image);
+            rays[o.point].push((
+                poses[o.image].center_m,
+                cam.ray(&poses[o.image].cam_to_ground, o.col_px, o.row_px),
+                1.0,
+            ));
+        }
+        rays.iter().map(|r| crate::geometry::intersect_rays(r).map(|v| v.0).unwrap_or(Vec3::zeros())).collect()
+    }
+
+    fn check_jacobians(method: Method, cameras: usize) {
+        let block = rig_block(cameras);
+        let prob = IsoProblem::new(&block, opts(method, cameras));
+        let per_camera: Vec<usize> = (0..cameras)
+            .map(|c| block.observations.iter().filter(|o| block.images[o.image].camera == c).count())
+            .collect();
+        assert!(prob.lever_block.iter().all(Option::is_some), "every camera sees points: {per_camera:?}");
+        let mut x = prob.initial_params(&start_points(&block, &prob));
+        // Move away from the start (rotations too) so every term is exercised.
+        for (b, &d) in prob.dims.iter().enumerate() {
+            let delta: Vec<f64> = (0..d).map(|c| 1e-3 * (((b * 7 + c) * 7919 % 13) as f64 - 6.0) * 1e-2).collect();
+            let mut v = x.block(b).to_vec();
+            prob.retract(b, &mut v, &delta);
+            x.block_mut(b).copy_from_slice(&v);
         }
         let mut kinds_seen = std::collections::HashSet::new();
         for (k, rb) in prob.residual_blocks().iter().enumerate() {
@@ -672,23 +985,31 @@ mod tests {
             let mut col = 0;
             for &b in &rb.params {
                 for c in 0..prob.dims[b] {
-                    let idx = x.offsets[b] + c;
-                    let h = 1e-5 * x.values[idx].abs().max(1.0);
-                    let mut xp = x.clone();
-                    xp.values[idx] += h;
-                    let mut xm = x.clone();
-                    xm.values[idx] -= h;
-                    let (mut rp, mut rm) = (vec![0.0; rb.dim], vec![0.0; rb.dim]);
-                    prob.evaluate(k, &xp, &mut rp, None);
-                    prob.evaluate(k, &xm, &mut rm, None);
+                    let h =
+                        1e-5 * x.block(b)[c].abs().max(1.0).min(if prob.rotation_at[b].is_some() { 1.0 } else { 1e9 });
+                    let eval_at = |step: f64| {
+                        let mut xs = x.clone();
+                        let mut v = xs.block(b).to_vec();
+                        let mut delta = vec![0.0; prob.dims[b]];
+                        delta[c] = step;
+                        if prob.eliminated()[b] {
+                            v[c] += step;
+                        } else {
+                            prob.retract(b, &mut v, &delta);
+                        }
+                        xs.block_mut(b).copy_from_slice(&v);
+                        let mut out = vec![0.0; rb.dim];
+                        prob.evaluate(k, &xs, &mut out, None);
+                        out
+                    };
+                    let (rp, rm) = (eval_at(h), eval_at(-h));
                     for row in 0..rb.dim {
                         let fd = (rp[row] - rm[row]) / (2.0 * h);
                         let an = jac[row * width + col + c];
                         let tol = 1e-5 * fd.abs().max(an.abs()).max(1.0);
                         assert!(
                             (fd - an).abs() < tol,
-                            "{:?} {:?}: ∂r{row}/∂{} analytic {an} vs finite difference {fd}",
-                            method,
+                            "{method:?} {cameras} camera(s) {:?}: ∂r{row}/∂{} analytic {an} vs finite difference {fd}",
                             prob.kinds[k],
                             prob.param_name(b, c)
                         );
@@ -702,36 +1023,65 @@ mod tests {
 
     #[test]
     fn method1_jacobians_match_central_differences() {
-        check_jacobians(Method::Method1);
+        check_jacobians(Method::Method1, 1);
     }
 
     #[test]
     fn method2_jacobians_match_central_differences() {
-        check_jacobians(Method::Method2);
+        check_jacobians(Method::Method2, 1);
     }
 
     #[test]
-    fn residuals_vanish_at_truth() {
-        let block = small_block();
+    fn rig_jacobians_match_central_differences_with_a_side_looking_camera() {
+        check_jacobians(Method::Method1, 3);
+        check_jacobians(Method::Method2, 3);
+    }
+
+    #[test]
+    fn a_rig_exposure_is_one_pos_observation_and_one_unknown_pose() {
+        let block = rig_block(3);
         for method in [Method::Method1, Method::Method2] {
-            let mut o = opts(method);
-            o.lever_arm_m = Vec3::new(0.5, 0.5, 1.0);
-            o.boresight_rad = Vec3::new(0.5f64.to_radians(), 0.5f64.to_radians(), 181f64.to_radians());
-            let prob = IsoProblem::new(&block, o);
-            let pts: Vec<Vec3> = (0..block.points.len())
-                .map(|p| {
-                    Vec3::new(
-                        -50.0 + 60.0 * (p / 4) as f64,
-                        -40.0 + 60.0 * (p % 4) as f64,
-                        5.0 * ((p / 4) as f64).sin(),
-                    )
-                })
-                .collect();
-            let x = prob.initial_params(&pts);
-            for (k, rb) in prob.residual_blocks().iter().enumerate() {
-                let mut r = vec![0.0; rb.dim];
-                prob.evaluate(k, &x, &mut r, None);
-                assert!(r.iter().all(|v| v.abs() < 1e-6), "{method:?} {:?}: {r:?}", prob.kinds[k]);
+            let prob = IsoProblem::new(&block, opts(method, 3));
+            let pos = prob.kinds.iter().filter(|k| matches!(k, ResidualKind::PosPosition { .. })).count();
+            assert_eq!(pos, 6, "{method:?}: one POS observation per exposure");
+            let exposures: std::collections::HashSet<_> = prob.image_block.iter().flatten().collect();
+            assert_eq!(exposures.len(), 6);
+            assert!(prob.lever_block.iter().chain(&prob.boresight_block).chain(&prob.iop_block).all(|b| b.is_some()));
+        }
+    }
+
+    #[test]
+    fn residuals_vanish_at_truth_at_any_attitude() {
+        for cameras in [1, 3] {
+            let block = rig_block(cameras);
+            for method in [Method::Method1, Method::Method2] {
+                let mut o = opts(method, cameras);
+                for (c, m) in o.mounts.iter_mut().enumerate() {
+                    (m.lever_arm_m, m.boresight_rad) = true_mount(c);
+                }
+                let prob = IsoProblem::new(&block, o);
+                let truth: Vec<Vec3> = block
+                    .points
+                    .iter()
+                    .map(|p| {
+                        let g: Vec<f64> = p.name.split(' ').map(|v| v.parse().unwrap()).collect();
+                        truth_point(g[0], g[1])
+                    })
+                    .collect();
+                let x = prob.initial_params(&truth);
+                for (k, rb) in prob.residual_blocks().iter().enumerate() {
+                    let mut r = vec![0.0; rb.dim];
+                    prob.evaluate(k, &x, &mut r, None);
+                    assert!(r.iter().all(|v| v.abs() < 1e-6), "{method:?} {cameras}: {:?}: {r:?}", prob.kinds[k]);
+                }
+                for (i, im) in block.images.iter().enumerate().filter(|(i, _)| prob.image_block[*i].is_some()) {
+                    let (la, bs) = true_mount(im.camera);
+                    let truth = CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &la, &rotation_opk(&bs));
+                    let (xc, rc) = prob.camera_pose(i, &x);
+                    assert!((xc - truth.center_m).norm() < 1e-9 && (rc - truth.cam_to_ground).norm() < 1e-12);
+                    let (xp, rbody) = prob.body_pose(i, &x);
+                    assert!((xp - im.pos_m).norm() < 1e-9 && (rbody - im.body_to_ground).norm() < 1e-12);
+                }
             }
         }
     }

@@ -82,8 +82,10 @@ pub fn run_two_step(
 ) -> Result<(IsoResult, TwoStepDetails), IsoError> {
     let mut at_opts = opts.clone();
     at_opts.model.use_pos = false;
-    at_opts.model.estimate_lever_arm = false;
-    at_opts.model.estimate_boresight = false;
+    for m in &mut at_opts.model.mounts {
+        m.estimate_lever_arm = false;
+        m.estimate_boresight = false;
+    }
     at_opts.model.method = super::model::Method::Method1;
     at_opts.keep_eop_covariance = true;
     let mut at = run_iso(block, &at_opts).map_err(|e| match e.into_root() {

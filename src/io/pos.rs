@@ -97,8 +97,10 @@ impl Default for PosFormat {
 }
 
 /// Canonical POS column names (keys allowed in `[pos_format.columns]`).
-pub const POS_COLUMNS: [&str; 20] = [
+pub const POS_COLUMNS: [&str; 22] = [
     "image",
+    "camera",
+    "event",
     "x",
     "y",
     "z",
@@ -150,6 +152,13 @@ pub struct PosRecord {
     /// Rotation from the frame the record's σ refer to into the ground frame.
     #[serde(default = "identity", skip_serializing_if = "is_identity")]
     pub sigma_frame_to_ground: Mat3,
+    /// Column `camera`: the `[[camera]]` of a rig that took this frame (none: the only one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<String>,
+    /// Column `event`: frames of one exposure event of a rig (all cameras triggered at once)
+    /// share it, and with it one body pose; none: the frame is an exposure of its own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub event: Option<String>,
 }
 
 impl PosRecord {
@@ -165,6 +174,8 @@ impl PosRecord {
             sigma_angles_arcsec: None,
             angle_axes_body: Mat3::identity(),
             sigma_frame_to_ground: Mat3::identity(),
+            camera: None,
+            event: None,
         }
     }
 }
@@ -207,6 +218,8 @@ struct Row {
     sigma_position_m: Option<Vec3>,
     sigma_attitude_arcsec: Option<f64>,
     sigma_angles_arcsec: Option<[f64; 3]>,
+    camera: Option<String>,
+    event: Option<String>,
 }
 
 pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<PosFile, InputError> {
@@ -276,6 +289,7 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
     let sc = [table.column(&col("sx")), table.column(&col("sy")), table.column(&col("sz"))];
     let satt = table.column(&col("s_att"));
     let sang = snames.map(|n| table.column(&col(n)));
+    let (cam_col, event_col) = (table.column(&col("camera")), table.column(&col("event")));
     let to_rad = match fmt.angle_unit {
         AngleUnit::Deg => std::f64::consts::PI / 180.0,
         AngleUnit::Rad => 1.0,
@@ -324,7 +338,19 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
                 message: format!("give either s_att or {}, not both", snames.join(", ")),
             });
         }
-        rows.push(Row { image, line, position, angles, sigma_position_m, sigma_attitude_arcsec, sigma_angles_arcsec });
+        let camera = cam_col.map(|c| table.name(line, f, c)).transpose()?;
+        let event = event_col.map(|c| table.name(line, f, c)).transpose()?;
+        rows.push(Row {
+            image,
+            line,
+            position,
+            angles,
+            sigma_position_m,
+            sigma_attitude_arcsec,
+            sigma_angles_arcsec,
+            camera,
+            event,
+        });
     }
     if rows.is_empty() {
         return Err(InputError::file(&table.file, "no POS records"));
@@ -379,6 +405,8 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
             sigma_angles_arcsec: r.sigma_angles_arcsec,
             angle_axes_body,
             sigma_frame_to_ground: to_ground,
+            camera: r.camera.clone(),
+            event: r.event.clone(),
         });
     }
     let mut warnings = Vec::new();

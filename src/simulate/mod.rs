@@ -30,6 +30,18 @@ pub struct TruthImage {
     /// Noise-free POS position (m) and body attitude ω, φ, κ of `R_b^G` (deg).
     pub pos_m: [f64; 3],
     pub pos_opk_deg: [f64; 3],
+    /// The rig camera that took the frame (empty for a single camera).
+    #[serde(skip_serializing_if = "String::is_empty")]
+    pub camera: String,
+}
+
+/// A rig camera's true IOP and mounting.
+#[derive(Clone, Debug, Serialize)]
+pub struct TruthCamera {
+    pub camera: String,
+    pub calibration: Camera,
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -48,6 +60,9 @@ pub struct Truth {
     pub images: Vec<TruthImage>,
     pub points: Vec<TruthPoint>,
     pub blunders: Vec<(String, String)>,
+    /// Every camera of a rig, the reference first (whose values the keys above repeat).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<TruthCamera>,
 }
 
 /// A simulated block in memory: the same content the files hold.
@@ -56,6 +71,8 @@ pub struct Simulated {
     pub truth: Truth,
     /// Rows of the POS CSV: image, x, y, z, ω, φ, κ (deg).
     pub pos_rows: Vec<(String, [f64; 6])>,
+    /// A rig's POS columns `camera` and `event` of each row (empty for a single camera).
+    pub pos_rig: Vec<(String, String)>,
     /// Rows of the control CSV: point, x, y, z, σ, role.
     pub control_rows: Vec<(String, [f64; 3], [f64; 3], ControlRole)>,
     /// Rows of the observation CSV: image, point, col, row.
@@ -65,17 +82,20 @@ pub struct Simulated {
 /// ISO options for a simulated block: the spec's nominal mounting as start, lever arm and
 /// boresight free, IOP fixed (what the tests, examples and planner start from).
 pub fn iso_options(spec: &BlockSpec, method: crate::adjust::model::Method) -> crate::adjust::iso::IsoOptions {
-    crate::adjust::iso::IsoOptions::new(crate::adjust::model::ModelOptions {
-        method,
-        lever_arm_m: Vec3::from(spec.nominal_lever_arm_m),
-        boresight_rad: Vec3::from(spec.nominal_boresight_deg.map(f64::to_radians)),
-        estimate_lever_arm: true,
-        estimate_boresight: true,
-        lever_arm_sigma_m: None,
-        boresight_sigma_rad: None,
-        estimate_iop: [false; 8],
-        use_pos: true,
-    })
+    let mounts = spec
+        .cameras()
+        .iter()
+        .map(|c| crate::adjust::model::Mount {
+            lever_arm_m: Vec3::from(c.nominal_lever_arm_m),
+            boresight_rad: Vec3::from(c.nominal_boresight_deg.map(f64::to_radians)),
+            estimate_lever_arm: true,
+            estimate_boresight: true,
+            lever_arm_sigma_m: None,
+            boresight_sigma_rad: None,
+            estimate_iop: [false; 8],
+        })
+        .collect();
+    crate::adjust::iso::IsoOptions::new(crate::adjust::model::ModelOptions { method, mounts, use_pos: true })
 }
 
 /// Poses of every exposure of the spec's flight lines (truth): `R_b^G` and the POS position.
@@ -106,25 +126,32 @@ fn exposures(spec: &BlockSpec, rng: &mut ChaCha8Rng) -> Vec<(usize, Vec3, Mat3)>
     out
 }
 
-/// Simulates a block.
+/// Simulates a block. A rig (`spec.rig`) takes a frame with every camera at each exposure;
+/// the frames of one exposure share one POS record (one event).
 pub fn simulate(spec: &BlockSpec) -> Simulated {
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
-    let cam = spec.camera.clone();
-    let la = Vec3::from(spec.lever_arm_m);
-    let bs_rad = Vec3::new(
-        spec.boresight_deg[0].to_radians(),
-        spec.boresight_deg[1].to_radians(),
-        spec.boresight_deg[2].to_radians(),
-    );
-    let r_cb = rotation_opk(&bs_rad);
+    let rig = spec.cameras();
+    let is_rig = rig.len() > 1;
+    let mounts: Vec<(Vec3, Mat3)> = rig
+        .iter()
+        .map(|c| (Vec3::from(c.lever_arm_m), rotation_opk(&Vec3::from(c.boresight_deg.map(f64::to_radians)))))
+        .collect();
+    let bs_rad = Vec3::from(spec.boresight_deg.map(f64::to_radians));
     let ex = exposures(spec, &mut rng);
-    let poses: Vec<CameraPose> = ex.iter().map(|(_, p, rb)| CameraPose::from_pos(p, rb, &la, &r_cb)).collect();
-    let names: Vec<String> = (0..ex.len()).map(|i| format!("img{:04}", i + 1)).collect();
+    // Frames: (exposure, camera).
+    let frames: Vec<(usize, usize)> = (0..ex.len()).flat_map(|e| (0..rig.len()).map(move |c| (e, c))).collect();
+    let poses: Vec<CameraPose> =
+        frames.iter().map(|&(e, c)| CameraPose::from_pos(&ex[e].1, &ex[e].2, &mounts[c].0, &mounts[c].1)).collect();
+    let frame_camera: Vec<&Camera> = frames.iter().map(|&(_, c)| &rig[c].camera).collect();
+    let names: Vec<String> = frames
+        .iter()
+        .map(|&(e, c)| if is_rig { format!("img{:04}_{}", e + 1, rig[c].name) } else { format!("img{:04}", e + 1) })
+        .collect();
 
     // Ground points on a jittered grid over the union of footprints.
     let mut lo = Vec3::repeat(f64::MAX);
     let mut hi = Vec3::repeat(f64::MIN);
-    for pose in &poses {
+    for (pose, cam) in poses.iter().zip(&frame_camera) {
         for (c, r) in [
             (0.0, 0.0),
             (cam.width_px as f64, 0.0),
@@ -132,6 +159,10 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
             (cam.width_px as f64, cam.height_px as f64),
         ] {
             let u = cam.ray(&pose.cam_to_ground, c, r);
+            // Rays at or above the horizon (obliques) do not bound the ground.
+            if u[2] > -0.05 {
+                continue;
+            }
             let s = (spec.terrain.mean_height_m() - pose.center_m[2]) / u[2];
             let g = pose.center_m + u * s;
             for a in 0..2 {
@@ -152,6 +183,7 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
             let g = Vec3::new(x, y, spec.terrain.height(x, y));
             let mut seen = Vec::new();
             for (i, pose) in poses.iter().enumerate() {
+                let cam = frame_camera[i];
                 if let Some((c, r)) = cam.project(&pose.center_m, &pose.cam_to_ground, &g) {
                     // Keep a margin so that noise never pushes a measurement off the frame.
                     let m = 2.0;
@@ -238,6 +270,7 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
             if role[p].is_none() && spec.blunder_fraction > 0.0 && rng.random::<f64>() < spec.blunder_fraction {
                 let mag = rng.random_range(5.0..30.0);
                 let ang = rng.random_range(0.0..std::f64::consts::TAU);
+                let cam = frame_camera[i];
                 c = (c + mag * ang.cos()).clamp(0.5, cam.width_px as f64 - 0.5);
                 r = (r + mag * ang.sin()).clamp(0.5, cam.height_px as f64 - 0.5);
                 blunders.push((names[i].clone(), name.clone()));
@@ -249,36 +282,71 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
     let pos_noise = Normal::new(0.0, spec.pos_position_sigma_m.max(1e-300)).unwrap();
     let att_noise = Normal::new(0.0, (spec.pos_attitude_sigma_arcsec / ARCSEC_PER_RAD).max(1e-300)).unwrap();
     let mut pos_rows = Vec::new();
+    let mut pos_rig = Vec::new();
     let mut truth_images = Vec::new();
-    for (i, (li, pos, rb)) in ex.iter().enumerate() {
-        let np = pos + Vec3::new(pos_noise.sample(&mut rng), pos_noise.sample(&mut rng), pos_noise.sample(&mut rng));
-        let nr = rb
-            * exp_so3(&Vec3::new(att_noise.sample(&mut rng), att_noise.sample(&mut rng), att_noise.sample(&mut rng)));
-        let a = opk_from_rotation(&nr);
+    // One noisy POS record per exposure, repeated for each of its frames.
+    let noisy: Vec<(Vec3, Mat3)> = ex
+        .iter()
+        .map(|(_, pos, rb)| {
+            let np =
+                pos + Vec3::new(pos_noise.sample(&mut rng), pos_noise.sample(&mut rng), pos_noise.sample(&mut rng));
+            let nr = rb
+                * exp_so3(&Vec3::new(
+                    att_noise.sample(&mut rng),
+                    att_noise.sample(&mut rng),
+                    att_noise.sample(&mut rng),
+                ));
+            (np, nr)
+        })
+        .collect();
+    for (i, &(e, c)) in frames.iter().enumerate() {
+        let (li, pos, rb) = &ex[e];
+        let (np, nr) = &noisy[e];
+        let a = opk_from_rotation(nr);
         pos_rows
             .push((names[i].clone(), [np[0], np[1], np[2], a[0].to_degrees(), a[1].to_degrees(), a[2].to_degrees()]));
-        let c = opk_from_rotation(&poses[i].cam_to_ground);
+        if is_rig {
+            pos_rig.push((rig[c].name.clone(), format!("e{:04}", e + 1)));
+        }
+        let co = opk_from_rotation(&poses[i].cam_to_ground);
         let b = opk_from_rotation(rb);
         let x = poses[i].center_m;
         truth_images.push(TruthImage {
             image: names[i].clone(),
             line: *li,
             center_m: [x[0], x[1], x[2]],
-            opk_deg: [c[0].to_degrees(), c[1].to_degrees(), c[2].to_degrees()],
+            opk_deg: [co[0].to_degrees(), co[1].to_degrees(), co[2].to_degrees()],
             pos_m: [pos[0], pos[1], pos[2]],
             pos_opk_deg: [b[0].to_degrees(), b[1].to_degrees(), b[2].to_degrees()],
+            camera: if is_rig { rig[c].name.clone() } else { String::new() },
         });
     }
     let truth = Truth {
         seed: spec.seed,
-        camera: cam,
+        camera: spec.camera.clone(),
         lever_arm_m: spec.lever_arm_m,
         boresight_deg: [bs_rad[0].to_degrees(), bs_rad[1].to_degrees(), wrap_two_pi(bs_rad[2]).to_degrees()],
         images: truth_images,
         points: truth_points,
         blunders,
+        cameras: if is_rig {
+            rig.iter()
+                .map(|c| TruthCamera {
+                    camera: c.name.clone(),
+                    calibration: c.camera.clone(),
+                    lever_arm_m: c.lever_arm_m,
+                    boresight_deg: [
+                        c.boresight_deg[0],
+                        c.boresight_deg[1],
+                        wrap_two_pi(c.boresight_deg[2].to_radians()).to_degrees(),
+                    ],
+                })
+                .collect()
+        } else {
+            Vec::new()
+        },
     };
-    Simulated { spec: spec.clone(), truth, pos_rows, control_rows, obs_rows }
+    Simulated { spec: spec.clone(), truth, pos_rows, pos_rig, control_rows, obs_rows }
 }
 
 /// The observation file of a rendered block: control and check point measurements only.
@@ -324,12 +392,20 @@ impl Simulated {
             .iter()
             .enumerate()
             .map(|(i, (n, v))| {
-                PosRecord::in_ground_frame(
-                    n.clone(),
-                    i as u64 + 2,
-                    Vec3::new(v[0], v[1], v[2]),
-                    rotation_opk(&Vec3::new(v[3].to_radians(), v[4].to_radians(), v[5].to_radians())),
-                )
+                let (camera, event) = match self.pos_rig.get(i) {
+                    Some((c, e)) => (Some(c.clone()), Some(e.clone())),
+                    None => (None, None),
+                };
+                PosRecord {
+                    camera,
+                    event,
+                    ..PosRecord::in_ground_frame(
+                        n.clone(),
+                        i as u64 + 2,
+                        Vec3::new(v[0], v[1], v[2]),
+                        rotation_opk(&Vec3::new(v[3].to_radians(), v[4].to_radians(), v[5].to_radians())),
+                    )
+                }
             })
             .collect();
         let pos = PosFile { records, frame: None, attitude_frame: AttitudeFrame::Ground, warnings: Vec::new() };
@@ -348,7 +424,8 @@ impl Simulated {
         let obs = image_observations(self.obs_rows.iter(), "simulation");
         let sig =
             crate::block::DefaultSigmas { image_px, pos_position_m, pos_attitude_arcsec: pos_attitude_arcsec.into() };
-        Ok(crate::block::Block::assemble(self.truth.camera.clone(), &pos, &control, &obs, sig)?.0)
+        let cameras: Vec<(String, Camera)> = self.spec.cameras().into_iter().map(|c| (c.name, c.camera)).collect();
+        Ok(crate::block::Block::assemble_rig(&cameras, &pos, &control, &obs, sig)?.0)
     }
 
     /// Writes pos.csv, control.csv, observations.csv, pipeline.toml and truth.json to `dir`.
@@ -370,14 +447,22 @@ impl Simulated {
     pub fn write_with_frames(&self, dir: &Path, frames: Option<&str>) -> std::io::Result<()> {
         use crate::io::write_atomic;
         std::fs::create_dir_all(dir)?;
+        let header: &[&str] = if self.pos_rig.is_empty() {
+            &["image", "x", "y", "z", "omega", "phi", "kappa"]
+        } else {
+            &["image", "x", "y", "z", "omega", "phi", "kappa", "camera", "event"]
+        };
         write_atomic(
             &dir.join("pos.csv"),
             &csv_bytes(
-                &["image", "x", "y", "z", "omega", "phi", "kappa"],
-                self.pos_rows.iter().map(|(n, v)| {
+                header,
+                self.pos_rows.iter().enumerate().map(|(i, (n, v))| {
                     let mut r = vec![n.clone()];
                     r.extend(v[..3].iter().map(|x| format!("{x:.4}")));
                     r.extend(v[3..].iter().map(|x| format!("{x:.7}")));
+                    if let Some((c, e)) = self.pos_rig.get(i) {
+                        r.extend([c.clone(), e.clone()]);
+                    }
                     r
                 }),
             ),
@@ -428,7 +513,25 @@ impl Simulated {
         cfg.input.observations =
             vec![if frames.is_some() { CONTROL_OBSERVATIONS_CSV } else { "observations.csv" }.into()];
         cfg.input.workspace = "work".into();
-        cfg.camera = Some(c.clone());
+        if s.rig.is_empty() {
+            cfg.camera = Some(c.clone());
+        } else {
+            cfg.rig = s
+                .cameras()
+                .into_iter()
+                .map(|k| crate::config::RigCameraConfig {
+                    name: k.name,
+                    image_pattern: None,
+                    iop: k.camera,
+                    lever_arm_m: k.nominal_lever_arm_m,
+                    boresight_deg: k.nominal_boresight_deg,
+                    lever_arm_sigma_m: None,
+                    boresight_sigma_arcsec: None,
+                    estimate_lever_arm: None,
+                    estimate_boresight: None,
+                })
+                .collect();
+        }
         cfg.sigma.image_px = s.image_noise_px.max(0.01);
         cfg.sigma.pos_position_m = s.pos_position_sigma_m.max(1e-4);
         cfg.sigma.pos_attitude_arcsec = s.pos_attitude_sigma_arcsec.max(0.01).into();

@@ -6,7 +6,7 @@ use serde::Serialize;
 
 use super::{simulate, BlockSpec};
 use crate::adjust::iso::{run_iso, IsoError, IsoOptions};
-use crate::adjust::model::{Method, ModelOptions};
+use crate::adjust::model::{Method, ModelOptions, Mount};
 use crate::geometry::Vec3;
 
 /// IOP estimated by the plan, as a photogrammetrist would self-calibrate in flight.
@@ -50,21 +50,21 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
     for n in PLANNED_IOP {
         estimate_iop[crate::geometry::IOP_NAMES.iter().position(|x| *x == n).unwrap()] = true;
     }
-    let model = ModelOptions {
-        method: Method::Method2,
-        lever_arm_m: Vec3::from(spec.lever_arm_m),
-        boresight_rad: Vec3::new(
-            spec.boresight_deg[0].to_radians(),
-            spec.boresight_deg[1].to_radians(),
-            spec.boresight_deg[2].to_radians(),
-        ),
-        estimate_lever_arm: true,
-        estimate_boresight: true,
-        lever_arm_sigma_m: None,
-        boresight_sigma_rad: None,
-        estimate_iop,
-        use_pos: true,
-    };
+    // Planned at the true mounting of every camera.
+    let mounts = spec
+        .cameras()
+        .iter()
+        .map(|c| Mount {
+            lever_arm_m: Vec3::from(c.lever_arm_m),
+            boresight_rad: Vec3::from(c.boresight_deg.map(f64::to_radians)),
+            estimate_lever_arm: true,
+            estimate_boresight: true,
+            lever_arm_sigma_m: None,
+            boresight_sigma_rad: None,
+            estimate_iop,
+        })
+        .collect();
+    let model = ModelOptions { method: Method::Method2, mounts, use_pos: true };
     let mut opts = IsoOptions::new(model);
     opts.huber_sigma = None;
     opts.snooping_critical = None;

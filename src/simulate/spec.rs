@@ -199,9 +199,28 @@ pub struct BlockSpec {
     /// Fraction of tie observations displaced by 5–30 px (gross errors).
     #[serde(default)]
     pub blunder_fraction: f64,
+    /// The name of `camera` when the block is flown with a rig (the reference camera).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub camera_name: String,
+    /// The rig's other cameras, each triggered with the reference camera at every exposure
+    /// (one POS event for all of them).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rig: Vec<RigCameraSpec>,
 }
 
-pub const PRESETS: [&str; 9] = [
+/// One more camera of a rig: its IOP and its true and nominal mounting on the same POS.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RigCameraSpec {
+    pub name: String,
+    pub camera: Camera,
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
+    pub nominal_lever_arm_m: [f64; 3],
+    pub nominal_boresight_deg: [f64; 3],
+}
+
+pub const PRESETS: [&str; 11] = [
     "habib2010",
     "habib2010_control",
     "habib2010_one_direction",
@@ -211,6 +230,8 @@ pub const PRESETS: [&str; 9] = [
     "rendered_small",
     "hard36",
     "hard_small",
+    "rig_oblique5",
+    "rig_multispectral",
 ];
 
 /// Rollei P-65 (paper section 4).
@@ -219,6 +240,20 @@ pub fn rollei_p65() -> Camera {
 }
 
 impl BlockSpec {
+    /// Every camera of the block, the reference (`camera`) first.
+    pub fn cameras(&self) -> Vec<RigCameraSpec> {
+        let mut v = vec![RigCameraSpec {
+            name: self.camera_name.clone(),
+            camera: self.camera.clone(),
+            lever_arm_m: self.lever_arm_m,
+            boresight_deg: self.boresight_deg,
+            nominal_lever_arm_m: self.nominal_lever_arm_m,
+            nominal_boresight_deg: self.nominal_boresight_deg,
+        }];
+        v.extend(self.rig.iter().cloned());
+        v
+    }
+
     /// Loads what the definition refers to (a DEM), relative to `base_dir`.
     pub fn resolve(&mut self, base_dir: &std::path::Path) -> Result<(), crate::io::InputError> {
         if let Terrain::Dem { path, grid } = &mut self.terrain {
@@ -248,6 +283,8 @@ impl BlockSpec {
             control: Vec::new(),
             check_points: 95,
             blunder_fraction: 0.0,
+            camera_name: String::new(),
+            rig: Vec::new(),
         };
         // E-W lines at 550 m: 6 exposures each (60% overlap → 198 m base), 185 m apart (50%
         // side lap); N-S lines at 1200 m in opposite directions over the same track (100% side
@@ -361,6 +398,125 @@ impl BlockSpec {
                     tie_spacing_m: 40.0,
                     image_noise_px: 0.3,
                     terrain: Terrain::Waves { height_m: 0.0, amplitude_m: 3.0, wavelength_m: 700.0 },
+                    ..base
+                })
+            }
+            // An oblique five-camera rig (one nadir, four at 45°: forward, back, left, right,
+            // as the aerial industry's oblique systems) on one GNSS/INS: three strips at 800 m
+            // in alternating directions and a cross strip, each camera with its own lens,
+            // lever arm and boresight, nominal mounting a few cm and 0.1–0.3° off.
+            "rig_oblique5" => {
+                let obl = Camera { k1: -3.0e-6, ..Camera::pinhole(6000, 4000, 0.006, 80.0) };
+                // Boresights `R_c^b` = nadir mount · tilt: the nadir camera has κ = 180° (its x
+                // along the flight); an oblique is the nadir camera turned 45° about the body
+                // axis across its view direction.
+                let nadir = crate::geometry::rotation_opk(&crate::geometry::Vec3::new(0.0, 0.0, std::f64::consts::PI));
+                let tilted = |axis: usize, deg: f64| {
+                    let mut v = crate::geometry::Vec3::zeros();
+                    v[axis] = deg.to_radians();
+                    let o = crate::geometry::opk_from_rotation(&(crate::geometry::exp_so3(&v) * nadir));
+                    [o[0].to_degrees(), o[1].to_degrees(), crate::geometry::wrap_two_pi(o[2]).to_degrees()]
+                };
+                let off = |b: [f64; 3], k: f64| [b[0] + 0.2 * k, b[1] - 0.15 * k, b[2] + 0.25 * k];
+                let rig = [
+                    ("forward", 1, 45.0, [0.25, 0.0, 0.1]),
+                    ("back", 1, -45.0, [-0.25, 0.0, 0.1]),
+                    ("left", 0, -45.0, [0.0, 0.22, 0.12]),
+                    ("right", 0, 45.0, [0.0, -0.22, 0.12]),
+                ]
+                .iter()
+                .enumerate()
+                .map(|(i, &(name, axis, deg, la))| {
+                    let boresight_deg = tilted(axis, deg);
+                    let lever_arm_m = [la[0] + 0.5, la[1] + 0.3, la[2] + 0.8];
+                    RigCameraSpec {
+                        name: name.into(),
+                        camera: Camera { focal_mm: 80.0 + 0.5 * i as f64, ..obl.clone() },
+                        lever_arm_m,
+                        boresight_deg,
+                        nominal_lever_arm_m: [lever_arm_m[0] - 0.05, lever_arm_m[1] + 0.04, lever_arm_m[2] - 0.03],
+                        nominal_boresight_deg: off(boresight_deg, if i % 2 == 0 { 1.0 } else { -1.0 }),
+                    }
+                })
+                .collect();
+                let lines = vec![
+                    LineSpec { start_m: [0.0, 0.0], end_m: [1600.0, 0.0], height_m: 800.0, spacing_m: Some(200.0) },
+                    LineSpec { start_m: [1600.0, 300.0], end_m: [0.0, 300.0], height_m: 800.0, spacing_m: Some(200.0) },
+                    LineSpec { start_m: [0.0, 600.0], end_m: [1600.0, 600.0], height_m: 800.0, spacing_m: Some(200.0) },
+                    LineSpec {
+                        start_m: [800.0, -500.0],
+                        end_m: [800.0, 1100.0],
+                        height_m: 1000.0,
+                        spacing_m: Some(250.0),
+                    },
+                ];
+                Some(BlockSpec {
+                    camera: Camera { k1: -2.0e-6, ..Camera::pinhole(8000, 6000, 0.006, 70.0) },
+                    camera_name: "nadir".into(),
+                    lever_arm_m: [0.5, 0.3, 0.8],
+                    boresight_deg: [0.3, -0.2, 180.5],
+                    nominal_lever_arm_m: [0.45, 0.34, 0.77],
+                    nominal_boresight_deg: [0.0, 0.0, 180.0],
+                    rig,
+                    lines,
+                    terrain: Terrain::Waves { height_m: 0.0, amplitude_m: 8.0, wavelength_m: 900.0 },
+                    control: vec![ControlSpec { role: ControlRole::Vertical, at_m: [800.0, 300.0], sigma_m: 0.05 }],
+                    check_points: 60,
+                    tie_spacing_m: 45.0,
+                    image_noise_px: 0.5,
+                    ..base
+                })
+            }
+            // A multispectral rig: five narrow-band cameras side by side, a few cm apart, all
+            // nadir with boresights within a degree, on a drone at 120 m.
+            "rig_multispectral" => {
+                let band = Camera { k1: -1.0e-4, ..Camera::pinhole(1280, 960, 0.00375, 5.5) };
+                let names = ["blue", "green", "red", "red_edge", "nir"];
+                let rig = names[1..]
+                    .iter()
+                    .enumerate()
+                    .map(|(i, name)| {
+                        let k = i as f64 + 1.0;
+                        let lever_arm_m = [0.02 * k, 0.015 * (k - 2.5), 0.05];
+                        let boresight_deg = [0.3 * (k - 2.0), -0.2 * k + 0.4, 180.0 + 0.5 * (k - 2.0)];
+                        RigCameraSpec {
+                            name: (*name).into(),
+                            camera: Camera { focal_mm: 5.5 + 0.02 * k, ..band.clone() },
+                            lever_arm_m,
+                            boresight_deg,
+                            nominal_lever_arm_m: lever_arm_m,
+                            nominal_boresight_deg: [0.0, 0.0, 180.0],
+                        }
+                    })
+                    .collect();
+                let lines = (0..4)
+                    .map(|l| {
+                        let y = l as f64 * 45.0;
+                        let east = l % 2 == 0;
+                        LineSpec {
+                            start_m: if east { [0.0, y] } else { [300.0, y] },
+                            end_m: if east { [300.0, y] } else { [0.0, y] },
+                            height_m: 120.0,
+                            spacing_m: Some(25.0),
+                        }
+                    })
+                    .collect();
+                Some(BlockSpec {
+                    camera: band,
+                    camera_name: names[0].into(),
+                    lever_arm_m: [0.0, -0.03, 0.05],
+                    boresight_deg: [0.1, 0.2, 180.3],
+                    nominal_lever_arm_m: [0.0, -0.03, 0.05],
+                    nominal_boresight_deg: [0.0, 0.0, 180.0],
+                    rig,
+                    lines,
+                    terrain: Terrain::Waves { height_m: 0.0, amplitude_m: 2.0, wavelength_m: 150.0 },
+                    control: vec![ControlSpec { role: ControlRole::Vertical, at_m: [150.0, 70.0], sigma_m: 0.02 }],
+                    check_points: 30,
+                    tie_spacing_m: 6.0,
+                    pos_position_sigma_m: 0.02,
+                    pos_attitude_sigma_arcsec: 30.0,
+                    image_noise_px: 0.5,
                     ..base
                 })
             }

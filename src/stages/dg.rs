@@ -19,6 +19,7 @@ impl Stage for DgStage {
     fn reads(&self, ctx: &Ctx, d: &mut Dependencies) -> Result<()> {
         let c = &ctx.cfg.config;
         d.config_value("camera", &c.camera);
+        super::rig_keys(c, d);
         d.config_value("sigma", &c.sigma);
         d.config_value("mounting.lever_arm_m", &c.mounting.lever_arm_m);
         d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
@@ -49,15 +50,30 @@ impl Stage for DgStage {
                 bs[2] * bs[2],
             ))
         });
-        let r = dg_run(
-            "dg_nominal",
-            &block,
-            &block.camera,
-            lever_arm_m,
-            boresight_deg,
-            ctx.cfg.config.dg.min_rays,
-            cov.as_ref(),
-        );
+        let rig = &ctx.cfg.config.rig;
+        let r = if block.is_rig() {
+            // Each [[camera]] with its own nominal mounting (the rig's mounting σ do not
+            // enter the DG σ yet).
+            let setups: Vec<crate::dg::DgSetup> = rig
+                .iter()
+                .map(|c| crate::dg::DgSetup {
+                    camera: c.iop.clone(),
+                    lever_arm_m: c.lever_arm_m,
+                    boresight_deg: c.boresight_deg,
+                })
+                .collect();
+            crate::dg::dg_run_rig("dg_nominal", &block, &setups, ctx.cfg.config.dg.min_rays, None)
+        } else {
+            dg_run(
+                "dg_nominal",
+                &block,
+                block.camera(),
+                lever_arm_m,
+                boresight_deg,
+                ctx.cfg.config.dg.min_rays,
+                cov.as_ref(),
+            )
+        };
         let mut artifacts = BTreeMap::new();
         ctx.ws.write_json_artifact("dg", "dg_nominal.json", &r, false, &mut artifacts)?;
         ctx.ws.write_artifact("dg", "dg_nominal_points.csv", &dg_points_csv(&r), &mut artifacts)?;

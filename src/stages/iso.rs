@@ -1,7 +1,7 @@
 //! Stage `iso`: Integrated Sensor Orientation by each configured method.
 
 use crate::adjust::iso::IsoOptions;
-use crate::adjust::model::{Method, ModelOptions};
+use crate::adjust::model::{Method, ModelOptions, Mount};
 use crate::config::Config;
 use crate::geometry::{Vec3, ARCSEC_PER_RAD};
 
@@ -10,8 +10,7 @@ use crate::geometry::{Vec3, ARCSEC_PER_RAD};
 /// `stages::Ctx::nominal_mounting`).
 pub fn iso_options(cfg: &Config, (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3]), method: Method) -> IsoOptions {
     let m = &cfg.mounting;
-    let model = ModelOptions {
-        method,
+    let single = Mount {
         lever_arm_m: Vec3::from(lever_arm_m),
         boresight_rad: Vec3::from(boresight_deg.map(f64::to_radians)),
         estimate_lever_arm: m.estimate_lever_arm,
@@ -19,8 +18,28 @@ pub fn iso_options(cfg: &Config, (lever_arm_m, boresight_deg): ([f64; 3], [f64; 
         lever_arm_sigma_m: m.lever_arm_sigma_m.map(Vec3::from),
         boresight_sigma_rad: m.boresight_sigma_arcsec.map(|s| Vec3::from(s) / ARCSEC_PER_RAD),
         estimate_iop: cfg.estimate_iop_flags(),
-        use_pos: true,
     };
+    // A rig: each [[camera]] its own nominal mounting; what it leaves out, [mounting] gives.
+    let mounts = if cfg.rig.is_empty() {
+        vec![single]
+    } else {
+        cfg.rig
+            .iter()
+            .map(|r| Mount {
+                lever_arm_m: Vec3::from(r.lever_arm_m),
+                boresight_rad: Vec3::from(r.boresight_deg.map(f64::to_radians)),
+                estimate_lever_arm: r.estimate_lever_arm.unwrap_or(m.estimate_lever_arm),
+                estimate_boresight: r.estimate_boresight.unwrap_or(m.estimate_boresight),
+                lever_arm_sigma_m: r.lever_arm_sigma_m.or(m.lever_arm_sigma_m).map(Vec3::from),
+                boresight_sigma_rad: r
+                    .boresight_sigma_arcsec
+                    .or(m.boresight_sigma_arcsec)
+                    .map(|s| Vec3::from(s) / ARCSEC_PER_RAD),
+                ..single.clone()
+            })
+            .collect()
+    };
+    let model = ModelOptions { method, mounts, use_pos: true };
     let mut o = IsoOptions::new(model);
     o.max_iterations = cfg.iso.max_iterations;
     o.huber_sigma = (cfg.iso.huber_sigma > 0.0).then_some(cfg.iso.huber_sigma);
@@ -75,7 +94,20 @@ pub fn pos_intersection_sigma_z_m(block: &crate::block::Block, terrain_m: f64) -
 
 /// DG with the mounting and IOP of an ISO result; its mounting covariance enters the points' σ.
 fn dg_with_calibration(name: &str, block: &crate::block::Block, r: &IsoResult, min_rays: usize) -> crate::dg::DgRun {
-    let cam = calibrated_camera(&block.camera, r);
+    if block.is_rig() {
+        let setups: Vec<crate::dg::DgSetup> = block
+            .cameras
+            .iter()
+            .zip(&r.cameras)
+            .map(|(cam, c)| crate::dg::DgSetup {
+                camera: crate::adjust::iso::calibrated_camera_from(cam, &c.iop),
+                lever_arm_m: c.lever_arm_m,
+                boresight_deg: c.boresight_deg,
+            })
+            .collect();
+        return crate::dg::dg_run_rig(name, block, &setups, min_rays, None);
+    }
+    let cam = calibrated_camera(block.camera(), r);
     dg_run(name, block, &cam, r.lever_arm_m, r.boresight_deg, min_rays, Some(&mounting_covariance(r)))
 }
 
@@ -93,6 +125,7 @@ impl Stage for IsoStage {
         // The terrain range screens the start points of frame tie points.
         d.config_value("frames.height_range_m", &c.frames.height_range_m);
         d.config_value("camera", &c.camera);
+        super::rig_keys(c, d);
         d.config_value("sigma", &c.sigma);
         d.config_value("mounting", &c.mounting);
         d.config_value("iso", &c.iso);

@@ -192,6 +192,14 @@ pub fn frame_geometry(
         .collect()
 }
 
+/// The `[[camera]]` entries of a rig into a fingerprint (nothing for a single camera, so
+/// that workspaces of single-camera blocks stay fresh).
+pub fn rig_keys(c: &crate::config::Config, d: &mut Dependencies) {
+    if !c.rig.is_empty() {
+        d.config_value("camera.rig", &c.rig);
+    }
+}
+
 /// Assembles the block from inputs plus extra observations (automatic tie points).
 pub fn assemble(
     cfg: &LoadedConfig,
@@ -199,9 +207,6 @@ pub fn assemble(
     extra: &[crate::io::observations::ImageObservation],
 ) -> Result<(Block, AssemblyReport)> {
     let c = &cfg.config;
-    let Some(camera) = inputs.camera.clone() else {
-        bail!("{}: no [camera] section, and no frames to guess it from: add [camera] with width_px, height_px, pixel_size_mm, focal_mm", cfg.path.display());
-    };
     let sig = DefaultSigmas {
         image_px: c.sigma.image_px,
         pos_position_m: c.sigma.pos_position_m,
@@ -209,6 +214,24 @@ pub fn assemble(
     };
     let mut all = inputs.observations.clone();
     all.extend_from_slice(extra);
+    if !c.rig.is_empty() {
+        // A rig: each frame's camera from the POS column `camera`, else the first [[camera]]
+        // whose image_pattern matches its name.
+        let cameras: Vec<(String, crate::geometry::Camera)> =
+            c.rig.iter().map(|r| (r.name.clone(), r.iop.clone())).collect();
+        let mut pos = inputs.pos.clone();
+        for r in pos.records.iter_mut().filter(|r| r.camera.is_none()) {
+            r.camera = c
+                .rig
+                .iter()
+                .find(|k| k.image_pattern.as_deref().is_some_and(|p| crate::config::matches_pattern(p, &r.image)))
+                .map(|k| k.name.clone());
+        }
+        return Block::assemble_rig(&cameras, &pos, &inputs.control, &all, sig).context("assembling the block");
+    }
+    let Some(camera) = inputs.camera.clone() else {
+        bail!("{}: no [camera] section, and no frames to guess it from: add [camera] with width_px, height_px, pixel_size_mm, focal_mm", cfg.path.display());
+    };
     let (block, report) =
         Block::assemble(camera, &inputs.pos, &inputs.control, &all, sig).context("assembling the block")?;
     Ok((block, report))

@@ -181,6 +181,7 @@ impl Stage for ReportStage {
         // The block (layout plot) and which runs to tabulate.
         let c = &ctx.cfg.config;
         d.config_value("camera", &c.camera);
+        super::rig_keys(c, d);
         d.config_value("sigma", &c.sigma);
         d.config_value("frames.fix_heading_flips", &c.frames.fix_heading_flips);
         d.config_value("iso.methods", &c.iso.methods);
@@ -334,7 +335,7 @@ impl Stage for ReportStage {
             let point_index: BTreeMap<&str, usize> =
                 block.points.iter().enumerate().map(|(i, p)| (p.name.as_str(), i)).collect();
             let per_point = block.observations_per_point();
-            let cam = crate::adjust::iso::calibrated_camera(&block.camera, r);
+            let cam = crate::adjust::iso::calibrated_camera(block.camera(), r);
             // Observations the adjustment rejected stay out of the exported tracks; each point's
             // error is its mean reprojection error over the kept ones (COLMAP's ERROR column).
             let rejected: std::collections::BTreeSet<(&str, &str)> =

@@ -121,8 +121,8 @@ fn rank_deficiency_is_named_before_iterating() {
     }
     let mut o = options(&spec, Method::Method1);
     o.model.use_pos = false;
-    o.model.estimate_lever_arm = false;
-    o.model.estimate_boresight = false;
+    o.model.mounts[0].estimate_lever_arm = false;
+    o.model.mounts[0].estimate_boresight = false;
     for dense in [2500, 0] {
         o.dense_covariance_max_dim = dense;
         let e = match run_iso(&block, &o) {
@@ -184,7 +184,7 @@ fn with_epipolar_blunders(
         let a = t.opk_deg.map(f64::to_radians);
         (Vec3::from(t.center_m), rotation_opk(&Vec3::new(a[0], a[1], a[2])))
     };
-    let cam = &block.camera;
+    let cam = block.camera();
     let per_point = block.observations_per_point();
     let mut out = block.clone();
     let mut moved = Vec::new();
@@ -318,7 +318,7 @@ fn monte_carlo(preset: &str, seeds: u64) {
                 }
             }
         }
-        let dg = isopipe::dg::dg_run("truth", &block, &block.camera, spec.lever_arm_m, spec.boresight_deg, 2, None);
+        let dg = isopipe::dg::dg_run("truth", &block, block.camera(), spec.lever_arm_m, spec.boresight_deg, 2, None);
         for p in dg.points.iter().filter(|p| p.role == "check") {
             let t = sim.truth.points.iter().find(|t| t.point == p.point).unwrap();
             for a in 0..3 {
@@ -384,9 +384,9 @@ fn self_calibration_recovers_a_wrong_principal_distance() {
     // The block is measured with c = 60 mm; the configured camera says 60.15 mm.
     let spec = BlockSpec::preset("habib2010").unwrap();
     let (mut block, _) = block_of(&spec);
-    block.camera.focal_mm = 60.15;
+    block.cameras[0].focal_mm = 60.15;
     let mut o = options(&spec, Method::Method2);
-    o.model.estimate_iop = [true, true, true, false, false, false, false, false];
+    o.model.mounts[0].estimate_iop = [true, true, true, false, false, false, false, false];
     let r = run_iso(&block, &o).unwrap();
     let (name, c, sc) = &r.iop[0];
     assert_eq!(name, "c");
@@ -657,5 +657,86 @@ fn an_undetected_pos_error_of_mdb_size_shifts_the_mounting_as_predicted() {
         let mdb = eff.shift.abs() / (shift / b).abs();
         eprintln!("boresight κ: predicted {:.3}″ from {}; implied MDB {mdb:.3e} rad", eff.shift, eff.observation);
         assert!(mdb > isopipe::adjust::iso::RELIABILITY_DELTA0 * sigma * 0.98, "MDB {mdb}, σ {sigma}");
+    }
+}
+
+/// Difference of two ω, φ, κ triples (deg) in arcsec, each angle wrapped to ±180°.
+fn opk_diff_arcsec(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [0, 1, 2].map(|k| ((a[k] - b[k] + 540.0).rem_euclid(360.0) - 180.0) * 3600.0)
+}
+
+/// The oblique five-camera rig (a nadir camera and four at 45°, one POS event per exposure):
+/// every camera's lever arm and boresight within 3σ of the truth for both methods, the two
+/// methods equal to 0.1 mm / 0.1″, and the relative orientations within 3σ.
+#[test]
+fn rig_oblique5_every_camera_within_3_sigma_and_both_methods_agree() {
+    let spec = BlockSpec::preset("rig_oblique5").unwrap();
+    let (block, _sim) = block_of(&spec);
+    assert_eq!(block.cameras.len(), 5);
+    let truth = spec.cameras();
+    let mut runs = Vec::new();
+    for m in [Method::Method1, Method::Method2] {
+        let t0 = std::time::Instant::now();
+        let r = run_iso(&block, &options(&spec, m)).unwrap();
+        eprintln!(
+            "{m:?}: {} frames, {} observations, σ̂0 {:.3}, {} iterations, {:.1} s",
+            block.images.len(),
+            block.observations.len(),
+            r.sigma0,
+            r.iterations,
+            t0.elapsed().as_secs_f64()
+        );
+        assert_eq!(r.cameras.len(), 5);
+        // One POS observation per exposure: 3 × 9 + 7 exposures, not one per frame.
+        assert_eq!(r.groups.iter().find(|g| g.group == "pos_position").unwrap().count, 34);
+        for (c, t) in r.cameras.iter().zip(&truth) {
+            let (ls, bs) = (c.lever_arm_sigma_m.unwrap(), c.boresight_sigma_arcsec.unwrap());
+            let db = opk_diff_arcsec(c.boresight_deg, t.boresight_deg);
+            for a in 0..3 {
+                let dl = c.lever_arm_m[a] - t.lever_arm_m[a];
+                eprintln!(
+                    "  {} lever[{a}] {:+.2}σ (σ {:.4} m)  boresight[{a}] {:+.2}σ (σ {:.2}\")",
+                    c.camera,
+                    dl / ls[a],
+                    ls[a],
+                    db[a] / bs[a],
+                    bs[a]
+                );
+                assert!(dl.abs() < 3.0 * ls[a], "{m:?} {} lever arm[{a}] off by {dl} m, σ {}", c.camera, ls[a]);
+                assert!(db[a].abs() < 3.0 * bs[a], "{m:?} {} boresight[{a}] off by {}\", σ {}", c.camera, db[a], bs[a]);
+            }
+        }
+        // Relative orientation of each oblique to the nadir camera, against the truth's.
+        let b =
+            |deg: [f64; 3]| isopipe::geometry::rotation_opk(&isopipe::geometry::Vec3::from(deg.map(f64::to_radians)));
+        for ro in &r.relative_orientation {
+            let t = truth.iter().find(|t| t.name == ro.camera).unwrap();
+            let rt = b(truth[0].boresight_deg).transpose() * b(t.boresight_deg);
+            let at = isopipe::geometry::opk_from_rotation(&rt).map(f64::to_degrees);
+            let d = opk_diff_arcsec(ro.rotation_deg, [at[0], at[1], at[2]]);
+            let off_t =
+                isopipe::geometry::Vec3::from(truth[0].lever_arm_m) - rt * isopipe::geometry::Vec3::from(t.lever_arm_m);
+            let (rs, os) = (ro.rotation_sigma_arcsec.unwrap(), ro.offset_sigma_m.unwrap());
+            for a in 0..3 {
+                assert!(
+                    d[a].abs() < 3.0 * rs[a],
+                    "{m:?} {} relative rotation[{a}] off by {}\", σ {}",
+                    ro.camera,
+                    d[a],
+                    rs[a]
+                );
+                let e = ro.offset_m[a] - off_t[a];
+                assert!(e.abs() < 3.0 * os[a], "{m:?} {} offset[{a}] off by {e} m, σ {}", ro.camera, os[a]);
+            }
+        }
+        assert_eq!(r.relative_orientation.len(), 4);
+        runs.push(r);
+    }
+    for (a, b) in runs[0].cameras.iter().zip(&runs[1].cameras) {
+        let db = opk_diff_arcsec(a.boresight_deg, b.boresight_deg);
+        for k in 0..3 {
+            assert!((a.lever_arm_m[k] - b.lever_arm_m[k]).abs() < 1e-4, "{}: Method 1 ≠ Method 2 lever arm", a.camera);
+            assert!(db[k].abs() < 0.1, "{}: Method 1 ≠ Method 2 boresight by {}\"", a.camera, db[k]);
+        }
     }
 }

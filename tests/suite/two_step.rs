@@ -38,10 +38,10 @@ fn two_step_on_a_control_field_and_its_weakness_with_a_wrong_principal_distance(
     }
     // With a wrong principal distance (60.15 mm instead of 60), the AT absorbs the error in the
     // EOP heights and the two-step lever arm z takes it; single-step ISO refining c does not.
-    block.camera.focal_mm = 60.15;
+    block.cameras[0].focal_mm = 60.15;
     let (two_bad, _) = run_two_step(&block, &options(&spec, Method::Method1), true).unwrap();
     let mut o = options(&spec, Method::Method2);
-    o.model.estimate_iop = [true, true, true, false, false, false, false, false];
+    o.model.mounts[0].estimate_iop = [true, true, true, false, false, false, false, false];
     let single = run_iso(&block, &o).unwrap();
     let err_two = (two_bad.lever_arm_m[2] - spec.lever_arm_m[2]).abs();
     let err_single = (single.lever_arm_m[2] - spec.lever_arm_m[2]).abs();
