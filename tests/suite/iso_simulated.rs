@@ -740,3 +740,42 @@ fn rig_oblique5_every_camera_within_3_sigma_and_both_methods_agree() {
         }
     }
 }
+
+/// Monte Carlo of the oblique rig, 30 seeds (Method 2; Method 1 equals it, above), tie points
+/// thinned to a 90 m grid to keep it short: per camera, the RMS over its six mounting
+/// parameters and the seeds of (estimate − truth) / reported σ within [0.8, 1.25] (180
+/// samples each: ±5 % sampling scatter; one parameter's spread over 30 seeds alone scatters
+/// by ±13 %, so those are printed, not asserted).
+#[test]
+fn monte_carlo_of_the_oblique_rig() {
+    let mut base = BlockSpec::preset("rig_oblique5").unwrap();
+    base.tie_spacing_m = 90.0;
+    base.check_points = 0;
+    let seeds = 30;
+    let truth = base.cameras();
+    // Per camera and parameter: Σ z², and the estimates.
+    let mut z2 = vec![[0.0f64; 6]; truth.len()];
+    for seed in 0..seeds {
+        let mut spec = base.clone();
+        spec.seed = 2000 + seed;
+        let (block, _) = block_of(&spec);
+        let mut o = options(&spec, Method::Method2);
+        o.snooping_critical = None;
+        o.huber_sigma = None;
+        let r = run_iso(&block, &o).unwrap();
+        for (ci, (c, t)) in r.cameras.iter().zip(&truth).enumerate() {
+            let (ls, bs) = (c.lever_arm_sigma_m.unwrap(), c.boresight_sigma_arcsec.unwrap());
+            let db = opk_diff_arcsec(c.boresight_deg, t.boresight_deg);
+            for a in 0..3 {
+                z2[ci][a] += ((c.lever_arm_m[a] - t.lever_arm_m[a]) / ls[a]).powi(2);
+                z2[ci][3 + a] += (db[a] / bs[a]).powi(2);
+            }
+        }
+    }
+    for (ci, t) in truth.iter().enumerate() {
+        let per: Vec<String> = z2[ci].iter().map(|s| format!("{:.2}", (s / seeds as f64).sqrt())).collect();
+        let pooled = (z2[ci].iter().sum::<f64>() / (6 * seeds) as f64).sqrt();
+        eprintln!("rig_oblique5 {}: RMS of error/σ {pooled:.3} (lever x y z, boresight ω φ κ: {})", t.name, per.join(" "));
+        assert!((0.8..=1.25).contains(&pooled), "{}: RMS of error/σ {pooled:.3}", t.name);
+    }
+}
