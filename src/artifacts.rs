@@ -272,6 +272,12 @@ pub struct RunSummary {
     /// Why the run's estimates are suspect (ISO quality flags); empty when it passed.
     #[serde(default)]
     pub flags: Vec<String>,
+    /// A rig's cameras with their mounting in this run (σ for ISO runs); empty for one camera.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<crate::adjust::iso::CameraCalibration>,
+    /// ISO runs of a rig: each camera relative to the reference camera.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub relative_orientation: Vec<crate::adjust::iso::RelativeOrientation>,
 }
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]

@@ -321,7 +321,7 @@ pub struct IsoResult {
 
 /// One camera's calibration: mounting (lever arm m, boresight ω φ κ of `R_c^b` deg) and IOP,
 /// with σ (m, arcsec, IOP units) where estimated.
-#[derive(Clone, Debug, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CameraCalibration {
     pub camera: String,
     pub lever_arm_m: [f64; 3],
@@ -335,7 +335,7 @@ pub struct CameraCalibration {
 /// axes in the reference camera's frame) as ω, φ, κ, and the camera's perspective centre in
 /// the reference camera's frame, `P_ref − R·P_cam` (m), with σ propagated from the joint
 /// covariance of the two mountings (`None` when both are fixed).
-#[derive(Clone, Debug, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RelativeOrientation {
     pub camera: String,
     pub reference: String,

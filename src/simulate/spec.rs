@@ -513,7 +513,7 @@ impl BlockSpec {
                     terrain: Terrain::Waves { height_m: 0.0, amplitude_m: 2.0, wavelength_m: 150.0 },
                     control: vec![ControlSpec { role: ControlRole::Vertical, at_m: [150.0, 70.0], sigma_m: 0.02 }],
                     check_points: 30,
-                    tie_spacing_m: 6.0,
+                    tie_spacing_m: 10.0,
                     pos_position_sigma_m: 0.02,
                     pos_attitude_sigma_arcsec: 30.0,
                     image_noise_px: 0.5,

@@ -59,6 +59,19 @@ fn dg_summary(r: &DgRun, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSummary {
         rays: r.rays,
         rejected_observations: 0,
         flags: Vec::new(),
+        cameras: r
+            .cameras
+            .iter()
+            .map(|c| crate::adjust::iso::CameraCalibration {
+                camera: c.camera.clone(),
+                lever_arm_m: c.lever_arm_m,
+                lever_arm_sigma_m: None,
+                boresight_deg: [c.boresight_deg[0], c.boresight_deg[1], c.boresight_deg[2].rem_euclid(360.0)],
+                boresight_sigma_arcsec: None,
+                iop: Vec::new(),
+            })
+            .collect(),
+        relative_orientation: Vec::new(),
     }
 }
 
@@ -85,6 +98,8 @@ fn iso_summary(r: &IsoResult, surveyed: &BTreeMap<String, [f64; 3]>) -> RunSumma
         rays: r.points.iter().map(|p| p.rays).sum(),
         rejected_observations: r.rejected.len(),
         flags: r.quality_flags.clone(),
+        cameras: r.cameras.clone(),
+        relative_orientation: r.relative_orientation.clone(),
     }
 }
 
@@ -158,6 +173,7 @@ pub fn markdown(rep: &Report) -> String {
     s.push_str(&row("points", &|r| r.points.to_string()));
     s.push_str(&row("rays", &|r| r.rays.to_string()));
     s.push_str(&row("rejected observations", &|r| r.rejected_observations.to_string()));
+    rig_tables(&mut s, &runs);
     let corr: Vec<String> = runs
         .iter()
         .flat_map(|(n, r)| r.largest_correlations.iter().map(move |(a, b, c)| format!("- {n}: {a} ↔ {b}: {c:.3}")))
@@ -168,6 +184,61 @@ pub fn markdown(rep: &Report) -> String {
         s.push('\n');
     }
     s
+}
+
+/// A rig: the mounting table per camera (the paper's Table 1 layout) and each camera's
+/// orientation relative to the reference camera per ISO run.
+fn rig_tables(s: &mut String, runs: &[(&String, &RunSummary)]) {
+    let Some((_, first)) = runs.iter().find(|(_, r)| !r.cameras.is_empty()) else { return };
+    let names: Vec<String> = first.cameras.iter().map(|c| c.camera.clone()).collect();
+    for (ci, cam) in names.iter().enumerate() {
+        s.push_str(&format!("\n## Mounting of camera `{cam}`\n\n| | "));
+        s.push_str(&runs.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(" | "));
+        s.push_str(" |\n|---|");
+        s.push_str(&"---|".repeat(runs.len()));
+        s.push('\n');
+        let cell = |r: &RunSummary, f: &dyn Fn(&crate::adjust::iso::CameraCalibration) -> String| {
+            r.cameras.get(ci).map(f).unwrap_or_else(|| "–".into())
+        };
+        for (a, label) in ["ΔX (m ± m)", "ΔY (m ± m)", "ΔZ (m ± m)"].iter().enumerate() {
+            let cells: Vec<String> = runs
+                .iter()
+                .map(|(_, r)| {
+                    cell(r, &|c| match c.lever_arm_sigma_m {
+                        Some(sg) => format!("{:.4} ± {:.3}", c.lever_arm_m[a], sg[a]),
+                        None => format!("{:.4}", c.lever_arm_m[a]),
+                    })
+                })
+                .collect();
+            s.push_str(&format!("| {label} | {} |\n", cells.join(" | ")));
+        }
+        for (a, label) in ["Δω (deg ± sec)", "Δφ (deg ± sec)", "Δκ (deg ± sec)"].iter().enumerate() {
+            let cells: Vec<String> = runs
+                .iter()
+                .map(|(_, r)| {
+                    cell(r, &|c| match c.boresight_sigma_arcsec {
+                        Some(sg) => format!("{:.4} ± {:.1}", c.boresight_deg[a], sg[a]),
+                        None => format!("{:.4}", c.boresight_deg[a]),
+                    })
+                })
+                .collect();
+            s.push_str(&format!("| {label} | {} |\n", cells.join(" | ")));
+        }
+    }
+    for (n, r) in runs.iter().filter(|(_, r)| !r.relative_orientation.is_empty()) {
+        s.push_str(&format!("\n## Relative orientation ({n})\n\n| camera | ω φ κ to `{}` (deg) | σ (\") | offset in `{}` (m) | σ (m) |\n|---|---|---|---|---|\n", r.relative_orientation[0].reference, r.relative_orientation[0].reference));
+        for ro in &r.relative_orientation {
+            let sig = |v: Option<[f64; 3]>, p: usize| v.map(|v| fmt3(&v, p)).unwrap_or_else(|| "–".into());
+            s.push_str(&format!(
+                "| {} | {} | {} | {} | {} |\n",
+                ro.camera,
+                fmt3(&ro.rotation_deg, 4),
+                sig(ro.rotation_sigma_arcsec, 1),
+                fmt3(&ro.offset_m, 3),
+                sig(ro.offset_sigma_m, 3)
+            ));
+        }
+    }
 }
 
 pub struct ReportStage;

@@ -1075,3 +1075,85 @@ fn an_odm_gcp_list_gives_the_block_its_control_csv_and_measurements_give() {
     }
     assert!(rc["iso_method1"]["check_count"].as_u64().unwrap() > 10);
 }
+
+/// A multispectral rig end to end from the files: `simulate` writes the POS with `camera` and
+/// `event` columns and `[[camera]]` entries; `run` reports each band's mounting (within 3σ of
+/// the truth), the relative orientation, and the tables per camera. Then the same POS without
+/// its `camera` column, the cameras found by `image_pattern`, gives the same mounting; and
+/// bad rig input is an error naming the record or key.
+#[test]
+fn a_rig_runs_from_the_files_with_a_mounting_table_per_camera() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("ms");
+    ok(&isopipe(&["simulate", "--preset", "rig_multispectral", "--out", dir.to_str().unwrap()]));
+    let cfg = dir.join("pipeline.toml");
+    let toml_text = std::fs::read_to_string(&cfg).unwrap();
+    assert_eq!(toml_text.matches("[[camera]]").count(), 5, "{toml_text}");
+    ok(&isopipe(&["run", "-c", cfg.to_str().unwrap(), "--quiet"]));
+    let truth = crate::util::json(&dir.join("truth.json"));
+    let check = |result: &serde_json::Value| {
+        let cams = result["cameras"].as_array().unwrap();
+        assert_eq!(cams.len(), 5);
+        for (c, t) in cams.iter().zip(truth["cameras"].as_array().unwrap()) {
+            assert_eq!(c["camera"], t["camera"]);
+            for a in 0..3 {
+                let (v, s) = (c["lever_arm_m"][a].as_f64().unwrap(), c["lever_arm_sigma_m"][a].as_f64().unwrap());
+                let e = v - t["lever_arm_m"][a].as_f64().unwrap();
+                assert!(e.abs() < 3.0 * s, "{}: lever arm[{a}] off by {e} m, σ {s}", c["camera"]);
+                let (v, s) =
+                    (c["boresight_deg"][a].as_f64().unwrap(), c["boresight_sigma_arcsec"][a].as_f64().unwrap());
+                let e = ((v - t["boresight_deg"][a].as_f64().unwrap() + 540.0).rem_euclid(360.0) - 180.0) * 3600.0;
+                assert!(e.abs() < 3.0 * s, "{}: boresight[{a}] off by {e}\", σ {s}", c["camera"]);
+            }
+        }
+        assert_eq!(result["relative_orientation"].as_array().unwrap().len(), 4);
+        cams.iter().map(|c| c["lever_arm_m"][0].as_f64().unwrap()).collect::<Vec<_>>()
+    };
+    let m2 = crate::util::json(&dir.join("work/iso/method2/result.json"));
+    let first = check(&m2);
+    let md = std::fs::read_to_string(dir.join("work/report/report.md")).unwrap();
+    assert!(md.contains("## Mounting of camera `nir`") && md.contains("## Relative orientation (iso_method2)"), "{md}");
+    let report = crate::util::json(&dir.join("work/report/report.json"));
+    assert_eq!(report["runs"]["iso_method1"]["cameras"].as_array().unwrap().len(), 5);
+
+    // The camera column dropped: frames found by file-name pattern instead.
+    let pos = std::fs::read_to_string(dir.join("pos.csv")).unwrap();
+    let no_camera: String = pos
+        .lines()
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            format!("{},{}\n", f[..7].join(","), f[8])
+        })
+        .collect();
+    std::fs::write(dir.join("pos.csv"), &no_camera).unwrap();
+    let mut patterned = String::new();
+    for line in toml_text.lines() {
+        patterned.push_str(line);
+        patterned.push('\n');
+        if let Some(name) = line.strip_prefix("name = ") {
+            patterned.push_str(&format!("image_pattern = \"*_{}\"\n", name.trim_matches('"')));
+        }
+    }
+    std::fs::write(&cfg, &patterned).unwrap();
+    ok(&isopipe(&["run", "-c", cfg.to_str().unwrap(), "--quiet"]));
+    let again = check(&crate::util::json(&dir.join("work/iso/method2/result.json")));
+    for (a, b) in first.iter().zip(&again) {
+        assert!((a - b).abs() < 1e-9);
+    }
+
+    // A frame whose camera no pattern names, and two frames of one camera in one event.
+    std::fs::write(&cfg, patterned.replace("image_pattern = \"*_nir\"", "image_pattern = \"*_ir\"")).unwrap();
+    let out = isopipe(&["run", "-c", cfg.to_str().unwrap(), "--quiet"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("img0001_nir") && err.contains("camera"), "{err}");
+    std::fs::write(&cfg, &patterned).unwrap();
+    std::fs::write(dir.join("pos.csv"), no_camera.replace("img0002_blue,", "img0002_green,")).unwrap();
+    let out = isopipe(&["run", "-c", cfg.to_str().unwrap(), "--quiet"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    // A [[camera]] without its IOP is a configuration error naming the entry.
+    std::fs::write(&cfg, patterned.replacen("[camera.iop]", "[camera.lens]", 1)).unwrap();
+    let out = isopipe(&["run", "-c", cfg.to_str().unwrap(), "--quiet"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("camera[0]"), "{err}");
+}

@@ -775,7 +775,11 @@ fn monte_carlo_of_the_oblique_rig() {
     for (ci, t) in truth.iter().enumerate() {
         let per: Vec<String> = z2[ci].iter().map(|s| format!("{:.2}", (s / seeds as f64).sqrt())).collect();
         let pooled = (z2[ci].iter().sum::<f64>() / (6 * seeds) as f64).sqrt();
-        eprintln!("rig_oblique5 {}: RMS of error/σ {pooled:.3} (lever x y z, boresight ω φ κ: {})", t.name, per.join(" "));
+        eprintln!(
+            "rig_oblique5 {}: RMS of error/σ {pooled:.3} (lever x y z, boresight ω φ κ: {})",
+            t.name,
+            per.join(" ")
+        );
         assert!((0.8..=1.25).contains(&pooled), "{}: RMS of error/σ {pooled:.3}", t.name);
     }
 }
