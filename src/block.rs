@@ -150,6 +150,13 @@ pub struct BlockImage {
     /// The exposure event: frames of one event of a rig share one body pose (and one POS
     /// observation); a frame without an event is an exposure of its own.
     pub exposure: usize,
+    /// Time of the POS record (s), when the POS gives one.
+    pub time_s: Option<f64>,
+    /// Index into [`Block::strips`]: the flight line.
+    pub strip: usize,
+    /// Velocity of the POS reference point (m/s, ground frame) along its strip, from the
+    /// neighbouring records' positions and times; `None` without times or neighbours.
+    pub velocity_mps: Option<Vec3>,
 }
 
 #[derive(Clone, Debug)]
@@ -183,6 +190,8 @@ pub struct Block {
     pub cameras: Vec<Camera>,
     /// Their `[[camera]]` names (empty for the single camera of `[camera]`).
     pub camera_names: Vec<String>,
+    /// The flight lines: the POS column `strip`, or found from the course and time gaps.
+    pub strips: Vec<String>,
     pub images: Vec<BlockImage>,
     pub points: Vec<BlockPoint>,
     pub observations: Vec<BlockObservation>,
@@ -331,8 +340,12 @@ impl Block {
                 sigma_att,
                 camera,
                 exposure,
+                time_s: r.time_s,
+                strip: 0,
+                velocity_mps: None,
             });
         }
+        let strips = assign_strips(&mut images, &pos.records);
         let image_index: HashMap<&str, usize> =
             images.iter().enumerate().map(|(i, im)| (im.name.as_str(), i)).collect();
         let control_index: HashMap<&str, &ControlPoint> = control.iter().map(|c| (c.name.as_str(), c)).collect();
@@ -453,6 +466,7 @@ impl Block {
             Block {
                 cameras: cameras.iter().map(|c| c.1.clone()).collect(),
                 camera_names: cameras.iter().map(|c| c.0.clone()).collect(),
+                strips,
                 images,
                 points: kept,
                 observations: obs,
@@ -469,6 +483,96 @@ impl Block {
         }
         v
     }
+}
+
+/// A new strip starts where the course turns by more than this from the strip's (deg)…
+const STRIP_TURN_DEG: f64 = 30.0;
+/// …or where the gap to the previous exposure exceeds this many times the median gap.
+const STRIP_GAP_FACTOR: f64 = 3.0;
+
+/// Strips of the images (the flight lines) and each exposure's velocity. With a POS column
+/// `strip` the records name them; otherwise the exposures, in time order (file order without
+/// times), are cut where the course turns by more than [`STRIP_TURN_DEG`] or a gap in time
+/// (distance without times) exceeds [`STRIP_GAP_FACTOR`] × the median.
+fn assign_strips(images: &mut [BlockImage], records: &[crate::io::pos::PosRecord]) -> Vec<String> {
+    let mut names: Vec<String> = Vec::new();
+    // The exposures: their first image.
+    let mut leads: Vec<usize> = Vec::new();
+    let mut seen = HashSet::new();
+    for (i, im) in images.iter().enumerate() {
+        if seen.insert(im.exposure) {
+            leads.push(i);
+        }
+    }
+    let mut strip_of_exposure: HashMap<usize, usize> = HashMap::new();
+    if records.iter().any(|r| r.strip.is_some()) {
+        for (i, r) in records.iter().enumerate() {
+            let name = r.strip.clone().unwrap_or_default();
+            let k = names.iter().position(|n| *n == name).unwrap_or_else(|| {
+                names.push(name);
+                names.len() - 1
+            });
+            strip_of_exposure.entry(images[i].exposure).or_insert(k);
+        }
+    } else {
+        let timed = leads.iter().all(|&i| images[i].time_s.is_some());
+        if timed {
+            leads.sort_by(|&a, &b| images[a].time_s.unwrap().total_cmp(&images[b].time_s.unwrap()));
+        }
+        let gap = |a: usize, b: usize| match (images[a].time_s, images[b].time_s) {
+            (Some(ta), Some(tb)) if timed => tb - ta,
+            _ => (images[b].pos_m - images[a].pos_m).xy().norm(),
+        };
+        let mut gaps: Vec<f64> = leads.windows(2).map(|w| gap(w[0], w[1])).collect();
+        let median_gap = crate::stats::upper_median(&mut gaps).unwrap_or(0.0);
+        let mut course: Option<nalgebra::Vector2<f64>> = None;
+        let mut strip = 0;
+        names.push("1".into());
+        for (k, &i) in leads.iter().enumerate() {
+            if k > 0 {
+                let prev = leads[k - 1];
+                let d = (images[i].pos_m - images[prev].pos_m).xy();
+                let turned = match course {
+                    Some(c) if d.norm() > 0.0 => c.angle(&d).to_degrees() > STRIP_TURN_DEG,
+                    _ => false,
+                };
+                if turned || gap(prev, i) > STRIP_GAP_FACTOR * median_gap.max(1e-9) {
+                    strip += 1;
+                    names.push((strip + 1).to_string());
+                    course = None;
+                } else if course.is_none() && d.norm() > 0.0 {
+                    course = Some(d);
+                }
+            }
+            strip_of_exposure.insert(images[i].exposure, strip);
+        }
+    }
+    for im in images.iter_mut() {
+        im.strip = strip_of_exposure[&im.exposure];
+    }
+    // Velocities by central differences along each strip (one-sided at its ends).
+    let mut by_strip: Vec<Vec<usize>> = vec![Vec::new(); names.len()];
+    for &i in &leads {
+        by_strip[images[i].strip].push(i);
+    }
+    let mut velocity: HashMap<usize, Vec3> = HashMap::new();
+    for ex in &mut by_strip {
+        if ex.iter().any(|&i| images[i].time_s.is_none()) || ex.len() < 2 {
+            continue;
+        }
+        ex.sort_by(|&a, &b| images[a].time_s.unwrap().total_cmp(&images[b].time_s.unwrap()));
+        for k in 0..ex.len() {
+            let (a, b) = (ex[k.saturating_sub(1)], ex[(k + 1).min(ex.len() - 1)]);
+            let dt = images[b].time_s.unwrap() - images[a].time_s.unwrap();
+            if dt > 0.0 {
+                velocity.insert(images[ex[k]].exposure, (images[b].pos_m - images[a].pos_m) / dt);
+            }
+        }
+    }
+    for im in images.iter_mut() {
+        im.velocity_mps = velocity.get(&im.exposure).copied();
+    }
+    names
 }
 
 #[cfg(test)]

@@ -283,6 +283,15 @@ pub struct IsoConfig {
     /// `baarda` (a-priori σ) or `pope` (a-posteriori σ̂0); written only when not the default.
     #[serde(skip_serializing_if = "crate::adjust::iso::OutlierTest::is_baarda")]
     pub outlier_test: crate::adjust::iso::OutlierTest,
+    /// GNSS position errors estimated with the POS: `none`, `flight` (one shift), `strip` (a
+    /// shift per strip) or `strip_drift` (shift and linear drift in time per strip; needs the
+    /// POS column `time`). Written only when set.
+    #[serde(skip_serializing_if = "crate::adjust::model::GnssShift::is_none")]
+    pub gnss_shift: crate::adjust::model::GnssShift,
+    /// Estimate the camera event time offset Δt with the velocity from the POS trajectory
+    /// (needs the POS column `time`). Written only when set.
+    #[serde(skip_serializing_if = "is_false")]
+    pub event_time_offset: bool,
 }
 
 fn is_false(b: &bool) -> bool {
@@ -301,6 +310,8 @@ impl Default for IsoConfig {
             two_step_leave_out_strip_ends: true,
             variance_components: false,
             outlier_test: crate::adjust::iso::OutlierTest::Baarda,
+            gnss_shift: crate::adjust::model::GnssShift::None,
+            event_time_offset: false,
         }
     }
 }
@@ -504,6 +515,8 @@ fn known_keys() -> BTreeSet<String> {
     full.mounting.detect_turn = DetectTurn::On;
     full.iso.variance_components = true;
     full.iso.outlier_test = crate::adjust::iso::OutlierTest::Pope;
+    full.iso.gnss_shift = crate::adjust::model::GnssShift::StripDrift;
+    full.iso.event_time_offset = true;
     full.crs = CrsConfig {
         pos: Some(String::new()),
         control: Some(String::new()),

@@ -165,11 +165,15 @@ mod tests {
                     sigma_att: crate::block::Sigma3::isotropic(1e-4),
                     camera: 0,
                     exposure: i,
+                    time_s: None,
+                    strip: 0,
+                    velocity_mps: None,
                 })
                 .collect();
             let block = Block {
                 cameras: vec![camera.clone()],
                 camera_names: vec![String::new()],
+                strips: vec!["1".into()],
                 images,
                 points: vec![BlockPoint { name: "p".into(), control: None }],
                 observations: (0..2)

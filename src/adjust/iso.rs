@@ -285,6 +285,12 @@ pub struct IsoResult {
     /// Each other camera of a rig relative to the reference camera, with σ.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub relative_orientation: Vec<RelativeOrientation>,
+    /// With `[iso] gnss_shift`: the GNSS shift (and drift) of the flight or of each strip.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub gnss_shifts: Vec<GnssShiftEstimate>,
+    /// With `[iso] event_time_offset`: the camera event time offset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub event_time_offset: Option<EventTimeOffset>,
     /// Names and correlation matrix of mounting parameters and IOP.
     pub calibration_names: Vec<String>,
     pub calibration_correlation: Vec<Vec<f64>>,
@@ -317,6 +323,27 @@ pub struct IsoResult {
     /// of the image unknowns (not written).
     #[serde(skip)]
     pub eop_covariance: Option<EopCovariance>,
+}
+
+/// A GNSS position shift `s` (m) and drift `d` (m/s) of one strip (or `flight`), with σ: the
+/// POS reads `X + s + d·(t − t̄)`, `t̄` the strip's mean time.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GnssShiftEstimate {
+    pub strip: String,
+    pub shift_m: [f64; 3],
+    pub shift_sigma_m: [f64; 3],
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drift_m_per_s: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drift_sigma_m_per_s: Option<[f64; 3]>,
+}
+
+/// The camera event time offset Δt (s): each frame was exposed Δt after its POS record's
+/// time (the POS misses `v·Δt`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EventTimeOffset {
+    pub value_s: f64,
+    pub sigma_s: f64,
 }
 
 /// One camera's calibration: mounting (lever arm m, boresight ω φ κ of `R_c^b` deg) and IOP,
@@ -1111,7 +1138,15 @@ fn weakly_determined(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: &Par
             (prob.iop_block[cam], 0.5, "mm", 1.0, Some(cam)),
         ]
     });
-    for (b, limit, unit, scale, iop_of) in per_camera {
+    // The GNSS models: a shift like a lever arm; the event offset beyond 0.1 s (several metres
+    // at survey speeds) is no estimate.
+    let shifts: Vec<usize> =
+        prob.shift_block.iter().flatten().copied().collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+    let gnss = shifts
+        .into_iter()
+        .map(|b| (Some(b), 10.0 * pos_sigma, "m", 1.0, None))
+        .chain(prob.time_block.map(|b| (Some(b), 0.1, "s", 1.0, None)));
+    for (b, limit, unit, scale, iop_of) in per_camera.chain(gnss) {
         let Some(b) = b else { continue };
         let o = solver.reduced_offset_of_block(b).expect("reduced block");
         for c in 0..prob.param_dims()[b] {
@@ -1518,6 +1553,21 @@ fn finish(
             }
         }
     }
+    // The GNSS error models' parameters, strip by strip, then the event time offset.
+    let mut gnss_blocks: Vec<(usize, usize)> = Vec::new();
+    for (k, b) in prob.shift_block.iter().enumerate() {
+        if let Some(b) = *b {
+            if !gnss_blocks.iter().any(|g| g.1 == b) {
+                gnss_blocks.push((k, b));
+            }
+        }
+    }
+    for b in gnss_blocks.iter().map(|g| g.1).chain(prob.time_block) {
+        let o = solver.reduced_offset_of_block(b).unwrap();
+        for c in 0..dims[b] {
+            calib.push((prob.param_name(b, c), o + c, b));
+        }
+    }
     let k_cal = calib.len();
     let local_cols: Vec<Vec<f64>> = calib.iter().map(|(_, c, _)| cov.column(*c)).collect();
     let mut t_cal = DMatrix::<f64>::identity(k_cal, k_cal);
@@ -1573,6 +1623,22 @@ fn finish(
             iop,
         });
     }
+    let gnss_shifts: Vec<GnssShiftEstimate> = gnss_blocks
+        .iter()
+        .map(|&(k, b)| {
+            let v = x.block(b);
+            let i0 = at(b);
+            let flight = prob.opts.gnss_shift == super::model::GnssShift::Flight;
+            GnssShiftEstimate {
+                strip: if flight { "flight".into() } else { block.strips[k].clone() },
+                shift_m: [v[0], v[1], v[2]],
+                shift_sigma_m: [0, 1, 2].map(|a| sd(i0 + a)),
+                drift_m_per_s: (v.len() == 6).then(|| [v[3], v[4], v[5]]),
+                drift_sigma_m_per_s: (v.len() == 6).then(|| [0, 1, 2].map(|a| sd(i0 + 3 + a))),
+            }
+        })
+        .collect();
+    let event_time_offset = prob.time_block.map(|b| EventTimeOffset { value_s: x.block(b)[0], sigma_s: sd(at(b)) });
     let calibration_correlation: Vec<Vec<f64>> = (0..k_cal)
         .map(|i| (0..k_cal).map(|j| q_cal[(i, j)] / (q_cal[(i, i)] * q_cal[(j, j)]).sqrt()).collect())
         .collect();
@@ -1820,6 +1886,8 @@ fn finish(
         iop: cameras[0].iop.clone(),
         cameras: if block.is_rig() { cameras } else { Vec::new() },
         relative_orientation,
+        gnss_shifts,
+        event_time_offset,
         calibration_names: calib.iter().map(|c| c.0.clone()).collect(),
         calibration_correlation,
         mean_abs_correlation,

@@ -69,6 +69,27 @@ pub struct Mount {
     pub estimate_iop: [bool; 8],
 }
 
+/// Systematic GNSS position errors estimated in the POS position equations (`[iso]
+/// gnss_shift`): `X_obs = X + s + d·(t − t̄)`, per flight or per strip.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GnssShift {
+    #[default]
+    None,
+    /// One shift for the whole flight.
+    Flight,
+    /// One shift per strip.
+    Strip,
+    /// A shift and a linear drift in time per strip (`t̄` the strip's mean time).
+    StripDrift,
+}
+
+impl GnssShift {
+    pub fn is_none(&self) -> bool {
+        *self == GnssShift::None
+    }
+}
+
 /// How the mounting parameters and IOP enter.
 #[derive(Clone, Debug)]
 pub struct ModelOptions {
@@ -78,11 +99,15 @@ pub struct ModelOptions {
     pub mounts: Vec<Mount>,
     /// Whether POS observations enter at all (false: classical AT for two-step calibration).
     pub use_pos: bool,
+    pub gnss_shift: GnssShift,
+    /// Estimate the camera event time offset Δt (s): the frame was exposed Δt after the POS
+    /// record's time, so the POS misses `v·Δt` (v from the trajectory).
+    pub event_time_offset: bool,
 }
 
 impl ModelOptions {
     pub fn single(method: Method, mount: Mount) -> Self {
-        Self { method, mounts: vec![mount], use_pos: true }
+        Self { method, mounts: vec![mount], use_pos: true, gnss_shift: GnssShift::None, event_time_offset: false }
     }
     /// The mounting options of camera `c`.
     pub fn mount(&self, c: usize) -> &Mount {
@@ -142,6 +167,13 @@ pub struct IsoProblem<'b> {
     pub iop_block: Vec<Option<usize>>,
     /// Per camera: indices into `[c, xp, yp, k1..p2]` of its IOP block's components.
     pub iop_free: Vec<Vec<usize>>,
+    /// Per strip: the block of its GNSS shift (and drift); one block for all with a flight
+    /// shift.
+    pub shift_block: Vec<Option<usize>>,
+    /// Per strip: the mean time of its exposures (s), the origin of its drift.
+    strip_mid_time: Vec<f64>,
+    /// The event time offset Δt (s).
+    pub time_block: Option<usize>,
     /// Per parameter block: where its rotation vector starts, and its reference rotation.
     rotation_at: Vec<Option<usize>>,
     rotation_ref: Vec<Mat3>,
@@ -228,6 +260,45 @@ impl<'b> IsoProblem<'b> {
             let free = iop_free[c].len();
             iop_block[c] = (free > 0).then(|| add(free, None));
         }
+        // GNSS error models: blocks only for strips with adjusted exposures.
+        let n_strips = block.strips.len().max(1);
+        let mut strip_used = vec![false; n_strips];
+        let mut strip_time = vec![(0.0, 0usize); n_strips];
+        for (i, lead) in lead_image.iter().enumerate() {
+            if *lead == Some(i) {
+                let im = &block.images[i];
+                strip_used[im.strip] = true;
+                if let Some(t) = im.time_s {
+                    strip_time[im.strip].0 += t;
+                    strip_time[im.strip].1 += 1;
+                }
+            }
+        }
+        let strip_mid_time: Vec<f64> =
+            strip_time.iter().map(|(s, n)| if *n > 0 { s / *n as f64 } else { 0.0 }).collect();
+        let mut shift_block = vec![None; n_strips];
+        if opts.use_pos {
+            match opts.gnss_shift {
+                GnssShift::None => {}
+                GnssShift::Flight => {
+                    let b = add(3, None);
+                    for (k, used) in strip_used.iter().enumerate() {
+                        if *used {
+                            shift_block[k] = Some(b);
+                        }
+                    }
+                }
+                GnssShift::Strip | GnssShift::StripDrift => {
+                    let d = if opts.gnss_shift == GnssShift::Strip { 3 } else { 6 };
+                    for (k, used) in strip_used.iter().enumerate() {
+                        if *used {
+                            shift_block[k] = Some(add(d, None));
+                        }
+                    }
+                }
+            }
+        }
+        let time_block = (opts.use_pos && opts.event_time_offset).then(|| add(1, None));
         let point_block: Vec<usize> = (0..block.points.len()).map(|_| add(3, None)).collect();
         for &b in &point_block {
             elim[b] = true;
@@ -247,6 +318,9 @@ impl<'b> IsoProblem<'b> {
             boresight_block,
             iop_block,
             iop_free,
+            shift_block,
+            strip_mid_time,
+            time_block,
             rotation_at,
             rotation_ref,
             control_axes: vec![Vec::new(); block.points.len()],
@@ -274,6 +348,8 @@ impl<'b> IsoProblem<'b> {
                     pp.extend(prob.lever_block[c]);
                     pa.extend(prob.boresight_block[c]);
                 }
+                pp.extend(prob.shift_block[block.images[i].strip]);
+                pp.extend(prob.time_block);
                 residuals.push(ResidualBlock { dim: 3, params: pp, robust: false });
                 kinds.push(ResidualKind::PosPosition { image: i });
                 residuals.push(ResidualBlock { dim: 3, params: pa, robust: false });
@@ -556,11 +632,28 @@ impl<'b> IsoProblem<'b> {
         if let Some(p) = self.point_block.iter().position(|b| *b == block) {
             return format!("point {} {}", self.block.points[p].name, ["X", "Y", "Z"][comp]);
         }
+        if Some(block) == self.time_block {
+            return "event time offset".into();
+        }
+        if let Some(k) = self.shift_block.iter().position(|b| *b == Some(block)) {
+            let what = if comp < 3 { "GNSS shift" } else { "GNSS drift" };
+            let axis = ["x", "y", "z"][comp % 3];
+            return match self.opts.gnss_shift {
+                GnssShift::Flight => format!("{what} {axis}"),
+                _ => format!("{what} {axis} (strip {})", self.block.strips[k]),
+            };
+        }
         format!("block {block}[{comp}]")
     }
 
     /// What a user can do about an undetermined parameter.
     pub fn param_hint(&self, block: usize, comp: usize) -> &'static str {
+        if Some(block) == self.time_block {
+            return "fly strips at different speeds, or fix it (a per-strip GNSS shift absorbs it at constant speed)";
+        }
+        if self.shift_block.contains(&Some(block)) {
+            return "add full control points, or fix the lever arm (a per-strip shift absorbs it)";
+        }
         match self.calibration_of(block) {
             Some((_, "lever")) if comp == 2 => "add a vertical control point or fix it",
             Some((_, "lever")) => "fly strips in opposite directions, add horizontal control, or fix it",
@@ -685,8 +778,27 @@ impl<'b> IsoProblem<'b> {
         im.sigma_att.whiten_rows(jac, width);
     }
 
+    /// The GNSS error models' part of an exposure's POS position, `s + d·(t − t̄) − v·Δt`:
+    /// the POS reads `X_pos = X + s + d·(t − t̄) − v·Δt` for the true position `X` at exposure.
+    pub fn gnss_error(&self, image: usize, x: &Params) -> Vec3 {
+        let im = &self.block.images[image];
+        let mut e = Vec3::zeros();
+        if let Some(b) = self.shift_block[im.strip] {
+            let v = x.block(b);
+            e += Vec3::new(v[0], v[1], v[2]);
+            if v.len() == 6 {
+                let dt = im.time_s.unwrap_or(0.0) - self.strip_mid_time[im.strip];
+                e += Vec3::new(v[3], v[4], v[5]) * dt;
+            }
+        }
+        if let Some(b) = self.time_block {
+            e -= im.velocity_mps.unwrap_or_else(Vec3::zeros) * x.block(b)[0];
+        }
+        e
+    }
+
     /// Position residual of an exposure's POS: Method 1 `X_ℓ + R_ℓ·P_ℓ − X_pos` (Eq. 2),
-    /// Method 2 `X_pos(unknown) − X_pos(observed)`.
+    /// Method 2 `X_pos(unknown) − X_pos(observed)`, plus the GNSS error models' part.
     fn position_residual(&self, image: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
         let im = &self.block.images[image];
         let b = self.image_block[image].unwrap();
@@ -694,10 +806,13 @@ impl<'b> IsoProblem<'b> {
         let m1 = self.opts.method == Method::Method1;
         let la = self.lever_arm(im.camera, x);
         let model = if m1 { t + rc * la } else { t };
-        r[..3].copy_from_slice(im.sigma_pos.whiten(&(model - im.pos_m)).as_slice());
+        let misfit = model + self.gnss_error(image, x) - im.pos_m;
+        r[..3].copy_from_slice(im.sigma_pos.whiten(&misfit).as_slice());
         let Some(jac) = jac else { return };
         let with_la = m1 && self.lever_block[im.camera].is_some();
-        let width = if with_la { 9 } else { 6 };
+        let shift = self.shift_block[im.strip].map(|b| self.dims[b]).unwrap_or(0);
+        let time = usize::from(self.time_block.is_some());
+        let width = 6 + if with_la { 3 } else { 0 } + shift + time;
         jac[..3 * width].iter_mut().for_each(|v| *v = 0.0);
         for a in 0..3 {
             jac[a * width + a] = 1.0;
@@ -712,6 +827,23 @@ impl<'b> IsoProblem<'b> {
                         jac[a * width + 6 + j] = rc[(a, j)];
                     }
                 }
+            }
+        }
+        let mut col = if with_la { 9 } else { 6 };
+        if shift > 0 {
+            let dt = im.time_s.unwrap_or(0.0) - self.strip_mid_time[im.strip];
+            for a in 0..3 {
+                jac[a * width + col + a] = 1.0;
+                if shift == 6 {
+                    jac[a * width + col + 3 + a] = dt;
+                }
+            }
+            col += shift;
+        }
+        if time == 1 {
+            let v = im.velocity_mps.unwrap_or_else(Vec3::zeros);
+            for a in 0..3 {
+                jac[a * width + col] = -v[a];
             }
         }
         im.sigma_pos.whiten_rows(jac, width);
@@ -870,6 +1002,9 @@ mod tests {
                         sigma_att: sigma_att.clone(),
                         camera: c,
                         exposure,
+                        time_s: Some(10.0 * exposure as f64),
+                        strip: s,
+                        velocity_mps: Some(Vec3::new(if s == 0 { 10.0 } else { -10.0 }, 0.5, 0.0)),
                     });
                 }
             }
@@ -910,7 +1045,15 @@ mod tests {
         }
         let camera_names =
             if cameras == 1 { vec![String::new()] } else { (0..cameras).map(|c| format!("cam{c}")).collect() };
-        Block { cameras: cams, camera_names, images, points, observations, frame: None }
+        Block {
+            cameras: cams,
+            camera_names,
+            strips: vec!["1".into(), "2".into()],
+            images,
+            points,
+            observations,
+            frame: None,
+        }
     }
 
     /// The true position of the test point `(gx, gy)` of [`rig_block`].
@@ -937,7 +1080,8 @@ mod tests {
                 }
             })
             .collect();
-        ModelOptions { method, mounts, use_pos: true }
+        // The GNSS error models on, so that their columns are checked too.
+        ModelOptions { method, mounts, use_pos: true, gnss_shift: GnssShift::StripDrift, event_time_offset: true }
     }
 
     fn start_points(block: &Block, prob: &IsoProblem) -> Vec<Vec3> {

@@ -97,10 +97,12 @@ impl Default for PosFormat {
 }
 
 /// Canonical POS column names (keys allowed in `[pos_format.columns]`).
-pub const POS_COLUMNS: [&str; 22] = [
+pub const POS_COLUMNS: [&str; 24] = [
     "image",
     "camera",
     "event",
+    "time",
+    "strip",
     "x",
     "y",
     "z",
@@ -159,6 +161,13 @@ pub struct PosRecord {
     /// share it, and with it one body pose; none: the frame is an exposure of its own.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub event: Option<String>,
+    /// Column `time`: the event's time (s, any origin); the GNSS drift and event-offset models
+    /// need it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_s: Option<f64>,
+    /// Column `strip`: the flight line of the record (else found from headings and time gaps).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub strip: Option<String>,
 }
 
 impl PosRecord {
@@ -176,6 +185,8 @@ impl PosRecord {
             sigma_frame_to_ground: Mat3::identity(),
             camera: None,
             event: None,
+            time_s: None,
+            strip: None,
         }
     }
 }
@@ -220,6 +231,8 @@ struct Row {
     sigma_angles_arcsec: Option<[f64; 3]>,
     camera: Option<String>,
     event: Option<String>,
+    time_s: Option<f64>,
+    strip: Option<String>,
 }
 
 pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<PosFile, InputError> {
@@ -290,6 +303,7 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
     let satt = table.column(&col("s_att"));
     let sang = snames.map(|n| table.column(&col(n)));
     let (cam_col, event_col) = (table.column(&col("camera")), table.column(&col("event")));
+    let (time_col, strip_col) = (table.column(&col("time")), table.column(&col("strip")));
     let to_rad = match fmt.angle_unit {
         AngleUnit::Deg => std::f64::consts::PI / 180.0,
         AngleUnit::Rad => 1.0,
@@ -340,6 +354,8 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
         }
         let camera = cam_col.map(|c| table.name(line, f, c)).transpose()?;
         let event = event_col.map(|c| table.name(line, f, c)).transpose()?;
+        let time_s = time_col.map(|c| table.number(line, f, c)).transpose()?;
+        let strip = strip_col.map(|c| table.name(line, f, c)).transpose()?;
         rows.push(Row {
             image,
             line,
@@ -350,6 +366,8 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
             sigma_angles_arcsec,
             camera,
             event,
+            time_s,
+            strip,
         });
     }
     if rows.is_empty() {
@@ -407,6 +425,8 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
             sigma_frame_to_ground: to_ground,
             camera: r.camera.clone(),
             event: r.event.clone(),
+            time_s: r.time_s,
+            strip: r.strip.clone(),
         });
     }
     let mut warnings = Vec::new();

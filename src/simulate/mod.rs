@@ -63,6 +63,9 @@ pub struct Truth {
     /// Every camera of a rig, the reference first (whose values the keys above repeat).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub cameras: Vec<TruthCamera>,
+    /// The GNSS errors and event delay put into the POS.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gnss_errors: Option<spec::GnssErrorSpec>,
 }
 
 /// A simulated block in memory: the same content the files hold.
@@ -73,6 +76,8 @@ pub struct Simulated {
     pub pos_rows: Vec<(String, [f64; 6])>,
     /// A rig's POS columns `camera` and `event` of each row (empty for a single camera).
     pub pos_rig: Vec<(String, String)>,
+    /// The POS column `time` of each row (s; empty when the spec writes no times).
+    pub pos_time: Vec<f64>,
     /// Rows of the control CSV: point, x, y, z, σ, role.
     pub control_rows: Vec<(String, [f64; 3], [f64; 3], ControlRole)>,
     /// Rows of the observation CSV: image, point, col, row.
@@ -88,22 +93,41 @@ pub fn iso_options(spec: &BlockSpec, method: crate::adjust::model::Method) -> cr
         .map(|c| crate::adjust::model::Mount {
             lever_arm_m: Vec3::from(c.nominal_lever_arm_m),
             boresight_rad: Vec3::from(c.nominal_boresight_deg.map(f64::to_radians)),
-            estimate_lever_arm: true,
+            estimate_lever_arm: spec.estimate_lever_arm,
             estimate_boresight: true,
             lever_arm_sigma_m: None,
             boresight_sigma_rad: None,
             estimate_iop: [false; 8],
         })
         .collect();
-    crate::adjust::iso::IsoOptions::new(crate::adjust::model::ModelOptions { method, mounts, use_pos: true })
+    crate::adjust::iso::IsoOptions::new(crate::adjust::model::ModelOptions {
+        method,
+        mounts,
+        use_pos: true,
+        gnss_shift: spec.gnss_model,
+        event_time_offset: spec.estimate_event_offset,
+    })
 }
 
-/// Poses of every exposure of the spec's flight lines (truth): `R_b^G` and the POS position.
-fn exposures(spec: &BlockSpec, rng: &mut ChaCha8Rng) -> Vec<(usize, Vec3, Mat3)> {
+/// One exposure of the flight (truth).
+struct Exposure {
+    line: usize,
+    pos_m: Vec3,
+    body_to_ground: Mat3,
+    /// Time of the exposure (s): lines flown one after the other at their speed, with a
+    /// 120 s turn between them.
+    time_s: f64,
+    velocity_mps: Vec3,
+}
+
+/// Every exposure of the spec's flight lines (truth).
+fn exposures(spec: &BlockSpec, rng: &mut ChaCha8Rng) -> Vec<Exposure> {
     let cam = &spec.camera;
     let jitter = Normal::new(0.0, spec.attitude_jitter_deg.to_radians().max(1e-12)).unwrap();
     let mut out = Vec::new();
+    let mut clock_s = 0.0;
     for (li, line) in spec.lines.iter().enumerate() {
+        let speed = line.speed_mps.unwrap_or(spec::DEFAULT_SPEED_MPS);
         let start = Vec3::new(line.start_m[0], line.start_m[1], 0.0);
         let end = Vec3::new(line.end_m[0], line.end_m[1], 0.0);
         let dir = end - start;
@@ -120,8 +144,15 @@ fn exposures(spec: &BlockSpec, rng: &mut ChaCha8Rng) -> Vec<(usize, Vec3, Mat3)>
             let p = start + dir * t;
             let pos = Vec3::new(p[0], p[1], line.height_m);
             let att = Vec3::new(jitter.sample(rng), jitter.sample(rng), heading + jitter.sample(rng));
-            out.push((li, pos, rotation_opk(&att)));
+            out.push(Exposure {
+                line: li,
+                pos_m: pos,
+                body_to_ground: rotation_opk(&att),
+                time_s: clock_s + t * len / speed,
+                velocity_mps: if len > 0.0 { dir / len * speed } else { Vec3::zeros() },
+            });
         }
+        clock_s += len / speed + 120.0;
     }
     out
 }
@@ -140,8 +171,10 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
     let ex = exposures(spec, &mut rng);
     // Frames: (exposure, camera).
     let frames: Vec<(usize, usize)> = (0..ex.len()).flat_map(|e| (0..rig.len()).map(move |c| (e, c))).collect();
-    let poses: Vec<CameraPose> =
-        frames.iter().map(|&(e, c)| CameraPose::from_pos(&ex[e].1, &ex[e].2, &mounts[c].0, &mounts[c].1)).collect();
+    let poses: Vec<CameraPose> = frames
+        .iter()
+        .map(|&(e, c)| CameraPose::from_pos(&ex[e].pos_m, &ex[e].body_to_ground, &mounts[c].0, &mounts[c].1))
+        .collect();
     let frame_camera: Vec<&Camera> = frames.iter().map(|&(_, c)| &rig[c].camera).collect();
     let names: Vec<String> = frames
         .iter()
@@ -283,11 +316,28 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
     let att_noise = Normal::new(0.0, (spec.pos_attitude_sigma_arcsec / ARCSEC_PER_RAD).max(1e-300)).unwrap();
     let mut pos_rows = Vec::new();
     let mut pos_rig = Vec::new();
+    let mut pos_time = Vec::new();
     let mut truth_images = Vec::new();
-    // One noisy POS record per exposure, repeated for each of its frames.
+    // One noisy POS record per exposure, repeated for each of its frames, with the GNSS
+    // errors and the event delay of the spec: the POS is read at the event, Δt before the
+    // exposure, so it misses v·Δt.
+    let errors = spec.gnss_errors.clone().unwrap_or_default();
+    let mut line_time: Vec<(f64, usize)> = vec![(0.0, 0); spec.lines.len()];
+    for x in &ex {
+        line_time[x.line].0 += x.time_s;
+        line_time[x.line].1 += 1;
+    }
+    let line_mid: Vec<f64> = line_time.iter().map(|(t, n)| t / (*n).max(1) as f64).collect();
+    let event_time = |x: &Exposure| x.time_s - errors.event_delay_s;
     let noisy: Vec<(Vec3, Mat3)> = ex
         .iter()
-        .map(|(_, pos, rb)| {
+        .map(|x| {
+            let of_line = |v: &Vec<[f64; 3]>| Vec3::from(v.get(x.line).copied().unwrap_or([0.0; 3]));
+            let systematic = Vec3::from(errors.flight_shift_m)
+                + of_line(&errors.strip_shift_m)
+                + of_line(&errors.strip_drift_m_per_s) * (event_time(x) - line_mid[x.line])
+                - x.velocity_mps * errors.event_delay_s;
+            let (pos, rb) = (x.pos_m + systematic, &x.body_to_ground);
             let np =
                 pos + Vec3::new(pos_noise.sample(&mut rng), pos_noise.sample(&mut rng), pos_noise.sample(&mut rng));
             let nr = rb
@@ -300,11 +350,14 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
         })
         .collect();
     for (i, &(e, c)) in frames.iter().enumerate() {
-        let (li, pos, rb) = &ex[e];
+        let (li, pos, rb) = (&ex[e].line, &ex[e].pos_m, &ex[e].body_to_ground);
         let (np, nr) = &noisy[e];
         let a = opk_from_rotation(nr);
         pos_rows
             .push((names[i].clone(), [np[0], np[1], np[2], a[0].to_degrees(), a[1].to_degrees(), a[2].to_degrees()]));
+        if spec.pos_time || spec.gnss_errors.is_some() {
+            pos_time.push(event_time(&ex[e]));
+        }
         if is_rig {
             pos_rig.push((rig[c].name.clone(), format!("e{:04}", e + 1)));
         }
@@ -345,8 +398,9 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
         } else {
             Vec::new()
         },
+        gnss_errors: spec.gnss_errors.clone(),
     };
-    Simulated { spec: spec.clone(), truth, pos_rows, pos_rig, control_rows, obs_rows }
+    Simulated { spec: spec.clone(), truth, pos_rows, pos_rig, pos_time, control_rows, obs_rows }
 }
 
 /// The observation file of a rendered block: control and check point measurements only.
@@ -399,6 +453,7 @@ impl Simulated {
                 PosRecord {
                     camera,
                     event,
+                    time_s: self.pos_time.get(i).copied(),
                     ..PosRecord::in_ground_frame(
                         n.clone(),
                         i as u64 + 2,
@@ -447,21 +502,26 @@ impl Simulated {
     pub fn write_with_frames(&self, dir: &Path, frames: Option<&str>) -> std::io::Result<()> {
         use crate::io::write_atomic;
         std::fs::create_dir_all(dir)?;
-        let header: &[&str] = if self.pos_rig.is_empty() {
-            &["image", "x", "y", "z", "omega", "phi", "kappa"]
-        } else {
-            &["image", "x", "y", "z", "omega", "phi", "kappa", "camera", "event"]
-        };
+        let mut header = vec!["image", "x", "y", "z", "omega", "phi", "kappa"];
+        if !self.pos_rig.is_empty() {
+            header.extend(["camera", "event"]);
+        }
+        if !self.pos_time.is_empty() {
+            header.push("time");
+        }
         write_atomic(
             &dir.join("pos.csv"),
             &csv_bytes(
-                header,
+                &header,
                 self.pos_rows.iter().enumerate().map(|(i, (n, v))| {
                     let mut r = vec![n.clone()];
                     r.extend(v[..3].iter().map(|x| format!("{x:.4}")));
                     r.extend(v[3..].iter().map(|x| format!("{x:.7}")));
                     if let Some((c, e)) = self.pos_rig.get(i) {
                         r.extend([c.clone(), e.clone()]);
+                    }
+                    if let Some(t) = self.pos_time.get(i) {
+                        r.push(format!("{t:.4}"));
                     }
                     r
                 }),
@@ -539,6 +599,9 @@ impl Simulated {
         cfg.mounting.boresight_deg = s.nominal_boresight_deg;
         cfg.mounting.lever_arm_sigma_m = None;
         cfg.mounting.boresight_sigma_arcsec = None;
+        cfg.mounting.estimate_lever_arm = s.estimate_lever_arm;
+        cfg.iso.gnss_shift = s.gnss_model;
+        cfg.iso.event_time_offset = s.estimate_event_offset;
         format!(
             "# Simulated block `{}` (seed {}). Truth in truth.json.\n{}",
             s.name,

@@ -64,7 +64,13 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
             estimate_iop,
         })
         .collect();
-    let model = ModelOptions { method: Method::Method2, mounts, use_pos: true };
+    let model = ModelOptions {
+        method: Method::Method2,
+        mounts,
+        use_pos: true,
+        gnss_shift: spec.gnss_model,
+        event_time_offset: spec.estimate_event_offset,
+    };
     let mut opts = IsoOptions::new(model);
     opts.huber_sigma = None;
     opts.snooping_critical = None;

@@ -16,6 +16,26 @@ pub struct LineSpec {
     /// Explicit exposure spacing (m); absent = from `forward_overlap`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub spacing_m: Option<f64>,
+    /// Ground speed (m/s); absent = [`DEFAULT_SPEED_MPS`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_mps: Option<f64>,
+}
+
+/// Ground speed of a line that gives none (m/s).
+pub const DEFAULT_SPEED_MPS: f64 = 60.0;
+
+/// Systematic GNSS errors and the camera event delay put into the simulated POS: it reads
+/// `X + s_flight + s_line + d_line·(t − t̄_line) − v·Δt` for the true position `X` at the
+/// exposure, `t` the event's time.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GnssErrorSpec {
+    pub flight_shift_m: [f64; 3],
+    /// Per line (missing lines: 0).
+    pub strip_shift_m: Vec<[f64; 3]>,
+    pub strip_drift_m_per_s: Vec<[f64; 3]>,
+    /// Δt: the exposure follows the POS event by this (s).
+    pub event_delay_s: f64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -206,6 +226,25 @@ pub struct BlockSpec {
     /// (one POS event for all of them).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rig: Vec<RigCameraSpec>,
+    /// GNSS errors and event delay in the POS; with it (or `pos_time`) the POS has a `time`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gnss_errors: Option<GnssErrorSpec>,
+    /// Write the event times into the POS (`time` column) even without `gnss_errors`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub pos_time: bool,
+    /// The GNSS models the generated pipeline.toml and [`crate::simulate::iso_options`]
+    /// estimate (`[iso] gnss_shift`, `event_time_offset`).
+    #[serde(default, skip_serializing_if = "crate::adjust::model::GnssShift::is_none")]
+    pub gnss_model: crate::adjust::model::GnssShift,
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub estimate_event_offset: bool,
+    /// Estimate the lever arms (false: held at their true values, as surveyed).
+    #[serde(default = "yes", skip_serializing_if = "Clone::clone")]
+    pub estimate_lever_arm: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// One more camera of a rig: its IOP and its true and nominal mounting on the same POS.
@@ -220,7 +259,7 @@ pub struct RigCameraSpec {
     pub nominal_boresight_deg: [f64; 3],
 }
 
-pub const PRESETS: [&str; 11] = [
+pub const PRESETS: [&str; 13] = [
     "habib2010",
     "habib2010_control",
     "habib2010_one_direction",
@@ -232,6 +271,8 @@ pub const PRESETS: [&str; 11] = [
     "hard_small",
     "rig_oblique5",
     "rig_multispectral",
+    "gnss_strip_errors",
+    "gnss_event_delay",
 ];
 
 /// Rollei P-65 (paper section 4).
@@ -285,6 +326,11 @@ impl BlockSpec {
             blunder_fraction: 0.0,
             camera_name: String::new(),
             rig: Vec::new(),
+            gnss_errors: None,
+            pos_time: false,
+            gnss_model: crate::adjust::model::GnssShift::None,
+            estimate_event_offset: false,
+            estimate_lever_arm: true,
         };
         // E-W lines at 550 m: 6 exposures each (60% overlap → 198 m base), 185 m apart (50%
         // side lap); N-S lines at 1200 m in opposite directions over the same track (100% side
@@ -294,6 +340,7 @@ impl BlockSpec {
             end_m: if east { [990.0, y] } else { [0.0, y] },
             height_m: 550.0,
             spacing_m: None,
+            speed_mps: None,
         };
         // The southbound line's exposures fall half a base from the northbound ones, as two
         // independent passes do.
@@ -302,6 +349,7 @@ impl BlockSpec {
             end_m: if north { [495.0, 924.0] } else { [495.0, -153.5] },
             height_m: 1200.0,
             spacing_m: None,
+            speed_mps: None,
         };
         let centre_vertical = ControlSpec { role: ControlRole::Vertical, at_m: [495.0, 277.5], sigma_m: 0.1 };
         match name {
@@ -342,9 +390,27 @@ impl BlockSpec {
             "rendered_small" => Some(BlockSpec {
                 camera: Camera { k1: -5.0e-6, p1: 2.0e-6, ..rollei_p65() },
                 lines: vec![
-                    LineSpec { start_m: [0.0, 0.0], end_m: [594.0, 0.0], height_m: 550.0, spacing_m: None },
-                    LineSpec { start_m: [594.0, 185.0], end_m: [0.0, 185.0], height_m: 550.0, spacing_m: None },
-                    LineSpec { start_m: [297.0, -339.0], end_m: [297.0, 523.0], height_m: 1200.0, spacing_m: None },
+                    LineSpec {
+                        start_m: [0.0, 0.0],
+                        end_m: [594.0, 0.0],
+                        height_m: 550.0,
+                        spacing_m: None,
+                        speed_mps: None,
+                    },
+                    LineSpec {
+                        start_m: [594.0, 185.0],
+                        end_m: [0.0, 185.0],
+                        height_m: 550.0,
+                        spacing_m: None,
+                        speed_mps: None,
+                    },
+                    LineSpec {
+                        start_m: [297.0, -339.0],
+                        end_m: [297.0, 523.0],
+                        height_m: 1200.0,
+                        spacing_m: None,
+                        speed_mps: None,
+                    },
                 ],
                 control: vec![
                     ControlSpec { role: ControlRole::Full, at_m: [60.0, 20.0], sigma_m: 0.05 },
@@ -376,6 +442,7 @@ impl BlockSpec {
                             end_m: if east { b } else { a },
                             height_m: 550.0,
                             spacing_m: Some(base_m),
+                            speed_mps: None,
                         }
                     })
                     .collect();
@@ -399,6 +466,69 @@ impl BlockSpec {
                     image_noise_px: 0.3,
                     terrain: Terrain::Waves { height_m: 0.0, amplitude_m: 3.0, wavelength_m: 700.0 },
                     ..base
+                })
+            }
+            // The control-field flight of `habib2010_control` with a GNSS shift and drift per
+            // strip (cm-level, as a float solution that changes between lines), estimated per
+            // strip with the lever arm held at its surveyed value.
+            "gnss_strip_errors" => Some(BlockSpec {
+                lines: vec![ew(0.0, true), ew(185.0, false), ew(370.0, true), ew(555.0, false), ns(true), ns(false)],
+                control: [[0.0, 0.0], [990.0, 0.0], [0.0, 555.0], [990.0, 555.0], [495.0, 277.5]]
+                    .iter()
+                    .map(|&at_m| ControlSpec { role: ControlRole::Full, at_m, sigma_m: 0.05 })
+                    .collect(),
+                nominal_lever_arm_m: [0.5, 0.5, 1.0],
+                estimate_lever_arm: false,
+                pos_position_sigma_m: 0.02,
+                gnss_errors: Some(GnssErrorSpec {
+                    strip_shift_m: vec![
+                        [0.15, -0.10, 0.25],
+                        [-0.12, 0.08, -0.20],
+                        [0.05, 0.18, 0.30],
+                        [-0.20, -0.05, 0.10],
+                        [0.10, 0.10, -0.25],
+                        [-0.08, -0.15, 0.20],
+                    ],
+                    strip_drift_m_per_s: vec![
+                        [0.004, -0.003, 0.006],
+                        [-0.002, 0.005, -0.004],
+                        [0.003, 0.002, 0.005],
+                        [-0.004, -0.002, 0.003],
+                        [0.002, -0.004, -0.005],
+                        [-0.003, 0.003, 0.004],
+                    ],
+                    ..Default::default()
+                }),
+                gnss_model: crate::adjust::model::GnssShift::StripDrift,
+                ..base.clone()
+            }),
+            // The paper's block flown at two speeds (60 m/s low, 80 m/s high), the camera
+            // exposing 17 ms after the POS event (≈ 1–1.4 m) and a flight-wide GNSS shift:
+            // Δt and the shift are estimated with the lever arm held at its surveyed value.
+            "gnss_event_delay" => {
+                let mut lines =
+                    vec![ew(0.0, true), ew(185.0, false), ew(370.0, true), ew(555.0, false), ns(true), ns(false)];
+                for l in &mut lines {
+                    l.speed_mps = Some(if l.height_m > 1000.0 { 80.0 } else { 60.0 });
+                }
+                Some(BlockSpec {
+                    lines,
+                    // A flight-wide shift is a shift of the whole block: full control fixes it.
+                    control: [[0.0, 0.0], [990.0, 0.0], [0.0, 555.0], [990.0, 555.0], [495.0, 277.5]]
+                        .iter()
+                        .map(|&at_m| ControlSpec { role: ControlRole::Full, at_m, sigma_m: 0.05 })
+                        .collect(),
+                    nominal_lever_arm_m: [0.5, 0.5, 1.0],
+                    estimate_lever_arm: false,
+                    pos_position_sigma_m: 0.02,
+                    gnss_errors: Some(GnssErrorSpec {
+                        flight_shift_m: [0.12, -0.08, 0.15],
+                        event_delay_s: 0.017,
+                        ..Default::default()
+                    }),
+                    gnss_model: crate::adjust::model::GnssShift::Flight,
+                    estimate_event_offset: true,
+                    ..base.clone()
                 })
             }
             // An oblique five-camera rig (one nadir, four at 45°: forward, back, left, right,
@@ -440,14 +570,33 @@ impl BlockSpec {
                 })
                 .collect();
                 let lines = vec![
-                    LineSpec { start_m: [0.0, 0.0], end_m: [1600.0, 0.0], height_m: 800.0, spacing_m: Some(200.0) },
-                    LineSpec { start_m: [1600.0, 300.0], end_m: [0.0, 300.0], height_m: 800.0, spacing_m: Some(200.0) },
-                    LineSpec { start_m: [0.0, 600.0], end_m: [1600.0, 600.0], height_m: 800.0, spacing_m: Some(200.0) },
+                    LineSpec {
+                        start_m: [0.0, 0.0],
+                        end_m: [1600.0, 0.0],
+                        height_m: 800.0,
+                        spacing_m: Some(200.0),
+                        speed_mps: None,
+                    },
+                    LineSpec {
+                        start_m: [1600.0, 300.0],
+                        end_m: [0.0, 300.0],
+                        height_m: 800.0,
+                        spacing_m: Some(200.0),
+                        speed_mps: None,
+                    },
+                    LineSpec {
+                        start_m: [0.0, 600.0],
+                        end_m: [1600.0, 600.0],
+                        height_m: 800.0,
+                        spacing_m: Some(200.0),
+                        speed_mps: None,
+                    },
                     LineSpec {
                         start_m: [800.0, -500.0],
                         end_m: [800.0, 1100.0],
                         height_m: 1000.0,
                         spacing_m: Some(250.0),
+                        speed_mps: None,
                     },
                 ];
                 Some(BlockSpec {
@@ -498,6 +647,7 @@ impl BlockSpec {
                             end_m: if east { [300.0, y] } else { [0.0, y] },
                             height_m: 120.0,
                             spacing_m: Some(25.0),
+                            speed_mps: None,
                         }
                     })
                     .collect();
@@ -532,6 +682,7 @@ impl BlockSpec {
                             end_m: if east { [length, y] } else { [0.0, y] },
                             height_m: 550.0,
                             spacing_m: Some(198.0),
+                            speed_mps: None,
                         }
                     })
                     .collect();

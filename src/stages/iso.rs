@@ -39,7 +39,13 @@ pub fn iso_options(cfg: &Config, (lever_arm_m, boresight_deg): ([f64; 3], [f64; 
             })
             .collect()
     };
-    let model = ModelOptions { method, mounts, use_pos: true };
+    let model = ModelOptions {
+        method,
+        mounts,
+        use_pos: true,
+        gnss_shift: cfg.iso.gnss_shift,
+        event_time_offset: cfg.iso.event_time_offset,
+    };
     let mut o = IsoOptions::new(model);
     o.max_iterations = cfg.iso.max_iterations;
     o.huber_sigma = (cfg.iso.huber_sigma > 0.0).then_some(cfg.iso.huber_sigma);

@@ -678,6 +678,7 @@ fn write_geographic_block(flat: &Path, geo: &Path) -> isopipe::simulate::Simulat
         end_m: if east { [10_000.0, y] } else { [0.0, y] },
         height_m: h,
         spacing_m: None,
+        speed_mps: None,
     };
     spec.lines = vec![
         line(0.0, true, 550.0, 0.0),

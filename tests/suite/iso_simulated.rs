@@ -783,3 +783,134 @@ fn monte_carlo_of_the_oblique_rig() {
         assert!((0.8..=1.25).contains(&pooled), "{}: RMS of error/σ {pooled:.3}", t.name);
     }
 }
+
+/// The GNSS error models on simulated blocks that have the errors, and on one that has none.
+mod gnss_models {
+    use super::*;
+    use isopipe::adjust::model::GnssShift;
+
+    fn within_3_sigma(what: &str, est: f64, sigma: f64, truth: f64) {
+        let z = (est - truth) / sigma;
+        eprintln!("  {what}: {est:+.5} (truth {truth:+.5}), {z:+.2}σ (σ {sigma:.5})");
+        assert!(z.abs() < 3.0, "{what}: {est} vs truth {truth}, σ {sigma} ({z:+.2}σ)");
+    }
+
+    /// A shift and a drift per strip, estimated per strip (lever arm held): every strip's
+    /// six values within 3σ of the truth for both methods, the methods equal to 0.1 mm, and
+    /// the check points better with the model than without it.
+    #[test]
+    fn strip_shifts_and_drifts_are_recovered_and_improve_the_check_points() {
+        let spec = BlockSpec::preset("gnss_strip_errors").unwrap();
+        let (block, sim) = block_of(&spec);
+        assert_eq!(block.strips.len(), 6, "one strip per flight line, found from the time gaps");
+        let truth = spec.gnss_errors.clone().unwrap();
+        let mut shifts = Vec::new();
+        for m in [Method::Method1, Method::Method2] {
+            let r = run_iso(&block, &options(&spec, m)).unwrap();
+            assert_eq!(r.gnss_shifts.len(), 6);
+            for (k, g) in r.gnss_shifts.iter().enumerate() {
+                let d = g.drift_m_per_s.unwrap();
+                let ds = g.drift_sigma_m_per_s.unwrap();
+                for a in 0..3 {
+                    within_3_sigma(
+                        &format!("{m:?} strip {} shift {a}", g.strip),
+                        g.shift_m[a],
+                        g.shift_sigma_m[a],
+                        truth.strip_shift_m[k][a],
+                    );
+                    within_3_sigma(
+                        &format!("{m:?} strip {} drift {a}", g.strip),
+                        d[a],
+                        ds[a],
+                        truth.strip_drift_m_per_s[k][a],
+                    );
+                }
+            }
+            assert_within_3_sigma_boresight(&r, &spec);
+            shifts.push(r.gnss_shifts.clone());
+            let with = check_rmse(&r, &sim);
+            let mut off = options(&spec, m);
+            off.model.gnss_shift = GnssShift::None;
+            let without = check_rmse(&run_iso(&block, &off).unwrap(), &sim);
+            eprintln!("{m:?} check-point RMSE X/Y/Z: model on {with:.3?} m, off {without:.3?} m");
+            let norm = |v: [f64; 3]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+            assert!(norm(with) < 0.8 * norm(without), "on {with:?} vs off {without:?}");
+        }
+        for (a, b) in shifts[0].iter().zip(&shifts[1]) {
+            for k in 0..3 {
+                assert!((a.shift_m[k] - b.shift_m[k]).abs() < 1e-4, "Method 1 ≠ Method 2: {a:?} {b:?}");
+            }
+        }
+    }
+
+    /// A 17 ms event delay and a flight-wide shift on a block flown at two speeds: both within
+    /// 3σ of the truth.
+    #[test]
+    fn the_event_delay_and_a_flight_shift_are_recovered() {
+        let spec = BlockSpec::preset("gnss_event_delay").unwrap();
+        let (block, _) = block_of(&spec);
+        assert!(block.images.iter().all(|im| im.velocity_mps.is_some()));
+        let truth = spec.gnss_errors.clone().unwrap();
+        for m in [Method::Method1, Method::Method2] {
+            let r = run_iso(&block, &options(&spec, m)).unwrap();
+            let dt = r.event_time_offset.unwrap();
+            within_3_sigma(&format!("{m:?} event offset (s)"), dt.value_s, dt.sigma_s, truth.event_delay_s);
+            assert!(dt.sigma_s < 0.005, "Δt σ {} s", dt.sigma_s);
+            let g = &r.gnss_shifts[0];
+            assert_eq!(g.strip, "flight");
+            for a in 0..3 {
+                within_3_sigma(
+                    &format!("{m:?} flight shift {a}"),
+                    g.shift_m[a],
+                    g.shift_sigma_m[a],
+                    truth.flight_shift_m[a],
+                );
+            }
+        }
+    }
+
+    /// The same flights without any GNSS error or delay, the models on: every estimate within
+    /// 3σ of zero (no false detection).
+    #[test]
+    fn a_block_without_gnss_errors_shows_none() {
+        for preset in ["gnss_strip_errors", "gnss_event_delay"] {
+            let mut spec = BlockSpec::preset(preset).unwrap();
+            spec.gnss_errors = None;
+            spec.pos_time = true;
+            spec.seed = 7;
+            let (block, _) = block_of(&spec);
+            let r = run_iso(&block, &options(&spec, Method::Method2)).unwrap();
+            for g in &r.gnss_shifts {
+                for a in 0..3 {
+                    within_3_sigma(&format!("{preset} {} shift {a}", g.strip), g.shift_m[a], g.shift_sigma_m[a], 0.0);
+                    if let (Some(d), Some(s)) = (g.drift_m_per_s, g.drift_sigma_m_per_s) {
+                        within_3_sigma(&format!("{preset} {} drift {a}", g.strip), d[a], s[a], 0.0);
+                    }
+                }
+            }
+            if let Some(dt) = r.event_time_offset {
+                within_3_sigma(&format!("{preset} event offset"), dt.value_s, dt.sigma_s, 0.0);
+            }
+        }
+    }
+
+    /// A per-strip shift and the event offset at constant speed per strip are the same
+    /// unknown: the adjustment says so before iterating.
+    #[test]
+    fn a_strip_shift_with_the_event_offset_is_named_not_determined() {
+        let spec = BlockSpec::preset("gnss_event_delay").unwrap();
+        let (block, _) = block_of(&spec);
+        let mut o = options(&spec, Method::Method2);
+        o.model.gnss_shift = GnssShift::Strip;
+        let e = run_iso(&block, &o).unwrap_err().to_string();
+        assert!(e.contains("not determined") && (e.contains("event time offset") || e.contains("GNSS shift")), "{e}");
+    }
+
+    fn assert_within_3_sigma_boresight(r: &IsoResult, spec: &BlockSpec) {
+        let bs = r.boresight_sigma_arcsec.unwrap();
+        let d = opk_diff_arcsec(r.boresight_deg, spec.boresight_deg);
+        for a in 0..3 {
+            assert!(d[a].abs() < 3.0 * bs[a], "boresight[{a}] off by {}\", σ {}", d[a], bs[a]);
+        }
+    }
+}
