@@ -5,11 +5,16 @@
 //! reducing ordering, elimination tree) is done once in [`SparseCholesky::new`], and every
 //! numeric factorisation afterwards reuses it.
 
-use faer::linalg::solvers::Solve;
-use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
-use faer::sparse::linalg::LltError;
+use std::sync::Arc;
+
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::llt::factor::LltError as DenseLltError;
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky, SymbolicCholeskyRaw,
+    SymmetricOrdering,
+};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
-use faer::{MatMut, Side};
+use faer::{Conj, MatMut, Side};
 
 #[derive(Debug, thiserror::Error)]
 pub enum FactorError {
@@ -24,12 +29,15 @@ pub enum FactorError {
 /// A symbolic Cholesky analysis of a fixed lower-triangular CSC pattern.
 pub struct SparseCholesky {
     pattern: SymbolicSparseColMat<usize>,
-    symbolic: SymbolicLlt<usize>,
+    symbolic: Arc<SymbolicCholesky<usize>>,
 }
 
-/// A numeric factorisation `A = L Lᵀ`.
+/// A numeric factorisation `P A Pᵀ = L Lᵀ` (`P` the fill-reducing permutation of the
+/// symbolic analysis). The values are held here, not in faer's `Llt`, so that the selected
+/// inversion can read `L`.
 pub struct CholeskyFactor {
-    llt: Llt<usize, f64>,
+    symbolic: Arc<SymbolicCholesky<usize>>,
+    values: Vec<f64>,
     n: usize,
 }
 
@@ -38,9 +46,15 @@ impl SparseCholesky {
     /// n×n symmetric matrix, rows sorted within each column.
     pub fn new(n: usize, col_ptr: Vec<usize>, row_idx: Vec<usize>) -> Result<Self, FactorError> {
         let pattern = SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx);
-        let symbolic =
-            SymbolicLlt::try_new(pattern.as_ref(), Side::Lower).map_err(|e| FactorError::Other(format!("{e:?}")))?;
-        Ok(Self { pattern, symbolic })
+        // AMD ordering and faer's own simplicial/supernodal choice, as `SymbolicLlt::try_new`.
+        let symbolic = factorize_symbolic_cholesky(
+            pattern.as_ref(),
+            Side::Lower,
+            SymmetricOrdering::Amd,
+            CholeskySymbolicParams::default(),
+        )
+        .map_err(|e| FactorError::Other(format!("{e:?}")))?;
+        Ok(Self { pattern, symbolic: Arc::new(symbolic) })
     }
 
     pub fn nnz(&self) -> usize {
@@ -51,15 +65,35 @@ impl SparseCholesky {
         self.pattern.nrows()
     }
 
+    /// Whether faer chose the supernodal (blocked) factorisation over the simplicial one.
+    pub fn is_supernodal(&self) -> bool {
+        matches!(self.symbolic.raw(), SymbolicCholeskyRaw::Supernodal(_))
+    }
+
     /// Numeric factorisation of the matrix whose lower-triangle values follow the pattern.
     pub fn factorize(&self, values: &[f64]) -> Result<CholeskyFactor, FactorError> {
         let mat = SparseColMatRef::new(self.pattern.as_ref(), values);
-        match Llt::try_new_with_symbolic(self.symbolic.clone(), mat, Side::Lower) {
-            Ok(llt) => Ok(CholeskyFactor { llt, n: self.dim() }),
-            Err(LltError::Numeric(faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index })) => {
+        let par = faer::get_global_parallelism();
+        let mut l_values = vec![0.0; self.symbolic.len_val()];
+        let scratch = self.symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
+        let mut mem = MemBuffer::try_new(scratch).map_err(|e| FactorError::Other(format!("{e:?}")))?;
+        let res = self
+            .symbolic
+            .factorize_numeric_llt::<f64>(
+                &mut l_values,
+                mat,
+                Side::Lower,
+                Default::default(),
+                par,
+                MemStack::new(&mut mem),
+                Default::default(),
+            )
+            .map(|_| ());
+        match res {
+            Ok(()) => Ok(CholeskyFactor { symbolic: self.symbolic.clone(), values: l_values, n: self.dim() }),
+            Err(DenseLltError::NonPositivePivot { index }) => {
                 Err(FactorError::NotPositiveDefinite { index: Some(index) })
             }
-            Err(e) => Err(FactorError::Other(format!("{e:?}"))),
         }
     }
 }
@@ -68,15 +102,143 @@ impl CholeskyFactor {
     /// Solves `A x = b` in place.
     pub fn solve_in_place(&self, rhs: &mut [f64]) {
         assert_eq!(rhs.len(), self.n);
-        let m = MatMut::from_column_major_slice_mut(rhs, self.n, 1);
-        self.llt.solve_in_place(m);
+        self.solve_many_in_place(rhs, 1);
     }
 
     /// Solves `A X = B` in place for `ncols` right-hand sides stored column-major.
     pub fn solve_many_in_place(&self, rhs: &mut [f64], ncols: usize) {
         assert_eq!(rhs.len(), self.n * ncols);
         let m = MatMut::from_column_major_slice_mut(rhs, self.n, ncols);
-        self.llt.solve_in_place(m);
+        let par = faer::get_global_parallelism();
+        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(ncols, par));
+        LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, m, par, MemStack::new(&mut mem));
+    }
+
+    /// `L` as a lower CSC matrix in the permuted order, rows sorted and the diagonal first in
+    /// every column, whichever storage (simplicial or supernodal) faer chose: supernodes are
+    /// expanded column by column.
+    fn lower_csc(&self) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
+        let n = self.n;
+        let mut col_ptr = Vec::with_capacity(n + 1);
+        let mut row_idx = Vec::new();
+        let mut vals = Vec::new();
+        col_ptr.push(0);
+        match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Simplicial(s) => {
+                let (cp, ri) = (s.col_ptr(), s.row_idx());
+                for j in 0..n {
+                    let mut col: Vec<(usize, f64)> = (cp[j]..cp[j + 1]).map(|p| (ri[p], self.values[p])).collect();
+                    col.sort_unstable_by_key(|e| e.0);
+                    row_idx.extend(col.iter().map(|e| e.0));
+                    vals.extend(col.iter().map(|e| e.1));
+                    col_ptr.push(row_idx.len());
+                }
+            }
+            SymbolicCholeskyRaw::Supernodal(s) => {
+                let begin = s.supernode_begin();
+                let end = s.supernode_end();
+                let val_ptr = s.col_ptr_for_val();
+                for k in 0..s.n_supernodes() {
+                    let (start, stop) = (begin[k], end[k]);
+                    let ncols = stop - start;
+                    let pattern = s.supernode(k).pattern();
+                    let nrows = ncols + pattern.len();
+                    let block = &self.values[val_ptr[k]..val_ptr[k + 1]];
+                    for c in 0..ncols {
+                        // Column-major nrows × ncols: the diagonal block's lower part, then the
+                        // rows of the pattern below the supernode.
+                        let colv = &block[c * nrows..(c + 1) * nrows];
+                        let mut col: Vec<(usize, f64)> = (c..ncols).map(|r| (start + r, colv[r])).collect();
+                        col.extend(pattern.iter().enumerate().map(|(i, &r)| (r, colv[ncols + i])));
+                        col.sort_unstable_by_key(|e| e.0);
+                        row_idx.extend(col.iter().map(|e| e.0));
+                        vals.extend(col.iter().map(|e| e.1));
+                        col_ptr.push(row_idx.len());
+                    }
+                }
+            }
+        }
+        (col_ptr, row_idx, vals)
+    }
+
+    /// The entries of `A⁻¹` inside the pattern of `L` (selected inversion).
+    ///
+    /// With `Z = P A⁻¹ Pᵀ = L⁻ᵀ L⁻¹`, `Z L = L⁻ᵀ` is upper triangular with diagonal `1/L_jj`,
+    /// so column `j` of it gives, for the rows `I` of `L`'s column `j` below the diagonal,
+    /// `Z_ij = −(Σ_{k∈I} Z_ik L_kj) / L_jj` and `Z_jj = (1/L_jj − Σ_{k∈I} Z_jk L_kj) / L_jj`
+    /// (Takahashi, Fagan & Chen 1973; Erisman & Tinney 1975). Every `Z_ik` with `i, k ∈ I` lies
+    /// in the pattern of `L` (the rows of a column form a clique of the filled graph), so going
+    /// backwards over the columns needs no entry outside it. Cost: that of the factorisation.
+    pub fn selected_inverse(&self) -> SelectedInverse {
+        let n = self.n;
+        let (col_ptr, row_idx, l) = self.lower_csc();
+        let mut z = vec![0.0; l.len()];
+        let mut acc: Vec<f64> = Vec::new();
+        for j in (0..n).rev() {
+            let (s, e) = (col_ptr[j], col_ptr[j + 1]);
+            debug_assert_eq!(row_idx[s], j, "diagonal first");
+            let ljj = l[s];
+            let rows = &row_idx[s + 1..e];
+            let lcol = &l[s + 1..e];
+            acc.clear();
+            acc.resize(rows.len(), 0.0);
+            // acc[a] = Σ_b Z[rows[a], rows[b]] L[rows[b], j], from the lower part of Z only:
+            // every stored Z[i, k] (i ≥ k, both in `rows`) counts for (i, k) and (k, i).
+            for (b, &k) in rows.iter().enumerate() {
+                let (ks, ke) = (col_ptr[k], col_ptr[k + 1]);
+                let mut p = ks;
+                for a in b..rows.len() {
+                    let i = rows[a];
+                    // rows ⊆ pattern of column k below k: merge forward.
+                    while p < ke && row_idx[p] < i {
+                        p += 1;
+                    }
+                    debug_assert!(p < ke && row_idx[p] == i, "selected inverse outside the pattern");
+                    let zik = z[p];
+                    acc[a] += zik * lcol[b];
+                    if a != b {
+                        acc[b] += zik * lcol[a];
+                    }
+                }
+            }
+            let mut diag = 1.0 / ljj;
+            for a in 0..rows.len() {
+                let zij = -acc[a] / ljj;
+                z[s + 1 + a] = zij;
+                diag -= zij * lcol[a];
+            }
+            z[s] = diag / ljj;
+        }
+        let perm_inv = match self.symbolic.perm() {
+            Some(p) => p.arrays().1.to_vec(),
+            None => (0..n).collect(),
+        };
+        SelectedInverse { col_ptr, row_idx, values: z, perm_inv }
+    }
+}
+
+/// Entries of a symmetric positive-definite matrix's inverse in the pattern of its Cholesky
+/// factor, addressed in the matrix's original order.
+pub struct SelectedInverse {
+    col_ptr: Vec<usize>,
+    row_idx: Vec<usize>,
+    values: Vec<f64>,
+    /// Original index → position in the factor's order.
+    perm_inv: Vec<usize>,
+}
+
+impl SelectedInverse {
+    /// `(A⁻¹)_ab`, or `None` when it lies outside the factor's pattern (not computed).
+    pub fn get(&self, a: usize, b: usize) -> Option<f64> {
+        let (pa, pb) = (self.perm_inv[a], self.perm_inv[b]);
+        let (r, c) = if pa >= pb { (pa, pb) } else { (pb, pa) };
+        let rows = &self.row_idx[self.col_ptr[c]..self.col_ptr[c + 1]];
+        rows.binary_search(&r).ok().map(|i| self.values[self.col_ptr[c] + i])
+    }
+
+    /// Number of stored entries (those of `L`).
+    pub fn nnz(&self) -> usize {
+        self.values.len()
     }
 }
 
@@ -115,5 +277,82 @@ mod tests {
     fn reports_an_indefinite_matrix() {
         let chol = SparseCholesky::new(2, vec![0, 2, 3], vec![0, 1, 1]).unwrap();
         assert!(matches!(chol.factorize(&[1.0, 2.0, 1.0]), Err(FactorError::NotPositiveDefinite { .. })));
+    }
+
+    /// A random sparse SPD matrix: banded couplings plus random far ones with `extra`
+    /// off-diagonals per column, diagonally dominant. Returns the lower CSC and the dense copy.
+    fn random_spd(
+        n: usize,
+        band: usize,
+        extra: usize,
+        seed: u64,
+    ) -> (Vec<usize>, Vec<usize>, Vec<f64>, nalgebra::DMatrix<f64>) {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut dense = nalgebra::DMatrix::<f64>::zeros(n, n);
+        for j in 0..n {
+            for i in j + 1..(j + 1 + band).min(n) {
+                let v = rng.random_range(-1.0..1.0);
+                dense[(i, j)] = v;
+                dense[(j, i)] = v;
+            }
+            for _ in 0..extra {
+                let i = rng.random_range(0..n);
+                if i != j {
+                    let v = rng.random_range(-1.0..1.0);
+                    dense[(i, j)] = v;
+                    dense[(j, i)] = v;
+                }
+            }
+        }
+        for j in 0..n {
+            let off: f64 = (0..n).filter(|&i| i != j).map(|i| dense[(i, j)].abs()).sum();
+            dense[(j, j)] = off + rng.random_range(0.5..2.0);
+        }
+        let (mut col_ptr, mut row_idx, mut vals) = (vec![0], Vec::new(), Vec::new());
+        for j in 0..n {
+            for i in j..n {
+                if i == j || dense[(i, j)] != 0.0 {
+                    row_idx.push(i);
+                    vals.push(dense[(i, j)]);
+                }
+            }
+            col_ptr.push(row_idx.len());
+        }
+        (col_ptr, row_idx, vals, dense)
+    }
+
+    /// Every selected-inverse entry equals the dense inverse's, every entry of the matrix's own
+    /// pattern is among them, and both of faer's storages (simplicial, supernodal) are covered.
+    #[test]
+    fn selected_inverse_equals_the_dense_inverse_in_the_factor_pattern() {
+        let mut seen = [false; 2];
+        for (n, band, extra, seed) in [(40, 1, 1, 1), (60, 2, 2, 2), (120, 12, 6, 3), (200, 30, 10, 4)] {
+            let (col_ptr, row_idx, vals, dense) = random_spd(n, band, extra, seed);
+            let chol = SparseCholesky::new(n, col_ptr.clone(), row_idx.clone()).unwrap();
+            seen[chol.is_supernodal() as usize] = true;
+            let f = chol.factorize(&vals).unwrap();
+            let sel = f.selected_inverse();
+            let inv = dense.clone().try_inverse().unwrap();
+            let scale = inv.amax();
+            let mut checked = 0;
+            for a in 0..n {
+                for b in 0..n {
+                    if let Some(v) = sel.get(a, b) {
+                        assert!((v - inv[(a, b)]).abs() < 1e-12 * scale, "n {n}: ({a},{b}) {v} vs {}", inv[(a, b)]);
+                        checked += 1;
+                    }
+                }
+            }
+            assert_eq!(checked, 2 * sel.nnz() - n, "n {n}: symmetric lookups");
+            for j in 0..n {
+                for &i in &row_idx[col_ptr[j]..col_ptr[j + 1]] {
+                    assert!(sel.get(i, j).is_some(), "n {n}: ({i},{j}) of A missing");
+                }
+            }
+            // Fill beyond the pattern of A exists in these matrices, so the lookups go beyond it.
+            assert!(sel.nnz() > row_idx.len(), "n {n}: no fill");
+        }
+        assert_eq!(seen, [true, true], "simplicial and supernodal both tested");
     }
 }
