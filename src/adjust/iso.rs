@@ -27,8 +27,15 @@ pub struct IsoOptions {
     pub snooping_critical: Option<f64>,
     pub max_snooping_rounds: usize,
     /// Dense covariance of the reduced parameters is computed up to this dimension; above it
-    /// only the mounting/IOP blocks and check points are recovered.
+    /// only the mounting/IOP blocks and check points are recovered, and (with
+    /// `selected_inverse`) the entries of the reduced covariance in its Cholesky factor's
+    /// pattern.
     pub dense_covariance_max_dim: usize,
+    /// Above `dense_covariance_max_dim`, compute the selected inverse of the reduced system, so
+    /// that redundancy numbers, the outlier test and the reliability are exact at any block
+    /// size; off, the image redundancy numbers use the point block alone and the variance
+    /// components stochastic traces.
+    pub selected_inverse: bool,
     /// Tie points whose rays meet at less than this angle (deg) are left out.
     pub min_intersection_deg: f64,
     /// Scale covariances with the a-priori σ0 = 1 instead of σ̂0 (planning on noise-free data).
@@ -77,6 +84,7 @@ impl IsoOptions {
             snooping_critical: Some(DEFAULT_SNOOPING_CRITICAL),
             max_snooping_rounds: DEFAULT_MAX_SNOOPING_ROUNDS,
             dense_covariance_max_dim: 2500,
+            selected_inverse: true,
             min_intersection_deg: 2.0,
             apriori_sigma0: false,
             height_range_m: None,
@@ -294,6 +302,10 @@ pub struct IsoResult {
     pub iterations: usize,
     pub termination: String,
     pub solve_ms: f64,
+    /// Above the dense size: the time the selected inversion of the reduced system took in the
+    /// last round (ms, part of `solve_ms`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selected_inverse_ms: Option<f64>,
     pub ms_per_iteration: f64,
     /// The outlier test that ran on the image observations.
     #[serde(default)]
@@ -302,7 +314,8 @@ pub struct IsoResult {
     /// multiplied by, and its redundancy; empty otherwise.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub variance_components: Vec<super::vce::VarianceComponent>,
-    /// Internal and external reliability (with the dense covariance; `None` above it).
+    /// Internal and external reliability (with the dense or the selected covariance; `None`
+    /// with `selected_inverse` off above the dense size).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reliability: Option<Reliability>,
     /// With [`IsoOptions::keep_eop_covariance`] and the dense covariance: the joint covariance
@@ -331,6 +344,11 @@ pub struct Reliability {
     pub groups: Vec<GroupReliability>,
     /// Per mounting parameter, the largest shift one undetected POS error of MDB size causes.
     pub mounting_effect: Vec<MountingEffect>,
+    /// Per mounting parameter, the largest shift one undetected image observation error of
+    /// MDB size (in one image coordinate) causes; `observation` names the image, the point and
+    /// the coordinate (`x` or `y`).
+    #[serde(default)]
+    pub image_mounting_effect: Vec<MountingEffect>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -351,7 +369,7 @@ pub struct MountingEffect {
     /// parameter's σ.
     pub shift: f64,
     pub shift_over_sigma: f64,
-    /// The POS observation: `image` and component.
+    /// The observation: `image` and component (POS), or `image`, point and coordinate.
     pub observation: String,
 }
 
@@ -470,14 +488,14 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             last_good: Box::new(last_good(&prob, &xx, round, total_iters)),
         })?;
         // Covariance and redundancy numbers once per round: snooping and the statistics share them.
-        let cov = Cov::new(&lin, solver.reduced_dim(), opts.dense_covariance_max_dim);
+        let cov = Cov::new(&lin, solver.reduced_dim(), opts.dense_covariance_max_dim, opts.selected_inverse);
         let snooping = opts.snooping_critical.is_some()
             && if robust { robust_rounds < opts.max_robust_rounds } else { snooping_rounds < opts.max_snooping_rounds };
-        let redund = (snooping || cov.dense.is_some()).then(|| redundancy_numbers(&prob, &solver, &cov, &xx));
+        let redund = (snooping || cov.exact()).then(|| redundancy_numbers(&prob, &solver, &cov, &xx));
         // Variance components first (after the robust phase): rescale the groups and adjust
         // again until the factors settle; then the outlier test uses the a-posteriori σ.
         if opts.variance_components && !robust {
-            let exact = redund.as_deref().filter(|_| cov.dense.is_some());
+            let exact = redund.as_deref().filter(|_| cov.exact());
             let (sums, was_exact) = group_sums(&prob, &solver, &lin, &xx, exact);
             let (step, converged) = vce::update(&sums, &mut vce_totals);
             vce_last = Some((sums, was_exact));
@@ -1097,25 +1115,52 @@ fn weakly_determined(prob: &IsoProblem, solver: &mut Solver<IsoProblem>, x: &Par
     }
 }
 
-/// Covariance columns of the reduced parameters: dense when small, on demand otherwise.
+/// Covariance of the reduced parameters: dense when small; above that columns on demand (by
+/// solves) and, when asked for, the selected inverse (its entries in the pattern of the
+/// factor: every pair of columns an observation or a point couples).
 struct Cov<'a> {
     dense: Option<DMatrix<f64>>,
+    selected: Option<crate::sparse::SelectedInverse>,
+    /// Time the selected inversion took (ms).
+    selected_ms: Option<f64>,
     lin: &'a Linearization,
     n: usize,
 }
 
 impl<'a> Cov<'a> {
-    fn new(lin: &'a Linearization, n: usize, max_dense: usize) -> Self {
+    fn new(lin: &'a Linearization, n: usize, max_dense: usize, selected: bool) -> Self {
         let dense = (n <= max_dense).then(|| {
             let cols: Vec<usize> = (0..n).collect();
             DMatrix::from_column_slice(n, n, &lin.inverse_columns(n, &cols))
         });
-        Self { dense, lin, n }
+        let (selected, selected_ms) = if dense.is_none() && selected {
+            let t = Instant::now();
+            let s = lin.factor.selected_inverse();
+            (Some(s), Some(t.elapsed().as_secs_f64() * 1e3))
+        } else {
+            (None, None)
+        };
+        Self { dense, selected, selected_ms, lin, n }
     }
     fn column(&self, c: usize) -> Vec<f64> {
         match &self.dense {
             Some(m) => m.column(c).iter().cloned().collect(),
             None => self.lin.inverse_column(self.n, c),
+        }
+    }
+    /// Whether every entry an observation's covariance needs is available exactly.
+    fn exact(&self) -> bool {
+        self.dense.is_some() || self.selected.is_some()
+    }
+    /// `Q_rr[a, b]` where [`Cov::exact`]. An entry outside the factor's pattern (never asked
+    /// for by the statistics) is solved for instead of failing.
+    fn entry(&self, a: usize, b: usize) -> f64 {
+        if let Some(m) = &self.dense {
+            return m[(a, b)];
+        }
+        match self.selected.as_ref().and_then(|s| s.get(a, b)) {
+            Some(v) => v,
+            None => self.lin.inverse_column(self.n, b)[a],
         }
     }
 }
@@ -1252,8 +1297,10 @@ fn group_sums(
 }
 
 /// Internal reliability per group (MDB of each scalar observation, in the group's unit) and the
-/// external reliability of the POS observations on the mounting: `∇x = Q Jᵀ ∇ℓ` for a bias of
-/// MDB size in one whitened component, with `Q`'s mounting columns (`calib_cols`).
+/// external reliability of the POS and the image observations on the mounting: `∇x = Q Jᵀ ∇ℓ`
+/// for a bias of MDB size in one whitened component, with `Q`'s mounting columns
+/// (`calib_cols`); for an image observation `Q`'s rows include its point's, whose covariance
+/// with a mounting column follows from that column by the Schur back-substitution.
 fn reliability(
     prob: &IsoProblem,
     solver: &Solver<IsoProblem>,
@@ -1267,6 +1314,9 @@ fn reliability(
     let rbs = prob.residual_blocks();
     let mut mdb: BTreeMap<&'static str, (&'static str, Vec<f64>, usize)> = BTreeMap::new();
     let mut effect: Vec<(f64, String)> = vec![(0.0, String::new()); calib.len()];
+    let mut image_effect: Vec<(f64, String)> = vec![(0.0, String::new()); calib.len()];
+    // Per point block: its covariance with each calibration column.
+    let mut point_calib: std::collections::HashMap<usize, Vec<Vec3>> = std::collections::HashMap::new();
     for (k, kind) in prob.kinds.iter().enumerate() {
         let rb = &rbs[k];
         let (name, unit): (&'static str, &'static str) = match kind {
@@ -1281,7 +1331,8 @@ fn reliability(
         let mut r = vec![0.0; rb.dim];
         let mut jac = vec![0.0; rb.dim * width];
         let pos = matches!(kind, ResidualKind::PosPosition { .. } | ResidualKind::PosAttitude { .. });
-        if pos {
+        let image_obs = matches!(kind, ResidualKind::Image { .. });
+        if pos || image_obs {
             prob.evaluate(k, x, &mut r, Some(&mut jac));
         }
         for i in 0..rb.dim {
@@ -1310,6 +1361,47 @@ fn reliability(
                 _ => continue,
             };
             e.1.push(in_unit);
+            if let ResidualKind::Image { obs } = kind {
+                // Q[m, ·] over the block's parameters in Jacobian order: reduced columns from
+                // the calibration column, the point's three from its cross-covariance.
+                let o = &prob.block.observations[*obs];
+                let mut at = 0;
+                let mut shifts = vec![0.0; calib_cols.len()];
+                for &b in &rb.params {
+                    let d = dims[b];
+                    match solver.reduced_offset_of_block(b) {
+                        Some(off) => {
+                            for (m, col) in calib_cols.iter().enumerate() {
+                                shifts[m] += (0..d).map(|c| col[off + c] * jac[i * width + at + c]).sum::<f64>();
+                            }
+                        }
+                        None => {
+                            let qp = point_calib.entry(b).or_insert_with(|| {
+                                calib_cols.iter().map(|col| solver.point_covariance_with_column(b, col)).collect()
+                            });
+                            for (m, v) in qp.iter().enumerate() {
+                                shifts[m] += (0..3).map(|c| v[c] * jac[i * width + at + c]).sum::<f64>();
+                            }
+                        }
+                    }
+                    at += d;
+                }
+                for (m, sh) in shifts.iter().enumerate() {
+                    let shift = sh * w;
+                    if shift.abs() > image_effect[m].0.abs() {
+                        image_effect[m] = (
+                            shift,
+                            format!(
+                                "{} point {} {}",
+                                prob.block.images[o.image].name,
+                                prob.block.points[o.point].name,
+                                ["x", "y"][i.min(1)]
+                            ),
+                        );
+                    }
+                }
+                continue;
+            }
             if !pos {
                 continue;
             }
@@ -1345,29 +1437,40 @@ fn reliability(
             }
         })
         .collect();
-    let mounting_effect = calib
-        .iter()
-        .zip(&effect)
-        .zip(calib_cols)
-        .filter(|(((name, ..), _), _)| name.starts_with("lever arm") || name.starts_with("boresight"))
-        .map(|(((name, c, _), (shift, obs)), col)| {
-            let scale = if name.starts_with("boresight") { ARCSEC_PER_RAD } else { 1.0 };
-            MountingEffect {
-                parameter: name.clone(),
-                shift: shift * scale,
-                shift_over_sigma: shift / col[*c].max(1e-300).sqrt(),
-                observation: obs.clone(),
-            }
-        })
-        .collect();
-    Reliability { delta0: d0, groups, mounting_effect }
+    let summarise = |effect: &[(f64, String)]| -> Vec<MountingEffect> {
+        calib
+            .iter()
+            .zip(effect)
+            .zip(calib_cols)
+            .filter(|(((name, ..), _), _)| name.starts_with("lever arm") || name.starts_with("boresight"))
+            .map(|(((name, c, _), (shift, obs)), col)| {
+                let scale = if name.starts_with("boresight") { ARCSEC_PER_RAD } else { 1.0 };
+                MountingEffect {
+                    parameter: name.clone(),
+                    shift: shift * scale,
+                    shift_over_sigma: shift / col[*c].max(1e-300).sqrt(),
+                    observation: obs.clone(),
+                }
+            })
+            .collect()
+    };
+    let mounting_effect = summarise(&effect);
+    let image_mounting_effect = summarise(&image_effect);
+    Reliability { delta0: d0, groups, mounting_effect, image_mounting_effect }
 }
 
-/// Redundancy numbers (per scalar residual) of every residual block.
+/// Redundancy numbers (per scalar residual) of every residual block: `r_i = 1 − (J Q Jᵀ)_ii`
+/// with `Q` the joint covariance of the block's parameters (point included, through its
+/// Schur back-substitution). Exact with the dense or the selected covariance; otherwise the
+/// point's conditional covariance `V⁻¹` stands in for the point and the reduced parameters'
+/// share is left out (an approximation for snooping on large blocks).
 fn redundancy_numbers(prob: &IsoProblem, solver: &Solver<IsoProblem>, cov: &Cov, x: &Params) -> Vec<Vec<f64>> {
+    use std::collections::HashMap;
     let dims = prob.param_dims();
     let rbs = prob.residual_blocks();
-    let dense = cov.dense.is_some();
+    let exact = cov.exact();
+    // A point's covariance blocks, once per point (its observations share them).
+    let mut point_cache: HashMap<usize, (nalgebra::Matrix3<f64>, HashMap<usize, Vec3>)> = HashMap::new();
     let mut out = Vec::with_capacity(rbs.len());
     for (k, rb) in rbs.iter().enumerate() {
         let width: usize = rb.params.iter().map(|&b| dims[b]).sum();
@@ -1387,21 +1490,21 @@ fn redundancy_numbers(prob: &IsoProblem, solver: &Solver<IsoProblem>, cov: &Cov,
             }
         }
         let mut q = DMatrix::<f64>::zeros(width, width);
-        if dense {
-            let m = cov.dense.as_ref().unwrap();
+        if exact {
             for i in 0..width {
                 for j in 0..width {
                     if let (Some(a), Some(b)) = (cols[i], cols[j]) {
-                        q[(i, j)] = m[(a, b)];
+                        q[(i, j)] = cov.entry(a, b);
                     }
                 }
             }
         }
         if let Some((pc, pb)) = point_at {
-            if dense {
-                let m = cov.dense.as_ref().unwrap();
-                let qpp = solver.point_covariance(pb, &|c| m.column(c).iter().cloned().collect());
-                let qpr = solver.point_reduced_covariance(pb, &|c| m.column(c).iter().cloned().collect());
+            if exact {
+                let (qpp, qpr) = point_cache.entry(pb).or_insert_with(|| {
+                    let (qpp, qpr) = solver.point_covariance_from_entries(pb, &|a, b| cov.entry(a, b));
+                    (qpp, qpr.into_iter().collect())
+                });
                 for a in 0..3 {
                     for b in 0..3 {
                         q[(pc + a, pc + b)] = qpp[(a, b)];
@@ -1574,12 +1677,12 @@ fn finish(
         let (pos, rb) = crate::geometry::CameraPose { center_m: center, cam_to_ground: rc }.to_pos(&la, &r_cb);
         let o = solver.reduced_offset_of_block(b).unwrap();
         image_offsets.push(o);
-        let (sp, sa) = match &cov.dense {
-            Some(m) => {
-                let s = |c: usize| s0 * m[(o + c, o + c)].max(0.0).sqrt();
-                (Some([s(0), s(1), s(2)]), Some([s(3) * ARCSEC_PER_RAD, s(4) * ARCSEC_PER_RAD, s(5) * ARCSEC_PER_RAD]))
-            }
-            None => (None, None),
+        // The diagonal is in the selected inverse too: σ of every image at any size.
+        let (sp, sa) = if cov.exact() {
+            let s = |c: usize| s0 * cov.entry(o + c, o + c).max(0.0).sqrt();
+            (Some([s(0), s(1), s(2)]), Some([s(3) * ARCSEC_PER_RAD, s(4) * ARCSEC_PER_RAD, s(5) * ARCSEC_PER_RAD]))
+        } else {
+            (None, None)
         };
         let opk = opk_from_rotation(&rc);
         let popk = opk_from_rotation(&rb);
@@ -1605,7 +1708,8 @@ fn finish(
         }
         _ => None,
     };
-    // Points (σ for all points when dense, for check and control points otherwise).
+    // Points (σ for all points with the dense or selected covariance, for check and control
+    // points otherwise).
     let per_point = block.observations_per_point();
     let points: Vec<PointResult> = prob
         .point_block
@@ -1613,11 +1717,12 @@ fn finish(
         .enumerate()
         .map(|(p, &b)| {
             let pt = &block.points[p];
-            let want = cov.dense.is_some() || pt.control.is_some();
+            let want = cov.exact() || pt.control.is_some();
             let sigma = want.then(|| {
-                let q = match &cov.dense {
-                    Some(_) => solver.point_covariance(b, &|c| cov.column(c)),
-                    None => solver.point_covariance_solve(b, cov.lin),
+                let q = if cov.exact() {
+                    solver.point_covariance_from_entries(b, &|a, c| cov.entry(a, c)).0
+                } else {
+                    solver.point_covariance_solve(b, cov.lin)
                 };
                 [s0 * q[(0, 0)].sqrt(), s0 * q[(1, 1)].sqrt(), s0 * q[(2, 2)].sqrt()]
             });
@@ -1632,8 +1737,8 @@ fn finish(
         })
         .collect();
     // Residual groups.
-    // Group redundancies only where they are exact (dense covariance).
-    let redund = redund.filter(|_| cov.dense.is_some());
+    // Group redundancies only where they are exact (dense or selected covariance).
+    let redund = redund.filter(|_| cov.exact());
     let reliability = redund.as_deref().map(|rd| reliability(prob, solver, x, rd, &calib, &calib_cols));
     let mut groups: Vec<GroupStats> = Vec::new();
     let mut acc = |name: &str, unit: &str, k: usize, vals: Vec<f64>, dimn: usize| {
@@ -1752,6 +1857,7 @@ fn finish(
         iterations,
         termination,
         solve_ms,
+        selected_inverse_ms: cov.selected_ms,
         ms_per_iteration: if iter_ms.is_empty() { 0.0 } else { iter_ms.iter().sum::<f64>() / iter_ms.len() as f64 },
         outlier_test: OutlierTest::Baarda,
         variance_components: Vec::new(),
@@ -1799,4 +1905,73 @@ pub fn calibrated_camera(base: &crate::geometry::Camera, r: &IsoResult) -> crate
     }
     cam.set_iop_vector(&v);
     cam
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::simulate::{iso_options, simulate, BlockSpec};
+
+    /// The selected inverse of the reduced system gives the dense covariance's redundancy
+    /// number for every scalar observation (image, POS, control, priors), so Σ r is the degrees
+    /// of freedom at any size; the old large-block path (the point block alone) does not.
+    #[test]
+    fn selected_inverse_gives_the_dense_redundancy_numbers() {
+        for (method, estimate_iop) in [(Method::Method1, false), (Method::Method2, true)] {
+            let spec = BlockSpec::preset("small").unwrap();
+            let sim = simulate(&spec);
+            let block =
+                sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec).unwrap();
+            let mut opts = iso_options(&spec, method);
+            if estimate_iop {
+                // c, x_p, y_p: an IOP block coupled with every image.
+                opts.model.estimate_iop = [true, true, true, false, false, false, false, false];
+                opts.model.lever_arm_sigma_m = Some(Vec3::repeat(1.0));
+            }
+            let prob = IsoProblem::new(&block, opts.model.clone());
+            let mut solver = Solver::new(&prob).unwrap();
+            let truth: Vec<Vec3> = block
+                .points
+                .iter()
+                .map(|p| Vec3::from(sim.truth.points.iter().find(|t| t.point == p.name).unwrap().position_m))
+                .collect();
+            let mut x = prob.initial_params(&truth);
+            solver.solve(&mut x, &SolverOptions::default()).unwrap();
+            let lin = solver.linearize(&x, None).unwrap();
+            let n = solver.reduced_dim();
+            let dense = Cov::new(&lin, n, n, true);
+            let selected = Cov::new(&lin, n, n - 1, true);
+            let approximate = Cov::new(&lin, n, n - 1, false);
+            assert!(dense.dense.is_some() && selected.selected.is_some() && !approximate.exact());
+            let rd = redundancy_numbers(&prob, &solver, &dense, &x);
+            let rs = redundancy_numbers(&prob, &solver, &selected, &x);
+            let ra = redundancy_numbers(&prob, &solver, &approximate, &x);
+            let mut worst = 0.0f64;
+            let mut worst_approx = 0.0f64;
+            for k in 0..rd.len() {
+                for i in 0..rd[k].len() {
+                    worst = worst.max((rd[k][i] - rs[k][i]).abs());
+                    worst_approx = worst_approx.max((rd[k][i] - ra[k][i]).abs());
+                }
+            }
+            let n_obs: usize = prob.residual_blocks().iter().map(|r| r.dim).sum();
+            let dof = (n_obs - prob.param_dims().iter().sum::<usize>()) as f64;
+            let sum = |r: &[Vec<f64>]| r.iter().flatten().sum::<f64>();
+            eprintln!(
+                "{method:?}: reduced dim {n}, |r_dense − r_selected| ≤ {worst:.2e}, approximate path off by {worst_approx:.3}; Σ r {:.9} / {:.9} (dof {dof})",
+                sum(&rd),
+                sum(&rs)
+            );
+            assert!(worst <= 1e-9, "{method:?}: redundancy numbers differ by {worst:e}");
+            assert!(worst_approx > 1e-2, "{method:?}: the point-block approximation should differ");
+            assert!((sum(&rd) - dof).abs() <= 1e-9 * dof, "dense Σ r {} vs dof {dof}", sum(&rd));
+            assert!((sum(&rs) - dof).abs() <= 1e-6 * dof, "selected Σ r {} vs dof {dof}", sum(&rs));
+            // The entries themselves: the reduced diagonal and the mounting block.
+            let cols: Vec<usize> = (0..n).collect();
+            for &a in &cols {
+                let d = dense.entry(a, a);
+                assert!((selected.entry(a, a) - d).abs() <= 1e-10 * d, "Q[{a},{a}]");
+            }
+        }
+    }
 }

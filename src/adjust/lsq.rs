@@ -1029,6 +1029,38 @@ impl<'p, P: Problem> Solver<'p, P> {
         out
     }
 
+    /// A point's covariance `Q_pp = V⁻¹ + Z Q_rr Zᵀ` and its cross-covariances
+    /// `Q_pc = −Z Q_rr[:, c]` with every reduced column `c` it touches (`Z = V⁻¹ Wᵀ`), from
+    /// the entries `q(a, b)` of `Q_rr = S⁻¹` among those columns only: all of them lie in the
+    /// pattern of `S`'s Cholesky factor (the point couples its columns in `S`), so a selected
+    /// inverse serves as well as a dense one. Must follow [`Solver::linearize`].
+    pub fn point_covariance_from_entries(
+        &self,
+        block: usize,
+        q: &dyn Fn(usize, usize) -> f64,
+    ) -> (Matrix3<f64>, Vec<(usize, Vector3<f64>)>) {
+        let (st, cols, z) = self.point_columns(block);
+        // y_i = Σ_l Q_rr[c_i, c_l] z_l: then Q_pc[c_i] = −y_i and Q_pp = V⁻¹ + Σ_i z_i y_iᵀ.
+        let ys: Vec<Vector3<f64>> = cols
+            .iter()
+            .map(|&ci| cols.iter().zip(&z).fold(Vector3::zeros(), |acc, (&cl, zl)| acc + zl * q(ci, cl)))
+            .collect();
+        let mut qpp = st.vinv;
+        for (zi, yi) in z.iter().zip(&ys) {
+            qpp += zi * yi.transpose();
+        }
+        // Symmetric up to rounding; make it exactly so.
+        qpp = 0.5 * (qpp + qpp.transpose());
+        (qpp, cols.iter().zip(&ys).map(|(&c, y)| (c, -y)).collect())
+    }
+
+    /// Cross-covariance `Q_pm = −Z Q_rr[:, m]` of a point with one reduced column `m`, given that
+    /// column of `Q_rr` in full (`col`, any reduced column, touched by the point or not).
+    pub fn point_covariance_with_column(&self, block: usize, col: &[f64]) -> Vector3<f64> {
+        let (_, cols, z) = self.point_columns(block);
+        -cols.iter().zip(&z).fold(Vector3::zeros(), |acc, (&c, zl)| acc + zl * col[c])
+    }
+
     /// `(V⁻¹)` of a point at the last linearisation: its covariance with the reduced
     /// parameters held fixed (used for approximate redundancy numbers).
     pub fn point_conditional_covariance(&self, block: usize) -> Matrix3<f64> {
