@@ -371,6 +371,9 @@ pub struct MountingEffect {
     pub shift_over_sigma: f64,
     /// The observation: `image` and component (POS), or `image`, point and coordinate.
     pub observation: String,
+    /// That observation's minimal detectable bias, in its group's unit (m, arcsec, px).
+    #[serde(default)]
+    pub mdb: f64,
 }
 
 /// σ̂0 above which a run is flagged as suspect: 1.5 is far outside the χ² band of any block
@@ -1313,8 +1316,9 @@ fn reliability(
     let dims = prob.param_dims();
     let rbs = prob.residual_blocks();
     let mut mdb: BTreeMap<&'static str, (&'static str, Vec<f64>, usize)> = BTreeMap::new();
-    let mut effect: Vec<(f64, String)> = vec![(0.0, String::new()); calib.len()];
-    let mut image_effect: Vec<(f64, String)> = vec![(0.0, String::new()); calib.len()];
+    // Per calibration parameter: the largest shift, the observation, its MDB.
+    let mut effect: Vec<(f64, String, f64)> = vec![(0.0, String::new(), 0.0); calib.len()];
+    let mut image_effect: Vec<(f64, String, f64)> = vec![(0.0, String::new(), 0.0); calib.len()];
     // Per point block: its covariance with each calibration column.
     let mut point_calib: std::collections::HashMap<usize, Vec<Vec3>> = std::collections::HashMap::new();
     for (k, kind) in prob.kinds.iter().enumerate() {
@@ -1397,6 +1401,7 @@ fn reliability(
                                 prob.block.points[o.point].name,
                                 ["x", "y"][i.min(1)]
                             ),
+                            in_unit,
                         );
                     }
                 }
@@ -1419,7 +1424,7 @@ fn reliability(
                         _ => unreachable!("POS kinds only"),
                     };
                     let what = if matches!(kind, ResidualKind::PosPosition { .. }) { "position" } else { "attitude" };
-                    effect[m] = (shift, format!("{} {what} component {i}", prob.block.images[img].name));
+                    effect[m] = (shift, format!("{} {what} component {i}", prob.block.images[img].name), in_unit);
                 }
             }
         }
@@ -1437,19 +1442,20 @@ fn reliability(
             }
         })
         .collect();
-    let summarise = |effect: &[(f64, String)]| -> Vec<MountingEffect> {
+    let summarise = |effect: &[(f64, String, f64)]| -> Vec<MountingEffect> {
         calib
             .iter()
             .zip(effect)
             .zip(calib_cols)
             .filter(|(((name, ..), _), _)| name.starts_with("lever arm") || name.starts_with("boresight"))
-            .map(|(((name, c, _), (shift, obs)), col)| {
+            .map(|(((name, c, _), (shift, obs, mdb)), col)| {
                 let scale = if name.starts_with("boresight") { ARCSEC_PER_RAD } else { 1.0 };
                 MountingEffect {
                     parameter: name.clone(),
                     shift: shift * scale,
                     shift_over_sigma: shift / col[*c].max(1e-300).sqrt(),
                     observation: obs.clone(),
+                    mdb: *mdb,
                 }
             })
             .collect()

@@ -531,9 +531,22 @@ fn variance_components_find_a_wrong_attitude_sigma_and_pope_rejects_at_its_rate(
     let rp = run_iso(&wrong, &pope).unwrap();
     eprintln!("Pope with σ̂0 only: {} rejected, σ̂0 {:.3}", rp.rejected.len(), rp.sigma0);
     assert!((rp.rejected.len() as f64 - expected).abs() <= band.max(1.0), "Pope: {} rejected", rp.rejected.len());
-    // The large-block path: the same groups from stochastic traces (Σ over the groups = dof).
+    // Above the dense size with the selected inverse: the same exact redundancies.
+    let mut selected = opts.clone();
+    selected.dense_covariance_max_dim = 10;
+    let rsel = run_iso(&wrong, &selected).unwrap();
+    for g in [ObsGroup::Image, ObsGroup::PosPosition, ObsGroup::PosAttitude, ObsGroup::Control] {
+        let (d, s) = (vc(&r, g), vc(&rsel, g));
+        assert_eq!(s.redundancy_method, "exact");
+        assert!((d.redundancy - s.redundancy).abs() < 1e-6, "{g:?}: {} vs {}", d.redundancy, s.redundancy);
+        assert!((d.sigma_factor - s.sigma_factor).abs() < 1e-6, "{g:?}: {} vs {}", d.sigma_factor, s.sigma_factor);
+    }
+    assert_eq!(rsel.rejected.len(), r.rejected.len());
+    // The large-block path without it: the same groups from stochastic traces (Σ over the
+    // groups = dof).
     let mut sparse = opts.clone();
     sparse.dense_covariance_max_dim = 10;
+    sparse.selected_inverse = false;
     let rs = run_iso(&wrong, &sparse).unwrap();
     for g in [ObsGroup::Image, ObsGroup::PosPosition, ObsGroup::PosAttitude] {
         let (d, s) = (vc(&r, g), vc(&rs, g));
@@ -657,5 +670,105 @@ fn an_undetected_pos_error_of_mdb_size_shifts_the_mounting_as_predicted() {
         let mdb = eff.shift.abs() / (shift / b).abs();
         eprintln!("boresight κ: predicted {:.3}″ from {}; implied MDB {mdb:.3e} rad", eff.shift, eff.observation);
         assert!(mdb > isopipe::adjust::iso::RELIABILITY_DELTA0 * sigma * 0.98, "MDB {mdb}, σ {sigma}");
+    }
+}
+
+/// Above the dense size the selected inverse makes the statistics those of the dense
+/// covariance: on a block with 5 % blunders the same observations are rejected in the same
+/// rounds, the groups' redundancies (Σ = dof), the MDBs and the external reliability of POS
+/// and image observations agree, and every image and point gets its σ.
+#[test]
+fn selected_inverse_gives_the_dense_statistics_above_the_dense_size() {
+    let mut spec = BlockSpec::preset("small").unwrap();
+    spec.blunder_fraction = 0.05;
+    let (block, _) = block_of(&spec);
+    let o = options(&spec, Method::Method1);
+    let dense = run_iso(&block, &o).unwrap();
+    let mut os = o.clone();
+    os.dense_covariance_max_dim = 10;
+    let sparse = run_iso(&block, &os).unwrap();
+    assert!(dense.selected_inverse_ms.is_none());
+    let ms = sparse.selected_inverse_ms.expect("selected inversion ran");
+    eprintln!("selected inversion {ms:.2} ms of {:.1} ms", sparse.solve_ms);
+    assert!(!dense.rejected.is_empty());
+    let key = |r: &IsoResult| {
+        r.rejected.iter().map(|x| format!("{} {} {} {:?}", x.image, x.point, x.round, x.test)).collect::<Vec<_>>()
+    };
+    assert_eq!(key(&dense), key(&sparse));
+    let close = |a: f64, b: f64, tol: f64| (a - b).abs() <= tol * a.abs().max(1.0);
+    for (g, h) in dense.groups.iter().zip(&sparse.groups) {
+        assert_eq!(g.group, h.group);
+        let (a, b) = (g.redundancy.unwrap(), h.redundancy.expect("exact group redundancy above the dense size"));
+        assert!(close(a, b, 1e-9), "{}: {a} vs {b}", g.group);
+    }
+    let total: f64 = sparse.groups.iter().filter_map(|g| g.redundancy).sum();
+    assert!((total - sparse.dof as f64).abs() <= 1e-6 * sparse.dof as f64, "Σ r {total} vs dof {}", sparse.dof);
+    let (rd, rs) = (dense.reliability.as_ref().unwrap(), sparse.reliability.as_ref().expect("reliability"));
+    for (g, h) in rd.groups.iter().zip(&rs.groups) {
+        assert!(close(g.mdb_median, h.mdb_median, 1e-7) && close(g.mdb_max, h.mdb_max, 1e-7), "{g:?} vs {h:?}");
+        assert_eq!(g.poorly_controlled, h.poorly_controlled);
+    }
+    assert_eq!(rd.image_mounting_effect.len(), 6);
+    for (e, f) in rd
+        .mounting_effect
+        .iter()
+        .zip(&rs.mounting_effect)
+        .chain(rd.image_mounting_effect.iter().zip(&rs.image_mounting_effect))
+    {
+        assert_eq!((&e.parameter, &e.observation), (&f.parameter, &f.observation));
+        assert!(close(e.shift, f.shift, 1e-7) && e.shift != 0.0, "{e:?} vs {f:?}");
+    }
+    for (a, b) in dense.images.iter().zip(&sparse.images) {
+        let (sa, sb) = (a.sigma_attitude_arcsec.unwrap(), b.sigma_attitude_arcsec.expect("image σ"));
+        let (pa, pb) = (a.sigma_position_m.unwrap(), b.sigma_position_m.unwrap());
+        for k in 0..3 {
+            assert!(close(sa[k], sb[k], 1e-8) && close(pa[k], pb[k], 1e-8), "{}", a.image);
+        }
+    }
+    assert!(sparse.points.iter().all(|p| p.sigma_m.is_some()), "every point's σ");
+    for (a, b) in dense.points.iter().zip(&sparse.points) {
+        for k in 0..3 {
+            assert!(close(a.sigma_m.unwrap()[k], b.sigma_m.unwrap()[k], 1e-8), "{}", a.point);
+        }
+    }
+}
+
+/// An image observation's error of MDB size, put into the observation that the reliability
+/// says moves the boresight κ most, moves it by the predicted amount (re-adjusted with a bias
+/// of one σ and scaled: the adjustment is linear in it).
+#[test]
+fn an_undetected_image_error_of_mdb_size_shifts_the_mounting_as_predicted() {
+    let spec = BlockSpec::preset("small").unwrap();
+    let (block, _) = block_of(&spec);
+    let mut o = options(&spec, Method::Method1);
+    o.snooping_critical = None;
+    o.huber_sigma = None;
+    let r = run_iso(&block, &o).unwrap();
+    let rel = r.reliability.as_ref().unwrap();
+    let img_group = rel.groups.iter().find(|g| g.group == "image").unwrap();
+    for (m, name) in [(2, "boresight Δκ"), (0, "boresight Δω")] {
+        let eff = rel.image_mounting_effect.iter().find(|e| e.parameter == name).unwrap();
+        let parts: Vec<&str> = eff.observation.split(' ').collect();
+        assert_eq!(parts.len(), 4, "{}", eff.observation);
+        let (img, pt) = (parts[0], parts[2]);
+        let i = block.images.iter().position(|im| im.name == img).unwrap();
+        let p = block.points.iter().position(|q| q.name == pt).unwrap();
+        let k = block.observations.iter().position(|ob| ob.image == i && ob.point == p).unwrap();
+        let sigma = block.observations[k].sigma_px;
+        assert!(eff.mdb >= isopipe::adjust::iso::RELIABILITY_DELTA0 * sigma && eff.mdb <= img_group.mdb_max);
+        let mut blk = block.clone();
+        // x is the column, y the row (a pinhole camera: one pixel is one pixel of residual).
+        match parts[3] {
+            "x" => blk.observations[k].col_px += sigma,
+            "y" => blk.observations[k].row_px += sigma,
+            other => panic!("coordinate {other}"),
+        }
+        let rb = run_iso(&blk, &o).unwrap();
+        let measured = (rb.boresight_deg[m] - r.boresight_deg[m]) * 3600.0 / sigma * eff.mdb;
+        eprintln!(
+            "{name}: predicted {:.4}″ ({:.2} σ) from {} (MDB {:.3} px); re-adjusted {measured:.4}″",
+            eff.shift, eff.shift_over_sigma, eff.observation, eff.mdb
+        );
+        assert!((measured.abs() - eff.shift.abs()).abs() < 0.02 * eff.shift.abs(), "{measured} vs {}", eff.shift);
     }
 }
