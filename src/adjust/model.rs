@@ -82,8 +82,6 @@ pub struct IsoProblem<'b> {
     pub iop_block: Option<usize>,
     /// Indices into `[c, xp, yp, k1..p2]` of the IOP block's components.
     pub iop_free: Vec<usize>,
-    /// Control axes used per point.
-    control_axes: Vec<Vec<usize>>,
 }
 
 impl<'b> IsoProblem<'b> {
@@ -140,14 +138,12 @@ impl<'b> IsoProblem<'b> {
                 kinds.push(ResidualKind::PosAttitude { image: i });
             }
         }
-        let mut control_axes = vec![Vec::new(); block.points.len()];
         for (p, pt) in block.points.iter().enumerate() {
             if let Some(c) = &pt.control {
                 let axes: Vec<usize> = (0..3).filter(|&a| c.role.constrained_axes()[a]).collect();
                 if !axes.is_empty() {
                     residuals.push(ResidualBlock { dim: axes.len(), params: vec![point_block[p]], robust: false });
                     kinds.push(ResidualKind::Control { point: p });
-                    control_axes[p] = axes;
                 }
             }
         }
@@ -172,7 +168,6 @@ impl<'b> IsoProblem<'b> {
             boresight_block,
             iop_block,
             iop_free,
-            control_axes,
         }
     }
 
@@ -496,18 +491,10 @@ impl Problem for IsoProblem<'_> {
             ResidualKind::PosPosition { image } => self.position_residual(image, x, r, jac),
             ResidualKind::PosAttitude { image } => self.attitude_residual(image, x, r, jac),
             ResidualKind::Control { point } => {
+                // σ along the point's own axes, turned into the block frame (io::control).
                 let c = self.block.points[point].control.as_ref().unwrap();
                 let xg = x.vec3(self.point_block[point]);
-                let axes = &self.control_axes[point];
-                for (i, &a) in axes.iter().enumerate() {
-                    r[i] = (xg[a] - c.position_m[a]) / c.sigma_m[a];
-                }
-                if let Some(jac) = jac {
-                    jac.iter_mut().for_each(|v| *v = 0.0);
-                    for (i, &a) in axes.iter().enumerate() {
-                        jac[i * 3 + a] = 1.0 / c.sigma_m[a];
-                    }
-                }
+                c.whitening().whiten(&(xg - c.position_m), r, jac);
             }
             ResidualKind::LeverArmPrior => {
                 let s = self.opts.lever_arm_sigma_m.unwrap();
@@ -611,12 +598,22 @@ mod tests {
             for gy in 0..4 {
                 let p = Vec3::new(-50.0 + 60.0 * gx as f64, -40.0 + 60.0 * gy as f64, 5.0 * (gx as f64).sin());
                 let pi = points.len();
-                let control = (gx == 2 && gy == 1).then(|| ControlPoint {
-                    name: "v".into(),
+                // One control point per whitening: per block axis, and σ along turned axes
+                // (a point far from the block centre) for a full and a horizontal point.
+                let tilt = rotation_opk(&Vec3::new(0.02, -0.03, 0.4));
+                let control = match (gx, gy) {
+                    (2, 1) => Some((ControlRole::Full, Vec3::new(0.1, 0.1, 0.1), None)),
+                    (0, 0) => Some((ControlRole::Full, Vec3::new(0.03, 0.05, 0.1), Some(tilt))),
+                    (4, 3) => Some((ControlRole::Horizontal, Vec3::new(0.04, 0.02, f64::NAN), Some(tilt))),
+                    _ => None,
+                }
+                .map(|(role, sigma_m, sigma_axes)| ControlPoint {
+                    name: format!("c{gx}{gy}"),
                     line: 1,
                     position_m: p,
-                    sigma_m: Vec3::new(0.1, 0.1, 0.1),
-                    role: ControlRole::Full,
+                    sigma_m,
+                    role,
+                    sigma_axes,
                 });
                 points.push(BlockPoint { name: format!("p{pi}"), control });
                 for (i, pose) in poses.iter().enumerate() {

@@ -1,8 +1,11 @@
 //! Control CSV: `point,x,y,z,sx,sy,sz,role` with role `full|horizontal|vertical|check`.
 //! With a geographic `[crs] control` the coordinates are `lat,lon,h` (degrees, ellipsoidal m);
 //! with a projected one `x,y,z` are easting, northing, ellipsoidal height. Either goes to the
-//! block's ENU frame; σ stay along the local east, north, up (which turn from the block's axes
-//! by 32″ per km from its centre).
+//! block's ENU frame; σ stay along the point's own axes — the local east, north, up of a
+//! geographic CRS, the grid's easting, northing and the local up of a projected one — which
+//! turn from the block's axes by 32″ per km from its centre (and by the grid convergence):
+//! [`ControlPoint::sigma_axes`] keeps that turn, and [`ControlPoint::whitening`] whitens the
+//! coordinate observation along them.
 //! A check point's coordinates never enter the adjustment; a vertical point constrains z only,
 //! a horizontal one x and y. σ columns may be empty for components the role does not use.
 
@@ -13,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{InputError, Table};
 use crate::crs::Crs;
-use crate::geometry::{EnuFrame, Vec3};
+use crate::geometry::{EnuFrame, Mat3, Vec3};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -54,6 +57,93 @@ pub struct ControlPoint {
     #[serde(with = "nan_as_null")]
     pub sigma_m: Vec3,
     pub role: ControlRole,
+    /// The axes `sigma_m` are along, in the block frame (columns: the point's first, second
+    /// and third axis, `R_{block←point}`); `None`: the block's own axes (control given in it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_axes: Option<Mat3>,
+}
+
+/// One whitened row of a control point's coordinate observation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum ControlRow {
+    /// Along a block axis: `(X − X₀)[axis] / σ` (the arithmetic of the untilted case).
+    Axis { axis: usize, sigma_m: f64 },
+    /// Along a turned axis `u` (unit, block frame): `uᵀ(X − X₀) / σ`, stored as `u / σ`.
+    Turned { row_per_m: Vec3 },
+}
+
+/// The whitening of a control point's constrained coordinates in the block frame: one row
+/// per constrained axis of the point's own axes. For a full point `WᵀW = Σ⁻¹` with
+/// `Σ = R diag(σ²) Rᵀ` the covariance turned into the block frame; a horizontal or vertical
+/// point constrains only its own axes (a vertical point the local up, not the block's z).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ControlWhitening {
+    rows: [ControlRow; 3],
+    dim: usize,
+}
+
+impl ControlPoint {
+    /// The whitening of this point's coordinate observation (see [`ControlWhitening`]). Per
+    /// block axis where that is exact: no turn, or a full point with one σ on all three axes
+    /// (rotation invariant).
+    pub fn whitening(&self) -> ControlWhitening {
+        let axes = self.role.constrained_axes();
+        let s = self.sigma_m;
+        let untilted = match &self.sigma_axes {
+            None => true,
+            Some(r) => *r == Mat3::identity() || (self.role == ControlRole::Full && s[0] == s[1] && s[1] == s[2]),
+        };
+        let mut rows = [ControlRow::Axis { axis: 0, sigma_m: 1.0 }; 3];
+        let mut dim = 0;
+        for a in (0..3).filter(|&a| axes[a]) {
+            rows[dim] = match (&self.sigma_axes, untilted) {
+                (Some(r), false) => ControlRow::Turned { row_per_m: r.column(a) / s[a] },
+                _ => ControlRow::Axis { axis: a, sigma_m: s[a] },
+            };
+            dim += 1;
+        }
+        ControlWhitening { rows, dim }
+    }
+
+    /// The covariance (m²) of a full point's coordinates in the block frame,
+    /// `R diag(σ²) Rᵀ`; `None` for a partial or check point (no full covariance).
+    pub fn covariance_block_m2(&self) -> Option<Mat3> {
+        if self.role != ControlRole::Full {
+            return None;
+        }
+        let d = Mat3::from_diagonal(&self.sigma_m.component_mul(&self.sigma_m));
+        Some(match &self.sigma_axes {
+            Some(r) => r * d * r.transpose(),
+            None => d,
+        })
+    }
+}
+
+impl ControlWhitening {
+    /// Number of constrained coordinates (residual rows).
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Writes the whitened residual of `d_m = X − X₀` (block frame) to `r[..dim]` and, when
+    /// asked, its Jacobian with respect to `X` (`dim × 3`, row-major).
+    pub fn whiten(&self, d_m: &Vec3, r: &mut [f64], jac: Option<&mut [f64]>) {
+        for (i, row) in self.rows[..self.dim].iter().enumerate() {
+            r[i] = match row {
+                ControlRow::Axis { axis, sigma_m } => d_m[*axis] / sigma_m,
+                ControlRow::Turned { row_per_m } => row_per_m.dot(d_m),
+            };
+        }
+        if let Some(jac) = jac {
+            jac[..3 * self.dim].iter_mut().for_each(|v| *v = 0.0);
+            for (i, row) in self.rows[..self.dim].iter().enumerate() {
+                match row {
+                    ControlRow::Axis { axis, sigma_m } => jac[i * 3 + axis] = 1.0 / sigma_m,
+                    ControlRow::Turned { row_per_m } => jac[i * 3..i * 3 + 3].copy_from_slice(row_per_m.as_slice()),
+                }
+            }
+        }
+    }
 }
 
 mod nan_as_null {
@@ -71,6 +161,13 @@ mod nan_as_null {
 
 /// Where control coordinates go: `None` keeps them as given (the block's own frame).
 pub type ControlCrs<'a> = Option<(&'a Crs, &'a EnuFrame)>;
+
+/// `R_{block←point}` for a point at `lat, lon` given in `crs`: the local east, north, up there
+/// (a geographic CRS), or the grid's easting, northing and the local up (a projected one),
+/// turned into the block's axes.
+pub fn sigma_axes_in_block(crs: &Crs, frame: &EnuFrame, lat_deg: f64, lon_deg: f64) -> Result<Mat3, String> {
+    Ok(frame.rotation_from_enu_at(lat_deg, lon_deg) * crs.local_level_from_grid(lat_deg, lon_deg)?)
+}
 
 pub fn read_control(file: &Path, crs: ControlCrs) -> Result<Vec<ControlPoint>, InputError> {
     parse_control(&Table::read(file)?, crs)
@@ -129,11 +226,13 @@ pub fn parse_control(t: &Table, crs: ControlCrs) -> Result<Vec<ControlPoint>, In
                 None => {}
             }
         }
+        let mut sigma_axes = None;
         if let Some((c, frame)) = crs {
             let (lat, lon, h) = c.to_wgs84_3d(p[0], p[1], p[2]).map_err(|e| t.field_error(line, cx[0], e))?;
             p = frame.enu_from_geodetic(lat, lon, h);
+            sigma_axes = Some(sigma_axes_in_block(c, frame, lat, lon).map_err(|e| t.field_error(line, cx[0], e))?);
         }
-        out.push(ControlPoint { name, line, position_m: p, sigma_m: s, role });
+        out.push(ControlPoint { name, line, position_m: p, sigma_m: s, role, sigma_axes });
     }
     Ok(out)
 }
@@ -190,5 +289,80 @@ mod tests {
         let t = Table::parse(Path::new("control.csv"), b"point,x,y,z,sx,sy,sz,role\ng,1,2,3,,,,check\n").unwrap();
         let e = parse_control(&t, Some((&wgs, &frame))).err().unwrap();
         assert!(e.to_string().contains("missing column `lat`") && e.to_string().contains("EPSG:4979"), "{e}");
+    }
+
+    /// A control point 10 km from the block centre, σ along its local east, north, up: its
+    /// covariance in the block frame is the one turned by an independently computed rotation
+    /// (the two local frames' axes from their geodetic normals, through ECEF), and the
+    /// whitening reproduces it (`WᵀW = Σ⁻¹`). Untilted or equal σ of a full point keep the
+    /// per-axis arithmetic; a vertical point constrains the local up, not the block's z.
+    #[test]
+    fn control_sigma_is_turned_into_the_block_frame() {
+        let frame = EnuFrame { origin_lat_deg: 46.5, origin_lon_deg: 6.6, origin_h_m: 0.0 };
+        // 10 km to the north-east (7.07 km each way).
+        let (dlat, dlon) = (7071.0 / 111_150.0, 7071.0 / (111_320.0 * 46.5f64.to_radians().cos()));
+        let (lat, lon) = (46.5 + dlat, 6.6 + dlon);
+        let text = format!(
+            "point,lat,lon,h,sx,sy,sz,role\nf,{lat},{lon},400,0.02,0.03,0.08,full\nh,{lat},{lon},400,0.02,0.02,,horizontal\nv,{lat},{lon},400,,,0.05,vertical\ne,{lat},{lon},400,0.04,0.04,0.04,full\n"
+        );
+        let t = Table::parse(Path::new("control.csv"), text.as_bytes()).unwrap();
+        let c = parse_control(&t, Some((&Crs::wgs84(), &frame))).unwrap();
+        let d = c[0].position_m;
+        assert!((d.xy().norm() - 10_000.0).abs() < 50.0, "{d:?}");
+        // Independent rotation: columns e, n, u of the point's local frame in ECEF, expressed
+        // in the block frame's e, n, u (rows).
+        let enu_axes = |lat: f64, lon: f64| {
+            let (sl, cl) = lat.to_radians().sin_cos();
+            let (so, co) = lon.to_radians().sin_cos();
+            let e = Vec3::new(-so, co, 0.0);
+            let n = Vec3::new(-sl * co, -sl * so, cl);
+            let u = Vec3::new(cl * co, cl * so, sl);
+            Mat3::from_columns(&[e, n, u])
+        };
+        let r = enu_axes(46.5, 6.6).transpose() * enu_axes(lat, lon);
+        // 10 km: the axes turn by about 0.09° (tilt) and Δλ·sin φ in azimuth.
+        let angle = ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+        assert!(angle > 0.08 && angle < 0.2, "turn {angle}°");
+        let expected =
+            r * Mat3::from_diagonal(&Vec3::new(0.02f64.powi(2), 0.03f64.powi(2), 0.08f64.powi(2))) * r.transpose();
+        let cov = c[0].covariance_block_m2().unwrap();
+        assert!((cov - expected).norm() < 1e-12 * expected.norm(), "{cov} vs {expected}");
+        // Off-diagonal terms of that size matter: σ_z 0.08 m leaks ≈ 0.08 · 0.0016 rad into x, y.
+        assert!(cov[(0, 2)].abs() > 1e-6, "{cov}");
+        // The whitening: WᵀW = Σ⁻¹ for the full point.
+        let w = c[0].whitening();
+        assert_eq!(w.dim(), 3);
+        let mut jac = [0.0; 9];
+        let mut r3 = [0.0; 3];
+        w.whiten(&Vec3::zeros(), &mut r3, Some(&mut jac));
+        let wm = Mat3::from_row_slice(&jac);
+        let info = wm.transpose() * wm;
+        assert!((info * expected - Mat3::identity()).norm() < 1e-9, "{}", info * expected);
+        // Horizontal: two rows along the local east and north, whatever the block's axes.
+        let wh = c[1].whitening();
+        assert_eq!(wh.dim(), 2);
+        let mut r2 = [0.0; 2];
+        let up = r.column(2).into_owned();
+        wh.whiten(&(up * 1.0), &mut r2, None);
+        assert!(r2[0].abs() < 1e-12 && r2[1].abs() < 1e-12, "a shift along the local up is free: {r2:?}");
+        wh.whiten(&(r.column(0) * 0.02), &mut r2, None);
+        assert!((r2[0] - 1.0).abs() < 1e-12 && r2[1].abs() < 1e-12, "{r2:?}");
+        // Vertical: the local up, not the block's z (which tilts 0.09° from it).
+        let wv = c[2].whitening();
+        let mut r1 = [0.0];
+        wv.whiten(&(up * 0.05), &mut r1, None);
+        assert!((r1[0] - 1.0).abs() < 1e-12, "{r1:?}");
+        wv.whiten(&Vec3::new(1.0, 0.0, 0.0), &mut r1, None);
+        assert!((r1[0] - up[0] / 0.05).abs() < 1e-12 && r1[0].abs() > 1e-3, "{r1:?}");
+        // Equal σ on a full point: rotation invariant, so per block axis, bit for bit.
+        let we = c[3].whitening();
+        let dv = Vec3::new(0.1, -0.2, 0.3);
+        we.whiten(&dv, &mut r3, None);
+        assert_eq!(r3, [0.1 / 0.04, -0.2 / 0.04, 0.3 / 0.04]);
+        // Given in the block's own frame: per axis, bit for bit.
+        let local = parse("point,x,y,z,sx,sy,sz,role\nf,1,2,3,0.02,0.03,0.08,full\n").unwrap();
+        assert!(local[0].sigma_axes.is_none());
+        local[0].whitening().whiten(&dv, &mut r3, None);
+        assert_eq!(r3, [0.1 / 0.02, -0.2 / 0.03, 0.3 / 0.08]);
     }
 }

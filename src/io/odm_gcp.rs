@@ -228,7 +228,14 @@ pub fn parse_odm_gcp(file: &Path, bytes: &[u8], sigma_m: Vec3) -> Result<OdmGcpL
                 names[i]
             ));
         }
-        points.push(ControlPoint { name: names[i].clone(), line: r.line, position_m: p, sigma_m: s, role });
+        points.push(ControlPoint {
+            name: names[i].clone(),
+            line: r.line,
+            position_m: p,
+            sigma_m: s,
+            role,
+            sigma_axes: None,
+        });
     }
     let observations = rows
         .iter()
@@ -301,6 +308,9 @@ impl OdmGcpList {
                 InputError::Field { file: self.file.clone(), line: p.line, column: "geo_x".into(), message: e }
             })?;
             p.position_m = frame.enu_from_geodetic(lat, lon, h);
+            p.sigma_axes = Some(crate::io::control::sigma_axes_in_block(c, frame, lat, lon).map_err(|e| {
+                InputError::Field { file: self.file.clone(), line: p.line, column: "geo_x".into(), message: e }
+            })?);
         }
         Ok(out)
     }

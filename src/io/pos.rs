@@ -642,6 +642,7 @@ mod height_tests {
             position_m: Vec3::new(0.0, 0.0, 400.0),
             sigma_m: Vec3::repeat(0.05),
             role: crate::io::control::ControlRole::Full,
+            sigma_axes: None,
         };
         let w = height_plausibility(&pos(&[401.0, 402.0, 403.0]), &[ctl], None);
         assert!(w.iter().any(|w| w.message.contains("control points") && w.message.contains("implausible")), "{w:?}");

@@ -76,6 +76,7 @@ mod tests {
             position_m: Vec3::new(x, y, 0.0),
             sigma_m: Vec3::repeat(0.01),
             role: ControlRole::Full,
+            sigma_axes: None,
         }
     }
 

@@ -343,6 +343,7 @@ impl Simulated {
                 position_m: Vec3::from(*p),
                 sigma_m: Vec3::from(*s),
                 role: *role,
+                sigma_axes: None,
             })
             .collect();
         let obs = image_observations(self.obs_rows.iter(), "simulation");

@@ -772,3 +772,61 @@ fn an_undetected_image_error_of_mdb_size_shifts_the_mounting_as_predicted() {
         assert!((measured.abs() - eff.shift.abs()).abs() < 0.02 * eff.shift.abs(), "{measured} vs {}", eff.shift);
     }
 }
+
+/// The cost of the selected inversion against the rest of the adjustment on a large block
+/// (`ISOPIPE_LARGE_LINES` E-W lines of 20 exposures, 185 m apart, alternating, and two cross
+/// lines; default 12): prints the figures, and checks Σ r = dof there. Run with
+/// `cargo test --release --no-default-features --test suite -- --ignored selected_inversion_cost --nocapture`.
+#[test]
+#[ignore]
+fn selected_inversion_cost_on_a_large_block() {
+    use isopipe::simulate::LineSpec;
+    let lines: usize = std::env::var("ISOPIPE_LARGE_LINES").ok().and_then(|v| v.parse().ok()).unwrap_or(12);
+    let mut spec = BlockSpec::preset("habib2010").unwrap();
+    let length = 19.0 * 198.0;
+    spec.lines = (0..lines)
+        .map(|l| {
+            let y = l as f64 * 185.0;
+            let east = l % 2 == 0;
+            LineSpec {
+                start_m: if east { [0.0, y] } else { [length, y] },
+                end_m: if east { [length, y] } else { [0.0, y] },
+                height_m: 550.0,
+                spacing_m: Some(198.0),
+            }
+        })
+        .collect();
+    let ymax = (lines - 1) as f64 * 185.0;
+    for (x, north) in [(0.25 * length, true), (0.75 * length, false)] {
+        let (a, b) = ([x, -200.0], [x, ymax + 200.0]);
+        spec.lines.push(LineSpec {
+            start_m: if north { a } else { b },
+            end_m: if north { b } else { a },
+            height_m: 1200.0,
+            spacing_m: None,
+        });
+    }
+    spec.control[0].at_m = [0.5 * length, 0.5 * ymax];
+    let t = std::time::Instant::now();
+    let (block, _) = block_of(&spec);
+    let t_sim = t.elapsed().as_secs_f64();
+    let mut o = options(&spec, Method::Method1);
+    o.snooping_critical = None;
+    o.huber_sigma = None;
+    o.dense_covariance_max_dim = 0;
+    let r = run_iso(&block, &o).unwrap();
+    let sel = r.selected_inverse_ms.expect("selected inversion");
+    let reduced = 6 * r.images.len() + 6;
+    eprintln!(
+        "{} images, {} points, {} observations, reduced dimension {reduced}: run_iso {:.0} ms ({} iterations, {:.0} ms each), of which selected inversion {sel:.0} ms ({:.1} %); simulation {t_sim:.1} s",
+        r.images.len(),
+        r.points.len(),
+        r.observations,
+        r.solve_ms,
+        r.iterations,
+        r.ms_per_iteration,
+        100.0 * sel / r.solve_ms
+    );
+    let total: f64 = r.groups.iter().filter_map(|g| g.redundancy).sum();
+    assert!((total - r.dof as f64).abs() <= 1e-6 * r.dof as f64, "Σ r {total} vs dof {}", r.dof);
+}
