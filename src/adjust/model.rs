@@ -177,8 +177,6 @@ pub struct IsoProblem<'b> {
     /// Per parameter block: where its rotation vector starts, and its reference rotation.
     rotation_at: Vec<Option<usize>>,
     rotation_ref: Vec<Mat3>,
-    /// Control axes used per point.
-    control_axes: Vec<Vec<usize>>,
 }
 
 impl<'b> IsoProblem<'b> {
@@ -323,7 +321,6 @@ impl<'b> IsoProblem<'b> {
             time_block,
             rotation_at,
             rotation_ref,
-            control_axes: vec![Vec::new(); block.points.len()],
         };
         let mut residuals = Vec::new();
         let mut kinds = Vec::new();
@@ -362,7 +359,6 @@ impl<'b> IsoProblem<'b> {
                 if !axes.is_empty() {
                     residuals.push(ResidualBlock { dim: axes.len(), params: vec![prob.point_block[p]], robust: false });
                     kinds.push(ResidualKind::Control { point: p });
-                    prob.control_axes[p] = axes;
                 }
             }
         }
@@ -881,18 +877,10 @@ impl Problem for IsoProblem<'_> {
             ResidualKind::PosPosition { image } => self.position_residual(image, x, r, jac),
             ResidualKind::PosAttitude { image } => self.attitude_residual(image, x, r, jac),
             ResidualKind::Control { point } => {
+                // σ along the point's own axes, turned into the block frame (io::control).
                 let c = self.block.points[point].control.as_ref().unwrap();
                 let xg = x.vec3(self.point_block[point]);
-                let axes = &self.control_axes[point];
-                for (i, &a) in axes.iter().enumerate() {
-                    r[i] = (xg[a] - c.position_m[a]) / c.sigma_m[a];
-                }
-                if let Some(jac) = jac {
-                    jac.iter_mut().for_each(|v| *v = 0.0);
-                    for (i, &a) in axes.iter().enumerate() {
-                        jac[i * 3 + a] = 1.0 / c.sigma_m[a];
-                    }
-                }
+                c.whitening().whiten(&(xg - c.position_m), r, jac);
             }
             ResidualKind::LeverArmPrior { camera } => {
                 let m = self.opts.mount(camera);
@@ -1021,12 +1009,22 @@ mod tests {
             {
                 let p = truth_point(gx as f64, gy as f64);
                 let pi = points.len();
-                let control = (gx == 2 && gy == 1).then(|| ControlPoint {
-                    name: "v".into(),
+                // One control point per whitening: per block axis, and σ along turned axes
+                // (a point far from the block centre) for a full and a horizontal point.
+                let tilt = rotation_opk(&Vec3::new(0.02, -0.03, 0.4));
+                let control = match (gx, gy) {
+                    (2, 1) => Some((ControlRole::Full, Vec3::new(0.1, 0.1, 0.1), None)),
+                    (0, 0) => Some((ControlRole::Full, Vec3::new(0.03, 0.05, 0.1), Some(tilt))),
+                    (4, 3) => Some((ControlRole::Horizontal, Vec3::new(0.04, 0.02, f64::NAN), Some(tilt))),
+                    _ => None,
+                }
+                .map(|(role, sigma_m, sigma_axes)| ControlPoint {
+                    name: format!("c{gx}{gy}"),
                     line: 1,
                     position_m: p,
-                    sigma_m: Vec3::new(0.1, 0.1, 0.1),
-                    role: ControlRole::Full,
+                    sigma_m,
+                    role,
+                    sigma_axes,
                 });
                 let mut seen = Vec::new();
                 for (i, pose) in poses.iter().enumerate() {

@@ -531,9 +531,22 @@ fn variance_components_find_a_wrong_attitude_sigma_and_pope_rejects_at_its_rate(
     let rp = run_iso(&wrong, &pope).unwrap();
     eprintln!("Pope with σ̂0 only: {} rejected, σ̂0 {:.3}", rp.rejected.len(), rp.sigma0);
     assert!((rp.rejected.len() as f64 - expected).abs() <= band.max(1.0), "Pope: {} rejected", rp.rejected.len());
-    // The large-block path: the same groups from stochastic traces (Σ over the groups = dof).
+    // Above the dense size with the selected inverse: the same exact redundancies.
+    let mut selected = opts.clone();
+    selected.dense_covariance_max_dim = 10;
+    let rsel = run_iso(&wrong, &selected).unwrap();
+    for g in [ObsGroup::Image, ObsGroup::PosPosition, ObsGroup::PosAttitude, ObsGroup::Control] {
+        let (d, s) = (vc(&r, g), vc(&rsel, g));
+        assert_eq!(s.redundancy_method, "exact");
+        assert!((d.redundancy - s.redundancy).abs() < 1e-6, "{g:?}: {} vs {}", d.redundancy, s.redundancy);
+        assert!((d.sigma_factor - s.sigma_factor).abs() < 1e-6, "{g:?}: {} vs {}", d.sigma_factor, s.sigma_factor);
+    }
+    assert_eq!(rsel.rejected.len(), r.rejected.len());
+    // The large-block path without it: the same groups from stochastic traces (Σ over the
+    // groups = dof).
     let mut sparse = opts.clone();
     sparse.dense_covariance_max_dim = 10;
+    sparse.selected_inverse = false;
     let rs = run_iso(&wrong, &sparse).unwrap();
     for g in [ObsGroup::Image, ObsGroup::PosPosition, ObsGroup::PosAttitude] {
         let (d, s) = (vc(&r, g), vc(&rs, g));
@@ -913,4 +926,164 @@ mod gnss_models {
             assert!(d[a].abs() < 3.0 * bs[a], "boresight[{a}] off by {}\", σ {}", d[a], bs[a]);
         }
     }
+}
+
+/// Above the dense size the selected inverse makes the statistics those of the dense
+/// covariance: on a block with 5 % blunders the same observations are rejected in the same
+/// rounds, the groups' redundancies (Σ = dof), the MDBs and the external reliability of POS
+/// and image observations agree, and every image and point gets its σ.
+#[test]
+fn selected_inverse_gives_the_dense_statistics_above_the_dense_size() {
+    let mut spec = BlockSpec::preset("small").unwrap();
+    spec.blunder_fraction = 0.05;
+    let (block, _) = block_of(&spec);
+    let o = options(&spec, Method::Method1);
+    let dense = run_iso(&block, &o).unwrap();
+    let mut os = o.clone();
+    os.dense_covariance_max_dim = 10;
+    let sparse = run_iso(&block, &os).unwrap();
+    assert!(dense.selected_inverse_ms.is_none());
+    let ms = sparse.selected_inverse_ms.expect("selected inversion ran");
+    eprintln!("selected inversion {ms:.2} ms of {:.1} ms", sparse.solve_ms);
+    assert!(!dense.rejected.is_empty());
+    let key = |r: &IsoResult| {
+        r.rejected.iter().map(|x| format!("{} {} {} {:?}", x.image, x.point, x.round, x.test)).collect::<Vec<_>>()
+    };
+    assert_eq!(key(&dense), key(&sparse));
+    let close = |a: f64, b: f64, tol: f64| (a - b).abs() <= tol * a.abs().max(1.0);
+    for (g, h) in dense.groups.iter().zip(&sparse.groups) {
+        assert_eq!(g.group, h.group);
+        let (a, b) = (g.redundancy.unwrap(), h.redundancy.expect("exact group redundancy above the dense size"));
+        assert!(close(a, b, 1e-9), "{}: {a} vs {b}", g.group);
+    }
+    let total: f64 = sparse.groups.iter().filter_map(|g| g.redundancy).sum();
+    assert!((total - sparse.dof as f64).abs() <= 1e-6 * sparse.dof as f64, "Σ r {total} vs dof {}", sparse.dof);
+    let (rd, rs) = (dense.reliability.as_ref().unwrap(), sparse.reliability.as_ref().expect("reliability"));
+    for (g, h) in rd.groups.iter().zip(&rs.groups) {
+        assert!(close(g.mdb_median, h.mdb_median, 1e-7) && close(g.mdb_max, h.mdb_max, 1e-7), "{g:?} vs {h:?}");
+        assert_eq!(g.poorly_controlled, h.poorly_controlled);
+    }
+    assert_eq!(rd.image_mounting_effect.len(), 6);
+    for (e, f) in rd
+        .mounting_effect
+        .iter()
+        .zip(&rs.mounting_effect)
+        .chain(rd.image_mounting_effect.iter().zip(&rs.image_mounting_effect))
+    {
+        assert_eq!((&e.parameter, &e.observation), (&f.parameter, &f.observation));
+        assert!(close(e.shift, f.shift, 1e-7) && e.shift != 0.0, "{e:?} vs {f:?}");
+    }
+    for (a, b) in dense.images.iter().zip(&sparse.images) {
+        let (sa, sb) = (a.sigma_attitude_arcsec.unwrap(), b.sigma_attitude_arcsec.expect("image σ"));
+        let (pa, pb) = (a.sigma_position_m.unwrap(), b.sigma_position_m.unwrap());
+        for k in 0..3 {
+            assert!(close(sa[k], sb[k], 1e-8) && close(pa[k], pb[k], 1e-8), "{}", a.image);
+        }
+    }
+    assert!(sparse.points.iter().all(|p| p.sigma_m.is_some()), "every point's σ");
+    for (a, b) in dense.points.iter().zip(&sparse.points) {
+        for k in 0..3 {
+            assert!(close(a.sigma_m.unwrap()[k], b.sigma_m.unwrap()[k], 1e-8), "{}", a.point);
+        }
+    }
+}
+
+/// An image observation's error of MDB size, put into the observation that the reliability
+/// says moves the boresight κ most, moves it by the predicted amount (re-adjusted with a bias
+/// of one σ and scaled: the adjustment is linear in it).
+#[test]
+fn an_undetected_image_error_of_mdb_size_shifts_the_mounting_as_predicted() {
+    let spec = BlockSpec::preset("small").unwrap();
+    let (block, _) = block_of(&spec);
+    let mut o = options(&spec, Method::Method1);
+    o.snooping_critical = None;
+    o.huber_sigma = None;
+    let r = run_iso(&block, &o).unwrap();
+    let rel = r.reliability.as_ref().unwrap();
+    let img_group = rel.groups.iter().find(|g| g.group == "image").unwrap();
+    for (m, name) in [(2, "boresight Δκ"), (0, "boresight Δω")] {
+        let eff = rel.image_mounting_effect.iter().find(|e| e.parameter == name).unwrap();
+        let parts: Vec<&str> = eff.observation.split(' ').collect();
+        assert_eq!(parts.len(), 4, "{}", eff.observation);
+        let (img, pt) = (parts[0], parts[2]);
+        let i = block.images.iter().position(|im| im.name == img).unwrap();
+        let p = block.points.iter().position(|q| q.name == pt).unwrap();
+        let k = block.observations.iter().position(|ob| ob.image == i && ob.point == p).unwrap();
+        let sigma = block.observations[k].sigma_px;
+        assert!(eff.mdb >= isopipe::adjust::iso::RELIABILITY_DELTA0 * sigma && eff.mdb <= img_group.mdb_max);
+        let mut blk = block.clone();
+        // x is the column, y the row (a pinhole camera: one pixel is one pixel of residual).
+        match parts[3] {
+            "x" => blk.observations[k].col_px += sigma,
+            "y" => blk.observations[k].row_px += sigma,
+            other => panic!("coordinate {other}"),
+        }
+        let rb = run_iso(&blk, &o).unwrap();
+        let measured = (rb.boresight_deg[m] - r.boresight_deg[m]) * 3600.0 / sigma * eff.mdb;
+        eprintln!(
+            "{name}: predicted {:.4}″ ({:.2} σ) from {} (MDB {:.3} px); re-adjusted {measured:.4}″",
+            eff.shift, eff.shift_over_sigma, eff.observation, eff.mdb
+        );
+        assert!((measured.abs() - eff.shift.abs()).abs() < 0.02 * eff.shift.abs(), "{measured} vs {}", eff.shift);
+    }
+}
+
+/// The cost of the selected inversion against the rest of the adjustment on a large block
+/// (`ISOPIPE_LARGE_LINES` E-W lines of 20 exposures, 185 m apart, alternating, and two cross
+/// lines; default 12): prints the figures, and checks Σ r = dof there. Run with
+/// `cargo test --release --no-default-features --test suite -- --ignored selected_inversion_cost --nocapture`.
+#[test]
+#[ignore]
+fn selected_inversion_cost_on_a_large_block() {
+    use isopipe::simulate::LineSpec;
+    let lines: usize = std::env::var("ISOPIPE_LARGE_LINES").ok().and_then(|v| v.parse().ok()).unwrap_or(12);
+    let mut spec = BlockSpec::preset("habib2010").unwrap();
+    let length = 19.0 * 198.0;
+    spec.lines = (0..lines)
+        .map(|l| {
+            let y = l as f64 * 185.0;
+            let east = l % 2 == 0;
+            LineSpec {
+                start_m: if east { [0.0, y] } else { [length, y] },
+                end_m: if east { [length, y] } else { [0.0, y] },
+                height_m: 550.0,
+                spacing_m: Some(198.0),
+                speed_mps: None,
+            }
+        })
+        .collect();
+    let ymax = (lines - 1) as f64 * 185.0;
+    for (x, north) in [(0.25 * length, true), (0.75 * length, false)] {
+        let (a, b) = ([x, -200.0], [x, ymax + 200.0]);
+        spec.lines.push(LineSpec {
+            start_m: if north { a } else { b },
+            end_m: if north { b } else { a },
+            height_m: 1200.0,
+            spacing_m: None,
+            speed_mps: None,
+        });
+    }
+    spec.control[0].at_m = [0.5 * length, 0.5 * ymax];
+    let t = std::time::Instant::now();
+    let (block, _) = block_of(&spec);
+    let t_sim = t.elapsed().as_secs_f64();
+    let mut o = options(&spec, Method::Method1);
+    o.snooping_critical = None;
+    o.huber_sigma = None;
+    o.dense_covariance_max_dim = 0;
+    let r = run_iso(&block, &o).unwrap();
+    let sel = r.selected_inverse_ms.expect("selected inversion");
+    let reduced = 6 * r.images.len() + 6;
+    eprintln!(
+        "{} images, {} points, {} observations, reduced dimension {reduced}: run_iso {:.0} ms ({} iterations, {:.0} ms each), of which selected inversion {sel:.0} ms ({:.1} %); simulation {t_sim:.1} s",
+        r.images.len(),
+        r.points.len(),
+        r.observations,
+        r.solve_ms,
+        r.iterations,
+        r.ms_per_iteration,
+        100.0 * sel / r.solve_ms
+    );
+    let total: f64 = r.groups.iter().filter_map(|g| g.redundancy).sum();
+    assert!((total - r.dof as f64).abs() <= 1e-6 * r.dof as f64, "Σ r {total} vs dof {}", r.dof);
 }
