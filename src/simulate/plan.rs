@@ -28,6 +28,11 @@ pub struct Plan {
     /// RMS over the check points of their predicted σ per axis (m).
     pub check_sigma_rms_m: Option<[f64; 3]>,
     pub warnings: Vec<crate::warnings::Warning>,
+    /// A rig: each camera's predicted σ (the keys above are the reference camera's).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<crate::adjust::iso::CameraCalibration>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub relative_orientation: Vec<crate::adjust::iso::RelativeOrientation>,
 }
 
 pub fn plan(spec: &BlockSpec) -> Result<Plan> {
@@ -88,6 +93,8 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
         calibration_correlation: Vec::new(),
         check_sigma_rms_m: None,
         warnings: Vec::new(),
+        cameras: Vec::new(),
+        relative_orientation: Vec::new(),
     };
     match run_iso(&block, &opts).map_err(IsoError::into_root) {
         Ok(r) => {
@@ -104,31 +111,60 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
                     Some([0, 1, 2].map(|a| (checks.iter().map(|s| s[a] * s[a]).sum::<f64>() / n).sqrt()));
             }
             p.warnings = r.warnings;
+            p.cameras = r.cameras.clone();
+            p.relative_orientation = r.relative_orientation.clone();
             // A parameter predicted far worse than the POS measures the same quantity is,
             // in practice, not determined by this flight: 5× the POS position σ for the lever
             // arm, 10× the POS attitude σ for the boresight.
             let lever_limit = 5.0 * spec.pos_position_sigma_m.max(0.01);
             let bore_limit = 10.0 * spec.pos_attitude_sigma_arcsec.max(1.0);
-            if let Some(s) = r.lever_arm_sigma_m {
-                for (a, v) in s.iter().enumerate() {
-                    if *v > lever_limit {
-                        let hint = if a == 2 {
-                            "add a vertical control point or fix it"
-                        } else {
-                            "fly strips in opposite directions, add horizontal control, or fix it"
-                        };
-                        p.not_determined.push(format!(
-                            "lever arm {} (predicted σ {v:.2} m > {lever_limit:.2} m): {hint}",
-                            ["x", "y", "z"][a]
-                        ));
+            // Per camera (one entry, unnamed, for a single camera).
+            let single = [crate::adjust::iso::CameraCalibration {
+                camera: String::new(),
+                lever_arm_m: r.lever_arm_m,
+                lever_arm_sigma_m: r.lever_arm_sigma_m,
+                boresight_deg: r.boresight_deg,
+                boresight_sigma_arcsec: r.boresight_sigma_arcsec,
+                iop: Vec::new(),
+            }];
+            let cams = if r.cameras.is_empty() { &single[..] } else { &r.cameras[..] };
+            for cam in cams {
+                let of = if cam.camera.is_empty() { String::new() } else { format!(" of camera `{}`", cam.camera) };
+                if let Some(s) = cam.lever_arm_sigma_m {
+                    for (a, v) in s.iter().enumerate() {
+                        if *v > lever_limit {
+                            let hint = if a == 2 {
+                                "add a vertical control point or fix it"
+                            } else {
+                                "fly strips in opposite directions, add horizontal control, or fix it"
+                            };
+                            p.not_determined.push(format!(
+                                "lever arm {}{of} (predicted σ {v:.2} m > {lever_limit:.2} m): {hint}",
+                                ["x", "y", "z"][a]
+                            ));
+                        }
+                    }
+                }
+                if let Some(s) = cam.boresight_sigma_arcsec {
+                    for (a, v) in s.iter().enumerate() {
+                        if *v > bore_limit {
+                            p.not_determined.push(format!("boresight {}{of} (predicted σ {v:.0}\" > {bore_limit:.0}\"): fly strips in opposite directions, or fix it", ["Δω", "Δφ", "Δκ"][a]));
+                        }
                     }
                 }
             }
-            if let Some(s) = r.boresight_sigma_arcsec {
-                for (a, v) in s.iter().enumerate() {
-                    if *v > bore_limit {
-                        p.not_determined.push(format!("boresight {} (predicted σ {v:.0}\" > {bore_limit:.0}\"): fly strips in opposite directions, or fix it", ["Δω", "Δφ", "Δκ"][a]));
-                    }
+            // A rig: cameras whose offset from the reference camera the tie points resolve no
+            // better than its own length (multispectral bands cm apart) have lever arms that
+            // only their POS ties apart.
+            for ro in &r.relative_orientation {
+                let Some(sig) = ro.offset_sigma_m else { continue };
+                let length = Vec3::from(ro.offset_m).norm();
+                let worst = sig.iter().fold(0.0f64, |m, v| m.max(*v));
+                if length < 2.0 * worst {
+                    p.not_determined.push(format!(
+                        "the offset of camera `{}` from `{}` ({length:.3} m, predicted σ up to {worst:.3} m) is below the tie points' precision: hold the lever arms' differences from a survey of the rig",
+                        ro.camera, ro.reference
+                    ));
                 }
             }
         }
@@ -156,7 +192,35 @@ impl Plan {
         if let Some(c) = self.check_sigma_rms_m {
             s += &format!("expected check-point σ (m):       {:.3} {:.3} {:.3}\n", c[0], c[1], c[2]);
         }
-        if !self.calibration_names.is_empty() {
+        for c in &self.cameras {
+            if let (Some(l), Some(b)) = (c.lever_arm_sigma_m, c.boresight_sigma_arcsec) {
+                s += &format!(
+                    "camera {:<10} predicted σ lever arm (m) {:.3} {:.3} {:.3}, boresight (arcsec) {:.1} {:.1} {:.1}\n",
+                    c.camera, l[0], l[1], l[2], b[0], b[1], b[2]
+                );
+            }
+        }
+        for ro in &self.relative_orientation {
+            if let (Some(r), Some(o)) = (ro.rotation_sigma_arcsec, ro.offset_sigma_m) {
+                s += &format!(
+                    "camera {:<10} relative to {}: predicted σ rotation (arcsec) {:.1} {:.1} {:.1}, offset (m) {:.3} {:.3} {:.3}\n",
+                    ro.camera, ro.reference, r[0], r[1], r[2], o[0], o[1], o[2]
+                );
+            }
+        }
+        // A rig's matrix has dozens of rows: only its strong correlations are listed.
+        if !self.cameras.is_empty() {
+            let n = &self.calibration_names;
+            let strong: Vec<String> = (0..n.len())
+                .flat_map(|i| (0..i).map(move |j| (i, j)))
+                .filter(|&(i, j)| self.calibration_correlation[i][j].abs() > 0.9)
+                .map(|(i, j)| format!("  {} ↔ {}: {:.2}", n[i], n[j], self.calibration_correlation[i][j]))
+                .collect();
+            if !strong.is_empty() {
+                s += "correlations of the calibration parameters above 0.9:\n";
+                s += &(strong.join("\n") + "\n");
+            }
+        } else if !self.calibration_names.is_empty() {
             s += "correlations of the calibration parameters:\n";
             s += &format!("{:>14}", "");
             for n in &self.calibration_names {

@@ -1087,3 +1087,17 @@ fn selected_inversion_cost_on_a_large_block() {
     let total: f64 = r.groups.iter().filter_map(|g| g.redundancy).sum();
     assert!((total - r.dof as f64).abs() <= 1e-6 * r.dof as f64, "Σ r {total} vs dof {}", r.dof);
 }
+
+/// `--plan` on rigs: per camera σ and the relative orientations for the oblique rig, every
+/// parameter determined; for the multispectral rig (one vertical control point, IOP planned
+/// free), the lever arms' z named per band.
+#[test]
+fn the_planner_judges_each_camera_of_a_rig() {
+    let p = plan(&BlockSpec::preset("rig_oblique5").unwrap()).unwrap();
+    assert_eq!(p.cameras.len(), 5);
+    assert_eq!(p.relative_orientation.len(), 4);
+    assert!(p.not_determined.is_empty(), "{:?}", p.not_determined);
+    assert!(p.text().contains("camera forward    relative to nadir"), "{}", p.text());
+    let m = plan(&BlockSpec::preset("rig_multispectral").unwrap()).unwrap();
+    assert!(m.not_determined.iter().any(|s| s.contains("lever arm z (nir)")), "{:?}", m.not_determined);
+}
