@@ -156,6 +156,32 @@ impl Workspace {
             .collect()
     }
 
+    /// The feature files of the frames marked in `wanted` (index order), `None` for the
+    /// others: a matches shard reads only the frames of its tile.
+    pub fn load_features_of(
+        &self,
+        index: &FeatureIndex,
+        wanted: &[bool],
+    ) -> Result<Vec<Option<crate::frontend::features::Features>>> {
+        use rayon::prelude::*;
+        if wanted.len() != index.frames.len() {
+            anyhow::bail!("{} frames asked of a feature index of {}", wanted.len(), index.frames.len());
+        }
+        index
+            .frames
+            .par_iter()
+            .zip(wanted)
+            .map(|((_, file, _), &want)| {
+                if !want {
+                    return Ok(None);
+                }
+                let p = self.stage_dir("features").join(file);
+                let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+                Ok(Some(crate::frontend::features::decode_features(&bytes, &p)?))
+            })
+            .collect()
+    }
+
     pub fn save_pairs(&self, pairs: &StoredPairs, artifacts: &mut Artifacts) -> std::io::Result<()> {
         self.write_json_artifact("pairs", "pairs.json", pairs, false, artifacts)
     }

@@ -17,6 +17,7 @@ pub mod measure;
 pub mod plot;
 pub mod progress;
 pub mod quality;
+pub mod shard;
 pub mod simulate;
 pub mod sparse;
 pub mod spatial;

@@ -118,6 +118,13 @@ enum Command {
         #[arg(long)]
         print_url: bool,
     },
+    /// Sharded stages (features, matches): plan N shards, run them (in this process, as local
+    /// processes, a Slurm array job or a Kubernetes Indexed Job), merge them into the stage
+    /// exactly as a run in one process writes it (README, Scale: sharded stages).
+    Shard {
+        #[command(subcommand)]
+        action: ShardCommand,
+    },
     /// Simulate a block with ground truth: CSVs, a ready-to-run pipeline.toml and truth.json.
     Simulate {
         /// A built-in block: habib2010, habib2010_one_direction, small, scale1000, scale5000,
@@ -174,6 +181,83 @@ enum Command {
         /// in a mount fixed to the airframe (the airframe attitude written differs by it).
         #[arg(long, requires = "metadata", value_name = "DEG", default_value_t = 0.0, allow_hyphen_values = true)]
         mount_turn: f64,
+    },
+}
+
+#[derive(Subcommand)]
+enum ShardCommand {
+    /// Split a stage into N deterministic shards (WORKSPACE/shards/STAGE/plan.json); its
+    /// upstream stages must be fresh.
+    Plan {
+        #[arg(short, long, default_value = "pipeline.toml")]
+        config: PathBuf,
+        #[arg(long, value_enum)]
+        stage: StageId,
+        #[arg(long)]
+        shards: usize,
+        /// Workspace folder (overrides `[input] workspace`).
+        #[arg(long)]
+        workspace: Option<PathBuf>,
+    },
+    /// Run shard --index in this process (a done shard is left as it is), or without --index
+    /// every shard of the plan through --executor.
+    Run {
+        #[arg(short, long, default_value = "pipeline.toml")]
+        config: PathBuf,
+        #[arg(long, value_enum)]
+        stage: StageId,
+        /// The shard to run here (0 to N-1).
+        #[arg(long, conflicts_with_all = ["executor", "jobs", "wait"])]
+        index: Option<usize>,
+        /// Where the shards run: local processes, a Slurm array job (submitted with sbatch),
+        /// or a Kubernetes Indexed Job manifest (written, not applied).
+        #[arg(long, value_enum, default_value = "local")]
+        executor: isopipe::shard::executor::Executor,
+        /// At most this many shards at once (local default: the number of cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// CPUs (worker threads) per shard.
+        #[arg(long)]
+        cpus_per_shard: Option<usize>,
+        /// Slurm: wait until the array job ends and check every shard is done.
+        #[arg(long)]
+        wait: bool,
+        /// Slurm with --wait: give up after this many seconds.
+        #[arg(long, requires = "wait")]
+        timeout: Option<u64>,
+        /// Slurm: one more `#SBATCH` option (repeatable), e.g. --sbatch-arg=--partition=short.
+        #[arg(long, allow_hyphen_values = true)]
+        sbatch_arg: Vec<String>,
+        /// Kubernetes: the container image with isopipe on its PATH.
+        #[arg(long, default_value = concat!("isopipe:", env!("CARGO_PKG_VERSION")))]
+        image: String,
+        /// Kubernetes: the PersistentVolumeClaim holding the project folder.
+        #[arg(long, default_value = "isopipe-data")]
+        claim: String,
+        /// Workspace folder (overrides `[input] workspace`).
+        #[arg(long)]
+        workspace: Option<PathBuf>,
+    },
+    /// Check every shard is done under the current plan and write the stage's artifacts and
+    /// manifest as a run in one process does.
+    Merge {
+        #[arg(short, long, default_value = "pipeline.toml")]
+        config: PathBuf,
+        #[arg(long, value_enum)]
+        stage: StageId,
+        /// Workspace folder (overrides `[input] workspace`).
+        #[arg(long)]
+        workspace: Option<PathBuf>,
+    },
+    /// Say per shard of the plan whether it is done, missing or stale.
+    Status {
+        #[arg(short, long, default_value = "pipeline.toml")]
+        config: PathBuf,
+        #[arg(long, value_enum)]
+        stage: StageId,
+        /// Workspace folder (overrides `[input] workspace`).
+        #[arg(long)]
+        workspace: Option<PathBuf>,
     },
 }
 
@@ -256,6 +340,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Shard { action } => shard(action, cli.quiet),
         Command::Measure { config, out, port, print_url } => measure(&config, out, port, print_url, cli.quiet),
         Command::Compare { a, b, tolerance, tolerance_arcsec } => compare(&a, &b, tolerance, tolerance_arcsec),
         Command::Export { config, format, run, out, workspace } => {
@@ -421,6 +506,124 @@ fn export(ctx: &Ctx, format: isopipe::io::export::ExportFormat, run: ExportRun, 
     let oriented = isopipe::io::export::OrientedBlock::from_iso(&block.camera, &result, block.frame);
     println!("{}", isopipe::io::export::write_export(format, &oriented, crs.as_ref(), out)?);
     Ok(ExitCode::SUCCESS)
+}
+
+/// `isopipe shard …`.
+fn shard(action: ShardCommand, quiet: bool) -> Result<ExitCode> {
+    use isopipe::shard::{self, executor};
+    match action {
+        ShardCommand::Plan { config, stage, shards, workspace } => {
+            let cfg = load(&config, workspace)?;
+            let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet };
+            let p = shard::plan(&ctx, stage, shards)?;
+            let what = if p.kept { "kept (identical plan; done shards stay done)" } else { "written" };
+            println!(
+                "{stage}: {} shards planned, fingerprint {}: {} {what}",
+                p.shards,
+                &p.fingerprint[..12],
+                p.path.display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        ShardCommand::Run {
+            config,
+            stage,
+            index,
+            executor: exec,
+            jobs,
+            cpus_per_shard,
+            wait,
+            timeout,
+            sbatch_arg,
+            image,
+            claim,
+            workspace,
+        } => {
+            let workspace = workspace.map(|w| std::path::absolute(&w)).transpose()?;
+            let cfg = load(&config, workspace.clone())?;
+            let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet };
+            if let Some(i) = index {
+                match shard::run_one(&ctx, stage, i)? {
+                    shard::RunOutcome::Ran { seconds } => println!("{stage}: shard {i} ran in {seconds:.2} s"),
+                    shard::RunOutcome::AlreadyDone => println!("{stage}: shard {i} was done already: nothing to do"),
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
+            let (n, digest) = shard::current_plan_info(&ctx, stage)?;
+            let inv = executor::Invocation {
+                exe: std::env::current_exe().context("locating the isopipe binary")?,
+                config: config.clone(),
+                workspace,
+                cwd: std::env::current_dir()?,
+            };
+            let opts = executor::ClusterOptions { jobs, cpus_per_shard, sbatch_args: sbatch_arg, image, claim };
+            match exec {
+                executor::Executor::Local => {
+                    let s = executor::run_local(&ctx, stage, &inv, jobs, cpus_per_shard)?;
+                    println!(
+                        "{stage}: {} shard(s) ran in {:.2} s, {} done already; merge: isopipe shard merge -c {} --stage {stage}",
+                        s.ran,
+                        s.seconds,
+                        s.already_done,
+                        config.display()
+                    );
+                }
+                executor::Executor::Slurm => {
+                    let script = executor::write_slurm_script(&ctx, stage, &inv, n, &opts)?;
+                    let id = executor::submit_slurm(&script, &inv.cwd)?;
+                    println!("{id}");
+                    if !quiet {
+                        eprintln!("{stage}: Slurm array job {id} of {n} tasks submitted ({})", script.display());
+                    }
+                    if wait {
+                        executor::wait_slurm(&ctx, stage, &id, timeout.map(std::time::Duration::from_secs))?;
+                        if !quiet {
+                            eprintln!("{stage}: Slurm job {id} done, every shard complete");
+                        }
+                    }
+                }
+                executor::Executor::K8s => {
+                    let path = executor::write_k8s_job(&ctx, stage, &inv, n, &digest, &opts)?;
+                    println!("{}", path.display());
+                    if !quiet {
+                        eprintln!(
+                            "{stage}: Indexed Job of {n} completions written; apply it with `kubectl apply -f {}`",
+                            path.display()
+                        );
+                    }
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        ShardCommand::Merge { config, stage, workspace } => {
+            let cfg = load(&config, workspace)?;
+            let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet };
+            let m = shard::merge(&ctx, stage)?;
+            println!("{stage}: {} shards merged in {:.2} s", m.shards, m.seconds);
+            Ok(ExitCode::SUCCESS)
+        }
+        ShardCommand::Status { config, stage, workspace } => {
+            let cfg = load(&config, workspace)?;
+            let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet };
+            let states = shard::shard_states(&ctx, stage)?;
+            for (i, s) in states.iter().enumerate() {
+                match s {
+                    shard::ShardState::Done => println!("{i:4} done"),
+                    shard::ShardState::Missing => println!("{i:4} missing"),
+                    shard::ShardState::Damaged(why) => println!("{i:4} damaged: {why}"),
+                    shard::ShardState::Stale { fingerprint } => {
+                        println!(
+                            "{i:4} stale: produced under fingerprint {} or another plan",
+                            &fingerprint[..fingerprint.len().min(12)]
+                        )
+                    }
+                }
+            }
+            let done = states.iter().filter(|s| **s == shard::ShardState::Done).count();
+            println!("{done} of {} shards done", states.len());
+            Ok(ExitCode::SUCCESS)
+        }
+    }
 }
 
 /// `isopipe measure`: the ingested inputs, the session of the output CSV, the local server.

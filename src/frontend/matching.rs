@@ -178,7 +178,7 @@ pub enum CoarsePass {
     Failed,
 }
 
-#[derive(Clone, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct MatchStats {
     pub keypoints_a: usize,
     pub keypoints_b: usize,
@@ -261,7 +261,7 @@ fn relative_flip(flip: [bool; 2], c: &[f64; 6]) -> bool {
 }
 
 /// Verified matches of one pair: `(keypoint in a, keypoint in b)`, sorted.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PairMatches {
     pub a: usize,
     pub b: usize,
@@ -960,18 +960,50 @@ pub fn match_pairs_with_prior(
     prior: Option<&PosPrior>,
     cfg: &MatchConfig,
 ) -> Result<Vec<PairMatches>, FrontendError> {
-    cfg.validate()?;
     if features.len() != frames.len() {
         return Err(FrontendError::Config(format!("{} feature sets for {} frames", features.len(), frames.len())));
     }
+    let loaded: Vec<Option<&Features>> = features.iter().map(Some).collect();
+    match_pairs_of_loaded(&loaded, frames, pairs, terrain, prior, cfg)
+}
+
+/// [`match_pairs_with_prior`] where only the frames of `pairs` need their features loaded
+/// (`features[i]` is `None` for the others): a shard of the matches stage holds only the
+/// frames of its tile. Each pair's result depends on its two frames only, so any split of the
+/// pairs gives the same per-pair results.
+pub fn match_pairs_of_loaded(
+    features: &[Option<&Features>],
+    frames: &[FrameGeometry],
+    pairs: &[ImagePair],
+    terrain: &TerrainRange,
+    prior: Option<&PosPrior>,
+    cfg: &MatchConfig,
+) -> Result<Vec<PairMatches>, FrontendError> {
+    cfg.validate()?;
+    if features.len() != frames.len() {
+        return Err(FrontendError::Config(format!("{} feature slots for {} frames", features.len(), frames.len())));
+    }
+    let loaded = |i: usize| -> Result<&Features, FrontendError> {
+        features
+            .get(i)
+            .copied()
+            .flatten()
+            .ok_or_else(|| FrontendError::Config(format!("pair frame {i} has no loaded features")))
+    };
+    for p in pairs {
+        loaded(p.a)?;
+        loaded(p.b)?;
+    }
     cv::set_opencv_threads(1);
-    let indices: Vec<PointIndex2> = features.par_iter().map(keypoint_index).collect();
+    let indices: Vec<Option<PointIndex2>> = features.par_iter().map(|f| f.map(keypoint_index)).collect();
     pairs
         .par_iter()
         .map(|p| {
+            let (fa, fb) = (loaded(p.a)?, loaded(p.b)?);
+            let index = |i: usize| indices[i].as_ref().expect("indexed with its features");
             match_pair_indexed(
-                (p.a, &features[p.a], &frames[p.a], &indices[p.a]),
-                (p.b, &features[p.b], &frames[p.b], &indices[p.b]),
+                (p.a, fa, &frames[p.a], index(p.a)),
+                (p.b, fb, &frames[p.b], index(p.b)),
                 terrain,
                 prior,
                 cfg,

@@ -2,15 +2,18 @@
 //! (`crate::frontend::features` detects; this file reads and writes the workspace).
 
 use std::collections::BTreeMap;
+use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use super::{Ctx, Stage, StageId, StageOutput};
 use crate::artifacts::FeatureIndex;
 use crate::config::OnUnreadable;
-use crate::frontend::features::{detect_adaptive, encode_features};
+use crate::frontend::features::{detect_adaptive, encode_features, DetectionInfo};
 use crate::frontend::FrontendError;
+use crate::shard::ShardedStage;
 use crate::warnings::{Warning, WarningKind};
 use crate::workspace::Dependencies;
 
@@ -37,61 +40,132 @@ impl Stage for FeaturesStage {
     }
 
     fn run(&self, ctx: &Ctx) -> Result<StageOutput> {
+        crate::shard::run_in_process(self, ctx, StageId::Features)
+    }
+}
+
+/// What became of one frame: its feature file (named by its index in ingest order, so any
+/// chunking writes the same names) or why it could not be read.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameOutcome {
+    Detected { file: String, blake3: String, keypoints: usize, info: DetectionInfo },
+    Unreadable { error: String },
+}
+
+/// A chunk's outcome: `(frame index, outcome)` in frame order, and its detection time.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FeaturesChunk {
+    pub frames: Vec<(usize, FrameOutcome)>,
+    pub detect_seconds: f64,
+}
+
+impl ShardedStage for FeaturesStage {
+    /// Frame indices (ingest order).
+    type Work = Vec<usize>;
+    type Outcome = FeaturesChunk;
+
+    /// Contiguous chunks of frames in ingest order (along the flight, so a chunk's frames
+    /// are neighbours).
+    fn split(&self, ctx: &Ctx, shards: usize) -> Result<Vec<Vec<usize>>> {
+        let inputs = ctx.ws.load_inputs()?;
+        crate::shard::contiguous_chunks(inputs.frames.len(), shards, "frames")
+    }
+
+    fn run_shard(&self, ctx: &Ctx, work: &Vec<usize>, dir: &Path) -> Result<FeaturesChunk> {
         let inputs = ctx.ws.load_inputs()?;
         let cfg = &ctx.cfg.config.features;
+        if let Some(&i) = work.iter().find(|&&i| i >= inputs.frames.len()) {
+            bail!("frame {i} of the shard is not among the {} ingested frames", inputs.frames.len());
+        }
         crate::cv::set_opencv_threads(1);
         let t0 = std::time::Instant::now();
         // Frames are streamed: each task decodes, detects, encodes, writes and drops its frame, so
         // that peak memory does not grow with the number of frames.
-        let dir = ctx.ws.stage_dir("features");
-        let progress = crate::progress::Items::new(ctx.quiet, inputs.frames.len() as u64, "features: frames");
-        type Detected = (String, String, usize, crate::frontend::features::DetectionInfo);
-        let results: Vec<(usize, Result<Detected, FrontendError>)> = inputs
-            .frames
+        let progress = crate::progress::Items::new(ctx.quiet, work.len() as u64, "features: frames");
+        let results: Vec<Result<(usize, FrameOutcome)>> = work
             .par_iter()
-            .enumerate()
-            .map(|(i, f)| {
+            .map(|&i| {
+                let f = &inputs.frames[i];
                 let r = detect_adaptive(&f.path, cfg).and_then(|(mut feats, info)| {
                     feats.image = f.name.clone();
-                    let n = feats.keypoints.len();
+                    let keypoints = feats.keypoints.len();
                     let bytes = encode_features(&feats);
                     drop(feats);
-                    let rel = format!("{i:05}.feat");
-                    let path = dir.join(&rel);
+                    let file = format!("{i:05}.feat");
+                    let path = dir.join(&file);
                     crate::io::write_atomic(&path, &bytes).map_err(|e| FrontendError::Io { file: path, source: e })?;
-                    Ok((rel, blake3::hash(&bytes).to_hex().to_string(), n, info))
+                    Ok(FrameOutcome::Detected {
+                        file,
+                        blake3: blake3::hash(&bytes).to_hex().to_string(),
+                        keypoints,
+                        info,
+                    })
                 });
                 progress.inc();
-                (i, r)
+                match r {
+                    Ok(o) => Ok((i, o)),
+                    // Whether an unreadable frame stops the run is the merge's decision.
+                    Err(e @ FrontendError::Decode { .. }) => Ok((i, FrameOutcome::Unreadable { error: e.to_string() })),
+                    Err(e) => Err(e.into()),
+                }
             })
             .collect();
         progress.finish();
+        let frames = results.into_iter().collect::<Result<Vec<_>>>()?;
+        Ok(FeaturesChunk { frames, detect_seconds: t0.elapsed().as_secs_f64() })
+    }
+
+    fn shard_files(&self, outcome: &FeaturesChunk) -> Vec<(String, String)> {
+        outcome
+            .frames
+            .iter()
+            .filter_map(|(_, o)| match o {
+                FrameOutcome::Detected { file, blake3, .. } => Some((file.clone(), blake3.clone())),
+                FrameOutcome::Unreadable { .. } => None,
+            })
+            .collect()
+    }
+
+    fn merge(&self, ctx: &Ctx, chunks: Vec<FeaturesChunk>) -> Result<StageOutput> {
+        let inputs = ctx.ws.load_inputs()?;
+        let cfg = &ctx.cfg.config.features;
+        let detect_seconds: f64 = chunks.iter().map(|c| c.detect_seconds).sum();
+        let mut outcomes: Vec<(usize, FrameOutcome)> = chunks.into_iter().flat_map(|c| c.frames).collect();
+        outcomes.sort_by_key(|(i, _)| *i);
+        if outcomes.len() != inputs.frames.len() || outcomes.iter().enumerate().any(|(k, (i, _))| k != *i) {
+            bail!(
+                "the shards' frames do not cover the {} ingested frames once each: plan the stage again",
+                inputs.frames.len()
+            );
+        }
         let mut artifacts = BTreeMap::new();
         let mut index = FeatureIndex { frames: Vec::new(), skipped: Vec::new() };
         let mut total = 0;
         let mut lowered = Vec::new();
         let mut warnings = Vec::new();
-        for (i, r) in results {
+        for (i, outcome) in outcomes {
             let f = &inputs.frames[i];
-            match r {
-                Ok((rel, hash, n, info)) => {
-                    artifacts.insert(rel.clone(), hash);
-                    index.frames.push((f.name.clone(), rel, n));
+            match outcome {
+                FrameOutcome::Detected { file, blake3, keypoints: n, info } => {
+                    artifacts.insert(file.clone(), blake3);
+                    index.frames.push((f.name.clone(), file, n));
                     total += n;
                     if info.lowered > 0 {
                         lowered
                             .push(serde_json::json!({ "frame": f.name, "threshold": info.threshold, "keypoints": n }));
                     }
                 }
-                Err(e @ FrontendError::Decode { .. }) => {
+                FrameOutcome::Unreadable { error } => {
                     if ctx.cfg.config.frames.on_unreadable == OnUnreadable::Fail {
-                        return Err(e).context("unreadable frame (frames.on_unreadable = \"fail\")");
+                        bail!("unreadable frame (frames.on_unreadable = \"fail\"): {error}");
                     }
-                    warnings
-                        .push(Warning::new(WarningKind::UnreadableFrame, format!("skipping unreadable frame: {e}")));
-                    index.skipped.push((f.name.clone(), e.to_string()));
+                    warnings.push(Warning::new(
+                        WarningKind::UnreadableFrame,
+                        format!("skipping unreadable frame: {error}"),
+                    ));
+                    index.skipped.push((f.name.clone(), error));
                 }
-                Err(e) => return Err(e.into()),
             }
         }
         if index.frames.len() < 2 {
@@ -105,7 +179,7 @@ impl Stage for FeaturesStage {
             "keypoints_per_frame": total as f64 / index.frames.len() as f64,
             "detector": cfg.detector,
             "frames_with_lowered_threshold": lowered,
-            "detect_seconds": t0.elapsed().as_secs_f64(),
+            "detect_seconds": detect_seconds,
         });
         crate::warnings::add_to_report(&mut report, ctx.quiet, &warnings);
         Ok(StageOutput { artifacts, report, skipped: false })

@@ -2,14 +2,17 @@
 //! frames whose POS heading the matches show 180° off.
 
 use std::collections::BTreeMap;
+use std::path::Path;
 
-use anyhow::Result;
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
 
 use super::{frame_geometry, Ctx, Stage, StageId, StageOutput};
 use crate::artifacts::StoredMatches;
 use crate::frontend::headings::{heading_flips, pair_agrees_with_headings};
-use crate::frontend::matching::{match_pairs_with_prior, MatchStats, PairMatches, PosPrior, TerrainRange};
-use crate::frontend::pairs::ImagePair;
+use crate::frontend::matching::{match_pairs_of_loaded, MatchStats, PairMatches, PosPrior, TerrainRange};
+use crate::frontend::pairs::{FrameGeometry, ImagePair};
+use crate::shard::ShardedStage;
 use crate::warnings::{Warning, WarningKind};
 use crate::workspace::Dependencies;
 
@@ -36,8 +39,24 @@ impl Stage for MatchesStage {
     }
 
     fn run(&self, ctx: &Ctx) -> Result<StageOutput> {
+        crate::shard::run_in_process(self, ctx, StageId::Matches)
+    }
+}
+
+/// What every shard and the merge derive alike from the upstream artifacts: the frames'
+/// geometry under the nominal mounting, the candidate pairs, the terrain range searched and
+/// the POS prior.
+struct MatchSetup {
+    index: crate::artifacts::FeatureIndex,
+    frames: Vec<FrameGeometry>,
+    pairs: Vec<ImagePair>,
+    terrain: TerrainRange,
+    prior: PosPrior,
+}
+
+impl MatchSetup {
+    fn load(ctx: &Ctx) -> Result<Self> {
         let index = ctx.ws.load_feature_index()?;
-        let feats = ctx.ws.load_features(&index)?;
         let inputs = ctx.ws.load_inputs()?;
         let priors = ctx.ws.load_priors()?;
         let frames = frame_geometry(&index, &inputs, (priors.lever_arm_m, priors.boresight_deg))?;
@@ -45,6 +64,15 @@ impl Stage for MatchesStage {
         let [below, above] = ctx.cfg.config.frames.height_range_m;
         let stored = ctx.ws.load_pairs()?;
         let pairs: Vec<ImagePair> = stored.pairs.iter().map(|&(a, b, overlap)| ImagePair { a, b, overlap }).collect();
+        if let Some(p) = pairs.iter().find(|p| p.a >= frames.len() || p.b >= frames.len()) {
+            bail!(
+                "{}: pair ({}, {}) names a frame beyond the {} indexed ones; rerun `isopipe run --from pairs`",
+                ctx.ws.pairs_json().display(),
+                p.a,
+                p.b,
+                frames.len()
+            );
+        }
         // A range top near or above a camera would send its rays past the plane (no prediction):
         // it is kept at most half way from the terrain up to the lowest camera.
         let lowest_camera_m = frames.iter().map(|f| f.pose.center_m[2]).fold(f64::INFINITY, f64::min);
@@ -52,7 +80,6 @@ impl Stage for MatchesStage {
         if lowest_camera_m.is_finite() && lowest_camera_m > z {
             terrain.z_max_m = terrain.z_max_m.min(z + 0.5 * (lowest_camera_m - z));
         }
-        let t0 = std::time::Instant::now();
         // The POS accuracy sizes the coarse search: degrees of consumer-grade attitude need more
         // than the default radius. The nominal boresight's σ adds when the mounting has a prior.
         let sig = &ctx.cfg.config.sigma;
@@ -67,14 +94,87 @@ impl Stage for MatchesStage {
             attitude_sigma_rad: (sig.pos_attitude_arcsec.max_arcsec() / crate::geometry::ARCSEC_PER_RAD)
                 .hypot(boresight_rad),
         };
-        let res: Vec<PairMatches> =
-            match_pairs_with_prior(&feats, &frames, &pairs, &terrain, Some(&prior), &ctx.cfg.config.matching)?;
-        let secs = t0.elapsed().as_secs_f64();
-        let flips = heading_flips(&frames, &res, &ctx.cfg.config.matching);
+        Ok(Self { index, frames, pairs, terrain, prior })
+    }
+}
+
+/// A tile's outcome: `(pair index in pairs.json, its matches and statistics)`, and the
+/// matching time.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MatchesTile {
+    pub pairs: Vec<(usize, PairMatches)>,
+    pub match_seconds: f64,
+}
+
+impl ShardedStage for MatchesStage {
+    /// Pair indices into `pairs/pairs.json`.
+    type Work = Vec<usize>;
+    type Outcome = MatchesTile;
+
+    /// Tiles of pairs by where their POS footprints meet (the midpoint of the two camera
+    /// centres): a tile's pairs share most of their frames, so a shard loads the features of
+    /// few frames beyond its own.
+    fn split(&self, ctx: &Ctx, shards: usize) -> Result<Vec<Vec<usize>>> {
+        let setup = MatchSetup::load(ctx)?;
+        let points: Vec<[f64; 2]> = setup
+            .pairs
+            .iter()
+            .map(|p| {
+                let (a, b) = (&setup.frames[p.a].pose.center_m, &setup.frames[p.b].pose.center_m);
+                [0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1])]
+            })
+            .collect();
+        crate::shard::spatial_tiles(&points, shards, "pairs")
+    }
+
+    fn run_shard(&self, ctx: &Ctx, work: &Vec<usize>, _dir: &Path) -> Result<MatchesTile> {
+        let setup = MatchSetup::load(ctx)?;
+        if let Some(&i) = work.iter().find(|&&i| i >= setup.pairs.len()) {
+            bail!("pair {i} of the shard is not among the {} candidate pairs", setup.pairs.len());
+        }
+        let pairs: Vec<ImagePair> = work.iter().map(|&i| setup.pairs[i]).collect();
+        let mut wanted = vec![false; setup.frames.len()];
+        for p in &pairs {
+            wanted[p.a] = true;
+            wanted[p.b] = true;
+        }
+        let feats = ctx.ws.load_features_of(&setup.index, &wanted)?;
+        let loaded: Vec<Option<&crate::frontend::features::Features>> = feats.iter().map(Option::as_ref).collect();
+        let t0 = std::time::Instant::now();
+        let res = match_pairs_of_loaded(
+            &loaded,
+            &setup.frames,
+            &pairs,
+            &setup.terrain,
+            Some(&setup.prior),
+            &ctx.cfg.config.matching,
+        )?;
+        Ok(MatchesTile { pairs: work.iter().copied().zip(res).collect(), match_seconds: t0.elapsed().as_secs_f64() })
+    }
+
+    fn shard_files(&self, _outcome: &MatchesTile) -> Vec<(String, String)> {
+        Vec::new()
+    }
+
+    fn merge(&self, ctx: &Ctx, tiles: Vec<MatchesTile>) -> Result<StageOutput> {
+        let setup = MatchSetup::load(ctx)?;
+        let frames = &setup.frames;
+        let terrain = setup.terrain;
+        let secs: f64 = tiles.iter().map(|t| t.match_seconds).sum();
+        let mut indexed: Vec<(usize, PairMatches)> = tiles.into_iter().flat_map(|t| t.pairs).collect();
+        indexed.sort_by_key(|(i, _)| *i);
+        if indexed.len() != setup.pairs.len() || indexed.iter().enumerate().any(|(k, (i, _))| k != *i) {
+            bail!(
+                "the shards' pairs do not cover the {} candidate pairs once each: plan the stage again",
+                setup.pairs.len()
+            );
+        }
+        let res: Vec<PairMatches> = indexed.into_iter().map(|(_, m)| m).collect();
+        let flips = heading_flips(frames, &res, &ctx.cfg.config.matching);
         // Pairs matched under a relative heading that the frames turn out not to have are chance
         // alignments: their matches are left out.
         let disagreeing: Vec<bool> =
-            res.iter().map(|m| m.stats.verified && !pair_agrees_with_headings(m, &frames, &flips)).collect();
+            res.iter().map(|m| m.stats.verified && !pair_agrees_with_headings(m, frames, &flips)).collect();
         let verified: Vec<&PairMatches> =
             res.iter().zip(&disagreeing).filter(|(m, d)| m.stats.verified && !**d).map(|(m, _)| m).collect();
         let out = StoredMatches { pairs: verified.iter().map(|m| (m.a, m.b, m.matches.clone())).collect() };

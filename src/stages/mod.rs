@@ -326,17 +326,10 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
         let out = if st.needs_frames() && !ctx.has_images() { Ok(skipped_image_stage()) } else { st.run(ctx) }
             .with_context(|| format!("stage `{stage}` failed"))?;
         let seconds = t0.elapsed().as_secs_f64();
-        let mut report = out.report;
-        if let serde_json::Value::Object(m) = &mut report {
-            m.insert("stage".into(), name.into());
-            m.insert("wall_seconds".into(), seconds.into());
-            m.insert("skipped".into(), out.skipped.into());
-        }
-        let mut artifacts = out.artifacts;
-        ctx.ws.write_json_artifact(name, "report.json", &report, true, &mut artifacts)?;
-        ctx.ws.finish_stage(name, d, artifacts, out.skipped)?;
+        let skipped = out.skipped;
+        complete_stage(ctx, stage, d, out, seconds)?;
         known.insert(stage, StageState::Fresh);
-        let action = if out.skipped { "skipped" } else { "ran" };
+        let action = if skipped { "skipped" } else { "ran" };
         crate::progress::log(&format!("stage {name}: {action} in {seconds:.2} s"));
         runs.push(StageRun { stage: name.into(), action: action.into(), seconds });
         bar.inc(1);
@@ -345,7 +338,34 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
     Ok(runs)
 }
 
-fn state_text(s: &StageState) -> String {
+/// Completes a stage that produced `out` under the dependencies `deps`: its `report.json`
+/// (with the stage name, wall time and whether it was skipped), then its manifest, last. The
+/// one ending of a stage, whether it ran in this process or was merged from shards.
+pub fn complete_stage(ctx: &Ctx, stage: StageId, deps: Dependencies, out: StageOutput, seconds: f64) -> Result<()> {
+    let name = stage.name();
+    let mut report = out.report;
+    if let serde_json::Value::Object(m) = &mut report {
+        m.insert("stage".into(), name.into());
+        m.insert("wall_seconds".into(), seconds.into());
+        m.insert("skipped".into(), out.skipped.into());
+    }
+    let mut artifacts = out.artifacts;
+    ctx.ws.write_json_artifact(name, "report.json", &report, true, &mut artifacts)?;
+    ctx.ws.finish_stage(name, deps, artifacts, out.skipped)?;
+    Ok(())
+}
+
+/// The stages `stage` reads from that are not complete and fresh now, with their states.
+pub fn unfresh_upstream(ctx: &Ctx, stage: StageId) -> Result<Vec<(StageId, StageState)>> {
+    let states = ctx.states()?;
+    Ok(self::stage(stage)
+        .upstream()
+        .iter()
+        .filter_map(|up| states.get(up).filter(|s| **s != StageState::Fresh).map(|s| (*up, s.clone())))
+        .collect())
+}
+
+pub fn state_text(s: &StageState) -> String {
     match s {
         StageState::Fresh => "fresh, forced".into(),
         StageState::Missing => "missing".into(),
