@@ -21,4 +21,6 @@ mod pipeline_rendered;
 #[cfg(feature = "opencv")]
 mod render;
 mod report_html;
+#[cfg(feature = "opencv")]
+mod shard;
 mod two_step;
