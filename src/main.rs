@@ -583,7 +583,7 @@ fn shard(action: ShardCommand, quiet: bool) -> Result<ExitCode> {
                     }
                 }
                 executor::Executor::K8s => {
-                    let path = executor::write_k8s_job(&ctx, stage, &inv, n, &digest, &opts)?;
+                    let path = std::path::absolute(executor::write_k8s_job(&ctx, stage, &inv, n, &digest, &opts)?)?;
                     println!("{}", path.display());
                     if !quiet {
                         eprintln!(

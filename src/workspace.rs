@@ -9,6 +9,7 @@
 //!   dg/       dg_nominal_points.csv  dg_nominal.json
 //!   iso/      method1/result.json eop.csv points.csv  method2/…  dg_calibrated_points.csv …
 //!   report/   report.md report.json check_points.csv *.svg
+//!   shards/   <stage>/plan.json NNNN/result.json …  (sharded runs, `crate::shard`)
 //! ```
 //! Every stage folder holds `report.json` (counts, timings, warnings) and, written last and
 //! atomically, `manifest.json`: a stage without a valid manifest is incomplete and is redone.

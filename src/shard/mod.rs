@@ -141,6 +141,12 @@ macro_rules! with_sharded {
 /// The stage's current fingerprint, its upstream stages complete and fresh (else an error
 /// saying which to rerun).
 fn fresh_fingerprint(ctx: &Ctx, stage: StageId, what: &str) -> Result<(crate::workspace::Dependencies, String)> {
+    if !SHARDABLE.contains(&stage) {
+        bail!(
+            "stage `{stage}` is not sharded: the data-parallel stages are {}",
+            SHARDABLE.map(|s| s.name()).join(", ")
+        );
+    }
     let pending = unfresh_upstream(ctx, stage)?;
     if !pending.is_empty() {
         let list: Vec<String> = pending.iter().map(|(s, st)| format!("`{s}` is {}", state_text(st))).collect();
@@ -401,6 +407,16 @@ fn merge_of<S: ShardedStage>(s: &S, ctx: &Ctx, stage: StageId) -> Result<MergeSu
     for r in &results {
         let dir = shard_dir(ctx, stage, r.index);
         for (rel, hash) in s.shard_files(&r.outcome) {
+            // A plain file name: a damaged result must not reach outside the two folders.
+            let plain =
+                matches!(Path::new(&rel).components().collect::<Vec<_>>()[..], [std::path::Component::Normal(_)]);
+            if !plain || rel.starts_with('.') || rel == "manifest.json" || rel == "report.json" {
+                bail!(
+                    "shard {}: {}: lists the file `{rel}`, not a plain artifact name; rerun the shard",
+                    r.index,
+                    dir.join("result.json").display()
+                );
+            }
             let src = dir.join(&rel);
             let bytes = std::fs::read(&src).with_context(|| format!("shard {}: reading {}", r.index, src.display()))?;
             if blake3::hash(&bytes).to_hex().as_str() != hash {
