@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # Installs the system packages isopipe needs (Debian): OpenCV 4.6 for the opencv crate,
 # libclang/clang for the binding generators, PROJ 9 for the [crs] conversions; with `--test`
-# also Chromium, the real browser the HTML report's test opens. As root it installs what is
+# also Chromium, the real browser the HTML report's test opens, and Slurm with munge, the
+# one-node cluster of the sharded stages' test (scripts/slurm-local.sh). As root it installs what is
 # missing with apt-get; otherwise it says exactly what to install.
 set -eu
 packages=(libopencv-dev libproj-dev libclang-dev clang pkg-config)
-[ "${1:-}" = "--test" ] && packages+=(chromium)
+[ "${1:-}" = "--test" ] && packages+=(chromium slurm-wlm munge)
 need=()
 for p in "${packages[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || need+=("$p")
