@@ -465,6 +465,10 @@ pub fn contiguous_chunks(n: usize, parts: usize, what: &str) -> Result<Vec<Vec<u
     if parts == 0 {
         bail!("at least one shard");
     }
+    if n == 0 && parts == 1 {
+        // Nothing to split: the stage's own run decides what no work means.
+        return Ok(vec![Vec::new()]);
+    }
     if parts > n {
         bail!("{parts} shards for {n} {what}: at most {n} (one {} per shard)", what.trim_end_matches('s'));
     }
@@ -484,6 +488,9 @@ pub fn contiguous_chunks(n: usize, parts: usize, what: &str) -> Result<Vec<Vec<u
 pub fn spatial_tiles(points: &[[f64; 2]], parts: usize, what: &str) -> Result<Vec<Vec<usize>>> {
     if parts == 0 {
         bail!("at least one shard");
+    }
+    if points.is_empty() && parts == 1 {
+        return Ok(vec![Vec::new()]);
     }
     if parts > points.len() {
         bail!("{parts} shards for {} {what}: at most {}", points.len(), points.len());
@@ -530,6 +537,9 @@ mod tests {
         assert_eq!(c.iter().map(Vec::len).collect::<Vec<_>>(), vec![3, 3, 3, 2]);
         assert_eq!(c.concat(), (0..11).collect::<Vec<_>>());
         assert!(contiguous_chunks(3, 4, "frames").unwrap_err().to_string().contains("at most 3"));
+        // The single-process run of an empty stage is one empty shard.
+        assert_eq!(contiguous_chunks(0, 1, "frames").unwrap(), vec![Vec::<usize>::new()]);
+        assert_eq!(spatial_tiles(&[], 1, "pairs").unwrap(), vec![Vec::<usize>::new()]);
     }
 
     #[test]
