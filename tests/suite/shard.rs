@@ -264,10 +264,29 @@ fn shards_run_locally_and_from_the_k8s_manifest_merge_byte_identical_to_one_proc
     );
 }
 
-/// `scripts/slurm-local.sh start`: `Some(SLURM_CONF)`, or `None` (with the reason printed)
-/// where the packages cannot be installed or the daemons cannot start.
-fn local_slurm() -> Option<String> {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/slurm-local.sh");
+/// The local cluster, stopped when dropped if this test started it (one that was running
+/// before is left running).
+struct LocalSlurm {
+    conf: String,
+    started_here: bool,
+}
+
+impl Drop for LocalSlurm {
+    fn drop(&mut self) {
+        if self.started_here {
+            let _ = Command::new("bash").arg(slurm_script()).arg("stop").output();
+        }
+    }
+}
+
+fn slurm_script() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/slurm-local.sh")
+}
+
+/// `scripts/slurm-local.sh start`: the cluster, or `None` (with the reason printed) where the
+/// packages cannot be installed or the daemons cannot start.
+fn local_slurm() -> Option<LocalSlurm> {
+    let script = slurm_script();
     let out = Command::new("bash").arg(&script).arg("start").output().expect("bash runs");
     let stderr = String::from_utf8_lossy(&out.stderr);
     match out.status.code() {
@@ -281,12 +300,13 @@ fn local_slurm() -> Option<String> {
     }
     let stdout = String::from_utf8_lossy(&out.stdout);
     let conf = stdout.lines().find_map(|l| l.strip_prefix("export SLURM_CONF=")).expect("the script prints SLURM_CONF");
-    Some(conf.trim().to_string())
+    Some(LocalSlurm { conf: conf.trim().to_string(), started_here: !stderr.contains("already running") })
 }
 
 #[test]
 fn slurm_array_jobs_on_a_local_cluster_merge_byte_identical_to_one_process() {
-    let Some(conf) = local_slurm() else { return };
+    let Some(cluster) = local_slurm() else { return };
+    let conf = cluster.conf.clone();
     let d = tempfile::tempdir().unwrap();
     let cfg = small_block(d.path());
     let blk = cfg.parent().unwrap().to_path_buf();
