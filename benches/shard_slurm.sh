@@ -6,8 +6,10 @@
 #
 #   benches/shard_slurm.sh BLOCK_DIR [FEATURE_SHARDS [MATCH_SHARDS]]
 #
-# BLOCK_DIR holds a rendered block's pipeline.toml (`isopipe simulate … --render`); its
-# workspace `work` is rebuilt. ISOPIPE selects the binary (default target/release/isopipe).
+# BLOCK_DIR holds a rendered block's pipeline.toml (`isopipe simulate … --render`); without
+# one, benches/rendered_322.toml is rendered into it at 1/25 scale with 1,500 keypoints per
+# frame. Its workspace `work` is rebuilt. ISOPIPE selects the binary (default
+# target/release/isopipe).
 set -euo pipefail
 here="$(cd "$(dirname "$0")/.." && pwd)"
 blk="$1"
@@ -16,6 +18,11 @@ mshards="${3:-8}"
 isopipe="${ISOPIPE:-$here/target/release/isopipe}"
 eval "$("$here/scripts/slurm-local.sh" start)"
 export SLURM_CONF
+if [ ! -f "$blk/pipeline.toml" ]; then
+  "$isopipe" -q simulate --block "$here/benches/rendered_322.toml" --render --scale 25 --out "$blk" >/dev/null
+  sed -i 's/max_keypoints = 16000/max_keypoints = 1500/; s/min_keypoints = 2000/min_keypoints = 600/;
+    s/coarse_keypoints = 1500/coarse_keypoints = 600/' "$blk/pipeline.toml"
+fi
 cd "$blk"
 rm -rf work ref
 now() { date +%s.%N; }
