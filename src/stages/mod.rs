@@ -365,6 +365,7 @@ pub fn unfresh_upstream(ctx: &Ctx, stage: StageId) -> Result<Vec<(StageId, Stage
         .collect())
 }
 
+/// A stage state in words, for log lines and error messages.
 pub fn state_text(s: &StageState) -> String {
     match s {
         StageState::Fresh => "fresh, forced".into(),
