@@ -83,6 +83,11 @@ impl Sigma3 {
             Sigma3::Full { cov, .. } => *cov,
         }
     }
+    /// A full covariance (`None` when it is not positive definite).
+    pub fn from_cov(cov: Mat3) -> Option<Self> {
+        let l = nalgebra::Cholesky::new(cov)?.l();
+        Some(Sigma3::Full { cov, whiten: l.try_inverse()? })
+    }
     /// σ per axis (the square roots of the covariance's diagonal).
     pub fn sigmas(&self) -> Vec3 {
         self.cov().diagonal().map(f64::sqrt)
@@ -157,6 +162,10 @@ pub struct BlockImage {
     /// Velocity of the POS reference point (m/s, ground frame) along its strip, from the
     /// neighbouring records' positions and times; `None` without times or neighbours.
     pub velocity_mps: Option<Vec3>,
+    /// Covariance of the POS position (ground frame, m) with the attitude's body rotation
+    /// vector (rad) when the record gives their correlations; the full 6×6 is then
+    /// `[[Σ_pos, C], [Cᵀ, Σ_att]]`.
+    pub pos_att_cov: Option<Mat3>,
 }
 
 #[derive(Clone, Debug)]
@@ -343,7 +352,28 @@ impl Block {
                 time_s: r.time_s,
                 strip: 0,
                 velocity_mps: None,
+                pos_att_cov: None,
             });
+            if let (Some(rho), Some(sp), Some(sa)) = (r.pos_att_correlation, r.sigma_position_m, r.sigma_angles_arcsec)
+            {
+                // Σ_pa in the record's axes (position σ axes × angles), turned into the ground
+                // frame and the body rotation vector: R_p · Σ_pa · Jᵀ.
+                let native = Mat3::from_fn(|i, j| rho[i][j] * sp[i] * sa[j] / ARCSEC_PER_RAD);
+                let c = r.sigma_frame_to_ground * native * r.angle_axes_body.transpose();
+                let im = images.last_mut().expect("just pushed");
+                let mut full = nalgebra::Matrix6::<f64>::zeros();
+                full.fixed_view_mut::<3, 3>(0, 0).copy_from(&im.sigma_pos.cov());
+                full.fixed_view_mut::<3, 3>(3, 3).copy_from(&im.sigma_att.cov());
+                full.fixed_view_mut::<3, 3>(0, 3).copy_from(&c);
+                full.fixed_view_mut::<3, 3>(3, 0).copy_from(&c.transpose());
+                if nalgebra::Cholesky::new(full).is_none() {
+                    return Err(line_error(format!(
+                        "image `{}`: the position–attitude correlations make the record's 6×6 covariance not positive definite",
+                        r.image
+                    )));
+                }
+                im.pos_att_cov = Some(c);
+            }
         }
         let strips = assign_strips(&mut images, &pos.records);
         let image_index: HashMap<&str, usize> =

@@ -168,6 +168,7 @@ mod tests {
                     time_s: None,
                     strip: 0,
                     velocity_mps: None,
+                    pos_att_cov: None,
                 })
                 .collect();
             let block = Block {
@@ -262,6 +263,10 @@ pub fn pos_and_mounting_cov(
         let mut s = nalgebra::Matrix6::<f64>::zeros();
         s.fixed_view_mut::<3, 3>(0, 0).copy_from(&im.sigma_pos.cov());
         s.fixed_view_mut::<3, 3>(3, 3).copy_from(&im.sigma_att.cov());
+        if let Some(c) = im.pos_att_cov {
+            s.fixed_view_mut::<3, 3>(0, 3).copy_from(&c);
+            s.fixed_view_mut::<3, 3>(3, 0).copy_from(&c.transpose());
+        }
         cov += j * s * j.transpose();
     }
     if let Some(m) = mounting_cov {

@@ -347,6 +347,11 @@ impl<'b> IsoProblem<'b> {
                 }
                 pp.extend(prob.shift_block[block.images[i].strip]);
                 pp.extend(prob.time_block);
+                // Correlated with the position: the attitude residual is whitened given the
+                // position's, so it depends on the position's unknowns too.
+                if block.images[i].pos_att_cov.is_some() {
+                    pa.extend(pp[1..].iter().copied());
+                }
                 residuals.push(ResidualBlock { dim: 3, params: pp, robust: false });
                 kinds.push(ResidualKind::PosPosition { image: i });
                 residuals.push(ResidualBlock { dim: 3, params: pa, robust: false });
@@ -755,11 +760,29 @@ impl<'b> IsoProblem<'b> {
         let bl = self.boresight_rotation(im.camera, x);
         let implied = if m1 { ra * bl.transpose() } else { ra };
         let phi = log_so3(&(im.body_to_ground.transpose() * implied));
-        r[..3].copy_from_slice(im.sigma_att.whiten(&phi).as_slice());
+        // With a position–attitude covariance C the pair is whitened block-lower-triangularly:
+        // the position as it is, the attitude given the position, `φ − K·m` with
+        // `K = Cᵀ Σ_pos⁻¹` and the conditional covariance `Σ_att − K·C`. The two squared
+        // residuals then add up to the record's full 6×6 Mahalanobis distance.
+        let conditional = im.pos_att_cov.and_then(|c| {
+            let k = c.transpose() * im.sigma_pos.cov().try_inverse()?;
+            Some((k, crate::block::Sigma3::from_cov(im.sigma_att.cov() - k * c)?))
+        });
+        let with_bs = m1 && self.boresight_block[im.camera].is_some();
+        let own = if with_bs { 9 } else { 6 };
+        let mut pos_jac = conditional.as_ref().map(|_| vec![0.0; 3 * self.position_width(image)]);
+        let (v, sigma) = match &conditional {
+            Some((k, sc)) => {
+                let m = self.position_misfit(image, x, pos_jac.as_deref_mut());
+                (phi - k * m, sc)
+            }
+            None => (phi, &im.sigma_att),
+        };
+        r[..3].copy_from_slice(sigma.whiten(&v).as_slice());
         let Some(jac) = jac else { return };
         let jinv = so3_right_jacobian_inv(&phi);
-        let with_bs = m1 && self.boresight_block[im.camera].is_some();
-        let width = if with_bs { 9 } else { 6 };
+        let wp = pos_jac.as_ref().map_or(0, |j| j.len() / 3);
+        let width = own + wp.saturating_sub(6);
         jac[..3 * width].iter_mut().for_each(|v| *v = 0.0);
         // R_ℓ·exp(δ)·B_ℓᵀ = implied·exp(B_ℓ·δ); B_ℓ·exp(δ) gives implied·exp(−B_ℓ·δ).
         let g = if m1 { jinv * bl } else { jinv };
@@ -771,7 +794,17 @@ impl<'b> IsoProblem<'b> {
                 }
             }
         }
-        im.sigma_att.whiten_rows(jac, width);
+        if let (Some((k, _)), Some(pj)) = (&conditional, &pos_jac) {
+            // −K·∂m/∂θ: the exposure's columns, then the position's own (lever arm, GNSS).
+            for a in 0..3 {
+                for col in 0..wp {
+                    let kj: f64 = (0..3).map(|b| k[(a, b)] * pj[b * wp + col]).sum();
+                    let at = if col < 6 { col } else { own + col - 6 };
+                    jac[a * width + at] -= kj;
+                }
+            }
+        }
+        sigma.whiten_rows(jac, width);
     }
 
     /// The GNSS error models' part of an exposure's POS position, `s + d·(t − t̄) − v·Δt`:
@@ -795,7 +828,29 @@ impl<'b> IsoProblem<'b> {
 
     /// Position residual of an exposure's POS: Method 1 `X_ℓ + R_ℓ·P_ℓ − X_pos` (Eq. 2),
     /// Method 2 `X_pos(unknown) − X_pos(observed)`, plus the GNSS error models' part.
-    fn position_residual(&self, image: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
+    fn position_residual(&self, image: usize, x: &Params, r: &mut [f64], mut jac: Option<&mut [f64]>) {
+        let im = &self.block.images[image];
+        let width = self.position_width(image);
+        let misfit = self.position_misfit(image, x, jac.as_deref_mut().map(|j| &mut j[..3 * width]));
+        r[..3].copy_from_slice(im.sigma_pos.whiten(&misfit).as_slice());
+        if let Some(jac) = jac {
+            im.sigma_pos.whiten_rows(jac, width);
+        }
+    }
+
+    /// Columns of the position residual's Jacobian: the exposure, the lead camera's lever arm
+    /// (Method 1), the strip's GNSS shift, the event offset.
+    fn position_width(&self, image: usize) -> usize {
+        let im = &self.block.images[image];
+        let with_la = self.opts.method == Method::Method1 && self.lever_block[im.camera].is_some();
+        6 + if with_la { 3 } else { 0 }
+            + self.shift_block[im.strip].map(|b| self.dims[b]).unwrap_or(0)
+            + usize::from(self.time_block.is_some())
+    }
+
+    /// The unwhitened position misfit (m) and, with `jac`, its Jacobian (3 rows of
+    /// [`Self::position_width`]).
+    fn position_misfit(&self, image: usize, x: &Params, jac: Option<&mut [f64]>) -> Vec3 {
         let im = &self.block.images[image];
         let b = self.image_block[image].unwrap();
         let (t, rc) = self.exposure_pose(b, x);
@@ -803,8 +858,7 @@ impl<'b> IsoProblem<'b> {
         let la = self.lever_arm(im.camera, x);
         let model = if m1 { t + rc * la } else { t };
         let misfit = model + self.gnss_error(image, x) - im.pos_m;
-        r[..3].copy_from_slice(im.sigma_pos.whiten(&misfit).as_slice());
-        let Some(jac) = jac else { return };
+        let Some(jac) = jac else { return misfit };
         let with_la = m1 && self.lever_block[im.camera].is_some();
         let shift = self.shift_block[im.strip].map(|b| self.dims[b]).unwrap_or(0);
         let time = usize::from(self.time_block.is_some());
@@ -842,7 +896,7 @@ impl<'b> IsoProblem<'b> {
                 jac[a * width + col] = -v[a];
             }
         }
-        im.sigma_pos.whiten_rows(jac, width);
+        misfit
     }
 }
 
@@ -993,6 +1047,11 @@ mod tests {
                         time_s: Some(10.0 * exposure as f64),
                         strip: s,
                         velocity_mps: Some(Vec3::new(if s == 0 { 10.0 } else { -10.0 }, 0.5, 0.0)),
+                        // Position–attitude correlation on one exposure of the second strip.
+                        pos_att_cov: (s == 1 && k == 2).then(|| {
+                            Mat3::new(0.3, -0.1, 0.2, 0.1, 0.25, -0.2, -0.15, 0.1, 0.3)
+                                * (0.1 * 10.0 / crate::geometry::ARCSEC_PER_RAD)
+                        }),
                     });
                 }
             }
@@ -1226,5 +1285,90 @@ mod tests {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod pos_covariance_tests {
+    use super::*;
+
+    /// A record with position–attitude correlations: the position and (conditional) attitude
+    /// residuals' squares add up to the full 6×6 Mahalanobis distance of its misfit.
+    #[test]
+    fn correlated_pos_residuals_give_the_full_mahalanobis_distance() {
+        let camera = crate::geometry::Camera::pinhole(1000, 800, 0.01, 20.0);
+        let rb = rotation_opk(&Vec3::new(0.02, -0.01, 0.3));
+        let sp =
+            crate::block::Sigma3::along(Vec3::new(0.05, 0.08, 0.12), &rotation_opk(&Vec3::new(0.1, 0.2, 0.3))).unwrap();
+        let sa = crate::block::Sigma3::isotropic(20.0 / crate::geometry::ARCSEC_PER_RAD);
+        let c = Mat3::new(0.4, -0.2, 0.1, 0.0, 0.3, -0.25, 0.2, 0.1, 0.35)
+            * (0.08 * 20.0 / crate::geometry::ARCSEC_PER_RAD);
+        let images: Vec<crate::block::BlockImage> = (0..2)
+            .map(|i| crate::block::BlockImage {
+                name: format!("i{i}"),
+                pos_m: Vec3::new(100.0 * i as f64, 0.0, 500.0),
+                body_to_ground: rb,
+                sigma_pos: sp.clone(),
+                sigma_att: sa.clone(),
+                camera: 0,
+                exposure: i,
+                time_s: None,
+                strip: 0,
+                velocity_mps: None,
+                pos_att_cov: Some(c),
+            })
+            .collect();
+        let points = vec![crate::block::BlockPoint { name: "p".into(), control: None }];
+        let observations = (0..2)
+            .map(|i| crate::block::BlockObservation { image: i, point: 0, col_px: 500.0, row_px: 400.0, sigma_px: 0.5 })
+            .collect();
+        let block = Block {
+            cameras: vec![camera],
+            camera_names: vec![String::new()],
+            strips: vec!["1".into()],
+            images,
+            points,
+            observations,
+            frame: None,
+        };
+        let mount = Mount {
+            lever_arm_m: Vec3::new(0.1, 0.2, 0.3),
+            boresight_rad: Vec3::new(0.0, 0.0, std::f64::consts::PI),
+            estimate_lever_arm: false,
+            estimate_boresight: false,
+            lever_arm_sigma_m: None,
+            boresight_sigma_rad: None,
+            estimate_iop: [false; 8],
+        };
+        let prob = IsoProblem::new(&block, ModelOptions::single(Method::Method2, mount));
+        let mut x = prob.initial_params(&[Vec3::new(50.0, 0.0, 0.0)]);
+        // Move the first exposure's pose off its POS.
+        let b = prob.image_block[0].unwrap();
+        let mut v = x.block(b).to_vec();
+        prob.retract(b, &mut v, &[0.03, -0.05, 0.08, 1e-4, -2e-4, 1.5e-4]);
+        x.block_mut(b).copy_from_slice(&v);
+        let mut sum = 0.0;
+        for (k, kind) in prob.kinds.iter().enumerate() {
+            if matches!(kind, ResidualKind::PosPosition { image: 0 } | ResidualKind::PosAttitude { image: 0 }) {
+                let mut r = [0.0; 3];
+                prob.evaluate(k, &x, &mut r, None);
+                sum += r.iter().map(|v| v * v).sum::<f64>();
+            }
+        }
+        let (t, rot) = prob.exposure_pose(b, &x);
+        let m = t - block.images[0].pos_m;
+        let a = log_so3(&(rb.transpose() * rot));
+        let mut full = nalgebra::Matrix6::<f64>::zeros();
+        full.fixed_view_mut::<3, 3>(0, 0).copy_from(&sp.cov());
+        full.fixed_view_mut::<3, 3>(3, 3).copy_from(&sa.cov());
+        full.fixed_view_mut::<3, 3>(0, 3).copy_from(&c);
+        full.fixed_view_mut::<3, 3>(3, 0).copy_from(&c.transpose());
+        let e = nalgebra::Vector6::new(m[0], m[1], m[2], a[0], a[1], a[2]);
+        let d2 = (e.transpose() * full.try_inverse().unwrap() * e)[(0, 0)];
+        assert!((sum - d2).abs() < 1e-9 * d2, "{sum} vs {d2}");
+        // And without the correlation the two differ: the test can fail.
+        let plain = e.fixed_rows::<3>(0).transpose() * sp.cov().try_inverse().unwrap() * e.fixed_rows::<3>(0)
+            + e.fixed_rows::<3>(3).transpose() * sa.cov().try_inverse().unwrap() * e.fixed_rows::<3>(3);
+        assert!((plain[(0, 0)] - d2).abs() > 1e-3 * d2);
     }
 }

@@ -103,6 +103,7 @@ pub fn rescale(block: &Block, factors: &BTreeMap<ObsGroup, f64>) -> Block {
     for im in &mut b.images {
         im.sigma_pos = im.sigma_pos.scaled_by(f(ObsGroup::PosPosition));
         im.sigma_att = im.sigma_att.scaled_by(f(ObsGroup::PosAttitude));
+        im.pos_att_cov = im.pos_att_cov.map(|c| c * (f(ObsGroup::PosPosition) * f(ObsGroup::PosAttitude)));
     }
     for p in &mut b.points {
         if let Some(c) = p.control.as_mut() {

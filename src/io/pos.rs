@@ -97,7 +97,7 @@ impl Default for PosFormat {
 }
 
 /// Canonical POS column names (keys allowed in `[pos_format.columns]`).
-pub const POS_COLUMNS: [&str; 24] = [
+pub const POS_COLUMNS: [&str; 42] = [
     "image",
     "camera",
     "event",
@@ -122,6 +122,24 @@ pub const POS_COLUMNS: [&str; 24] = [
     "s_roll",
     "s_pitch",
     "s_heading",
+    "r_x_omega",
+    "r_x_phi",
+    "r_x_kappa",
+    "r_x_roll",
+    "r_x_pitch",
+    "r_x_heading",
+    "r_y_omega",
+    "r_y_phi",
+    "r_y_kappa",
+    "r_y_roll",
+    "r_y_pitch",
+    "r_y_heading",
+    "r_z_omega",
+    "r_z_phi",
+    "r_z_kappa",
+    "r_z_roll",
+    "r_z_pitch",
+    "r_z_heading",
 ];
 
 fn identity() -> Mat3 {
@@ -168,6 +186,10 @@ pub struct PosRecord {
     /// Column `strip`: the flight line of the record (else found from headings and time gaps).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub strip: Option<String>,
+    /// Columns `r_<x|y|z>_<angle>`: correlation of each position σ axis (`sx, sy, sz`) with
+    /// each of the three angles' σ; with them the record's covariance is the full 6×6.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pos_att_correlation: Option<[[f64; 3]; 3]>,
 }
 
 impl PosRecord {
@@ -187,6 +209,7 @@ impl PosRecord {
             event: None,
             time_s: None,
             strip: None,
+            pos_att_correlation: None,
         }
     }
 }
@@ -233,6 +256,7 @@ struct Row {
     event: Option<String>,
     time_s: Option<f64>,
     strip: Option<String>,
+    pos_att_correlation: Option<[[f64; 3]; 3]>,
 }
 
 pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<PosFile, InputError> {
@@ -304,6 +328,9 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
     let sang = snames.map(|n| table.column(&col(n)));
     let (cam_col, event_col) = (table.column(&col("camera")), table.column(&col("event")));
     let (time_col, strip_col) = (table.column(&col("time")), table.column(&col("strip")));
+    let corr_cols: [[Option<usize>; 3]; 3] =
+        ["x", "y", "z"].map(|p| anames.map(|a| table.column(&col(&format!("r_{p}_{a}")))));
+    let any_corr = corr_cols.iter().flatten().any(Option::is_some);
     let to_rad = match fmt.angle_unit {
         AngleUnit::Deg => std::f64::consts::PI / 180.0,
         AngleUnit::Rad => 1.0,
@@ -356,6 +383,37 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
         let event = event_col.map(|c| table.name(line, f, c)).transpose()?;
         let time_s = time_col.map(|c| table.number(line, f, c)).transpose()?;
         let strip = strip_col.map(|c| table.name(line, f, c)).transpose()?;
+        let mut pos_att_correlation = None;
+        if any_corr {
+            let mut rho = [[0.0; 3]; 3];
+            for (i, row) in corr_cols.iter().enumerate() {
+                for (j, c) in row.iter().enumerate() {
+                    let v = table.optional_number(line, f, *c)?.unwrap_or(0.0);
+                    if v.abs() >= 1.0 {
+                        let c = c.expect("a value read from a column");
+                        return Err(table.field_error(
+                            line,
+                            c,
+                            format!("a correlation must lie in (−1, 1), found {v}"),
+                        ));
+                    }
+                    rho[i][j] = v;
+                }
+            }
+            if rho.iter().flatten().any(|v| *v != 0.0) {
+                if sigma_position_m.is_none() || sigma_angles_arcsec.is_none() {
+                    return Err(InputError::Line {
+                        file: table.file.clone(),
+                        line,
+                        message: format!(
+                            "position–attitude correlations (r_…) need the record's sx, sy, sz and {}",
+                            snames.join(", ")
+                        ),
+                    });
+                }
+                pos_att_correlation = Some(rho);
+            }
+        }
         rows.push(Row {
             image,
             line,
@@ -368,6 +426,7 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
             event,
             time_s,
             strip,
+            pos_att_correlation,
         });
     }
     if rows.is_empty() {
@@ -427,6 +486,7 @@ pub fn parse_pos(table: &Table, fmt: &PosFormat, crs: Option<&Crs>) -> Result<Po
             event: r.event.clone(),
             time_s: r.time_s,
             strip: r.strip.clone(),
+            pos_att_correlation: r.pos_att_correlation,
         });
     }
     let mut warnings = Vec::new();
@@ -522,6 +582,37 @@ mod tests {
         assert!((opk[0].to_degrees() - 1.0).abs() < 1e-9);
         assert!((opk[2].to_degrees() + 179.0).abs() < 1e-9, "181° wraps to −179°");
         assert!(p.frame.is_none());
+    }
+
+    #[test]
+    fn position_attitude_correlations_give_a_full_covariance_or_a_clear_error() {
+        let fmt = PosFormat { attitude: AttitudeKind::RollPitchHeading, ..Default::default() };
+        let head = "image,x,y,z,roll,pitch,heading,sx,sy,sz,s_roll,s_pitch,s_heading,r_x_pitch,r_y_roll";
+        let p = parse(&format!("{head}\na,0,0,500,1,2,90,0.05,0.05,0.1,10,10,30,0.6,-0.4\n"), &fmt).unwrap();
+        let rho = p.records[0].pos_att_correlation.unwrap();
+        assert_eq!(rho[0][1], 0.6);
+        assert_eq!(rho[1][0], -0.4);
+        assert_eq!(rho[2], [0.0; 3]);
+        // Into the block: C = R_p·(ρ ∘ σ_p σ_aᵀ)·Jᵀ, positive definite, the 6×6 checked.
+        let sig = crate::block::DefaultSigmas { image_px: 0.5, pos_position_m: 0.1, pos_attitude_arcsec: 10.0.into() };
+        let cam = crate::geometry::Camera::pinhole(100, 100, 0.01, 10.0);
+        let (b, _) = crate::block::Block::assemble(cam.clone(), &p, &[], &[], sig).unwrap();
+        let c = b.images[0].pos_att_cov.unwrap();
+        let r = &p.records[0];
+        let native = Mat3::from_fn(|i, j| {
+            rho[i][j] * [0.05, 0.05, 0.1][i] * [10.0, 10.0, 30.0][j] / crate::geometry::ARCSEC_PER_RAD
+        });
+        assert!((c - r.sigma_frame_to_ground * native * r.angle_axes_body.transpose()).norm() < 1e-15);
+        // |ρ| ≥ 1, correlations without per-axis σ, and a covariance that is not positive
+        // definite are errors naming the record.
+        let e = parse(&format!("{head}\na,0,0,500,1,2,90,0.05,0.05,0.1,10,10,30,1.2,0\n"), &fmt).unwrap_err();
+        assert!(e.to_string().contains("r_x_pitch") && e.to_string().contains("(−1, 1)"), "{e}");
+        let e = parse("image,x,y,z,roll,pitch,heading,r_x_roll\na,0,0,0,0,0,0,0.3\n", &fmt).unwrap_err();
+        assert!(e.to_string().contains("need the record's sx, sy, sz"), "{e}");
+        let bad = "image,x,y,z,roll,pitch,heading,sx,sy,sz,s_roll,s_pitch,s_heading,r_x_roll,r_y_roll,r_z_roll";
+        let p = parse(&format!("{bad}\na,0,0,500,0,0,0,0.1,0.1,0.1,10,10,10,0.9,0.9,0.9\n"), &fmt).unwrap();
+        let e = crate::block::Block::assemble(cam, &p, &[], &[], sig).unwrap_err();
+        assert!(e.to_string().contains("6×6") && e.to_string().contains("`a`"), "{e}");
     }
 
     #[test]
