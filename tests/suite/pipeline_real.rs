@@ -2,7 +2,6 @@
 //! the first two frames of strip 2, whose recorded gimbal heading is 180° off), POS and camera
 //! from EXIF/XMP, downscaled detection to keep the test fast.
 
-use std::path::Path;
 use std::process::Command;
 
 #[test]
