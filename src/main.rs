@@ -272,6 +272,16 @@ enum ExportRun {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Rust ignores SIGPIPE, so printing into a closed pipe (`isopipe simulate … | head -1`)
+    // panicked; with the default action the process ends quietly, as other Unix tools do. Not
+    // for the measurement server, whose peers may close their connections at any time.
+    #[cfg(unix)]
+    if !matches!(cli.command, Command::Measure { .. }) {
+        // SAFETY: before any thread is started; it only resets a signal disposition.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     match dispatch(cli) {
         Ok(code) => code,
         Err(e) => {

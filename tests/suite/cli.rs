@@ -1158,3 +1158,21 @@ fn a_rig_runs_from_the_files_with_a_mounting_table_per_camera() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("camera[0]"), "{err}");
 }
+
+/// Output into a closed pipe (`isopipe … | head -0`) ends the process quietly: no panic
+/// message on stderr.
+#[test]
+fn a_closed_output_pipe_is_not_a_panic() {
+    let d = tempfile::tempdir().unwrap();
+    let out = Command::new("sh")
+        .arg("-c")
+        .arg(format!(
+            "'{}' simulate --preset small --out '{}' | head -c 0",
+            env!("CARGO_BIN_EXE_isopipe"),
+            d.path().join("b").display()
+        ))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+}
