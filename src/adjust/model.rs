@@ -191,21 +191,24 @@ impl<'b> IsoProblem<'b> {
         for o in &block.observations {
             observed[o.image] = true;
         }
-        // Exposures in order of their first observed frame; the lead is the frame of the
-        // lowest-numbered camera.
-        let mut exposure_lead: std::collections::BTreeMap<usize, usize> = Default::default();
+        // Exposures with an observed frame, in order of the first; the lead is the exposure's
+        // frame of the lowest-numbered camera, observed or not, so that Method 1's unknowns
+        // mean the same camera in every round even when snooping empties the lead frame.
         let mut exposure_order = Vec::new();
+        let mut seen_exposure = std::collections::HashSet::new();
         for (i, im) in block.images.iter().enumerate() {
-            if !observed[i] {
+            if observed[i] && seen_exposure.insert(im.exposure) {
+                exposure_order.push(im.exposure);
+            }
+        }
+        let mut exposure_lead: std::collections::HashMap<usize, usize> = Default::default();
+        for (i, im) in block.images.iter().enumerate() {
+            if !seen_exposure.contains(&im.exposure) {
                 continue;
             }
-            match exposure_lead.get_mut(&im.exposure) {
-                None => {
-                    exposure_lead.insert(im.exposure, i);
-                    exposure_order.push(im.exposure);
-                }
-                Some(lead) if block.images[*lead].camera > im.camera => *lead = i,
-                Some(_) => {}
+            let lead = exposure_lead.entry(im.exposure).or_insert(i);
+            if block.images[*lead].camera > im.camera {
+                *lead = i;
             }
         }
         let mut image_block = vec![None; block.images.len()];
@@ -226,9 +229,10 @@ impl<'b> IsoProblem<'b> {
             rotation_ref.push(reference);
         }
         for (i, im) in block.images.iter().enumerate() {
-            if observed[i] {
+            let lead = exposure_lead.get(&im.exposure).copied();
+            if observed[i] || lead == Some(i) {
                 image_block[i] = Some(exposure_block[&im.exposure]);
-                lead_image[i] = Some(exposure_lead[&im.exposure]);
+                lead_image[i] = lead;
             }
         }
         let mut add = |d: usize, rot: Option<Mat3>| {
@@ -1236,6 +1240,22 @@ mod tests {
     fn rig_jacobians_match_central_differences_with_a_side_looking_camera() {
         check_jacobians(Method::Method1, 3);
         check_jacobians(Method::Method2, 3);
+    }
+
+    #[test]
+    fn the_lead_frame_stays_the_lead_when_its_observations_are_gone() {
+        let full = rig_block(3);
+        let mut block = full.clone();
+        // Every observation of the nadir frame of the first exposure removed.
+        block.observations.retain(|o| o.image != 0);
+        for method in [Method::Method1, Method::Method2] {
+            let a = IsoProblem::new(&full, opts(method, 3));
+            let b = IsoProblem::new(&block, opts(method, 3));
+            assert_eq!(a.lead_image[1], Some(0));
+            assert_eq!(b.lead_image[1], Some(0), "{method:?}: the same lead, so the same unknowns");
+            assert_eq!(a.param_dims(), b.param_dims());
+            assert!(b.image_block[0].is_some(), "the lead frame keeps its pose");
+        }
     }
 
     #[test]
