@@ -40,9 +40,7 @@ impl Sigma3 {
         if axes.determinant().abs() < 1e-3 {
             return None;
         }
-        let cov = axes * Mat3::from_diagonal(&s.component_mul(&s)) * axes.transpose();
-        let l = nalgebra::Cholesky::new(cov)?.l();
-        Some(Sigma3::Full { cov, whiten: l.try_inverse()? })
+        Self::from_cov(axes * Mat3::from_diagonal(&s.component_mul(&s)) * axes.transpose())
     }
     /// `v` in units of its σ.
     pub fn whiten(&self, v: &Vec3) -> Vec3 {

@@ -21,6 +21,13 @@ pub struct LineSpec {
     pub speed_mps: Option<f64>,
 }
 
+impl LineSpec {
+    /// A line from `start_m` to `end_m` at `height_m`, at the default speed.
+    pub fn straight(start_m: [f64; 2], end_m: [f64; 2], height_m: f64, spacing_m: Option<f64>) -> Self {
+        Self { start_m, end_m, height_m, spacing_m, speed_mps: None }
+    }
+}
+
 /// Ground speed of a line that gives none (m/s).
 pub const DEFAULT_SPEED_MPS: f64 = 60.0;
 
@@ -390,27 +397,9 @@ impl BlockSpec {
             "rendered_small" => Some(BlockSpec {
                 camera: Camera { k1: -5.0e-6, p1: 2.0e-6, ..rollei_p65() },
                 lines: vec![
-                    LineSpec {
-                        start_m: [0.0, 0.0],
-                        end_m: [594.0, 0.0],
-                        height_m: 550.0,
-                        spacing_m: None,
-                        speed_mps: None,
-                    },
-                    LineSpec {
-                        start_m: [594.0, 185.0],
-                        end_m: [0.0, 185.0],
-                        height_m: 550.0,
-                        spacing_m: None,
-                        speed_mps: None,
-                    },
-                    LineSpec {
-                        start_m: [297.0, -339.0],
-                        end_m: [297.0, 523.0],
-                        height_m: 1200.0,
-                        spacing_m: None,
-                        speed_mps: None,
-                    },
+                    LineSpec::straight([0.0, 0.0], [594.0, 0.0], 550.0, None),
+                    LineSpec::straight([594.0, 185.0], [0.0, 185.0], 550.0, None),
+                    LineSpec::straight([297.0, -339.0], [297.0, 523.0], 1200.0, None),
                 ],
                 control: vec![
                     ControlSpec { role: ControlRole::Full, at_m: [60.0, 20.0], sigma_m: 0.05 },
@@ -570,34 +559,10 @@ impl BlockSpec {
                 })
                 .collect();
                 let lines = vec![
-                    LineSpec {
-                        start_m: [0.0, 0.0],
-                        end_m: [1600.0, 0.0],
-                        height_m: 800.0,
-                        spacing_m: Some(200.0),
-                        speed_mps: None,
-                    },
-                    LineSpec {
-                        start_m: [1600.0, 300.0],
-                        end_m: [0.0, 300.0],
-                        height_m: 800.0,
-                        spacing_m: Some(200.0),
-                        speed_mps: None,
-                    },
-                    LineSpec {
-                        start_m: [0.0, 600.0],
-                        end_m: [1600.0, 600.0],
-                        height_m: 800.0,
-                        spacing_m: Some(200.0),
-                        speed_mps: None,
-                    },
-                    LineSpec {
-                        start_m: [800.0, -500.0],
-                        end_m: [800.0, 1100.0],
-                        height_m: 1000.0,
-                        spacing_m: Some(250.0),
-                        speed_mps: None,
-                    },
+                    LineSpec::straight([0.0, 0.0], [1600.0, 0.0], 800.0, Some(200.0)),
+                    LineSpec::straight([1600.0, 300.0], [0.0, 300.0], 800.0, Some(200.0)),
+                    LineSpec::straight([0.0, 600.0], [1600.0, 600.0], 800.0, Some(200.0)),
+                    LineSpec::straight([800.0, -500.0], [800.0, 1100.0], 1000.0, Some(250.0)),
                 ];
                 Some(BlockSpec {
                     camera: Camera { k1: -2.0e-6, ..Camera::pinhole(8000, 6000, 0.006, 70.0) },
