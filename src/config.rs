@@ -69,6 +69,16 @@ pub struct InputConfig {
     /// Points of the `gcp_list` used as check points (not in the adjustment).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub gcp_check_points: Vec<String>,
+    /// Pix4D marks files (`image,point,x,y[,accuracy]`, `io::pix4d_marks`): image
+    /// measurements of the control/check points, read like `observations`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pix4d_marks: Vec<String>,
+    /// Metashape XML documents (an "Export Markers" file or a cameras export with markers,
+    /// `io::export`): their pinned marker locations are image measurements of the control and
+    /// check points. Cameras are matched to the frames by label, or by file stem when the
+    /// label carries no extension.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub metashape_markers: Vec<String>,
     #[serde(default = "default_workspace")]
     pub workspace: String,
 }
@@ -131,6 +141,8 @@ impl Default for InputConfig {
             gcp_list: None,
             gcp_sigma_m: default_gcp_sigma_m(),
             gcp_check_points: Vec::new(),
+            pix4d_marks: Vec::new(),
+            metashape_markers: Vec::new(),
             workspace: default_workspace(),
         }
     }
@@ -507,6 +519,8 @@ fn known_keys() -> BTreeSet<String> {
     full.input.control = Some(String::new());
     full.input.gcp_list = Some(String::new());
     full.input.gcp_check_points = vec![String::new()];
+    full.input.pix4d_marks = vec![String::new()];
+    full.input.metashape_markers = vec![String::new()];
     full.input.gcp_sigma_m = [1.0; 3];
     full.mounting.lever_arm_sigma_m = Some([1.0; 3]);
     full.mounting.boresight_sigma_arcsec = Some([1.0; 3]);

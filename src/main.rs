@@ -516,7 +516,8 @@ fn export(ctx: &Ctx, format: isopipe::io::export::ExportFormat, run: ExportRun, 
         format!("no ISO result `{key}` in the workspace: run `isopipe run` with \"{key}\" in [iso] methods")
     })?;
     let crs = ctx.output_crs(&block)?;
-    let oriented = isopipe::io::export::OrientedBlock::from_iso(block.camera(), &result, block.frame);
+    let oriented =
+        isopipe::io::export::OrientedBlock::from_iso(block.camera(), &result, block.frame).with_markers_of(&block);
     println!("{}", isopipe::io::export::write_export(format, &oriented, crs.as_ref(), out)?);
     Ok(ExitCode::SUCCESS)
 }

@@ -55,21 +55,9 @@ pub fn block_layout(block: &Block, (lever_arm_m, boresight_deg): ([f64; 3], [f64
     let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
     for im in &block.images {
         let pose = CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &Vec3::from(lever_arm_m), &r_cb);
-        let corners = [
-            (0.0, 0.0),
-            (cam.width_px as f64, 0.0),
-            (cam.width_px as f64, cam.height_px as f64),
-            (0.0, cam.height_px as f64),
-        ];
-        let mut poly = Vec::new();
-        for (c, r) in corners {
-            let u = cam.ray(&pose.cam_to_ground, c, r);
-            if u[2] >= -1e-6 {
-                continue;
-            }
-            let s = (z - pose.center_m[2]) / u[2];
-            let g = pose.center_m + u * s;
-            poly.push([g[0], g[1]]);
+        // The frame's border on the control height (empty when a border ray misses it).
+        let poly = crate::frontend::pairs::footprint(cam, &pose, z).unwrap_or_default();
+        for g in &poly {
             for a in 0..2 {
                 lo[a] = lo[a].min(g[a]);
                 hi[a] = hi[a].max(g[a]);

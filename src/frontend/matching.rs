@@ -964,13 +964,14 @@ pub fn match_pairs_with_prior(
         return Err(FrontendError::Config(format!("{} feature sets for {} frames", features.len(), frames.len())));
     }
     let loaded: Vec<Option<&Features>> = features.iter().map(Some).collect();
-    match_pairs_of_loaded(&loaded, frames, pairs, terrain, prior, cfg)
+    match_pairs_of_loaded(&loaded, frames, pairs, terrain, prior, cfg, &|| {})
 }
 
 /// [`match_pairs_with_prior`] where only the frames of `pairs` need their features loaded
 /// (`features[i]` is `None` for the others): a shard of the matches stage holds only the
 /// frames of its tile. Each pair's result depends on its two frames only, so any split of the
-/// pairs gives the same per-pair results.
+/// pairs gives the same per-pair results. `pair_done` is called (from the worker threads) as
+/// each pair is finished: the stage's progress.
 pub fn match_pairs_of_loaded(
     features: &[Option<&Features>],
     frames: &[FrameGeometry],
@@ -978,6 +979,7 @@ pub fn match_pairs_of_loaded(
     terrain: &TerrainRange,
     prior: Option<&PosPrior>,
     cfg: &MatchConfig,
+    pair_done: &(dyn Fn() + Sync),
 ) -> Result<Vec<PairMatches>, FrontendError> {
     cfg.validate()?;
     if features.len() != frames.len() {
@@ -1001,13 +1003,15 @@ pub fn match_pairs_of_loaded(
         .map(|p| {
             let (fa, fb) = (loaded(p.a)?, loaded(p.b)?);
             let index = |i: usize| indices[i].as_ref().expect("indexed with its features");
-            match_pair_indexed(
+            let m = match_pair_indexed(
                 (p.a, fa, &frames[p.a], index(p.a)),
                 (p.b, fb, &frames[p.b], index(p.b)),
                 terrain,
                 prior,
                 cfg,
-            )
+            );
+            pair_done();
+            m
         })
         .collect()
 }

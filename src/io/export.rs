@@ -31,6 +31,12 @@
 //!   centre of the top-left pixel is (0.5, 0.5)), `x' = x(1 + K1r² + K2r⁴ + K3r⁶ + K4r⁸) +
 //!   P1(r² + 2x²) + 2P2xy`, `y' = y(…) + P2(r² + 2y²) + 2P1xy` at the ideal point `x = X/Z`.
 //!   Metashape's P1 multiplies `r² + 2x²` in x: it is OpenCV's/OpenSfM's p2 (and P2 their p1).
+//! * **Metashape markers** (the same document, as its "Export Markers" writes it): the labels in
+//!   `chunk/markers/marker[id, label]`, their image measurements in
+//!   `chunk/frames/frame/markers/marker[marker_id]/location[camera_id, pinned, x, y]`, pixels from
+//!   the top-left corner as in the calibration. Only `pinned="true"` locations are an operator's
+//!   measurements (green flags); unpinned ones are Metashape's own projections (blue flags) and
+//!   are not read. The export writes the block's control and check measurements this way.
 //!
 //! **Distortion.** isopipe's Brown–Conrady polynomial is a correction evaluated at the measured
 //! point (`ideal = measured − d(measured)`); Metashape's and OpenSfM's map the ideal point to the
@@ -46,6 +52,7 @@ use std::path::Path;
 
 use nalgebra::{DMatrix, DVector};
 
+use super::observations::ImageObservation;
 use super::InputError;
 use crate::adjust::iso::{calibrated_camera, IsoResult};
 use crate::crs::Crs;
@@ -70,6 +77,8 @@ pub struct OrientedBlock {
     pub points: Vec<(String, Vec3)>,
     /// The block frame's geodetic origin; `None` for a block in local coordinates.
     pub frame: Option<EnuFrame>,
+    /// Image measurements of the control and check points (Metashape markers).
+    pub markers: Vec<ImageObservation>,
 }
 
 impl OrientedBlock {
@@ -78,7 +87,25 @@ impl OrientedBlock {
     pub fn from_iso(base: &Camera, r: &IsoResult, frame: Option<EnuFrame>) -> Self {
         let images = r.images.iter().map(|im| (im.image.clone(), im.pose())).collect();
         let points = r.points.iter().map(|p| (p.point.clone(), Vec3::from(p.position_m))).collect();
-        Self { camera: calibrated_camera(base, r), images, points, frame }
+        Self { camera: calibrated_camera(base, r), images, points, frame, markers: Vec::new() }
+    }
+
+    /// Adds the block's control and check measurements as markers.
+    pub fn with_markers_of(mut self, block: &crate::block::Block) -> Self {
+        self.markers = block
+            .observations
+            .iter()
+            .filter(|o| block.points[o.point].control.is_some())
+            .map(|o| ImageObservation {
+                image: block.images[o.image].name.clone(),
+                point: block.points[o.point].name.clone(),
+                col_px: o.col_px,
+                row_px: o.row_px,
+                sigma_px: None,
+                source: String::new(),
+            })
+            .collect();
+        self
     }
 }
 
@@ -498,6 +525,7 @@ pub fn metashape_xml(b: &OrientedBlock) -> Result<(String, f64), String> {
         let _ = writeln!(w, "      </camera>");
     }
     let _ = writeln!(w, "    </cameras>");
+    write_markers(w, b);
     let _ = writeln!(w, "    <transform>");
     let _ = writeln!(w, r#"      <rotation locked="true">1 0 0 0 1 0 0 0 1</rotation>"#);
     let _ = writeln!(w, r#"      <translation locked="true">0 0 0</translation>"#);
@@ -506,6 +534,44 @@ pub fn metashape_xml(b: &OrientedBlock) -> Result<(String, f64), String> {
     let _ = writeln!(w, "  </chunk>");
     let _ = writeln!(w, "</document>");
     Ok((s, pc.fit_px))
+}
+
+/// The markers (labels, then their pinned image locations in frame 0), when there are any.
+fn write_markers(w: &mut String, b: &OrientedBlock) {
+    if b.markers.is_empty() {
+        return;
+    }
+    let mut labels: Vec<&str> = Vec::new();
+    for m in &b.markers {
+        if !labels.contains(&m.point.as_str()) {
+            labels.push(&m.point);
+        }
+    }
+    let _ = writeln!(w, r#"    <markers next_id="{}" next_group_id="0">"#, labels.len());
+    for (id, label) in labels.iter().enumerate() {
+        let _ = writeln!(w, r#"      <marker id="{id}" label="{}"/>"#, xml_escape(label));
+    }
+    let _ = writeln!(w, "    </markers>");
+    let _ = writeln!(w, r#"    <frames next_id="1">"#);
+    let _ = writeln!(w, r#"      <frame id="0">"#);
+    let _ = writeln!(w, "        <markers>");
+    for (id, label) in labels.iter().enumerate() {
+        let _ = writeln!(w, r#"          <marker marker_id="{id}">"#);
+        for m in b.markers.iter().filter(|m| m.point == *label) {
+            // A measurement of a frame the block does not hold has no camera id: left out.
+            let Some(cam) = b.images.iter().position(|(name, _)| *name == m.image) else { continue };
+            let _ = writeln!(
+                w,
+                r#"            <location camera_id="{cam}" pinned="true" x="{}" y="{}"/>"#,
+                num(m.col_px),
+                num(m.row_px)
+            );
+        }
+        let _ = writeln!(w, "          </marker>");
+    }
+    let _ = writeln!(w, "        </markers>");
+    let _ = writeln!(w, "      </frame>");
+    let _ = writeln!(w, "    </frames>");
 }
 
 fn child<'a, 'i>(n: roxmltree::Node<'a, 'i>, name: &str) -> Option<roxmltree::Node<'a, 'i>> {
@@ -543,6 +609,8 @@ pub struct MetashapeCameras {
     pub cameras: Vec<MetashapeCamera>,
     /// Cameras without a transform (not aligned).
     pub unaligned: Vec<String>,
+    /// The markers' pinned image locations (the operator's measurements), by camera label.
+    pub markers: Vec<ImageObservation>,
 }
 
 /// Reads Metashape XML cameras (`document/chunk`: `sensors`, `cameras`, the chunk transform).
@@ -733,7 +801,106 @@ pub fn parse_metashape_xml(file: &Path, text: &str) -> Result<MetashapeCameras, 
         };
         cameras.push(MetashapeCamera { label, sensor_id, pose });
     }
-    Ok(MetashapeCameras { sensors, cameras, unaligned })
+    let markers = markers_of_chunk(file, &doc, chunk)?;
+    Ok(MetashapeCameras { sensors, cameras, unaligned, markers })
+}
+
+/// The pinned marker locations of a chunk. Errors name the line and the attribute: a location
+/// of an unknown marker or camera, a missing or non-finite coordinate, a marker measured twice
+/// in one camera.
+fn markers_of_chunk(
+    file: &Path,
+    doc: &roxmltree::Document,
+    chunk: roxmltree::Node,
+) -> Result<Vec<ImageObservation>, InputError> {
+    let err = |n: roxmltree::Node, column: &str, message: String| InputError::Field {
+        file: file.to_path_buf(),
+        line: doc.text_pos_at(n.range().start).row as u64,
+        column: column.to_string(),
+        message,
+    };
+    let mut labels: std::collections::HashMap<&str, &str> = std::collections::HashMap::new();
+    for m in child(chunk, "markers").iter().flat_map(|n| n.children()).filter(|n| n.has_tag_name("marker")) {
+        let (Some(id), Some(label)) = (m.attribute("id"), m.attribute("label")) else {
+            return Err(err(m, "label", "a marker needs an id and a label".into()));
+        };
+        if labels.insert(id, label).is_some() {
+            return Err(err(m, "id", format!("marker id `{id}` is given twice")));
+        }
+    }
+    let mut cameras: std::collections::HashMap<&str, &str> = std::collections::HashMap::new();
+    for c in child(chunk, "cameras").iter().flat_map(|n| n.descendants()).filter(|n| n.has_tag_name("camera")) {
+        if let (Some(id), Some(label)) = (c.attribute("id"), c.attribute("label")) {
+            cameras.insert(id, label);
+        }
+    }
+    let mut out: Vec<ImageObservation> = Vec::new();
+    let frames = child(chunk, "frames").into_iter().flat_map(|n| n.children()).filter(|n| n.has_tag_name("frame"));
+    for frame in frames {
+        for m in child(frame, "markers").iter().flat_map(|n| n.children()).filter(|n| n.has_tag_name("marker")) {
+            let id = m.attribute("marker_id").unwrap_or("");
+            let Some(label) = labels.get(id) else {
+                return Err(err(m, "marker_id", format!("no marker with id `{id}` in <markers>")));
+            };
+            for loc in m.children().filter(|n| n.has_tag_name("location")) {
+                if loc.attribute("pinned") != Some("true") {
+                    continue;
+                }
+                let cam = loc.attribute("camera_id").unwrap_or("");
+                let Some(image) = cameras.get(cam) else {
+                    return Err(err(loc, "camera_id", format!("marker `{label}`: no camera with id `{cam}`")));
+                };
+                let coord = |a: &str| -> Result<f64, InputError> {
+                    loc.attribute(a).and_then(|v| v.trim().parse::<f64>().ok()).filter(|v| v.is_finite()).ok_or_else(
+                        || {
+                            err(
+                                loc,
+                                a,
+                                format!(
+                                    "marker `{label}` in `{image}`: expected a finite number, found {:?}",
+                                    loc.attribute(a)
+                                ),
+                            )
+                        },
+                    )
+                };
+                let (x, y) = (coord("x")?, coord("y")?);
+                if out.iter().any(|o| o.image == *image && o.point == *label) {
+                    return Err(err(loc, "camera_id", format!("marker `{label}` is measured twice in `{image}`")));
+                }
+                out.push(ImageObservation {
+                    image: image.to_string(),
+                    point: label.to_string(),
+                    col_px: x,
+                    row_px: y,
+                    sigma_px: None,
+                    source: format!("{}:{}", file.display(), doc.text_pos_at(loc.range().start).row),
+                });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The pinned marker measurements of a Metashape XML document (`[input] metashape_markers`):
+/// cameras by their labels, which name the frames.
+pub fn read_metashape_markers(file: &Path) -> Result<Vec<ImageObservation>, InputError> {
+    let bytes = std::fs::read(file).map_err(|source| InputError::Io { file: file.to_path_buf(), source })?;
+    let text = String::from_utf8(bytes).map_err(|e| InputError::file(file, format!("not valid UTF-8: {e}")))?;
+    let doc = roxmltree::Document::parse(&text).map_err(|e| InputError::Line {
+        file: file.to_path_buf(),
+        line: e.pos().row as u64,
+        message: format!("not a readable XML file: {e}"),
+    })?;
+    let chunk = doc
+        .descendants()
+        .find(|n| n.has_tag_name("chunk"))
+        .ok_or_else(|| InputError::file(file, "no <chunk> element: not a Metashape document"))?;
+    let out = markers_of_chunk(file, &doc, chunk)?;
+    if out.is_empty() {
+        return Err(InputError::file(file, "no pinned marker location: nothing measured in it"));
+    }
+    Ok(out)
 }
 
 /// Reads a Metashape XML cameras file.
@@ -820,6 +987,21 @@ mod tests {
                 .collect(),
             points: vec![("p1".into(), Vec3::new(100.0, 50.0, 12.0)), ("p2".into(), Vec3::new(300.0, -40.0, 3.0))],
             frame: Some(EnuFrame { origin_lat_deg: 46.5, origin_lon_deg: 6.6, origin_h_m: 0.0 }),
+            markers: [
+                ("IMG_0.tif", "gcp & 1", 1234.5, 987.25),
+                ("IMG_2.tif", "gcp & 1", 0.125, 6731.0),
+                ("IMG_1.tif", "chk2", 4000.0, 3000.5),
+            ]
+            .iter()
+            .map(|(image, point, col_px, row_px)| ImageObservation {
+                image: image.to_string(),
+                point: point.to_string(),
+                col_px: *col_px,
+                row_px: *row_px,
+                sigma_px: None,
+                source: String::new(),
+            })
+            .collect(),
         }
     }
 
@@ -1128,6 +1310,83 @@ mod tests {
         assert!(e(no_px.into()).contains("has no pixel size"));
         // Distortion too strong to invert over the frame.
         assert!(e(base("<f>10</f>\n<k1>-5</k1>", "")).contains("cannot be inverted"));
+    }
+
+    #[test]
+    fn metashape_markers_round_trip_and_only_pinned_locations_are_read() {
+        let b = block(false);
+        let (xml, _) = metashape_xml(&b).unwrap();
+        let back = parse_metashape_xml(Path::new("m.xml"), &xml).unwrap();
+        let key = |o: &ImageObservation| (o.image.clone(), o.point.clone(), o.col_px.to_bits(), o.row_px.to_bits());
+        let mut a: Vec<_> = b.markers.iter().map(key).collect();
+        let mut e: Vec<_> = back.markers.iter().map(key).collect();
+        a.sort();
+        e.sort();
+        assert_eq!(a, e, "the markers read back bit for bit");
+        // Through the file reader as well.
+        let d = tempfile::tempdir().unwrap();
+        std::fs::write(d.path().join("m.xml"), &xml).unwrap();
+        assert_eq!(read_metashape_markers(&d.path().join("m.xml")).unwrap().len(), 3);
+        // The structure of Metashape's own export: a group of cameras, Metashape's projections
+        // (unpinned) beside an operator's measurement (pinned).
+        let doc = r#"<?xml version="1.0" encoding="UTF-8"?>
+<document version="1.5.0">
+  <chunk label="Chunk 1" enabled="true">
+    <cameras next_id="182" next_group_id="1">
+      <group id="0" label="Flight 1" type="folder">
+        <camera id="180" sensor_id="0" label="DSC_0180"/>
+        <camera id="181" sensor_id="0" label="DSC_0181"/>
+      </group>
+    </cameras>
+    <markers next_id="2" next_group_id="0">
+      <marker id="1" label="point 1"/>
+    </markers>
+    <frames next_id="1">
+      <frame id="0">
+        <markers>
+          <marker marker_id="1">
+            <location camera_id="180" pinned="true" x="4278" y="2187.5"/>
+            <location camera_id="181" pinned="false" x="2094.91284" y="1827.61914"/>
+          </marker>
+        </markers>
+      </frame>
+    </frames>
+  </chunk>
+</document>
+"#;
+        std::fs::write(d.path().join("ms.xml"), doc).unwrap();
+        let m = read_metashape_markers(&d.path().join("ms.xml")).unwrap();
+        assert_eq!(m.len(), 1);
+        assert_eq!(
+            (m[0].image.as_str(), m[0].point.as_str(), m[0].col_px, m[0].row_px),
+            ("DSC_0180", "point 1", 4278.0, 2187.5)
+        );
+        assert_eq!(m[0].source, format!("{}:17", d.path().join("ms.xml").display()));
+        // Errors name the line and the attribute.
+        let bad = |from: &str, to: &str| {
+            std::fs::write(d.path().join("bad.xml"), doc.replace(from, to)).unwrap();
+            read_metashape_markers(&d.path().join("bad.xml")).unwrap_err().to_string()
+        };
+        let f = d.path().join("bad.xml").display().to_string();
+        assert_eq!(
+            bad(r#"x="4278""#, r#"x="nan""#),
+            format!(
+                r#"{f}:17: column `x`: marker `point 1` in `DSC_0180`: expected a finite number, found Some("nan")"#
+            )
+        );
+        assert_eq!(
+            bad(r#"camera_id="180" pinned"#, r#"camera_id="7" pinned"#),
+            format!("{f}:17: column `camera_id`: marker `point 1`: no camera with id `7`")
+        );
+        assert_eq!(
+            bad(r#"marker marker_id="1""#, r#"marker marker_id="4""#),
+            format!("{f}:16: column `marker_id`: no marker with id `4` in <markers>")
+        );
+        assert!(
+            bad(r#"pinned="true""#, r#"pinned="false""#).ends_with("no pinned marker location: nothing measured in it")
+        );
+        assert!(bad(r#"<location camera_id="181" pinned="false""#, r#"<location camera_id="180" pinned="true""#)
+            .contains("marker `point 1` is measured twice in `DSC_0180`"));
     }
 
     #[test]

@@ -86,7 +86,8 @@ pub fn propose(img: &GrayImage, predicted: (f64, f64), search_radius_px: f64) ->
 /// radius, about its prediction moved by the median shift of the first proposals (which keeps
 /// a neighbouring target from being taken for the point's own).
 pub fn propose_frame(img: &GrayImage, predicted: &[(f64, f64)], search_radius_px: f64) -> Vec<Option<Proposal>> {
-    let first: Vec<Option<Proposal>> = predicted.iter().map(|p| propose(img, *p, search_radius_px)).collect();
+    use rayon::prelude::*;
+    let first: Vec<Option<Proposal>> = predicted.par_iter().map(|p| propose(img, *p, search_radius_px)).collect();
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
@@ -97,7 +98,7 @@ pub fn propose_frame(img: &GrayImage, predicted: &[(f64, f64)], search_radius_px
         return first;
     }
     let (dx, dy) = (median(shifts.iter().map(|s| s.0).collect()), median(shifts.iter().map(|s| s.1).collect()));
-    predicted.iter().map(|p| propose(img, (p.0 + dx, p.1 + dy), 0.25 * search_radius_px)).collect()
+    predicted.par_iter().map(|p| propose(img, (p.0 + dx, p.1 + dy), 0.25 * search_radius_px)).collect()
 }
 
 /// Integer pixel centres within `radius` of `p`.
@@ -110,23 +111,31 @@ fn centres(p: (f64, f64), radius: f64) -> impl Iterator<Item = (i64, i64)> {
     })
 }
 
-/// Mean and standard deviation of the pixels whose centres lie at distances `[lo, hi]` from the
-/// centre of pixel `(c, r)`; `None` when a pixel is outside the image or the set is empty.
-fn annulus_stats(p: &Patch, c: i64, r: i64, lo: f64, hi: f64) -> Option<(f64, f64, usize)> {
+/// The pixel offsets `(dc, dr)` whose centres lie at distances `[lo, hi]` from a pixel centre.
+fn annulus_offsets(lo: f64, hi: f64) -> Vec<(i64, i64)> {
     let k = hi.ceil() as i64;
-    let (mut s, mut s2, mut n) = (0.0, 0.0, 0usize);
+    let mut out = Vec::new();
     for dr in -k..=k {
         for dc in -k..=k {
             let d = ((dc * dc + dr * dr) as f64).sqrt();
-            if d < lo || d > hi {
-                continue;
+            if d >= lo && d <= hi {
+                out.push((dc, dr));
             }
-            let v = p.px(c + dc, r + dr)?;
-            s += v;
-            s2 += v * v;
-            n += 1;
         }
     }
+    out
+}
+
+/// Mean and standard deviation of the pixels at `offsets` from pixel `(c, r)`; `None` when a
+/// pixel is outside the image or the set is empty.
+fn annulus_stats(p: &Patch, c: i64, r: i64, offsets: &[(i64, i64)]) -> Option<(f64, f64, usize)> {
+    let (mut s, mut s2) = (0.0, 0.0);
+    for &(dc, dr) in offsets {
+        let v = p.px(c + dc, r + dr)?;
+        s += v;
+        s2 += v * v;
+    }
+    let n = offsets.len();
     if n == 0 {
         return None;
     }
@@ -146,11 +155,18 @@ fn disk_sets(r: f64) -> ((f64, f64), (f64, f64)) {
 pub fn detect_disk(img: &GrayImage, predicted: (f64, f64), search_radius_px: f64) -> Option<Proposal> {
     let p = Patch { img };
     let mut best: Option<(f64, i64, i64, f64)> = None;
-    for (c, r) in centres(predicted, search_radius_px) {
-        for &rad in &RADII {
+    let sets: Vec<(f64, Vec<(i64, i64)>, Vec<(i64, i64)>)> = RADII
+        .iter()
+        .map(|&rad| {
             let ((a0, a1), (b0, b1)) = disk_sets(rad);
-            let Some((mi, si, _)) = annulus_stats(&p, c, r, a0, a1) else { continue };
-            let Some((mr, sr, _)) = annulus_stats(&p, c, r, b0, b1) else { continue };
+            (rad, annulus_offsets(a0, a1), annulus_offsets(b0, b1))
+        })
+        .collect();
+    for (c, r) in centres(predicted, search_radius_px) {
+        for (rad, inner, ring) in &sets {
+            let rad = *rad;
+            let Some((mi, si, _)) = annulus_stats(&p, c, r, inner) else { continue };
+            let Some((mr, sr, _)) = annulus_stats(&p, c, r, ring) else { continue };
             // Nearer the prediction is likelier: up to 40 % off the score at the search edge.
             let d2 = ((c as f64 + 0.5 - predicted.0).powi(2) + (r as f64 + 0.5 - predicted.1).powi(2))
                 / (search_radius_px * search_radius_px);

@@ -262,6 +262,14 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
             observations.extend(read_observations(&p)?);
         }
     }
+    for p in &c.input.pix4d_marks {
+        observations.extend(crate::io::pix4d_marks::read_pix4d_marks(&cfg.resolve(p))?);
+    }
+    for p in &c.input.metashape_markers {
+        let mut markers = crate::io::export::read_metashape_markers(&cfg.resolve(p))?;
+        names_by_stem(&mut markers, &pos);
+        observations.extend(markers);
+    }
     let assumed = match (c.frames.terrain_height_m, metadata_terrain_m) {
         (Some(h), _) => Some((h, "frames.terrain_height_m")),
         (None, Some(h)) => Some((h, "the frames' heights above take-off")),
@@ -280,6 +288,22 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         left_out,
         metadata: need_metadata.then_some(report),
     })
+}
+
+/// Metashape labels its cameras by the file name without extension: a measurement whose image
+/// is not a POS image takes the POS image of that stem, when exactly one has it.
+fn names_by_stem(observations: &mut [crate::io::observations::ImageObservation], pos: &crate::io::pos::PosFile) {
+    let stem = |n: &str| std::path::Path::new(n).file_stem().and_then(|s| s.to_str()).unwrap_or(n).to_string();
+    let names: std::collections::HashSet<&str> = pos.records.iter().map(|r| r.image.as_str()).collect();
+    let mut by_stem: std::collections::HashMap<String, Vec<&str>> = std::collections::HashMap::new();
+    for r in &pos.records {
+        by_stem.entry(stem(&r.image)).or_default().push(&r.image);
+    }
+    for o in observations.iter_mut().filter(|o| !names.contains(o.image.as_str())) {
+        if let Some([only]) = by_stem.get(&stem(&o.image)).map(Vec::as_slice) {
+            o.image = only.to_string();
+        }
+    }
 }
 
 /// The control points of an ODM `gcp_list.txt` in the block frame (its own CRS; heights above
@@ -381,6 +405,14 @@ impl Stage for IngestStage {
             d.config_value("input.gcp_check_points", &c.input.gcp_check_points);
             let p = ctx.cfg.resolve(p);
             d.input_file(&p).with_context(|| format!("reading GCP file {}", p.display()))?;
+        }
+        for p in &c.input.pix4d_marks {
+            let p = ctx.cfg.resolve(p);
+            d.input_file(&p).with_context(|| format!("reading Pix4D marks file {}", p.display()))?;
+        }
+        for p in &c.input.metashape_markers {
+            let p = ctx.cfg.resolve(p);
+            d.input_file(&p).with_context(|| format!("reading Metashape markers file {}", p.display()))?;
         }
         for p in &c.input.observations {
             let p = ctx.cfg.resolve(p);

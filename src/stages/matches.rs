@@ -141,6 +141,7 @@ impl ShardedStage for MatchesStage {
         let feats = ctx.ws.load_features_of(&setup.index, &wanted)?;
         let loaded: Vec<Option<&crate::frontend::features::Features>> = feats.iter().map(Option::as_ref).collect();
         let t0 = std::time::Instant::now();
+        let progress = crate::progress::Items::new(ctx.quiet, pairs.len() as u64, "matches: pairs");
         let res = match_pairs_of_loaded(
             &loaded,
             &setup.frames,
@@ -148,7 +149,9 @@ impl ShardedStage for MatchesStage {
             &setup.terrain,
             Some(&setup.prior),
             &ctx.cfg.config.matching,
+            &|| progress.inc(),
         )?;
+        progress.finish();
         Ok(MatchesTile { pairs: work.iter().copied().zip(res).collect(), match_seconds: t0.elapsed().as_secs_f64() })
     }
 

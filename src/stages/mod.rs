@@ -94,6 +94,16 @@ impl Ctx<'_> {
         let mut d = Dependencies::default();
         let st = stage(id);
         st.reads(self, &mut d)?;
+        // Input files are keyed relative to the configuration's folder, so that `-c
+        // pipeline.toml` from that folder and `-c /abs/path/pipeline.toml` from elsewhere
+        // see the same dependencies (they did not: every input read as new and removed).
+        d.inputs = std::mem::take(&mut d.inputs)
+            .into_iter()
+            .map(|(k, v)| match std::path::Path::new(&k).strip_prefix(&self.cfg.base_dir) {
+                Ok(rel) => (rel.display().to_string(), v),
+                Err(_) => (k, v),
+            })
+            .collect();
         for up in st.upstream() {
             d.upstream.insert(up.name().to_string(), self.ws.output_digest(up.name()));
         }
@@ -456,6 +466,8 @@ fn guard_inputs(ctx: &Ctx) -> Result<()> {
     inputs.extend(c.input.control.iter().map(|p| ctx.cfg.resolve(p)));
     inputs.extend(c.input.gcp_list.iter().map(|p| ctx.cfg.resolve(p)));
     inputs.extend(c.input.observations.iter().map(|p| ctx.cfg.resolve(p)));
+    inputs.extend(c.input.pix4d_marks.iter().map(|p| ctx.cfg.resolve(p)));
+    inputs.extend(c.input.metashape_markers.iter().map(|p| ctx.cfg.resolve(p)));
     inputs.extend(c.input.images.iter().map(|p| ctx.cfg.resolve(p)));
     inputs.push(ctx.cfg.path.clone());
     for p in inputs {

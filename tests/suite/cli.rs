@@ -68,6 +68,26 @@ fn run_then_rerun_only_what_changed() {
 }
 
 #[test]
+fn the_configuration_path_as_given_does_not_make_a_run_stale() {
+    // Run from the project folder with a relative path, then ask from elsewhere with the
+    // absolute one (and the other way round): the same inputs, so everything stays fresh.
+    let d = tempfile::tempdir().unwrap();
+    let cfg = simulate_small(d.path());
+    let from_folder = |args: &[&str]| {
+        ok(&Command::new(env!("CARGO_BIN_EXE_isopipe")).args(args).current_dir(d.path()).output().unwrap())
+    };
+    from_folder(&["run", "-q", "-c", "pipeline.toml"]);
+    let status = ok(&isopipe(&["status", "-c", cfg.to_str().unwrap()]));
+    let (per_stage, summary) = status.split_once("\n\n").unwrap_or_else(|| panic!("{status}"));
+    assert!(per_stage.lines().all(|l| l.ends_with("fresh")), "{status}");
+    assert_eq!(summary.trim(), "run: nothing to redo", "{status}");
+    let a = actions(&ok(&isopipe(&["run", "-q", "-c", cfg.to_str().unwrap()])));
+    assert!(a.iter().all(|(_, x)| x == "fresh"), "{a:?}");
+    let a = actions(&from_folder(&["run", "-q", "-c", "./pipeline.toml"]));
+    assert!(a.iter().all(|(_, x)| x == "fresh"), "{a:?}");
+}
+
+#[test]
 fn report_json_keys_and_deterministic_tables() {
     let d = tempfile::tempdir().unwrap();
     let cfg = simulate_small(d.path());

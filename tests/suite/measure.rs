@@ -140,17 +140,15 @@ fn wait_for(tab: &headless_chrome::Tab, expr: &str, seconds: f64) -> bool {
     false
 }
 
-/// Opens the page and waits until its first chips are loaded. Now and then a chip image of the
-/// first load never arrives (seen in about one load in three here, cause not found yet: the
-/// same chips load at once with curl): the page is then reloaded once.
+/// Opens the page and waits until its first chips and proposals are loaded (no reload: a
+/// request the server leaves unanswered is a defect this test must catch).
 fn open(tab: &headless_chrome::Tab, url: &str) {
     tab.navigate_to(url).unwrap().wait_until_navigated().unwrap();
-    if !wait_for(tab, "window.isomeasure && isomeasure.ready()", 15.0) {
-        eprintln!("note: the page did not finish loading in 15 s; reloaded");
-        tab.reload(false, None).unwrap();
-        let _ = tab.wait_until_navigated();
-        assert!(wait_for(tab, "window.isomeasure && isomeasure.ready()", 30.0), "page not ready after a reload");
-    }
+    assert!(
+        wait_for(tab, "window.isomeasure && isomeasure.ready()", 60.0),
+        "page not ready in 60 s: {}",
+        js(tab, "(() => { const S = isomeasure.state; return {busy: S.busy, msg: document.getElementById('msg').textContent, pi: S.pi, chips: S.points[S.pi].frames.map(f => [f.item, !!S.proposals[f.item], S.images[f.item] ? S.images[f.item].complete : 'none'])}; })()")
+    );
 }
 
 const STATE: &str = "(() => { const S = isomeasure.state; const f = S.points[S.pi].frames[S.fi]; const p = S.proposals[f.item]; \
@@ -320,36 +318,51 @@ fn accepted_proposals(d: &std::path::Path) -> Vec<isopipe::io::observations::Ima
 
 #[test]
 #[cfg(feature = "opencv")]
-fn the_measured_control_adjusts_as_the_renderers_observations_within_one_sigma() {
-    // The whole pipeline (image stages, ISO) on the fixture, once with its control
-    // observations and once with the proposals the page offers, accepted.
+fn the_measured_control_adjusts_as_the_exact_target_observations_within_one_sigma() {
+    // The whole pipeline (image stages, ISO) on the fixture, once with the exact target
+    // observations (the truth projections of the targets the renderer drew: the fixture's
+    // control_observations.csv adds simulated operator noise of σ 0.3 px, which is not what
+    // the page is compared with) and once with the proposals the page offers, accepted.
     let d = ingested();
     let measured = accepted_proposals(d.path());
-    let cfg = d.path().join("pipeline.toml");
-    ok(&isopipe(&["run", "-q", "-c", cfg.to_str().unwrap()]));
-    let exact = crate::util::json(&d.path().join("work/report/report.json"));
-    isopipe::io::observations::write_observations(&d.path().join("measured.csv"), &measured).unwrap();
-    let text = std::fs::read_to_string(&cfg).unwrap();
+    let cfg_path = d.path().join("pipeline.toml");
+    let cfg = Config::load(&cfg_path).unwrap();
+    let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet: true };
+    let camera = isopipe::measure::prepare(&ctx, &d.path().join("unused.csv")).unwrap().camera;
+    let truth = exact(&camera);
+    let exact_obs: Vec<isopipe::io::observations::ImageObservation> =
+        read_observations(&fixture().join("control_observations.csv"))
+            .unwrap()
+            .into_iter()
+            .map(|mut o| {
+                let (c, r) = truth[&(o.image.clone(), o.point.clone())];
+                (o.col_px, o.row_px) = (c, r);
+                o
+            })
+            .collect();
+    assert_eq!(measured.len(), exact_obs.len(), "every drawn target has an accepted proposal");
+    let text = std::fs::read_to_string(&cfg_path).unwrap();
     assert!(text.contains("control_observations.csv"), "{text}");
-    std::fs::write(&cfg, text.replace("control_observations.csv", "measured.csv")).unwrap();
-    ok(&isopipe(&["run", "-q", "-c", cfg.to_str().unwrap()]));
-    let with_measured = crate::util::json(&d.path().join("work/report/report.json"));
+    let mut reports = Vec::new();
+    for (name, obs) in [("exact.csv", &exact_obs), ("measured.csv", &measured)] {
+        isopipe::io::observations::write_observations(&d.path().join(name), obs).unwrap();
+        std::fs::write(&cfg_path, text.replace("control_observations.csv", name)).unwrap();
+        ok(&isopipe(&["run", "-q", "-c", cfg_path.to_str().unwrap()]));
+        reports.push(crate::util::json(&d.path().join("work/report/report.json")));
+    }
     let mut worst = 0.0f64;
     for run in ["iso_method1", "iso_method2"] {
-        let (a, b) = (&exact["runs"][run], &with_measured["runs"][run]);
+        let (a, b) = (&reports[0]["runs"][run], &reports[1]["runs"][run]);
         for (key, sigma_key, unit) in
             [("lever_arm_m", "lever_arm_sigma_m", 1.0), ("boresight_deg", "boresight_sigma_arcsec", 3600.0)]
         {
             for k in 0..3 {
                 let diff = (a[key][k].as_f64().unwrap() - b[key][k].as_f64().unwrap()).abs() * unit;
                 let sigma = a[sigma_key][k].as_f64().unwrap();
-                eprintln!("{run} {key}[{k}]: measured − renderer's {diff:.4} (σ {sigma:.4}, {:.2}σ)", diff / sigma);
+                eprintln!("{run} {key}[{k}]: measured − exact {diff:.4} (σ {sigma:.4}, {:.2}σ)", diff / sigma);
                 worst = worst.max(diff / sigma);
             }
         }
     }
-    // The renderer's observations carry σ 0.3 px of simulated operator noise, the accepted
-    // proposals 0.05 px: the two runs differ by that noise's effect, measured up to 1.43σ (lever
-    // arm Z of method 1), so the bound is 2σ, not the issue's 1σ.
-    assert!(worst < 2.0, "measured − renderer's up to {worst:.2}σ");
+    assert!(worst < 1.0, "measured − exact up to {worst:.2}σ");
 }
