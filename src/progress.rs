@@ -85,6 +85,50 @@ impl Items {
     }
 }
 
+/// Progress of an iterative adjustment: a bar over the iteration limit of the current round
+/// (the solver usually stops well before it, so its ETA is an upper bound) with the round and
+/// the cost, and a log line at the first and every tenth iteration.
+pub struct Iterations {
+    bar: ProgressBar,
+    what: String,
+    round: std::sync::atomic::AtomicUsize,
+}
+
+impl Iterations {
+    pub fn new(quiet: bool, max_iterations: u64, what: &str) -> Self {
+        let bar = ProgressBar::new(max_iterations);
+        if hidden(quiet) {
+            bar.set_draw_target(ProgressDrawTarget::hidden());
+        } else {
+            bar.set_style(
+                ProgressStyle::with_template("  {prefix} {bar:30} iteration {pos}/{len} {msg} (at most {eta} more)")
+                    .expect("static template"),
+            );
+            bar.set_prefix(what.to_string());
+        }
+        log(&format!("{what}: started"));
+        Self { bar, what: what.to_string(), round: std::sync::atomic::AtomicUsize::new(0) }
+    }
+
+    /// One iteration of `round` done, with the cost `½‖r‖²` after it.
+    pub fn iteration(&self, round: usize, iteration: usize, cost: f64) {
+        use std::sync::atomic::Ordering;
+        if self.round.swap(round, Ordering::Relaxed) != round {
+            self.bar.reset();
+        }
+        self.bar.set_position(iteration as u64);
+        self.bar.set_message(format!("round {round}, cost {cost:.6e}"));
+        if iteration == 1 || iteration % 10 == 0 {
+            log(&format!("{}: round {round}, iteration {iteration}, cost {cost:.6e}", self.what));
+        }
+    }
+
+    pub fn finish(self) {
+        log(&format!("{}: done", self.what));
+        self.bar.finish_and_clear();
+    }
+}
+
 pub fn warn(quiet: bool, msg: &str) {
     log(&format!("warning: {msg}"));
     if !quiet {

@@ -55,6 +55,30 @@ pub struct IsoOptions {
     /// Return the joint covariance of the image unknowns (dense size only).
     pub keep_eop_covariance: bool,
     pub verbose: bool,
+    /// Told of every solver iteration (the stage's progress bar); none by default.
+    pub progress: IterationProgress,
+}
+
+/// A callback told of each solver iteration of a run: the round (0 first; data snooping and
+/// robust rounds re-solve) and the iteration's summary.
+#[derive(Clone, Default)]
+pub struct IterationProgress(Option<std::sync::Arc<dyn Fn(usize, &super::lsq::IterationSummary) + Send + Sync>>);
+
+impl IterationProgress {
+    pub fn new(f: impl Fn(usize, &super::lsq::IterationSummary) + Send + Sync + 'static) -> Self {
+        Self(Some(std::sync::Arc::new(f)))
+    }
+    fn tell(&self, round: usize, s: &super::lsq::IterationSummary) {
+        if let Some(f) = &self.0 {
+            f(round, s);
+        }
+    }
+}
+
+impl std::fmt::Debug for IterationProgress {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() { "IterationProgress(set)" } else { "IterationProgress(none)" })
+    }
 }
 
 /// How normalised residuals are tested for outliers.
@@ -93,6 +117,7 @@ impl IsoOptions {
             outlier_test: OutlierTest::Baarda,
             keep_eop_covariance: false,
             verbose: false,
+            progress: IterationProgress::default(),
         }
     }
 }
@@ -516,7 +541,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             sopts.function_tolerance = 1e-4;
         }
         // On failure the solver leaves `xx` at its last accepted (finite, lowest-cost) iterate.
-        let summary = match solver.solve(&mut xx, &sopts) {
+        let summary = match solver.solve_observed(&mut xx, &sopts, &|s| opts.progress.tell(round, s)) {
             Ok(s) => s,
             Err(e) => {
                 return Err(IsoError::AfterIterations {

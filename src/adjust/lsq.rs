@@ -775,6 +775,16 @@ impl<'p, P: Problem> Solver<'p, P> {
 
     /// Levenberg–Marquardt from `x` (updated in place).
     pub fn solve(&mut self, x: &mut Params, opts: &SolverOptions) -> Result<SolveSummary, SolveError> {
+        self.solve_observed(x, opts, &|_| {})
+    }
+
+    /// [`Solver::solve`], calling `on_iteration` after every iteration (a progress display).
+    pub fn solve_observed(
+        &mut self,
+        x: &mut Params,
+        opts: &SolverOptions,
+        on_iteration: &dyn Fn(&IterationSummary),
+    ) -> Result<SolveSummary, SolveError> {
         let huber_k = opts.huber;
         let mut cost = self.cost(x, huber_k).ok_or(SolveError::NonFinite { block: 0 })?;
         let initial_cost = 0.5 * cost;
@@ -885,6 +895,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                     if accepted { "accept" } else { "reject" }, s.iter_ms, s.linear_solve_ms
                 );
             }
+            on_iteration(&s);
             iterations.push(s);
             if converged {
                 break;

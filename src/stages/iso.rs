@@ -177,7 +177,21 @@ impl Stage for IsoStage {
                 ctx.ws.write_artifact("iso", "dg_two_step_points.csv", &dg_points_csv(&dgt), &mut artifacts)?;
                 r
             } else {
-                match run_iso(&block, &opts) {
+                let progress = std::sync::Arc::new(crate::progress::Iterations::new(
+                    ctx.quiet,
+                    opts.max_iterations as u64,
+                    &format!("iso {k}"),
+                ));
+                let tell = std::sync::Arc::clone(&progress);
+                opts.progress = crate::adjust::iso::IterationProgress::new(move |round, s| {
+                    tell.iteration(round, s.iteration, s.cost)
+                });
+                let res = run_iso(&block, &opts);
+                opts.progress = Default::default();
+                if let Ok(p) = std::sync::Arc::try_unwrap(progress) {
+                    p.finish();
+                }
+                match res {
                     Ok(r) => r,
                     Err(e) => {
                         // Keep the last accepted state for inspection; the stage stays incomplete.
