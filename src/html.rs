@@ -44,6 +44,69 @@ fn mounting_table(rep: &Report) -> String {
     s + "</table>\n"
 }
 
+/// A rig: one mounting table per camera (the paper's Table 1 layout, every run), from the
+/// runs' `cameras`; empty for a single camera.
+fn rig_mounting_tables(rep: &Report) -> String {
+    let mut names: Vec<&str> = Vec::new();
+    for r in rep.order.iter().filter_map(|n| rep.runs.get(n)) {
+        for c in &r.cameras {
+            if !names.contains(&c.camera.as_str()) {
+                names.push(&c.camera);
+            }
+        }
+    }
+    let mut s = String::new();
+    for cam in names {
+        let _ = write!(
+            s,
+            "<h3>Camera {}</h3>\n<table class=\"camera-mounting\" data-camera=\"{}\"><tr><th>run</th><th colspan=3>lever arm (m)</th><th colspan=3>σ (m)</th><th colspan=3>boresight ω φ κ (°)</th><th colspan=3>σ (″)</th></tr>\n",
+            esc(cam),
+            esc(cam)
+        );
+        for name in &rep.order {
+            let Some(r) = rep.runs.get(name) else { continue };
+            let Some(i) = r.cameras.iter().position(|c| c.camera == cam) else { continue };
+            let (c, k) = (&r.cameras[i], format!("runs.{name}.cameras.{i}"));
+            let _ = write!(s, "<tr><td class=\"name\">{}</td>", esc(name));
+            s += &(0..3).map(|a| num(&format!("{k}.lever_arm_m.{a}"), c.lever_arm_m[a], 4)).collect::<String>();
+            s += &opt3(&format!("{k}.lever_arm_sigma_m"), &c.lever_arm_sigma_m, 4);
+            s += &(0..3).map(|a| num(&format!("{k}.boresight_deg.{a}"), c.boresight_deg[a], 5)).collect::<String>();
+            s += &opt3(&format!("{k}.boresight_sigma_arcsec"), &c.boresight_sigma_arcsec, 1);
+            s += "</tr>\n";
+        }
+        s += "</table>\n";
+    }
+    // Relative orientation of each camera to the reference camera, per ISO run.
+    for name in &rep.order {
+        let Some(r) = rep.runs.get(name) else { continue };
+        if r.relative_orientation.is_empty() {
+            continue;
+        }
+        let _ = write!(
+            s,
+            "<h3>Relative orientation to the reference camera: {}</h3>\n<table class=\"relative-orientation\" data-run=\"{}\"><tr><th>camera</th><th>reference</th><th colspan=3>rotation ω φ κ (°)</th><th colspan=3>σ (″)</th><th colspan=3>offset (m)</th><th colspan=3>σ (m)</th></tr>\n",
+            esc(name),
+            esc(name)
+        );
+        for (i, ro) in r.relative_orientation.iter().enumerate() {
+            let k = format!("runs.{name}.relative_orientation.{i}");
+            let _ = write!(
+                s,
+                "<tr><td class=\"name\">{}</td><td class=\"name\">{}</td>",
+                esc(&ro.camera),
+                esc(&ro.reference)
+            );
+            s += &(0..3).map(|a| num(&format!("{k}.rotation_deg.{a}"), ro.rotation_deg[a], 5)).collect::<String>();
+            s += &opt3(&format!("{k}.rotation_sigma_arcsec"), &ro.rotation_sigma_arcsec, 1);
+            s += &(0..3).map(|a| num(&format!("{k}.offset_m.{a}"), ro.offset_m[a], 4)).collect::<String>();
+            s += &opt3(&format!("{k}.offset_sigma_m"), &ro.offset_sigma_m, 4);
+            s += "</tr>\n";
+        }
+        s += "</table>\n";
+    }
+    s
+}
+
 fn check_table(rep: &Report) -> String {
     let mut s = String::from(
         "<table id=\"checks\"><tr><th>run</th><th>n</th><th colspan=3>RMSE X Y Z (m)</th><th colspan=3>mean (m)</th><th colspan=3>max |e| (m)</th><th>image RMS (px)</th><th>flags</th></tr>\n",
@@ -92,6 +155,7 @@ pub fn page(rep: &Report, figs: &Figures) -> String {
     );
     s += "<h2>Mounting parameters</h2>\n";
     s += &mounting_table(rep);
+    s += &rig_mounting_tables(rep);
     s += "<h2>Check points</h2>\n<p>Estimated − surveyed, per run: DG with the nominal mounting, DG with the calibrated mounting, ISO.</p>\n";
     s += &check_table(rep);
     s += "<h2>Block</h2>\n";

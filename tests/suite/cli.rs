@@ -1136,6 +1136,64 @@ fn a_rig_runs_from_the_files_with_a_mounting_table_per_camera() {
     assert!(md.contains("## Mounting of camera `nir`") && md.contains("## Relative orientation (iso_method2)"), "{md}");
     let report = crate::util::json(&dir.join("work/report/report.json"));
     assert_eq!(report["runs"]["iso_method1"]["cameras"].as_array().unwrap().len(), 5);
+    // index.html: a mounting table per camera and the relative orientations, every number
+    // equal to report.json at its data-key.
+    let html = std::fs::read_to_string(dir.join("work/report/index.html")).unwrap();
+    assert_eq!(html.matches("<table class=\"camera-mounting\"").count(), 5, "one table per camera");
+    assert_eq!(html.matches("<table class=\"relative-orientation\"").count(), 2, "one per ISO run");
+    let mut checked = 0;
+    for cell in html.split("data-key=\"").skip(1) {
+        let key = &cell[..cell.find('"').unwrap()];
+        if !(key.contains(".cameras.") || key.contains(".relative_orientation.")) {
+            continue;
+        }
+        let value = cell.split("data-value=\"").nth(1).unwrap();
+        let value: f64 = value[..value.find('"').unwrap()].parse().unwrap();
+        let mut v = &report;
+        for part in key.split('.') {
+            v = match part.parse::<usize>() {
+                Ok(i) => &v[i],
+                Err(_) => &v[part],
+            };
+        }
+        assert_eq!(v.as_f64(), Some(value), "{key}");
+        checked += 1;
+    }
+    // 3 runs × 5 cameras × 6 values (+6 σ for the ISO runs), and 2 × 4 relative orientations × 12.
+    assert!(checked >= 5 * 3 * 6 + 2 * 4 * 6, "{checked} numbers checked");
+    // Exports: every frame's pose as OPK; the camera-model formats refuse a rig (they would
+    // give every frame the reference camera's calibration).
+    let c = dir.join("pipeline.toml");
+    let opk = dir.join("rig.opk");
+    ok(&isopipe(&[
+        "export",
+        "-q",
+        "-c",
+        c.to_str().unwrap(),
+        "--format",
+        "opk",
+        "--run",
+        "method2",
+        "--out",
+        opk.to_str().unwrap(),
+    ]));
+    assert_eq!(std::fs::read_to_string(&opk).unwrap().lines().filter(|l| !l.starts_with('#')).count(), 260 + 1);
+    let out = isopipe(&[
+        "export",
+        "-q",
+        "-c",
+        c.to_str().unwrap(),
+        "--format",
+        "opensfm",
+        "--run",
+        "method2",
+        "--out",
+        dir.join("r.json").to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr)
+        .contains("per-camera calibrations are not written to this format yet (5 cameras)"));
+    assert!(!dir.join("r.json").exists());
 
     // The camera column dropped: frames found by file-name pattern instead.
     let pos = std::fs::read_to_string(dir.join("pos.csv")).unwrap();
