@@ -512,21 +512,11 @@ fn export(ctx: &Ctx, format: isopipe::io::export::ExportFormat, run: ExportRun, 
         }
     }
     let (block, _) = ctx.load_block()?;
-    if block.is_rig() && format != isopipe::io::export::ExportFormat::Opk {
-        // The camera-model formats would carry the reference camera's calibration for every
-        // frame: a wrong file rather than none.
-        anyhow::bail!(
-            "--format {}: a rig's per-camera calibrations are not written to this format yet ({} cameras); `--format opk` writes every frame's pose",
-            clap::ValueEnum::to_possible_value(&format).map(|v| v.get_name().to_string()).unwrap_or_default(),
-            block.cameras.len()
-        );
-    }
     let result = ctx.ws.load_iso_result(key).with_context(|| {
         format!("no ISO result `{key}` in the workspace: run `isopipe run` with \"{key}\" in [iso] methods")
     })?;
     let crs = ctx.output_crs(&block)?;
-    let oriented =
-        isopipe::io::export::OrientedBlock::from_iso(block.camera(), &result, block.frame).with_markers_of(&block);
+    let oriented = isopipe::io::export::OrientedBlock::from_block_and_iso(&block, &result).with_markers_of(&block);
     println!("{}", isopipe::io::export::write_export(format, &oriented, crs.as_ref(), out)?);
     Ok(ExitCode::SUCCESS)
 }

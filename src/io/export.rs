@@ -72,7 +72,12 @@ pub enum ExportFormat {
 /// The block as adjusted: calibrated camera, exposures and points in the block frame.
 #[derive(Clone, Debug)]
 pub struct OrientedBlock {
+    /// The (reference) camera, calibrated.
     pub camera: Camera,
+    /// A rig's cameras by name, calibrated, the reference first; empty for one camera.
+    pub rig: Vec<(String, Camera)>,
+    /// A rig: the index in `rig` of each image's camera (same order as `images`).
+    pub image_cameras: Vec<usize>,
     pub images: Vec<(String, CameraPose)>,
     pub points: Vec<(String, Vec3)>,
     /// The block frame's geodetic origin; `None` for a block in local coordinates.
@@ -87,7 +92,52 @@ impl OrientedBlock {
     pub fn from_iso(base: &Camera, r: &IsoResult, frame: Option<EnuFrame>) -> Self {
         let images = r.images.iter().map(|im| (im.image.clone(), im.pose())).collect();
         let points = r.points.iter().map(|p| (p.point.clone(), Vec3::from(p.position_m))).collect();
-        Self { camera: calibrated_camera(base, r), images, points, frame, markers: Vec::new() }
+        Self {
+            camera: calibrated_camera(base, r),
+            rig: Vec::new(),
+            image_cameras: Vec::new(),
+            images,
+            points,
+            frame,
+            markers: Vec::new(),
+        }
+    }
+
+    /// [`OrientedBlock::from_iso`] for the block `block` of the run: a rig gets each camera
+    /// calibrated with its own IOP of the run (`r.cameras`) and each image its camera.
+    pub fn from_block_and_iso(block: &crate::block::Block, r: &IsoResult) -> Self {
+        let mut b = Self::from_iso(block.camera(), r, block.frame);
+        if block.is_rig() {
+            b.rig = block
+                .cameras
+                .iter()
+                .zip(&block.camera_names)
+                .map(|(cam, name)| {
+                    let iop = r.cameras.iter().find(|c| c.camera == *name).map(|c| c.iop.as_slice()).unwrap_or(&[]);
+                    (name.clone(), crate::adjust::iso::calibrated_camera_from(cam, iop))
+                })
+                .collect();
+            let by_name: std::collections::HashMap<&str, usize> =
+                block.images.iter().map(|im| (im.name.as_str(), im.camera)).collect();
+            b.image_cameras =
+                b.images.iter().map(|(name, _)| by_name.get(name.as_str()).copied().unwrap_or(0)).collect();
+            b.camera = b.rig[0].1.clone();
+        }
+        b
+    }
+
+    /// The cameras to write, by name: the rig's, or the one camera.
+    fn sensors(&self) -> Vec<(String, &Camera)> {
+        if self.rig.is_empty() {
+            vec![("isopipe camera".to_string(), &self.camera)]
+        } else {
+            self.rig.iter().map(|(n, c)| (n.clone(), c)).collect()
+        }
+    }
+
+    /// The index into [`OrientedBlock::sensors`] of image `i`'s camera.
+    fn sensor_of(&self, i: usize) -> usize {
+        self.image_cameras.get(i).copied().unwrap_or(0)
     }
 
     /// Adds the block's control and check measurements as markers.
@@ -402,26 +452,39 @@ impl PixelCalibration {
 /// the distortion fit's misfit (px).
 pub fn opensfm_reconstruction(b: &OrientedBlock) -> Result<(serde_json::Value, f64), String> {
     use serde_json::{json, Map, Value};
-    let pc = pixel_calibration(&b.camera)?;
-    let size = pc.width_px.max(pc.height_px) as f64;
-    let cam_id = format!("isopipe {} {} brown", pc.width_px, pc.height_px);
-    let camera = json!({
-        "projection_type": "brown",
-        "width": pc.width_px,
-        "height": pc.height_px,
-        "focal_x": pc.f_px / size,
-        "focal_y": pc.f_px / size,
-        "c_x": pc.cx_px / size,
-        "c_y": pc.cy_px / size,
-        "k1": pc.k[0],
-        "k2": pc.k[1],
-        "k3": pc.k[2],
-        // OpenSfM's p1 is Metashape's P2 and vice versa.
-        "p1": pc.p[1],
-        "p2": pc.p[0],
-    });
+    let mut cameras = Map::new();
+    let mut ids = Vec::new();
+    let mut fit_px: f64 = 0.0;
+    for (label, cam) in b.sensors() {
+        let pc = pixel_calibration(cam)?;
+        fit_px = fit_px.max(pc.fit_px);
+        let size = pc.width_px.max(pc.height_px) as f64;
+        let cam_id = if b.rig.is_empty() {
+            format!("isopipe {} {} brown", pc.width_px, pc.height_px)
+        } else {
+            format!("isopipe {label} {} {} brown", pc.width_px, pc.height_px)
+        };
+        let camera = json!({
+            "projection_type": "brown",
+            "width": pc.width_px,
+            "height": pc.height_px,
+            "focal_x": pc.f_px / size,
+            "focal_y": pc.f_px / size,
+            "c_x": pc.cx_px / size,
+            "c_y": pc.cy_px / size,
+            "k1": pc.k[0],
+            "k2": pc.k[1],
+            "k3": pc.k[2],
+            // OpenSfM's p1 is Metashape's P2 and vice versa.
+            "p1": pc.p[1],
+            "p2": pc.p[0],
+        });
+        cameras.insert(cam_id.clone(), camera);
+        ids.push(cam_id);
+    }
     let mut shots = Map::new();
-    for (name, pose) in &b.images {
+    for (i, (name, pose)) in b.images.iter().enumerate() {
+        let cam_id = &ids[b.sensor_of(i)];
         let r_wc = cv_flip() * pose.cam_to_ground.transpose();
         let t = -(r_wc * pose.center_m);
         let aa = log_so3(&r_wc);
@@ -443,7 +506,7 @@ pub fn opensfm_reconstruction(b: &OrientedBlock) -> Result<(serde_json::Value, f
         points.insert(name.clone(), json!({ "coordinates": [p[0], p[1], p[2]], "color": [255.0, 255.0, 255.0] }));
     }
     let mut rec = Map::new();
-    rec.insert("cameras".into(), json!({ cam_id.clone(): camera }));
+    rec.insert("cameras".into(), Value::Object(cameras));
     rec.insert("shots".into(), Value::Object(shots));
     rec.insert("points".into(), Value::Object(points));
     if let Some(f) = &b.frame {
@@ -452,7 +515,7 @@ pub fn opensfm_reconstruction(b: &OrientedBlock) -> Result<(serde_json::Value, f
             json!({ "latitude": f.origin_lat_deg, "longitude": f.origin_lon_deg, "altitude": f.origin_h_m }),
         );
     }
-    Ok((Value::Array(vec![Value::Object(rec)]), pc.fit_px))
+    Ok((Value::Array(vec![Value::Object(rec)]), fit_px))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -462,40 +525,42 @@ pub fn opensfm_reconstruction(b: &OrientedBlock) -> Result<(serde_json::Value, f
 /// transforms, an identity chunk transform (chunk = block frame). The second value is the
 /// distortion fit's misfit (px).
 pub fn metashape_xml(b: &OrientedBlock) -> Result<(String, f64), String> {
-    let pc = pixel_calibration(&b.camera)?;
-    let cam = &b.camera;
+    let sensors = b.sensors();
+    let calibrations = sensors.iter().map(|(_, c)| pixel_calibration(c)).collect::<Result<Vec<_>, _>>()?;
+    let fit_px = calibrations.iter().map(|pc| pc.fit_px).fold(0.0, f64::max);
     let mut s = String::new();
     let w = &mut s;
     let _ = writeln!(w, r#"<?xml version="1.0" encoding="UTF-8"?>"#);
     let _ = writeln!(w, r#"<document version="1.5.0">"#);
     let _ = writeln!(
         w,
-        "  <!-- written by isopipe: chunk coordinates are the block frame (m); distortion fitted to Metashape's model, largest misfit {:.4} px over the frame -->",
-        pc.fit_px
+        "  <!-- written by isopipe: chunk coordinates are the block frame (m); distortion fitted to Metashape's model, largest misfit {fit_px:.4} px over the frame -->"
     );
     let _ = writeln!(w, r#"  <chunk label="isopipe" enabled="true">"#);
-    let _ = writeln!(w, r#"    <sensors next_id="1">"#);
-    let _ = writeln!(w, r#"      <sensor id="0" label="isopipe camera" type="frame">"#);
-    let _ = writeln!(w, r#"        <resolution width="{}" height="{}"/>"#, pc.width_px, pc.height_px);
-    let _ = writeln!(w, r#"        <property name="pixel_width" value="{}"/>"#, num(cam.pixel_size_mm));
-    let _ = writeln!(w, r#"        <property name="pixel_height" value="{}"/>"#, num(cam.pixel_size_mm));
-    let _ = writeln!(w, r#"        <property name="focal_length" value="{}"/>"#, num(cam.focal_mm));
-    let _ = writeln!(w, r#"        <calibration type="frame" class="adjusted">"#);
-    let _ = writeln!(w, r#"          <resolution width="{}" height="{}"/>"#, pc.width_px, pc.height_px);
-    for (tag, v) in [
-        ("f", pc.f_px),
-        ("cx", pc.cx_px),
-        ("cy", pc.cy_px),
-        ("k1", pc.k[0]),
-        ("k2", pc.k[1]),
-        ("k3", pc.k[2]),
-        ("p1", pc.p[0]),
-        ("p2", pc.p[1]),
-    ] {
-        let _ = writeln!(w, "          <{tag}>{}</{tag}>", num(v));
+    let _ = writeln!(w, r#"    <sensors next_id="{}">"#, sensors.len());
+    for (id, ((label, cam), pc)) in sensors.iter().zip(&calibrations).enumerate() {
+        let _ = writeln!(w, r#"      <sensor id="{id}" label="{}" type="frame">"#, xml_escape(label));
+        let _ = writeln!(w, r#"        <resolution width="{}" height="{}"/>"#, pc.width_px, pc.height_px);
+        let _ = writeln!(w, r#"        <property name="pixel_width" value="{}"/>"#, num(cam.pixel_size_mm));
+        let _ = writeln!(w, r#"        <property name="pixel_height" value="{}"/>"#, num(cam.pixel_size_mm));
+        let _ = writeln!(w, r#"        <property name="focal_length" value="{}"/>"#, num(cam.focal_mm));
+        let _ = writeln!(w, r#"        <calibration type="frame" class="adjusted">"#);
+        let _ = writeln!(w, r#"          <resolution width="{}" height="{}"/>"#, pc.width_px, pc.height_px);
+        for (tag, v) in [
+            ("f", pc.f_px),
+            ("cx", pc.cx_px),
+            ("cy", pc.cy_px),
+            ("k1", pc.k[0]),
+            ("k2", pc.k[1]),
+            ("k3", pc.k[2]),
+            ("p1", pc.p[0]),
+            ("p2", pc.p[1]),
+        ] {
+            let _ = writeln!(w, "          <{tag}>{}</{tag}>", num(v));
+        }
+        let _ = writeln!(w, "        </calibration>");
+        let _ = writeln!(w, "      </sensor>");
     }
-    let _ = writeln!(w, "        </calibration>");
-    let _ = writeln!(w, "      </sensor>");
     let _ = writeln!(w, "    </sensors>");
     let _ = writeln!(w, r#"    <cameras next_id="{}" next_group_id="0">"#, b.images.len());
     for (i, (name, pose)) in b.images.iter().enumerate() {
@@ -520,7 +585,7 @@ pub fn metashape_xml(b: &OrientedBlock) -> Result<(String, f64), String> {
             1.0,
         ];
         let m: Vec<String> = m.iter().map(|v| num(*v)).collect();
-        let _ = writeln!(w, r#"      <camera id="{i}" sensor_id="0" label="{}">"#, xml_escape(name));
+        let _ = writeln!(w, r#"      <camera id="{i}" sensor_id="{}" label="{}">"#, b.sensor_of(i), xml_escape(name));
         let _ = writeln!(w, "        <transform>{}</transform>", m.join(" "));
         let _ = writeln!(w, "      </camera>");
     }
@@ -533,7 +598,7 @@ pub fn metashape_xml(b: &OrientedBlock) -> Result<(String, f64), String> {
     let _ = writeln!(w, "    </transform>");
     let _ = writeln!(w, "  </chunk>");
     let _ = writeln!(w, "</document>");
-    Ok((s, pc.fit_px))
+    Ok((s, fit_px))
 }
 
 /// The markers (labels, then their pinned image locations in frame 0), when there are any.
@@ -975,6 +1040,8 @@ mod tests {
         ];
         OrientedBlock {
             camera: camera(distortion),
+            rig: Vec::new(),
+            image_cameras: Vec::new(),
             images: poses
                 .iter()
                 .enumerate()

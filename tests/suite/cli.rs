@@ -1161,39 +1161,51 @@ fn a_rig_runs_from_the_files_with_a_mounting_table_per_camera() {
     }
     // 3 runs × 5 cameras × 6 values (+6 σ for the ISO runs), and 2 × 4 relative orientations × 12.
     assert!(checked >= 5 * 3 * 6 + 2 * 4 * 6, "{checked} numbers checked");
-    // Exports: every frame's pose as OPK; the camera-model formats refuse a rig (they would
-    // give every frame the reference camera's calibration).
+    // Exports: every frame's pose as OPK; Metashape XML and OpenSfM with one sensor / camera
+    // per rig camera, calibrated with its own IOP, and each frame on its own camera.
     let c = dir.join("pipeline.toml");
-    let opk = dir.join("rig.opk");
-    ok(&isopipe(&[
-        "export",
-        "-q",
-        "-c",
-        c.to_str().unwrap(),
-        "--format",
-        "opk",
-        "--run",
-        "method2",
-        "--out",
-        opk.to_str().unwrap(),
-    ]));
-    assert_eq!(std::fs::read_to_string(&opk).unwrap().lines().filter(|l| !l.starts_with('#')).count(), 260 + 1);
-    let out = isopipe(&[
-        "export",
-        "-q",
-        "-c",
-        c.to_str().unwrap(),
-        "--format",
-        "opensfm",
-        "--run",
-        "method2",
-        "--out",
-        dir.join("r.json").to_str().unwrap(),
-    ]);
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr)
-        .contains("per-camera calibrations are not written to this format yet (5 cameras)"));
-    assert!(!dir.join("r.json").exists());
+    let export = |format: &str, file: &str| {
+        let out = dir.join(file);
+        ok(&isopipe(&[
+            "export",
+            "-q",
+            "-c",
+            c.to_str().unwrap(),
+            "--format",
+            format,
+            "--run",
+            "method2",
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        out
+    };
+    let opk = export("opk", "rig.opk");
+    assert_eq!(std::fs::read_to_string(&opk).unwrap().lines().count(), 260 + 1);
+    let camera_of: std::collections::HashMap<String, String> = std::fs::read_to_string(dir.join("pos.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[0].to_string(), f[7].to_string())
+        })
+        .collect();
+    let xml = export("metashape-xml", "rig.xml");
+    let back = isopipe::io::export::read_metashape_xml(&xml).unwrap();
+    let labels: Vec<&str> = back.sensors.iter().map(|s| s.label.as_str()).collect();
+    let names: Vec<&str> = truth["cameras"].as_array().unwrap().iter().map(|c| c["camera"].as_str().unwrap()).collect();
+    assert_eq!(labels, names, "one sensor per camera");
+    assert_eq!(back.cameras.len(), 260);
+    for cam in &back.cameras {
+        let sensor = back.sensors.iter().find(|s| s.id == cam.sensor_id).unwrap();
+        assert_eq!(camera_of[&cam.label], sensor.label, "{}", cam.label);
+    }
+    let rec = crate::util::json(&export("opensfm", "rig.json"));
+    assert_eq!(rec[0]["cameras"].as_object().unwrap().len(), 5);
+    for (shot, v) in rec[0]["shots"].as_object().unwrap() {
+        assert!(v["camera"].as_str().unwrap().contains(&format!(" {} ", camera_of[shot])), "{shot}");
+    }
 
     // The camera column dropped: frames found by file-name pattern instead.
     let pos = std::fs::read_to_string(dir.join("pos.csv")).unwrap();
