@@ -203,29 +203,28 @@ mod tests {
 }
 
 /// Covariance of a DG point's position from the POS of its rays and from the mounting
-/// (`[lever arm m, boresight rad]`, if known): `Σ Jᵢ Σ_POS,i Jᵢᵀ + J_m Σ_m J_mᵀ`, the Jacobians
-/// of the weighted intersection by central differences (the weights held). `cameras` and
-/// `mountings` per camera of the block (one serves all); `mounting_cov` is that of the
-/// reference camera's mounting and enters only a single-camera block.
+/// (`[lever arm m, boresight rad]` per camera, if known): `Σ Jᵢ Σ_POS,i Jᵢᵀ + J_m Σ_m J_mᵀ`, the
+/// Jacobians of the weighted intersection by central differences (the weights held).
+/// `cameras` and `mountings` per camera of the block (one serves all); `mounting_cov` is the
+/// joint covariance of the mountings, `6 × mountings.len()` square, camera by camera (a rig's
+/// cameras are correlated through the POS they share).
 pub fn pos_and_mounting_cov(
     block: &Block,
     cameras: &[Camera],
     d: &DgPoint,
     mountings: &[Mounting],
-    mounting_cov: Option<&nalgebra::Matrix6<f64>>,
+    mounting_cov: Option<&nalgebra::DMatrix<f64>>,
 ) -> Option<Mat3> {
     use crate::geometry::exp_so3;
-    let (lever_arm_m, boresight_rad) = &mountings[0];
-    let mounting_cov = mounting_cov.filter(|_| !block.is_rig());
-    // With `(la, bs)` the single camera's mounting replaced (single-camera blocks only).
-    let intersect = |pos: &dyn Fn(usize) -> (Vec3, Mat3), la: &Vec3, bs: &Vec3| -> Option<Vec3> {
+    let mounting_cov = mounting_cov.filter(|m| m.nrows() == 6 * mountings.len() && m.ncols() == m.nrows());
+    let intersect = |pos: &dyn Fn(usize) -> (Vec3, Mat3), mounts: &[Mounting]| -> Option<Vec3> {
         let rays: Vec<(Vec3, Vec3, f64)> = d
             .rays_used
             .iter()
             .map(|&(i, c, r, w)| {
                 let (p, rb) = pos(i);
                 let cam = block.images[i].camera;
-                let (la, bs) = if block.is_rig() { of_camera(mountings, cam) } else { &(*la, *bs) };
+                let (la, bs) = of_camera(mounts, cam);
                 let pose = CameraPose::from_pos(&p, &rb, la, &rotation_opk(bs));
                 (pose.center_m, of_camera(cameras, cam).ray(&pose.cam_to_ground, c, r), w)
             })
@@ -256,8 +255,8 @@ pub fn pos_and_mounting_cov(
                 }
             };
             let h = if a < 3 { hp } else { ha };
-            let xp = intersect(&shifted(1.0), lever_arm_m, boresight_rad)?;
-            let xm = intersect(&shifted(-1.0), lever_arm_m, boresight_rad)?;
+            let xp = intersect(&shifted(1.0), mountings)?;
+            let xm = intersect(&shifted(-1.0), mountings)?;
             j.set_column(a, &((xp - xm) / (2.0 * h)));
         }
         let mut s = nalgebra::Matrix6::<f64>::zeros();
@@ -270,22 +269,35 @@ pub fn pos_and_mounting_cov(
         cov += j * s * j.transpose();
     }
     if let Some(m) = mounting_cov {
-        let mut j = nalgebra::Matrix3x6::<f64>::zeros();
-        for a in 0..6 {
-            let h = if a < 3 { hp } else { ha };
-            let (mut lp, mut lm, mut bp, mut bm) = (*lever_arm_m, *lever_arm_m, *boresight_rad, *boresight_rad);
-            if a < 3 {
-                lp[a] += h;
-                lm[a] -= h;
-            } else {
-                bp[a - 3] += h;
-                bm[a - 3] -= h;
+        // Only the cameras whose rays the point uses have a non-zero column.
+        let used: Vec<usize> = {
+            let mut u: Vec<usize> =
+                d.rays_used.iter().map(|&(i, ..)| block.images[i].camera.min(mountings.len() - 1)).collect();
+            u.sort_unstable();
+            u.dedup();
+            u
+        };
+        let mut j = nalgebra::DMatrix::<f64>::zeros(3, m.nrows());
+        for &cam in &used {
+            for a in 0..6 {
+                let h = if a < 3 { hp } else { ha };
+                let moved = |sign: f64| {
+                    let mut mounts = mountings.to_vec();
+                    let (la, bs) = &mut mounts[cam];
+                    if a < 3 {
+                        la[a] += sign * h;
+                    } else {
+                        bs[a - 3] += sign * h;
+                    }
+                    mounts
+                };
+                let xp = intersect(&nominal, &moved(1.0))?;
+                let xm = intersect(&nominal, &moved(-1.0))?;
+                j.set_column(6 * cam + a, &((xp - xm) / (2.0 * h)));
             }
-            let xp = intersect(&nominal, &lp, &bp)?;
-            let xm = intersect(&nominal, &lm, &bm)?;
-            j.set_column(a, &((xp - xm) / (2.0 * h)));
         }
-        cov += j * m * j.transpose();
+        let jm = &j * m * j.transpose();
+        cov += Mat3::from_iterator(jm.iter().copied());
     }
     cov.iter().all(|v| v.is_finite()).then_some(cov)
 }
@@ -354,18 +366,19 @@ pub fn dg_run(
     mounting_cov: Option<&nalgebra::Matrix6<f64>>,
 ) -> DgRun {
     let setup = DgSetup { camera: camera.clone(), lever_arm_m, boresight_deg };
-    dg_run_rig(name, block, std::slice::from_ref(&setup), min_rays, mounting_cov)
+    let cov = mounting_cov.map(|m| nalgebra::DMatrix::from_iterator(6, 6, m.iter().copied()));
+    dg_run_rig(name, block, std::slice::from_ref(&setup), min_rays, cov.as_ref())
 }
 
-/// DG of a block with each camera's setup (one entry serves every camera); `mounting_cov`
-/// (the reference camera's lever arm m, boresight rad) enters the points' σ of a
-/// single-camera block.
+/// DG of a block with each camera's setup (one entry serves every camera); `mounting_cov`,
+/// the joint covariance of the setups' mountings (lever arm m, boresight rad, camera by
+/// camera), enters the points' σ.
 pub fn dg_run_rig(
     name: &str,
     block: &Block,
     setups: &[DgSetup],
     min_rays: usize,
-    mounting_cov: Option<&nalgebra::Matrix6<f64>>,
+    mounting_cov: Option<&nalgebra::DMatrix<f64>>,
 ) -> DgRun {
     let mountings: Vec<Mounting> =
         setups.iter().map(|s| (Vec3::from(s.lever_arm_m), Vec3::from(s.boresight_deg.map(f64::to_radians)))).collect();

@@ -2162,37 +2162,53 @@ fn relative_orientations(
     out
 }
 
-/// The camera with the IOP an ISO run estimated.
 /// Covariance of the mounting `[lever arm x y z (m), boresight Δω Δφ Δκ (rad)]` of a result,
 /// from its σ and the correlation matrix of its calibration parameters; zero rows for
 /// parameters held fixed. For propagating the calibration into DG.
 pub fn mounting_covariance(r: &IsoResult) -> nalgebra::Matrix6<f64> {
-    let mut sigma = [0.0; 6];
-    let mut at: [Option<usize>; 6] = [None; 6];
-    let names = ["lever arm x", "lever arm y", "lever arm z", "boresight Δω", "boresight Δφ", "boresight Δκ"];
-    for (i, n) in names.iter().enumerate() {
-        at[i] = r.calibration_names.iter().position(|c| c == n);
-        sigma[i] = match i {
-            0..=2 => r.lever_arm_sigma_m.map_or(0.0, |s| s[i]),
-            _ => r.boresight_sigma_arcsec.map_or(0.0, |s| s[i - 3] / ARCSEC_PER_RAD),
-        };
-    }
-    let mut m = nalgebra::Matrix6::zeros();
-    for i in 0..6 {
-        for j in 0..6 {
-            let rho = match (at[i], at[j]) {
-                _ if i == j => 1.0,
-                (Some(a), Some(b)) => {
-                    r.calibration_correlation.get(a).and_then(|row| row.get(b)).copied().unwrap_or(0.0)
-                }
-                _ => 0.0,
-            };
-            m[(i, j)] = sigma[i] * sigma[j] * if rho.is_finite() { rho } else { 0.0 };
-        }
-    }
-    m
+    let m = rig_mounting_covariance(r);
+    nalgebra::Matrix6::from_iterator(m.view((0, 0), (6, 6)).iter().copied())
 }
 
+/// The joint covariance of every camera's mounting of a rig result (`6 × cameras` square,
+/// camera by camera in the order of `r.cameras`), from their σ and the correlations of the
+/// calibration parameters (named with the camera, "lever arm x (nir)"); for a single camera
+/// that of [`mounting_covariance`]. Zero rows for parameters held fixed.
+pub fn rig_mounting_covariance(r: &IsoResult) -> DMatrix<f64> {
+    let single = [CameraCalibration {
+        camera: String::new(),
+        lever_arm_m: r.lever_arm_m,
+        lever_arm_sigma_m: r.lever_arm_sigma_m,
+        boresight_deg: r.boresight_deg,
+        boresight_sigma_arcsec: r.boresight_sigma_arcsec,
+        iop: Vec::new(),
+    }];
+    let cams: &[CameraCalibration] = if r.cameras.is_empty() { &single } else { &r.cameras };
+    let n = 6 * cams.len();
+    let mut sigma = vec![0.0; n];
+    let mut at: Vec<Option<usize>> = vec![None; n];
+    let names = ["lever arm x", "lever arm y", "lever arm z", "boresight Δω", "boresight Δφ", "boresight Δκ"];
+    for (k, c) in cams.iter().enumerate() {
+        let suffix = if r.cameras.is_empty() { String::new() } else { format!(" ({})", c.camera) };
+        for (i, name) in names.iter().enumerate() {
+            at[6 * k + i] = r.calibration_names.iter().position(|n| *n == format!("{name}{suffix}"));
+            sigma[6 * k + i] = match i {
+                0..=2 => c.lever_arm_sigma_m.map_or(0.0, |s| s[i]),
+                _ => c.boresight_sigma_arcsec.map_or(0.0, |s| s[i - 3] / ARCSEC_PER_RAD),
+            };
+        }
+    }
+    DMatrix::from_fn(n, n, |i, j| {
+        let rho = match (at[i], at[j]) {
+            _ if i == j => 1.0,
+            (Some(a), Some(b)) => r.calibration_correlation.get(a).and_then(|row| row.get(b)).copied().unwrap_or(0.0),
+            _ => 0.0,
+        };
+        sigma[i] * sigma[j] * if rho.is_finite() { rho } else { 0.0 }
+    })
+}
+
+/// The camera with the IOP an ISO run estimated.
 pub fn calibrated_camera(base: &crate::geometry::Camera, r: &IsoResult) -> crate::geometry::Camera {
     calibrated_camera_from(base, &r.iop)
 }

@@ -111,7 +111,8 @@ fn dg_with_calibration(name: &str, block: &crate::block::Block, r: &IsoResult, m
                 boresight_deg: c.boresight_deg,
             })
             .collect();
-        return crate::dg::dg_run_rig(name, block, &setups, min_rays, None);
+        let cov = crate::adjust::iso::rig_mounting_covariance(r);
+        return crate::dg::dg_run_rig(name, block, &setups, min_rays, Some(&cov));
     }
     let cam = calibrated_camera(block.camera(), r);
     dg_run(name, block, &cam, r.lever_arm_m, r.boresight_deg, min_rays, Some(&mounting_covariance(r)))

@@ -751,7 +751,44 @@ fn rig_oblique5_every_camera_within_3_sigma_and_both_methods_agree() {
             assert!((a.lever_arm_m[k] - b.lever_arm_m[k]).abs() < 1e-4, "{}: Method 1 ≠ Method 2 lever arm", a.camera);
             assert!(db[k].abs() < 0.1, "{}: Method 1 ≠ Method 2 boresight by {}\"", a.camera, db[k]);
         }
+    } // DG with the calibrated rig: the joint covariance of the five mountings enters the
+      // points' σ (it did not for a rig before), so σ grows beyond the rays' and the POS's part,
+      // and the check-point errors are covered by it.
+    let r = &runs[1];
+    let setups: Vec<isopipe::dg::DgSetup> = block
+        .cameras
+        .iter()
+        .zip(&r.cameras)
+        .map(|(cam, c)| isopipe::dg::DgSetup {
+            camera: isopipe::adjust::iso::calibrated_camera_from(cam, &c.iop),
+            lever_arm_m: c.lever_arm_m,
+            boresight_deg: c.boresight_deg,
+        })
+        .collect();
+    let cov = isopipe::adjust::iso::rig_mounting_covariance(r);
+    assert_eq!(cov.nrows(), 30);
+    let with = isopipe::dg::dg_run_rig("with", &block, &setups, 2, Some(&cov));
+    let without = isopipe::dg::dg_run_rig("without", &block, &setups, 2, None);
+    let (mut z2, mut z2_without, mut n, mut grew) = (0.0, 0.0, 0, 0);
+    for (p, q) in with.points.iter().zip(&without.points).filter(|(p, _)| p.role == "check") {
+        assert_eq!(p.point, q.point);
+        let t = _sim.truth.points.iter().find(|t| t.point == p.point).unwrap();
+        for a in 0..3 {
+            assert!(p.sigma_m[a] >= q.sigma_m[a] - 1e-12, "{}: σ shrank", p.point);
+            grew += usize::from(p.sigma_m[a] > 1.01 * q.sigma_m[a]);
+            let e = p.position_m[a] - t.position_m[a];
+            z2 += (e / p.sigma_m[a]).powi(2);
+            z2_without += (e / q.sigma_m[a]).powi(2);
+            n += 1;
+        }
     }
+    let (rms, rms_without) = ((z2 / n as f64).sqrt(), (z2_without / n as f64).sqrt());
+    eprintln!(
+        "DG calibrated, {} check coordinates: RMS of error/σ {rms:.3} with the mountings' covariance, {rms_without:.3} without; σ grew by > 1 % in {grew}",
+        n
+    );
+    assert!(n > 0 && grew > n / 2, "{grew} of {n}");
+    assert!(rms <= 1.25, "{rms}");
 }
 
 /// Monte Carlo of the oblique rig, 30 seeds (Method 2; Method 1 equals it, above), tie points
