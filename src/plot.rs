@@ -47,16 +47,17 @@ fn header(w: f64, h: f64) -> String {
 
 /// Footprints on the mean point height (from POS and nominal mounting), image centres,
 /// control and check points.
-pub fn block_layout(block: &Block, (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3])) -> String {
-    let r_cb = rotation_opk(&Vec3::from(boresight_deg.map(f64::to_radians)));
-    let cam = block.camera();
+pub fn block_layout(block: &Block, nominal: &[([f64; 3], [f64; 3])]) -> String {
     let z = block.points.iter().filter_map(|p| p.control.as_ref().map(|c| c.position_m[2])).next().unwrap_or(0.0);
     let mut polys = Vec::new();
     let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
-    for im in &block.images {
-        let pose = CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &Vec3::from(lever_arm_m), &r_cb);
+    for (i, im) in block.images.iter().enumerate() {
+        // Each frame through its camera and that camera's nominal mounting (a rig's own).
+        let (lever_arm_m, boresight_deg) = crate::dg::of_camera(nominal, im.camera);
+        let r_cb = rotation_opk(&Vec3::from(boresight_deg.map(f64::to_radians)));
+        let pose = CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &Vec3::from(*lever_arm_m), &r_cb);
         // The frame's border on the control height (empty when a border ray misses it).
-        let poly = crate::frontend::pairs::footprint(cam, &pose, z).unwrap_or_default();
+        let poly = crate::frontend::pairs::footprint(block.camera_of(i), &pose, z).unwrap_or_default();
         for g in &poly {
             for a in 0..2 {
                 lo[a] = lo[a].min(g[a]);

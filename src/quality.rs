@@ -143,23 +143,26 @@ pub struct RejectedObservation {
     pub residual_px: [f64; 2],
 }
 
-/// The block's layout: footprints of the first ISO run's EOP (else POS + `nominal` mounting)
-/// on the control (or point) mean height, and the overlap map.
-pub fn layout(block: &Block, nominal: ([f64; 3], [f64; 3]), iso: Option<(&str, &IsoResult)>) -> Layout {
+/// The block's layout: footprints of the first ISO run's EOP (else POS + the `nominal`
+/// mounting of each frame's camera, one entry serving all) on the control (or point) mean
+/// height, each through its frame's camera (a rig's own), and the overlap map.
+pub fn layout(block: &Block, nominal: &[([f64; 3], [f64; 3])], iso: Option<(&str, &IsoResult)>) -> Layout {
     let control: Vec<f64> = block.points.iter().filter_map(|p| p.control.as_ref().map(|c| c.position_m[2])).collect();
     let all: Vec<f64> = iso.map(|(_, r)| r.points.iter().map(|p| p.position_m[2]).collect()).unwrap_or_default();
     let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
     let z = mean(&control).or_else(|| mean(&all)).unwrap_or(0.0);
-    let cam = block.camera();
+    let index: BTreeMap<&str, usize> = block.images.iter().enumerate().map(|(i, im)| (im.name.as_str(), i)).collect();
+    let camera_of = |name: &str| index.get(name).map_or(block.camera(), |&i| block.camera_of(i));
     let (poses, poses_from): (Vec<(String, CameraPose)>, String) = match iso {
         Some((name, r)) => (r.images.iter().map(|im| (im.image.clone(), im.pose())).collect(), name.to_string()),
         None => {
-            let r_cb = rotation_opk(&Vec3::from(nominal.1.map(f64::to_radians)));
             let poses = block
                 .images
                 .iter()
                 .map(|im| {
-                    let pose = CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &Vec3::from(nominal.0), &r_cb);
+                    let (lever_arm_m, boresight_deg) = crate::dg::of_camera(nominal, im.camera);
+                    let r_cb = rotation_opk(&Vec3::from(boresight_deg.map(f64::to_radians)));
+                    let pose = CameraPose::from_pos(&im.pos_m, &im.body_to_ground, &Vec3::from(*lever_arm_m), &r_cb);
                     (im.name.clone(), pose)
                 })
                 .collect();
@@ -173,7 +176,7 @@ pub fn layout(block: &Block, nominal: ([f64; 3], [f64; 3]), iso: Option<(&str, &
         .map(|(name, pose)| Footprint {
             image: name.clone(),
             centre_m: [pose.center_m[0], pose.center_m[1]],
-            polygon_m: crate::frontend::pairs::footprint(cam, pose, z).unwrap_or_default(),
+            polygon_m: crate::frontend::pairs::footprint(camera_of(name), pose, z).unwrap_or_default(),
         })
         .collect();
     let control_marks = block

@@ -302,6 +302,15 @@ impl Ctx<'_> {
         let m = &self.cfg.config.mounting;
         Ok((m.lever_arm_m, m.boresight_deg))
     }
+
+    /// The nominal mounting of each camera: a rig's `[[camera]]` entries, else the one of
+    /// [`Ctx::nominal_mounting`].
+    pub fn nominal_mountings(&self) -> Result<Vec<([f64; 3], [f64; 3])>> {
+        if self.cfg.config.rig.is_empty() {
+            return Ok(vec![self.nominal_mounting()?]);
+        }
+        Ok(self.cfg.config.rig.iter().map(|c| (c.lever_arm_m, c.boresight_deg)).collect())
+    }
 }
 
 #[derive(Clone, Debug, Serialize)]

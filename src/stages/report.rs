@@ -348,7 +348,7 @@ impl Stage for ReportStage {
         ctx.ws.write_artifact(
             "report",
             "block_layout.svg",
-            crate::plot::block_layout(&block, ctx.nominal_mounting()?).as_bytes(),
+            crate::plot::block_layout(&block, &ctx.nominal_mountings()?).as_bytes(),
             &mut artifacts,
         )?;
         ctx.ws.write_artifact(
@@ -367,7 +367,7 @@ impl Stage for ReportStage {
         // The quality report: its figures' data go to report.json too.
         let first_iso = iso_runs.iter().find(|(n, _)| n != "iso_two_step").map(|(n, r)| (n.as_str(), r));
         let figures = crate::quality::Figures {
-            layout: crate::quality::layout(&block, ctx.nominal_mounting()?, first_iso),
+            layout: crate::quality::layout(&block, &ctx.nominal_mountings()?, first_iso),
             tie_points_per_frame: crate::quality::tie_points_per_frame(&block),
             check_errors: check_figures,
             runs: iso_runs.iter().map(|(n, r)| crate::quality::run_figures(n, &block, r)).collect(),

@@ -1138,3 +1138,28 @@ fn the_planner_judges_each_camera_of_a_rig() {
     let m = plan(&BlockSpec::preset("rig_multispectral").unwrap()).unwrap();
     assert!(m.not_determined.iter().any(|s| s.contains("lever arm z (nir)")), "{:?}", m.not_determined);
 }
+
+/// The report's layout of the oblique rig from the POS: each frame through its own camera and
+/// that camera's nominal mounting, so the obliques' footprints lie about a flying height
+/// (tan 45°) away from the exposure, the nadir camera's around it.
+#[test]
+fn the_layout_of_an_oblique_rig_puts_each_footprint_under_its_own_camera() {
+    let spec = BlockSpec::preset("rig_oblique5").unwrap();
+    let (block, _) = block_of(&spec);
+    let nominal: Vec<([f64; 3], [f64; 3])> =
+        spec.cameras().iter().map(|c| (c.nominal_lever_arm_m, c.nominal_boresight_deg)).collect();
+    let layout = isopipe::quality::layout(&block, &nominal, None);
+    assert_eq!(layout.footprints.len(), block.images.len());
+    for (f, im) in layout.footprints.iter().zip(&block.images) {
+        assert!(f.polygon_m.len() >= 4, "{}: no footprint", f.image);
+        let n = f.polygon_m.len() as f64;
+        let c = [0, 1].map(|a| f.polygon_m.iter().map(|p| p[a]).sum::<f64>() / n);
+        let h = im.pos_m[2] - layout.plane_height_m;
+        let off = (c[0] - im.pos_m[0]).hypot(c[1] - im.pos_m[1]);
+        if im.camera == 0 {
+            assert!(off < 0.2 * h, "{} (nadir): footprint {off:.0} m off, height {h:.0} m", f.image);
+        } else {
+            assert!(off > 0.7 * h && off < 1.6 * h, "{} (oblique): footprint {off:.0} m off, height {h:.0} m", f.image);
+        }
+    }
+}
