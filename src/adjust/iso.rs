@@ -62,7 +62,10 @@ pub struct IsoOptions {
 /// A callback told of each solver iteration of a run: the round (0 first; data snooping and
 /// robust rounds re-solve) and the iteration's summary.
 #[derive(Clone, Default)]
-pub struct IterationProgress(Option<std::sync::Arc<dyn Fn(usize, &super::lsq::IterationSummary) + Send + Sync>>);
+pub struct IterationProgress(Option<std::sync::Arc<IterationCallback>>);
+
+/// What [`IterationProgress`] calls: the round and the iteration's summary.
+pub type IterationCallback = dyn Fn(usize, &super::lsq::IterationSummary) + Send + Sync;
 
 impl IterationProgress {
     pub fn new(f: impl Fn(usize, &super::lsq::IterationSummary) + Send + Sync + 'static) -> Self {
@@ -2162,6 +2165,24 @@ fn relative_orientations(
     out
 }
 
+impl IsoResult {
+    /// The mounting of each camera: a rig's `cameras`, or one unnamed entry (without IOP)
+    /// holding the top-level mounting of a single-camera result.
+    pub fn camera_calibrations(&self) -> std::borrow::Cow<'_, [CameraCalibration]> {
+        if !self.cameras.is_empty() {
+            return std::borrow::Cow::Borrowed(&self.cameras);
+        }
+        std::borrow::Cow::Owned(vec![CameraCalibration {
+            camera: String::new(),
+            lever_arm_m: self.lever_arm_m,
+            lever_arm_sigma_m: self.lever_arm_sigma_m,
+            boresight_deg: self.boresight_deg,
+            boresight_sigma_arcsec: self.boresight_sigma_arcsec,
+            iop: Vec::new(),
+        }])
+    }
+}
+
 /// Covariance of the mounting `[lever arm x y z (m), boresight Δω Δφ Δκ (rad)]` of a result,
 /// from its σ and the correlation matrix of its calibration parameters; zero rows for
 /// parameters held fixed. For propagating the calibration into DG.
@@ -2175,15 +2196,7 @@ pub fn mounting_covariance(r: &IsoResult) -> nalgebra::Matrix6<f64> {
 /// calibration parameters (named with the camera, "lever arm x (nir)"); for a single camera
 /// that of [`mounting_covariance`]. Zero rows for parameters held fixed.
 pub fn rig_mounting_covariance(r: &IsoResult) -> DMatrix<f64> {
-    let single = [CameraCalibration {
-        camera: String::new(),
-        lever_arm_m: r.lever_arm_m,
-        lever_arm_sigma_m: r.lever_arm_sigma_m,
-        boresight_deg: r.boresight_deg,
-        boresight_sigma_arcsec: r.boresight_sigma_arcsec,
-        iop: Vec::new(),
-    }];
-    let cams: &[CameraCalibration] = if r.cameras.is_empty() { &single } else { &r.cameras };
+    let cams = r.camera_calibrations();
     let n = 6 * cams.len();
     let mut sigma = vec![0.0; n];
     let mut at: Vec<Option<usize>> = vec![None; n];

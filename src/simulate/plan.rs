@@ -110,7 +110,7 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
                 p.check_sigma_rms_m =
                     Some([0, 1, 2].map(|a| (checks.iter().map(|s| s[a] * s[a]).sum::<f64>() / n).sqrt()));
             }
-            p.warnings = r.warnings;
+            p.warnings = r.warnings.clone();
             p.cameras = r.cameras.clone();
             p.relative_orientation = r.relative_orientation.clone();
             // A parameter predicted far worse than the POS measures the same quantity is,
@@ -119,16 +119,8 @@ pub fn plan(spec: &BlockSpec) -> Result<Plan> {
             let lever_limit = 5.0 * spec.pos_position_sigma_m.max(0.01);
             let bore_limit = 10.0 * spec.pos_attitude_sigma_arcsec.max(1.0);
             // Per camera (one entry, unnamed, for a single camera).
-            let single = [crate::adjust::iso::CameraCalibration {
-                camera: String::new(),
-                lever_arm_m: r.lever_arm_m,
-                lever_arm_sigma_m: r.lever_arm_sigma_m,
-                boresight_deg: r.boresight_deg,
-                boresight_sigma_arcsec: r.boresight_sigma_arcsec,
-                iop: Vec::new(),
-            }];
-            let cams = if r.cameras.is_empty() { &single[..] } else { &r.cameras[..] };
-            for cam in cams {
+            let cams = r.camera_calibrations();
+            for cam in cams.iter() {
                 let of = if cam.camera.is_empty() { String::new() } else { format!(" of camera `{}`", cam.camera) };
                 if let Some(s) = cam.lever_arm_sigma_m {
                     for (a, v) in s.iter().enumerate() {
