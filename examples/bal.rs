@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use isopipe::adjust::bal::BalProblem;
-use isopipe::adjust::lsq::{Solver, SolverOptions};
+use isopipe::adjust::lsq::{LinearSolver, PhaseTimes, Solver, SolverOptions};
 
 #[derive(Parser)]
 struct Args {
@@ -23,6 +23,9 @@ struct Args {
     /// Stop at convergence instead of running exactly --iters iterations.
     #[arg(long)]
     converge: bool,
+    /// `direct` (sparse Cholesky) or `iterative_schur` (PCG, block-Jacobi).
+    #[arg(long, default_value = "direct")]
+    linear_solver: String,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -40,26 +43,34 @@ fn main() -> anyhow::Result<()> {
         function_tolerance: 1e-6,
         gradient_tolerance: 1e-10,
         parameter_tolerance: 1e-8,
+        linear_solver: match args.linear_solver.as_str() {
+            "direct" => LinearSolver::Direct,
+            "iterative_schur" => LinearSolver::IterativeSchur,
+            o => anyhow::bail!("--linear-solver {o}: expected direct or iterative_schur"),
+        },
         ..Default::default()
     };
     let summary = solver.solve(&mut x, &opts)?;
     for it in &summary.iterations {
         println!(
-            "iter {:3} cost={:.6e} {} iter_ms={:.3} linear_solve_ms={:.3}",
+            "iter {:3} cost={:.6e} {} iter_ms={:.3} linear_solve_ms={:.3} {}",
             it.iteration,
             it.cost,
             if it.accepted { "accept" } else { "reject" },
             it.iter_ms,
-            it.linear_solve_ms
+            it.linear_solve_ms,
+            it.phases()
         );
     }
+    println!("mean per iteration: {}", PhaseTimes::mean(&summary.iterations));
     println!(
-        "cameras={} points={} observations={} reduced_dim={} nnz={} setup_ms={setup_ms:.1} initial_cost={:.6e} final_cost={:.6e} ({})",
+        "cameras={} points={} observations={} reduced_dim={} nnz={} factor_nnz={} setup_ms={setup_ms:.1} initial_cost={:.6e} final_cost={:.6e} ({})",
         prob.num_cameras,
         prob.num_points,
         prob.observations.len(),
         solver.reduced_dim(),
         solver.nnz(),
+        solver.factor_nnz(),
         summary.initial_cost,
         summary.final_cost,
         summary.termination

@@ -1,33 +1,73 @@
 //! Time per LM iteration of ISO (Method 2) on simulated blocks of growing size, e.g.
-//!   cargo run --release --example iso_scale -- habib2010 scale1000 scale5000
+//!   cargo run --release --example iso_scale -- habib2010 scale1000 scale5000 scale10000
+//! Environment: THREADS (default 1), LINEAR_SOLVER = direct | iterative_schur (default direct).
+//! Per preset it prints the sizes, LM iterations, mean time per iteration and per phase, the
+//! time to convergence (the sum of the iterations), the mounting's error in units of its σ
+//! ((estimate − truth)/σ) and the process's peak resident memory so far (VmHWM).
 use isopipe::adjust::iso::run_iso;
+use isopipe::adjust::lsq::LinearSolver;
 use isopipe::adjust::model::Method;
 use isopipe::simulate::{simulate, BlockSpec};
 
+fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
 fn main() -> anyhow::Result<()> {
     let threads: usize = std::env::var("THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(1);
+    let linear_solver = match std::env::var("LINEAR_SOLVER").as_deref() {
+        Ok("iterative_schur") => LinearSolver::IterativeSchur,
+        Ok("direct") | Err(_) => LinearSolver::Direct,
+        Ok(o) => anyhow::bail!("LINEAR_SOLVER={o}: expected direct or iterative_schur"),
+    };
     rayon::ThreadPoolBuilder::new().num_threads(threads).build_global()?;
     isopipe::sparse::set_threads(threads);
     for name in std::env::args().skip(1) {
         let spec = BlockSpec::preset(&name).ok_or_else(|| anyhow::anyhow!("unknown preset {name}"))?;
+        let t_sim = std::time::Instant::now();
         let sim = simulate(&spec);
         let block = sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec)?;
+        let sim_s = t_sim.elapsed().as_secs_f64();
         let mut o = isopipe::simulate::iso_options(&spec, Method::Method2);
         o.huber_sigma = None;
         o.snooping_critical = None;
         o.dense_covariance_max_dim = 0;
+        o.selected_inverse = false;
+        o.linear_solver = linear_solver;
         let t = std::time::Instant::now();
         let r = run_iso(&block, &o)?;
+        // (estimate − truth)/σ of the lever arm and the boresight.
+        let la: Vec<String> = (0..3)
+            .map(|a| {
+                let s = r.lever_arm_sigma_m.map(|s| s[a]).unwrap_or(f64::NAN);
+                format!("{:+.2}", (r.lever_arm_m[a] - spec.lever_arm_m[a]) / s)
+            })
+            .collect();
+        let bs: Vec<String> = (0..3)
+            .map(|a| {
+                let d = (r.boresight_deg[a] - spec.boresight_deg[a] + 180.0).rem_euclid(360.0) - 180.0;
+                let s = r.boresight_sigma_arcsec.map(|s| s[a]).unwrap_or(f64::NAN);
+                format!("{:+.2}", d * 3600.0 / s)
+            })
+            .collect();
         println!(
-            "{name}: images={} points={} observations={} iterations={} ms_per_iteration={:.2} total_s={:.2} lever_arm={:?} threads={threads}",
+            "{name}: images={} points={} observations={} solver={linear_solver:?} threads={threads} iterations={} ms_per_iteration={:.2} to_convergence_s={:.2} total_s={:.2} simulate_s={sim_s:.1} peak_rss_mib={:.0} lever_arm_err_sigma=[{}] boresight_err_sigma=[{}] termination=\"{}\"",
             block.images.len(),
             block.points.len(),
             block.observations.len(),
             r.iterations,
             r.ms_per_iteration,
+            r.ms_per_iteration * r.iterations as f64 / 1e3,
             t.elapsed().as_secs_f64(),
-            r.lever_arm_m.map(|v| (v * 1000.0).round() / 1000.0)
+            peak_rss_mib().unwrap_or(f64::NAN),
+            la.join(", "),
+            bs.join(", "),
+            r.termination
         );
+        println!("{name}: phases (ms per iteration) {}", r.solver_phases);
     }
     Ok(())
 }

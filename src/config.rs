@@ -292,6 +292,11 @@ pub struct IsoConfig {
     /// (needs the POS column `time`). Written only when set.
     #[serde(skip_serializing_if = "is_false")]
     pub event_time_offset: bool,
+    /// The solver of the reduced camera system in each iteration: `direct` (sparse Cholesky)
+    /// or `iterative_schur` (preconditioned conjugate gradients, for blocks of many thousand
+    /// images). Written only when not the default.
+    #[serde(skip_serializing_if = "crate::adjust::lsq::LinearSolver::is_direct")]
+    pub linear_solver: crate::adjust::lsq::LinearSolver,
 }
 
 fn is_false(b: &bool) -> bool {
@@ -312,6 +317,7 @@ impl Default for IsoConfig {
             outlier_test: crate::adjust::iso::OutlierTest::Baarda,
             gnss_shift: crate::adjust::model::GnssShift::None,
             event_time_offset: false,
+            linear_solver: crate::adjust::lsq::LinearSolver::Direct,
         }
     }
 }
@@ -517,6 +523,7 @@ fn known_keys() -> BTreeSet<String> {
     full.iso.outlier_test = crate::adjust::iso::OutlierTest::Pope;
     full.iso.gnss_shift = crate::adjust::model::GnssShift::StripDrift;
     full.iso.event_time_offset = true;
+    full.iso.linear_solver = crate::adjust::lsq::LinearSolver::IterativeSchur;
     full.crs = CrsConfig {
         pos: Some(String::new()),
         control: Some(String::new()),

@@ -127,7 +127,7 @@ enum Command {
     },
     /// Simulate a block with ground truth: CSVs, a ready-to-run pipeline.toml and truth.json.
     Simulate {
-        /// A built-in block: habib2010, habib2010_one_direction, small, scale1000, scale5000,
+        /// A built-in block: habib2010, habib2010_one_direction, small, scale1000, scale5000, scale10000,
         /// rendered_small.
         #[arg(long, conflicts_with = "block")]
         preset: Option<String>,

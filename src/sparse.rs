@@ -61,6 +61,16 @@ impl SparseCholesky {
         self.pattern.row_idx().len()
     }
 
+    /// The pattern's column pointers and row indices (lower triangle, rows sorted).
+    pub fn pattern(&self) -> (&[usize], &[usize]) {
+        (self.pattern.col_ptr(), self.pattern.row_idx())
+    }
+
+    /// Stored entries of the factor `L` (fill included).
+    pub fn factor_nnz(&self) -> usize {
+        self.symbolic.len_val()
+    }
+
     pub fn dim(&self) -> usize {
         self.pattern.nrows()
     }
@@ -72,15 +82,26 @@ impl SparseCholesky {
 
     /// Numeric factorisation of the matrix whose lower-triangle values follow the pattern.
     pub fn factorize(&self, values: &[f64]) -> Result<CholeskyFactor, FactorError> {
+        let mut f = CholeskyFactor { symbolic: self.symbolic.clone(), values: Vec::new(), n: self.dim() };
+        self.refactorize(values, &mut f)?;
+        Ok(f)
+    }
+
+    /// As [`SparseCholesky::factorize`], into the storage of an earlier factor of this
+    /// analysis (no allocation of `L`). On error `f` holds no usable factor.
+    pub fn refactorize(&self, values: &[f64], f: &mut CholeskyFactor) -> Result<(), FactorError> {
+        assert!(Arc::ptr_eq(&f.symbolic, &self.symbolic), "a factor of another analysis");
         let mat = SparseColMatRef::new(self.pattern.as_ref(), values);
         let par = faer::get_global_parallelism();
-        let mut l_values = vec![0.0; self.symbolic.len_val()];
+        let l_values = &mut f.values;
+        l_values.clear();
+        l_values.resize(self.symbolic.len_val(), 0.0);
         let scratch = self.symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
         let mut mem = MemBuffer::try_new(scratch).map_err(|e| FactorError::Other(format!("{e:?}")))?;
         let res = self
             .symbolic
             .factorize_numeric_llt::<f64>(
-                &mut l_values,
+                l_values,
                 mat,
                 Side::Lower,
                 Default::default(),
@@ -90,7 +111,7 @@ impl SparseCholesky {
             )
             .map(|_| ());
         match res {
-            Ok(()) => Ok(CholeskyFactor { symbolic: self.symbolic.clone(), values: l_values, n: self.dim() }),
+            Ok(()) => Ok(()),
             Err(DenseLltError::NonPositivePivot { index }) => {
                 Err(FactorError::NotPositiveDefinite { index: Some(index) })
             }
@@ -99,6 +120,11 @@ impl SparseCholesky {
 }
 
 impl CholeskyFactor {
+    /// A factor with no values yet, for [`SparseCholesky::refactorize`].
+    pub fn empty(chol: &SparseCholesky) -> Self {
+        Self { symbolic: chol.symbolic.clone(), values: Vec::new(), n: chol.dim() }
+    }
+
     /// Solves `A x = b` in place.
     pub fn solve_in_place(&self, rhs: &mut [f64]) {
         assert_eq!(rhs.len(), self.n);

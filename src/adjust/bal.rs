@@ -229,4 +229,39 @@ mod tests {
         std::fs::write(&p, "1 1\n").unwrap();
         assert!(BalProblem::read(&p).err().unwrap().to_string().contains("file ends"));
     }
+
+    /// On the real BAL problem dubrovnik-3-7 the iterative Schur solver reaches the direct
+    /// solver's cost (the gauge is free, so only the cost and the reprojections are unique).
+    #[test]
+    fn iterative_schur_reaches_the_direct_cost_on_dubrovnik_3_7() {
+        use crate::adjust::lsq::{LinearSolver, Solver, SolverOptions};
+        let p = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/bal/dubrovnik-3-7-pre.txt");
+        if !p.exists() && std::env::var_os("ISOPIPE_ALLOW_MISSING_DATA").is_some() {
+            return;
+        }
+        let prob = BalProblem::read(&p).unwrap();
+        let solve = |ls: LinearSolver| {
+            let mut x = prob.initial.clone();
+            let mut solver = Solver::new(&prob).unwrap();
+            let o = SolverOptions { linear_solver: ls, max_iterations: 200, ..Default::default() };
+            let s = solver.solve(&mut x, &o).unwrap();
+            (x, s)
+        };
+        let (_, sd) = solve(LinearSolver::Direct);
+        let (_, si) = solve(LinearSolver::IterativeSchur);
+        // dubrovnik-3-7 is consistent (its minimum is 0): the costs are compared to the start.
+        let rel = (si.final_cost - sd.final_cost).abs() / sd.initial_cost;
+        eprintln!(
+            "dubrovnik-3-7: {:.6e} → direct {:.12e} ({} it), iterative {:.12e} ({} it, {} CG)",
+            sd.initial_cost,
+            sd.final_cost,
+            sd.iterations.len(),
+            si.final_cost,
+            si.iterations.len(),
+            si.iterations.iter().map(|i| i.cg_iterations).sum::<usize>()
+        );
+        assert!(sd.converged && si.converged, "{} / {}", sd.termination, si.termination);
+        assert!(sd.final_cost < 1e-12 * sd.initial_cost && si.final_cost < 1e-12 * si.initial_cost);
+        assert!(rel <= 1e-9, "cost differs by {rel:e}");
+    }
 }

@@ -8,7 +8,9 @@ use std::time::Instant;
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
-use super::lsq::{Linearization, Params, Problem, SolveError, Solver, SolverOptions};
+use super::lsq::{
+    IterationSummary, LinearSolver, Linearization, Params, PhaseTimes, Problem, SolveError, Solver, SolverOptions,
+};
 use super::model::{IsoProblem, Method, ModelOptions, ResidualKind};
 use super::vce::{self, GroupSums, ObsGroup};
 use crate::block::Block;
@@ -54,6 +56,9 @@ pub struct IsoOptions {
     pub outlier_test: OutlierTest,
     /// Return the joint covariance of the image unknowns (dense size only).
     pub keep_eop_covariance: bool,
+    /// How each iteration solves the reduced camera system (the covariances after the solve
+    /// always come from the direct factorisation).
+    pub linear_solver: LinearSolver,
     pub verbose: bool,
 }
 
@@ -92,6 +97,7 @@ impl IsoOptions {
             variance_components: false,
             outlier_test: OutlierTest::Baarda,
             keep_eop_covariance: false,
+            linear_solver: LinearSolver::Direct,
             verbose: false,
         }
     }
@@ -321,6 +327,9 @@ pub struct IsoResult {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub selected_inverse_ms: Option<f64>,
     pub ms_per_iteration: f64,
+    /// Mean time per iteration of each phase of the solver, over all rounds.
+    #[serde(default)]
+    pub solver_phases: PhaseTimes,
     /// The outlier test that ran on the image observations.
     #[serde(default)]
     pub outlier_test: OutlierTest,
@@ -507,8 +516,13 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
         // The Huber threshold follows the robust scale of the residuals, so that a too small
         // a-priori σ does not turn the robust loss into an L1 fit of everything.
         let huber = if robust { opts.huber_sigma.map(|h| h * robust_scale.max(1.0)) } else { None };
-        let mut sopts =
-            SolverOptions { max_iterations: opts.max_iterations, huber, verbose: opts.verbose, ..Default::default() };
+        let mut sopts = SolverOptions {
+            max_iterations: opts.max_iterations,
+            huber,
+            verbose: opts.verbose,
+            linear_solver: opts.linear_solver,
+            ..Default::default()
+        };
         if huber.is_some() {
             // A robust pass only has to make the blunders stand out; under Huber the points of
             // blunders slide along their rays for many iterations at a relative cost change of
@@ -526,7 +540,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             }
         };
         total_iters += summary.iterations.len();
-        iter_ms.extend(summary.iterations.iter().map(|i| i.iter_ms));
+        iter_ms.extend(summary.iterations.iter().cloned());
         termination = summary.termination.clone();
         if !summary.final_cost.is_finite() {
             return Err(IsoError::Diverged("non-finite cost".into()));
@@ -1627,7 +1641,7 @@ fn finish(
     iterations: usize,
     termination: String,
     t0: Instant,
-    iter_ms: &[f64],
+    iter_ms: &[IterationSummary],
     redund: Option<Vec<Vec<f64>>>,
 ) -> IsoResult {
     let block = prob.block;
@@ -2025,7 +2039,12 @@ fn finish(
         termination,
         solve_ms,
         selected_inverse_ms: cov.selected_ms,
-        ms_per_iteration: if iter_ms.is_empty() { 0.0 } else { iter_ms.iter().sum::<f64>() / iter_ms.len() as f64 },
+        ms_per_iteration: if iter_ms.is_empty() {
+            0.0
+        } else {
+            iter_ms.iter().map(|i| i.iter_ms).sum::<f64>() / iter_ms.len() as f64
+        },
+        solver_phases: PhaseTimes::mean(iter_ms),
         outlier_test: OutlierTest::Baarda,
         variance_components: Vec::new(),
         reliability,
@@ -2190,6 +2209,80 @@ pub fn calibrated_camera_from(
 mod tests {
     use super::*;
     use crate::simulate::{iso_options, simulate, BlockSpec};
+
+    /// The iterative Schur solver (PCG, block-Jacobi, inexact forcing) reaches the direct
+    /// solver's minimum on `small` and `habib2010` (both methods; Method 2 with a common IOP
+    /// block coupled with every image), and `run_iso` with it gives the direct run's mounting.
+    #[test]
+    fn iterative_schur_reaches_the_direct_minimum() {
+        use crate::adjust::lsq::LinearSolver;
+        for (preset, method) in [("small", Method::Method1), ("small", Method::Method2), ("habib2010", Method::Method2)]
+        {
+            let spec = BlockSpec::preset(preset).unwrap();
+            let sim = simulate(&spec);
+            let block =
+                sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec).unwrap();
+            let mut opts = iso_options(&spec, method);
+            if method == Method::Method2 {
+                opts.model.mounts[0].estimate_iop = [true, true, true, false, false, false, false, false];
+            }
+            let prob = IsoProblem::new(&block, opts.model.clone());
+            let poses =
+                dg::poses_from_pos(&block, &[(opts.model.mount(0).lever_arm_m, opts.model.mount(0).boresight_rad)]);
+            let start: Vec<Vec3> = dg::intersect_all(&block, &block.cameras, &poses)
+                .iter()
+                .map(|p| p.as_ref().map(|p| Vec3::from(p.position_m)).unwrap_or(Vec3::zeros()))
+                .collect();
+            let solve = |ls: LinearSolver| {
+                let mut solver = Solver::new(&prob).unwrap();
+                let mut x = prob.initial_params(&start);
+                let o = SolverOptions { linear_solver: ls, max_iterations: 200, ..Default::default() };
+                let s = solver.solve(&mut x, &o).unwrap();
+                (x, s)
+            };
+            let (xd, sd) = solve(LinearSolver::Direct);
+            let (xi, si) = solve(LinearSolver::IterativeSchur);
+            let cg: usize = si.iterations.iter().map(|i| i.cg_iterations).sum();
+            assert!(si.converged && sd.converged, "{preset}: {} / {}", si.termination, sd.termination);
+            assert!(cg > 0 && sd.iterations.iter().all(|i| i.cg_iterations == 0));
+            let rel_cost = (si.final_cost - sd.final_cost).abs() / sd.final_cost;
+            let scale = xd.values.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            // Relative to each parameter's own size, blocks of ground coordinates counted at the
+            // size of the block (a coordinate near 0 has no relative precision of its own).
+            let worst = prob
+                .param_dims()
+                .iter()
+                .enumerate()
+                .map(|(b, _)| {
+                    let (d, i) = (xd.block(b), xi.block(b));
+                    let size = d.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-3 * scale).max(1.0);
+                    d.iter().zip(i).map(|(a, c)| (a - c).abs() / size).fold(0.0f64, f64::max)
+                })
+                .fold(0.0f64, f64::max);
+            eprintln!(
+                "{preset} {method:?}: cost {:.12e} vs {:.12e} (rel {rel_cost:.1e}), worst parameter rel {worst:.1e}, {} vs {} LM iterations, {cg} CG iterations",
+                si.final_cost,
+                sd.final_cost,
+                si.iterations.len(),
+                sd.iterations.len()
+            );
+            assert!(rel_cost <= 1e-9, "{preset} {method:?}: cost differs by {rel_cost:e}");
+            assert!(worst <= 1e-6, "{preset} {method:?}: parameters differ by {worst:e}");
+        }
+        let spec = BlockSpec::preset("small").unwrap();
+        let sim = simulate(&spec);
+        let block = sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec).unwrap();
+        let mut opts = iso_options(&spec, Method::Method2);
+        let rd = run_iso(&block, &opts).unwrap();
+        opts.linear_solver = LinearSolver::IterativeSchur;
+        let ri = run_iso(&block, &opts).unwrap();
+        let (ld, li) = (rd.lever_arm_m, ri.lever_arm_m);
+        for a in 0..3 {
+            assert!((ld[a] - li[a]).abs() < 1e-6, "lever arm {ld:?} vs {li:?}");
+            assert!((rd.boresight_deg[a] - ri.boresight_deg[a]).abs() * 3600.0 < 1e-3, "boresight");
+        }
+        assert_eq!(rd.rejected.len(), ri.rejected.len());
+    }
 
     /// The selected inverse of the reduced system gives the dense covariance's redundancy
     /// number for every scalar observation (image, POS, control, priors), so Σ r is the degrees

@@ -16,6 +16,7 @@ use std::time::Instant;
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
+use super::pcg::{pcg, BlockJacobi, PcgError, SymMatvec};
 use crate::sparse::{CholeskyFactor, FactorError, SparseCholesky};
 
 /// Static structure of one residual block.
@@ -95,6 +96,32 @@ pub struct SolverOptions {
     pub huber: Option<f64>,
     /// Print one line per iteration to stderr.
     pub verbose: bool,
+    /// How the reduced camera system is solved in each iteration.
+    pub linear_solver: LinearSolver,
+    /// Iterative Schur: the largest forcing term η (stop at ‖r‖ ≤ η‖b‖); the one used is
+    /// `min(eta, √(‖g‖∞ / ‖g₀‖∞))`, so the steps tighten as the gradient falls.
+    pub eta: f64,
+    /// Iterative Schur: the most conjugate-gradient iterations per linear solve.
+    pub max_cg_iterations: usize,
+}
+
+/// The solver of the reduced camera system `S δ = b` inside each LM iteration.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LinearSolver {
+    /// Sparse Cholesky of `S` (symbolic analysis once).
+    #[default]
+    Direct,
+    /// Preconditioned conjugate gradients on the assembled `S`, block-Jacobi preconditioner
+    /// (each reduced parameter block's diagonal block of `S`, Cholesky-factored per iteration),
+    /// inexact forcing.
+    IterativeSchur,
+}
+
+impl LinearSolver {
+    pub fn is_direct(&self) -> bool {
+        *self == LinearSolver::Direct
+    }
 }
 
 impl Default for SolverOptions {
@@ -108,6 +135,9 @@ impl Default for SolverOptions {
             initial_trust_radius: 1e4,
             huber: None,
             verbose: false,
+            linear_solver: LinearSolver::Direct,
+            eta: 0.1,
+            max_cg_iterations: 500,
         }
     }
 }
@@ -122,7 +152,83 @@ pub struct IterationSummary {
     pub trust_radius: f64,
     pub accepted: bool,
     pub iter_ms: f64,
+    /// Reduced-system solve: factorisation and triangular solves, or the PCG.
     pub linear_solve_ms: f64,
+    /// Per phase (ms; the assembly's phases share its wall time in proportion to the time the
+    /// worker threads spent in each): residuals, Jacobians and their `JᵀJ` blocks, …
+    pub evaluation_ms: f64,
+    /// … the point elimination `S −= W V⁻¹ Wᵀ`, …
+    pub schur_ms: f64,
+    /// … the sum of the per-thread reduced systems, …
+    pub merge_ms: f64,
+    /// … the numeric Cholesky of `S` (direct) or of the preconditioner's blocks (iterative), …
+    pub factorization_ms: f64,
+    /// … triangular solves (direct) or the conjugate gradients (iterative), …
+    pub reduced_solve_ms: f64,
+    /// … the point updates `δp = V⁻¹ (g_p − Wᵀ δr)` and the step, …
+    pub back_substitution_ms: f64,
+    /// … and the cost at the candidate step.
+    pub step_cost_ms: f64,
+    /// Conjugate-gradient iterations of the iterative Schur solve (0 for the direct one).
+    pub cg_iterations: usize,
+}
+
+impl IterationSummary {
+    /// The per-phase times as `name=ms` pairs (and the CG iterations when there were any).
+    pub fn phases(&self) -> String {
+        PhaseTimes::mean(std::slice::from_ref(self)).to_string()
+    }
+}
+
+/// Mean time per LM iteration of each phase (ms; see [`IterationSummary`]) and the mean
+/// number of CG iterations per LM iteration (0 for the direct solver).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PhaseTimes {
+    pub evaluation_ms: f64,
+    pub schur_ms: f64,
+    pub merge_ms: f64,
+    pub factorization_ms: f64,
+    pub reduced_solve_ms: f64,
+    pub back_substitution_ms: f64,
+    pub step_cost_ms: f64,
+    pub cg_iterations: f64,
+}
+
+impl PhaseTimes {
+    pub fn mean(iters: &[IterationSummary]) -> Self {
+        let n = iters.len().max(1) as f64;
+        let sum = |f: &dyn Fn(&IterationSummary) -> f64| iters.iter().map(f).sum::<f64>() / n;
+        Self {
+            evaluation_ms: sum(&|i| i.evaluation_ms),
+            schur_ms: sum(&|i| i.schur_ms),
+            merge_ms: sum(&|i| i.merge_ms),
+            factorization_ms: sum(&|i| i.factorization_ms),
+            reduced_solve_ms: sum(&|i| i.reduced_solve_ms),
+            back_substitution_ms: sum(&|i| i.back_substitution_ms),
+            step_cost_ms: sum(&|i| i.step_cost_ms),
+            cg_iterations: sum(&|i| i.cg_iterations as f64),
+        }
+    }
+}
+
+impl std::fmt::Display for PhaseTimes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "eval={:.2} schur={:.2} merge={:.2} factor={:.2} rsolve={:.2} backsub={:.2} cost={:.2}",
+            self.evaluation_ms,
+            self.schur_ms,
+            self.merge_ms,
+            self.factorization_ms,
+            self.reduced_solve_ms,
+            self.back_substitution_ms,
+            self.step_cost_ms
+        )?;
+        if self.cg_iterations > 0.0 {
+            write!(f, " cg_iterations={:.1}", self.cg_iterations)?;
+        }
+        Ok(())
+    }
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -142,6 +248,8 @@ pub enum SolveError {
     SingularReduced { column: Option<usize> },
     #[error("non-finite residual or Jacobian in residual block {block}")]
     NonFinite { block: usize },
+    #[error("the iterative Schur preconditioner's diagonal block of parameter block {block} is not positive definite")]
+    Preconditioner { block: usize },
     #[error("{0}")]
     Factor(#[from] FactorError),
 }
@@ -194,8 +302,14 @@ pub struct Solver<'p, P: Problem> {
     frees: Vec<FreeState>,
     chol: SparseCholesky,
     nnz: usize,
+    /// Per-worker reduced systems, kept between iterations; the first holds the sum.
+    accs: Vec<Accumulator>,
+    /// The numeric factor of the last direct solve, its storage reused by the next.
+    factor_buf: Option<CholeskyFactor>,
 }
 
+/// One worker's share of the reduced system. The solver keeps one per worker between
+/// iterations and zeroes it, so that no iteration allocates a copy of `S`.
 struct Accumulator {
     values: Vec<f64>,
     rhs: Vec<f64>,
@@ -206,6 +320,9 @@ struct Accumulator {
     singular_point: Option<usize>,
     r: Vec<f64>,
     jac: Vec<f64>,
+    /// Time this worker spent evaluating and forming `JᵀJ` blocks, and in total (ns).
+    eval_ns: u64,
+    busy_ns: u64,
 }
 
 impl Accumulator {
@@ -220,26 +337,45 @@ impl Accumulator {
             singular_point: None,
             r: Vec::new(),
             jac: Vec::new(),
+            eval_ns: 0,
+            busy_ns: 0,
         }
     }
-    fn merge(mut self, o: Accumulator) -> Self {
-        for (a, b) in self.values.iter_mut().zip(&o.values) {
-            *a += b;
-        }
-        for (a, b) in self.rhs.iter_mut().zip(&o.rhs) {
-            *a += b;
-        }
-        for (a, b) in self.grad.iter_mut().zip(&o.grad) {
-            *a += b;
-        }
-        for (a, b) in self.diag.iter_mut().zip(&o.diag) {
-            *a += b;
-        }
-        self.cost += o.cost;
-        self.bad_block = self.bad_block.or(o.bad_block);
-        self.singular_point = self.singular_point.or(o.singular_point);
-        self
+    fn reset(&mut self) {
+        self.values.fill(0.0);
+        self.rhs.fill(0.0);
+        self.grad.fill(0.0);
+        self.diag.fill(0.0);
+        self.cost = 0.0;
+        self.bad_block = None;
+        self.singular_point = None;
+        self.eval_ns = 0;
+        self.busy_ns = 0;
     }
+}
+
+/// What one assembly took (ms), by phase.
+#[derive(Clone, Copy, Debug, Default)]
+struct AssemblyTimes {
+    evaluation_ms: f64,
+    schur_ms: f64,
+    merge_ms: f64,
+}
+
+/// Adds `rest[..]` to `first` element-wise, in parallel over ranges of `first`.
+fn add_into(first: &mut [f64], rest: &[&[f64]]) {
+    const RANGE: usize = 1 << 14;
+    if rest.is_empty() {
+        return;
+    }
+    first.par_chunks_mut(RANGE).enumerate().for_each(|(i, out)| {
+        let (s, len) = (i * RANGE, out.len());
+        for o in rest {
+            for (a, b) in out.iter_mut().zip(&o[s..s + len]) {
+                *a += b;
+            }
+        }
+    });
 }
 
 /// Robust weight `√ρ'` and cost contribution `ρ(s)` for squared norm `s`.
@@ -415,6 +551,8 @@ impl<'p, P: Problem> Solver<'p, P> {
             frees,
             chol,
             nnz,
+            accs: Vec::new(),
+            factor_buf: None,
         })
     }
 
@@ -434,6 +572,10 @@ impl<'p, P: Problem> Solver<'p, P> {
     }
     pub fn nnz(&self) -> usize {
         self.nnz
+    }
+    /// Stored entries of the reduced system's Cholesky factor (its fill).
+    pub fn factor_nnz(&self) -> usize {
+        self.chol.factor_nnz()
     }
 
     /// Adds a dense local symmetric block (lower part is read) to the global values.
@@ -498,20 +640,33 @@ impl<'p, P: Problem> Solver<'p, P> {
         true
     }
 
-    /// Builds the damped reduced system at `x`. `radius = None` means no damping.
-    fn assemble(&mut self, x: &Params, radius: Option<f64>, huber_k: Option<f64>) -> Accumulator {
+    /// Builds the damped reduced system at `x` into `self.accs[0]`. `radius = None` means no
+    /// damping.
+    fn assemble(&mut self, x: &Params, radius: Option<f64>, huber_k: Option<f64>) -> AssemblyTimes {
+        let t_start = Instant::now();
         let nnz = self.nnz;
         let nr = self.reduced_dim;
         let dims = self.problem.param_dims();
         let rbs = self.problem.residual_blocks();
         let mut points = std::mem::take(&mut self.points);
-        let this = &*self;
         // One accumulator per thread over contiguous chunks: an accumulator holds a full copy of
-        // the reduced system, so their number must not follow rayon's adaptive splitting.
+        // the reduced system, so their number must not follow rayon's adaptive splitting. They
+        // are kept between iterations and zeroed by their workers.
         let threads = rayon::current_num_threads().max(1);
         let chunk = points.len().div_ceil(threads).max(1);
+        let tasks = points.len().div_ceil(chunk).max(1);
+        let mut accs = std::mem::take(&mut self.accs);
+        accs.truncate(tasks);
+        while accs.len() < tasks {
+            accs.push(Accumulator::new(nnz, nr));
+        }
+        if points.is_empty() {
+            accs[0].reset();
+        }
+        let this = &*self;
         let body = |acc: &mut Accumulator, p: usize, st: &mut PointState| {
             let pblock = this.point_blocks[p];
+            let t_eval = Instant::now();
             st.w.iter_mut().for_each(|v| *v = 0.0);
             let mut v = Matrix3::<f64>::zeros();
             let mut gp = Vector3::<f64>::zeros();
@@ -603,6 +758,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                     }
                 }
             }
+            acc.eval_ns += t_eval.elapsed().as_nanos() as u64;
             // Damp and invert V.
             let mut dp = Vector3::zeros();
             if let Some(rad) = radius {
@@ -650,24 +806,45 @@ impl<'p, P: Problem> Solver<'p, P> {
             st.gp = gp;
             st.dp = dp;
         };
-        let acc = points
-            .par_chunks_mut(chunk)
-            .enumerate()
-            .map(|(ci, states)| {
-                let mut acc = Accumulator::new(nnz, nr);
-                for (j, st) in states.iter_mut().enumerate() {
-                    body(&mut acc, ci * chunk + j, st);
+        points.par_chunks_mut(chunk).zip(accs.par_iter_mut()).enumerate().for_each(|(ci, (states, acc))| {
+            let t = Instant::now();
+            acc.reset();
+            for (j, st) in states.iter_mut().enumerate() {
+                body(acc, ci * chunk + j, st);
+            }
+            acc.busy_ns = t.elapsed().as_nanos() as u64;
+        });
+        let t_merge = Instant::now();
+        let parallel_ms = (t_merge - t_start).as_secs_f64() * 1e3;
+        let (eval_ns, busy_ns) = accs.iter().fold((0u64, 0u64), |(e, b), a| (e + a.eval_ns, b + a.busy_ns));
+        {
+            let (first, rest) = accs.split_at_mut(1);
+            let first = &mut first[0];
+            add_into(&mut first.values, &rest.iter().map(|a| &a.values[..]).collect::<Vec<_>>());
+            for o in rest.iter() {
+                for (a, b) in first.rhs.iter_mut().zip(&o.rhs) {
+                    *a += b;
                 }
-                acc
-            })
-            .reduce(|| Accumulator::new(nnz, nr), Accumulator::merge);
+                for (a, b) in first.grad.iter_mut().zip(&o.grad) {
+                    *a += b;
+                }
+                for (a, b) in first.diag.iter_mut().zip(&o.diag) {
+                    *a += b;
+                }
+                first.cost += o.cost;
+                first.bad_block = first.bad_block.or(o.bad_block);
+                first.singular_point = first.singular_point.or(o.singular_point);
+            }
+        }
+        let merge_ms = t_merge.elapsed().as_secs_f64() * 1e3;
         self.points = points;
-        let mut acc = acc;
+        let t_free = Instant::now();
+        let acc = &mut accs[0];
         // Residual blocks without a point.
         for fi in 0..self.frees.len() {
             let f = &self.frees[fi];
             let k = f.residual;
-            if !self.eval_block(k, x, huber_k, &mut acc) {
+            if !self.eval_block(k, x, huber_k, acc) {
                 acc.bad_block = Some(k);
                 continue;
             }
@@ -715,7 +892,14 @@ impl<'p, P: Problem> Solver<'p, P> {
                 acc.values[self.diag_value_index[c]] += d;
             }
         }
-        acc
+        self.accs = accs;
+        // The parallel section's wall time, shared in proportion to the workers' time.
+        let eval_share = if busy_ns > 0 { eval_ns as f64 / busy_ns as f64 } else { 0.0 };
+        AssemblyTimes {
+            evaluation_ms: parallel_ms * eval_share + t_free.elapsed().as_secs_f64() * 1e3,
+            schur_ms: parallel_ms * (1.0 - eval_share),
+            merge_ms,
+        }
     }
 
     /// Cost `Σ ρ(‖r_k‖²)` (without the ½) at `x`; `None` when non-finite.
@@ -773,6 +957,57 @@ impl<'p, P: Problem> Solver<'p, P> {
         }
     }
 
+    /// Iterative Schur: solves `S δr = b` (`b` in `dr`, overwritten by `δr`) by PCG on the
+    /// assembled `S` of `self.accs[0]` with the block-Jacobi preconditioner of the reduced
+    /// parameter blocks, to `‖b − S δr‖ ≤ eta·‖b‖`. Returns the CG iterations and the
+    /// preconditioner's and the CG's time (ms); `residual` receives `b − S δr`.
+    fn pcg_solve(
+        &self,
+        dr: &mut [f64],
+        residual: &mut Vec<f64>,
+        eta: f64,
+        max_iter: usize,
+    ) -> Result<(usize, f64, f64), SolveError> {
+        let t = Instant::now();
+        let values = &self.accs[0].values;
+        let dims = self.problem.param_dims();
+        let mut offsets = self.reduced_offsets.clone();
+        offsets.push(self.reduced_dim);
+        // Block r's diagonal pair is pair r (they were numbered first).
+        let pre = BlockJacobi::new(offsets, |r, m| {
+            let d = dims[self.reduced_blocks[r]];
+            debug_assert_eq!(self.pair_blocks[r], (r, r));
+            for c in 0..d {
+                let base = self.pair_col_starts[r][c];
+                for row in c..d {
+                    let v = values[base + row - c];
+                    m[row * d + c] = v;
+                    m[c * d + row] = v;
+                }
+            }
+        })
+        .map_err(|e| match e {
+            PcgError::Preconditioner(r) => SolveError::Preconditioner { block: self.reduced_blocks[r] },
+            PcgError::Breakdown(_) => SolveError::SingularReduced { column: None },
+        })?;
+        let factor_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = Instant::now();
+        let (col_ptr, row_idx) = self.chol.pattern();
+        let mut mv = SymMatvec::new(self.reduced_dim, col_ptr, rayon::current_num_threads());
+        let b = dr.to_vec();
+        let its = pcg(
+            |p, q| mv.apply(col_ptr, row_idx, values, p, q),
+            |r, z| pre.apply(r, z),
+            &b,
+            dr,
+            residual,
+            eta,
+            max_iter,
+        )
+        .map_err(|_| SolveError::SingularReduced { column: None })?;
+        Ok((its, factor_ms, t.elapsed().as_secs_f64() * 1e3))
+    }
+
     /// Levenberg–Marquardt from `x` (updated in place).
     pub fn solve(&mut self, x: &mut Params, opts: &SolverOptions) -> Result<SolveSummary, SolveError> {
         let huber_k = opts.huber;
@@ -784,9 +1019,11 @@ impl<'p, P: Problem> Solver<'p, P> {
         let mut iterations = Vec::new();
         let mut termination = format!("maximum of {} iterations reached", opts.max_iterations);
         let mut converged = false;
+        let mut gmax0: Option<f64> = None;
         for it in 1..=opts.max_iterations {
             let t0 = Instant::now();
-            let acc = self.assemble(x, Some(radius), huber_k);
+            let times = self.assemble(x, Some(radius), huber_k);
+            let acc = &self.accs[0];
             if let Some(k) = acc.bad_block {
                 return Err(SolveError::NonFinite { block: k });
             }
@@ -797,43 +1034,76 @@ impl<'p, P: Problem> Solver<'p, P> {
                 converged = true;
                 break;
             }
+            let g0 = *gmax0.get_or_insert(gmax);
             let ts = Instant::now();
-            let factor = match acc.singular_point {
-                Some(b) => Err(SolveError::SingularPoint { block: b }),
-                None => self.chol.factorize(&acc.values).map_err(|e| match e {
-                    FactorError::NotPositiveDefinite { index } => SolveError::SingularReduced { column: index },
-                    e => SolveError::Factor(e),
-                }),
-            };
-            let mut step_ok = true;
             let mut dr = acc.rhs.clone();
-            match factor {
-                Ok(f) => f.solve_in_place(&mut dr),
-                Err(e) => {
-                    if iterations.is_empty() && radius == opts.initial_trust_radius && opts.initial_trust_radius > 1e8 {
-                        return Err(e);
-                    }
-                    step_ok = false;
+            // b − S δr of an inexact solve (zero for the direct one, to rounding).
+            let mut cg_residual = Vec::new();
+            let mut cg_iterations = 0;
+            let (mut factorization_ms, mut reduced_solve_ms) = (0.0, 0.0);
+            let solved = match acc.singular_point {
+                Some(b) => Err(SolveError::SingularPoint { block: b }),
+                None if opts.linear_solver.is_direct() => {
+                    let mut f = match self.factor_buf.take() {
+                        Some(f) => f,
+                        None => CholeskyFactor::empty(&self.chol),
+                    };
+                    let res = self.chol.refactorize(&self.accs[0].values, &mut f);
+                    factorization_ms = ts.elapsed().as_secs_f64() * 1e3;
+                    let ok = res.map(|()| {
+                        let t = Instant::now();
+                        f.solve_in_place(&mut dr);
+                        reduced_solve_ms = t.elapsed().as_secs_f64() * 1e3;
+                    });
+                    self.factor_buf = Some(f);
+                    ok.map_err(|e| match e {
+                        FactorError::NotPositiveDefinite { index } => SolveError::SingularReduced { column: index },
+                        e => SolveError::Factor(e),
+                    })
                 }
+                None => {
+                    let eta = opts.eta.min((gmax / g0.max(f64::MIN_POSITIVE)).sqrt());
+                    let res = self.pcg_solve(&mut dr, &mut cg_residual, eta, opts.max_cg_iterations);
+                    res.map(|(its, f_ms, s_ms)| {
+                        cg_iterations = its;
+                        factorization_ms = f_ms;
+                        reduced_solve_ms = s_ms;
+                    })
+                }
+            };
+            let acc = &self.accs[0];
+            let mut step_ok = true;
+            if let Err(e) = solved {
+                if iterations.is_empty() && radius == opts.initial_trust_radius && opts.initial_trust_radius > 1e8 {
+                    return Err(e);
+                }
+                step_ok = false;
             }
             let linear_solve_ms = ts.elapsed().as_secs_f64() * 1e3;
             let mut accepted = false;
             let mut change = 0.0;
             let mut step_norm = 0.0;
+            let (mut back_substitution_ms, mut step_cost_ms) = (0.0, 0.0);
             if step_ok {
-                self.apply_step(x, &dr, &mut x_new);
-                step_norm = x_new.values.iter().zip(&x.values).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
-                // Predicted decrease of ½‖r‖²: ½(δᵀg + δᵀDδ).
+                // Predicted decrease of ½‖r‖²: ½(δᵀg + δᵀDδ + δrᵀ(b − S δr)), the last term
+                // zero for an exact solve (it corrects the model for an inexact one).
                 let mut pred = 0.0;
                 for c in 0..self.reduced_dim {
                     let d = acc.diag[c].clamp(DIAG_MIN, DIAG_MAX) / radius;
                     pred += dr[c] * acc.grad[c] + d * dr[c] * dr[c];
                 }
+                pred += dr.iter().zip(&cg_residual).map(|(a, b)| a * b).sum::<f64>();
+                let tb = Instant::now();
+                self.apply_step(x, &dr, &mut x_new);
+                step_norm = x_new.values.iter().zip(&x.values).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
                 for st in &self.points {
                     pred += st.step.dot(&st.gp) + st.step.component_mul(&st.dp).dot(&st.step);
                 }
                 pred *= 0.5;
+                let tc = Instant::now();
+                back_substitution_ms = (tc - tb).as_secs_f64() * 1e3;
                 let new_cost = self.cost(&x_new, huber_k);
+                step_cost_ms = tc.elapsed().as_secs_f64() * 1e3;
                 if let Some(nc) = new_cost {
                     change = 0.5 * (cost - nc);
                     let rho = if pred > 0.0 { change / pred } else { -1.0 };
@@ -877,12 +1147,20 @@ impl<'p, P: Problem> Solver<'p, P> {
                 accepted,
                 iter_ms: t0.elapsed().as_secs_f64() * 1e3,
                 linear_solve_ms,
+                evaluation_ms: times.evaluation_ms,
+                schur_ms: times.schur_ms,
+                merge_ms: times.merge_ms,
+                factorization_ms,
+                reduced_solve_ms,
+                back_substitution_ms,
+                step_cost_ms,
+                cg_iterations,
             };
             if opts.verbose {
                 eprintln!(
-                    "iter {:3} cost={:.6e} change={:.3e} |g|={:.3e} |dx|={:.3e} radius={:.3e} {} iter_ms={:.3} solve_ms={:.3}",
+                    "iter {:3} cost={:.6e} change={:.3e} |g|={:.3e} |dx|={:.3e} radius={:.3e} {} iter_ms={:.3} solve_ms={:.3} {}",
                     s.iteration, s.cost, s.cost_change, s.gradient_max_norm, s.step_norm, s.trust_radius,
-                    if accepted { "accept" } else { "reject" }, s.iter_ms, s.linear_solve_ms
+                    if accepted { "accept" } else { "reject" }, s.iter_ms, s.linear_solve_ms, s.phases()
                 );
             }
             iterations.push(s);
@@ -896,14 +1174,15 @@ impl<'p, P: Problem> Solver<'p, P> {
     /// The undamped reduced normal matrix at `x`, factorised, with the per-point states set
     /// for covariance recovery. Errors name the singular point or reduced column.
     pub fn linearize(&mut self, x: &Params, huber_k: Option<f64>) -> Result<Linearization, SolveError> {
-        let acc = self.assemble(x, None, huber_k);
+        self.assemble(x, None, huber_k);
+        let acc = &self.accs[0];
         if let Some(k) = acc.bad_block {
             return Err(SolveError::NonFinite { block: k });
         }
         if let Some(b) = acc.singular_point {
             return Err(SolveError::SingularPoint { block: b });
         }
-        let values = acc.values;
+        let values = acc.values.clone();
         let factor = self.chol.factorize(&values).map_err(|e| match e {
             FactorError::NotPositiveDefinite { index } => SolveError::SingularReduced { column: index },
             e => SolveError::Factor(e),
@@ -955,11 +1234,12 @@ impl<'p, P: Problem> Solver<'p, P> {
     /// and the diagonal of the normal matrix of the reduced parameters *before* the points were
     /// eliminated (`Σ J²` per column: zero only when no observation depends on the column).
     pub fn normal_values(&mut self, x: &Params) -> Result<(Vec<f64>, Vec<f64>), SolveError> {
-        let acc = self.assemble(x, None, None);
+        self.assemble(x, None, None);
+        let acc = &self.accs[0];
         if let Some(b) = acc.singular_point {
             return Err(SolveError::SingularPoint { block: b });
         }
-        Ok((acc.values, acc.diag))
+        Ok((acc.values.clone(), acc.diag.clone()))
     }
 
     /// Covariance (in units of the whitened residuals, i.e. σ0 = 1) of one point block,
@@ -1148,5 +1428,113 @@ mod tests {
         // the state handed back is that step, finite, not the start and not a NaN.
         let v = x.block(0)[0];
         assert!(v.is_finite() && (v - 10.0).abs() < 1e-3, "x = {v}");
+    }
+
+    /// Two reduced blocks `a` (1-D) and `b` (2-D) with `r = [a − 1, b₀ − 2, b₁ + 3, b₀ − b₁ − 5]`
+    /// and one eliminated point `p` seen with `a`: the iterative solver reaches the direct
+    /// solution; residuals that leave a diagonal block of `S` singular are reported as the
+    /// preconditioner's block, not a panic.
+    struct Tiny {
+        dims: Vec<usize>,
+        elim: Vec<bool>,
+        blocks: Vec<ResidualBlock>,
+        degenerate: bool,
+    }
+
+    impl Problem for Tiny {
+        fn param_dims(&self) -> &[usize] {
+            &self.dims
+        }
+        fn eliminated(&self) -> &[bool] {
+            &self.elim
+        }
+        fn residual_blocks(&self) -> &[ResidualBlock] {
+            &self.blocks
+        }
+        fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
+            let (a, b, p) = (x.block(0)[0], x.block(1), x.block(2));
+            let s = 1.0;
+            match k {
+                0 if self.degenerate => {
+                    // b only through b₀ + b₁: S's diagonal block of b is singular.
+                    r[0] = a - 1.0;
+                    r[1] = b[0] + b[1] + 1.0;
+                    r[2] = 0.0;
+                    r[3] = 0.0;
+                    if let Some(j) = jac {
+                        j.copy_from_slice(&[1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+                    }
+                }
+                0 => {
+                    r[0] = a - 1.0;
+                    r[1] = b[0] - 2.0;
+                    r[2] = b[1] + 3.0;
+                    r[3] = b[0] - b[1] - 5.0;
+                    if let Some(j) = jac {
+                        // 4 × (1 + 2) row-major.
+                        j.copy_from_slice(&[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, -1.0]);
+                    }
+                }
+                _ => {
+                    // p − a·(1, 2, 3) = (0.5, 0, −1): 3 residuals in (a, p).
+                    let t = [0.5, 0.0, -1.0];
+                    for i in 0..3 {
+                        r[i] = p[i] - s * a * (i + 1) as f64 - t[i];
+                    }
+                    if let Some(j) = jac {
+                        j.fill(0.0);
+                        for i in 0..3 {
+                            j[i * 4] = -s * (i + 1) as f64;
+                            j[i * 4 + 1 + i] = 1.0;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn iterative_schur_solves_a_tiny_problem_and_names_a_bad_block() {
+        let tiny = |degenerate| Tiny {
+            dims: vec![1, 2, 3],
+            elim: vec![false, false, true],
+            blocks: vec![
+                ResidualBlock { dim: 4, params: vec![0, 1], robust: false },
+                ResidualBlock { dim: 3, params: vec![0, 2], robust: false },
+            ],
+            degenerate,
+        };
+        let p = tiny(false);
+        let mut results = Vec::new();
+        for ls in [LinearSolver::Direct, LinearSolver::IterativeSchur] {
+            let mut solver = Solver::new(&p).unwrap();
+            let mut x = Params::new(&[1, 2, 3]);
+            // Past the rounding floor of the cost every step is rejected: run to the collapse
+            // of the trust region (no tolerance stops it earlier than the 1e-9 checked below).
+            let o = SolverOptions { linear_solver: ls, function_tolerance: 0.0, ..Default::default() };
+            let s = solver.solve(&mut x, &o).unwrap();
+            results.push((x, s));
+        }
+        // A consistent linear problem: a = 1, b = (2, −3), p = (1.5, 2, 2), cost 0.
+        for (x, s) in &results {
+            for (v, w) in x.values.iter().zip([1.0, 2.0, -3.0, 1.5, 2.0, 2.0]) {
+                assert!((v - w).abs() < 1e-9, "{:?}", x.values);
+            }
+            assert!(s.final_cost < 1e-20, "{}", s.final_cost);
+        }
+        assert!((results[0].1.final_cost - results[1].1.final_cost).abs() < 1e-12);
+        // With b only through b₀ + b₁, S's block of b is [[1, 1], [1, 1]] plus a damping that a
+        // huge trust radius makes vanish against it in floating point.
+        let p = tiny(true);
+        let mut solver = Solver::new(&p).unwrap();
+        let mut x = Params::new(&[1, 2, 3]);
+        let o = SolverOptions {
+            linear_solver: LinearSolver::IterativeSchur,
+            initial_trust_radius: 1e300,
+            ..Default::default()
+        };
+        let err = solver.solve(&mut x, &o).unwrap_err();
+        assert!(matches!(err, SolveError::Preconditioner { block: 1 }), "{err}");
+        assert!(err.to_string().contains("parameter block 1"), "{err}");
     }
 }

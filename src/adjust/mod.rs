@@ -5,5 +5,6 @@ pub mod bal;
 pub mod iso;
 pub mod lsq;
 pub mod model;
+pub mod pcg;
 pub mod two_step;
 pub mod vce;

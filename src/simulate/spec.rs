@@ -266,13 +266,14 @@ pub struct RigCameraSpec {
     pub nominal_boresight_deg: [f64; 3],
 }
 
-pub const PRESETS: [&str; 13] = [
+pub const PRESETS: [&str; 14] = [
     "habib2010",
     "habib2010_control",
     "habib2010_one_direction",
     "small",
     "scale1000",
     "scale5000",
+    "scale10000",
     "rendered_small",
     "hard36",
     "hard_small",
@@ -635,8 +636,12 @@ impl BlockSpec {
                     ..base
                 })
             }
-            "scale1000" | "scale5000" => {
-                let (nlines, per_line) = if name == "scale1000" { (20, 50) } else { (50, 100) };
+            "scale1000" | "scale5000" | "scale10000" => {
+                let (nlines, per_line) = match name {
+                    "scale1000" => (20, 50),
+                    "scale5000" => (50, 100),
+                    _ => (100, 100),
+                };
                 let length = (per_line - 1) as f64 * 198.0;
                 let lines = (0..nlines)
                     .map(|l| {

@@ -53,6 +53,7 @@ pub fn iso_options(cfg: &Config, (lever_arm_m, boresight_deg): ([f64; 3], [f64; 
     o.max_snooping_rounds = cfg.iso.max_snooping_rounds;
     o.variance_components = cfg.iso.variance_components;
     o.outlier_test = cfg.iso.outlier_test;
+    o.linear_solver = cfg.iso.linear_solver;
     o
 }
 
@@ -213,7 +214,7 @@ impl Stage for IsoStage {
             let mut run = serde_json::json!({
                 "sigma0": r.sigma0, "dof": r.dof, "iterations": r.iterations, "termination": r.termination,
                 "rejected": r.rejected.len(), "rejected_per_image": per_image,
-                "solve_ms": r.solve_ms, "ms_per_iteration": r.ms_per_iteration,
+                "solve_ms": r.solve_ms, "ms_per_iteration": r.ms_per_iteration, "solver_phases": r.solver_phases,
                 "quality_flags": r.quality_flags,
             });
             if let serde_json::Value::Object(m) = &mut run {
