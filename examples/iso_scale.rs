@@ -1,11 +1,14 @@
 //! Time per LM iteration of ISO (Method 2) on simulated blocks of growing size, e.g.
 //!   cargo run --release --example iso_scale -- habib2010 scale1000 scale5000 scale10000
-//! Environment: THREADS (default 1), LINEAR_SOLVER = direct | iterative_schur (default direct).
+//! Environment: THREADS (default 1), LINEAR_SOLVER = direct | iterative_schur (default direct),
+//! ORDERING = amd | nested_dissection (the direct solver's; default amd); FILL=1 first prints
+//! for both orderings the nonzeros of the reduced system's Cholesky factor, the symbolic
+//! analysis' time and one numeric factorisation's time.
 //! Per preset it prints the sizes, LM iterations, mean time per iteration and per phase, the
 //! time to convergence (the sum of the iterations), the mounting's error in units of its σ
 //! ((estimate − truth)/σ) and the process's peak resident memory so far (VmHWM).
 use isopipe::adjust::iso::run_iso;
-use isopipe::adjust::lsq::LinearSolver;
+use isopipe::adjust::lsq::{LinearSolver, Ordering};
 use isopipe::adjust::model::Method;
 use isopipe::simulate::{simulate, BlockSpec};
 
@@ -16,12 +19,50 @@ fn peak_rss_mib() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
+/// Fill and factorisation time of the reduced system at the DG start, per ordering.
+fn fill(name: &str, block: &isopipe::block::Block, o: &isopipe::adjust::iso::IsoOptions) -> anyhow::Result<()> {
+    use isopipe::adjust::lsq::Solver;
+    use isopipe::adjust::model::IsoProblem;
+    let m = o.model.mount(0);
+    let poses = isopipe::dg::poses_from_pos(block, &[(m.lever_arm_m, m.boresight_rad)]);
+    let start: Vec<isopipe::geometry::Vec3> = isopipe::dg::intersect_all(block, &block.cameras, &poses)
+        .iter()
+        .map(|p| p.as_ref().map(|p| isopipe::geometry::Vec3::from(p.position_m)).unwrap_or_default())
+        .collect();
+    let prob = IsoProblem::new(block, o.model.clone());
+    let x = prob.initial_params(&start);
+    for ordering in [Ordering::Amd, Ordering::NestedDissection] {
+        let t = std::time::Instant::now();
+        let mut solver = Solver::with_ordering(&prob, ordering)?;
+        let setup_ms = t.elapsed().as_secs_f64() * 1e3;
+        let (values, _) = solver.normal_values(&x)?;
+        let mut best = f64::INFINITY;
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            solver.factorize_shifted(&values, 1e-9)?;
+            best = best.min(t.elapsed().as_secs_f64() * 1e3);
+        }
+        println!(
+            "{name}: ordering={ordering:?} reduced_dim={} nnz_S={} nnz_L={} setup_ms={setup_ms:.0} factor_ms={best:.1} (best of 3)",
+            solver.reduced_dim(),
+            solver.nnz(),
+            solver.factor_nnz()
+        );
+    }
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let threads: usize = std::env::var("THREADS").ok().and_then(|t| t.parse().ok()).unwrap_or(1);
     let linear_solver = match std::env::var("LINEAR_SOLVER").as_deref() {
         Ok("iterative_schur") => LinearSolver::IterativeSchur,
         Ok("direct") | Err(_) => LinearSolver::Direct,
         Ok(o) => anyhow::bail!("LINEAR_SOLVER={o}: expected direct or iterative_schur"),
+    };
+    let ordering = match std::env::var("ORDERING").as_deref() {
+        Ok("nested_dissection") => Ordering::NestedDissection,
+        Ok("amd") | Err(_) => Ordering::Amd,
+        Ok(o) => anyhow::bail!("ORDERING={o}: expected amd or nested_dissection"),
     };
     rayon::ThreadPoolBuilder::new().num_threads(threads).build_global()?;
     isopipe::sparse::set_threads(threads);
@@ -32,11 +73,15 @@ fn main() -> anyhow::Result<()> {
         let block = sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec)?;
         let sim_s = t_sim.elapsed().as_secs_f64();
         let mut o = isopipe::simulate::iso_options(&spec, Method::Method2);
+        if std::env::var("FILL").as_deref() == Ok("1") {
+            fill(&name, &block, &o)?;
+        }
         o.huber_sigma = None;
         o.snooping_critical = None;
         o.dense_covariance_max_dim = 0;
         o.selected_inverse = false;
         o.linear_solver = linear_solver;
+        o.ordering = ordering;
         let t = std::time::Instant::now();
         let r = run_iso(&block, &o)?;
         // (estimate − truth)/σ of the lever arm and the boresight.
@@ -54,7 +99,7 @@ fn main() -> anyhow::Result<()> {
             })
             .collect();
         println!(
-            "{name}: images={} points={} observations={} solver={linear_solver:?} threads={threads} iterations={} ms_per_iteration={:.2} to_convergence_s={:.2} total_s={:.2} simulate_s={sim_s:.1} peak_rss_mib={:.0} lever_arm_err_sigma=[{}] boresight_err_sigma=[{}] termination=\"{}\"",
+            "{name}: images={} points={} observations={} solver={linear_solver:?} ordering={ordering:?} threads={threads} iterations={} ms_per_iteration={:.2} to_convergence_s={:.2} total_s={:.2} simulate_s={sim_s:.1} peak_rss_mib={:.0} lever_arm_err_sigma=[{}] boresight_err_sigma=[{}] termination=\"{}\"",
             block.images.len(),
             block.points.len(),
             block.observations.len(),

@@ -45,15 +45,40 @@ impl SparseCholesky {
     /// `col_ptr` (n+1 entries) and `row_idx` describe the lower triangle (row ≥ col) of an
     /// n×n symmetric matrix, rows sorted within each column.
     pub fn new(n: usize, col_ptr: Vec<usize>, row_idx: Vec<usize>) -> Result<Self, FactorError> {
+        Self::with_ordering(n, col_ptr, row_idx, None)
+    }
+
+    /// As [`SparseCholesky::new`] with a given elimination order (`perm[k]` = the original
+    /// column eliminated k-th) instead of AMD.
+    pub fn with_ordering(
+        n: usize,
+        col_ptr: Vec<usize>,
+        row_idx: Vec<usize>,
+        perm: Option<Vec<usize>>,
+    ) -> Result<Self, FactorError> {
         let pattern = SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx);
-        // AMD ordering and faer's own simplicial/supernodal choice, as `SymbolicLlt::try_new`.
-        let symbolic = factorize_symbolic_cholesky(
-            pattern.as_ref(),
-            Side::Lower,
-            SymmetricOrdering::Amd,
-            CholeskySymbolicParams::default(),
-        )
-        .map_err(|e| FactorError::Other(format!("{e:?}")))?;
+        let inv = perm.as_ref().map(|p| {
+            let mut inv = vec![usize::MAX; n];
+            for (k, &i) in p.iter().enumerate() {
+                if let Some(slot) = inv.get_mut(i) {
+                    *slot = k;
+                }
+            }
+            inv
+        });
+        if let (Some(p), Some(inv)) = (&perm, &inv) {
+            if p.len() != n || inv.contains(&usize::MAX) {
+                return Err(FactorError::Other("the ordering is not a permutation of the columns".into()));
+            }
+        }
+        let ordering = match (&perm, &inv) {
+            (Some(p), Some(inv)) => SymmetricOrdering::Custom(faer::perm::PermRef::new_checked(p, inv, n)),
+            _ => SymmetricOrdering::Amd,
+        };
+        // faer's own simplicial/supernodal choice, as `SymbolicLlt::try_new`.
+        let symbolic =
+            factorize_symbolic_cholesky(pattern.as_ref(), Side::Lower, ordering, CholeskySymbolicParams::default())
+                .map_err(|e| FactorError::Other(format!("{e:?}")))?;
         Ok(Self { pattern, symbolic: Arc::new(symbolic) })
     }
 
@@ -297,6 +322,32 @@ mod tests {
         let mut b = [2.0, 4.0, 6.0];
         f.solve_in_place(&mut b);
         assert!((b[0] - 1.0).abs() < 1e-12 && (b[2] - 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_given_ordering_factorises_to_the_same_solution_and_a_bad_one_is_refused() {
+        let (col_ptr, row_idx, vals, dense) = random_spd(80, 3, 2, 7);
+        let b: Vec<f64> = (0..80).map(|i| (i as f64).sin()).collect();
+        let want = dense.clone().cholesky().unwrap().solve(&nalgebra::DVector::from_column_slice(&b));
+        // Reversed order, and every other column first.
+        let rev: Vec<usize> = (0..80).rev().collect();
+        let evens: Vec<usize> = (0..80).step_by(2).chain((1..80).step_by(2)).collect();
+        for perm in [rev, evens] {
+            let chol = SparseCholesky::with_ordering(80, col_ptr.clone(), row_idx.clone(), Some(perm)).unwrap();
+            let f = chol.factorize(&vals).unwrap();
+            let mut x = b.clone();
+            f.solve_in_place(&mut x);
+            for i in 0..80 {
+                assert!((x[i] - want[i]).abs() < 1e-10 * want.amax());
+            }
+            // The selected inverse reads the permutation too.
+            let inv = dense.clone().try_inverse().unwrap();
+            let sel = f.selected_inverse();
+            assert!((sel.get(3, 3).unwrap() - inv[(3, 3)]).abs() < 1e-10 * inv.amax());
+        }
+        for bad in [vec![0; 80], (1..=80).collect::<Vec<_>>(), (0..79).collect()] {
+            assert!(SparseCholesky::with_ordering(80, col_ptr.clone(), row_idx.clone(), Some(bad)).is_err());
+        }
     }
 
     #[test]

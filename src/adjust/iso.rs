@@ -9,7 +9,8 @@ use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 use super::lsq::{
-    IterationSummary, LinearSolver, Linearization, Params, PhaseTimes, Problem, SolveError, Solver, SolverOptions,
+    IterationSummary, LinearSolver, Linearization, Ordering, Params, PhaseTimes, Problem, SolveError, Solver,
+    SolverOptions,
 };
 use super::model::{IsoProblem, Method, ModelOptions, ResidualKind};
 use super::vce::{self, GroupSums, ObsGroup};
@@ -59,6 +60,8 @@ pub struct IsoOptions {
     /// How each iteration solves the reduced camera system (the covariances after the solve
     /// always come from the direct factorisation).
     pub linear_solver: LinearSolver,
+    /// The direct solver's fill-reducing ordering.
+    pub ordering: Ordering,
     pub verbose: bool,
 }
 
@@ -98,6 +101,7 @@ impl IsoOptions {
             outlier_test: OutlierTest::Baarda,
             keep_eop_covariance: false,
             linear_solver: LinearSolver::Direct,
+            ordering: Ordering::Amd,
             verbose: false,
         }
     }
@@ -498,7 +502,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
     let pope = opts.variance_components || opts.outlier_test == OutlierTest::Pope;
     loop {
         let prob = IsoProblem::new(&work, opts.model.clone());
-        let mut solver = Solver::new(&prob).map_err(|e| map_solve_error(&prob, e))?;
+        let mut solver = Solver::with_ordering(&prob, opts.ordering).map_err(|e| map_solve_error(&prob, e))?;
         let mut xx = match &x {
             None => prob.initial_params(&initial),
             Some(prev) => carry_params(&prob, prev, &initial),
@@ -2209,6 +2213,30 @@ pub fn calibrated_camera_from(
 mod tests {
     use super::*;
     use crate::simulate::{iso_options, simulate, BlockSpec};
+
+    /// The nested-dissection ordering from the POS layout gives AMD's solution (a different
+    /// elimination order of the same system).
+    #[test]
+    fn nested_dissection_ordering_gives_the_amd_solution() {
+        let spec = BlockSpec::preset("habib2010").unwrap();
+        let sim = simulate(&spec);
+        let block = sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec).unwrap();
+        let mut opts = iso_options(&spec, Method::Method2);
+        let ra = run_iso(&block, &opts).unwrap();
+        opts.ordering = Ordering::NestedDissection;
+        let rn = run_iso(&block, &opts).unwrap();
+        for a in 0..3 {
+            assert!((ra.lever_arm_m[a] - rn.lever_arm_m[a]).abs() < 1e-7, "{:?} {:?}", ra.lever_arm_m, rn.lever_arm_m);
+            assert!((ra.boresight_deg[a] - rn.boresight_deg[a]).abs() * 3600.0 < 1e-4);
+            let (sa, sn) = (ra.lever_arm_sigma_m.unwrap()[a], rn.lever_arm_sigma_m.unwrap()[a]);
+            assert!((sa - sn).abs() < 1e-9 * sa);
+        }
+        assert!((ra.sigma0 - rn.sigma0).abs() < 1e-9 * ra.sigma0);
+        // The order is a permutation of every reduced column (the factorisation checks it).
+        let prob = IsoProblem::new(&block, opts.model.clone());
+        let s = Solver::with_ordering(&prob, Ordering::NestedDissection).unwrap();
+        assert_eq!(s.reduced_dim(), Solver::new(&prob).unwrap().reduced_dim());
+    }
 
     /// The iterative Schur solver (PCG, block-Jacobi, inexact forcing) reaches the direct
     /// solver's minimum on `small` and `habib2010` (both methods; Method 2 with a common IOP

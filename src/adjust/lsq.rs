@@ -47,6 +47,25 @@ pub trait Problem: Sync {
         let _ = b;
         values.iter_mut().zip(delta).for_each(|(v, d)| *v += d);
     }
+    /// Per parameter block, a ground position (x, y) where it lies, for
+    /// [`Ordering::NestedDissection`] (images at their POS); empty or `None`: no position.
+    fn block_positions(&self) -> Vec<Option<[f64; 2]>> {
+        Vec::new()
+    }
+}
+
+/// The fill-reducing ordering of the reduced system for the direct solver.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Ordering {
+    /// faer's approximate minimum degree on the scalar pattern.
+    #[default]
+    Amd,
+    /// Nested dissection of the reduced blocks by their [`Problem::block_positions`]: halves
+    /// along the longer side of the box, each half ordered the same way, the blocks of one half
+    /// that touch the other (the separator) after both; blocks without a position last. Falls
+    /// back to AMD when no block has a position.
+    NestedDissection,
 }
 
 /// Parameter values, stored flat with block offsets.
@@ -389,12 +408,87 @@ fn huber(s: f64, k: Option<f64>) -> (f64, f64) {
     }
 }
 
+/// Nested-dissection order of the reduced blocks (see [`Ordering::NestedDissection`]) from
+/// their positions and the block pairs of `S`.
+fn nested_dissection(pos: &[Option<[f64; 2]>], pairs: &[(usize, usize)]) -> Vec<usize> {
+    const LEAF: usize = 32;
+    let n = pos.len();
+    let mut adj: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for &(a, b) in pairs {
+        if a != b && pos[a].is_some() && pos[b].is_some() {
+            adj[a].push(b);
+            adj[b].push(a);
+        }
+    }
+    let mut order = Vec::with_capacity(n);
+    // side[v]: 0 unassigned, 1 left, 2 right (of the current split only).
+    let mut side = vec![0u8; n];
+    // A separator is emitted after both its halves: an explicit stack of frames, the
+    // separator's pushed below its halves.
+    enum Frame {
+        Split(Vec<usize>),
+        Emit(Vec<usize>),
+    }
+    let mut frames = vec![Frame::Split((0..n).filter(|&v| pos[v].is_some()).collect())];
+    while let Some(f) = frames.pop() {
+        match f {
+            Frame::Emit(v) => order.extend(v),
+            Frame::Split(part) if part.len() <= LEAF => order.extend(part),
+            Frame::Split(part) => {
+                let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+                for &v in &part {
+                    let p = pos[v].unwrap();
+                    for a in 0..2 {
+                        lo[a] = lo[a].min(p[a]);
+                        hi[a] = hi[a].max(p[a]);
+                    }
+                }
+                let axis = if hi[0] - lo[0] >= hi[1] - lo[1] { 0 } else { 1 };
+                let mut keys: Vec<f64> = part.iter().map(|&v| pos[v].unwrap()[axis]).collect();
+                let mid = keys.len() / 2;
+                keys.select_nth_unstable_by(mid, f64::total_cmp);
+                let m = keys[mid];
+                let (mut left, mut right): (Vec<usize>, Vec<usize>) =
+                    part.iter().partition(|&&v| pos[v].unwrap()[axis] < m);
+                if left.is_empty() || right.is_empty() {
+                    order.extend(part);
+                    continue;
+                }
+                for &v in &left {
+                    side[v] = 1;
+                }
+                for &v in &right {
+                    side[v] = 2;
+                }
+                // Separator: the blocks of the larger half that touch the other half.
+                let (big, small_side) = if right.len() >= left.len() { (&mut right, 1) } else { (&mut left, 2) };
+                let (sep, rest): (Vec<usize>, Vec<usize>) =
+                    big.iter().partition(|&&v| adj[v].iter().any(|&u| side[u] == small_side));
+                *big = rest;
+                for &v in &part {
+                    side[v] = 0;
+                }
+                frames.push(Frame::Emit(sep));
+                frames.push(Frame::Split(right));
+                frames.push(Frame::Split(left));
+            }
+        }
+    }
+    order.extend((0..n).filter(|&v| pos[v].is_none()));
+    order
+}
+
 const DIAG_MIN: f64 = 1e-6;
 const DIAG_MAX: f64 = 1e32;
 
 impl<'p, P: Problem> Solver<'p, P> {
-    /// Builds the block structure and runs the symbolic factorisation.
+    /// Builds the block structure and runs the symbolic factorisation (AMD ordering).
     pub fn new(problem: &'p P) -> Result<Self, SolveError> {
+        Self::with_ordering(problem, Ordering::Amd)
+    }
+
+    /// As [`Solver::new`] with the given fill-reducing ordering.
+    pub fn with_ordering(problem: &'p P, ordering: Ordering) -> Result<Self, SolveError> {
         let dims = problem.param_dims();
         let elim = problem.eliminated();
         let nb = dims.len();
@@ -534,7 +628,23 @@ impl<'p, P: Problem> Solver<'p, P> {
             }
         }
         let nnz = row_idx.len();
-        let chol = SparseCholesky::new(reduced_dim, col_ptr, row_idx)?;
+        let perm = match ordering {
+            Ordering::Amd => None,
+            Ordering::NestedDissection => {
+                let positions = problem.block_positions();
+                let pos: Vec<Option<[f64; 2]>> =
+                    reduced_blocks.iter().map(|&b| positions.get(b).copied().flatten()).collect();
+                pos.iter().any(|p| p.is_some()).then(|| {
+                    let order = nested_dissection(&pos, &pair_blocks);
+                    let mut perm = Vec::with_capacity(reduced_dim);
+                    for r in order {
+                        perm.extend(reduced_offsets[r]..reduced_offsets[r] + dims[reduced_blocks[r]]);
+                    }
+                    perm
+                })
+            }
+        };
+        let chol = SparseCholesky::with_ordering(reduced_dim, col_ptr, row_idx, perm)?;
         Ok(Self {
             problem,
             reduced_of_block,

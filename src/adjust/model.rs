@@ -914,6 +914,17 @@ impl Problem for IsoProblem<'_> {
     fn residual_blocks(&self) -> &[ResidualBlock] {
         &self.residuals
     }
+    /// An image block sits at its POS position (the nested-dissection ordering's layout).
+    fn block_positions(&self) -> Vec<Option<[f64; 2]>> {
+        let mut out = vec![None; self.dims.len()];
+        for (i, b) in self.image_block.iter().enumerate() {
+            if let Some(b) = *b {
+                let p = self.block.images[i].pos_m;
+                out[b].get_or_insert([p[0], p[1]]);
+            }
+        }
+        out
+    }
     /// Rotation vectors compose on the right (`log(exp(r)·exp(δ))`); everything else adds.
     fn retract(&self, b: usize, values: &mut [f64], delta: &[f64]) {
         match self.rotation_at[b] {
