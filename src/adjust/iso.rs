@@ -2304,10 +2304,13 @@ mod tests {
         let rd = run_iso(&block, &opts).unwrap();
         opts.linear_solver = LinearSolver::IterativeSchur;
         let ri = run_iso(&block, &opts).unwrap();
+        // run_iso's tolerances (the robust pass stops at a relative cost change of 1e-4, the
+        // plain one at 1e-10) leave differences far below the σ.
         let (ld, li) = (rd.lever_arm_m, ri.lever_arm_m);
+        let (ls, bs) = (rd.lever_arm_sigma_m.unwrap(), rd.boresight_sigma_arcsec.unwrap());
         for a in 0..3 {
-            assert!((ld[a] - li[a]).abs() < 1e-6, "lever arm {ld:?} vs {li:?}");
-            assert!((rd.boresight_deg[a] - ri.boresight_deg[a]).abs() * 3600.0 < 1e-3, "boresight");
+            assert!((ld[a] - li[a]).abs() < 1e-3 * ls[a], "lever arm {ld:?} vs {li:?}, σ {ls:?}");
+            assert!((rd.boresight_deg[a] - ri.boresight_deg[a]).abs() * 3600.0 < 1e-3 * bs[a], "boresight");
         }
         assert_eq!(rd.rejected.len(), ri.rejected.len());
     }

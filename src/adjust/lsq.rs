@@ -16,7 +16,7 @@ use std::time::Instant;
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use super::pcg::{pcg, BlockJacobi, PcgError, SymMatvec};
+use super::pcg::{pcg, BlockJacobi, PcgError, PcgStop, SymMatvec};
 use crate::sparse::{CholeskyFactor, FactorError, SparseCholesky};
 
 /// Static structure of one residual block.
@@ -117,8 +117,9 @@ pub struct SolverOptions {
     pub verbose: bool,
     /// How the reduced camera system is solved in each iteration.
     pub linear_solver: LinearSolver,
-    /// Iterative Schur: the largest forcing term η (stop at ‖r‖ ≤ η‖b‖); the one used is
-    /// `min(eta, √(‖g‖∞ / ‖g₀‖∞))`, so the steps tighten as the gradient falls.
+    /// Iterative Schur: the largest forcing term η; the one used is
+    /// `η = min(eta, √(‖g‖∞ / ‖g₀‖∞))`, so the steps tighten as the gradient falls. CG stops
+    /// at `‖r‖ ≤ η‖b‖` or when the quadratic model stops falling (`i·ΔQ/Q ≤ η`).
     pub eta: f64,
     /// Iterative Schur: the most conjugate-gradient iterations per linear solve.
     pub max_cg_iterations: usize,
@@ -1069,7 +1070,7 @@ impl<'p, P: Problem> Solver<'p, P> {
 
     /// Iterative Schur: solves `S δr = b` (`b` in `dr`, overwritten by `δr`) by PCG on the
     /// assembled `S` of `self.accs[0]` with the block-Jacobi preconditioner of the reduced
-    /// parameter blocks, to `‖b − S δr‖ ≤ eta·‖b‖`. Returns the CG iterations and the
+    /// parameter blocks, to the forcing `eta` ([`SolverOptions::eta`]). Returns the CG iterations and the
     /// preconditioner's and the CG's time (ms); `residual` receives `b − S δr`.
     fn pcg_solve(
         &self,
@@ -1111,8 +1112,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             &b,
             dr,
             residual,
-            eta,
-            max_iter,
+            PcgStop { r_tol: eta, q_tol: Some(eta), max_iter },
         )
         .map_err(|_| SolveError::SingularReduced { column: None })?;
         Ok((its, factor_ms, t.elapsed().as_secs_f64() * 1e3))

@@ -184,18 +184,30 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-/// Solves `A x = b` from `x = 0` by preconditioned conjugate gradients until
-/// `‖b − A x‖ ≤ tol·‖b‖` or `max_iter` iterations. `r` returns the (recursively updated)
-/// residual `b − A x`. Returns the number of iterations.
+/// When [`pcg`] stops.
+#[derive(Clone, Copy, Debug)]
+pub struct PcgStop {
+    /// Stop at `‖b − A x‖ ≤ r_tol·‖b‖`.
+    pub r_tol: f64,
+    /// With `Some(η)`, also stop when the quadratic model `Q(x) = ½xᵀAx − bᵀx` has stopped
+    /// falling: `i·(Q_i − Q_{i−1}) / Q_i ≤ η` at iteration `i` (Nash & Sofer's truncated-Newton
+    /// rule, the one Ceres' iterative Schur uses).
+    pub q_tol: Option<f64>,
+    pub max_iter: usize,
+}
+
+/// Solves `A x = b` from `x = 0` by preconditioned conjugate gradients until the [`PcgStop`]
+/// rule holds or `max_iter` iterations ran. `r` returns the (recursively updated) residual
+/// `b − A x`. Returns the number of iterations.
 pub fn pcg(
     mut matvec: impl FnMut(&[f64], &mut [f64]),
     precond: impl Fn(&[f64], &mut [f64]),
     b: &[f64],
     x: &mut [f64],
     r: &mut Vec<f64>,
-    tol: f64,
-    max_iter: usize,
+    stop: PcgStop,
 ) -> Result<usize, PcgError> {
+    let PcgStop { r_tol: tol, q_tol, max_iter } = stop;
     let n = b.len();
     x.fill(0.0);
     r.clear();
@@ -209,6 +221,7 @@ pub fn pcg(
     precond(r, &mut z);
     let mut p = z.clone();
     let mut rz = dot(r, &z);
+    let mut q_prev = 0.0;
     for k in 0..max_iter {
         matvec(&p, &mut q);
         let pq = dot(&p, &q);
@@ -222,6 +235,14 @@ pub fn pcg(
         }
         if dot(r, r).sqrt() <= tol * bnorm {
             return Ok(k + 1);
+        }
+        if let Some(eta) = q_tol {
+            // Q(x) = −½ xᵀ(b + r), since A x = b − r.
+            let q = -0.5 * x.iter().zip(b.iter().zip(r.iter())).map(|(x, (b, r))| x * (b + r)).sum::<f64>();
+            if q < 0.0 && (k + 1) as f64 * (q - q_prev) / q <= eta {
+                return Ok(k + 1);
+            }
+            q_prev = q;
         }
         precond(r, &mut z);
         let rz_new = dot(r, &z);
@@ -314,8 +335,10 @@ mod tests {
         .unwrap();
         let mut mv = SymMatvec::new(n, &cp, 2);
         let (mut x, mut r) = (vec![0.0; n], Vec::new());
+        let stop = |r_tol, q_tol| PcgStop { r_tol, q_tol, max_iter: 500 };
         let its =
-            pcg(|p, q| mv.apply(&cp, &ri, &v, p, q), |r, z| pre.apply(r, z), &b, &mut x, &mut r, 1e-13, 500).unwrap();
+            pcg(|p, q| mv.apply(&cp, &ri, &v, p, q), |r, z| pre.apply(r, z), &b, &mut x, &mut r, stop(1e-13, None))
+                .unwrap();
         assert!(its > 1 && its < 500, "{its} iterations");
         for i in 0..n {
             assert!((x[i] - want[i]).abs() <= 1e-9 * want.amax(), "x[{i}] {} vs {}", x[i], want[i]);
@@ -327,10 +350,25 @@ mod tests {
         }
         // A loose tolerance stops earlier, with the residual it promised.
         let its_loose =
-            pcg(|p, q| mv.apply(&cp, &ri, &v, p, q), |r, z| pre.apply(r, z), &b, &mut x, &mut r, 1e-2, 500).unwrap();
+            pcg(|p, q| mv.apply(&cp, &ri, &v, p, q), |r, z| pre.apply(r, z), &b, &mut x, &mut r, stop(1e-2, None))
+                .unwrap();
         assert!(its_loose < its);
         let bn = b.iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!(r.iter().map(|v| v * v).sum::<f64>().sqrt() <= 1e-2 * bn);
+        // The quadratic-model rule stops earlier still, at a step that lowers the model by
+        // most of what the exact solve does (Q* = −½ bᵀx*).
+        let its_q = pcg(
+            |p, q| mv.apply(&cp, &ri, &v, p, q),
+            |r, z| pre.apply(r, z),
+            &b,
+            &mut x,
+            &mut r,
+            stop(1e-13, Some(0.1)),
+        )
+        .unwrap();
+        let q_star = -0.5 * want.iter().zip(&b).map(|(x, b)| x * b).sum::<f64>();
+        let q = -0.5 * x.iter().zip(b.iter().zip(&r)).map(|(x, (b, r))| x * (b + r)).sum::<f64>();
+        assert!(its_q < its && q < 0.0 && q / q_star > 0.5, "{its_q} iterations, Q {q} of {q_star}");
     }
 
     #[test]
@@ -355,8 +393,7 @@ mod tests {
             &[1.0, 0.0, -1.0],
             &mut [0.0; 3],
             &mut Vec::new(),
-            1e-12,
-            10,
+            PcgStop { r_tol: 1e-12, q_tol: None, max_iter: 10 },
         );
         assert_eq!(res, Err(PcgError::Breakdown(0)));
     }
