@@ -62,7 +62,14 @@ fn main() -> anyhow::Result<()> {
             it.phases()
         );
     }
-    println!("mean per iteration: {}", PhaseTimes::mean(&summary.iterations));
+    let n = summary.iterations.len();
+    let solve_ms: f64 = summary.iterations.iter().map(|i| i.iter_ms).sum();
+    println!(
+        "mean per iteration: iter_ms={:.2} {} (iterations={n} solve_s={:.2})",
+        solve_ms / n.max(1) as f64,
+        PhaseTimes::mean(&summary.iterations),
+        solve_ms / 1e3
+    );
     println!(
         "cameras={} points={} observations={} reduced_dim={} nnz={} factor_nnz={} setup_ms={setup_ms:.1} initial_cost={:.6e} final_cost={:.6e} ({})",
         prob.num_cameras,

@@ -119,7 +119,7 @@ pub struct SolverOptions {
     pub linear_solver: LinearSolver,
     /// Iterative Schur: the largest forcing term η; the one used is
     /// `η = min(eta, √(‖g‖∞ / ‖g₀‖∞))`, so the steps tighten as the gradient falls. CG stops
-    /// at `‖r‖ ≤ η‖b‖` or when the quadratic model stops falling (`i·ΔQ/Q ≤ η`).
+    /// when the quadratic model stops falling (`i·ΔQ/Q ≤ η`) or at `‖r‖ ≤ η²‖b‖`.
     pub eta: f64,
     /// Iterative Schur: the most conjugate-gradient iterations per linear solve.
     pub max_cg_iterations: usize,
@@ -1112,7 +1112,10 @@ impl<'p, P: Problem> Solver<'p, P> {
             &b,
             dr,
             residual,
-            PcgStop { r_tol: eta, q_tol: Some(eta), max_iter },
+            // The quadratic-model rule decides; the residual rule only ends a solve that is
+            // accurate anyway (‖r‖ ≤ η²‖b‖): at η = 0.1 alone it stopped steps of the BAL-shaped
+            // aerial blocks after 2–3 iterations, which then took 3× the LM iterations.
+            PcgStop { r_tol: eta * eta, q_tol: Some(eta), max_iter },
         )
         .map_err(|_| SolveError::SingularReduced { column: None })?;
         Ok((its, factor_ms, t.elapsed().as_secs_f64() * 1e3))
