@@ -4,6 +4,9 @@
 #  2. ISO time per iteration from 32 to 1,000 to 5,000 simulated images.
 #  3. The 1,000-image aerial block written as BAL: Ceres sparse Schur vs isopipe, same file.
 #  4. The image front end on real frames vs pycolmap (below).
+#  5. The solver at 1k/5k/10k images and BAL problem-49-7776 at 1 thread against Ceres'
+#     Schur solvers (benches/scale.sh, benches/bal49.sh; SCALE=0 skips them, they take
+#     about 25 minutes on 2 cores).
 set -u
 cd "$(dirname "$0")/.."
 PEERS=../shared/peers
@@ -33,4 +36,8 @@ if [ -d "$BB" ]; then
     $PY $PEERS/colmap_pipeline_bench.py "$BB" /tmp/isopipe_colmap_bb --first-octave 0 2>/dev/null | grep -E "^(extract|match)"
     $PY benches/colmap_inliers.py /tmp/isopipe_colmap_bb/exhaustive.db
   fi
+fi
+if [ "${SCALE:-1}" = 1 ]; then
+  BIN=target/release/examples bash benches/bal49.sh
+  BIN=target/release/examples CERES_ITERATIVE_MAX=${CERES_ITERATIVE_MAX:-30} bash benches/scale.sh
 fi
