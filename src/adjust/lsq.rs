@@ -1650,4 +1650,47 @@ mod tests {
         assert!(matches!(err, SolveError::Preconditioner { block: 1 }), "{err}");
         assert!(err.to_string().contains("parameter block 1"), "{err}");
     }
+
+    /// On a k × k grid graph (4-neighbours, one scalar per node) the nested-dissection order is
+    /// a permutation that fills the Cholesky factor less than the row-by-row order does
+    /// (≈ k³ for the band against ≈ k² log k), and blocks without a position come last.
+    #[test]
+    fn nested_dissection_orders_a_grid_with_less_fill_than_its_rows() {
+        let k = 40;
+        let n = k * k + 1;
+        let mut pos: Vec<Option<[f64; 2]>> = (0..k * k).map(|v| Some([(v % k) as f64, (v / k) as f64])).collect();
+        pos.push(None);
+        let mut pairs: Vec<(usize, usize)> = (0..n).map(|v| (v, v)).collect();
+        for v in 0..k * k {
+            if v % k + 1 < k {
+                pairs.push((v + 1, v));
+            }
+            if v + k < k * k {
+                pairs.push((v + k, v));
+            }
+        }
+        let order = nested_dissection(&pos, &pairs);
+        let mut seen = vec![false; n];
+        order.iter().for_each(|&v| seen[v] = true);
+        assert!(order.len() == n && seen.iter().all(|&s| s), "not a permutation");
+        assert_eq!(*order.last().unwrap(), k * k, "the block without a position is not last");
+        // Lower CSC of the grid pattern (+ the lone node).
+        let mut cols: Vec<Vec<usize>> = (0..n).map(|v| vec![v]).collect();
+        for &(a, b) in &pairs {
+            if a != b {
+                cols[b].push(a);
+            }
+        }
+        let (mut cp, mut ri) = (vec![0], Vec::new());
+        for c in &mut cols {
+            c.sort_unstable();
+            ri.extend(c.iter());
+            cp.push(ri.len());
+        }
+        let fill = |perm: Vec<usize>| {
+            crate::sparse::SparseCholesky::with_ordering(n, cp.clone(), ri.clone(), Some(perm)).unwrap().factor_nnz()
+        };
+        let (nd, rows) = (fill(order), fill((0..n).collect()));
+        assert!(nd * 2 < rows, "nested dissection {nd} vs rows {rows}");
+    }
 }
