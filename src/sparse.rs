@@ -45,20 +45,55 @@ impl SparseCholesky {
     /// `col_ptr` (n+1 entries) and `row_idx` describe the lower triangle (row ≥ col) of an
     /// n×n symmetric matrix, rows sorted within each column.
     pub fn new(n: usize, col_ptr: Vec<usize>, row_idx: Vec<usize>) -> Result<Self, FactorError> {
+        Self::with_ordering(n, col_ptr, row_idx, None)
+    }
+
+    /// As [`SparseCholesky::new`] with a given elimination order (`perm[k]` = the original
+    /// column eliminated k-th) instead of AMD.
+    pub fn with_ordering(
+        n: usize,
+        col_ptr: Vec<usize>,
+        row_idx: Vec<usize>,
+        perm: Option<Vec<usize>>,
+    ) -> Result<Self, FactorError> {
         let pattern = SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx);
-        // AMD ordering and faer's own simplicial/supernodal choice, as `SymbolicLlt::try_new`.
-        let symbolic = factorize_symbolic_cholesky(
-            pattern.as_ref(),
-            Side::Lower,
-            SymmetricOrdering::Amd,
-            CholeskySymbolicParams::default(),
-        )
-        .map_err(|e| FactorError::Other(format!("{e:?}")))?;
+        let inv = perm.as_ref().map(|p| {
+            let mut inv = vec![usize::MAX; n];
+            for (k, &i) in p.iter().enumerate() {
+                if let Some(slot) = inv.get_mut(i) {
+                    *slot = k;
+                }
+            }
+            inv
+        });
+        if let (Some(p), Some(inv)) = (&perm, &inv) {
+            if p.len() != n || inv.contains(&usize::MAX) {
+                return Err(FactorError::Other("the ordering is not a permutation of the columns".into()));
+            }
+        }
+        let ordering = match (&perm, &inv) {
+            (Some(p), Some(inv)) => SymmetricOrdering::Custom(faer::perm::PermRef::new_checked(p, inv, n)),
+            _ => SymmetricOrdering::Amd,
+        };
+        // faer's own simplicial/supernodal choice, as `SymbolicLlt::try_new`.
+        let symbolic =
+            factorize_symbolic_cholesky(pattern.as_ref(), Side::Lower, ordering, CholeskySymbolicParams::default())
+                .map_err(|e| FactorError::Other(format!("{e:?}")))?;
         Ok(Self { pattern, symbolic: Arc::new(symbolic) })
     }
 
     pub fn nnz(&self) -> usize {
         self.pattern.row_idx().len()
+    }
+
+    /// The pattern's column pointers and row indices (lower triangle, rows sorted).
+    pub fn pattern(&self) -> (&[usize], &[usize]) {
+        (self.pattern.col_ptr(), self.pattern.row_idx())
+    }
+
+    /// Stored entries of the factor `L` (fill included).
+    pub fn factor_nnz(&self) -> usize {
+        self.symbolic.len_val()
     }
 
     pub fn dim(&self) -> usize {
@@ -72,15 +107,26 @@ impl SparseCholesky {
 
     /// Numeric factorisation of the matrix whose lower-triangle values follow the pattern.
     pub fn factorize(&self, values: &[f64]) -> Result<CholeskyFactor, FactorError> {
+        let mut f = CholeskyFactor { symbolic: self.symbolic.clone(), values: Vec::new(), n: self.dim() };
+        self.refactorize(values, &mut f)?;
+        Ok(f)
+    }
+
+    /// As [`SparseCholesky::factorize`], into the storage of an earlier factor of this
+    /// analysis (no allocation of `L`). On error `f` holds no usable factor.
+    pub fn refactorize(&self, values: &[f64], f: &mut CholeskyFactor) -> Result<(), FactorError> {
+        assert!(Arc::ptr_eq(&f.symbolic, &self.symbolic), "a factor of another analysis");
         let mat = SparseColMatRef::new(self.pattern.as_ref(), values);
         let par = faer::get_global_parallelism();
-        let mut l_values = vec![0.0; self.symbolic.len_val()];
+        let l_values = &mut f.values;
+        l_values.clear();
+        l_values.resize(self.symbolic.len_val(), 0.0);
         let scratch = self.symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
         let mut mem = MemBuffer::try_new(scratch).map_err(|e| FactorError::Other(format!("{e:?}")))?;
         let res = self
             .symbolic
             .factorize_numeric_llt::<f64>(
-                &mut l_values,
+                l_values,
                 mat,
                 Side::Lower,
                 Default::default(),
@@ -90,7 +136,7 @@ impl SparseCholesky {
             )
             .map(|_| ());
         match res {
-            Ok(()) => Ok(CholeskyFactor { symbolic: self.symbolic.clone(), values: l_values, n: self.dim() }),
+            Ok(()) => Ok(()),
             Err(DenseLltError::NonPositivePivot { index }) => {
                 Err(FactorError::NotPositiveDefinite { index: Some(index) })
             }
@@ -99,6 +145,11 @@ impl SparseCholesky {
 }
 
 impl CholeskyFactor {
+    /// A factor with no values yet, for [`SparseCholesky::refactorize`].
+    pub fn empty(chol: &SparseCholesky) -> Self {
+        Self { symbolic: chol.symbolic.clone(), values: Vec::new(), n: chol.dim() }
+    }
+
     /// Solves `A x = b` in place.
     pub fn solve_in_place(&self, rhs: &mut [f64]) {
         assert_eq!(rhs.len(), self.n);
@@ -271,6 +322,32 @@ mod tests {
         let mut b = [2.0, 4.0, 6.0];
         f.solve_in_place(&mut b);
         assert!((b[0] - 1.0).abs() < 1e-12 && (b[2] - 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_given_ordering_factorises_to_the_same_solution_and_a_bad_one_is_refused() {
+        let (col_ptr, row_idx, vals, dense) = random_spd(80, 3, 2, 7);
+        let b: Vec<f64> = (0..80).map(|i| (i as f64).sin()).collect();
+        let want = dense.clone().cholesky().unwrap().solve(&nalgebra::DVector::from_column_slice(&b));
+        // Reversed order, and every other column first.
+        let rev: Vec<usize> = (0..80).rev().collect();
+        let evens: Vec<usize> = (0..80).step_by(2).chain((1..80).step_by(2)).collect();
+        for perm in [rev, evens] {
+            let chol = SparseCholesky::with_ordering(80, col_ptr.clone(), row_idx.clone(), Some(perm)).unwrap();
+            let f = chol.factorize(&vals).unwrap();
+            let mut x = b.clone();
+            f.solve_in_place(&mut x);
+            for i in 0..80 {
+                assert!((x[i] - want[i]).abs() < 1e-10 * want.amax());
+            }
+            // The selected inverse reads the permutation too.
+            let inv = dense.clone().try_inverse().unwrap();
+            let sel = f.selected_inverse();
+            assert!((sel.get(3, 3).unwrap() - inv[(3, 3)]).abs() < 1e-10 * inv.amax());
+        }
+        for bad in [vec![0; 80], (1..=80).collect::<Vec<_>>(), (0..79).collect()] {
+            assert!(SparseCholesky::with_ordering(80, col_ptr.clone(), row_idx.clone(), Some(bad)).is_err());
+        }
     }
 
     #[test]
