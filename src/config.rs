@@ -527,6 +527,7 @@ fn known_keys() -> BTreeSet<String> {
     full.input.gcp_check_points = vec![String::new()];
     full.input.pix4d_marks = vec![String::new()];
     full.input.metashape_markers = vec![String::new()];
+    full.features.max_memory_mb = Some(1);
     full.input.gcp_sigma_m = [1.0; 3];
     full.mounting.lever_arm_sigma_m = Some([1.0; 3]);
     full.mounting.boresight_sigma_arcsec = Some([1.0; 3]);

@@ -14,6 +14,7 @@ pub mod html;
 pub mod init;
 pub mod io;
 pub mod measure;
+pub mod memory;
 pub mod plot;
 pub mod progress;
 pub mod quality;

@@ -78,7 +78,19 @@ pub struct FeatureConfig {
     /// up to three times (low-contrast frames: near-infrared fields early in the season, water,
     /// haze); default 2000, 0 = never.
     pub min_keypoints: usize,
+    /// Memory the stage may use for the frames it works on at once (MiB): fewer frames are
+    /// decoded and detected concurrently (each needs about [`BYTES_PER_FRAME_PIXEL`] bytes
+    /// per pixel of the frame), at least one. Unset (default): one per thread. The results do
+    /// not depend on it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_memory_mb: Option<u64>,
 }
+
+/// Peak memory of one frame in the features stage per pixel of the frame (bytes): decoded
+/// frame, grey and working copies, the detector's scale space, keypoints and descriptors.
+/// Measured on the 4000 × 2250 brighton frames with the default settings: the stage's peak
+/// resident memory 404 MiB at 1 thread, 797 MiB at 2 (393 MiB per concurrent frame).
+pub const BYTES_PER_FRAME_PIXEL: f64 = 46.0;
 
 impl Default for FeatureConfig {
     fn default() -> Self {
@@ -91,6 +103,7 @@ impl Default for FeatureConfig {
             sift_contrast_threshold: 0.02,
             akaze_threshold: 0.001,
             min_keypoints: 2000,
+            max_memory_mb: None,
         }
     }
 }
@@ -105,6 +118,9 @@ impl FeatureConfig {
         }
         if !(self.sift_contrast_threshold > 0.0) || !(self.akaze_threshold > 0.0) {
             return Err(FrontendError::Config("detector thresholds must be > 0".into()));
+        }
+        if self.max_memory_mb == Some(0) {
+            return Err(FrontendError::Config("features.max_memory_mb must be > 0 (or left out)".into()));
         }
         Ok(())
     }

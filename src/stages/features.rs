@@ -30,7 +30,9 @@ impl Stage for FeaturesStage {
 
     fn reads(&self, ctx: &Ctx, d: &mut Dependencies) -> Result<()> {
         let c = &ctx.cfg.config;
-        d.config_value("features", &c.features);
+        // The memory cap changes how many frames run at once, not the results.
+        let features = crate::frontend::features::FeatureConfig { max_memory_mb: None, ..c.features.clone() };
+        d.config_value("features", &features);
         d.config_value("frames.on_unreadable", &c.frames.on_unreadable);
         // It decodes the frames itself.
         if let Some(dir) = &c.input.images {
@@ -83,34 +85,51 @@ impl ShardedStage for FeaturesStage {
         // Frames are streamed: each task decodes, detects, encodes, writes and drops its frame, so
         // that peak memory does not grow with the number of frames.
         let progress = crate::progress::Items::new(ctx.quiet, work.len() as u64, "features: frames");
-        let results: Vec<Result<(usize, FrameOutcome)>> = work
-            .par_iter()
-            .map(|&i| {
-                let f = &inputs.frames[i];
-                let r = detect_adaptive(&f.path, cfg).and_then(|(mut feats, info)| {
-                    feats.image = f.name.clone();
-                    let keypoints = feats.keypoints.len();
-                    let bytes = encode_features(&feats);
-                    drop(feats);
-                    let file = format!("{i:05}.feat");
-                    let path = dir.join(&file);
-                    crate::io::write_atomic(&path, &bytes).map_err(|e| FrontendError::Io { file: path, source: e })?;
-                    Ok(FrameOutcome::Detected {
-                        file,
-                        blake3: blake3::hash(&bytes).to_hex().to_string(),
-                        keypoints,
-                        info,
-                    })
-                });
-                progress.inc();
-                match r {
-                    Ok(o) => Ok((i, o)),
-                    // Whether an unreadable frame stops the run is the merge's decision.
-                    Err(e @ FrontendError::Decode { .. }) => Ok((i, FrameOutcome::Unreadable { error: e.to_string() })),
-                    Err(e) => Err(e.into()),
-                }
-            })
-            .collect();
+        // Frames at once: one per thread, fewer under `[features] max_memory_mb`.
+        let threads = match cfg.max_memory_mb {
+            None => rayon::current_num_threads(),
+            Some(cap) => {
+                let pixels = work
+                    .first()
+                    .and_then(|&i| image::image_dimensions(&inputs.frames[i].path).ok())
+                    .map_or(12e6, |(w, h)| w as f64 * h as f64);
+                let per_frame_mb = pixels * crate::frontend::features::BYTES_PER_FRAME_PIXEL / (1 << 20) as f64;
+                ((cap as f64 / per_frame_mb).floor() as usize).clamp(1, rayon::current_num_threads())
+            }
+        };
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+        let results: Vec<Result<(usize, FrameOutcome)>> = pool.install(|| {
+            work.par_iter()
+                .map(|&i| {
+                    let f = &inputs.frames[i];
+                    let r = detect_adaptive(&f.path, cfg).and_then(|(mut feats, info)| {
+                        feats.image = f.name.clone();
+                        let keypoints = feats.keypoints.len();
+                        let bytes = encode_features(&feats);
+                        drop(feats);
+                        let file = format!("{i:05}.feat");
+                        let path = dir.join(&file);
+                        crate::io::write_atomic(&path, &bytes)
+                            .map_err(|e| FrontendError::Io { file: path, source: e })?;
+                        Ok(FrameOutcome::Detected {
+                            file,
+                            blake3: blake3::hash(&bytes).to_hex().to_string(),
+                            keypoints,
+                            info,
+                        })
+                    });
+                    progress.inc();
+                    match r {
+                        Ok(o) => Ok((i, o)),
+                        // Whether an unreadable frame stops the run is the merge's decision.
+                        Err(e @ FrontendError::Decode { .. }) => {
+                            Ok((i, FrameOutcome::Unreadable { error: e.to_string() }))
+                        }
+                        Err(e) => Err(e.into()),
+                    }
+                })
+                .collect()
+        });
         progress.finish();
         let frames = results.into_iter().collect::<Result<Vec<_>>>()?;
         Ok(FeaturesChunk { frames, detect_seconds: t0.elapsed().as_secs_f64() })

@@ -318,6 +318,9 @@ pub struct StageRun {
     pub stage: String,
     pub action: String,
     pub seconds: f64,
+    /// Peak resident memory of the process while the stage ran (MiB; Linux only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub peak_rss_mib: Option<f64>,
 }
 
 /// Runs the pipeline: stale stages in the selection, in order. Each stage's dependencies are
@@ -350,7 +353,7 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
         let state = ctx.ws.state(name, &d);
         let forced = sel.force || sel.only.is_some();
         if state == StageState::Fresh && !forced {
-            runs.push(StageRun { stage: name.into(), action: "fresh".into(), seconds: 0.0 });
+            runs.push(StageRun { stage: name.into(), action: "fresh".into(), seconds: 0.0, peak_rss_mib: None });
             known.insert(stage, StageState::Fresh);
             bar.inc(1);
             continue;
@@ -365,15 +368,22 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
         let t0 = Instant::now();
         crate::progress::log(&format!("stage {name}: started ({})", state_text(&state)));
         ctx.ws.begin_stage(name).with_context(|| format!("preparing {}", ctx.ws.stage_dir(name).display()))?;
-        let out = if st.needs_frames() && !ctx.has_images() { Ok(skipped_image_stage()) } else { st.run(ctx) }
+        crate::memory::reset_peak();
+        let mut out = if st.needs_frames() && !ctx.has_images() { Ok(skipped_image_stage()) } else { st.run(ctx) }
             .with_context(|| format!("stage `{stage}` failed"))?;
         let seconds = t0.elapsed().as_secs_f64();
+        // The stage's peak resident memory (the process's, from the stage's start).
+        let peak_rss_mib = crate::memory::peak_rss_mib();
+        if let (serde_json::Value::Object(m), Some(p)) = (&mut out.report, peak_rss_mib) {
+            m.insert("peak_rss_mib".into(), ((p * 10.0).round() / 10.0).into());
+        }
         let skipped = out.skipped;
         complete_stage(ctx, stage, d, out, seconds)?;
         known.insert(stage, StageState::Fresh);
         let action = if skipped { "skipped" } else { "ran" };
-        crate::progress::log(&format!("stage {name}: {action} in {seconds:.2} s"));
-        runs.push(StageRun { stage: name.into(), action: action.into(), seconds });
+        let peak = peak_rss_mib.map(|p| format!(", peak resident memory {p:.0} MiB")).unwrap_or_default();
+        crate::progress::log(&format!("stage {name}: {action} in {seconds:.2} s{peak}"));
+        runs.push(StageRun { stage: name.into(), action: action.into(), seconds, peak_rss_mib });
         bar.inc(1);
     }
     bar.finish_and_clear();

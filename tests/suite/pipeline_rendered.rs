@@ -187,3 +187,47 @@ fn hard_ground_blocks_end_to_end() {
         }
     }
 }
+
+/// `[features] max_memory_mb`: fewer frames at once, the same features, the stage still fresh
+/// (the cap is not a dependency); the stage's report gives its peak resident memory; 0 is an
+/// error naming the key.
+#[test]
+fn a_memory_cap_on_the_features_stage_changes_nothing_but_the_concurrency() {
+    let d = tempfile::tempdir().unwrap();
+    copy_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/rendered_small"), d.path());
+    let cfg = d.path().join("pipeline.toml");
+    let c = cfg.to_str().unwrap();
+    run(&["run", "-q", "-c", c, "--until", "features"]);
+    let dir = d.path().join("work/features");
+    let read_all = || {
+        let mut files: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "feat"))
+            .collect();
+        files.sort();
+        files.iter().map(|p| std::fs::read(p).unwrap()).collect::<Vec<_>>()
+    };
+    let uncapped = read_all();
+    assert!(!uncapped.is_empty());
+    let report = crate::util::json(&dir.join("report.json"));
+    assert!(report["peak_rss_mib"].as_f64().unwrap() > 1.0, "{report}");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let with_cap = |mb: u64| {
+        if text.contains("[features]") {
+            text.replace("[features]", &format!("[features]\nmax_memory_mb = {mb}"))
+        } else {
+            format!("{text}\n[features]\nmax_memory_mb = {mb}\n")
+        }
+    };
+    std::fs::write(&cfg, with_cap(1)).unwrap();
+    let status = run(&["status", "-c", c]);
+    assert!(status.lines().any(|l| l.starts_with("features") && l.ends_with("fresh")), "{status}");
+    let again = run(&["run", "-q", "-c", c, "--only", "features", "--force"]);
+    assert_eq!(action(&again, "features"), "ran", "{again}");
+    assert_eq!(read_all(), uncapped, "the same features one frame at a time");
+    std::fs::write(&cfg, with_cap(0)).unwrap();
+    let out = isopipe(&["run", "-q", "-c", c, "--until", "features"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("features.max_memory_mb must be > 0"), "{out:?}");
+}
