@@ -3,9 +3,10 @@
 //! is written to `/proc/self/clear_refs` (proc(5), Linux ≥ 4.0). Elsewhere both are no-ops
 //! and the peak is unknown.
 
-/// Starts a new peak: the high-water mark becomes the current resident size.
-pub fn reset_peak() {
-    let _ = std::fs::write("/proc/self/clear_refs", "5");
+/// Starts a new peak: the high-water mark becomes the current resident size. False where the
+/// system does not allow it (then the peak is that of the whole process so far).
+pub fn reset_peak() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
 }
 
 /// The resident set's high-water mark since the last [`reset_peak`] (MiB), if known.
@@ -27,7 +28,7 @@ mod tests {
             assert!(!std::path::Path::new("/proc/self/status").exists());
             return;
         };
-        reset_peak();
+        let resets = reset_peak();
         // 256 MiB, touched so that it is resident (large against what the tests running
         // beside this one allocate in the same moment).
         let v = vec![1u8; 256 << 20];
@@ -35,6 +36,10 @@ mod tests {
         assert!(v.iter().step_by(4096).all(|b| *b == 1));
         drop(v);
         assert!(during >= 250.0, "peak {during} MiB after touching 256 MiB (before {before})");
+        if !resets {
+            eprintln!("note: /proc/self/clear_refs is not writable here: the reset is not checked");
+            return;
+        }
         reset_peak();
         let after = peak_rss_mib().unwrap();
         assert!(after < during - 128.0, "the reset peak {after} MiB stays at {during}");

@@ -368,7 +368,7 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
         let t0 = Instant::now();
         crate::progress::log(&format!("stage {name}: started ({})", state_text(&state)));
         ctx.ws.begin_stage(name).with_context(|| format!("preparing {}", ctx.ws.stage_dir(name).display()))?;
-        crate::memory::reset_peak();
+        let _ = crate::memory::reset_peak();
         let mut out = if st.needs_frames() && !ctx.has_images() { Ok(skipped_image_stage()) } else { st.run(ctx) }
             .with_context(|| format!("stage `{stage}` failed"))?;
         let seconds = t0.elapsed().as_secs_f64();
