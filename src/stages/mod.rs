@@ -368,12 +368,13 @@ pub fn run(ctx: &Ctx, sel: &Selection) -> Result<Vec<StageRun>> {
         let t0 = Instant::now();
         crate::progress::log(&format!("stage {name}: started ({})", state_text(&state)));
         ctx.ws.begin_stage(name).with_context(|| format!("preparing {}", ctx.ws.stage_dir(name).display()))?;
-        let _ = crate::memory::reset_peak();
+        // Without a reset the high-water mark would be the process's so far: not reported.
+        let peak_known = crate::memory::reset_peak();
         let mut out = if st.needs_frames() && !ctx.has_images() { Ok(skipped_image_stage()) } else { st.run(ctx) }
             .with_context(|| format!("stage `{stage}` failed"))?;
         let seconds = t0.elapsed().as_secs_f64();
         // The stage's peak resident memory (the process's, from the stage's start).
-        let peak_rss_mib = crate::memory::peak_rss_mib();
+        let peak_rss_mib = crate::memory::peak_rss_mib().filter(|_| peak_known);
         if let (serde_json::Value::Object(m), Some(p)) = (&mut out.report, peak_rss_mib) {
             m.insert("peak_rss_mib".into(), ((p * 10.0).round() / 10.0).into());
         }
