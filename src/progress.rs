@@ -123,7 +123,7 @@ impl Iterations {
         }
     }
 
-    pub fn finish(self) {
+    pub fn finish(&self) {
         log(&format!("{}: done", self.what));
         self.bar.finish_and_clear();
     }

@@ -79,18 +79,19 @@ pub struct FeatureConfig {
     /// haze); default 2000, 0 = never.
     pub min_keypoints: usize,
     /// Memory the stage may use for the frames it works on at once (MiB): fewer frames are
-    /// decoded and detected concurrently (each needs about [`BYTES_PER_FRAME_PIXEL`] bytes
-    /// per pixel of the frame), at least one. Unset (default): one per thread. The results do
-    /// not depend on it.
+    /// decoded and detected concurrently (each needs about [`FeatureConfig::frame_memory_mb`]),
+    /// at least one. Unset (default): one per thread. The results do not depend on it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_memory_mb: Option<u64>,
 }
 
-/// Peak memory of one frame in the features stage per pixel of the frame (bytes): decoded
-/// frame, grey and working copies, the detector's scale space, keypoints and descriptors.
-/// Measured on the 4000 × 2250 brighton frames with the default settings: the stage's peak
-/// resident memory 404 MiB at 1 thread, 797 MiB at 2 (393 MiB per concurrent frame).
-pub const BYTES_PER_FRAME_PIXEL: f64 = 46.0;
+/// Peak memory of one frame in the features stage (bytes): per pixel of the frame (decoded
+/// frame and its grey copy) and per pixel of the working copy the detector runs on (its scale
+/// space, doubled by SIFT). Fitted to the 4000 × 2250 brighton frames at 1 thread, the stage's
+/// peak resident memory: 175 MiB with `working_max_dim_px` 800, 404 MiB with 1600 (797 MiB at 2
+/// threads), 801 MiB with 2400; the working copy dominates.
+pub const BYTES_PER_FRAME_PIXEL: f64 = 11.0;
+pub const BYTES_PER_WORKING_PIXEL: f64 = 228.0;
 
 impl Default for FeatureConfig {
     fn default() -> Self {
@@ -109,6 +110,15 @@ impl Default for FeatureConfig {
 }
 
 impl FeatureConfig {
+    /// Memory one `width × height` frame needs while its features are detected (MiB), from
+    /// [`BYTES_PER_FRAME_PIXEL`] and [`BYTES_PER_WORKING_PIXEL`].
+    pub fn frame_memory_mb(&self, width_px: u32, height_px: u32) -> f64 {
+        let frame = width_px as f64 * height_px as f64;
+        let long = width_px.max(height_px) as f64;
+        let scale = if self.working_max_dim_px == 0 { 1.0 } else { (self.working_max_dim_px as f64 / long).min(1.0) };
+        (frame * BYTES_PER_FRAME_PIXEL + frame * scale * scale * BYTES_PER_WORKING_PIXEL) / (1 << 20) as f64
+    }
+
     pub fn validate(&self) -> Result<(), FrontendError> {
         if self.max_keypoints == 0 {
             return Err(FrontendError::Config("features.max_keypoints must be > 0".into()));
@@ -422,6 +432,21 @@ pub fn read_features(path: &Path) -> Result<Features, FrontendError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_frame_memory_model_gives_the_measured_peaks() {
+        // The brighton frames at 1 thread: 175, 404 and 801 MiB of stage peak (the process's
+        // own ~10 MiB included) with working copies of 800, 1600 and 2400 px.
+        let mut c = FeatureConfig::default();
+        for (dim, peak) in [(800, 175.0), (1600, 404.0), (2400, 801.0)] {
+            c.working_max_dim_px = dim;
+            let m = c.frame_memory_mb(4000, 2250);
+            assert!((m - peak).abs() < 0.08 * peak, "{dim} px: {m:.0} MiB for {peak}");
+        }
+        // Full resolution: the working copy is the frame.
+        c.working_max_dim_px = 0;
+        assert!((c.frame_memory_mb(4000, 2250) - 9e6 * 239.0 / 1048576.0).abs() < 1e-6);
+    }
 
     fn sample() -> Features {
         Features {

@@ -193,16 +193,8 @@ pub fn refine_disk(img: &GrayImage, start: (f64, f64), rad: f64) -> Option<(f64,
     // The ring's level: the upper quartile of the ring pixels.
     let (c, r) = (start.0.floor() as i64, start.1.floor() as i64);
     let (_, (lo, hi)) = disk_sets(rad);
-    let k = hi.ceil() as i64;
-    let mut ring = Vec::new();
-    for dr in -k..=k {
-        for dc in -k..=k {
-            let d = ((dc * dc + dr * dr) as f64).sqrt();
-            if d >= lo && d <= hi {
-                ring.push(p.px(c + dc, r + dr)?);
-            }
-        }
-    }
+    let mut ring =
+        annulus_offsets(lo, hi).into_iter().map(|(dc, dr)| p.px(c + dc, r + dr)).collect::<Option<Vec<f64>>>()?;
     ring.sort_by(f64::total_cmp);
     let white = ring[(3 * ring.len()) / 4];
     let window = 1.75 * rad;

@@ -89,11 +89,11 @@ impl ShardedStage for FeaturesStage {
         let threads = match cfg.max_memory_mb {
             None => rayon::current_num_threads(),
             Some(cap) => {
-                let pixels = work
+                let (w, h) = work
                     .first()
                     .and_then(|&i| image::image_dimensions(&inputs.frames[i].path).ok())
-                    .map_or(12e6, |(w, h)| w as f64 * h as f64);
-                let per_frame_mb = pixels * crate::frontend::features::BYTES_PER_FRAME_PIXEL / (1 << 20) as f64;
+                    .unwrap_or((4000, 3000));
+                let per_frame_mb = cfg.frame_memory_mb(w, h);
                 ((cap as f64 / per_frame_mb).floor() as usize).clamp(1, rayon::current_num_threads())
             }
         };

@@ -190,9 +190,7 @@ impl Stage for IsoStage {
                 });
                 let res = run_iso(&block, &opts);
                 opts.progress = Default::default();
-                if let Ok(p) = std::sync::Arc::try_unwrap(progress) {
-                    p.finish();
-                }
+                progress.finish();
                 match res {
                     Ok(r) => r,
                     Err(e) => {
