@@ -735,9 +735,6 @@ impl Config {
                 bad(&format!("camera[{i}]"), "mounting values must be finite and σ > 0".into());
             }
         }
-        if !self.rig.is_empty() && self.input.images.is_some() {
-            bad("camera", "rigs ([[camera]]) run from observation files so far; the image stages take one camera (leave [input] images out)".into());
-        }
         if let Some(c) = &self.camera {
             if c.width_px == 0 || c.height_px == 0 {
                 bad("camera.width_px", format!("frame size must be positive, found {}×{}", c.width_px, c.height_px));

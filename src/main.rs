@@ -407,9 +407,6 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             let out = out.context("give --out DIR")?;
             guard_output(&out)?;
-            if render && !spec.rig.is_empty() {
-                bail!("--render takes one camera so far; block `{}` is a rig of {} cameras (simulate it without --render)", spec.name, spec.rig.len() + 1);
-            }
             if render {
                 use isopipe::simulate::render::{self, FrameFormat, RenderOptions, TextureSource};
                 let opts = RenderOptions {

@@ -616,7 +616,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
                 vce_steps += 1;
                 x = Some(xx.clone());
                 initial = prob.point_block.iter().map(|&b| xx.vec3(b)).collect();
-                work = vce::rescale(&work, &step);
+                work = vce::rescale(&work, &step, exact.is_some());
                 round += 1;
                 continue;
             }
@@ -1307,10 +1307,15 @@ fn normalized_image_residuals(prob: &IsoProblem, x: &Params, redund: &[Vec<f64>]
     out
 }
 
-/// The variance group of a residual block (priors on the mounting belong to none).
-fn obs_group(kind: &ResidualKind) -> Option<ObsGroup> {
+/// The variance group of a residual block (priors on the mounting belong to none). The image
+/// observations of control and check points form their own group where `split_image` (exact
+/// redundancy numbers), else they are counted with the tie points.
+fn obs_group(prob: &IsoProblem, kind: &ResidualKind, split_image: bool) -> Option<ObsGroup> {
     match kind {
-        ResidualKind::Image { .. } => Some(ObsGroup::Image),
+        ResidualKind::Image { obs } => {
+            let measured = prob.block.points[prob.block.observations[*obs].point].control.is_some();
+            Some(if measured && split_image { ObsGroup::ControlImage } else { ObsGroup::Image })
+        }
         ResidualKind::PosPosition { .. } => Some(ObsGroup::PosPosition),
         ResidualKind::PosAttitude { .. } => Some(ObsGroup::PosAttitude),
         ResidualKind::Control { .. } => Some(ObsGroup::Control),
@@ -1341,7 +1346,7 @@ fn group_sums(
     for (k, rb) in rbs.iter().enumerate() {
         let mut r = vec![0.0; rb.dim];
         prob.evaluate(k, x, &mut r, None);
-        if let Some(g) = obs_group(&prob.kinds[k]) {
+        if let Some(g) = obs_group(prob, &prob.kinds[k], redund.is_some()) {
             let s = sums.entry(g).or_default();
             s.count += rb.dim;
             s.square_sum += r.iter().map(|v| v * v).sum::<f64>();
@@ -1360,7 +1365,7 @@ fn group_sums(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
     for group in [Some(ObsGroup::PosPosition), Some(ObsGroup::PosAttitude), None] {
         let blocks: Vec<usize> =
-            (0..rbs.len()).filter(|&k| obs_group(&prob.kinds[k]) == group && reduced_only(k)).collect();
+            (0..rbs.len()).filter(|&k| obs_group(prob, &prob.kinds[k], false) == group && reduced_only(k)).collect();
         if blocks.is_empty() {
             continue;
         }

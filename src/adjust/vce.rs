@@ -1,7 +1,8 @@
 //! Variance component estimation per observation group, and Pope's τ-test.
 //!
 //! The a-priori σ of real data are rarely right (the paper had to inflate its attitude σ from
-//! 10″ to 100″). Per group g (image observations, POS positions, POS attitudes, control) the
+//! 10″ to 100″). Per group g (automatic tie-point observations, the operator's image
+//! measurements of control and check points, POS positions, POS attitudes, control) the
 //! variance factor is `σ̂²_g = Ω_g / r_g`: the group's weighted square sum of residuals over its
 //! share of the redundancy, `r_g = Σ` of its redundancy numbers (Förstner's estimator). The
 //! group's σ are multiplied by `σ̂_g` and the block adjusted again, until every factor is
@@ -18,7 +19,14 @@ use crate::block::Block;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ObsGroup {
+    /// Image observations of tie points (the image front end's, or a file's).
     Image,
+    /// Image observations of control and check points: the operator's measurements, whose
+    /// precision (a few tenths of a pixel) is not the tie points' (a tenth on rendered frames).
+    /// One group for both would weight them by the tie points' σ̂. Estimated apart only where
+    /// the redundancy numbers are exact (dense or selected-inverse covariance); else with the
+    /// tie points.
+    ControlImage,
     PosPosition,
     PosAttitude,
     Control,
@@ -28,6 +36,7 @@ impl ObsGroup {
     pub fn name(self) -> &'static str {
         match self {
             ObsGroup::Image => "image",
+            ObsGroup::ControlImage => "control_image",
             ObsGroup::PosPosition => "pos_position",
             ObsGroup::PosAttitude => "pos_attitude",
             ObsGroup::Control => "control",
@@ -93,12 +102,15 @@ pub fn update(
     (step, converged)
 }
 
-/// The block with each group's σ multiplied by its factor.
-pub fn rescale(block: &Block, factors: &BTreeMap<ObsGroup, f64>) -> Block {
+/// The block with each group's σ multiplied by its factor. `split_image`: the image
+/// observations of control and check points were a group of their own ([`ObsGroup::ControlImage`]),
+/// else they were counted with the tie points and take the tie points' factor.
+pub fn rescale(block: &Block, factors: &BTreeMap<ObsGroup, f64>, split_image: bool) -> Block {
     let f = |g: ObsGroup| factors.get(&g).copied().unwrap_or(1.0);
     let mut b = block.clone();
+    let measured: Vec<bool> = b.points.iter().map(|p| p.control.is_some() && split_image).collect();
     for o in &mut b.observations {
-        o.sigma_px *= f(ObsGroup::Image);
+        o.sigma_px *= f(if measured[o.point] { ObsGroup::ControlImage } else { ObsGroup::Image });
     }
     for im in &mut b.images {
         im.sigma_pos = im.sigma_pos.scaled_by(f(ObsGroup::PosPosition));

@@ -198,6 +198,15 @@ pub fn scaled_camera(camera: &Camera, k: u32) -> Camera {
 pub fn rendered_spec(spec: &BlockSpec, opts: &RenderOptions) -> Result<BlockSpec> {
     opts.validate()?;
     let camera = scaled_camera(&spec.camera, opts.scale);
+    if !spec.rig.is_empty() && opts.metadata.is_some() {
+        bail!("--metadata writes one camera's tags; block `{}` is a rig (render it without --metadata)", spec.name);
+    }
+    // Every camera of a rig at the same divisor.
+    let rig = spec
+        .rig
+        .iter()
+        .map(|c| super::spec::RigCameraSpec { camera: scaled_camera(&c.camera, opts.scale), ..c.clone() })
+        .collect();
     if camera.width_px < 16 || camera.height_px < 16 {
         bail!(
             "scale {} leaves frames of {}×{} px (at least 16×16 needed)",
@@ -206,7 +215,7 @@ pub fn rendered_spec(spec: &BlockSpec, opts: &RenderOptions) -> Result<BlockSpec
             camera.height_px
         );
     }
-    Ok(BlockSpec { camera, ..spec.clone() })
+    Ok(BlockSpec { camera, rig, ..spec.clone() })
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -684,9 +693,12 @@ pub struct RenderSummary {
     pub target_ring_radius_m: f64,
 }
 
-/// Renders the frames of a simulated block (its truth camera and poses).
+/// Renders the frames of a simulated block (its truth cameras and poses).
 pub struct Renderer {
-    camera: Camera,
+    /// The block's cameras, the reference first (a rig's every camera).
+    cameras: Vec<Camera>,
+    /// Index into `cameras` of each frame's camera.
+    frame_camera: Vec<usize>,
     poses: Vec<CameraPose>,
     names: Vec<String>,
     terrain: Terrain,
@@ -714,6 +726,22 @@ impl Renderer {
     pub fn new(sim: &Simulated, opts: &RenderOptions) -> Result<Self> {
         opts.validate()?;
         let camera = sim.truth.camera.clone();
+        let (cameras, frame_camera) = if sim.truth.cameras.is_empty() {
+            (vec![camera.clone()], vec![0; sim.truth.images.len()])
+        } else {
+            let cams = &sim.truth.cameras;
+            let of = sim
+                .truth
+                .images
+                .iter()
+                .map(|t| {
+                    cams.iter()
+                        .position(|c| c.camera == t.camera)
+                        .with_context(|| format!("frame `{}`: camera `{}` is not in the truth", t.image, t.camera))
+                })
+                .collect::<Result<Vec<usize>>>()?;
+            (cams.iter().map(|c| c.calibration.clone()).collect(), of)
+        };
         let poses: Vec<CameraPose> = sim
             .truth
             .images
@@ -745,7 +773,8 @@ impl Renderer {
             }
         };
         Ok(Self {
-            camera,
+            cameras,
+            frame_camera,
             poses,
             names,
             terrain,
@@ -772,8 +801,13 @@ impl Renderer {
     pub fn is_empty(&self) -> bool {
         self.poses.is_empty()
     }
+    /// The reference camera (a single-camera block's one camera).
     pub fn camera(&self) -> &Camera {
-        &self.camera
+        &self.cameras[0]
+    }
+    /// The camera of frame `i`.
+    pub fn frame_camera(&self, i: usize) -> &Camera {
+        &self.cameras[self.frame_camera[i]]
     }
     pub fn pose(&self, i: usize) -> &CameraPose {
         &self.poses[i]
@@ -804,7 +838,7 @@ impl Renderer {
 
     /// Renders frame `i` (rows in parallel).
     pub fn render(&self, i: usize) -> Frame {
-        let cam = &self.camera;
+        let cam = self.frame_camera(i);
         let pose = &self.poses[i];
         let (w, h) = (cam.width_px, cam.height_px);
         // Targets that can show in this frame.
@@ -936,8 +970,8 @@ impl Renderer {
         }
         Ok(RenderSummary {
             frames: self.len(),
-            width_px: self.camera.width_px,
-            height_px: self.camera.height_px,
+            width_px: self.camera().width_px,
+            height_px: self.camera().height_px,
             bytes,
             seconds: start.elapsed().as_secs_f64(),
             target_disk_radius_m: self.disk_radius_m,
@@ -1103,7 +1137,7 @@ mod tests {
         for n in [1u32, 3] {
             let opts = RenderOptions { supersampling: n, vignetting: 0.3, ..opts.clone() };
             let mut r = Renderer::new(&sim, &opts).unwrap();
-            (r.camera.p1, r.camera.p2) = (0.0, 0.0);
+            (r.cameras[0].p1, r.cameras[0].p2) = (0.0, 0.0);
             let a = r.render(0);
             // About the camera's own axis: turned on the right.
             r.poses[0].cam_to_ground *= crate::geometry::half_turn_z();

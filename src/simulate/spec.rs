@@ -266,7 +266,7 @@ pub struct RigCameraSpec {
     pub nominal_boresight_deg: [f64; 3],
 }
 
-pub const PRESETS: [&str; 14] = [
+pub const PRESETS: [&str; 15] = [
     "habib2010",
     "habib2010_control",
     "habib2010_one_direction",
@@ -278,6 +278,7 @@ pub const PRESETS: [&str; 14] = [
     "hard36",
     "hard_small",
     "rig_oblique5",
+    "rendered_rig_oblique5",
     "rig_multispectral",
     "gnss_strip_errors",
     "gnss_event_delay",
@@ -286,6 +287,44 @@ pub const PRESETS: [&str; 14] = [
 /// Rollei P-65 (paper section 4).
 pub fn rollei_p65() -> Camera {
     Camera::pinhole(8984, 6732, 0.006, 60.0)
+}
+
+/// The four obliques of a five-camera rig on the nadir camera's mount (κ = 180°, its x along
+/// the flight): forward, back, left, right, each the nadir camera turned 45° about the body axis
+/// across its view direction, focal length `focal_mm + 0.5 i`, its own lever arm, and a nominal
+/// mounting a few cm and 0.1–0.3° off the truth.
+fn oblique_rig(obl: &Camera, focal_mm: f64) -> Vec<RigCameraSpec> {
+    use crate::geometry::{exp_so3, opk_from_rotation, rotation_opk, wrap_two_pi, Vec3};
+    // Boresights `R_c^b` = nadir mount · tilt.
+    let nadir = rotation_opk(&Vec3::new(0.0, 0.0, std::f64::consts::PI));
+    let tilted = |axis: usize, deg: f64| {
+        let mut v = Vec3::zeros();
+        v[axis] = deg.to_radians();
+        let o = opk_from_rotation(&(exp_so3(&v) * nadir));
+        [o[0].to_degrees(), o[1].to_degrees(), wrap_two_pi(o[2]).to_degrees()]
+    };
+    let off = |b: [f64; 3], k: f64| [b[0] + 0.2 * k, b[1] - 0.15 * k, b[2] + 0.25 * k];
+    [
+        ("forward", 1, 45.0, [0.25, 0.0, 0.1]),
+        ("back", 1, -45.0, [-0.25, 0.0, 0.1]),
+        ("left", 0, -45.0, [0.0, 0.22, 0.12]),
+        ("right", 0, 45.0, [0.0, -0.22, 0.12]),
+    ]
+    .iter()
+    .enumerate()
+    .map(|(i, &(name, axis, deg, la))| {
+        let boresight_deg = tilted(axis, deg);
+        let lever_arm_m = [la[0] + 0.5, la[1] + 0.3, la[2] + 0.8];
+        RigCameraSpec {
+            name: name.into(),
+            camera: Camera { focal_mm: focal_mm + 0.5 * i as f64, ..obl.clone() },
+            lever_arm_m,
+            boresight_deg,
+            nominal_lever_arm_m: [lever_arm_m[0] - 0.05, lever_arm_m[1] + 0.04, lever_arm_m[2] - 0.03],
+            nominal_boresight_deg: off(boresight_deg, if i % 2 == 0 { 1.0 } else { -1.0 }),
+        }
+    })
+    .collect()
 }
 
 impl BlockSpec {
@@ -527,38 +566,7 @@ impl BlockSpec {
             // lever arm and boresight, nominal mounting a few cm and 0.1–0.3° off.
             "rig_oblique5" => {
                 let obl = Camera { k1: -3.0e-6, ..Camera::pinhole(6000, 4000, 0.006, 80.0) };
-                // Boresights `R_c^b` = nadir mount · tilt: the nadir camera has κ = 180° (its x
-                // along the flight); an oblique is the nadir camera turned 45° about the body
-                // axis across its view direction.
-                let nadir = crate::geometry::rotation_opk(&crate::geometry::Vec3::new(0.0, 0.0, std::f64::consts::PI));
-                let tilted = |axis: usize, deg: f64| {
-                    let mut v = crate::geometry::Vec3::zeros();
-                    v[axis] = deg.to_radians();
-                    let o = crate::geometry::opk_from_rotation(&(crate::geometry::exp_so3(&v) * nadir));
-                    [o[0].to_degrees(), o[1].to_degrees(), crate::geometry::wrap_two_pi(o[2]).to_degrees()]
-                };
-                let off = |b: [f64; 3], k: f64| [b[0] + 0.2 * k, b[1] - 0.15 * k, b[2] + 0.25 * k];
-                let rig = [
-                    ("forward", 1, 45.0, [0.25, 0.0, 0.1]),
-                    ("back", 1, -45.0, [-0.25, 0.0, 0.1]),
-                    ("left", 0, -45.0, [0.0, 0.22, 0.12]),
-                    ("right", 0, 45.0, [0.0, -0.22, 0.12]),
-                ]
-                .iter()
-                .enumerate()
-                .map(|(i, &(name, axis, deg, la))| {
-                    let boresight_deg = tilted(axis, deg);
-                    let lever_arm_m = [la[0] + 0.5, la[1] + 0.3, la[2] + 0.8];
-                    RigCameraSpec {
-                        name: name.into(),
-                        camera: Camera { focal_mm: 80.0 + 0.5 * i as f64, ..obl.clone() },
-                        lever_arm_m,
-                        boresight_deg,
-                        nominal_lever_arm_m: [lever_arm_m[0] - 0.05, lever_arm_m[1] + 0.04, lever_arm_m[2] - 0.03],
-                        nominal_boresight_deg: off(boresight_deg, if i % 2 == 0 { 1.0 } else { -1.0 }),
-                    }
-                })
-                .collect();
+                let rig = oblique_rig(&obl, 80.0);
                 let lines = vec![
                     LineSpec::straight([0.0, 0.0], [1600.0, 0.0], 800.0, Some(200.0)),
                     LineSpec::straight([1600.0, 300.0], [0.0, 300.0], 800.0, Some(200.0)),
@@ -579,6 +587,38 @@ impl BlockSpec {
                     check_points: 60,
                     tie_spacing_m: 45.0,
                     image_noise_px: 0.5,
+                    ..base
+                })
+            }
+            // `rig_oblique5` small enough to render for the image stages' tests: the same five
+            // cameras' mounts on 6000 × 4000 px, 50 mm lenses (rendered at `--scale 10`: 600 ×
+            // 400 px), two opposite strips of 5 exposures at 300 m, 60 m apart along and 150 m
+            // across, so that each oblique sees the ground the nadir camera sees from the next
+            // exposures or the other strip (50 frames).
+            "rendered_rig_oblique5" => {
+                let obl = Camera { k1: -4.0e-6, ..Camera::pinhole(6000, 4000, 0.006, 50.0) };
+                let rig = oblique_rig(&obl, 50.0);
+                Some(BlockSpec {
+                    camera: Camera { k1: -3.0e-6, ..Camera::pinhole(6000, 4000, 0.006, 50.0) },
+                    camera_name: "nadir".into(),
+                    lever_arm_m: [0.5, 0.3, 0.8],
+                    boresight_deg: [0.3, -0.2, 180.5],
+                    nominal_lever_arm_m: [0.45, 0.34, 0.77],
+                    nominal_boresight_deg: [0.0, 0.0, 180.0],
+                    rig,
+                    lines: vec![
+                        LineSpec::straight([0.0, 0.0], [240.0, 0.0], 300.0, Some(60.0)),
+                        LineSpec::straight([240.0, 150.0], [0.0, 150.0], 300.0, Some(60.0)),
+                    ],
+                    terrain: Terrain::Waves { height_m: 0.0, amplitude_m: 4.0, wavelength_m: 400.0 },
+                    control: vec![
+                        ControlSpec { role: ControlRole::Full, at_m: [30.0, 20.0], sigma_m: 0.03 },
+                        ControlSpec { role: ControlRole::Full, at_m: [210.0, 130.0], sigma_m: 0.03 },
+                        ControlSpec { role: ControlRole::Vertical, at_m: [120.0, 75.0], sigma_m: 0.03 },
+                    ],
+                    check_points: 10,
+                    tie_spacing_m: 20.0,
+                    image_noise_px: 0.3,
                     ..base
                 })
             }

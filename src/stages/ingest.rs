@@ -65,7 +65,8 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         None => Vec::new(),
     };
     // Every frame's metadata: the POS of each, and the camera of the block from all of them.
-    let need_metadata = from_exif || (c.camera.is_none() && !frame_files.is_empty());
+    let is_rig = !c.rig.is_empty();
+    let need_metadata = from_exif || (c.camera.is_none() && !is_rig && !frame_files.is_empty());
     let mut metas = if need_metadata {
         read_all_metadata(&frame_files, c.frames.on_unreadable, &mut warnings)?
     } else {
@@ -74,6 +75,12 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
     let mut report = MetadataReport::default();
     let mut left_out = Vec::new();
     let camera = match &c.camera {
+        // A rig: each frame's camera is known only once the frame has its POS record (the
+        // POS column `camera` or an image_pattern); sizes are checked then, in `rig_frames`.
+        _ if is_rig => {
+            report.camera_source = Some(format!("[[camera]]: a rig of {} cameras", c.rig.len()));
+            Some(c.rig[0].iop.clone())
+        }
         Some(cam) => {
             // The block has one camera: frames of another size cannot be its frames. Frames
             // whose size cannot be read are left to the features stage (skipped as unreadable).
@@ -139,7 +146,7 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
     }
     let mut mount_unknown = false;
     let geoid = super::load_geoid(cfg)?;
-    let pos = if from_exif {
+    let mut pos = if from_exif {
         let source = match c.frames.attitude_source {
             crate::config::AttitudeSourceConfig::Auto => exif::AttitudeSource::Auto,
             crate::config::AttitudeSourceConfig::Gimbal => exif::AttitudeSource::Gimbal,
@@ -227,6 +234,24 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
             .map(|f| FrameRecord { name: pos.records[f.pos_index].image.clone(), path: f.path.clone() })
             .collect();
     }
+    // A rig's frames of no camera of the rig: left out, with their POS records (the block has
+    // no camera to put them through) and, further down, the measurements made in them.
+    let mut not_in_rig = std::collections::HashSet::new();
+    if is_rig {
+        let (out, dropped) = rig_frames(&c.rig, &mut pos, &mut frames);
+        not_in_rig = dropped;
+        if !out.is_empty() {
+            warnings.push(Warning::new(
+                WarningKind::Camera,
+                format!(
+                    "{} frame(s) are left out, not frames of a [[camera]] of the rig: {}",
+                    out.len(),
+                    out.iter().map(|l| format!("{} ({})", l.file.display(), l.reason)).collect::<Vec<_>>().join(", ")
+                ),
+            ));
+            left_out.extend(out);
+        }
+    }
     // Heights above take-off are in the height system of the metadata positions: only then.
     let terrain = if from_exif { exif::terrain_from_metadata(&metas) } else { None };
     let metadata_terrain_m = terrain.as_ref().map(|t| t.height_m);
@@ -270,6 +295,19 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         names_by_stem(&mut markers, &pos);
         observations.extend(markers);
     }
+    if !not_in_rig.is_empty() {
+        let before = observations.len();
+        observations.retain(|o| !not_in_rig.contains(&o.image));
+        if observations.len() < before {
+            warnings.push(Warning::new(
+                WarningKind::Camera,
+                format!(
+                    "{} image measurement(s) are in frames of no [[camera]] of the rig and are not used",
+                    before - observations.len()
+                ),
+            ));
+        }
+    }
     let assumed = match (c.frames.terrain_height_m, metadata_terrain_m) {
         (Some(h), _) => Some((h, "frames.terrain_height_m")),
         (None, Some(h)) => Some((h, "the frames' heights above take-off")),
@@ -288,6 +326,85 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         left_out,
         metadata: need_metadata.then_some(report),
     })
+}
+
+/// A rig's frames: names each POS record's camera (the POS column `camera`, else the first
+/// `[[camera]]` whose image_pattern matches the POS image name or the frame's file name) and
+/// leaves out the frames of no camera or of another size than their camera's, so that every
+/// later stage sees each frame with its own camera. The POS records of the frames of no camera
+/// are removed too; their names are returned with the frames left out.
+fn rig_frames(
+    rig: &[crate::config::RigCameraConfig],
+    pos: &mut crate::io::pos::PosFile,
+    frames: &mut Vec<FrameRecord>,
+) -> (Vec<LeftOutFrame>, std::collections::HashSet<String>) {
+    use rayon::prelude::*;
+    let by_name = pos.index();
+    let file_name = |f: &FrameRecord| f.path.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
+    // (record index, camera index or why none)
+    let resolved: Vec<(usize, Result<usize, String>)> = frames
+        .iter()
+        .map(|f| {
+            let r = by_name[f.name.as_str()];
+            let rec = &pos.records[r];
+            let cam = match &rec.camera {
+                Some(name) => rig.iter().position(|k| &k.name == name).ok_or_else(|| {
+                    format!(
+                        "POS column camera = `{name}` names no [[camera]] (the rig has {})",
+                        rig.iter().map(|k| k.name.as_str()).collect::<Vec<_>>().join(", ")
+                    )
+                }),
+                None => {
+                    let file = file_name(f);
+                    rig.iter()
+                        .position(|k| {
+                            k.image_pattern.as_deref().is_some_and(|p| {
+                                crate::config::matches_pattern(p, &rec.image)
+                                    || crate::config::matches_pattern(p, &file)
+                            })
+                        })
+                        .ok_or_else(|| {
+                            "no POS column camera and no [[camera]] image_pattern matches the frame".to_string()
+                        })
+                }
+            };
+            (r, cam)
+        })
+        .collect();
+    let sizes: Vec<Option<(u32, u32)>> = frames.par_iter().map(|f| image::image_dimensions(&f.path).ok()).collect();
+    let mut left_out = Vec::new();
+    let mut no_camera = std::collections::HashSet::new();
+    let mut keep = Vec::with_capacity(frames.len());
+    for ((f, (r, cam)), size) in frames.iter().zip(resolved).zip(sizes) {
+        let k = match cam {
+            Ok(k) => k,
+            Err(reason) => {
+                left_out.push(LeftOutFrame { file: f.path.clone(), reason });
+                no_camera.insert(pos.records[r].image.clone());
+                keep.push(false);
+                continue;
+            }
+        };
+        let iop = &rig[k].iop;
+        // Frames whose size cannot be read are left to the features stage (skipped as unreadable).
+        if let Some((w, h)) = size.filter(|s| *s != (iop.width_px, iop.height_px)) {
+            left_out.push(LeftOutFrame {
+                file: f.path.clone(),
+                reason: format!(
+                    "{w}×{h} px differs from [[camera]] `{}` {}×{} px",
+                    rig[k].name, iop.width_px, iop.height_px
+                ),
+            });
+            keep.push(false);
+            continue;
+        }
+        pos.records[r].camera = Some(rig[k].name.clone());
+        keep.push(true);
+    }
+    let mut it = keep.into_iter();
+    frames.retain(|_| it.next().unwrap_or(false));
+    pos.records.retain(|r| !no_camera.contains(&r.image));
+    (left_out, no_camera)
 }
 
 /// Metashape labels its cameras by the file name without extension: a measurement whose image
@@ -385,6 +502,8 @@ impl Stage for IngestStage {
         d.config_value("crs.control_heights", &c.crs.control_heights());
         ctx.geoid_file(d)?;
         d.config_value("camera", &c.camera);
+        // A rig's frames are checked against their camera's size (rig_frames).
+        super::rig_keys(c, d);
         // Name matching, unreadable frames, attitude source; the terrain height only for the
         // height-plausibility warnings (the inputs it stores do not hold it).
         d.config_value("frames", &c.frames);

@@ -35,6 +35,8 @@ impl Stage for MatchesStage {
         d.config_value("sigma.pos_position_m", &c.sigma.pos_position_m);
         d.config_value("sigma.pos_attitude_arcsec", &c.sigma.pos_attitude_arcsec);
         d.config_value("mounting.boresight_sigma_arcsec", &c.mounting.boresight_sigma_arcsec);
+        // A rig's cameras and nominal mountings predict its frames.
+        super::rig_keys(c, d);
         Ok(())
     }
 
@@ -59,7 +61,8 @@ impl MatchSetup {
         let index = ctx.ws.load_feature_index()?;
         let inputs = ctx.ws.load_inputs()?;
         let priors = ctx.ws.load_priors()?;
-        let frames = frame_geometry(&index, &inputs, (priors.lever_arm_m, priors.boresight_deg))?;
+        let frames =
+            frame_geometry(&index, &inputs, &ctx.frame_cameras(&inputs, (priors.lever_arm_m, priors.boresight_deg))?)?;
         let z = priors.terrain_height_m;
         let [below, above] = ctx.cfg.config.frames.height_range_m;
         let stored = ctx.ws.load_pairs()?;
@@ -173,7 +176,14 @@ impl ShardedStage for MatchesStage {
             );
         }
         let res: Vec<PairMatches> = indexed.into_iter().map(|(_, m)| m).collect();
-        let flips = heading_flips(frames, &res, &ctx.cfg.config.matching);
+        // A rig's frames of one exposure share one POS attitude: a heading flip of one of its
+        // frames is not a POS blunder. No frame of a rig is turned; its pairs matched under a
+        // turned heading are left out below as chance alignments.
+        let flips = if ctx.cfg.config.rig.is_empty() {
+            heading_flips(frames, &res, &ctx.cfg.config.matching)
+        } else {
+            crate::frontend::headings::HeadingFlips::default()
+        };
         // Pairs matched under a relative heading that the frames turn out not to have are chance
         // alignments: their matches are left out.
         let disagreeing: Vec<bool> =

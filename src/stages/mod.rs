@@ -173,29 +173,54 @@ pub fn file_crs(
     Ok(crs.map(|c| c.with_geoid(if above_geoid { geoid.clone() } else { None })))
 }
 
-/// Frame geometry from the POS and a nominal mounting `(lever_arm_m, boresight_deg)`, for
-/// the indexed frames.
+/// A camera the frames were taken with, under its nominal mounting on the POS: a rig's
+/// `[[camera]]` (named), or the block's one camera (unnamed).
+#[derive(Clone, Debug)]
+pub struct FrameCamera {
+    pub name: String,
+    pub iop: crate::geometry::Camera,
+    pub lever_arm_m: [f64; 3],
+    pub boresight_deg: [f64; 3],
+}
+
+/// Frame geometry from the POS and each frame's camera under its nominal mounting, for the
+/// indexed frames. With one camera every frame is its; a rig's frames carry their camera's name
+/// in the POS record (ingest names it).
 pub fn frame_geometry(
     index: &crate::artifacts::FeatureIndex,
     inputs: &crate::artifacts::Inputs,
-    (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3]),
+    cameras: &[FrameCamera],
 ) -> Result<Vec<crate::frontend::pairs::FrameGeometry>> {
-    let camera = inputs.camera.clone().context("no camera: add [camera] to the configuration")?;
-    let r_cb = crate::geometry::rotation_opk(&crate::geometry::Vec3::from(boresight_deg.map(f64::to_radians)));
+    use crate::geometry::Vec3;
+    let r_cb: Vec<crate::geometry::Mat3> = cameras
+        .iter()
+        .map(|c| crate::geometry::rotation_opk(&Vec3::from(c.boresight_deg.map(f64::to_radians))))
+        .collect();
     let by_name = inputs.pos.index();
     index
         .frames
         .iter()
         .map(|(name, _, _)| {
             let rec = &inputs.pos.records[*by_name.get(name.as_str()).context("frame without POS record")?];
+            let k = match cameras.len() {
+                0 => bail!("no camera: add [camera] to the configuration"),
+                1 => 0,
+                _ => {
+                    let cam = rec.camera.as_deref().unwrap_or_default();
+                    cameras.iter().position(|c| c.name == cam).with_context(|| {
+                        format!("frame `{name}`: camera `{cam}` is not a [[camera]] of the rig; rerun `isopipe run --from ingest`")
+                    })?
+                }
+            };
+            let c = &cameras[k];
             Ok(crate::frontend::pairs::FrameGeometry {
                 name: name.clone(),
-                camera: camera.clone(),
+                camera: c.iop.clone(),
                 pose: crate::geometry::CameraPose::from_pos(
                     &rec.position_m,
                     &rec.body_to_ground,
-                    &crate::geometry::Vec3::from(lever_arm_m),
-                    &r_cb,
+                    &Vec3::from(c.lever_arm_m),
+                    &r_cb[k],
                 ),
             })
         })
@@ -301,6 +326,30 @@ impl Ctx<'_> {
         }
         let m = &self.cfg.config.mounting;
         Ok((m.lever_arm_m, m.boresight_deg))
+    }
+
+    /// The cameras of the frames under their nominal mountings: a rig's `[[camera]]` entries,
+    /// else the block's camera under `mounting` (`(lever_arm_m, boresight_deg)`, the pairs
+    /// stage's priors once settled).
+    pub fn frame_cameras(
+        &self,
+        inputs: &crate::artifacts::Inputs,
+        (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3]),
+    ) -> Result<Vec<FrameCamera>> {
+        let rig = &self.cfg.config.rig;
+        if rig.is_empty() {
+            let iop = inputs.camera.clone().context("no camera: add [camera] to the configuration")?;
+            return Ok(vec![FrameCamera { name: String::new(), iop, lever_arm_m, boresight_deg }]);
+        }
+        Ok(rig
+            .iter()
+            .map(|c| FrameCamera {
+                name: c.name.clone(),
+                iop: c.iop.clone(),
+                lever_arm_m: c.lever_arm_m,
+                boresight_deg: c.boresight_deg,
+            })
+            .collect())
     }
 
     /// The nominal mounting of each camera: a rig's `[[camera]]` entries, else the one of

@@ -31,6 +31,8 @@ impl Stage for PairsStage {
         d.config_value("mounting.boresight_deg", &c.mounting.boresight_deg);
         d.config_value("mounting.detect_turn", &c.mounting.detect_turn);
         d.config_value("frames.terrain_height_m", &c.frames.terrain_height_m);
+        // A rig's cameras and nominal mountings place its frames' footprints.
+        super::rig_keys(c, d);
         // The probe's unguided matching (mount turn, terrain height).
         let m = &c.matching;
         d.config_value("matching.ratio", &m.ratio);
@@ -47,7 +49,8 @@ impl Stage for PairsStage {
         let index = ctx.ws.load_feature_index()?;
         let inputs = ctx.ws.load_inputs()?;
         let priors = settle_priors(ctx, &index, &inputs)?;
-        let frames = frame_geometry(&index, &inputs, (priors.lever_arm_m, priors.boresight_deg))?;
+        let frames =
+            frame_geometry(&index, &inputs, &ctx.frame_cameras(&inputs, (priors.lever_arm_m, priors.boresight_deg))?)?;
         let z = priors.terrain_height_m;
         let sel = select_pairs(&frames, z, &ctx.cfg.config.pairs);
         let stored = StoredPairs {
@@ -100,10 +103,32 @@ fn terrain_height(ctx: &Ctx, inputs: &Inputs, from_images: Option<(f64, String)>
 /// what is configured.
 fn settle_priors(ctx: &Ctx, index: &FeatureIndex, inputs: &Inputs) -> Result<BlockPriors> {
     let m = &ctx.cfg.config.mounting;
-    let given = (m.lever_arm_m, m.boresight_deg);
-    let frames = frame_geometry(index, inputs, given)?;
+    let rig = &ctx.cfg.config.rig;
+    // A rig's mountings are its [[camera]] entries; its priors hold the reference camera's.
+    let given = match rig.first() {
+        Some(r) => (r.lever_arm_m, r.boresight_deg),
+        None => (m.lever_arm_m, m.boresight_deg),
+    };
+    let frames = frame_geometry(index, inputs, &ctx.frame_cameras(inputs, given)?)?;
     let cfg = ProbeConfig::default();
-    let pairs = probe_pairs(&frames, cfg.pairs);
+    // A rig is probed on its reference camera's frames: unguided matching across cameras
+    // (45° apart for an oblique rig) would test the matcher, not the block's priors.
+    let probed: Vec<usize> = match rig.first() {
+        Some(r) => {
+            let by_name = inputs.pos.index();
+            (0..frames.len())
+                .filter(|&i| {
+                    by_name
+                        .get(frames[i].name.as_str())
+                        .is_some_and(|&k| inputs.pos.records[k].camera.as_deref() == Some(r.name.as_str()))
+                })
+                .collect()
+        }
+        None => (0..frames.len()).collect(),
+    };
+    let probed_frames: Vec<FrameGeometry> = probed.iter().map(|&i| frames[i].clone()).collect();
+    let pairs: Vec<(usize, usize)> =
+        probe_pairs(&probed_frames, cfg.pairs).into_iter().map(|(a, b)| (probed[a], probed[b])).collect();
     // Only the probed frames' features are read.
     let mut used: Vec<usize> = pairs.iter().flat_map(|&(a, b)| [a, b]).collect();
     used.sort_unstable();
@@ -132,11 +157,13 @@ fn settle_priors(ctx: &Ctx, index: &FeatureIndex, inputs: &Inputs) -> Result<Blo
         let k = MOUNT_TURNS_DEG.iter().position(|x| *x == t).unwrap_or(0);
         format!("{} of {} probe pairs", probe.votes[k], probe.pairs.len())
     };
-    let apply = match m.detect_turn {
-        DetectTurn::On => true,
-        DetectTurn::Off => false,
-        DetectTurn::Auto => inputs.mount_unknown,
-    };
+    // A rig's cameras are not turned as one: their boresights are configured per camera.
+    let apply = rig.is_empty()
+        && match m.detect_turn {
+            DetectTurn::On => true,
+            DetectTurn::Off => false,
+            DetectTurn::Auto => inputs.mount_unknown,
+        };
     let (turn, turn_from) = match probe.turn_deg {
         Some(t) if apply => (t, format!("images ({})", votes(t))),
         Some(t) => {
@@ -160,7 +187,7 @@ fn settle_priors(ctx: &Ctx, index: &FeatureIndex, inputs: &Inputs) -> Result<Blo
             (0.0, "configuration".into())
         }
     };
-    let (lever_arm_m, boresight_deg) = turn_mounting(m.lever_arm_m, m.boresight_deg, turn);
+    let (lever_arm_m, boresight_deg) = turn_mounting(given.0, given.1, turn);
     if turn != 0.0 {
         warnings.push(Warning::new(WarningKind::MountTurn, format!(
             "the camera is turned {turn:.0}° in its mount ({turn_from}): nominal boresight [{:.4}, {:.4}, {:.4}]° (ω φ κ), which ISO estimates from; put it in [mounting] boresight_deg to skip the detection",

@@ -1266,3 +1266,68 @@ fn a_closed_output_pipe_is_not_a_panic() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// A rig's frames at ingest: each frame takes its camera from the POS column `camera`, or else
+/// from the `[[camera]]` whose image_pattern matches; a frame naming no camera of the rig, or
+/// of another size than its camera's, is left out with the reason, and the rest keep their
+/// cameras (every camera of a rig is rendered, 50 frames).
+#[test]
+fn a_rigs_frames_take_their_cameras_at_ingest_and_strays_are_left_out() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("rig");
+    let b = dir.to_str().unwrap();
+    ok(&isopipe(&["-q", "simulate", "--preset", "rendered_rig_oblique5", "--render", "--scale", "60", "--out", b]));
+    let cfg = dir.join("pipeline.toml");
+    let c = cfg.to_str().unwrap();
+    // Every camera was rendered at its size.
+    let frames = dir.join("frames");
+    for cam in ["nadir", "forward", "back", "left", "right"] {
+        assert_eq!(image::image_dimensions(frames.join(format!("img0003_{cam}.jpg"))).unwrap(), (100, 66), "{cam}");
+    }
+    // A frame of another size, and a POS record naming a camera the rig does not have.
+    image::GrayImage::new(64, 48).save(frames.join("img0004_left.jpg")).unwrap();
+    let pos = std::fs::read_to_string(dir.join("pos.csv")).unwrap();
+    let stray = pos.lines().find(|l| l.starts_with("img0002_back,")).unwrap().to_string();
+    std::fs::write(dir.join("pos.csv"), pos.replace(&stray, &stray.replace(",back,", ",thermal,"))).unwrap();
+    ok(&isopipe(&["run", "-q", "--until", "ingest", "-c", c]));
+    let report = crate::util::json(&dir.join("work/ingest/report.json"));
+    assert_eq!(report["frames"].as_u64(), Some(48), "{report}");
+    let out = report["frames_left_out"].as_array().unwrap();
+    let reason_of = |f: &str| {
+        out.iter()
+            .find(|l| l["file"].as_str().unwrap().ends_with(f))
+            .unwrap_or_else(|| panic!("{f} not left out: {out:?}"))["reason"]
+            .as_str()
+            .unwrap()
+            .to_string()
+    };
+    assert!(reason_of("img0004_left.jpg").contains("64×48 px differs from [[camera]] `left` 100×66 px"), "{out:?}");
+    assert!(reason_of("img0002_back.jpg").contains("`thermal` names no [[camera]]"), "{out:?}");
+    let inputs = crate::util::json(&dir.join("work/ingest/inputs.json"));
+    let camera_of = |image: &str| {
+        inputs["pos"]["records"].as_array().unwrap().iter().find(|r| r["image"] == image).unwrap()["camera"].clone()
+    };
+    assert_eq!(camera_of("img0003_forward"), "forward");
+    // Without the POS column, the image patterns name the cameras.
+    let no_column: String = std::fs::read_to_string(dir.join("pos.csv"))
+        .unwrap()
+        .lines()
+        .map(|l| l.split(',').take(7).collect::<Vec<_>>().join(",") + "\n")
+        .collect();
+    std::fs::write(dir.join("pos.csv"), no_column).unwrap();
+    let mut text = std::fs::read_to_string(&cfg).unwrap();
+    for cam in ["nadir", "forward", "back", "left", "right"] {
+        text =
+            text.replace(&format!("name = \"{cam}\"\n"), &format!("name = \"{cam}\"\nimage_pattern = \"*_{cam}\"\n"));
+    }
+    std::fs::write(&cfg, text).unwrap();
+    ok(&isopipe(&["run", "-q", "--until", "ingest", "-c", c]));
+    let report = crate::util::json(&dir.join("work/ingest/report.json"));
+    assert_eq!(report["frames"].as_u64(), Some(49), "only the frame of another size is left out: {report}");
+    let inputs = crate::util::json(&dir.join("work/ingest/inputs.json"));
+    let camera_of = |image: &str| {
+        inputs["pos"]["records"].as_array().unwrap().iter().find(|r| r["image"] == image).unwrap()["camera"].clone()
+    };
+    assert_eq!(camera_of("img0002_back"), "back");
+    assert_eq!(camera_of("img0005_right"), "right");
+}

@@ -494,7 +494,7 @@ fn variance_components_find_a_wrong_attitude_sigma_and_pope_rejects_at_its_rate(
         att.sigma_factor,
         att.redundancy
     );
-    for (g, truth) in [(ObsGroup::Image, 2.0), (ObsGroup::PosPosition, 1.0)] {
+    for (g, truth) in [(ObsGroup::Image, 2.0), (ObsGroup::ControlImage, 2.0), (ObsGroup::PosPosition, 1.0)] {
         let v = vc(&r, g);
         let tol = 3.0 / (2.0 * v.redundancy).sqrt();
         assert!((v.sigma_factor / truth - 1.0).abs() < tol, "{g:?} factor {} (r {:.1})", v.sigma_factor, v.redundancy);
@@ -535,7 +535,8 @@ fn variance_components_find_a_wrong_attitude_sigma_and_pope_rejects_at_its_rate(
     let mut selected = opts.clone();
     selected.dense_covariance_max_dim = 10;
     let rsel = run_iso(&wrong, &selected).unwrap();
-    for g in [ObsGroup::Image, ObsGroup::PosPosition, ObsGroup::PosAttitude, ObsGroup::Control] {
+    for g in [ObsGroup::Image, ObsGroup::ControlImage, ObsGroup::PosPosition, ObsGroup::PosAttitude, ObsGroup::Control]
+    {
         let (d, s) = (vc(&r, g), vc(&rsel, g));
         assert_eq!(s.redundancy_method, "exact");
         assert!((d.redundancy - s.redundancy).abs() < 1e-6, "{g:?}: {} vs {}", d.redundancy, s.redundancy);
@@ -548,8 +549,13 @@ fn variance_components_find_a_wrong_attitude_sigma_and_pope_rejects_at_its_rate(
     sparse.dense_covariance_max_dim = 10;
     sparse.selected_inverse = false;
     let rs = run_iso(&wrong, &sparse).unwrap();
+    // (There the control and check points' image observations count with the tie points.)
+    assert!(rs.variance_components.iter().all(|v| v.group != ObsGroup::ControlImage));
     for g in [ObsGroup::Image, ObsGroup::PosPosition, ObsGroup::PosAttitude] {
-        let (d, s) = (vc(&r, g), vc(&rs, g));
+        let (mut d, s) = (vc(&r, g), vc(&rs, g));
+        if g == ObsGroup::Image {
+            d.redundancy += vc(&r, ObsGroup::ControlImage).redundancy;
+        }
         assert_eq!(s.redundancy_method, "stochastic");
         assert!(
             (d.redundancy - s.redundancy).abs() < 0.05 * d.redundancy.max(20.0),
@@ -566,6 +572,52 @@ fn variance_components_find_a_wrong_attitude_sigma_and_pope_rejects_at_its_rate(
     }
     let total: f64 = rs.variance_components.iter().map(|v| v.redundancy).sum();
     assert!((total - rs.dof as f64).abs() < 1e-6 * rs.dof as f64, "Σ r_g {total} vs dof {}", rs.dof);
+}
+
+/// The operator's image measurements of control and check points are a variance group of their
+/// own: with the tie points at their σ and the measurements 2.6× noisier than the same σ says,
+/// the tie points' factor stays 1 and the measurements' comes out 2.6 (within 3/√(2r) of each).
+/// One group for both would have weighted the measurements by the tie points' σ̂.
+#[test]
+fn variance_components_weigh_the_operators_measurements_apart_from_the_tie_points() {
+    use isopipe::adjust::vce::ObsGroup;
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
+    let mut spec = BlockSpec::preset("habib2010").unwrap();
+    spec.seed = 12;
+    let sim = isopipe::simulate::simulate(&spec);
+    let mut block = sim.block(spec.image_noise_px, spec.pos_position_sigma_m, spec.pos_attitude_sigma_arcsec).unwrap();
+    // Extra noise on the measurements: total σ = 2.6 × the given one.
+    let extra = spec.image_noise_px * (2.6f64 * 2.6 - 1.0).sqrt();
+    let noise = rand_distr::Normal::new(0.0, extra).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut measured = 0;
+    for o in &mut block.observations {
+        if block.points[o.point].control.is_some() {
+            o.col_px += noise.sample(&mut rng);
+            o.row_px += noise.sample(&mut rng);
+            measured += 1;
+        }
+    }
+    assert!(measured > 30, "{measured} measurements");
+    let mut opts = options(&spec, Method::Method2);
+    opts.huber_sigma = None;
+    opts.variance_components = true;
+    let r = run_iso(&block, &opts).unwrap();
+    let vc = |g: ObsGroup| r.variance_components.iter().find(|v| v.group == g).cloned().unwrap();
+    eprintln!(
+        "{:?}",
+        r.variance_components.iter().map(|v| (v.group, v.sigma_factor, v.redundancy)).collect::<Vec<_>>()
+    );
+    for (g, truth) in [(ObsGroup::Image, 1.0), (ObsGroup::ControlImage, 2.6)] {
+        let v = vc(g);
+        assert!(v.estimated, "{g:?}");
+        let tol = 3.0 / (2.0 * v.redundancy).sqrt();
+        assert!((v.sigma_factor / truth - 1.0).abs() < tol, "{g:?} factor {} (r {:.1})", v.sigma_factor, v.redundancy);
+    }
+    // Every measurement is in the group but those the τ-test rejected.
+    let n = vc(ObsGroup::ControlImage).count;
+    assert!(n <= 2 * measured && n >= 2 * measured - 2 * r.rejected.len(), "{n} of {measured} measurements");
 }
 
 /// Φ by the complementary error function (Abramowitz & Stegun 7.1.26 is too coarse in the

@@ -19,6 +19,8 @@ mod pipeline_real;
 #[cfg(feature = "opencv")]
 mod pipeline_rendered;
 #[cfg(feature = "opencv")]
+mod pipeline_rig;
+#[cfg(feature = "opencv")]
 mod render;
 mod report_html;
 #[cfg(feature = "opencv")]
