@@ -319,4 +319,26 @@ pub struct Report {
     /// The data of every figure of `report/index.html` (absent in reports of earlier versions).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub figures: Option<crate::quality::Figures>,
+    /// A rig: each camera's check points intersected from that camera's frames alone, per run
+    /// (empty for a single camera).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub camera_checks: Vec<CameraCheck>,
+}
+
+/// One rig camera's check points intersected from its own frames only (`report.json`
+/// `camera_checks`): with the POS and the nominal mounting (`dg_nominal`), the POS and the
+/// calibrated mounting (`dg_calibrated`), and each ISO run's adjusted orientations. A camera
+/// whose mounting is off shows it here, where the joint runs average it with the others.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct CameraCheck {
+    pub camera: String,
+    /// Run name → RMS of estimated − surveyed (m) and the check points intersected (≥ 2 rays
+    /// of the camera).
+    pub runs: BTreeMap<String, CameraCheckRun>,
+}
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct CameraCheckRun {
+    pub check_rmse_m: [f64; 3],
+    pub check_count: usize,
 }

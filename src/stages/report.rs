@@ -174,6 +174,7 @@ pub fn markdown(rep: &Report) -> String {
     s.push_str(&row("rays", &|r| r.rays.to_string()));
     s.push_str(&row("rejected observations", &|r| r.rejected_observations.to_string()));
     rig_tables(&mut s, &runs);
+    camera_check_table(&mut s, &rep.camera_checks, &rep.order);
     let corr: Vec<String> = runs
         .iter()
         .flat_map(|(n, r)| r.largest_correlations.iter().map(move |(a, b, c)| format!("- {n}: {a} ↔ {b}: {c:.3}")))
@@ -188,6 +189,27 @@ pub fn markdown(rep: &Report) -> String {
 
 /// A rig: the mounting table per camera (the paper's Table 1 layout) and each camera's
 /// orientation relative to the reference camera per ISO run.
+/// A rig: each camera's check points from its own frames, per run (RMS X / Y / Z).
+fn camera_check_table(s: &mut String, checks: &[crate::artifacts::CameraCheck], order: &[String]) {
+    let Some(first) = checks.first() else { return };
+    let names: Vec<&String> = order.iter().filter(|n| first.runs.contains_key(*n)).collect();
+    s.push_str("\n## Check points per camera (intersected from that camera's frames alone; RMS X / Y / Z in m, points)\n\n| camera | ");
+    s.push_str(&names.iter().map(|n| n.as_str()).collect::<Vec<_>>().join(" | "));
+    s.push_str(" |\n|---|");
+    s.push_str(&"---|".repeat(names.len()));
+    s.push('\n');
+    for c in checks {
+        let cells: Vec<String> = names
+            .iter()
+            .map(|n| match c.runs.get(*n) {
+                Some(r) if r.check_count > 0 => format!("{} ({})", fmt3(&r.check_rmse_m, 3), r.check_count),
+                _ => "–".into(),
+            })
+            .collect();
+        s.push_str(&format!("| {} | {} |\n", c.camera, cells.join(" | ")));
+    }
+}
+
 fn rig_tables(s: &mut String, runs: &[(&String, &RunSummary)]) {
     let Some((_, first)) = runs.iter().find(|(_, r)| !r.cameras.is_empty()) else { return };
     let names: Vec<String> = first.cameras.iter().map(|c| c.camera.clone()).collect();
@@ -239,6 +261,70 @@ fn rig_tables(s: &mut String, runs: &[(&String, &RunSummary)]) {
             ));
         }
     }
+}
+
+/// A rig: per camera, its check points intersected from its own frames alone with the POS and
+/// the nominal mounting, the POS and the calibrated mounting (of the first ISO run), and each
+/// ISO run's adjusted orientations.
+fn camera_checks(
+    ctx: &Ctx,
+    block: &crate::block::Block,
+    iso_runs: &[(String, IsoResult)],
+    surveyed: &BTreeMap<String, [f64; 3]>,
+) -> Vec<crate::artifacts::CameraCheck> {
+    use crate::geometry::{CameraPose, Vec3};
+    // The check points' observations only: what is intersected here.
+    let mut checks = block.clone();
+    checks.observations.retain(|o| block.points[o.point].is_check());
+    let rig = &ctx.cfg.config.rig;
+    let mounting = |la: [f64; 3], bs: [f64; 3]| (Vec3::from(la), Vec3::from(bs.map(f64::to_radians)));
+    let mut runs: Vec<(String, Vec<crate::geometry::Camera>, Vec<CameraPose>)> = Vec::new();
+    if rig.len() == block.cameras.len() {
+        let m: Vec<_> = rig.iter().map(|c| mounting(c.lever_arm_m, c.boresight_deg)).collect();
+        runs.push(("dg_nominal".into(), block.cameras.clone(), crate::dg::poses_from_pos(&checks, &m)));
+    }
+    let calibrated = |r: &IsoResult| -> Vec<crate::geometry::Camera> {
+        block
+            .cameras
+            .iter()
+            .zip(&r.cameras)
+            .map(|(c, k)| crate::adjust::iso::calibrated_camera_from(c, &k.iop))
+            .collect()
+    };
+    if let Some((_, r)) = iso_runs.iter().find(|(n, r)| n != "iso_two_step" && r.cameras.len() == block.cameras.len()) {
+        let m: Vec<_> = r.cameras.iter().map(|c| mounting(c.lever_arm_m, c.boresight_deg)).collect();
+        runs.push(("dg_calibrated".into(), calibrated(r), crate::dg::poses_from_pos(&checks, &m)));
+    }
+    for (n, r) in iso_runs.iter().filter(|(_, r)| r.cameras.len() == block.cameras.len()) {
+        let by_name: BTreeMap<&str, CameraPose> = r.images.iter().map(|im| (im.image.as_str(), im.pose())).collect();
+        // A frame the run left out has no adjusted orientation: its rays are not used.
+        let Some(poses) =
+            checks.images.iter().map(|im| by_name.get(im.name.as_str()).copied()).collect::<Option<Vec<_>>>()
+        else {
+            continue;
+        };
+        runs.push((n.clone(), calibrated(r), poses));
+    }
+    (0..block.cameras.len())
+        .map(|c| {
+            let mut own = checks.clone();
+            own.observations.retain(|o| checks.images[o.image].camera == c);
+            let runs = runs
+                .iter()
+                .map(|(name, cameras, poses)| {
+                    let est: BTreeMap<String, [f64; 3]> = crate::dg::intersect_all(&own, cameras, poses)
+                        .into_iter()
+                        .flatten()
+                        .filter(|d| d.rays >= 2)
+                        .map(|d| (own.points[d.point].name.clone(), d.position_m))
+                        .collect();
+                    let (rmse, _, _, n) = check_stats(&est, surveyed);
+                    (name.clone(), crate::artifacts::CameraCheckRun { check_rmse_m: rmse, check_count: n })
+                })
+                .collect();
+            crate::artifacts::CameraCheck { camera: block.camera_names[c].clone(), runs }
+        })
+        .collect()
 }
 
 pub struct ReportStage;
@@ -297,6 +383,8 @@ impl Stage for ReportStage {
             order.push(name.clone());
             iso_runs.push((name, r));
         }
+        let (block, _) = ctx.load_block()?;
+        let camera_checks = if block.is_rig() { camera_checks(ctx, &block, &iso_runs, &surveyed) } else { Vec::new() };
         let mut rep = Report {
             tool_version: crate::workspace::TOOL_VERSION.into(),
             images: inputs.pos.records.len(),
@@ -305,6 +393,7 @@ impl Stage for ReportStage {
             runs,
             order,
             figures: None,
+            camera_checks,
         };
         let mut artifacts = BTreeMap::new();
         let md = markdown(&rep);
@@ -344,7 +433,6 @@ impl Stage for ReportStage {
         }
         ctx.ws.write_artifact("report", "check_points.csv", &w.into_inner()?, &mut artifacts)?;
         // Plots.
-        let (block, _) = ctx.load_block()?;
         ctx.ws.write_artifact(
             "report",
             "block_layout.svg",

@@ -117,6 +117,24 @@ fn a_rendered_oblique_rig_calibrates_every_camera_through_the_image_stages() {
         results.push(r);
     }
 
+    // Each camera's check points from its own frames: the calibrated mounting does far better
+    // than the nominal one (0.15–0.3° off), camera by camera.
+    let report = json(&ws.join("report/report.json"));
+    let checks = report["camera_checks"].as_array().unwrap();
+    assert_eq!(checks.len(), 5, "{report}");
+    let rms3 = |r: &serde_json::Value| f(&r["check_rmse_m"]).iter().map(|v| v * v).sum::<f64>();
+    for c in checks {
+        let runs = &c["runs"];
+        for k in ["dg_nominal", "dg_calibrated", "iso_method1", "iso_method2"] {
+            assert!(runs[k]["check_count"].as_u64().is_some(), "{c}");
+        }
+        if runs["dg_nominal"]["check_count"].as_u64().unwrap() >= 2 {
+            assert!(rms3(&runs["dg_calibrated"]) < 0.5 * rms3(&runs["dg_nominal"]), "{c}");
+        }
+    }
+    let md = std::fs::read_to_string(ws.join("report/report.md")).unwrap();
+    assert!(md.contains("## Check points per camera"), "{md}");
+
     // Method 1 ≡ Method 2 on the same observations. Each method's outlier tests decide on its
     // own, and an observation at the threshold can go one way in one and the other way in the
     // other; so both are solved again on the block without every observation either rejected,
