@@ -38,6 +38,44 @@ fn so3_left_jacobian(phi: &Vec3) -> Mat3 {
     Mat3::identity() + (1.0 - t.cos()) / (t * t) * k + (t - t.sin()) / (t * t * t) * k * k
 }
 
+/// Entries of the per-thread rotation memo (direct-mapped by camera index).
+const ROTATION_MEMO: usize = 4096;
+
+/// One memo entry: the angle-axis bits it holds and `exp(φ)`, with `J_l(φ)` once asked for.
+type RotationEntry = ([u64; 3], Mat3, Option<Mat3>);
+
+thread_local! {
+    /// `exp(φ)` and `J_l(φ)` of the cameras this thread evaluated last. A camera is observed
+    /// by hundreds of points: its rotation and left Jacobian are computed once per thread and
+    /// parameter value instead of once per observation. The entry is keyed by the exact bits
+    /// of φ (both are functions of φ alone), so a stale or colliding entry is never used.
+    static ROTATIONS: std::cell::RefCell<Vec<Option<RotationEntry>>> =
+        std::cell::RefCell::new(vec![None; ROTATION_MEMO]);
+}
+
+/// `(exp(φ), J_l(φ) if with_jacobian)` of camera `c`'s angle-axis `phi`, memoised.
+fn rotation_of(c: usize, phi: &Vec3, with_jacobian: bool) -> (Mat3, Option<Mat3>) {
+    let key = [phi[0].to_bits(), phi[1].to_bits(), phi[2].to_bits()];
+    ROTATIONS.with(|m| {
+        let mut m = m.borrow_mut();
+        let e = &mut m[c % ROTATION_MEMO];
+        match e {
+            Some((k, r, jl)) if *k == key => {
+                if with_jacobian && jl.is_none() {
+                    *jl = Some(so3_left_jacobian(phi));
+                }
+                (*r, *jl)
+            }
+            _ => {
+                let r = exp_so3(phi);
+                let jl = with_jacobian.then(|| so3_left_jacobian(phi));
+                *e = Some((key, r, jl));
+                (r, jl)
+            }
+        }
+    })
+}
+
 impl BalProblem {
     pub fn read(path: &Path) -> Result<Self, BalError> {
         let file = path.display().to_string();
@@ -137,7 +175,7 @@ impl Problem for BalProblem {
         let t = Vec3::new(cam[3], cam[4], cam[5]);
         let (f, k1, k2) = (cam[6], cam[7], cam[8]);
         let xp = x.vec3(self.num_cameras + p);
-        let rot = exp_so3(&aa);
+        let (rot, jl) = rotation_of(c, &aa, jac.is_some());
         let rx = rot * xp;
         let pc = rx + t;
         // BAL: p = −P / P_z, distortion 1 + k1‖p‖² + k2‖p‖⁴, predicted = f·d·p.
@@ -161,7 +199,7 @@ impl Problem for BalProblem {
             dpred_dp[1][j] = a01 * b[0][j] + a11 * b[1][j];
         }
         // ∂P/∂aa = −[R X]× J_l(aa); ∂P/∂t = I; ∂P/∂X = R.
-        let dp_daa = -skew(&rx) * so3_left_jacobian(&aa);
+        let dp_daa = -skew(&rx) * jl.expect("asked for with the Jacobian");
         for row in 0..2 {
             let o = row * 12;
             for j in 0..3 {
