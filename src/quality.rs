@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, HashSet};
 
 use serde::{Deserialize, Serialize};
 
-use crate::adjust::iso::{calibrated_camera, IsoResult};
+use crate::adjust::iso::IsoResult;
 use crate::block::Block;
 use crate::geometry::{rotation_opk, CameraPose, Vec3};
 
@@ -282,16 +282,7 @@ pub fn check_errors(
 /// The figures of one ISO run.
 pub fn run_figures(run: &str, block: &Block, r: &IsoResult) -> RunFigures {
     // Each frame's camera with the run's IOP (a rig's per camera).
-    let cams: Vec<crate::geometry::Camera> = if block.is_rig() {
-        block
-            .cameras
-            .iter()
-            .zip(&r.cameras)
-            .map(|(c, k)| crate::adjust::iso::calibrated_camera_from(c, &k.iop))
-            .collect()
-    } else {
-        vec![calibrated_camera(block.camera(), r)]
-    };
+    let cams = crate::adjust::iso::calibrated_cameras(block, r);
     let poses: BTreeMap<&str, CameraPose> = r.images.iter().map(|im| (im.image.as_str(), im.pose())).collect();
     let points: BTreeMap<&str, Vec3> = r.points.iter().map(|p| (p.point.as_str(), Vec3::from(p.position_m))).collect();
     let rejected: HashSet<(&str, &str)> = r.rejected.iter().map(|x| (x.image.as_str(), x.point.as_str())).collect();

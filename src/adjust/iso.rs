@@ -2254,6 +2254,15 @@ pub fn calibrated_camera(base: &crate::geometry::Camera, r: &IsoResult) -> crate
     calibrated_camera_from(base, &r.iop)
 }
 
+/// Every camera of `block` with the run's IOP: a rig's each from its `cameras` entry, a single
+/// camera from the run's `iop`.
+pub fn calibrated_cameras(block: &Block, r: &IsoResult) -> Vec<crate::geometry::Camera> {
+    if !block.is_rig() {
+        return vec![calibrated_camera(block.camera(), r)];
+    }
+    block.cameras.iter().zip(&r.cameras).map(|(c, k)| calibrated_camera_from(c, &k.iop)).collect()
+}
+
 /// `base` with the IOP values of `iop` (as in [`IsoResult::iop`]).
 pub fn calibrated_camera_from(
     base: &crate::geometry::Camera,

@@ -38,7 +38,11 @@ pub struct Item {
 
 /// What the server needs: the camera, the offered chips and the session.
 pub struct Project {
+    /// The reference camera: the page's frame size (a rig's cameras of another size are not
+    /// laid out apart yet).
     pub camera: Camera,
+    /// Each frame's camera: where a measurement may lie.
+    pub frame_cameras: HashMap<String, Camera>,
     pub items: Vec<Item>,
     pub session: session::Session,
 }
@@ -114,7 +118,14 @@ pub fn prepare(ctx: &Ctx, out: &Path) -> Result<Project> {
         .collect();
     let names: Vec<String> = inputs.frames.iter().map(|f| f.name.clone()).collect();
     let roles: HashMap<&str, &str> = inputs.control.iter().map(|c| (c.name.as_str(), c.role.name())).collect();
-    let items = predict::predict(&camera, &inputs.pos, &inputs.control, &names, mounting, MARGIN_PX)
+    // Each frame through its own camera and nominal mounting (a rig's through its [[camera]]).
+    let frames = crate::stages::frame_geometry_of(
+        names.iter().map(String::as_str),
+        &inputs.pos,
+        &ctx.frame_cameras(&inputs, mounting)?,
+    );
+    let frame_cameras: HashMap<String, Camera> = frames.iter().map(|f| (f.name.clone(), f.camera.clone())).collect();
+    let items = predict::predict(&frames, &inputs.control, MARGIN_PX)
         .into_iter()
         .map(|p| Item {
             role: roles.get(p.point.as_str()).copied().unwrap_or("").to_string(),
@@ -126,5 +137,5 @@ pub fn prepare(ctx: &Ctx, out: &Path) -> Result<Project> {
         bail!("no control point projects into any frame with the nominal mounting: check [mounting] and the control coordinates");
     }
     let session = session::Session::open(out)?;
-    Ok(Project { camera, items, session })
+    Ok(Project { camera, frame_cameras, items, session })
 }

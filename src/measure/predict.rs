@@ -1,9 +1,8 @@
 //! Where each control and check point should show: its direct-georeferencing pixel in every
-//! frame, from the frame's POS record and the nominal mounting.
+//! frame, from the frame's POS record and its camera's nominal mounting.
 
-use crate::geometry::{rotation_opk, Camera, CameraPose, Vec3};
+use crate::frontend::pairs::FrameGeometry;
 use crate::io::control::ControlPoint;
-use crate::io::pos::PosFile;
 
 /// One point in one frame.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
@@ -17,31 +16,15 @@ pub struct Prediction {
     pub gsd_m: f64,
 }
 
-/// For each control point (in the order given) and each of `frames` (names with a POS
-/// record; others are left out), the DG pixel, kept where it lies at least `margin_px` inside
-/// the frame. `mounting`: `(lever_arm_m, boresight_deg)`.
-pub fn predict(
-    camera: &Camera,
-    pos: &PosFile,
-    control: &[ControlPoint],
-    frames: &[String],
-    (lever_arm_m, boresight_deg): ([f64; 3], [f64; 3]),
-    margin_px: f64,
-) -> Vec<Prediction> {
-    let r_cb = rotation_opk(&Vec3::from(boresight_deg.map(f64::to_radians)));
-    let lever = Vec3::from(lever_arm_m);
-    let by_name = pos.index();
-    let poses: Vec<(&String, CameraPose)> = frames
-        .iter()
-        .filter_map(|f| {
-            let rec = &pos.records[*by_name.get(f.as_str())?];
-            Some((f, CameraPose::from_pos(&rec.position_m, &rec.body_to_ground, &lever, &r_cb)))
-        })
-        .collect();
-    let (w, h) = (camera.width_px as f64, camera.height_px as f64);
+/// For each control point (in the order given) and each of `frames` (each through its own
+/// camera and pose: a rig's frames through their cameras), the DG pixel, kept where it lies at
+/// least `margin_px` inside the frame.
+pub fn predict(frames: &[FrameGeometry], control: &[ControlPoint], margin_px: f64) -> Vec<Prediction> {
     let mut out = Vec::new();
     for cp in control {
-        for (frame, pose) in &poses {
+        for f in frames {
+            let (camera, pose) = (&f.camera, &f.pose);
+            let (w, h) = (camera.width_px as f64, camera.height_px as f64);
             let Some((c, r)) = camera.project(&pose.center_m, &pose.cam_to_ground, &cp.position_m) else { continue };
             if !(c >= margin_px && r >= margin_px && c <= w - margin_px && r <= h - margin_px) {
                 continue;
@@ -49,7 +32,7 @@ pub fn predict(
             let depth = -(pose.cam_to_ground.transpose() * (cp.position_m - pose.center_m))[2];
             out.push(Prediction {
                 point: cp.name.clone(),
-                frame: (*frame).clone(),
+                frame: f.name.clone(),
                 col_px: c,
                 row_px: r,
                 gsd_m: depth * camera.pixel_size_mm / camera.focal_mm,
@@ -62,8 +45,9 @@ pub fn predict(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::{Camera, Vec3};
     use crate::io::control::ControlRole;
-    use crate::io::pos::PosRecord;
+    use crate::io::pos::{PosFile, PosRecord};
 
     fn camera() -> Camera {
         Camera::pinhole(1000, 800, 0.01, 50.0)
@@ -92,7 +76,15 @@ mod tests {
             warnings: vec![],
         };
         let ctl = [point("below", 0.0, 0.0), point("east", 20.0, 0.0), point("far", 500.0, 0.0)];
-        let p = predict(&camera(), &pos, &ctl, &["a".into(), "no_pos".into()], ([0.0; 3], [0.0; 3]), 10.0);
+        let cams = [crate::stages::FrameCamera {
+            name: String::new(),
+            iop: camera(),
+            lever_arm_m: [0.0; 3],
+            boresight_deg: [0.0; 3],
+        }];
+        let frames = crate::stages::frame_geometry_of(["a", "no_pos"].into_iter(), &pos, &cams);
+        assert_eq!(frames.len(), 1, "a frame without a POS record is left out");
+        let p = predict(&frames, &ctl, 10.0);
         assert_eq!(p.iter().map(|p| p.point.as_str()).collect::<Vec<_>>(), ["below", "east"]);
         assert!((p[0].col_px - 500.0).abs() < 1e-9 && (p[0].row_px - 400.0).abs() < 1e-9, "{p:?}");
         // 20 m at 500 m with f/pixel = 5000: 200 px off the centre along the columns.

@@ -61,6 +61,8 @@ pub fn new_token() -> String {
 /// The server's state, shared by the request threads and the background proposals.
 pub struct App {
     camera: crate::geometry::Camera,
+    /// Each frame's camera (a rig's frames differ).
+    frame_cameras: HashMap<String, crate::geometry::Camera>,
     items: Vec<super::Item>,
     session: Mutex<super::session::Session>,
     token: String,
@@ -95,9 +97,10 @@ fn error(status: u16, msg: impl std::fmt::Display) -> Reply {
 
 impl App {
     pub fn new(project: Project, token: String) -> Self {
-        let Project { camera, items, session } = project;
+        let Project { camera, frame_cameras, items, session } = project;
         Self {
             camera,
+            frame_cameras,
             items,
             session: Mutex::new(session),
             token,
@@ -271,12 +274,13 @@ impl App {
                     session.remove(&m.frame, &m.point).map(|_| ())
                 } else {
                     let (Some(x), Some(y)) = (m.x_px, m.y_px) else { return error(400, "x_px and y_px are needed") };
-                    if !self.camera.contains_pixel(x, y) {
+                    let cam = self.frame_cameras.get(&m.frame).unwrap_or(&self.camera);
+                    if !cam.contains_pixel(x, y) {
                         return error(
                             400,
                             format!(
                                 "({x}, {y}) lies outside frame `{}` ({}×{} px)",
-                                m.frame, self.camera.width_px, self.camera.height_px
+                                m.frame, cam.width_px, cam.height_px
                             ),
                         );
                     }

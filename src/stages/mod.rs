@@ -191,30 +191,47 @@ pub fn frame_geometry(
     inputs: &crate::artifacts::Inputs,
     cameras: &[FrameCamera],
 ) -> Result<Vec<crate::frontend::pairs::FrameGeometry>> {
+    if cameras.is_empty() {
+        bail!("no camera: add [camera] to the configuration");
+    }
+    let by_name = inputs.pos.index();
+    if let Some((name, _, _)) = index.frames.iter().find(|(n, _, _)| !by_name.contains_key(n.as_str())) {
+        bail!("frame `{name}` has no POS record; rerun `isopipe run --from ingest`");
+    }
+    let frames = frame_geometry_of(index.frames.iter().map(|(n, _, _)| n.as_str()), &inputs.pos, cameras);
+    if frames.len() < index.frames.len() {
+        let known: std::collections::HashSet<&str> = frames.iter().map(|f| f.name.as_str()).collect();
+        let (name, _, _) = index.frames.iter().find(|(n, _, _)| !known.contains(n.as_str())).expect("one is missing");
+        let cam = inputs.pos.records[by_name[name.as_str()]].camera.as_deref().unwrap_or_default();
+        bail!("frame `{name}`: camera `{cam}` is not a [[camera]] of the rig; rerun `isopipe run --from ingest`");
+    }
+    Ok(frames)
+}
+
+/// The geometry of the named frames (those with a POS record and, in a rig, a camera of
+/// `cameras`; the others are left out), each through its camera under its nominal mounting.
+pub fn frame_geometry_of<'a>(
+    names: impl Iterator<Item = &'a str>,
+    pos: &crate::io::pos::PosFile,
+    cameras: &[FrameCamera],
+) -> Vec<crate::frontend::pairs::FrameGeometry> {
     use crate::geometry::Vec3;
     let r_cb: Vec<crate::geometry::Mat3> = cameras
         .iter()
         .map(|c| crate::geometry::rotation_opk(&Vec3::from(c.boresight_deg.map(f64::to_radians))))
         .collect();
-    let by_name = inputs.pos.index();
-    index
-        .frames
-        .iter()
-        .map(|(name, _, _)| {
-            let rec = &inputs.pos.records[*by_name.get(name.as_str()).context("frame without POS record")?];
+    let by_name = pos.index();
+    names
+        .filter_map(|name| {
+            let rec = &pos.records[*by_name.get(name)?];
             let k = match cameras.len() {
-                0 => bail!("no camera: add [camera] to the configuration"),
+                0 => return None,
                 1 => 0,
-                _ => {
-                    let cam = rec.camera.as_deref().unwrap_or_default();
-                    cameras.iter().position(|c| c.name == cam).with_context(|| {
-                        format!("frame `{name}`: camera `{cam}` is not a [[camera]] of the rig; rerun `isopipe run --from ingest`")
-                    })?
-                }
+                _ => cameras.iter().position(|c| Some(c.name.as_str()) == rec.camera.as_deref())?,
             };
             let c = &cameras[k];
-            Ok(crate::frontend::pairs::FrameGeometry {
-                name: name.clone(),
+            Some(crate::frontend::pairs::FrameGeometry {
+                name: name.to_string(),
                 camera: c.iop.clone(),
                 pose: crate::geometry::CameraPose::from_pos(
                     &rec.position_m,

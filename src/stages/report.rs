@@ -283,14 +283,7 @@ fn camera_checks(
         let m: Vec<_> = rig.iter().map(|c| mounting(c.lever_arm_m, c.boresight_deg)).collect();
         runs.push(("dg_nominal".into(), block.cameras.clone(), crate::dg::poses_from_pos(&checks, &m)));
     }
-    let calibrated = |r: &IsoResult| -> Vec<crate::geometry::Camera> {
-        block
-            .cameras
-            .iter()
-            .zip(&r.cameras)
-            .map(|(c, k)| crate::adjust::iso::calibrated_camera_from(c, &k.iop))
-            .collect()
-    };
+    let calibrated = |r: &IsoResult| crate::adjust::iso::calibrated_cameras(block, r);
     if let Some((_, r)) = iso_runs.iter().find(|(n, r)| n != "iso_two_step" && r.cameras.len() == block.cameras.len()) {
         let m: Vec<_> = r.cameras.iter().map(|c| mounting(c.lever_arm_m, c.boresight_deg)).collect();
         runs.push(("dg_calibrated".into(), calibrated(r), crate::dg::poses_from_pos(&checks, &m)));

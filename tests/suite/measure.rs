@@ -366,3 +366,42 @@ fn the_measured_control_adjusts_as_the_exact_target_observations_within_one_sigm
     }
     assert!(worst < 1.0, "measured − exact up to {worst:.2}σ");
 }
+
+/// A rig's frames are predicted through their own cameras and mountings: on the rendered
+/// oblique rig, every camera's frames are offered targets, each within a few pixels of the
+/// operator's measurement of it (the nominal mountings are 3–5 cm and 0.15–0.3° off; through
+/// the reference camera the obliques' predictions were hundreds of pixels off or outside).
+#[test]
+fn a_rigs_targets_are_predicted_through_each_frames_own_camera() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("rig");
+    let b = dir.to_str().unwrap();
+    ok(&isopipe(&["-q", "simulate", "--preset", "rendered_rig_oblique5", "--render", "--scale", "20", "--out", b]));
+    let cfg_path = dir.join("pipeline.toml");
+    ok(&isopipe(&["run", "-q", "--until", "ingest", "-c", cfg_path.to_str().unwrap()]));
+    let cfg = Config::load(&cfg_path).unwrap();
+    let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet: true };
+    let project = isopipe::measure::prepare(&ctx, &dir.join("m.csv")).unwrap();
+    let given: BTreeMap<(String, String), (f64, f64)> = read_observations(&dir.join("control_observations.csv"))
+        .unwrap()
+        .into_iter()
+        .map(|o| ((o.image, o.point), (o.col_px, o.row_px)))
+        .collect();
+    let mut per_camera: BTreeMap<String, (usize, f64)> = BTreeMap::new();
+    for it in &project.items {
+        let p = &it.prediction;
+        let Some(&(c, r)) = given.get(&(p.frame.clone(), p.point.clone())) else { continue };
+        let e = (p.col_px - c).hypot(p.row_px - r);
+        let cam = p.frame.rsplit('_').next().unwrap().to_string();
+        let entry = per_camera.entry(cam).or_default();
+        entry.0 += 1;
+        entry.1 = entry.1.max(e);
+    }
+    eprintln!("per camera: (targets offered and measured, largest prediction error px) {per_camera:?}");
+    assert_eq!(per_camera.len(), 5, "{per_camera:?}");
+    for (cam, (n, worst)) in &per_camera {
+        assert!(*n >= 3, "{cam}: {n}");
+        assert!(*worst < 12.0, "{cam}: prediction {worst:.1} px off the measurement");
+    }
+    assert_eq!(project.frame_cameras.len(), 50);
+}
