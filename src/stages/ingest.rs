@@ -137,7 +137,7 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
             format!(
                 "{} frame(s) of another camera are left out (the block has one camera): {}",
                 left_out.len(),
-                left_out.iter().map(|l| format!("{} ({})", l.file.display(), l.reason)).collect::<Vec<_>>().join(", ")
+                listed(&left_out)
             ),
         ));
         let out: std::collections::HashSet<&std::path::Path> = left_out.iter().map(|l| l.file.as_path()).collect();
@@ -243,11 +243,7 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         if !out.is_empty() {
             warnings.push(Warning::new(
                 WarningKind::Camera,
-                format!(
-                    "{} frame(s) are left out, not frames of a [[camera]] of the rig: {}",
-                    out.len(),
-                    out.iter().map(|l| format!("{} ({})", l.file.display(), l.reason)).collect::<Vec<_>>().join(", ")
-                ),
+                format!("{} frame(s) are left out, not frames of a [[camera]] of the rig: {}", out.len(), listed(&out)),
             ));
             left_out.extend(out);
         }
@@ -326,6 +322,11 @@ pub fn read_inputs(cfg: &LoadedConfig) -> Result<Inputs> {
         left_out,
         metadata: need_metadata.then_some(report),
     })
+}
+
+/// Frames left out, each with its reason, for a warning.
+fn listed(left_out: &[LeftOutFrame]) -> String {
+    left_out.iter().map(|l| format!("{} ({})", l.file.display(), l.reason)).collect::<Vec<_>>().join(", ")
 }
 
 /// A rig's frames: names each POS record's camera (the POS column `camera`, else the first

@@ -102,12 +102,11 @@ pub fn pos_intersection_sigma_z_m(block: &crate::block::Block, terrain_m: f64) -
 /// DG with the mounting and IOP of an ISO result; its mounting covariance enters the points' σ.
 fn dg_with_calibration(name: &str, block: &crate::block::Block, r: &IsoResult, min_rays: usize) -> crate::dg::DgRun {
     if block.is_rig() {
-        let setups: Vec<crate::dg::DgSetup> = block
-            .cameras
-            .iter()
+        let setups: Vec<crate::dg::DgSetup> = crate::adjust::iso::calibrated_cameras(block, r)
+            .into_iter()
             .zip(&r.cameras)
-            .map(|(cam, c)| crate::dg::DgSetup {
-                camera: crate::adjust::iso::calibrated_camera_from(cam, &c.iop),
+            .map(|(camera, c)| crate::dg::DgSetup {
+                camera,
                 lever_arm_m: c.lever_arm_m,
                 boresight_deg: c.boresight_deg,
             })

@@ -298,14 +298,17 @@ fn camera_checks(
         };
         runs.push((n.clone(), calibrated(r), poses));
     }
+    let check_observations = std::mem::take(&mut checks.observations);
     (0..block.cameras.len())
         .map(|c| {
-            let mut own = checks.clone();
-            own.observations.retain(|o| checks.images[o.image].camera == c);
+            // The same block, each time with one camera's observations.
+            checks.observations =
+                check_observations.iter().filter(|o| checks.images[o.image].camera == c).cloned().collect();
+            let own = &checks;
             let runs = runs
                 .iter()
                 .map(|(name, cameras, poses)| {
-                    let est: BTreeMap<String, [f64; 3]> = crate::dg::intersect_all(&own, cameras, poses)
+                    let est: BTreeMap<String, [f64; 3]> = crate::dg::intersect_all(own, cameras, poses)
                         .into_iter()
                         .flatten()
                         .filter(|d| d.rays >= 2)

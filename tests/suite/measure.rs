@@ -369,8 +369,8 @@ fn the_measured_control_adjusts_as_the_exact_target_observations_within_one_sigm
 
 /// A rig's frames are predicted through their own cameras and mountings: on the rendered
 /// oblique rig, every camera's frames are offered targets, each within a few pixels of the
-/// operator's measurement of it (the nominal mountings are 3–5 cm and 0.15–0.3° off; through
-/// the reference camera the obliques' predictions were hundreds of pixels off or outside).
+/// operator's measurement of it (the nominal mountings are 3–5 cm and 0.15–0.3° off; before,
+/// every frame was predicted through the reference camera's mounting).
 #[test]
 fn a_rigs_targets_are_predicted_through_each_frames_own_camera() {
     let d = tempfile::tempdir().unwrap();
