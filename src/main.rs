@@ -554,7 +554,11 @@ fn shard(action: ShardCommand, quiet: bool) -> Result<ExitCode> {
             let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet };
             if let Some(i) = index {
                 match shard::run_one(&ctx, stage, i)? {
-                    shard::RunOutcome::Ran { seconds } => println!("{stage}: shard {i} ran in {seconds:.2} s"),
+                    shard::RunOutcome::Ran { seconds, peak_rss_mib } => {
+                        let peak =
+                            peak_rss_mib.map(|p| format!(", peak resident memory {p:.0} MiB")).unwrap_or_default();
+                        println!("{stage}: shard {i} ran in {seconds:.2} s{peak}")
+                    }
                     shard::RunOutcome::AlreadyDone => println!("{stage}: shard {i} was done already: nothing to do"),
                 }
                 return Ok(ExitCode::SUCCESS);
@@ -609,7 +613,11 @@ fn shard(action: ShardCommand, quiet: bool) -> Result<ExitCode> {
             let cfg = load(&config, workspace)?;
             let ctx = Ctx { cfg: &cfg, ws: Workspace::new(cfg.workspace()), quiet };
             let m = shard::merge(&ctx, stage)?;
-            println!("{stage}: {} shards merged in {:.2} s", m.shards, m.seconds);
+            let peak = m
+                .max_shard_peak_rss_mib
+                .map(|p| format!("; largest shard peak resident memory {p:.0} MiB"))
+                .unwrap_or_default();
+            println!("{stage}: {} shards merged in {:.2} s{peak}", m.shards, m.seconds);
             Ok(ExitCode::SUCCESS)
         }
         ShardCommand::Status { config, stage, workspace } => {

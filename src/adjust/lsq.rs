@@ -16,7 +16,7 @@ use std::time::Instant;
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use super::pcg::{pcg, BlockJacobi, PcgError, PcgStop, SymMatvec};
+use super::pcg::{pcg_deflated, BlockJacobi, PcgError, PcgStop, SymMatvec};
 use crate::sparse::{CholeskyFactor, FactorError, SparseCholesky};
 
 /// Static structure of one residual block.
@@ -133,8 +133,8 @@ pub enum LinearSolver {
     #[default]
     Direct,
     /// Preconditioned conjugate gradients on the assembled `S`, block-Jacobi preconditioner
-    /// (each reduced parameter block's diagonal block of `S`, Cholesky-factored per iteration),
-    /// inexact forcing.
+    /// (each reduced parameter block's diagonal block of `S`, Cholesky-factored per iteration)
+    /// with the global blocks (mounting, IOP) deflated, inexact forcing.
     IterativeSchur,
 }
 
@@ -326,7 +326,13 @@ pub struct Solver<'p, P: Problem> {
     accs: Vec<Accumulator>,
     /// The numeric factor of the last direct solve, its storage reused by the next.
     factor_buf: Option<CholeskyFactor>,
+    /// The iterative solve's blocks and global scalars ([`Solver::pcg_layout`]), made once.
+    pcg_layout: Option<(Vec<Vec<usize>>, Vec<usize>)>,
 }
+
+/// The most global scalars the iterative solve deflates (each costs a column of `n` values and
+/// two `n`-long products per CG iteration).
+const MAX_GLOBAL_SCALARS: usize = 32;
 
 /// One worker's share of the reduced system. The solver keeps one per worker between
 /// iterations and zeroes it, so that no iteration allocates a copy of `S`.
@@ -664,6 +670,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             nnz,
             accs: Vec::new(),
             factor_buf: None,
+            pcg_layout: None,
         })
     }
 
@@ -1068,56 +1075,62 @@ impl<'p, P: Problem> Solver<'p, P> {
         }
     }
 
+    /// The iterative solve's preconditioner layout ([`BlockJacobi`]): each reduced block's
+    /// scalars, and the global scalars: the blocks without a [`Problem::block_positions`]
+    /// position (mounting, interior orientation, GNSS shifts), up to [`MAX_GLOBAL_SCALARS`],
+    /// where the other blocks have one (a problem without positions, such as BAL, has no
+    /// globals: every block is a block of its own).
+    fn pcg_layout(&self) -> (Vec<Vec<usize>>, Vec<usize>) {
+        let dims = self.problem.param_dims();
+        let positions = self.problem.block_positions();
+        let scalars = |r: usize| self.reduced_offsets[r]..self.reduced_offsets[r] + dims[self.reduced_blocks[r]];
+        let placed = |r: usize| positions.get(self.reduced_blocks[r]).copied().flatten().is_some();
+        let any_placed = (0..self.reduced_blocks.len()).any(placed);
+        let (mut blocks, mut global) = (Vec::new(), Vec::new());
+        for r in 0..self.reduced_blocks.len() {
+            if any_placed && !placed(r) && global.len() + dims[self.reduced_blocks[r]] <= MAX_GLOBAL_SCALARS {
+                global.extend(scalars(r));
+            } else {
+                blocks.push(scalars(r).collect());
+            }
+        }
+        (blocks, global)
+    }
+
     /// Iterative Schur: solves `S δr = b` (`b` in `dr`, overwritten by `δr`) by PCG on the
-    /// assembled `S` of `self.accs[0]` with the block-Jacobi preconditioner of the reduced
-    /// parameter blocks, to the forcing `eta` ([`SolverOptions::eta`]). Returns the CG iterations and the
-    /// preconditioner's and the CG's time (ms); `residual` receives `b − S δr`.
+    /// assembled `S` of `self.accs[0]`, block-Jacobi preconditioned with the global blocks
+    /// deflated ([`BlockJacobi`], [`pcg_deflated`]), to the forcing `eta`
+    /// ([`SolverOptions::eta`]). Returns the CG iterations and the preconditioner's and the
+    /// CG's time (ms); `residual` receives `b − S δr`.
     fn pcg_solve(
-        &self,
+        &mut self,
         dr: &mut [f64],
         residual: &mut Vec<f64>,
         eta: f64,
         max_iter: usize,
     ) -> Result<(usize, f64, f64), SolveError> {
         let t = Instant::now();
+        if self.pcg_layout.is_none() {
+            self.pcg_layout = Some(self.pcg_layout());
+        }
+        let (blocks, global) = self.pcg_layout.as_ref().unwrap();
         let values = &self.accs[0].values;
-        let dims = self.problem.param_dims();
-        let mut offsets = self.reduced_offsets.clone();
-        offsets.push(self.reduced_dim);
-        // Block r's diagonal pair is pair r (they were numbered first).
-        let pre = BlockJacobi::new(offsets, |r, m| {
-            let d = dims[self.reduced_blocks[r]];
-            debug_assert_eq!(self.pair_blocks[r], (r, r));
-            for c in 0..d {
-                let base = self.pair_col_starts[r][c];
-                for row in c..d {
-                    let v = values[base + row - c];
-                    m[row * d + c] = v;
-                    m[c * d + row] = v;
-                }
-            }
-        })
-        .map_err(|e| match e {
-            PcgError::Preconditioner(r) => SolveError::Preconditioner { block: self.reduced_blocks[r] },
-            PcgError::Breakdown(_) => SolveError::SingularReduced { column: None },
-        })?;
+        let (col_ptr, row_idx) = self.chol.pattern();
+        let pre =
+            BlockJacobi::new(self.reduced_dim, col_ptr, row_idx, values, blocks, global).map_err(|e| match e {
+                PcgError::Preconditioner(i) => SolveError::Preconditioner { block: self.block_of_reduced_column(i).0 },
+                PcgError::Breakdown(_) => SolveError::SingularReduced { column: None },
+            })?;
         let factor_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
-        let (col_ptr, row_idx) = self.chol.pattern();
-        let mut mv = SymMatvec::new(self.reduced_dim, col_ptr, rayon::current_num_threads());
+        let mut mv = SymMatvec::new(self.reduced_dim, col_ptr, row_idx, rayon::current_num_threads());
         let b = dr.to_vec();
-        let its = pcg(
-            |p, q| mv.apply(col_ptr, row_idx, values, p, q),
-            |r, z| pre.apply(r, z),
-            &b,
-            dr,
-            residual,
-            // The quadratic-model rule decides; the residual rule only ends a solve that is
-            // accurate anyway (‖r‖ ≤ η²‖b‖): at η = 0.1 alone it stopped steps of the BAL-shaped
-            // aerial blocks after 2–3 iterations, which then took 3× the LM iterations.
-            PcgStop { r_tol: eta * eta, q_tol: Some(eta), max_iter },
-        )
-        .map_err(|_| SolveError::SingularReduced { column: None })?;
+        // The quadratic-model rule decides; the residual rule only ends a solve that is
+        // accurate anyway (‖r‖ ≤ η²‖b‖): at η = 0.1 alone it stopped steps of the BAL-shaped
+        // aerial blocks after 2–3 iterations, which then took 3× the LM iterations.
+        let stop = PcgStop { r_tol: eta * eta, q_tol: Some(eta), max_iter };
+        let its = pcg_deflated(|p, q| mv.apply(col_ptr, values, p, q), &pre, &b, dr, residual, stop)
+            .map_err(|_| SolveError::SingularReduced { column: None })?;
         Ok((its, factor_ms, t.elapsed().as_secs_f64() * 1e3))
     }
 

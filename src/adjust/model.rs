@@ -148,6 +148,34 @@ struct PosePart {
     d_rotation: M36,
 }
 
+/// A frame's pose at some parameter values and, per pose part, the factors of the
+/// observation Jacobian that do not depend on the point: `(block, −R_cᵀ·∂X_o/∂θ, ∂ω/∂θ)`.
+struct FramePoseMemo {
+    problem: u64,
+    image: usize,
+    /// The blocks the pose depends on and the exact bits of their values.
+    deps: Vec<usize>,
+    key: Vec<u64>,
+    center: Vec3,
+    rotation: Mat3,
+    parts: Option<Vec<(usize, M36, M36)>>,
+}
+
+/// Entries of the per-thread frame-pose memo (direct-mapped by image index).
+const FRAME_POSE_MEMO: usize = 16384;
+
+thread_local! {
+    /// The frame poses this thread evaluated last. A frame is observed by dozens to hundreds
+    /// of points: its pose (two exponential maps) and its pose parts are computed once per
+    /// thread and parameter value instead of once per observation. An entry is keyed by the
+    /// problem's identity, the image and the exact bits of every block the pose depends on,
+    /// so a stale or colliding entry is never used.
+    static FRAME_POSES: std::cell::RefCell<Vec<Option<FramePoseMemo>>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Identities of [`IsoProblem`]s, for the frame-pose memo.
+static NEXT_PROBLEM_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
 /// The ISO least-squares problem over a block.
 pub struct IsoProblem<'b> {
     pub block: &'b Block,
@@ -177,6 +205,9 @@ pub struct IsoProblem<'b> {
     /// Per parameter block: where its rotation vector starts, and its reference rotation.
     rotation_at: Vec<Option<usize>>,
     rotation_ref: Vec<Mat3>,
+    /// This problem's identity in the frame-pose memo (unique per construction; the problem
+    /// does not change after it).
+    memo_id: u64,
 }
 
 impl<'b> IsoProblem<'b> {
@@ -325,6 +356,7 @@ impl<'b> IsoProblem<'b> {
             time_block,
             rotation_at,
             rotation_ref,
+            memo_id: NEXT_PROBLEM_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
         };
         let mut residuals = Vec::new();
         let mut kinds = Vec::new();
@@ -674,15 +706,68 @@ impl<'b> IsoProblem<'b> {
         self.rotation_at[b]
     }
 
+    /// Calls `f` with the frame's pose `(X_o, R_c)` at `x` and, with `jac`, its pose parts
+    /// as `(block, −R_cᵀ·∂X_o/∂θ, ∂ω/∂θ)`, from this thread's memo where it holds them.
+    fn with_frame_pose<T>(
+        &self,
+        image: usize,
+        x: &Params,
+        jac: bool,
+        f: impl FnOnce(&Vec3, &Mat3, Option<&[(usize, M36, M36)]>) -> T,
+    ) -> T {
+        FRAME_POSES.with(|memo| {
+            let mut memo = memo.borrow_mut();
+            if memo.is_empty() {
+                memo.resize_with(FRAME_POSE_MEMO, || None);
+            }
+            let slot = &mut memo[image % FRAME_POSE_MEMO];
+            let hit = slot.as_ref().is_some_and(|e| {
+                e.problem == self.memo_id
+                    && e.image == image
+                    && (e.parts.is_some() || !jac)
+                    && e.deps.iter().flat_map(|&b| x.block(b)).map(|v| v.to_bits()).eq(e.key.iter().copied())
+            });
+            if !hit {
+                let mut deps = vec![self.image_block[image].expect("adjusted image")];
+                deps.extend(self.pose_blocks(image));
+                let key = deps.iter().flat_map(|&b| x.block(b)).map(|v| v.to_bits()).collect();
+                let (center, rotation, parts) = self.frame_pose(image, x, jac);
+                let rct = rotation.transpose();
+                let parts = jac.then(|| parts.iter().map(|p| (p.block, -rct * p.d_center, p.d_rotation)).collect());
+                *slot = Some(FramePoseMemo { problem: self.memo_id, image, deps, key, center, rotation, parts });
+            }
+            let e = slot.as_ref().unwrap();
+            f(&e.center, &e.rotation, if jac { e.parts.as_deref() } else { None })
+        })
+    }
+
     fn image_residual(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
+        let o = &self.block.observations[k];
+        self.with_frame_pose(o.image, x, jac.is_some(), |xc, rc, parts| {
+            self.image_residual_at(k, xc, rc, parts, x, r, jac)
+        })
+    }
+
+    /// The image residual of observation `k` from its frame's pose (and pose parts with `jac`).
+    #[allow(clippy::too_many_arguments)]
+    fn image_residual_at(
+        &self,
+        k: usize,
+        xc: &Vec3,
+        rc: &Mat3,
+        parts: Option<&[(usize, M36, M36)]>,
+        x: &Params,
+        r: &mut [f64],
+        jac: Option<&mut [f64]>,
+    ) {
         let o = &self.block.observations[k];
         let cam_index = self.block.images[o.image].camera;
         let cam = &self.block.cameras[cam_index];
-        let (xc, rc, parts) = self.frame_pose(o.image, x, jac.is_some());
         let xg = x.vec3(self.point_block[o.point]);
         let iop = self.iop(cam_index, x);
         let c = iop[0];
-        let d = rc.transpose() * (xg - xc);
+        let rct = rc.transpose();
+        let d = rct * (xg - xc);
         // Measured photo coordinates, relative to the principal point, corrected (Eq. 1).
         let (xm, ym) = crate::geometry::photo_from_pixel(
             cam.width_px,
@@ -699,7 +784,7 @@ impl<'b> IsoProblem<'b> {
         let inv = 1.0 / sigma_mm;
         r[0] = (xb - dx + c * d[0] / d[2]) * inv;
         r[1] = (yb - dy + c * d[1] / d[2]) * inv;
-        let Some(jac) = jac else { return };
+        let (Some(jac), Some(parts)) = (jac, parts) else { return };
         // ∂r/∂d
         let dr_dd = SMatrix::<f64, 2, 3>::new(
             c / d[2] * inv,
@@ -711,33 +796,26 @@ impl<'b> IsoProblem<'b> {
         );
         let width: usize = self.residuals[k].params.iter().map(|&b| self.dims[b]).sum();
         jac[..2 * width].iter_mut().for_each(|v| *v = 0.0);
-        let mut put = |col: usize, j: &SMatrix<f64, 2, 3>, n: usize| {
+        let mut put = |col: usize, j: &SMatrix<f64, 2, 6>, n: usize| {
             for row in 0..2 {
                 for a in 0..n {
                     jac[row * width + col + a] = j[(row, a)];
                 }
             }
         };
-        let rct = rc.transpose();
-        let d_skew = skew(&d);
         // d = R_cᵀ(X − X_o): ∂d/∂X_o = −R_cᵀ, ∂d/∂ω = [d]× (R_c·exp(ω)), ∂d/∂X = R_cᵀ.
-        let part_cols = |part: &PosePart, col: usize, put: &mut dyn FnMut(usize, &SMatrix<f64, 2, 3>, usize)| {
-            let n = self.dims[part.block];
-            let dd: M36 = -rct * part.d_center + d_skew * part.d_rotation;
-            let j = dr_dd * dd;
-            put(col, &j.fixed_view::<2, 3>(0, 0).into_owned(), n.min(3));
-            if n > 3 {
-                put(col + 3, &j.fixed_view::<2, 3>(0, 3).into_owned(), n - 3);
-            }
-        };
-        let mut col = 0;
-        part_cols(&parts[0], col, &mut put);
-        col += 6;
-        put(col, &(dr_dd * rct), 3);
-        col += 3;
+        let dr_dskew = dr_dd * skew(&d);
+        let part_jac = |(block, a, w): &(usize, M36, M36)| (dr_dd * a + dr_dskew * w, self.dims[*block]);
+        let (j0, n0) = part_jac(&parts[0]);
+        put(0, &j0, n0);
+        let mut point = SMatrix::<f64, 2, 6>::zeros();
+        point.fixed_view_mut::<2, 3>(0, 0).copy_from(&(dr_dd * rct));
+        put(6, &point, 3);
+        let mut col = 9;
         for part in &parts[1..] {
-            part_cols(part, col, &mut put);
-            col += self.dims[part.block];
+            let (j, n) = part_jac(part);
+            put(col, &j, n);
+            col += n;
         }
         if self.iop_block[cam_index].is_some() {
             let (dxy, dcoef) = distortion_derivatives(&iop, xb, yb);

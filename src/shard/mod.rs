@@ -77,6 +77,10 @@ struct ShardResult<O> {
     /// makes earlier shards stale even under the same fingerprint.
     plan_digest: String,
     seconds: f64,
+    /// The shard's peak resident memory (MiB), where the system reports it: the process's
+    /// high-water mark reset when the shard started. Absent in results of earlier versions.
+    #[serde(default)]
+    peak_rss_mib: Option<f64>,
     outcome: O,
 }
 
@@ -281,6 +285,8 @@ fn plan_info_of<S: ShardedStage>(_s: &S, ctx: &Ctx, stage: StageId) -> Result<(u
 pub enum RunOutcome {
     Ran {
         seconds: f64,
+        /// Peak resident memory of the shard's run (MiB), where known.
+        peak_rss_mib: Option<f64>,
     },
     /// The shard was done under the current plan: nothing to do.
     AlreadyDone,
@@ -307,6 +313,7 @@ fn run_one_of<S: ShardedStage>(s: &S, ctx: &Ctx, stage: StageId, index: usize) -
     let tmp = root.join(format!(".{index:04}.tmp-{}-{nanos}", std::process::id()));
     std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let t0 = Instant::now();
+    let peak_known = crate::memory::reset_peak();
     let work = plan.shards.swap_remove(index);
     let outcome = match s.run_shard(ctx, &work, &tmp) {
         Ok(o) => o,
@@ -321,6 +328,7 @@ fn run_one_of<S: ShardedStage>(s: &S, ctx: &Ctx, stage: StageId, index: usize) -
         fingerprint: plan.fingerprint.clone(),
         plan_digest: digest.clone(),
         seconds: t0.elapsed().as_secs_f64(),
+        peak_rss_mib: crate::memory::peak_rss_mib().filter(|_| peak_known).map(|p| (p * 10.0).round() / 10.0),
         outcome,
     };
     let bytes = crate::io::json::to_json(&result, false)
@@ -347,13 +355,15 @@ fn run_one_of<S: ShardedStage>(s: &S, ctx: &Ctx, stage: StageId, index: usize) -
         }
         return Err(e).with_context(|| format!("renaming the finished shard into {}", dest.display()));
     }
-    Ok(RunOutcome::Ran { seconds: result.seconds })
+    Ok(RunOutcome::Ran { seconds: result.seconds, peak_rss_mib: result.peak_rss_mib })
 }
 
 /// What `merge` did.
 pub struct MergeSummary {
     pub shards: usize,
     pub seconds: f64,
+    /// The largest peak resident memory of any shard (MiB), where the shards report one.
+    pub max_shard_peak_rss_mib: Option<f64>,
 }
 
 /// `isopipe shard merge`: every shard done under the current plan (else an error naming the
@@ -439,15 +449,20 @@ fn merge_of<S: ShardedStage>(s: &S, ctx: &Ctx, stage: StageId) -> Result<MergeSu
         link_or_copy(src, &stage_dir.join(rel))?;
     }
     let shard_seconds: Vec<f64> = results.iter().map(|r| r.seconds).collect();
+    let shard_peaks: Vec<Option<f64>> = results.iter().map(|r| r.peak_rss_mib).collect();
     let mut out = s
         .merge(ctx, results.into_iter().map(|r| r.outcome).collect())
         .with_context(|| format!("merging stage `{stage}`"))?;
     if let serde_json::Value::Object(m) = &mut out.report {
-        m.insert("shards".into(), serde_json::json!({ "count": n, "seconds": shard_seconds }));
+        m.insert(
+            "shards".into(),
+            serde_json::json!({ "count": n, "seconds": shard_seconds, "peak_rss_mib": shard_peaks }),
+        );
     }
     let seconds = t0.elapsed().as_secs_f64();
     complete_stage(ctx, stage, deps, out, seconds)?;
-    Ok(MergeSummary { shards: n, seconds })
+    let max_shard_peak_rss_mib = shard_peaks.iter().flatten().copied().reduce(f64::max);
+    Ok(MergeSummary { shards: n, seconds, max_shard_peak_rss_mib })
 }
 
 /// A hard link where the file system allows one (no second copy of every feature file), a
@@ -482,9 +497,8 @@ pub fn contiguous_chunks(n: usize, parts: usize, what: &str) -> Result<Vec<Vec<u
     Ok(out)
 }
 
-/// Items at 2-D points split into `parts` compact tiles of nearly equal counts: recursive
-/// bisection along the wider extent, with ties broken by item index so the tiling depends on
-/// the points alone. Each tile's indices are sorted.
+/// Items at 2-D points split into `parts` compact tiles of nearly equal counts
+/// ([`crate::spatial::bisection_tiles`]), with the shard plan's checks.
 pub fn spatial_tiles(points: &[[f64; 2]], parts: usize, what: &str) -> Result<Vec<Vec<usize>>> {
     if parts == 0 {
         bail!("at least one shard");
@@ -498,33 +512,7 @@ pub fn spatial_tiles(points: &[[f64; 2]], parts: usize, what: &str) -> Result<Ve
     if let Some(i) = points.iter().position(|p| !(p[0].is_finite() && p[1].is_finite())) {
         bail!("{what} {i} has no finite position to tile by");
     }
-    let mut out = Vec::with_capacity(parts);
-    bisect(points, (0..points.len()).collect(), parts, &mut out);
-    for t in &mut out {
-        t.sort_unstable();
-    }
-    Ok(out)
-}
-
-fn bisect(points: &[[f64; 2]], mut items: Vec<usize>, parts: usize, out: &mut Vec<Vec<usize>>) {
-    if parts == 1 {
-        out.push(items);
-        return;
-    }
-    let extent = |axis: usize| {
-        let (lo, hi) = items.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &i| {
-            (lo.min(points[i][axis]), hi.max(points[i][axis]))
-        });
-        hi - lo
-    };
-    let axis = if extent(0) >= extent(1) { 0 } else { 1 };
-    items.sort_by(|&a, &b| points[a][axis].total_cmp(&points[b][axis]).then(a.cmp(&b)));
-    let left_parts = parts / 2;
-    // Items in proportion to the parts on each side, every side at least one item per part.
-    let cut = (items.len() * left_parts / parts).clamp(left_parts, items.len() - (parts - left_parts));
-    let right = items.split_off(cut);
-    bisect(points, items, left_parts, out);
-    bisect(points, right, parts - left_parts, out);
+    Ok(crate::spatial::bisection_tiles(points, parts))
 }
 
 #[cfg(test)]

@@ -162,7 +162,11 @@ fn shards_run_locally_and_from_the_k8s_manifest_merge_byte_identical_to_one_proc
     let chunks: Vec<Vec<u64>> = serde_json::from_value(plan["shards"].clone()).unwrap();
     assert_eq!(chunks, vec![vec![0, 1, 2, 3], vec![4, 5, 6, 7], vec![8, 9, 10]]);
     fail(&["shard", "merge", "-c", c, "--stage", "features"], &["3 of 3 shards", "not run or not finished: 0, 1, 2"]);
-    assert!(run(&["shard", "run", "-c", c, "--stage", "features", "--index", "1"]).contains("shard 1 ran"));
+    let out = run(&["shard", "run", "-c", c, "--stage", "features", "--index", "1"]);
+    assert!(out.contains("shard 1 ran"), "{out}");
+    if cfg!(target_os = "linux") {
+        assert!(out.contains("peak resident memory"), "{out}");
+    }
     let done = std::fs::read(ws.join("shards/features/0001/result.json")).unwrap();
     assert!(run(&["shard", "run", "-c", c, "--stage", "features", "--index", "1"]).contains("done already"));
     assert_eq!(std::fs::read(ws.join("shards/features/0001/result.json")).unwrap(), done, "a no-op");
@@ -185,6 +189,12 @@ fn shards_run_locally_and_from_the_k8s_manifest_merge_byte_identical_to_one_proc
     let rep = json(&ws.join("features/report.json"));
     assert_eq!(rep["shards"]["count"], 3);
     assert_eq!(rep["frames"], 11);
+    // Each shard's own peak resident memory (Linux reports it): a process's, so above 1 MiB.
+    let peaks = rep["shards"]["peak_rss_mib"].as_array().expect("peak_rss_mib per shard");
+    assert_eq!(peaks.len(), 3);
+    if cfg!(target_os = "linux") {
+        assert!(peaks.iter().all(|p| p.as_f64().is_some_and(|p| p > 1.0 && p < 64.0 * 1024.0)), "{peaks:?}");
+    }
 
     // Matches in 4 spatial tiles; a shard reads only its tile's frames.
     run(&["shard", "plan", "-c", c, "--stage", "matches", "--shards", "4"]);
