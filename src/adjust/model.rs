@@ -1315,6 +1315,78 @@ mod tests {
         assert_eq!(kinds_seen.len(), 6, "every residual kind was checked");
     }
 
+    /// The per-thread frame-pose memo serves exactly what a fresh evaluation gives, whatever
+    /// was evaluated before in the thread: problems over blocks with the same image indices
+    /// and parameter values but another model (another method; another POS attitude, which
+    /// only the reference rotations hold), parameter values that change and change back,
+    /// residuals without and then with Jacobian.
+    #[test]
+    fn the_frame_pose_memo_gives_what_a_fresh_evaluation_gives() {
+        let block = rig_block(2);
+        let mut turned = block.clone();
+        for im in &mut turned.images {
+            im.body_to_ground *= crate::geometry::rotation_opk(&Vec3::new(0.01, -0.02, 0.03));
+        }
+        let probs = [
+            IsoProblem::new(&block, opts(Method::Method2, 2)),
+            IsoProblem::new(&turned, opts(Method::Method2, 2)),
+            IsoProblem::new(&block, opts(Method::Method1, 2)),
+        ];
+        let start = start_points(&block, &probs[0]);
+        let fresh = |prob: &IsoProblem, obs: usize, x: &Params| {
+            let (xc, rc, parts) = prob.frame_pose(prob.block.observations[obs].image, x, true);
+            let rct = rc.transpose();
+            let parts: Vec<(usize, M36, M36)> =
+                parts.iter().map(|p| (p.block, -rct * p.d_center, p.d_rotation)).collect();
+            let width: usize = prob.residuals[obs].params.iter().map(|&b| prob.dims[b]).sum();
+            let (mut r, mut jac) = (vec![0.0; 2], vec![0.0; 2 * width]);
+            prob.image_residual_at(obs, &xc, &rc, Some(&parts), x, &mut r, Some(&mut jac));
+            (r, jac)
+        };
+        let xs: Vec<Vec<Params>> = (0..2)
+            .map(|step| {
+                probs
+                    .iter()
+                    .map(|prob| {
+                        let mut x = prob.initial_params(&start);
+                        for (b, &d) in prob.dims.iter().enumerate() {
+                            let delta: Vec<f64> = (0..d).map(|c| 1e-4 * step as f64 * ((b + c) % 5) as f64).collect();
+                            let mut v = x.block(b).to_vec();
+                            prob.retract(b, &mut v, &delta);
+                            x.block_mut(b).copy_from_slice(&v);
+                        }
+                        x
+                    })
+                    .collect()
+            })
+            .collect();
+        // The turned block's problem starts from the same values: only its model differs.
+        assert_eq!(xs[0][0].values, xs[0][1].values);
+        let mut checked = 0;
+        for (step, jac_first) in [(0, false), (1, true), (0, true), (1, false)] {
+            for m in [0, 1, 2, 0] {
+                let (prob, x) = (&probs[m], &xs[step][m]);
+                for k in 0..prob.residuals.len() {
+                    let ResidualKind::Image { obs } = prob.kinds[k] else { continue };
+                    let width: usize = prob.residuals[k].params.iter().map(|&b| prob.dims[b]).sum();
+                    let (mut r, mut jac) = (vec![0.0; 2], vec![0.0; 2 * width]);
+                    if !jac_first {
+                        prob.evaluate(k, x, &mut r, None);
+                        assert_eq!(r, fresh(prob, obs, x).0, "residual {k} of problem {m} without Jacobian");
+                    }
+                    prob.evaluate(k, x, &mut r, Some(&mut jac));
+                    assert_eq!(
+                        (r.clone(), jac.clone()),
+                        fresh(prob, obs, x),
+                        "residual {k} of problem {m}, values {step}"
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 100, "{checked}");
+    }
+
     #[test]
     fn method1_jacobians_match_central_differences() {
         check_jacobians(Method::Method1, 1);
