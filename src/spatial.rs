@@ -149,41 +149,6 @@ pub fn nearest_on_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> (f64, f64) {
     (t, (p[0] - a[0] - t * dx).powi(2) + (p[1] - a[1] - t * dy).powi(2))
 }
 
-/// Items at 2-D points split into `parts` (1 ..= the number of points) compact tiles of nearly
-/// equal counts: recursive bisection along the wider extent, with ties broken by item index so
-/// the tiling depends on the points alone. Each tile's indices are sorted. The points must be
-/// finite.
-pub fn bisection_tiles(points: &[[f64; 2]], parts: usize) -> Vec<Vec<usize>> {
-    assert!(parts >= 1 && parts <= points.len().max(1), "{parts} tiles of {} points", points.len());
-    let mut out = Vec::with_capacity(parts);
-    bisect(points, (0..points.len()).collect(), parts, &mut out);
-    for t in &mut out {
-        t.sort_unstable();
-    }
-    out
-}
-
-fn bisect(points: &[[f64; 2]], mut items: Vec<usize>, parts: usize, out: &mut Vec<Vec<usize>>) {
-    if parts == 1 {
-        out.push(items);
-        return;
-    }
-    let extent = |axis: usize| {
-        let (lo, hi) = items.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &i| {
-            (lo.min(points[i][axis]), hi.max(points[i][axis]))
-        });
-        hi - lo
-    };
-    let axis = if extent(0) >= extent(1) { 0 } else { 1 };
-    items.sort_by(|&a, &b| points[a][axis].total_cmp(&points[b][axis]).then(a.cmp(&b)));
-    let left_parts = parts / 2;
-    // Items in proportion to the parts on each side, every side at least one item per part.
-    let cut = (items.len() * left_parts / parts).clamp(left_parts, items.len() - (parts - left_parts));
-    let right = items.split_off(cut);
-    bisect(points, items, left_parts, out);
-    bisect(points, right, parts - left_parts, out);
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -326,8 +326,16 @@ pub struct Solver<'p, P: Problem> {
     accs: Vec<Accumulator>,
     /// The numeric factor of the last direct solve, its storage reused by the next.
     factor_buf: Option<CholeskyFactor>,
-    /// The iterative solve's blocks and global scalars ([`Solver::pcg_layout`]), made once.
-    pcg_layout: Option<(Vec<Vec<usize>>, Vec<usize>)>,
+    /// The iterative solve's structure, made at its first solve.
+    pcg_setup: Option<PcgSetup>,
+}
+
+/// What the iterative solve derives from the reduced pattern alone: the preconditioner's
+/// blocks and global scalars ([`Solver::pcg_layout`]) and the product's row runs.
+struct PcgSetup {
+    blocks: Vec<Vec<usize>>,
+    global: Vec<usize>,
+    matvec: SymMatvec,
 }
 
 /// The most global scalars the iterative solve deflates (each costs a column of `n` values and
@@ -670,7 +678,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             nnz,
             accs: Vec::new(),
             factor_buf: None,
-            pcg_layout: None,
+            pcg_setup: None,
         })
     }
 
@@ -1110,28 +1118,42 @@ impl<'p, P: Problem> Solver<'p, P> {
         max_iter: usize,
     ) -> Result<(usize, f64, f64), SolveError> {
         let t = Instant::now();
-        if self.pcg_layout.is_none() {
-            self.pcg_layout = Some(self.pcg_layout());
-        }
-        let (blocks, global) = self.pcg_layout.as_ref().unwrap();
+        let mut setup = match self.pcg_setup.take() {
+            Some(s) => s,
+            None => {
+                let (blocks, global) = self.pcg_layout();
+                let (col_ptr, row_idx) = self.chol.pattern();
+                let matvec = SymMatvec::new(self.reduced_dim, col_ptr, row_idx, rayon::current_num_threads());
+                PcgSetup { blocks, global, matvec }
+            }
+        };
         let values = &self.accs[0].values;
         let (col_ptr, row_idx) = self.chol.pattern();
-        let pre =
-            BlockJacobi::new(self.reduced_dim, col_ptr, row_idx, values, blocks, global).map_err(|e| match e {
-                PcgError::Preconditioner(i) => SolveError::Preconditioner { block: self.block_of_reduced_column(i).0 },
-                PcgError::Breakdown(_) => SolveError::SingularReduced { column: None },
-            })?;
+        let pre = BlockJacobi::new(self.reduced_dim, col_ptr, row_idx, values, &setup.blocks, &setup.global);
+        let pre = match pre {
+            Ok(p) => p,
+            Err(e) => {
+                self.pcg_setup = Some(setup);
+                return Err(match e {
+                    PcgError::Preconditioner(i) => {
+                        SolveError::Preconditioner { block: self.block_of_reduced_column(i).0 }
+                    }
+                    PcgError::Breakdown(_) => SolveError::SingularReduced { column: None },
+                });
+            }
+        };
         let factor_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
-        let mut mv = SymMatvec::new(self.reduced_dim, col_ptr, row_idx, rayon::current_num_threads());
+        let mv = &mut setup.matvec;
         let b = dr.to_vec();
         // The quadratic-model rule decides; the residual rule only ends a solve that is
         // accurate anyway (‖r‖ ≤ η²‖b‖): at η = 0.1 alone it stopped steps of the BAL-shaped
         // aerial blocks after 2–3 iterations, which then took 3× the LM iterations.
         let stop = PcgStop { r_tol: eta * eta, q_tol: Some(eta), max_iter };
         let its = pcg_deflated(|p, q| mv.apply(col_ptr, values, p, q), &pre, &b, dr, residual, stop)
-            .map_err(|_| SolveError::SingularReduced { column: None })?;
-        Ok((its, factor_ms, t.elapsed().as_secs_f64() * 1e3))
+            .map_err(|_| SolveError::SingularReduced { column: None });
+        self.pcg_setup = Some(setup);
+        Ok((its?, factor_ms, t.elapsed().as_secs_f64() * 1e3))
     }
 
     /// Levenberg–Marquardt from `x` (updated in place).

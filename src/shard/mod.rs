@@ -497,8 +497,9 @@ pub fn contiguous_chunks(n: usize, parts: usize, what: &str) -> Result<Vec<Vec<u
     Ok(out)
 }
 
-/// Items at 2-D points split into `parts` compact tiles of nearly equal counts
-/// ([`crate::spatial::bisection_tiles`]), with the shard plan's checks.
+/// Items at 2-D points split into `parts` compact tiles of nearly equal counts: recursive
+/// bisection along the wider extent, with ties broken by item index so the tiling depends on
+/// the points alone. Each tile's indices are sorted.
 pub fn spatial_tiles(points: &[[f64; 2]], parts: usize, what: &str) -> Result<Vec<Vec<usize>>> {
     if parts == 0 {
         bail!("at least one shard");
@@ -512,7 +513,33 @@ pub fn spatial_tiles(points: &[[f64; 2]], parts: usize, what: &str) -> Result<Ve
     if let Some(i) = points.iter().position(|p| !(p[0].is_finite() && p[1].is_finite())) {
         bail!("{what} {i} has no finite position to tile by");
     }
-    Ok(crate::spatial::bisection_tiles(points, parts))
+    let mut out = Vec::with_capacity(parts);
+    bisect(points, (0..points.len()).collect(), parts, &mut out);
+    for t in &mut out {
+        t.sort_unstable();
+    }
+    Ok(out)
+}
+
+fn bisect(points: &[[f64; 2]], mut items: Vec<usize>, parts: usize, out: &mut Vec<Vec<usize>>) {
+    if parts == 1 {
+        out.push(items);
+        return;
+    }
+    let extent = |axis: usize| {
+        let (lo, hi) = items.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &i| {
+            (lo.min(points[i][axis]), hi.max(points[i][axis]))
+        });
+        hi - lo
+    };
+    let axis = if extent(0) >= extent(1) { 0 } else { 1 };
+    items.sort_by(|&a, &b| points[a][axis].total_cmp(&points[b][axis]).then(a.cmp(&b)));
+    let left_parts = parts / 2;
+    // Items in proportion to the parts on each side, every side at least one item per part.
+    let cut = (items.len() * left_parts / parts).clamp(left_parts, items.len() - (parts - left_parts));
+    let right = items.split_off(cut);
+    bisect(points, items, left_parts, out);
+    bisect(points, right, parts - left_parts, out);
 }
 
 #[cfg(test)]
