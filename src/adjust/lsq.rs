@@ -17,6 +17,7 @@ use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 use super::pcg::{pcg_deflated, BlockJacobi, PcgError, PcgStop, SymMatvec};
+use super::{kernels, simd};
 use crate::sparse::{CholeskyFactor, FactorError, SparseCholesky};
 
 /// Static structure of one residual block.
@@ -285,12 +286,46 @@ struct PointState {
     pairs: Vec<usize>,
     /// Residual blocks of the point.
     residuals: Vec<usize>,
+    /// Per residual block (in `residuals` order), the first Jacobian column of the point.
+    point_cols: Vec<u16>,
+    /// Per residual block `i`, its reduced blocks are `segs[seg_starts[i]..seg_starts[i + 1]]`.
+    seg_starts: Vec<u32>,
+    segs: Vec<Seg>,
     vinv: Matrix3<f64>,
-    /// `W` (local_dim × 3), row-major.
+    /// `W` (local_dim × 3), column-major: `w[k · local_dim + l]` is `W[l][k]`.
     w: Vec<f64>,
     gp: Vector3<f64>,
     dp: Vector3<f64>,
     step: Vector3<f64>,
+}
+
+impl PointState {
+    /// Row `l` of `W` (the local scalar `l`'s coupling with the point's three coordinates).
+    fn w_row(&self, l: usize) -> Vector3<f64> {
+        let n = self.local_dim;
+        Vector3::new(self.w[l], self.w[n + l], self.w[2 * n + l])
+    }
+}
+
+/// One reduced parameter block of a residual block: where its columns start in the
+/// residual's Jacobian row and in the point's local system. Made once per solver, so that the
+/// assembly looks nothing up per residual.
+#[derive(Clone, Copy, Debug)]
+struct Seg {
+    /// Index in the point's `reduced` blocks, and the offset of its first scalar there.
+    local: u32,
+    local_offset: u32,
+    col: u16,
+    dim: u16,
+}
+
+/// What every point of one assembly shares: the linearisation point, damping and loss.
+struct PointPass<'a> {
+    x: &'a Params,
+    radius: Option<f64>,
+    huber_k: Option<f64>,
+    /// Index of the chunk's first point.
+    first: usize,
 }
 
 /// Reduced-only residual blocks (no point): their local structure.
@@ -354,6 +389,8 @@ struct Accumulator {
     singular_point: Option<usize>,
     r: Vec<f64>,
     jac: Vec<f64>,
+    /// A point's `Z = W V⁻¹` (column-major like `W`): scratch reused point after point.
+    z: Vec<f64>,
     /// Time this worker spent evaluating and forming `JᵀJ` blocks, and in total (ns).
     eval_ns: u64,
     busy_ns: u64,
@@ -371,6 +408,7 @@ impl Accumulator {
             singular_point: None,
             r: Vec::new(),
             jac: Vec::new(),
+            z: Vec::new(),
             eval_ns: 0,
             busy_ns: 0,
         }
@@ -582,12 +620,43 @@ impl<'p, P: Problem> Solver<'p, P> {
             if res.is_empty() {
                 return Err(SolveError::SingularPoint { block: point_blocks[p] });
             }
+            assert!(local_dim <= u32::MAX as usize, "point block {} touches too many parameters", point_blocks[p]);
+            let mut point_cols = Vec::with_capacity(res.len());
+            let mut seg_starts = Vec::with_capacity(res.len() + 1);
+            let mut segs = Vec::new();
+            seg_starts.push(0);
+            for &k in &res {
+                let mut col = 0;
+                let mut point_col = None;
+                for &b in &rbs[k].params {
+                    if point_of_block[b] == Some(p) {
+                        // A residual names its point once (a second mention is not expected).
+                        point_col.get_or_insert(col as u16);
+                    } else {
+                        let r = reduced_of_block[b].expect("a block is a point or reduced");
+                        let li = reduced.binary_search(&r).expect("block of the point");
+                        segs.push(Seg {
+                            local: li as u32,
+                            local_offset: local_offsets[li] as u32,
+                            col: col as u16,
+                            dim: dims[b] as u16,
+                        });
+                    }
+                    col += dims[b];
+                }
+                assert!(col <= u16::MAX as usize, "residual block {k} is {col} columns wide");
+                point_cols.push(point_col.expect("a residual of the point names it"));
+                seg_starts.push(segs.len() as u32);
+            }
             points.push(PointState {
                 reduced,
                 local_offsets,
                 local_dim,
                 pairs,
                 residuals: res,
+                point_cols,
+                seg_starts,
+                segs,
                 vinv: Matrix3::zeros(),
                 w: vec![0.0; local_dim * 3],
                 gp: Vector3::zeros(),
@@ -766,6 +835,173 @@ impl<'p, P: Problem> Solver<'p, P> {
         true
     }
 
+    /// [`Solver::assemble_points`] compiled for the wider vector units (AVX2 on x86-64): the
+    /// Schur update's column loops run four lanes wide. The arithmetic is the same (no fused
+    /// multiply-add), so both give the same bits.
+    ///
+    /// # Safety
+    /// The CPU must have the features ([`simd::wide_available`]).
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
+    unsafe fn assemble_points_wide(&self, pass: &PointPass, states: &mut [PointState], acc: &mut Accumulator) {
+        for (j, st) in states.iter_mut().enumerate() {
+            self.assemble_point::<true>(pass, pass.first + j, st, acc);
+        }
+    }
+
+    fn assemble_points(&self, pass: &PointPass, states: &mut [PointState], acc: &mut Accumulator) {
+        for (j, st) in states.iter_mut().enumerate() {
+            self.assemble_point::<false>(pass, pass.first + j, st, acc);
+        }
+    }
+
+    /// Point `p`'s share of the reduced system into `acc`: its residual blocks' `JᵀJ` on the
+    /// reduced blocks (U) and gradients, its `W`, `V` and `gp`, then `S −= W V⁻¹ Wᵀ` and
+    /// `rhs −= W V⁻¹ gp`, block pair by block pair.
+    #[inline(always)]
+    fn assemble_point<const WIDE: bool>(&self, pass: &PointPass, p: usize, st: &mut PointState, acc: &mut Accumulator) {
+        let dims = self.problem.param_dims();
+        let rbs = self.problem.residual_blocks();
+        let pblock = self.point_blocks[p];
+        let t_eval = Instant::now();
+        let ld = st.local_dim;
+        st.w.fill(0.0);
+        let mut v = Matrix3::<f64>::zeros();
+        let mut gp = Vector3::<f64>::zeros();
+        for (ri, &k) in st.residuals.iter().enumerate() {
+            if !self.eval_block(k, pass.x, pass.huber_k, acc) {
+                acc.bad_block = Some(k);
+                continue;
+            }
+            let width = self.jac_widths[k];
+            let pcol = st.point_cols[ri] as usize;
+            let segs = &st.segs[st.seg_starts[ri] as usize..st.seg_starts[ri + 1] as usize];
+            let (jac, res) = (&acc.jac, &acc.r);
+            // V, gp and W from the point columns.
+            {
+                let (w0, rest) = st.w.split_at_mut(ld);
+                let (w1, w2) = rest.split_at_mut(ld);
+                for row in 0..rbs[k].dim {
+                    let jr = &jac[row * width..(row + 1) * width];
+                    let jp = [jr[pcol], jr[pcol + 1], jr[pcol + 2]];
+                    let rv = res[row];
+                    for a in 0..3 {
+                        gp[a] -= jp[a] * rv;
+                        for b in 0..3 {
+                            v[(a, b)] += jp[a] * jp[b];
+                        }
+                    }
+                    for s in segs {
+                        let (o, d) = (s.local_offset as usize, s.dim as usize);
+                        for (i, &ji) in jr[s.col as usize..s.col as usize + d].iter().enumerate() {
+                            w0[o + i] += ji * jp[0];
+                            w1[o + i] += ji * jp[1];
+                            w2[o + i] += ji * jp[2];
+                        }
+                    }
+                }
+            }
+            // U straight into the reduced system, gradient and diagonal.
+            for s in segs {
+                let (sc, sd, sl) = (s.col as usize, s.dim as usize, s.local as usize);
+                let o = self.reduced_offsets[st.reduced[sl]];
+                for i in 0..sd {
+                    let mut g = 0.0;
+                    let mut dg = 0.0;
+                    for row in 0..rbs[k].dim {
+                        let ji = jac[row * width + sc + i];
+                        g -= ji * res[row];
+                        dg += ji * ji;
+                    }
+                    acc.grad[o + i] += g;
+                    acc.rhs[o + i] += g;
+                    acc.diag[o + i] += dg;
+                }
+                for t in segs {
+                    let tl = t.local as usize;
+                    if tl > sl {
+                        continue;
+                    }
+                    let cs = &self.pair_col_starts[st.pairs[sl * (sl + 1) / 2 + tl]];
+                    for row in 0..rbs[k].dim {
+                        let jr = &jac[row * width..(row + 1) * width];
+                        let js = &jr[sc..sc + sd];
+                        let jt = &jr[t.col as usize..(t.col + t.dim) as usize];
+                        // SAFETY (WIDE): only the wide copy, which runs where the CPU has it.
+                        match (WIDE, tl == sl) {
+                            (true, true) => unsafe { kernels::wide::add_outer_lower(&mut acc.values, cs, js, jt) },
+                            (true, false) => unsafe { kernels::wide::add_outer(&mut acc.values, cs, js, jt) },
+                            (false, true) => kernels::add_outer_lower(&mut acc.values, cs, js, jt),
+                            (false, false) => kernels::add_outer(&mut acc.values, cs, js, jt),
+                        }
+                    }
+                }
+            }
+        }
+        acc.eval_ns += t_eval.elapsed().as_nanos() as u64;
+        // Damp and invert V.
+        let mut dp = Vector3::zeros();
+        if let Some(rad) = pass.radius {
+            for a in 0..3 {
+                dp[a] = v[(a, a)].clamp(DIAG_MIN, DIAG_MAX) / rad;
+                v[(a, a)] += dp[a];
+            }
+        }
+        let vinv = match v.try_inverse() {
+            Some(m) if m.iter().all(|e| e.is_finite()) && v.determinant() > 0.0 => m,
+            _ => {
+                acc.singular_point = Some(pblock);
+                Matrix3::zeros()
+            }
+        };
+        // Z = W V⁻¹ (column-major, so that a column segment of a block pair is three
+        // contiguous runs), rhs −= W V⁻¹ gp.
+        let vg = vinv * gp;
+        let mut z = std::mem::take(&mut acc.z);
+        z.clear();
+        z.resize(3 * ld, 0.0);
+        let (w0, rest) = st.w.split_at(ld);
+        let (w1, w2) = rest.split_at(ld);
+        {
+            let (z0, rest) = z.split_at_mut(ld);
+            let (z1, z2) = rest.split_at_mut(ld);
+            for l in 0..ld {
+                let (a, b, c) = (w0[l], w1[l], w2[l]);
+                z0[l] = a * vinv[(0, 0)] + b * vinv[(1, 0)] + c * vinv[(2, 0)];
+                z1[l] = a * vinv[(0, 1)] + b * vinv[(1, 1)] + c * vinv[(2, 1)];
+                z2[l] = a * vinv[(0, 2)] + b * vinv[(1, 2)] + c * vinv[(2, 2)];
+            }
+        }
+        let (z0, rest) = z.split_at(ld);
+        let (z1, z2) = rest.split_at(ld);
+        // S −= Z Wᵀ, block pair by block pair, one contiguous column segment at a time.
+        let n = st.reduced.len();
+        for li in 0..n {
+            let (oi, di) = (st.local_offsets[li], dims[self.reduced_blocks[st.reduced[li]]]);
+            let o = self.reduced_offsets[st.reduced[li]];
+            for r in 0..di {
+                let l = oi + r;
+                acc.rhs[o + r] -= w0[l] * vg[0] + w1[l] * vg[1] + w2[l] * vg[2];
+            }
+            let zi = [&z0[oi..oi + di], &z1[oi..oi + di], &z2[oi..oi + di]];
+            for lj in 0..=li {
+                let (oj, dj) = (st.local_offsets[lj], dims[self.reduced_blocks[st.reduced[lj]]]);
+                let cs = &self.pair_col_starts[st.pairs[li * (li + 1) / 2 + lj]];
+                let wj = [&w0[oj..oj + dj], &w1[oj..oj + dj], &w2[oj..oj + dj]];
+                // SAFETY (WIDE): as above.
+                match (WIDE, li == lj) {
+                    (true, true) => unsafe { kernels::wide::sub_rank3_lower(&mut acc.values, cs, zi, wj) },
+                    (true, false) => unsafe { kernels::wide::sub_rank3(&mut acc.values, cs, zi, wj) },
+                    (false, true) => kernels::sub_rank3_lower(&mut acc.values, cs, zi, wj),
+                    (false, false) => kernels::sub_rank3(&mut acc.values, cs, zi, wj),
+                }
+            }
+        }
+        acc.z = z;
+        st.vinv = vinv;
+        st.gp = gp;
+        st.dp = dp;
+    }
+
     /// Builds the damped reduced system at `x` into `self.accs[0]`. `radius = None` means no
     /// damping.
     fn assemble(&mut self, x: &Params, radius: Option<f64>, huber_k: Option<f64>) -> AssemblyTimes {
@@ -790,153 +1026,16 @@ impl<'p, P: Problem> Solver<'p, P> {
             accs[0].reset();
         }
         let this = &*self;
-        let body = |acc: &mut Accumulator, p: usize, st: &mut PointState| {
-            let pblock = this.point_blocks[p];
-            let t_eval = Instant::now();
-            st.w.iter_mut().for_each(|v| *v = 0.0);
-            let mut v = Matrix3::<f64>::zeros();
-            let mut gp = Vector3::<f64>::zeros();
-            for &k in &st.residuals {
-                if !this.eval_block(k, x, huber_k, acc) {
-                    acc.bad_block = Some(k);
-                    continue;
-                }
-                let rb = &rbs[k];
-                let width = this.jac_widths[k];
-                // Jacobian column ranges: (jacobian column, local index, local offset, dim).
-                let mut col = 0;
-                let mut segs: [(usize, usize, usize, usize); 8] = [(0, 0, 0, 0); 8];
-                let mut nseg = 0;
-                let mut pcol = usize::MAX;
-                for &b in &rb.params {
-                    let d = dims[b];
-                    if b == pblock {
-                        pcol = col;
-                    } else {
-                        let r = this.reduced_of_block[b].expect("reduced block");
-                        let li = st.reduced.binary_search(&r).expect("block of the point");
-                        segs[nseg] = (col, li, st.local_offsets[li], d);
-                        nseg += 1;
-                    }
-                    col += d;
-                }
-                let jac = &acc.jac;
-                let res = &acc.r;
-                // V, gp and W from the point columns.
-                if pcol != usize::MAX {
-                    for row in 0..rb.dim {
-                        let jr = &jac[row * width..(row + 1) * width];
-                        let jp = [jr[pcol], jr[pcol + 1], jr[pcol + 2]];
-                        let rv = res[row];
-                        for a in 0..3 {
-                            gp[a] -= jp[a] * rv;
-                            for b in 0..3 {
-                                v[(a, b)] += jp[a] * jp[b];
-                            }
-                        }
-                        for s in &segs[..nseg] {
-                            for i in 0..s.3 {
-                                let ji = jr[s.0 + i];
-                                let w = &mut st.w[(s.2 + i) * 3..(s.2 + i) * 3 + 3];
-                                w[0] += ji * jp[0];
-                                w[1] += ji * jp[1];
-                                w[2] += ji * jp[2];
-                            }
-                        }
-                    }
-                }
-                // U straight into the reduced system, gradient and diagonal.
-                for s in &segs[..nseg] {
-                    let o = this.reduced_offsets[st.reduced[s.1]];
-                    for i in 0..s.3 {
-                        let mut g = 0.0;
-                        let mut dg = 0.0;
-                        for row in 0..rb.dim {
-                            let ji = jac[row * width + s.0 + i];
-                            g -= ji * res[row];
-                            dg += ji * ji;
-                        }
-                        acc.grad[o + i] += g;
-                        acc.rhs[o + i] += g;
-                        acc.diag[o + i] += dg;
-                    }
-                    for t in &segs[..nseg] {
-                        if t.1 > s.1 {
-                            continue;
-                        }
-                        let diag = t.1 == s.1;
-                        let cs = &this.pair_col_starts[st.pairs[s.1 * (s.1 + 1) / 2 + t.1]];
-                        for row in 0..rb.dim {
-                            let jr = &jac[row * width..(row + 1) * width];
-                            let js = &jr[s.0..s.0 + s.3];
-                            for c in 0..t.3 {
-                                let jc = jr[t.0 + c];
-                                if jc == 0.0 {
-                                    continue;
-                                }
-                                let first = if diag { c } else { 0 };
-                                let out = &mut acc.values[cs[c]..cs[c] + s.3 - first];
-                                for (o, j) in out.iter_mut().zip(&js[first..]) {
-                                    *o += j * jc;
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-            acc.eval_ns += t_eval.elapsed().as_nanos() as u64;
-            // Damp and invert V.
-            let mut dp = Vector3::zeros();
-            if let Some(rad) = radius {
-                for a in 0..3 {
-                    dp[a] = v[(a, a)].clamp(DIAG_MIN, DIAG_MAX) / rad;
-                    v[(a, a)] += dp[a];
-                }
-            }
-            let vinv = match v.try_inverse() {
-                Some(m) if m.iter().all(|e| e.is_finite()) && v.determinant() > 0.0 => m,
-                _ => {
-                    acc.singular_point = Some(pblock);
-                    Matrix3::zeros()
-                }
-            };
-            // S −= W V⁻¹ Wᵀ and rhs −= W V⁻¹ gp, block pair by block pair.
-            let vg = vinv * gp;
-            let n = st.reduced.len();
-            for li in 0..n {
-                let (oi, di) = (st.local_offsets[li], dims[this.reduced_blocks[st.reduced[li]]]);
-                let o = this.reduced_offsets[st.reduced[li]];
-                let mut zi = [Vector3::zeros(); 16];
-                for r in 0..di {
-                    let w = Vector3::new(st.w[(oi + r) * 3], st.w[(oi + r) * 3 + 1], st.w[(oi + r) * 3 + 2]);
-                    acc.rhs[o + r] -= w.dot(&vg);
-                    zi[r] = vinv * w;
-                }
-                for lj in 0..=li {
-                    let (oj, dj) = (st.local_offsets[lj], dims[this.reduced_blocks[st.reduced[lj]]]);
-                    let cs = &this.pair_col_starts[st.pairs[li * (li + 1) / 2 + lj]];
-                    let diag = li == lj;
-                    for c in 0..dj {
-                        let wj = &st.w[(oj + c) * 3..(oj + c) * 3 + 3];
-                        let (w0, w1, w2) = (wj[0], wj[1], wj[2]);
-                        let (first, start) = if diag { (c, cs[c]) } else { (0, cs[c]) };
-                        // Contiguous column segment: slices instead of indexed writes.
-                        let out = &mut acc.values[start..start + di - first];
-                        for (o, z) in out.iter_mut().zip(&zi[first..di]) {
-                            *o -= z[0] * w0 + z[1] * w1 + z[2] * w2;
-                        }
-                    }
-                }
-            }
-            st.vinv = vinv;
-            st.gp = gp;
-            st.dp = dp;
-        };
+        let wide = simd::wide_available();
         points.par_chunks_mut(chunk).zip(accs.par_iter_mut()).enumerate().for_each(|(ci, (states, acc))| {
             let t = Instant::now();
             acc.reset();
-            for (j, st) in states.iter_mut().enumerate() {
-                body(acc, ci * chunk + j, st);
+            let pass = PointPass { x, radius, huber_k, first: ci * chunk };
+            if wide {
+                // SAFETY: `wide_available` checked that this CPU has the features.
+                unsafe { this.assemble_points_wide(&pass, states, acc) }
+            } else {
+                this.assemble_points(&pass, states, acc);
             }
             acc.busy_ns = t.elapsed().as_nanos() as u64;
         });
@@ -1030,22 +1129,27 @@ impl<'p, P: Problem> Solver<'p, P> {
 
     /// Cost `Σ ρ(‖r_k‖²)` (without the ½) at `x`; `None` when non-finite.
     pub fn cost(&self, x: &Params, huber_k: Option<f64>) -> Option<f64> {
+        // Fixed chunks summed in order: the same bits whatever the threads and their timing
+        // (an adaptive parallel sum regroups the terms from run to run, and a last-bit change
+        // of the cost can turn an LM step's acceptance).
+        const CHUNK: usize = 512;
         let rbs = self.problem.residual_blocks();
-        let c: f64 = (0..rbs.len())
+        let partial: Vec<f64> = (0..rbs.len().div_ceil(CHUNK))
             .into_par_iter()
-            .fold(
-                || (0.0, Vec::new()),
-                |(mut c, mut r): (f64, Vec<f64>), k| {
+            .map(|ci| {
+                let mut r = Vec::new();
+                let mut c = 0.0;
+                for k in ci * CHUNK..rbs.len().min((ci + 1) * CHUNK) {
                     r.clear();
                     r.resize(rbs[k].dim, 0.0);
                     self.problem.evaluate(k, x, &mut r, None);
                     let s: f64 = r.iter().map(|v| v * v).sum();
                     c += huber(s, if rbs[k].robust { huber_k } else { None }).1;
-                    (c, r)
-                },
-            )
-            .map(|(c, _)| c)
-            .sum();
+                }
+                c
+            })
+            .collect();
+        let c: f64 = partial.iter().sum();
         c.is_finite().then_some(c)
     }
 
@@ -1066,10 +1170,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                 let o = reduced_offsets[r];
                 for c in 0..dims[reduced_blocks[r]] {
                     let l = st.local_offsets[li] + c;
-                    let d = dr[o + c];
-                    rhs[0] -= st.w[l * 3] * d;
-                    rhs[1] -= st.w[l * 3 + 1] * d;
-                    rhs[2] -= st.w[l * 3 + 2] * d;
+                    rhs -= st.w_row(l) * dr[o + c];
                 }
             }
             st.step = st.vinv * rhs;
@@ -1427,8 +1528,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                 cols.push(self.reduced_offsets[r] + c);
             }
         }
-        let z =
-            (0..st.local_dim).map(|i| st.vinv * Vector3::new(st.w[i * 3], st.w[i * 3 + 1], st.w[i * 3 + 2])).collect();
+        let z = (0..st.local_dim).map(|i| st.vinv * st.w_row(i)).collect();
         (st, cols, z)
     }
 

@@ -3,8 +3,10 @@
 //! components of its observation groups ([`vce`]).
 pub mod bal;
 pub mod iso;
+pub mod kernels;
 pub mod lsq;
 pub mod model;
 pub mod pcg;
+pub mod simd;
 pub mod two_step;
 pub mod vce;

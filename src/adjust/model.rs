@@ -1387,6 +1387,37 @@ mod tests {
         assert!(checked > 100, "{checked}");
     }
 
+    /// The assembly's wide (AVX2) and plain copies give the same bits: a rig block under
+    /// Method 2 (residual blocks on several reduced blocks of sizes 3, 6 and 8, so every
+    /// kernel runs), five fixed iterations each, compared value by value.
+    #[test]
+    fn the_wide_and_the_plain_assembly_give_the_same_bits() {
+        use crate::adjust::lsq::{Solver, SolverOptions};
+        use crate::adjust::simd;
+        if !simd::wide_available() {
+            eprintln!("skipped: this CPU (or ISOPIPE_NO_SIMD) runs the plain copy only");
+            return;
+        }
+        let block = rig_block(3);
+        let prob = IsoProblem::new(&block, opts(Method::Method2, 3));
+        let start = prob.initial_params(&start_points(&block, &prob));
+        let run = |wide: bool| {
+            simd::set_wide_enabled(wide);
+            let mut x = start.clone();
+            let mut solver = Solver::new(&prob).unwrap();
+            let o = SolverOptions { max_iterations: 5, fixed_iterations: true, ..Default::default() };
+            let s = solver.solve(&mut x, &o).unwrap();
+            simd::set_wide_enabled(true);
+            (x, s)
+        };
+        let (xw, sw) = run(true);
+        let (xp, sp) = run(false);
+        assert!(sw.final_cost < sw.initial_cost, "{} → {}", sw.initial_cost, sw.final_cost);
+        assert_eq!(sw.final_cost.to_bits(), sp.final_cost.to_bits(), "{} vs {}", sw.final_cost, sp.final_cost);
+        let differ = xw.values.iter().zip(&xp.values).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        assert_eq!(differ, 0, "{differ} of {} values differ", xw.values.len());
+    }
+
     #[test]
     fn method1_jacobians_match_central_differences() {
         check_jacobians(Method::Method1, 1);

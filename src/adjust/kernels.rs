@@ -1,0 +1,383 @@
+//! The assembly's inner loops on one block pair of the reduced system, stored column by
+//! column (each column of a block pair is one contiguous run of the CSC values). The rank-1
+//! updates of the common block sizes (3, 6, 9 rows) run fixed-length code the compiler unrolls;
+//! every other loop is indexed over one trip count, which the compiler vectorises. Fixed and
+//! general code do the same operations in the same order, so they give the same bits.
+
+/// `S_ij −= Z_i W_jᵀ` for an off-diagonal block pair: column `c` of the pair starts at
+/// `values[col_starts[c]]` and holds the `z[k].len()` rows of block i.
+#[inline(always)]
+pub fn sub_rank3(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3], w: [&[f64]; 3]) {
+    let d = z[0].len();
+    for (c, &start) in col_starts.iter().enumerate().take(w[0].len()) {
+        sub_column(&mut values[start..start + d], z, 0, [w[0][c], w[1][c], w[2][c]]);
+    }
+}
+
+/// As [`sub_rank3`] on a diagonal block, whose column `c` holds rows `c..` only.
+#[inline(always)]
+pub fn sub_rank3_lower(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3], w: [&[f64]; 3]) {
+    let d = z[0].len();
+    for (c, &start) in col_starts.iter().enumerate().take(d) {
+        sub_column(&mut values[start..start + d - c], z, c, [w[0][c], w[1][c], w[2][c]]);
+    }
+}
+
+/// `out[r] −= Σ_k z[k][first + r] · w[k]`: one column run, indexed so that the compiler sees
+/// one trip count (it vectorises this loop; a chain of zipped iterators costs more set-up
+/// than the nine rows it covers).
+#[inline(always)]
+fn sub_column(out: &mut [f64], z: [&[f64]; 3], first: usize, w: [f64; 3]) {
+    let n = out.len();
+    let (z0, z1, z2) = (&z[0][first..first + n], &z[1][first..first + n], &z[2][first..first + n]);
+    for r in 0..n {
+        out[r] -= z0[r] * w[0] + z1[r] * w[1] + z2[r] * w[2];
+    }
+}
+
+/// `S_st += J_sᵀ J_t` of one Jacobian row on an off-diagonal block pair (`js`: the row's
+/// entries on block s, whose scalars are the pair's rows; `jt`: on block t, its columns).
+#[inline(always)]
+pub fn add_outer(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
+    match js.len() {
+        9 => add_outer_fixed::<9>(values, col_starts, js, jt),
+        6 => add_outer_fixed::<6>(values, col_starts, js, jt),
+        3 => add_outer_fixed::<3>(values, col_starts, js, jt),
+        _ => {
+            for (&jc, &start) in jt.iter().zip(col_starts) {
+                for (q, j) in values[start..start + js.len()].iter_mut().zip(js) {
+                    *q += j * jc;
+                }
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn add_outer_fixed<const D: usize>(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
+    let js: &[f64; D] = js.try_into().expect("block rows");
+    for (&jc, &start) in jt.iter().zip(col_starts) {
+        let out: &mut [f64; D] = (&mut values[start..start + D]).try_into().expect("column run");
+        for r in 0..D {
+            out[r] += js[r] * jc;
+        }
+    }
+}
+
+/// As [`add_outer`] on a diagonal block (`js` and `jt` on the same block: the same entries
+/// unless a residual names the block twice), whose column `c` holds rows `c..`.
+#[inline(always)]
+pub fn add_outer_lower(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
+    let d = js.len();
+    for (c, (&jc, &start)) in jt.iter().zip(col_starts).enumerate() {
+        for (q, x) in values[start..start + d - c].iter_mut().zip(&js[c..]) {
+            *q += x * jc;
+        }
+    }
+}
+
+/// The same four kernels written with AVX2 intrinsics, four rows at a time, for the wide copy
+/// of the assembly. Each lane does the scalar code's operations in its order (products, then
+/// `(a + b) + c`, then the subtraction; no fused multiply-add), so the bits are the plain
+/// copy's. The compiler's own vectorisation of the plain loops pays a run-time set-up (alias
+/// checks, remainder loops) on every column of nine rows; these pay none.
+#[cfg(target_arch = "x86_64")]
+pub mod wide {
+    use std::arch::x86_64::{
+        _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_storeu_pd, _mm256_sub_pd,
+    };
+
+    /// As [`super::sub_rank3`]. The block sizes of the common parameter blocks (9: a BAL
+    /// camera, 6: an exterior orientation, 3) run code of fixed length: the slices are checked
+    /// once per block pair, not once per column.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn sub_rank3(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3], w: [&[f64]; 3]) {
+        // SAFETY: the caller's promise, passed on.
+        unsafe {
+            match z[0].len() {
+                9 => sub_rank3_fixed::<9>(values, col_starts, z, w),
+                6 => sub_rank3_fixed::<6>(values, col_starts, z, w),
+                3 => sub_rank3_fixed::<3>(values, col_starts, z, w),
+                d => {
+                    for (c, &start) in col_starts.iter().enumerate().take(w[0].len()) {
+                        sub_column(&mut values[start..start + d], z, 0, [w[0][c], w[1][c], w[2][c]]);
+                    }
+                }
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn sub_rank3_fixed<const D: usize>(
+        values: &mut [f64],
+        col_starts: &[usize],
+        z: [&[f64]; 3],
+        w: [&[f64]; 3],
+    ) {
+        let dj = w[0].len();
+        let z: [&[f64; D]; 3] = z.map(|zk| zk.try_into().expect("block rows"));
+        let (w0, w1, w2, cs) = (&w[0][..dj], &w[1][..dj], &w[2][..dj], &col_starts[..dj]);
+        for c in 0..dj {
+            let out: &mut [f64; D] = (&mut values[cs[c]..cs[c] + D]).try_into().expect("column run");
+            let (a, b, e) = (_mm256_set1_pd(w0[c]), _mm256_set1_pd(w1[c]), _mm256_set1_pd(w2[c]));
+            let mut r = 0;
+            while r + 4 <= D {
+                // SAFETY: r + 4 <= D, the length of every array read or written.
+                unsafe {
+                    let p = _mm256_mul_pd(_mm256_loadu_pd(z[0].as_ptr().add(r)), a);
+                    let q = _mm256_mul_pd(_mm256_loadu_pd(z[1].as_ptr().add(r)), b);
+                    let t = _mm256_mul_pd(_mm256_loadu_pd(z[2].as_ptr().add(r)), e);
+                    let o = out.as_mut_ptr().add(r);
+                    _mm256_storeu_pd(o, _mm256_sub_pd(_mm256_loadu_pd(o), _mm256_add_pd(_mm256_add_pd(p, q), t)));
+                }
+                r += 4;
+            }
+            while r < D {
+                out[r] -= z[0][r] * w0[c] + z[1][r] * w1[c] + z[2][r] * w2[c];
+                r += 1;
+            }
+        }
+    }
+
+    /// As [`super::sub_rank3_lower`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn sub_rank3_lower(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3], w: [&[f64]; 3]) {
+        // SAFETY: the caller's promise, passed on.
+        unsafe {
+            match z[0].len() {
+                9 => sub_rank3_lower_fixed::<9>(values, col_starts, z, w),
+                6 => sub_rank3_lower_fixed::<6>(values, col_starts, z, w),
+                3 => sub_rank3_lower_fixed::<3>(values, col_starts, z, w),
+                d => {
+                    for (c, &start) in col_starts.iter().enumerate().take(d) {
+                        sub_column(&mut values[start..start + d - c], z, c, [w[0][c], w[1][c], w[2][c]]);
+                    }
+                }
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn sub_rank3_lower_fixed<const D: usize>(
+        values: &mut [f64],
+        col_starts: &[usize],
+        z: [&[f64]; 3],
+        w: [&[f64]; 3],
+    ) {
+        let z: [&[f64; D]; 3] = z.map(|zk| zk.try_into().expect("block rows"));
+        let w: [&[f64; D]; 3] = w.map(|wk| wk.try_into().expect("block columns"));
+        let cs: &[usize; D] = col_starts[..D].try_into().expect("block columns");
+        for c in 0..D {
+            let out = &mut values[cs[c]..cs[c] + D - c];
+            // SAFETY: passed on.
+            unsafe { sub_column(out, [&z[0][..], &z[1][..], &z[2][..]], c, [w[0][c], w[1][c], w[2][c]]) };
+        }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn sub_column(out: &mut [f64], z: [&[f64]; 3], first: usize, w: [f64; 3]) {
+        let n = out.len();
+        // One bounds check per slice here; the pointer reads below stay inside them.
+        let (z0, z1, z2) = (&z[0][first..first + n], &z[1][first..first + n], &z[2][first..first + n]);
+        let (w0, w1, w2) = (_mm256_set1_pd(w[0]), _mm256_set1_pd(w[1]), _mm256_set1_pd(w[2]));
+        let mut r = 0;
+        while r + 4 <= n {
+            // SAFETY: r + 4 <= n, the length of every slice read or written.
+            unsafe {
+                let a = _mm256_mul_pd(_mm256_loadu_pd(z0.as_ptr().add(r)), w0);
+                let b = _mm256_mul_pd(_mm256_loadu_pd(z1.as_ptr().add(r)), w1);
+                let c = _mm256_mul_pd(_mm256_loadu_pd(z2.as_ptr().add(r)), w2);
+                let o = out.as_mut_ptr().add(r);
+                _mm256_storeu_pd(o, _mm256_sub_pd(_mm256_loadu_pd(o), _mm256_add_pd(_mm256_add_pd(a, b), c)));
+            }
+            r += 4;
+        }
+        for r in r..n {
+            out[r] -= z0[r] * w[0] + z1[r] * w[1] + z2[r] * w[2];
+        }
+    }
+
+    /// As [`super::add_outer`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn add_outer(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
+        // SAFETY: the caller's promise, passed on.
+        unsafe {
+            match js.len() {
+                9 => add_outer_fixed::<9>(values, col_starts, js, jt),
+                6 => add_outer_fixed::<6>(values, col_starts, js, jt),
+                3 => add_outer_fixed::<3>(values, col_starts, js, jt),
+                _ => {
+                    for (&jc, &start) in jt.iter().zip(col_starts) {
+                        add_column(&mut values[start..start + js.len()], js, jc);
+                    }
+                }
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn add_outer_fixed<const D: usize>(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
+        let js: &[f64; D] = js.try_into().expect("block rows");
+        let cs = &col_starts[..jt.len()];
+        for c in 0..jt.len() {
+            // SAFETY: passed on.
+            unsafe { add_column(&mut values[cs[c]..cs[c] + D], js, jt[c]) };
+        }
+    }
+
+    /// As [`super::add_outer_lower`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn add_outer_lower(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
+        // SAFETY: the caller's promise, passed on.
+        unsafe {
+            match js.len() {
+                9 => add_outer_lower_fixed::<9>(values, col_starts, js, jt),
+                6 => add_outer_lower_fixed::<6>(values, col_starts, js, jt),
+                3 => add_outer_lower_fixed::<3>(values, col_starts, js, jt),
+                d => {
+                    for (c, (&jc, &start)) in jt.iter().zip(col_starts).enumerate() {
+                        add_column(&mut values[start..start + d - c], &js[c..], jc);
+                    }
+                }
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn add_outer_lower_fixed<const D: usize>(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
+        let js: &[f64; D] = js.try_into().expect("block rows");
+        let jt: &[f64; D] = jt.try_into().expect("block columns");
+        let cs: &[usize; D] = col_starts[..D].try_into().expect("block columns");
+        for c in 0..D {
+            // SAFETY: passed on.
+            unsafe { add_column(&mut values[cs[c]..cs[c] + D - c], &js[c..], jt[c]) };
+        }
+    }
+
+    /// `out[r] += j[r] · jc`.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn add_column(out: &mut [f64], j: &[f64], jc: f64) {
+        let n = out.len();
+        let j = &j[..n];
+        let s = _mm256_set1_pd(jc);
+        let mut r = 0;
+        while r + 4 <= n {
+            // SAFETY: r + 4 <= n, the length of both slices.
+            unsafe {
+                let o = out.as_mut_ptr().add(r);
+                _mm256_storeu_pd(
+                    o,
+                    _mm256_add_pd(_mm256_loadu_pd(o), _mm256_mul_pd(_mm256_loadu_pd(j.as_ptr().add(r)), s)),
+                );
+            }
+            r += 4;
+        }
+        for r in r..n {
+            out[r] += j[r] * jc;
+        }
+    }
+}
+
+/// Elsewhere the wide copy runs the plain kernels.
+#[cfg(not(target_arch = "x86_64"))]
+pub mod wide {
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn sub_rank3(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3], w: [&[f64]; 3]) {
+        super::sub_rank3(values, col_starts, z, w)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn sub_rank3_lower(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3], w: [&[f64]; 3]) {
+        super::sub_rank3_lower(values, col_starts, z, w)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn add_outer(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
+        super::add_outer(values, col_starts, js, jt)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn add_outer_lower(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
+        super::add_outer_lower(values, col_starts, js, jt)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fixed-size and the general loops against a dense reference, at every dispatched
+    /// size and one that is not.
+    #[test]
+    fn block_pair_kernels_match_a_dense_reference() {
+        for (di, dj) in [(9, 9), (6, 9), (3, 6), (9, 3), (4, 7), (1, 1)] {
+            let val = |i: usize, j: usize| ((i * 7 + j * 3) % 11) as f64 * 0.25 - 1.0;
+            let z: Vec<Vec<f64>> = (0..3).map(|k| (0..di).map(|r| val(r, k) + 0.5).collect()).collect();
+            let w: Vec<Vec<f64>> = (0..3).map(|k| (0..dj).map(|c| val(k, c) - 0.5).collect()).collect();
+            // Columns stored with a gap between them, as in the reduced system.
+            let starts: Vec<usize> = (0..dj).map(|c| 2 + c * (di + 3)).collect();
+            let len = 2 + dj * (di + 3);
+            let mut values: Vec<f64> = (0..len).map(|i| i as f64).collect();
+            let before = values.clone();
+            sub_rank3(&mut values, &starts, [&z[0], &z[1], &z[2]], [&w[0], &w[1], &w[2]]);
+            let mut touched = vec![false; len];
+            for c in 0..dj {
+                for r in 0..di {
+                    let i = starts[c] + r;
+                    touched[i] = true;
+                    let want = before[i] - (0..3).map(|k| z[k][r] * w[k][c]).sum::<f64>();
+                    assert!((values[i] - want).abs() < 1e-12, "{di}x{dj} ({r},{c})");
+                }
+            }
+            assert!((0..len).all(|i| touched[i] || values[i] == before[i]), "{di}x{dj} wrote outside");
+
+            let js = &z[0];
+            let jt = &w[1];
+            let mut values = before.clone();
+            add_outer(&mut values, &starts, js, jt);
+            for c in 0..dj {
+                for r in 0..di {
+                    let i = starts[c] + r;
+                    assert!((values[i] - (before[i] + js[r] * jt[c])).abs() < 1e-12);
+                }
+            }
+            assert!((0..len).all(|i| touched[i] || values[i] == before[i]));
+        }
+        // Diagonal blocks: column c holds rows c.. only.
+        let d = 6;
+        let starts: Vec<usize> = (0..d).map(|c| c * d).collect();
+        let z: Vec<Vec<f64>> = (0..3).map(|k| (0..d).map(|r| (r + k) as f64).collect()).collect();
+        let mut values = vec![1.0; d * d];
+        sub_rank3_lower(&mut values, &starts, [&z[0], &z[1], &z[2]], [&z[0], &z[1], &z[2]]);
+        add_outer_lower(&mut values, &starts, &z[0], &z[1]);
+        for c in 0..d {
+            for r in c..d {
+                let want = 1.0 - (0..3).map(|k| z[k][r] * z[k][c]).sum::<f64>() + z[0][r] * z[1][c];
+                assert_eq!(values[starts[c] + r - c], want, "({r},{c})");
+            }
+        }
+    }
+}
