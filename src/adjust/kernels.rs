@@ -1,8 +1,10 @@
 //! The assembly's inner loops on one block pair of the reduced system, stored column by
-//! column (each column of a block pair is one contiguous run of the CSC values). The rank-1
-//! updates of the common block sizes (3, 6, 9 rows) run fixed-length code the compiler unrolls;
-//! every other loop is indexed over one trip count, which the compiler vectorises. Fixed and
-//! general code do the same operations in the same order, so they give the same bits.
+//! column (each column of a block pair is one contiguous run of the CSC values). The plain
+//! kernels are indexed loops over one trip count, which the compiler vectorises for the
+//! baseline target; [`wide`] holds the same kernels in AVX2 intrinsics for the copy of the
+//! assembly that runs where the CPU has it ([`super::simd`]), with fixed-length code for the
+//! common block sizes. Every copy does the same operations in the same order, so all give the
+//! same bits.
 
 /// `S_ij −= Z_i W_jᵀ` for an off-diagonal block pair: column `c` of the pair starts at
 /// `values[col_starts[c]]` and holds the `z[k].len()` rows of block i.
@@ -377,6 +379,48 @@ mod tests {
             for r in c..d {
                 let want = 1.0 - (0..3).map(|k| z[k][r] * z[k][c]).sum::<f64>() + z[0][r] * z[1][c];
                 assert_eq!(values[starts[c] + r - c], want, "({r},{c})");
+            }
+        }
+    }
+
+    /// The AVX2 kernels against the plain ones, bit for bit, on values whose products and sums
+    /// round (so that another order of operations would show), at the fixed and other sizes,
+    /// off-diagonal and diagonal.
+    #[test]
+    fn the_wide_kernels_give_the_plain_bits() {
+        if !crate::adjust::simd::wide_available() {
+            eprintln!("skipped: this CPU (or ISOPIPE_NO_SIMD) runs the plain kernels only");
+            return;
+        }
+        let val = |i: usize| (i as f64 * 0.7531 + 0.1).sin() * 1e3_f64.powf(((i % 5) as f64 - 2.0) / 4.0);
+        for (di, dj) in [(9, 9), (6, 9), (9, 6), (3, 6), (6, 3), (8, 8), (4, 7), (5, 5), (1, 1)] {
+            let z: Vec<Vec<f64>> = (0..3).map(|k| (0..di).map(|r| val(r * 3 + k)).collect()).collect();
+            let w: Vec<Vec<f64>> = (0..3).map(|k| (0..dj).map(|c| val(100 + c * 3 + k)).collect()).collect();
+            let (zr, wr) = ([&z[0][..], &z[1], &z[2]], [&w[0][..], &w[1], &w[2]]);
+            let starts: Vec<usize> = (0..dj).map(|c| 1 + c * (di + 2)).collect();
+            let start: Vec<f64> = (0..1 + dj * (di + 2)).map(|i| val(500 + i)).collect();
+            let (mut plain, mut wide) = (start.clone(), start.clone());
+            sub_rank3(&mut plain, &starts, zr, wr);
+            add_outer(&mut plain, &starts, &z[1], &w[2]);
+            // SAFETY: checked above that the CPU has the features.
+            unsafe {
+                wide::sub_rank3(&mut wide, &starts, zr, wr);
+                wide::add_outer(&mut wide, &starts, &z[1], &w[2]);
+            }
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&plain), bits(&wide), "{di}x{dj}");
+            assert_ne!(bits(&plain), bits(&start), "{di}x{dj}: the kernels wrote");
+            if di == dj {
+                let starts: Vec<usize> = (0..di).map(|c| 1 + c * di).collect();
+                let (mut plain, mut wide) = (start.clone(), start.clone());
+                sub_rank3_lower(&mut plain, &starts, zr, [&z[1][..], &z[2], &z[0]]);
+                add_outer_lower(&mut plain, &starts, &z[2], &z[2]);
+                // SAFETY: as above.
+                unsafe {
+                    wide::sub_rank3_lower(&mut wide, &starts, zr, [&z[1][..], &z[2], &z[0]]);
+                    wide::add_outer_lower(&mut wide, &starts, &z[2], &z[2]);
+                }
+                assert_eq!(bits(&plain), bits(&wide), "{di}x{di} diagonal");
             }
         }
     }
