@@ -161,6 +161,24 @@ struct FramePoseMemo {
     parts: Option<Vec<(usize, M36, M36)>>,
 }
 
+/// Whether the blocks `deps` of `x` hold exactly the bits `key` (their values, block after
+/// block). Indexed loops over each block's slice: the chained iterator this replaces cost a
+/// third of an image residual's evaluation.
+fn same_bits(deps: &[usize], key: &[u64], x: &Params) -> bool {
+    let mut at = 0;
+    for &b in deps {
+        let v = x.block(b);
+        let Some(k) = key.get(at..at + v.len()) else { return false };
+        for i in 0..v.len() {
+            if v[i].to_bits() != k[i] {
+                return false;
+            }
+        }
+        at += v.len();
+    }
+    at == key.len()
+}
+
 /// Entries of the per-thread frame-pose memo (direct-mapped by image index).
 const FRAME_POSE_MEMO: usize = 16384;
 
@@ -725,7 +743,7 @@ impl<'b> IsoProblem<'b> {
                 e.problem == self.memo_id
                     && e.image == image
                     && (e.parts.is_some() || !jac)
-                    && e.deps.iter().flat_map(|&b| x.block(b)).map(|v| v.to_bits()).eq(e.key.iter().copied())
+                    && same_bits(&e.deps, &e.key, x)
             });
             if !hit {
                 let mut deps = vec![self.image_block[image].expect("adjusted image")];
