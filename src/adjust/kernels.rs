@@ -6,6 +6,19 @@
 //! common block sizes. Every copy does the same operations in the same order, so all give the
 //! same bits.
 
+/// `$fixed::<D>(args)` for the block sizes that run fixed-length code (9: a BAL camera,
+/// 6: an exterior orientation, 3), `$general` for any other size.
+macro_rules! by_block_size {
+    ($len:expr, $fixed:ident($($arg:expr),*), $general:block) => {
+        match $len {
+            9 => $fixed::<9>($($arg),*),
+            6 => $fixed::<6>($($arg),*),
+            3 => $fixed::<3>($($arg),*),
+            _ => $general,
+        }
+    };
+}
+
 /// `S_ij −= Z_i W_jᵀ` for an off-diagonal block pair: column `c` of the pair starts at
 /// `values[col_starts[c]]` and holds the `z[k].len()` rows of block i.
 #[inline(always)]
@@ -41,18 +54,13 @@ fn sub_column(out: &mut [f64], z: [&[f64]; 3], first: usize, w: [f64; 3]) {
 /// entries on block s, whose scalars are the pair's rows; `jt`: on block t, its columns).
 #[inline(always)]
 pub fn add_outer(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
-    match js.len() {
-        9 => add_outer_fixed::<9>(values, col_starts, js, jt),
-        6 => add_outer_fixed::<6>(values, col_starts, js, jt),
-        3 => add_outer_fixed::<3>(values, col_starts, js, jt),
-        _ => {
-            for (&jc, &start) in jt.iter().zip(col_starts) {
-                for (q, j) in values[start..start + js.len()].iter_mut().zip(js) {
-                    *q += j * jc;
-                }
+    by_block_size!(js.len(), add_outer_fixed(values, col_starts, js, jt), {
+        for (&jc, &start) in jt.iter().zip(col_starts) {
+            for (q, j) in values[start..start + js.len()].iter_mut().zip(js) {
+                *q += j * jc;
             }
         }
-    }
+    })
 }
 
 #[inline(always)]
@@ -100,16 +108,12 @@ pub mod wide {
     pub unsafe fn sub_rank3(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3], w: [&[f64]; 3]) {
         // SAFETY: the caller's promise, passed on.
         unsafe {
-            match z[0].len() {
-                9 => sub_rank3_fixed::<9>(values, col_starts, z, w),
-                6 => sub_rank3_fixed::<6>(values, col_starts, z, w),
-                3 => sub_rank3_fixed::<3>(values, col_starts, z, w),
-                d => {
-                    for (c, &start) in col_starts.iter().enumerate().take(w[0].len()) {
-                        sub_column(&mut values[start..start + d], z, 0, [w[0][c], w[1][c], w[2][c]]);
-                    }
+            by_block_size!(z[0].len(), sub_rank3_fixed(values, col_starts, z, w), {
+                let d = z[0].len();
+                for (c, &start) in col_starts.iter().enumerate().take(w[0].len()) {
+                    sub_column(&mut values[start..start + d], z, 0, [w[0][c], w[1][c], w[2][c]]);
                 }
-            }
+            })
         }
     }
 
@@ -155,16 +159,12 @@ pub mod wide {
     pub unsafe fn sub_rank3_lower(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3], w: [&[f64]; 3]) {
         // SAFETY: the caller's promise, passed on.
         unsafe {
-            match z[0].len() {
-                9 => sub_rank3_lower_fixed::<9>(values, col_starts, z, w),
-                6 => sub_rank3_lower_fixed::<6>(values, col_starts, z, w),
-                3 => sub_rank3_lower_fixed::<3>(values, col_starts, z, w),
-                d => {
-                    for (c, &start) in col_starts.iter().enumerate().take(d) {
-                        sub_column(&mut values[start..start + d - c], z, c, [w[0][c], w[1][c], w[2][c]]);
-                    }
+            by_block_size!(z[0].len(), sub_rank3_lower_fixed(values, col_starts, z, w), {
+                let d = z[0].len();
+                for (c, &start) in col_starts.iter().enumerate().take(d) {
+                    sub_column(&mut values[start..start + d - c], z, c, [w[0][c], w[1][c], w[2][c]]);
                 }
-            }
+            })
         }
     }
 
@@ -219,16 +219,11 @@ pub mod wide {
     pub unsafe fn add_outer(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
         // SAFETY: the caller's promise, passed on.
         unsafe {
-            match js.len() {
-                9 => add_outer_fixed::<9>(values, col_starts, js, jt),
-                6 => add_outer_fixed::<6>(values, col_starts, js, jt),
-                3 => add_outer_fixed::<3>(values, col_starts, js, jt),
-                _ => {
-                    for (&jc, &start) in jt.iter().zip(col_starts) {
-                        add_column(&mut values[start..start + js.len()], js, jc);
-                    }
+            by_block_size!(js.len(), add_outer_fixed(values, col_starts, js, jt), {
+                for (&jc, &start) in jt.iter().zip(col_starts) {
+                    add_column(&mut values[start..start + js.len()], js, jc);
                 }
-            }
+            })
         }
     }
 
@@ -252,16 +247,12 @@ pub mod wide {
     pub unsafe fn add_outer_lower(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
         // SAFETY: the caller's promise, passed on.
         unsafe {
-            match js.len() {
-                9 => add_outer_lower_fixed::<9>(values, col_starts, js, jt),
-                6 => add_outer_lower_fixed::<6>(values, col_starts, js, jt),
-                3 => add_outer_lower_fixed::<3>(values, col_starts, js, jt),
-                d => {
-                    for (c, (&jc, &start)) in jt.iter().zip(col_starts).enumerate() {
-                        add_column(&mut values[start..start + d - c], &js[c..], jc);
-                    }
+            by_block_size!(js.len(), add_outer_lower_fixed(values, col_starts, js, jt), {
+                let d = js.len();
+                for (c, (&jc, &start)) in jt.iter().zip(col_starts).enumerate() {
+                    add_column(&mut values[start..start + d - c], &js[c..], jc);
                 }
-            }
+            })
         }
     }
 
