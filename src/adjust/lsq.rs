@@ -1219,29 +1219,21 @@ impl<'p, P: Problem> Solver<'p, P> {
         max_iter: usize,
     ) -> Result<(usize, f64, f64), SolveError> {
         let t = Instant::now();
-        let mut setup = match self.pcg_setup.take() {
-            Some(s) => s,
-            None => {
-                let (blocks, global) = self.pcg_layout();
-                let (col_ptr, row_idx) = self.chol.pattern();
-                let matvec = SymMatvec::new(self.reduced_dim, col_ptr, row_idx, rayon::current_num_threads());
-                PcgSetup { blocks, global, matvec }
-            }
-        };
+        if self.pcg_setup.is_none() {
+            let (blocks, global) = self.pcg_layout();
+            let (col_ptr, row_idx) = self.chol.pattern();
+            let matvec = SymMatvec::new(self.reduced_dim, col_ptr, row_idx, rayon::current_num_threads());
+            self.pcg_setup = Some(PcgSetup { blocks, global, matvec });
+        }
+        let setup = self.pcg_setup.as_mut().expect("made above");
         let values = &self.accs[0].values;
         let (col_ptr, row_idx) = self.chol.pattern();
-        let pre = BlockJacobi::new(self.reduced_dim, col_ptr, row_idx, values, &setup.blocks, &setup.global);
-        let pre = match pre {
+        let pre = match BlockJacobi::new(self.reduced_dim, col_ptr, row_idx, values, &setup.blocks, &setup.global) {
             Ok(p) => p,
-            Err(e) => {
-                self.pcg_setup = Some(setup);
-                return Err(match e {
-                    PcgError::Preconditioner(i) => {
-                        SolveError::Preconditioner { block: self.block_of_reduced_column(i).0 }
-                    }
-                    PcgError::Breakdown(_) => SolveError::SingularReduced { column: None },
-                });
+            Err(PcgError::Preconditioner(i)) => {
+                return Err(SolveError::Preconditioner { block: self.block_of_reduced_column(i).0 })
             }
+            Err(PcgError::Breakdown(_)) => return Err(SolveError::SingularReduced { column: None }),
         };
         let factor_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
@@ -1252,9 +1244,8 @@ impl<'p, P: Problem> Solver<'p, P> {
         // aerial blocks after 2–3 iterations, which then took 3× the LM iterations.
         let stop = PcgStop { r_tol: eta * eta, q_tol: Some(eta), max_iter };
         let its = pcg_deflated(|p, q| mv.apply(col_ptr, values, p, q), &pre, &b, dr, residual, stop)
-            .map_err(|_| SolveError::SingularReduced { column: None });
-        self.pcg_setup = Some(setup);
-        Ok((its?, factor_ms, t.elapsed().as_secs_f64() * 1e3))
+            .map_err(|_| SolveError::SingularReduced { column: None })?;
+        Ok((its, factor_ms, t.elapsed().as_secs_f64() * 1e3))
     }
 
     /// Levenberg–Marquardt from `x` (updated in place).
