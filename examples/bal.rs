@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use isopipe::adjust::bal::BalProblem;
-use isopipe::adjust::lsq::{LinearSolver, PhaseTimes, Solver, SolverOptions};
+use isopipe::adjust::lsq::{Forcing, LinearSolver, PhaseTimes, Solver, SolverOptions};
 
 #[derive(Parser)]
 struct Args {
@@ -26,6 +26,9 @@ struct Args {
     /// `direct` (sparse Cholesky) or `iterative_schur` (PCG, block-Jacobi).
     #[arg(long, default_value = "direct")]
     linear_solver: String,
+    /// The iterative solver's forcing rule: `tightening` or `constant` (Ceres' rule).
+    #[arg(long, default_value = "tightening")]
+    forcing: String,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -47,6 +50,11 @@ fn main() -> anyhow::Result<()> {
             "direct" => LinearSolver::Direct,
             "iterative_schur" => LinearSolver::IterativeSchur,
             o => anyhow::bail!("--linear-solver {o}: expected direct or iterative_schur"),
+        },
+        forcing: match args.forcing.as_str() {
+            "tightening" => Forcing::Tightening,
+            "constant" => Forcing::Constant,
+            o => anyhow::bail!("--forcing {o}: expected tightening or constant"),
         },
         ..Default::default()
     };

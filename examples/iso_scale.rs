@@ -1,6 +1,7 @@
 //! Time per LM iteration of ISO (Method 2) on simulated blocks of growing size, e.g.
 //!   cargo run --release --example iso_scale -- habib2010 scale1000 scale5000 scale10000
 //! Environment: THREADS (default 1), LINEAR_SOLVER = direct | iterative_schur (default direct),
+//! FORCING = tightening | constant (the iterative solver's forcing rule; default tightening),
 //! ORDERING = amd | nested_dissection (the direct solver's; default amd); FILL=1 first prints
 //! for both orderings the nonzeros of the reduced system's Cholesky factor, the symbolic
 //! analysis' time and one numeric factorisation's time.
@@ -8,7 +9,7 @@
 //! time to convergence (the sum of the iterations), the mounting's error in units of its σ
 //! ((estimate − truth)/σ) and the process's peak resident memory so far (VmHWM).
 use isopipe::adjust::iso::run_iso;
-use isopipe::adjust::lsq::{LinearSolver, Ordering};
+use isopipe::adjust::lsq::{Forcing, LinearSolver, Ordering};
 use isopipe::adjust::model::Method;
 use isopipe::simulate::{simulate, BlockSpec};
 
@@ -59,6 +60,11 @@ fn main() -> anyhow::Result<()> {
         Ok("direct") | Err(_) => LinearSolver::Direct,
         Ok(o) => anyhow::bail!("LINEAR_SOLVER={o}: expected direct or iterative_schur"),
     };
+    let forcing = match std::env::var("FORCING").as_deref() {
+        Ok("constant") => Forcing::Constant,
+        Ok("tightening") | Err(_) => Forcing::Tightening,
+        Ok(o) => anyhow::bail!("FORCING={o}: expected tightening or constant"),
+    };
     let ordering = match std::env::var("ORDERING").as_deref() {
         Ok("nested_dissection") => Ordering::NestedDissection,
         Ok("amd") | Err(_) => Ordering::Amd,
@@ -81,6 +87,7 @@ fn main() -> anyhow::Result<()> {
         o.dense_covariance_max_dim = 0;
         o.selected_inverse = false;
         o.linear_solver = linear_solver;
+        o.forcing = forcing;
         o.ordering = ordering;
         let t = std::time::Instant::now();
         let r = run_iso(&block, &o)?;

@@ -9,7 +9,7 @@ use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 use super::lsq::{
-    IterationSummary, LinearSolver, Linearization, Ordering, Params, PhaseTimes, Problem, SolveError, Solver,
+    Forcing, IterationSummary, LinearSolver, Linearization, Ordering, Params, PhaseTimes, Problem, SolveError, Solver,
     SolverOptions,
 };
 use super::model::{IsoProblem, Method, ModelOptions, ResidualKind};
@@ -60,6 +60,8 @@ pub struct IsoOptions {
     /// How each iteration solves the reduced camera system (the covariances after the solve
     /// always come from the direct factorisation).
     pub linear_solver: LinearSolver,
+    /// The iterative solver's forcing rule.
+    pub forcing: Forcing,
     /// The direct solver's fill-reducing ordering.
     pub ordering: Ordering,
     pub verbose: bool,
@@ -128,6 +130,7 @@ impl IsoOptions {
             outlier_test: OutlierTest::Baarda,
             keep_eop_covariance: false,
             linear_solver: LinearSolver::Direct,
+            forcing: Forcing::Tightening,
             ordering: Ordering::Amd,
             verbose: false,
             progress: IterationProgress::default(),
@@ -553,6 +556,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             huber,
             verbose: opts.verbose,
             linear_solver: opts.linear_solver,
+            forcing: opts.forcing,
             ..Default::default()
         };
         if huber.is_some() {
@@ -2329,41 +2333,47 @@ mod tests {
                 .iter()
                 .map(|p| p.as_ref().map(|p| Vec3::from(p.position_m)).unwrap_or(Vec3::zeros()))
                 .collect();
-            let solve = |ls: LinearSolver| {
+            let solve = |linear_solver: LinearSolver, forcing: Forcing| {
                 let mut solver = Solver::new(&prob).unwrap();
                 let mut x = prob.initial_params(&start);
-                let o = SolverOptions { linear_solver: ls, max_iterations: 200, ..Default::default() };
+                let o = SolverOptions { linear_solver, forcing, max_iterations: 200, ..Default::default() };
                 let s = solver.solve(&mut x, &o).unwrap();
                 (x, s)
             };
-            let (xd, sd) = solve(LinearSolver::Direct);
-            let (xi, si) = solve(LinearSolver::IterativeSchur);
-            let cg: usize = si.iterations.iter().map(|i| i.cg_iterations).sum();
-            assert!(si.converged && sd.converged, "{preset}: {} / {}", si.termination, sd.termination);
-            assert!(cg > 0 && sd.iterations.iter().all(|i| i.cg_iterations == 0));
-            let rel_cost = (si.final_cost - sd.final_cost).abs() / sd.final_cost;
-            let scale = xd.values.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            // Relative to each parameter's own size, blocks of ground coordinates counted at the
-            // size of the block (a coordinate near 0 has no relative precision of its own).
-            let worst = prob
-                .param_dims()
-                .iter()
-                .enumerate()
-                .map(|(b, _)| {
-                    let (d, i) = (xd.block(b), xi.block(b));
-                    let size = d.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-3 * scale).max(1.0);
-                    d.iter().zip(i).map(|(a, c)| (a - c).abs() / size).fold(0.0f64, f64::max)
-                })
-                .fold(0.0f64, f64::max);
-            eprintln!(
-                "{preset} {method:?}: cost {:.12e} vs {:.12e} (rel {rel_cost:.1e}), worst parameter rel {worst:.1e}, {} vs {} LM iterations, {cg} CG iterations",
+            let (xd, sd) = solve(LinearSolver::Direct, Forcing::Tightening);
+            for forcing in [Forcing::Tightening, Forcing::Constant] {
+                let (xi, si) = solve(LinearSolver::IterativeSchur, forcing);
+                let cg: usize = si.iterations.iter().map(|i| i.cg_iterations).sum();
+                assert!(si.converged && sd.converged, "{preset}: {} / {}", si.termination, sd.termination);
+                assert!(cg > 0 && sd.iterations.iter().all(|i| i.cg_iterations == 0));
+                let rel_cost = (si.final_cost - sd.final_cost).abs() / sd.final_cost;
+                let scale = xd.values.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                // Relative to each parameter's own size, blocks of ground coordinates counted at the
+                // size of the block (a coordinate near 0 has no relative precision of its own).
+                let worst = prob
+                    .param_dims()
+                    .iter()
+                    .enumerate()
+                    .map(|(b, _)| {
+                        let (d, i) = (xd.block(b), xi.block(b));
+                        let size = d.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-3 * scale).max(1.0);
+                        d.iter().zip(i).map(|(a, c)| (a - c).abs() / size).fold(0.0f64, f64::max)
+                    })
+                    .fold(0.0f64, f64::max);
+                eprintln!(
+                "{preset} {method:?} {forcing:?}: cost {:.12e} vs {:.12e} (rel {rel_cost:.1e}), worst parameter rel {worst:.1e}, {} vs {} LM iterations, {cg} CG iterations",
                 si.final_cost,
                 sd.final_cost,
                 si.iterations.len(),
                 sd.iterations.len()
             );
-            assert!(rel_cost <= 1e-9, "{preset} {method:?}: cost differs by {rel_cost:e}");
-            assert!(worst <= 1e-6, "{preset} {method:?}: parameters differ by {worst:e}");
+                assert!(rel_cost <= 1e-9, "{preset} {method:?} {forcing:?}: cost differs by {rel_cost:e}");
+                // The constant forcing's last steps stay inexact, so the LM stops (at a relative
+                // cost change of 1e-10) a few 1e-6 from the minimum (measured: 2.6e-6 on `small`,
+                // Method 2); the tightening one lands within 1e-7. Hence it is the default.
+                let tol = if forcing == Forcing::Tightening { 1e-6 } else { 1e-5 };
+                assert!(worst <= tol, "{preset} {method:?} {forcing:?}: parameters differ by {worst:e}");
+            }
         }
         let spec = BlockSpec::preset("small").unwrap();
         let sim = simulate(&spec);

@@ -86,7 +86,37 @@ pub fn add_outer_lower(values: &mut [f64], col_starts: &[usize], js: &[f64], jt:
     }
 }
 
-/// The same four kernels written with AVX2 intrinsics, four rows at a time, for the wide copy
+/// `S_st += J_sᵀ J_t` of a residual's two Jacobian rows at once (`js[k]`, `jt[k]`: row `k`'s
+/// entries on blocks s and t), on an off-diagonal block pair: one pass over the pair's
+/// entries instead of one per row. Each entry gets `js[0][r]·jt[0][c] + js[1][r]·jt[1][c]`.
+#[inline(always)]
+pub fn add_rank2(values: &mut [f64], col_starts: &[usize], js: [&[f64]; 2], jt: [&[f64]; 2]) {
+    let d = js[0].len();
+    for (c, &start) in col_starts.iter().enumerate().take(jt[0].len()) {
+        add_column2(&mut values[start..start + d], js, 0, [jt[0][c], jt[1][c]]);
+    }
+}
+
+/// As [`add_rank2`] on a diagonal block, whose column `c` holds rows `c..` only.
+#[inline(always)]
+pub fn add_rank2_lower(values: &mut [f64], col_starts: &[usize], js: [&[f64]; 2], jt: [&[f64]; 2]) {
+    let d = js[0].len();
+    for (c, &start) in col_starts.iter().enumerate().take(d) {
+        add_column2(&mut values[start..start + d - c], js, c, [jt[0][c], jt[1][c]]);
+    }
+}
+
+/// `out[r] += j[0][first + r] · t[0] + j[1][first + r] · t[1]`.
+#[inline(always)]
+fn add_column2(out: &mut [f64], j: [&[f64]; 2], first: usize, t: [f64; 2]) {
+    let n = out.len();
+    let (j0, j1) = (&j[0][first..first + n], &j[1][first..first + n]);
+    for r in 0..n {
+        out[r] += j0[r] * t[0] + j1[r] * t[1];
+    }
+}
+
+/// The same six kernels written with AVX2 intrinsics, four rows at a time, for the wide copy
 /// of the assembly. Each lane does the scalar code's operations in its order (products, then
 /// `(a + b) + c`, then the subtraction; no fused multiply-add), so the bits are the plain
 /// copy's. The compiler's own vectorisation of the plain loops pays a run-time set-up (alias
@@ -94,7 +124,8 @@ pub fn add_outer_lower(values: &mut [f64], col_starts: &[usize], js: &[f64], jt:
 #[cfg(target_arch = "x86_64")]
 pub mod wide {
     use std::arch::x86_64::{
-        _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_storeu_pd, _mm256_sub_pd,
+        _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_storeu_pd, _mm256_sub_pd, _mm_add_pd,
+        _mm_loadu_pd, _mm_mul_pd, _mm_set1_pd, _mm_storeu_pd, _mm_sub_pd,
     };
 
     /// As [`super::sub_rank3`]. The block sizes of the common parameter blocks (9: a BAL
@@ -142,6 +173,18 @@ pub mod wide {
                     _mm256_storeu_pd(o, _mm256_sub_pd(_mm256_loadu_pd(o), _mm256_add_pd(_mm256_add_pd(p, q), t)));
                 }
                 r += 4;
+            }
+            if r + 2 <= D {
+                // SAFETY: r + 2 <= D, as above; two lanes for the rows left (6 = 4 + 2, 3 = 2 + 1).
+                unsafe {
+                    let (a, b, e) = (_mm_set1_pd(w0[c]), _mm_set1_pd(w1[c]), _mm_set1_pd(w2[c]));
+                    let p = _mm_mul_pd(_mm_loadu_pd(z[0].as_ptr().add(r)), a);
+                    let q = _mm_mul_pd(_mm_loadu_pd(z[1].as_ptr().add(r)), b);
+                    let t = _mm_mul_pd(_mm_loadu_pd(z[2].as_ptr().add(r)), e);
+                    let o = out.as_mut_ptr().add(r);
+                    _mm_storeu_pd(o, _mm_sub_pd(_mm_loadu_pd(o), _mm_add_pd(_mm_add_pd(p, q), t)));
+                }
+                r += 2;
             }
             while r < D {
                 out[r] -= z[0][r] * w0[c] + z[1][r] * w1[c] + z[2][r] * w2[c];
@@ -204,6 +247,18 @@ pub mod wide {
                 _mm256_storeu_pd(o, _mm256_sub_pd(_mm256_loadu_pd(o), _mm256_add_pd(_mm256_add_pd(a, b), c)));
             }
             r += 4;
+        }
+        if r + 2 <= n {
+            // SAFETY: r + 2 <= n, as above.
+            unsafe {
+                let (w0, w1, w2) = (_mm_set1_pd(w[0]), _mm_set1_pd(w[1]), _mm_set1_pd(w[2]));
+                let a = _mm_mul_pd(_mm_loadu_pd(z0.as_ptr().add(r)), w0);
+                let b = _mm_mul_pd(_mm_loadu_pd(z1.as_ptr().add(r)), w1);
+                let c = _mm_mul_pd(_mm_loadu_pd(z2.as_ptr().add(r)), w2);
+                let o = out.as_mut_ptr().add(r);
+                _mm_storeu_pd(o, _mm_sub_pd(_mm_loadu_pd(o), _mm_add_pd(_mm_add_pd(a, b), c)));
+            }
+            r += 2;
         }
         for r in r..n {
             out[r] -= z0[r] * w[0] + z1[r] * w[1] + z2[r] * w[2];
@@ -268,6 +323,136 @@ pub mod wide {
         }
     }
 
+    /// As [`super::add_rank2`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn add_rank2(values: &mut [f64], col_starts: &[usize], js: [&[f64]; 2], jt: [&[f64]; 2]) {
+        // SAFETY: the caller's promise, passed on.
+        unsafe {
+            by_block_size!(js[0].len(), add_rank2_fixed(values, col_starts, js, jt), {
+                let d = js[0].len();
+                for (c, &start) in col_starts.iter().enumerate().take(jt[0].len()) {
+                    add_column2(&mut values[start..start + d], js, 0, [jt[0][c], jt[1][c]]);
+                }
+            })
+        }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn add_rank2_fixed<const D: usize>(
+        values: &mut [f64],
+        col_starts: &[usize],
+        js: [&[f64]; 2],
+        jt: [&[f64]; 2],
+    ) {
+        let dj = jt[0].len();
+        let js: [&[f64; D]; 2] = js.map(|j| j.try_into().expect("block rows"));
+        let (t0, t1, cs) = (&jt[0][..dj], &jt[1][..dj], &col_starts[..dj]);
+        for c in 0..dj {
+            let out: &mut [f64; D] = (&mut values[cs[c]..cs[c] + D]).try_into().expect("column run");
+            let (a, b) = (_mm256_set1_pd(t0[c]), _mm256_set1_pd(t1[c]));
+            let mut r = 0;
+            while r + 4 <= D {
+                // SAFETY: r + 4 <= D, the length of every array read or written.
+                unsafe {
+                    let p = _mm256_mul_pd(_mm256_loadu_pd(js[0].as_ptr().add(r)), a);
+                    let q = _mm256_mul_pd(_mm256_loadu_pd(js[1].as_ptr().add(r)), b);
+                    let o = out.as_mut_ptr().add(r);
+                    _mm256_storeu_pd(o, _mm256_add_pd(_mm256_loadu_pd(o), _mm256_add_pd(p, q)));
+                }
+                r += 4;
+            }
+            if r + 2 <= D {
+                // SAFETY: r + 2 <= D, as above.
+                unsafe {
+                    let (a, b) = (_mm_set1_pd(t0[c]), _mm_set1_pd(t1[c]));
+                    let p = _mm_mul_pd(_mm_loadu_pd(js[0].as_ptr().add(r)), a);
+                    let q = _mm_mul_pd(_mm_loadu_pd(js[1].as_ptr().add(r)), b);
+                    let o = out.as_mut_ptr().add(r);
+                    _mm_storeu_pd(o, _mm_add_pd(_mm_loadu_pd(o), _mm_add_pd(p, q)));
+                }
+                r += 2;
+            }
+            while r < D {
+                out[r] += js[0][r] * t0[c] + js[1][r] * t1[c];
+                r += 1;
+            }
+        }
+    }
+
+    /// As [`super::add_rank2_lower`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn add_rank2_lower(values: &mut [f64], col_starts: &[usize], js: [&[f64]; 2], jt: [&[f64]; 2]) {
+        // SAFETY: the caller's promise, passed on.
+        unsafe {
+            by_block_size!(js[0].len(), add_rank2_lower_fixed(values, col_starts, js, jt), {
+                let d = js[0].len();
+                for (c, &start) in col_starts.iter().enumerate().take(d) {
+                    add_column2(&mut values[start..start + d - c], js, c, [jt[0][c], jt[1][c]]);
+                }
+            })
+        }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn add_rank2_lower_fixed<const D: usize>(
+        values: &mut [f64],
+        col_starts: &[usize],
+        js: [&[f64]; 2],
+        jt: [&[f64]; 2],
+    ) {
+        let js: [&[f64; D]; 2] = js.map(|j| j.try_into().expect("block rows"));
+        let jt: [&[f64; D]; 2] = jt.map(|j| j.try_into().expect("block columns"));
+        let cs: &[usize; D] = col_starts[..D].try_into().expect("block columns");
+        for c in 0..D {
+            let out = &mut values[cs[c]..cs[c] + D - c];
+            // SAFETY: passed on.
+            unsafe { add_column2(out, [&js[0][..], &js[1][..]], c, [jt[0][c], jt[1][c]]) };
+        }
+    }
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn add_column2(out: &mut [f64], j: [&[f64]; 2], first: usize, t: [f64; 2]) {
+        let n = out.len();
+        let (j0, j1) = (&j[0][first..first + n], &j[1][first..first + n]);
+        let (a, b) = (_mm256_set1_pd(t[0]), _mm256_set1_pd(t[1]));
+        let mut r = 0;
+        while r + 4 <= n {
+            // SAFETY: r + 4 <= n, the length of every slice read or written.
+            unsafe {
+                let p = _mm256_mul_pd(_mm256_loadu_pd(j0.as_ptr().add(r)), a);
+                let q = _mm256_mul_pd(_mm256_loadu_pd(j1.as_ptr().add(r)), b);
+                let o = out.as_mut_ptr().add(r);
+                _mm256_storeu_pd(o, _mm256_add_pd(_mm256_loadu_pd(o), _mm256_add_pd(p, q)));
+            }
+            r += 4;
+        }
+        if r + 2 <= n {
+            // SAFETY: r + 2 <= n, as above.
+            unsafe {
+                let (a, b) = (_mm_set1_pd(t[0]), _mm_set1_pd(t[1]));
+                let p = _mm_mul_pd(_mm_loadu_pd(j0.as_ptr().add(r)), a);
+                let q = _mm_mul_pd(_mm_loadu_pd(j1.as_ptr().add(r)), b);
+                let o = out.as_mut_ptr().add(r);
+                _mm_storeu_pd(o, _mm_add_pd(_mm_loadu_pd(o), _mm_add_pd(p, q)));
+            }
+            r += 2;
+        }
+        for r in r..n {
+            out[r] += j0[r] * t[0] + j1[r] * t[1];
+        }
+    }
+
     /// `out[r] += j[r] · jc`.
     #[target_feature(enable = "avx2")]
     #[inline]
@@ -286,6 +471,17 @@ pub mod wide {
                 );
             }
             r += 4;
+        }
+        if r + 2 <= n {
+            // SAFETY: r + 2 <= n, as above.
+            unsafe {
+                let o = out.as_mut_ptr().add(r);
+                _mm_storeu_pd(
+                    o,
+                    _mm_add_pd(_mm_loadu_pd(o), _mm_mul_pd(_mm_loadu_pd(j.as_ptr().add(r)), _mm_set1_pd(jc))),
+                );
+            }
+            r += 2;
         }
         for r in r..n {
             out[r] += j[r] * jc;
@@ -315,6 +511,16 @@ pub mod wide {
     /// None needed: the plain kernel.
     pub unsafe fn add_outer_lower(values: &mut [f64], col_starts: &[usize], js: &[f64], jt: &[f64]) {
         super::add_outer_lower(values, col_starts, js, jt)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn add_rank2(values: &mut [f64], col_starts: &[usize], js: [&[f64]; 2], jt: [&[f64]; 2]) {
+        super::add_rank2(values, col_starts, js, jt)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn add_rank2_lower(values: &mut [f64], col_starts: &[usize], js: [&[f64]; 2], jt: [&[f64]; 2]) {
+        super::add_rank2_lower(values, col_starts, js, jt)
     }
 }
 
@@ -358,6 +564,17 @@ mod tests {
                 }
             }
             assert!((0..len).all(|i| touched[i] || values[i] == before[i]));
+
+            let mut values = before.clone();
+            add_rank2(&mut values, &starts, [&z[0], &z[2]], [&w[1], &w[0]]);
+            for c in 0..dj {
+                for r in 0..di {
+                    let i = starts[c] + r;
+                    let want = before[i] + z[0][r] * w[1][c] + z[2][r] * w[0][c];
+                    assert!((values[i] - want).abs() < 1e-12, "rank 2, {di}x{dj} ({r},{c})");
+                }
+            }
+            assert!((0..len).all(|i| touched[i] || values[i] == before[i]));
         }
         // Diagonal blocks: column c holds rows c.. only.
         let d = 6;
@@ -366,9 +583,12 @@ mod tests {
         let mut values = vec![1.0; d * d];
         sub_rank3_lower(&mut values, &starts, [&z[0], &z[1], &z[2]], [&z[0], &z[1], &z[2]]);
         add_outer_lower(&mut values, &starts, &z[0], &z[1]);
+        add_rank2_lower(&mut values, &starts, [&z[1], &z[2]], [&z[2], &z[0]]);
         for c in 0..d {
             for r in c..d {
-                let want = 1.0 - (0..3).map(|k| z[k][r] * z[k][c]).sum::<f64>() + z[0][r] * z[1][c];
+                let want = 1.0 - (0..3).map(|k| z[k][r] * z[k][c]).sum::<f64>()
+                    + z[0][r] * z[1][c]
+                    + (z[1][r] * z[2][c] + z[2][r] * z[0][c]);
                 assert_eq!(values[starts[c] + r - c], want, "({r},{c})");
             }
         }
@@ -393,10 +613,12 @@ mod tests {
             let (mut plain, mut wide) = (start.clone(), start.clone());
             sub_rank3(&mut plain, &starts, zr, wr);
             add_outer(&mut plain, &starts, &z[1], &w[2]);
+            add_rank2(&mut plain, &starts, [&z[2], &z[0]], [&w[0], &w[1]]);
             // SAFETY: checked above that the CPU has the features.
             unsafe {
                 wide::sub_rank3(&mut wide, &starts, zr, wr);
                 wide::add_outer(&mut wide, &starts, &z[1], &w[2]);
+                wide::add_rank2(&mut wide, &starts, [&z[2], &z[0]], [&w[0], &w[1]]);
             }
             let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&plain), bits(&wide), "{di}x{dj}");
@@ -406,10 +628,12 @@ mod tests {
                 let (mut plain, mut wide) = (start.clone(), start.clone());
                 sub_rank3_lower(&mut plain, &starts, zr, [&z[1][..], &z[2], &z[0]]);
                 add_outer_lower(&mut plain, &starts, &z[2], &z[2]);
+                add_rank2_lower(&mut plain, &starts, [&z[0], &z[1]], [&z[0], &z[1]]);
                 // SAFETY: as above.
                 unsafe {
                     wide::sub_rank3_lower(&mut wide, &starts, zr, [&z[1][..], &z[2], &z[0]]);
                     wide::add_outer_lower(&mut wide, &starts, &z[2], &z[2]);
+                    wide::add_rank2_lower(&mut wide, &starts, [&z[0], &z[1]], [&z[0], &z[1]]);
                 }
                 assert_eq!(bits(&plain), bits(&wide), "{di}x{di} diagonal");
             }

@@ -118,12 +118,24 @@ pub struct SolverOptions {
     pub verbose: bool,
     /// How the reduced camera system is solved in each iteration.
     pub linear_solver: LinearSolver,
-    /// Iterative Schur: the largest forcing term η; the one used is
-    /// `η = min(eta, √(‖g‖∞ / ‖g₀‖∞))`, so the steps tighten as the gradient falls. CG stops
-    /// when the quadratic model stops falling (`i·ΔQ/Q ≤ η`) or at `‖r‖ ≤ η²‖b‖`.
+    /// Iterative Schur: the (largest) forcing term η ([`Forcing`]). CG stops when the
+    /// quadratic model stops falling (`i·ΔQ/Q ≤ η`) or at `‖r‖ ≤ η²‖b‖`.
     pub eta: f64,
+    /// Iterative Schur: whether η tightens as the gradient falls.
+    pub forcing: Forcing,
     /// Iterative Schur: the most conjugate-gradient iterations per linear solve.
     pub max_cg_iterations: usize,
+}
+
+/// How the iterative Schur solve's forcing term follows the iterations.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Forcing {
+    /// `η = min(eta, √(‖g‖∞ / ‖g₀‖∞))`: the steps tighten as the gradient falls (fewer LM
+    /// iterations, more CG per iteration).
+    #[default]
+    Tightening,
+    /// `η = eta` throughout (Ceres' rule for its iterative Schur: `eta` 0.1, the q-test).
+    Constant,
 }
 
 /// The solver of the reduced camera system `S δ = b` inside each LM iteration.
@@ -158,6 +170,7 @@ impl Default for SolverOptions {
             verbose: false,
             linear_solver: LinearSolver::Direct,
             eta: 0.1,
+            forcing: Forcing::Tightening,
             max_cg_iterations: 500,
         }
     }
@@ -823,7 +836,8 @@ impl<'p, P: Problem> Solver<'p, P> {
         acc.jac.resize(rb.dim * self.jac_widths[k], 0.0);
         self.problem.evaluate(k, x, &mut acc.r, Some(&mut acc.jac));
         let s: f64 = acc.r.iter().map(|v| v * v).sum();
-        if !s.is_finite() || acc.jac.iter().any(|v| !v.is_finite()) {
+        // All of the Jacobian is read (no early exit): the fold vectorises, the search did not.
+        if !s.is_finite() || !acc.jac.iter().fold(true, |ok, v| ok & v.is_finite()) {
             return false;
         }
         let (w, cost) = huber(s, if rb.robust { huber_k } else { None });
@@ -880,7 +894,34 @@ impl<'p, P: Problem> Solver<'p, P> {
             {
                 let (w0, rest) = st.w.split_at_mut(ld);
                 let (w1, w2) = rest.split_at_mut(ld);
-                for row in 0..rbs[k].dim {
+                let rows = if rbs[k].dim == 2 {
+                    // An image residual's two rows in one pass over W.
+                    let (r0, r1) = jac.split_at(width);
+                    let p0 = [r0[pcol], r0[pcol + 1], r0[pcol + 2]];
+                    let p1 = [r1[pcol], r1[pcol + 1], r1[pcol + 2]];
+                    for s in segs {
+                        let (o, d, c) = (s.local_offset as usize, s.dim as usize, s.col as usize);
+                        let (j0, j1) = (&r0[c..c + d], &r1[c..c + d]);
+                        let (w0, w1, w2) = (&mut w0[o..o + d], &mut w1[o..o + d], &mut w2[o..o + d]);
+                        for i in 0..d {
+                            w0[i] += j0[i] * p0[0] + j1[i] * p1[0];
+                            w1[i] += j0[i] * p0[1] + j1[i] * p1[1];
+                            w2[i] += j0[i] * p0[2] + j1[i] * p1[2];
+                        }
+                    }
+                    for (jp, rv) in [(p0, res[0]), (p1, res[1])] {
+                        for a in 0..3 {
+                            gp[a] -= jp[a] * rv;
+                            for b in 0..3 {
+                                v[(a, b)] += jp[a] * jp[b];
+                            }
+                        }
+                    }
+                    0
+                } else {
+                    rbs[k].dim
+                };
+                for row in 0..rows {
                     let jr = &jac[row * width..(row + 1) * width];
                     let jp = [jr[pcol], jr[pcol + 1], jr[pcol + 2]];
                     let rv = res[row];
@@ -922,6 +963,21 @@ impl<'p, P: Problem> Solver<'p, P> {
                         continue;
                     }
                     let cs = &self.pair_col_starts[st.pairs[sl * (sl + 1) / 2 + tl]];
+                    if rbs[k].dim == 2 {
+                        // An image residual's two rows in one pass over the pair.
+                        let (r0, r1) = jac.split_at(width);
+                        let (tc, td) = (t.col as usize, t.dim as usize);
+                        let js = [&r0[sc..sc + sd], &r1[sc..sc + sd]];
+                        let jt = [&r0[tc..tc + td], &r1[tc..tc + td]];
+                        // SAFETY (WIDE): as below.
+                        match (WIDE, tl == sl) {
+                            (true, true) => unsafe { kernels::wide::add_rank2_lower(&mut acc.values, cs, js, jt) },
+                            (true, false) => unsafe { kernels::wide::add_rank2(&mut acc.values, cs, js, jt) },
+                            (false, true) => kernels::add_rank2_lower(&mut acc.values, cs, js, jt),
+                            (false, false) => kernels::add_rank2(&mut acc.values, cs, js, jt),
+                        }
+                        continue;
+                    }
                     for row in 0..rbs[k].dim {
                         let jr = &jac[row * width..(row + 1) * width];
                         let js = &jr[sc..sc + sd];
@@ -1312,7 +1368,10 @@ impl<'p, P: Problem> Solver<'p, P> {
                     })
                 }
                 None => {
-                    let eta = opts.eta.min((gmax / g0.max(f64::MIN_POSITIVE)).sqrt());
+                    let eta = match opts.forcing {
+                        Forcing::Tightening => opts.eta.min((gmax / g0.max(f64::MIN_POSITIVE)).sqrt()),
+                        Forcing::Constant => opts.eta,
+                    };
                     let res = self.pcg_solve(&mut dr, &mut cg_residual, eta, opts.max_cg_iterations);
                     res.map(|(its, f_ms, s_ms)| {
                         cg_iterations = its;

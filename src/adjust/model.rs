@@ -148,35 +148,61 @@ struct PosePart {
     d_rotation: M36,
 }
 
-/// A frame's pose at some parameter values and, per pose part, the factors of the
-/// observation Jacobian that do not depend on the point: `(block, −R_cᵀ·∂X_o/∂θ, ∂ω/∂θ)`.
+/// The factor of an observation's Jacobian on one pose block that does not depend on the
+/// point: with `d = R_cᵀ(X − X_o)`, `∂d/∂θ = [I | [d]×] · M`, `M = [−R_cᵀ·∂X_o/∂θ ; ∂ω/∂θ]`
+/// (6 × `dim`). `m_cols[c]` is column `c` of `M`.
+#[derive(Clone, Debug, PartialEq)]
+struct PoseFactor {
+    block: usize,
+    dim: usize,
+    m_cols: [[f64; 6]; 6],
+}
+
+/// The pose factors of a frame's pose parts, given `R_cᵀ`.
+fn pose_factors(rct: &Mat3, parts: &[PosePart], dims: &[usize]) -> Vec<PoseFactor> {
+    parts
+        .iter()
+        .map(|p| {
+            let a = -rct * p.d_center;
+            let mut m_cols = [[0.0; 6]; 6];
+            for (c, col) in m_cols.iter_mut().enumerate() {
+                for k in 0..3 {
+                    col[k] = a[(k, c)];
+                    col[3 + k] = p.d_rotation[(k, c)];
+                }
+            }
+            PoseFactor { block: p.block, dim: dims[p.block], m_cols }
+        })
+        .collect()
+}
+
+/// A frame's pose at some parameter values and, per pose part, its [`PoseFactor`].
 struct FramePoseMemo {
     problem: u64,
     image: usize,
-    /// The blocks the pose depends on and the exact bits of their values.
-    deps: Vec<usize>,
+    /// Where the blocks the pose depends on sit in the parameter vector (`start..end`), and
+    /// the exact bits of their values.
+    spans: Vec<(usize, usize)>,
     key: Vec<u64>,
     center: Vec3,
     rotation: Mat3,
-    parts: Option<Vec<(usize, M36, M36)>>,
+    parts: Option<Vec<PoseFactor>>,
 }
 
-/// Whether the blocks `deps` of `x` hold exactly the bits `key` (their values, block after
-/// block). Indexed loops over each block's slice: the chained iterator this replaces cost a
-/// third of an image residual's evaluation.
-fn same_bits(deps: &[usize], key: &[u64], x: &Params) -> bool {
+/// Whether `x`'s values at `spans` hold exactly the bits `key` (span after span). The spans
+/// are made when the entry is, so the check reads no block offsets, and it compares every
+/// value without branching on each (a dozen values, seen once per observation).
+fn same_bits(spans: &[(usize, usize)], key: &[u64], x: &Params) -> bool {
     let mut at = 0;
-    for &b in deps {
-        let v = x.block(b);
-        let Some(k) = key.get(at..at + v.len()) else { return false };
+    let mut diff = 0u64;
+    for &(s, e) in spans {
+        let (Some(v), Some(k)) = (x.values.get(s..e), key.get(at..at + (e - s))) else { return false };
         for i in 0..v.len() {
-            if v[i].to_bits() != k[i] {
-                return false;
-            }
+            diff |= v[i].to_bits() ^ k[i];
         }
-        at += v.len();
+        at += e - s;
     }
-    at == key.len()
+    diff == 0 && at == key.len()
 }
 
 /// Entries of the per-thread frame-pose memo (direct-mapped by image index).
@@ -731,7 +757,7 @@ impl<'b> IsoProblem<'b> {
         image: usize,
         x: &Params,
         jac: bool,
-        f: impl FnOnce(&Vec3, &Mat3, Option<&[(usize, M36, M36)]>) -> T,
+        f: impl FnOnce(&Vec3, &Mat3, Option<&[PoseFactor]>) -> T,
     ) -> T {
         FRAME_POSES.with(|memo| {
             let mut memo = memo.borrow_mut();
@@ -743,16 +769,16 @@ impl<'b> IsoProblem<'b> {
                 e.problem == self.memo_id
                     && e.image == image
                     && (e.parts.is_some() || !jac)
-                    && same_bits(&e.deps, &e.key, x)
+                    && same_bits(&e.spans, &e.key, x)
             });
             if !hit {
                 let mut deps = vec![self.image_block[image].expect("adjusted image")];
                 deps.extend(self.pose_blocks(image));
+                let spans = deps.iter().map(|&b| (x.offsets[b], x.offsets[b + 1])).collect();
                 let key = deps.iter().flat_map(|&b| x.block(b)).map(|v| v.to_bits()).collect();
                 let (center, rotation, parts) = self.frame_pose(image, x, jac);
-                let rct = rotation.transpose();
-                let parts = jac.then(|| parts.iter().map(|p| (p.block, -rct * p.d_center, p.d_rotation)).collect());
-                *slot = Some(FramePoseMemo { problem: self.memo_id, image, deps, key, center, rotation, parts });
+                let parts = jac.then(|| pose_factors(&rotation.transpose(), &parts, &self.dims));
+                *slot = Some(FramePoseMemo { problem: self.memo_id, image, spans, key, center, rotation, parts });
             }
             let e = slot.as_ref().unwrap();
             f(&e.center, &e.rotation, if jac { e.parts.as_deref() } else { None })
@@ -773,7 +799,7 @@ impl<'b> IsoProblem<'b> {
         k: usize,
         xc: &Vec3,
         rc: &Mat3,
-        parts: Option<&[(usize, M36, M36)]>,
+        parts: Option<&[PoseFactor]>,
         x: &Params,
         r: &mut [f64],
         jac: Option<&mut [f64]>,
@@ -803,37 +829,43 @@ impl<'b> IsoProblem<'b> {
         r[0] = (xb - dx + c * d[0] / d[2]) * inv;
         r[1] = (yb - dy + c * d[1] / d[2]) * inv;
         let (Some(jac), Some(parts)) = (jac, parts) else { return };
-        // ∂r/∂d
-        let dr_dd = SMatrix::<f64, 2, 3>::new(
-            c / d[2] * inv,
-            0.0,
-            -c * d[0] / (d[2] * d[2]) * inv,
-            0.0,
-            c / d[2] * inv,
-            -c * d[1] / (d[2] * d[2]) * inv,
-        );
+        // ∂r/∂d, then g = ∂r/∂d · [I | [d]×]: every pose block's columns are g · M.
+        let iz = 1.0 / d[2];
+        let dr_dd = [[c * iz * inv, 0.0, -c * d[0] * iz * iz * inv], [0.0, c * iz * inv, -c * d[1] * iz * iz * inv]];
+        let mut g = [[0.0; 6]; 2];
+        for (gr, dr) in g.iter_mut().zip(&dr_dd) {
+            gr[..3].copy_from_slice(dr);
+            // (dr · [d]×)_j = (dr × d)_j
+            gr[3] = dr[1] * d[2] - dr[2] * d[1];
+            gr[4] = dr[2] * d[0] - dr[0] * d[2];
+            gr[5] = dr[0] * d[1] - dr[1] * d[0];
+        }
         let width: usize = self.residuals[k].params.iter().map(|&b| self.dims[b]).sum();
-        jac[..2 * width].iter_mut().for_each(|v| *v = 0.0);
-        let mut put = |col: usize, j: &SMatrix<f64, 2, 6>, n: usize| {
-            for row in 0..2 {
-                for a in 0..n {
-                    jac[row * width + col + a] = j[(row, a)];
+        let (j0, rest) = jac.split_at_mut(width);
+        let j1 = &mut rest[..width];
+        j0.fill(0.0);
+        j1.fill(0.0);
+        let mut put_part = |col: usize, f: &PoseFactor| {
+            for (c, m) in f.m_cols[..f.dim].iter().enumerate() {
+                let (mut a, mut b) = (0.0, 0.0);
+                for q in 0..6 {
+                    a += g[0][q] * m[q];
+                    b += g[1][q] * m[q];
                 }
+                j0[col + c] = a;
+                j1[col + c] = b;
             }
         };
-        // d = R_cᵀ(X − X_o): ∂d/∂X_o = −R_cᵀ, ∂d/∂ω = [d]× (R_c·exp(ω)), ∂d/∂X = R_cᵀ.
-        let dr_dskew = dr_dd * skew(&d);
-        let part_jac = |(block, a, w): &(usize, M36, M36)| (dr_dd * a + dr_dskew * w, self.dims[*block]);
-        let (j0, n0) = part_jac(&parts[0]);
-        put(0, &j0, n0);
-        let mut point = SMatrix::<f64, 2, 6>::zeros();
-        point.fixed_view_mut::<2, 3>(0, 0).copy_from(&(dr_dd * rct));
-        put(6, &point, 3);
+        // The exposure's block first, the point's (∂d/∂X = R_cᵀ) at 6, then the mounting.
+        put_part(0, &parts[0]);
         let mut col = 9;
         for part in &parts[1..] {
-            let (j, n) = part_jac(part);
-            put(col, &j, n);
-            col += n;
+            put_part(col, part);
+            col += part.dim;
+        }
+        for a in 0..3 {
+            j0[6 + a] = dr_dd[0][0] * rct[(0, a)] + dr_dd[0][1] * rct[(1, a)] + dr_dd[0][2] * rct[(2, a)];
+            j1[6 + a] = dr_dd[1][0] * rct[(0, a)] + dr_dd[1][1] * rct[(1, a)] + dr_dd[1][2] * rct[(2, a)];
         }
         if self.iop_block[cam_index].is_some() {
             let (dxy, dcoef) = distortion_derivatives(&iop, xb, yb);
@@ -1353,9 +1385,7 @@ mod tests {
         let start = start_points(&block, &probs[0]);
         let fresh = |prob: &IsoProblem, obs: usize, x: &Params| {
             let (xc, rc, parts) = prob.frame_pose(prob.block.observations[obs].image, x, true);
-            let rct = rc.transpose();
-            let parts: Vec<(usize, M36, M36)> =
-                parts.iter().map(|p| (p.block, -rct * p.d_center, p.d_rotation)).collect();
+            let parts = pose_factors(&rc.transpose(), &parts, &prob.dims);
             let width: usize = prob.residuals[obs].params.iter().map(|&b| prob.dims[b]).sum();
             let (mut r, mut jac) = (vec![0.0; 2], vec![0.0; 2 * width]);
             prob.image_residual_at(obs, &xc, &rc, Some(&parts), x, &mut r, Some(&mut jac));
