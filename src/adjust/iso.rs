@@ -2361,16 +2361,17 @@ mod tests {
                     })
                     .fold(0.0f64, f64::max);
                 eprintln!(
-                "{preset} {method:?} {forcing:?}: cost {:.12e} vs {:.12e} (rel {rel_cost:.1e}), worst parameter rel {worst:.1e}, {} vs {} LM iterations, {cg} CG iterations",
-                si.final_cost,
-                sd.final_cost,
-                si.iterations.len(),
-                sd.iterations.len()
-            );
+                    "{preset} {method:?} {forcing:?}: cost {:.12e} vs {:.12e} (rel {rel_cost:.1e}), \
+                     worst parameter rel {worst:.1e}, {} vs {} LM iterations, {cg} CG iterations",
+                    si.final_cost,
+                    sd.final_cost,
+                    si.iterations.len(),
+                    sd.iterations.len()
+                );
                 assert!(rel_cost <= 1e-9, "{preset} {method:?} {forcing:?}: cost differs by {rel_cost:e}");
                 // The constant forcing's last steps stay inexact, so the LM stops (at a relative
                 // cost change of 1e-10) a few 1e-6 from the minimum (measured: 2.6e-6 on `small`,
-                // Method 2); the tightening one lands within 1e-7. Hence it is the default.
+                // Method 2); the tightening one lands within 2e-7. Hence it is the default.
                 let tol = if forcing == Forcing::Tightening { 1e-6 } else { 1e-5 };
                 assert!(worst <= tol, "{preset} {method:?} {forcing:?}: parameters differ by {worst:e}");
             }

@@ -349,38 +349,11 @@ pub mod wide {
         js: [&[f64]; 2],
         jt: [&[f64]; 2],
     ) {
-        let dj = jt[0].len();
         let js: [&[f64; D]; 2] = js.map(|j| j.try_into().expect("block rows"));
-        let (t0, t1, cs) = (&jt[0][..dj], &jt[1][..dj], &col_starts[..dj]);
-        for c in 0..dj {
-            let out: &mut [f64; D] = (&mut values[cs[c]..cs[c] + D]).try_into().expect("column run");
-            let (a, b) = (_mm256_set1_pd(t0[c]), _mm256_set1_pd(t1[c]));
-            let mut r = 0;
-            while r + 4 <= D {
-                // SAFETY: r + 4 <= D, the length of every array read or written.
-                unsafe {
-                    let p = _mm256_mul_pd(_mm256_loadu_pd(js[0].as_ptr().add(r)), a);
-                    let q = _mm256_mul_pd(_mm256_loadu_pd(js[1].as_ptr().add(r)), b);
-                    let o = out.as_mut_ptr().add(r);
-                    _mm256_storeu_pd(o, _mm256_add_pd(_mm256_loadu_pd(o), _mm256_add_pd(p, q)));
-                }
-                r += 4;
-            }
-            if r + 2 <= D {
-                // SAFETY: r + 2 <= D, as above.
-                unsafe {
-                    let (a, b) = (_mm_set1_pd(t0[c]), _mm_set1_pd(t1[c]));
-                    let p = _mm_mul_pd(_mm_loadu_pd(js[0].as_ptr().add(r)), a);
-                    let q = _mm_mul_pd(_mm_loadu_pd(js[1].as_ptr().add(r)), b);
-                    let o = out.as_mut_ptr().add(r);
-                    _mm_storeu_pd(o, _mm_add_pd(_mm_loadu_pd(o), _mm_add_pd(p, q)));
-                }
-                r += 2;
-            }
-            while r < D {
-                out[r] += js[0][r] * t0[c] + js[1][r] * t1[c];
-                r += 1;
-            }
+        let cs = &col_starts[..jt[0].len()];
+        for c in 0..jt[0].len() {
+            // SAFETY: passed on.
+            unsafe { add_column2(&mut values[cs[c]..cs[c] + D], [&js[0][..], &js[1][..]], 0, [jt[0][c], jt[1][c]]) };
         }
     }
 

@@ -836,7 +836,7 @@ impl<'p, P: Problem> Solver<'p, P> {
         acc.jac.resize(rb.dim * self.jac_widths[k], 0.0);
         self.problem.evaluate(k, x, &mut acc.r, Some(&mut acc.jac));
         let s: f64 = acc.r.iter().map(|v| v * v).sum();
-        // All of the Jacobian is read (no early exit): the fold vectorises, the search did not.
+        // Every entry is read, with no branch per entry (a dozen to thirty values per residual).
         if !s.is_finite() || !acc.jac.iter().fold(true, |ok, v| ok & v.is_finite()) {
             return false;
         }
@@ -894,11 +894,22 @@ impl<'p, P: Problem> Solver<'p, P> {
             {
                 let (w0, rest) = st.w.split_at_mut(ld);
                 let (w1, w2) = rest.split_at_mut(ld);
-                let rows = if rbs[k].dim == 2 {
+                let point_row = |row: usize| {
+                    let jr = &jac[row * width..(row + 1) * width];
+                    (jr, [jr[pcol], jr[pcol + 1], jr[pcol + 2]])
+                };
+                for row in 0..rbs[k].dim {
+                    let (jp, rv) = (point_row(row).1, res[row]);
+                    for a in 0..3 {
+                        gp[a] -= jp[a] * rv;
+                        for b in 0..3 {
+                            v[(a, b)] += jp[a] * jp[b];
+                        }
+                    }
+                }
+                let w_rows = if rbs[k].dim == 2 {
                     // An image residual's two rows in one pass over W.
-                    let (r0, r1) = jac.split_at(width);
-                    let p0 = [r0[pcol], r0[pcol + 1], r0[pcol + 2]];
-                    let p1 = [r1[pcol], r1[pcol + 1], r1[pcol + 2]];
+                    let ((r0, p0), (r1, p1)) = (point_row(0), point_row(1));
                     for s in segs {
                         let (o, d, c) = (s.local_offset as usize, s.dim as usize, s.col as usize);
                         let (j0, j1) = (&r0[c..c + d], &r1[c..c + d]);
@@ -909,28 +920,12 @@ impl<'p, P: Problem> Solver<'p, P> {
                             w2[i] += j0[i] * p0[2] + j1[i] * p1[2];
                         }
                     }
-                    for (jp, rv) in [(p0, res[0]), (p1, res[1])] {
-                        for a in 0..3 {
-                            gp[a] -= jp[a] * rv;
-                            for b in 0..3 {
-                                v[(a, b)] += jp[a] * jp[b];
-                            }
-                        }
-                    }
                     0
                 } else {
                     rbs[k].dim
                 };
-                for row in 0..rows {
-                    let jr = &jac[row * width..(row + 1) * width];
-                    let jp = [jr[pcol], jr[pcol + 1], jr[pcol + 2]];
-                    let rv = res[row];
-                    for a in 0..3 {
-                        gp[a] -= jp[a] * rv;
-                        for b in 0..3 {
-                            v[(a, b)] += jp[a] * jp[b];
-                        }
-                    }
+                for row in 0..w_rows {
+                    let (jr, jp) = point_row(row);
                     for s in segs {
                         let (o, d) = (s.local_offset as usize, s.dim as usize);
                         for (i, &ji) in jr[s.col as usize..s.col as usize + d].iter().enumerate() {
