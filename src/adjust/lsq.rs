@@ -53,6 +53,34 @@ pub trait Problem: Sync {
     fn block_positions(&self) -> Vec<Option<[f64; 2]>> {
         Vec::new()
     }
+    /// Blocks whose Jacobian in a residual with a point is that residual's Jacobian on another
+    /// of its blocks (the base) times a factor that depends on the parameters only: ISO
+    /// Method 2's lever arm and boresight enter an image residual only through its frame's
+    /// pose, so their columns are the exposure's columns times a per-frame matrix. The solver
+    /// then forms the point-eliminated system on the bases alone and folds the derived rows in
+    /// once per block pair (`S = Tᵀ S_base T`), instead of once per observation and point.
+    /// Contract, for the residuals with a point: one that holds a base holds all of its
+    /// derived blocks, one that holds a derived block holds exactly one of its bases, and
+    /// there `J_derived = J_base · A` with `A` the link's alone (the same in every residual on
+    /// that base). A derived block is no base. Empty (the default): no folding.
+    fn derived_links(&self) -> Vec<DerivedLink> {
+        Vec::new()
+    }
+    /// Link `link`'s factor at `x`: the `dims[base] × dims[derived]` row-major matrix `A` with
+    /// `J_derived = J_base · A` in every residual with a point that holds both.
+    fn derived_factor(&self, link: &DerivedLink, x: &Params, a: &mut [f64]) {
+        let _ = (link, x, a);
+        unreachable!("a problem with derived links gives their factors")
+    }
+}
+
+/// See [`Problem::derived_links`]: `derived`'s columns are `base`'s times a factor; `tag` is
+/// the problem's own (ISO: the image whose pose links them).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DerivedLink {
+    pub base: usize,
+    pub derived: usize,
+    pub tag: usize,
 }
 
 /// The fill-reducing ordering of the reduced system for the direct solver.
@@ -304,6 +332,11 @@ struct PointState {
     /// Per residual block `i`, its reduced blocks are `segs[seg_starts[i]..seg_starts[i + 1]]`.
     seg_starts: Vec<u32>,
     segs: Vec<Seg>,
+    /// Per residual block `i`, its derived blocks (folded in later, see
+    /// [`Problem::derived_links`]) as `(first column, dim, reduced offset)` in
+    /// `dsegs[dseg_starts[i]..dseg_starts[i + 1]]`: only the damping's diagonal is read there.
+    dseg_starts: Vec<u32>,
+    dsegs: Vec<(u16, u16, u32)>,
     vinv: Matrix3<f64>,
     /// `W` (local_dim × 3), column-major: `w[k · local_dim + l]` is `W[l][k]`.
     w: Vec<f64>,
@@ -341,6 +374,13 @@ struct PointPass<'a> {
     first: usize,
 }
 
+/// A [`DerivedLink`] on reduced indices.
+struct Link {
+    link: DerivedLink,
+    base: usize,
+    derived: usize,
+}
+
 /// Reduced-only residual blocks (no point): their local structure.
 struct FreeState {
     residual: usize,
@@ -368,6 +408,16 @@ pub struct Solver<'p, P: Problem> {
     diag_value_index: Vec<usize>,
     points: Vec<PointState>,
     frees: Vec<FreeState>,
+    /// The problem's derived links ([`Problem::derived_links`]) on reduced indices, and each
+    /// link's factor at the last assembly (`link_factors[l]`, base × derived, row-major).
+    links: Vec<Link>,
+    link_factors: Vec<Vec<f64>>,
+    /// Per reduced block: the links it is the base of, and whether it is derived.
+    links_of_base: Vec<Vec<usize>>,
+    is_derived: Vec<bool>,
+    /// The block pairs in the order their values are stored (column block, then row block),
+    /// for passes over all of `S` that read whole blocks.
+    pairs_in_storage_order: Vec<usize>,
     chol: SparseCholesky,
     nnz: usize,
     /// Per-worker reduced systems, kept between iterations; the first holds the sum.
@@ -445,6 +495,47 @@ struct AssemblyTimes {
     evaluation_ms: f64,
     schur_ms: f64,
     merge_ms: f64,
+}
+
+/// `y[k·n + j] += Σ_i a[i·dd + k] · b[i·c + j]` (`Aᵀ B` into `dd` rows of stride `n`) for
+/// `(r, c, dd) = dims`: `A` is `r × dd`, `B` is `r × c`, both row-major. The exposure–mounting
+/// shape (6, 6, 3) runs with its sizes known to the compiler.
+#[inline(always)]
+fn add_at_b(y: &mut [f64], n: usize, a: &[f64], b: &[f64], dims: (usize, usize, usize)) {
+    #[inline(always)]
+    fn fixed<const R: usize, const C: usize, const D: usize>(y: &mut [f64], n: usize, a: &[f64], b: &[f64]) {
+        let (a, b) = (&a[..R * D], &b[..R * C]);
+        // Rows of A that are zero (a lever arm moves the frame's position only) are skipped.
+        let live: [bool; R] = std::array::from_fn(|i| a[i * D..(i + 1) * D].iter().any(|&v| v != 0.0));
+        for k in 0..D {
+            let mut acc = [0.0; C];
+            for i in 0..R {
+                if !live[i] {
+                    continue;
+                }
+                let aik = a[i * D + k];
+                for j in 0..C {
+                    acc[j] += aik * b[i * C + j];
+                }
+            }
+            for (y, v) in y[k * n..k * n + C].iter_mut().zip(acc) {
+                *y += v;
+            }
+        }
+    }
+    match dims {
+        (6, 6, 3) => fixed::<6, 6, 3>(y, n, a, b),
+        (r, c, dd) => {
+            for k in 0..dd {
+                for i in 0..r {
+                    let aik = a[i * dd + k];
+                    for j in 0..c {
+                        y[k * n + j] += aik * b[i * c + j];
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Adds `rest[..]` to `first` element-wise, in parallel over ranges of `first`.
@@ -578,6 +669,19 @@ impl<'p, P: Problem> Solver<'p, P> {
         }
         let reduced_dim = off;
         let rbs = problem.residual_blocks();
+        let nr = reduced_blocks.len();
+        let mut links = Vec::new();
+        let mut links_of_base = vec![Vec::new(); nr];
+        let mut is_derived = vec![false; nr];
+        for link in problem.derived_links() {
+            let (Some(base), Some(derived)) = (reduced_of_block[link.base], reduced_of_block[link.derived]) else {
+                panic!("derived link {link:?} names a block that is not reduced");
+            };
+            links_of_base[base].push(links.len());
+            is_derived[derived] = true;
+            links.push(Link { link, base, derived });
+        }
+        assert!(links.iter().all(|l| !is_derived[l.base]), "a derived block is the base of another link");
         // Fixed-size scratch in the assembly: at most 8 blocks per residual, 16 per block.
         assert!(rbs.iter().all(|rb| rb.params.len() <= 8), "a residual block depends on more than 8 parameter blocks");
         assert!(dims.iter().all(|&d| d <= 16), "a parameter block has more than 16 components");
@@ -619,8 +723,36 @@ impl<'p, P: Problem> Solver<'p, P> {
         };
         let mut points = Vec::with_capacity(point_blocks.len());
         for (p, res) in point_res.into_iter().enumerate() {
-            let mut reduced: Vec<usize> =
-                res.iter().flat_map(|&k| rbs[k].params.iter().filter_map(|&b| reduced_of_block[b])).collect();
+            for &k in &res {
+                for &b in &rbs[k].params {
+                    if let Some(d) = reduced_of_block[b].filter(|&d| is_derived[d]) {
+                        let bases = rbs[k]
+                            .params
+                            .iter()
+                            .filter(|&&c| {
+                                reduced_of_block[c]
+                                    .is_some_and(|c| links_of_base[c].iter().any(|&l| links[l].derived == d))
+                            })
+                            .count();
+                        assert_eq!(
+                            bases, 1,
+                            "residual block {k} holds derived block {b} without exactly one of its bases"
+                        );
+                    }
+                    for &l in reduced_of_block[b].map_or(&[][..], |r| &links_of_base[r][..]) {
+                        assert!(
+                            rbs[k].params.contains(&links[l].link.derived),
+                            "residual block {k} holds base block {b} without its derived block {}",
+                            links[l].link.derived
+                        );
+                    }
+                }
+            }
+            let mut reduced: Vec<usize> = res
+                .iter()
+                .flat_map(|&k| rbs[k].params.iter().filter_map(|&b| reduced_of_block[b]))
+                .filter(|&r| !is_derived[r])
+                .collect();
             reduced.sort_unstable();
             reduced.dedup();
             let mut pairs = Vec::with_capacity(reduced.len() * (reduced.len() + 1) / 2);
@@ -637,6 +769,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             let mut point_cols = Vec::with_capacity(res.len());
             let mut seg_starts = Vec::with_capacity(res.len() + 1);
             let mut segs = Vec::new();
+            let (mut dseg_starts, mut dsegs) = (vec![0], Vec::new());
             seg_starts.push(0);
             for &k in &res {
                 let mut col = 0;
@@ -645,6 +778,8 @@ impl<'p, P: Problem> Solver<'p, P> {
                     if point_of_block[b] == Some(p) {
                         // A residual names its point once (a second mention is not expected).
                         point_col.get_or_insert(col as u16);
+                    } else if let Some(d) = reduced_of_block[b].filter(|&d| is_derived[d]) {
+                        dsegs.push((col as u16, dims[b] as u16, reduced_offsets[d] as u32));
                     } else {
                         let r = reduced_of_block[b].expect("a block is a point or reduced");
                         let li = reduced.binary_search(&r).expect("block of the point");
@@ -660,6 +795,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                 assert!(col <= u16::MAX as usize, "residual block {k} is {col} columns wide");
                 point_cols.push(point_col.expect("a residual of the point names it"));
                 seg_starts.push(segs.len() as u32);
+                dseg_starts.push(dsegs.len() as u32);
             }
             points.push(PointState {
                 reduced,
@@ -670,12 +806,28 @@ impl<'p, P: Problem> Solver<'p, P> {
                 point_cols,
                 seg_starts,
                 segs,
+                dseg_starts,
+                dsegs,
                 vinv: Matrix3::zeros(),
                 w: vec![0.0; local_dim * 3],
                 gp: Vector3::zeros(),
                 dp: Vector3::zeros(),
                 step: Vector3::zeros(),
             });
+        }
+        // The derived rows of S (see `fold_derived`): every base pair (a, b) reaches (d, b),
+        // (d, a) and (d, d') through the links of a and b.
+        for pi in 0..pair_blocks.len() {
+            let (a, b) = pair_blocks[pi];
+            for (x, y) in [(a, b), (b, a)] {
+                for &l in &links_of_base[x] {
+                    let d = links[l].derived;
+                    pair_of(d, y, &mut pair_blocks);
+                    for &m in &links_of_base[y] {
+                        pair_of(d, links[m].derived, &mut pair_blocks);
+                    }
+                }
+            }
         }
         let mut frees = Vec::with_capacity(free_res.len());
         for k in free_res {
@@ -693,7 +845,6 @@ impl<'p, P: Problem> Solver<'p, P> {
         }
 
         // Scalar CSC of the lower triangle.
-        let nr = reduced_blocks.len();
         let mut partners: Vec<Vec<(usize, usize)>> = vec![Vec::new(); nr];
         for (pi, &(a, b)) in pair_blocks.iter().enumerate() {
             partners[b].push((a, pi));
@@ -742,6 +893,8 @@ impl<'p, P: Problem> Solver<'p, P> {
             }
         };
         let chol = SparseCholesky::with_ordering(reduced_dim, col_ptr, row_idx, perm)?;
+        let mut pairs_in_storage_order: Vec<usize> = (0..pair_blocks.len()).collect();
+        pairs_in_storage_order.sort_unstable_by_key(|&pi| (pair_blocks[pi].1, pair_blocks[pi].0));
         Ok(Self {
             problem,
             reduced_of_block,
@@ -756,6 +909,11 @@ impl<'p, P: Problem> Solver<'p, P> {
             diag_value_index,
             points,
             frees,
+            pairs_in_storage_order,
+            link_factors: vec![Vec::new(); links.len()],
+            links,
+            links_of_base,
+            is_derived,
             chol,
             nnz,
             accs: Vec::new(),
@@ -934,6 +1092,18 @@ impl<'p, P: Problem> Solver<'p, P> {
                             w2[o + i] += ji * jp[2];
                         }
                     }
+                }
+            }
+            // Derived blocks: only the damping's diagonal; their rows of S, the gradient and the
+            // right-hand side are folded in from the bases' (`fold_derived`).
+            for &(c, d, o) in &st.dsegs[st.dseg_starts[ri] as usize..st.dseg_starts[ri + 1] as usize] {
+                for i in 0..d as usize {
+                    let mut dg = 0.0;
+                    for row in 0..rbs[k].dim {
+                        let ji = jac[row * width + c as usize + i];
+                        dg += ji * ji;
+                    }
+                    acc.diag[o as usize + i] += dg;
                 }
             }
             // U straight into the reduced system, gradient and diagonal.
@@ -1116,6 +1286,15 @@ impl<'p, P: Problem> Solver<'p, P> {
         self.points = points;
         let t_free = Instant::now();
         let acc = &mut accs[0];
+        if !self.links.is_empty() {
+            let problem = self.problem;
+            self.link_factors.par_iter_mut().zip(&self.links).for_each(|(a, l)| {
+                a.clear();
+                a.resize(dims[l.link.base] * dims[l.link.derived], 0.0);
+                problem.derived_factor(&l.link, x, a);
+            });
+            self.fold_derived(acc);
+        }
         // Residual blocks without a point.
         for fi in 0..self.frees.len() {
             let f = &self.frees[fi];
@@ -1178,6 +1357,177 @@ impl<'p, P: Problem> Solver<'p, P> {
         }
     }
 
+    /// The derived rows of the point-eliminated system from the bases' (see
+    /// [`Problem::derived_links`]): with `T` the map from all reduced unknowns to the bases'
+    /// (`δ_base = δ_b + Σ A δ_d`), `S = Tᵀ S_base T` and `rhs = Tᵀ rhs_base`, the gradient
+    /// likewise. Runs on the image residuals' sum, before the residuals without a point add
+    /// theirs. The damping's diagonal of the derived blocks was summed per observation.
+    fn fold_derived(&self, acc: &mut Accumulator) {
+        if simd::wide_available() {
+            // SAFETY: `wide_available` checked that this CPU has the features.
+            unsafe { self.fold_derived_wide(acc) }
+        } else {
+            self.fold_derived_in(acc)
+        }
+    }
+
+    /// [`Solver::fold_derived`] compiled for AVX2 (no FMA: the plain copy's bits).
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
+    unsafe fn fold_derived_wide(&self, acc: &mut Accumulator) {
+        self.fold_derived_in(acc)
+    }
+
+    #[inline(always)]
+    fn fold_derived_in(&self, acc: &mut Accumulator) {
+        let dims = self.problem.param_dims();
+        let dim = |r: usize| dims[self.reduced_blocks[r]];
+        let n = self.reduced_dim;
+        // Y_d = Σ_f A_fdᵀ S_base[f, ·]: one dim(d) × n row panel per derived block.
+        let mut panel_of = vec![usize::MAX; self.reduced_blocks.len()];
+        let mut links_of_derived = vec![Vec::new(); self.reduced_blocks.len()];
+        let mut panels = 0;
+        for (r, &d) in self.is_derived.iter().enumerate() {
+            if d {
+                panel_of[r] = panels;
+                panels += dim(r) * n;
+            }
+        }
+        for (l, link) in self.links.iter().enumerate() {
+            links_of_derived[link.derived].push(l);
+        }
+        let mut y = vec![0.0; panels];
+        // A pair's block row-major and column-major, at most 16 × 16.
+        let (mut b_rm, mut b_cm) = ([0.0; 256], [0.0; 256]);
+        let mut derived_columns = Vec::new();
+        // Column block by column block in storage order. When column b is done, Y_d[:, b] is:
+        // it receives from the pairs (a ≥ b) of this column and (b, c < b) of earlier ones. Its
+        // values go at once into the derived rows of the same column, still in cache.
+        for column in self.pairs_in_storage_order.chunk_by(|&p, &q| self.pair_blocks[p].1 == self.pair_blocks[q].1) {
+            let b = self.pair_blocks[column[0]].1;
+            if self.is_derived[b] {
+                derived_columns.push(column);
+                continue;
+            }
+            let (db, ob) = (dim(b), self.reduced_offsets[b]);
+            for &pi in column {
+                let a = self.pair_blocks[pi].0;
+                if self.is_derived[a] || (self.links_of_base[a].is_empty() && self.links_of_base[b].is_empty()) {
+                    continue;
+                }
+                let (da, oa) = (dim(a), self.reduced_offsets[a]);
+                let cs = &self.pair_col_starts[pi];
+                if a != b {
+                    for j in 0..db {
+                        let col = &acc.values[cs[j]..cs[j] + da];
+                        b_cm[j * da..(j + 1) * da].copy_from_slice(col);
+                        for (i, &v) in col.iter().enumerate() {
+                            b_rm[i * db + j] = v;
+                        }
+                    }
+                } else {
+                    // The diagonal pair stores its lower part only: mirror it (symmetric, so
+                    // row-major is column-major; only the first direction runs below).
+                    for j in 0..db {
+                        for i in j..da {
+                            let v = acc.values[cs[j] + i - j];
+                            b_rm[i * db + j] = v;
+                            b_rm[j * db + i] = v;
+                        }
+                    }
+                }
+                for &l in &self.links_of_base[a] {
+                    let d = self.links[l].derived;
+                    add_at_b(&mut y[panel_of[d] + ob..], n, &self.link_factors[l], &b_rm, (da, db, dim(d)));
+                }
+                if a != b {
+                    for &l in &self.links_of_base[b] {
+                        let d = self.links[l].derived;
+                        add_at_b(&mut y[panel_of[d] + oa..], n, &self.link_factors[l], &b_cm, (db, da, dim(d)));
+                    }
+                }
+            }
+            // S[d, b] = Y_d[:, b].
+            for &pi in column {
+                let d = self.pair_blocks[pi].0;
+                if self.is_derived[d] {
+                    let (cs, yd) = (&self.pair_col_starts[pi], &y[panel_of[d]..]);
+                    for j in 0..db {
+                        for i in 0..dim(d) {
+                            acc.values[cs[j] + i] += yd[i * n + ob + j];
+                        }
+                    }
+                }
+            }
+        }
+        // The derived columns, now that every Y_d is complete: S[g, d] = Y_d[:, g]ᵀ for a
+        // block g after d, S[d', d] = Σ_f Y_d'[:, f] A_fd.
+        for column in derived_columns {
+            let d = self.pair_blocks[column[0]].1;
+            let dd = dim(d);
+            for &pi in column {
+                let a = self.pair_blocks[pi].0;
+                let (cs, da) = (&self.pair_col_starts[pi], dim(a));
+                if !self.is_derived[a] {
+                    let (yd, oa) = (&y[panel_of[d]..], self.reduced_offsets[a]);
+                    for j in 0..dd {
+                        for i in 0..da {
+                            acc.values[cs[j] + i] += yd[j * n + oa + i];
+                        }
+                    }
+                    continue;
+                }
+                let ya = &y[panel_of[a]..];
+                let mut m = [0.0; 256];
+                for &l in &links_of_derived[d] {
+                    let (f, af) = (self.links[l].base, &self.link_factors[l]);
+                    let of = self.reduced_offsets[f];
+                    for i in 0..da {
+                        for k in 0..dim(f) {
+                            let yik = ya[i * n + of + k];
+                            for j in 0..dd {
+                                m[i * dd + j] += yik * af[k * dd + j];
+                            }
+                        }
+                    }
+                }
+                for j in 0..dd {
+                    let first = if a == d { j } else { 0 };
+                    for i in first..da {
+                        acc.values[cs[j] + i - first] += m[i * dd + j];
+                    }
+                }
+            }
+        }
+        for (l, link) in self.links.iter().enumerate() {
+            let (af, dd) = (&self.link_factors[l], dim(link.derived));
+            let (of, od) = (self.reduced_offsets[link.base], self.reduced_offsets[link.derived]);
+            for k in 0..dd {
+                let (mut g, mut r) = (0.0, 0.0);
+                for i in 0..dim(link.base) {
+                    g += af[i * dd + k] * acc.grad[of + i];
+                    r += af[i * dd + k] * acc.rhs[of + i];
+                }
+                acc.grad[od + k] += g;
+                acc.rhs[od + k] += r;
+            }
+        }
+    }
+
+    /// `T δ`: the reduced step in the bases' unknowns (`δ_b + Σ A δ_d` on every base, see
+    /// [`Solver::fold_derived`]), which is what the points' `W` couple with.
+    fn step_on_bases(&self, dr: &[f64]) -> Vec<f64> {
+        let dims = self.problem.param_dims();
+        let mut out = dr.to_vec();
+        for (l, link) in self.links.iter().enumerate() {
+            let (af, dd) = (&self.link_factors[l], dims[self.reduced_blocks[link.derived]]);
+            let (of, od) = (self.reduced_offsets[link.base], self.reduced_offsets[link.derived]);
+            for i in 0..dims[self.reduced_blocks[link.base]] {
+                out[of + i] += (0..dd).map(|k| af[i * dd + k] * dr[od + k]).sum::<f64>();
+            }
+        }
+        out
+    }
+
     /// Cost `Σ ρ(‖r_k‖²)` (without the ½) at `x`; `None` when non-finite.
     pub fn cost(&self, x: &Params, huber_k: Option<f64>) -> Option<f64> {
         // Fixed chunks summed in order: the same bits whatever the threads and their timing
@@ -1213,6 +1563,8 @@ impl<'p, P: Problem> Solver<'p, P> {
             self.problem.retract(b, x_new.block_mut(b), &dr[o..o + n]);
         }
         let dims = self.problem.param_dims();
+        let on_bases = (!self.links.is_empty()).then(|| self.step_on_bases(dr));
+        let dr = on_bases.as_deref().unwrap_or(dr);
         let (reduced_blocks, reduced_offsets) = (&self.reduced_blocks, &self.reduced_offsets);
         self.points.par_iter_mut().for_each(|st| {
             // δp = V⁻¹ (gp − Wᵀ δr)
@@ -1573,7 +1925,33 @@ impl<'p, P: Problem> Solver<'p, P> {
                 cols.push(self.reduced_offsets[r] + c);
             }
         }
-        let z = (0..st.local_dim).map(|i| st.vinv * st.w_row(i)).collect();
+        let mut w: Vec<Vector3<f64>> = (0..st.local_dim).map(|i| st.w_row(i)).collect();
+        // The derived blocks' rows, W_d = Σ_f A_fdᵀ W_f (see `fold_derived`).
+        let mut derived: Vec<(usize, Vec<Vector3<f64>>)> = Vec::new();
+        for (li, &r) in st.reduced.iter().enumerate() {
+            for &l in &self.links_of_base[r] {
+                let (d, af) = (self.links[l].derived, &self.link_factors[l]);
+                let dd = dims[self.reduced_blocks[d]];
+                let at = match derived.iter().position(|e| e.0 == d) {
+                    Some(at) => at,
+                    None => {
+                        derived.push((d, vec![Vector3::zeros(); dd]));
+                        derived.len() - 1
+                    }
+                };
+                for k in 0..dd {
+                    for i in 0..dims[self.reduced_blocks[r]] {
+                        derived[at].1[k] += w[st.local_offsets[li] + i] * af[i * dd + k];
+                    }
+                }
+            }
+        }
+        derived.sort_by_key(|e| e.0);
+        for (d, rows) in derived {
+            cols.extend((0..rows.len()).map(|c| self.reduced_offsets[d] + c));
+            w.extend(rows);
+        }
+        let z = w.iter().map(|wr| st.vinv * wr).collect();
         (st, cols, z)
     }
 

@@ -1053,6 +1053,53 @@ impl Problem for IsoProblem<'_> {
         }
         out
     }
+    /// Method 2 with one observed frame per exposure: an image residual sees its camera's
+    /// lever arm and boresight only through its frame's pose, so their columns are the
+    /// exposure's times `M_e⁻¹ M_m` (the frame's [`PoseFactor`]s). Not for rigs (an
+    /// exposure's frames have different factors) nor Method 1 (a rig frame reaches the lead
+    /// camera's mounting too).
+    fn derived_links(&self) -> Vec<super::lsq::DerivedLink> {
+        if self.opts.method != Method::Method2 {
+            return Vec::new();
+        }
+        let mut observed = vec![false; self.block.images.len()];
+        for o in &self.block.observations {
+            observed[o.image] = true;
+        }
+        let mut links = Vec::new();
+        let mut frame_of_exposure = std::collections::HashMap::new();
+        for (i, b) in self.image_block.iter().enumerate() {
+            let Some(b) = *b else { continue };
+            if !observed[i] {
+                continue;
+            }
+            if *frame_of_exposure.entry(b).or_insert(i) != i {
+                // A rig: the exposure's frames see it through different mountings, so its
+                // rows of S mix several factors. No folding for the block.
+                return Vec::new();
+            }
+            for d in self.pose_blocks(i) {
+                links.push(super::lsq::DerivedLink { base: b, derived: d, tag: i });
+            }
+        }
+        links
+    }
+    fn derived_factor(&self, link: &super::lsq::DerivedLink, x: &Params, a: &mut [f64]) {
+        self.with_frame_pose(link.tag, x, true, |_, _, parts| {
+            let parts = parts.expect("asked with the Jacobian");
+            let base = parts.iter().find(|f| f.block == link.base).expect("the frame's exposure part");
+            let derived = parts.iter().find(|f| f.block == link.derived).expect("the frame's mounting part");
+            assert_eq!(base.dim, 6, "an exposure block has six unknowns");
+            let m0 = nalgebra::Matrix6::from_fn(|r, c| base.m_cols[c][r]);
+            let md = nalgebra::Matrix6::from_fn(|r, c| if c < derived.dim { derived.m_cols[c][r] } else { 0.0 });
+            let dd = derived.dim;
+            match m0.lu().solve(&md) {
+                Some(s) => (0..6).for_each(|r| (0..dd).for_each(|c| a[r * dd + c] = s[(r, c)])),
+                // Not reached for a rotation's finite parameters; NaN stops the solve.
+                None => a.fill(f64::NAN),
+            }
+        })
+    }
     /// Rotation vectors compose on the right (`log(exp(r)·exp(δ))`); everything else adds.
     fn retract(&self, b: usize, values: &mut [f64], delta: &[f64]) {
         match self.rotation_at[b] {
@@ -1437,7 +1484,8 @@ mod tests {
 
     /// The assembly's wide (AVX2) and plain copies give the same bits: a rig block under
     /// Method 2 (residual blocks on several reduced blocks of sizes 3, 6 and 8, so every
-    /// kernel runs), five fixed iterations each, compared value by value.
+    /// kernel runs) and a one-camera block (its mounting folded), five fixed iterations each,
+    /// compared value by value.
     #[test]
     fn the_wide_and_the_plain_assembly_give_the_same_bits() {
         use crate::adjust::lsq::{Solver, SolverOptions};
@@ -1446,24 +1494,160 @@ mod tests {
             eprintln!("skipped: this CPU (or ISOPIPE_NO_SIMD) runs the plain copy only");
             return;
         }
-        let block = rig_block(3);
-        let prob = IsoProblem::new(&block, opts(Method::Method2, 3));
-        let start = prob.initial_params(&start_points(&block, &prob));
-        let run = |wide: bool| {
-            simd::set_wide_enabled(wide);
-            let mut x = start.clone();
-            let mut solver = Solver::new(&prob).unwrap();
-            let o = SolverOptions { max_iterations: 5, fixed_iterations: true, ..Default::default() };
-            let s = solver.solve(&mut x, &o).unwrap();
-            simd::set_wide_enabled(true);
-            (x, s)
+        // The rig's system is formed from the observations; one camera's is folded
+        // (`Problem::derived_links`), so the fold's two copies are compared too.
+        for cameras in [3, 1] {
+            let block = rig_block(cameras);
+            let prob = IsoProblem::new(&block, opts(Method::Method2, cameras));
+            assert_eq!(prob.derived_links().is_empty(), cameras > 1);
+            let start = prob.initial_params(&start_points(&block, &prob));
+            let run = |wide: bool| {
+                simd::set_wide_enabled(wide);
+                let mut x = start.clone();
+                let mut solver = Solver::new(&prob).unwrap();
+                let o = SolverOptions { max_iterations: 5, fixed_iterations: true, ..Default::default() };
+                let s = solver.solve(&mut x, &o).unwrap();
+                simd::set_wide_enabled(true);
+                (x, s)
+            };
+            let (xw, sw) = run(true);
+            let (xp, sp) = run(false);
+            assert!(sw.final_cost < sw.initial_cost, "{} → {}", sw.initial_cost, sw.final_cost);
+            assert_eq!(sw.final_cost.to_bits(), sp.final_cost.to_bits(), "{} vs {}", sw.final_cost, sp.final_cost);
+            let differ = xw.values.iter().zip(&xp.values).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+            assert_eq!(differ, 0, "{cameras} camera(s): {differ} of {} values differ", xw.values.len());
+        }
+    }
+
+    /// The problem without its derived links: the solver forms every row from the observations.
+    struct Unfolded<'a>(&'a IsoProblem<'a>);
+
+    impl Problem for Unfolded<'_> {
+        fn param_dims(&self) -> &[usize] {
+            self.0.param_dims()
+        }
+        fn eliminated(&self) -> &[bool] {
+            self.0.eliminated()
+        }
+        fn residual_blocks(&self) -> &[ResidualBlock] {
+            self.0.residual_blocks()
+        }
+        fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
+            self.0.evaluate(k, x, r, jac)
+        }
+        fn retract(&self, b: usize, values: &mut [f64], delta: &[f64]) {
+            self.0.retract(b, values, delta)
+        }
+    }
+
+    /// Method 2's mounting folded into the exposures' rows ([`Problem::derived_links`]): each
+    /// image residual's lever-arm and boresight columns are its exposure's times the link's
+    /// factor, and the folded reduced system, damping diagonal, solution and point covariances
+    /// are the ones the observations give directly. One camera with its interior orientation
+    /// and the GNSS error models estimated, so that blocks after the mounting and residuals
+    /// without a point are in the system too. A rig gets no links.
+    #[test]
+    fn folding_the_mounting_gives_the_system_the_observations_give() {
+        use crate::adjust::lsq::{Solver, SolverOptions};
+        assert!(IsoProblem::new(&rig_block(3), opts(Method::Method2, 3)).derived_links().is_empty());
+        assert!(IsoProblem::new(&rig_block(1), opts(Method::Method1, 1)).derived_links().is_empty());
+        let block = rig_block(1);
+        let prob = IsoProblem::new(&block, opts(Method::Method2, 1));
+        let links = prob.derived_links();
+        let exposures = prob.image_block.iter().flatten().collect::<std::collections::HashSet<_>>().len();
+        assert_eq!(links.len(), 2 * exposures, "a lever arm and a boresight link per exposure");
+        let mut x = prob.initial_params(&start_points(&block, &prob));
+        for (b, &d) in prob.dims.iter().enumerate() {
+            let delta: Vec<f64> = (0..d).map(|c| 1e-3 * (((b * 7 + c) * 7919 % 13) as f64 - 6.0) * 1e-2).collect();
+            let mut v = x.block(b).to_vec();
+            prob.retract(b, &mut v, &delta);
+            x.block_mut(b).copy_from_slice(&v);
+        }
+        // J_derived = J_base · A, residual by residual.
+        let mut checked = 0;
+        for (k, rb) in prob.residuals.iter().enumerate() {
+            let ResidualKind::Image { .. } = prob.kinds[k] else { continue };
+            let width: usize = rb.params.iter().map(|&b| prob.dims[b]).sum();
+            let (mut r, mut jac) = (vec![0.0; 2], vec![0.0; 2 * width]);
+            prob.evaluate(k, &x, &mut r, Some(&mut jac));
+            let col_of = |blk: usize| {
+                let at = rb.params.iter().position(|&p| p == blk).unwrap();
+                rb.params[..at].iter().map(|&p| prob.dims[p]).sum::<usize>()
+            };
+            for l in links.iter().filter(|l| l.base == rb.params[0]) {
+                let dd = prob.dims[l.derived];
+                let mut a = vec![0.0; 6 * dd];
+                prob.derived_factor(l, &x, &mut a);
+                let (cb, cd) = (col_of(l.base), col_of(l.derived));
+                for row in 0..2 {
+                    for c in 0..dd {
+                        let folded: f64 = (0..6).map(|i| jac[row * width + cb + i] * a[i * dd + c]).sum();
+                        let direct = jac[row * width + cd + c];
+                        assert!(
+                            (folded - direct).abs() <= 1e-10 * direct.abs().max(1.0),
+                            "residual {k} row {row}, {}: J_base·A {folded} vs {direct}",
+                            prob.param_name(l.derived, c)
+                        );
+                        checked += 1;
+                    }
+                }
+            }
+        }
+        assert!(checked > 100, "{checked}");
+        let plain_problem = Unfolded(&prob);
+        let mut folded = Solver::new(&prob).unwrap();
+        let mut plain = Solver::new(&plain_problem).unwrap();
+        assert_eq!(folded.nnz(), plain.nnz(), "the same pattern of S");
+        // Relative to the largest entry: S to rounding; what goes through S⁻¹ to rounding
+        // times its condition.
+        let close = |a: &[f64], b: &[f64], tol: f64, what: &str| {
+            let scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let worst = a.iter().zip(b).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            assert!(worst <= tol * scale, "{what}: differs by {worst:e} (largest entry {scale:e})");
         };
-        let (xw, sw) = run(true);
-        let (xp, sp) = run(false);
-        assert!(sw.final_cost < sw.initial_cost, "{} → {}", sw.initial_cost, sw.final_cost);
-        assert_eq!(sw.final_cost.to_bits(), sp.final_cost.to_bits(), "{} vs {}", sw.final_cost, sp.final_cost);
-        let differ = xw.values.iter().zip(&xp.values).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
-        assert_eq!(differ, 0, "{differ} of {} values differ", xw.values.len());
+        let (vf, df) = folded.normal_values(&x).unwrap();
+        let (vp, dp) = plain.normal_values(&x).unwrap();
+        close(&vf, &vp, 1e-12, "S");
+        close(&df, &dp, 1e-12, "the damping diagonal");
+        let lin_f = folded.linearize(&x, None).unwrap();
+        let lin_p = plain.linearize(&x, None).unwrap();
+        for &pb in prob.point_block.iter().step_by(7) {
+            let (qf, qp) = (folded.point_covariance_solve(pb, &lin_f), plain.point_covariance_solve(pb, &lin_p));
+            close(qf.as_slice(), qp.as_slice(), 1e-8, "a point's covariance");
+        }
+        // To convergence, on a well-posed version (the test options free all eight interior
+        // orientation terms, the GNSS drift and the event offset on a small block: a minimum
+        // too flat to compare): two roundings of one system reach one minimum.
+        let mut posed_opts = opts(Method::Method2, 1);
+        posed_opts.mounts[0].estimate_iop = [true, true, true, false, false, false, false, false];
+        (posed_opts.gnss_shift, posed_opts.event_time_offset) = (GnssShift::None, false);
+        let prob = IsoProblem::new(&block, posed_opts);
+        let plain_problem = Unfolded(&prob);
+        let (mut folded, mut plain) = (Solver::new(&prob).unwrap(), Solver::new(&plain_problem).unwrap());
+        let o = SolverOptions::default();
+        let start = prob.initial_params(&start_points(&block, &prob));
+        let (mut xf, mut xp) = (start.clone(), start);
+        let sf = folded.solve(&mut xf, &o).unwrap();
+        let sp = plain.solve(&mut xp, &o).unwrap();
+        assert!(sf.final_cost < 1e-3 * sf.initial_cost, "{} → {}", sf.initial_cost, sf.final_cost);
+        assert!(
+            (sf.final_cost - sp.final_cost).abs() <= 1e-9 * sp.final_cost,
+            "{} vs {}",
+            sf.final_cost,
+            sp.final_cost
+        );
+        for (b, &d) in prob.dims.iter().enumerate() {
+            let (vf, vp) = (xf.block(b), xp.block(b));
+            for c in 0..d {
+                assert!(
+                    (vf[c] - vp[c]).abs() <= 1e-8 * vp[c].abs().max(1.0),
+                    "{}: {} vs {}",
+                    prob.param_name(b, c),
+                    vf[c],
+                    vp[c]
+                );
+            }
+        }
     }
 
     #[test]
