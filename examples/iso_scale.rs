@@ -7,7 +7,9 @@
 //! analysis' time and one numeric factorisation's time.
 //! Per preset it prints the sizes, LM iterations, mean time per iteration and per phase, the
 //! time to convergence (the sum of the iterations), the mounting's error in units of its σ
-//! ((estimate − truth)/σ) and the process's peak resident memory so far (VmHWM).
+//! ((estimate − truth)/σ) and the process's peak resident memory so far (VmHWM). AB=1 instead
+//! solves each block REPEAT times (default 6), with Method 2's mounting folded into the
+//! exposures' rows and not, in the order on, off, off, on, on, off, ..., and prints each solve.
 use isopipe::adjust::iso::run_iso;
 use isopipe::adjust::lsq::{Forcing, LinearSolver, Ordering};
 use isopipe::adjust::model::Method;
@@ -89,6 +91,27 @@ fn main() -> anyhow::Result<()> {
         o.linear_solver = linear_solver;
         o.forcing = forcing;
         o.ordering = ordering;
+        if std::env::var("AB").as_deref() == Ok("1") {
+            // The same block solved REPEAT times (default 6) in this process, with the mounting
+            // folded and not in turn: one memory layout and machine state for both.
+            let repeat: usize = std::env::var("REPEAT").ok().and_then(|v| v.parse().ok()).unwrap_or(6);
+            for i in 0..repeat {
+                let fold = (i % 2 == 0) == (i % 4 < 2);
+                isopipe::adjust::model::set_fold_enabled(fold);
+                let r = run_iso(&block, &o)?;
+                println!(
+                    "{name}: ab run={i} fold={fold} iterations={} ms_per_iteration={:.2} lever_arm_m=[{:.6}, {:.6}, {:.6}] phases: {}",
+                    r.iterations,
+                    r.ms_per_iteration,
+                    r.lever_arm_m[0],
+                    r.lever_arm_m[1],
+                    r.lever_arm_m[2],
+                    r.solver_phases
+                );
+            }
+            isopipe::adjust::model::set_fold_enabled(true);
+            continue;
+        }
         let t = std::time::Instant::now();
         let r = run_iso(&block, &o)?;
         // (estimate − truth)/σ of the lever arm and the boresight.

@@ -217,6 +217,20 @@ thread_local! {
     static FRAME_POSES: std::cell::RefCell<Vec<Option<FramePoseMemo>>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
+static FOLD_DISABLED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Switches the folding of Method 2's mounting ([`IsoProblem`]'s `derived_links`) off or
+/// back on for this process, for side-by-side timing of one block (`AB=1` in the
+/// `iso_scale` example); `ISOPIPE_NO_FOLD` in the environment switches it off too. The results
+/// agree either way (to rounding).
+pub fn set_fold_enabled(enabled: bool) {
+    FOLD_DISABLED.store(!enabled, std::sync::atomic::Ordering::Relaxed);
+}
+
+fn fold_enabled() -> bool {
+    !FOLD_DISABLED.load(std::sync::atomic::Ordering::Relaxed) && std::env::var_os("ISOPIPE_NO_FOLD").is_none()
+}
+
 /// Identities of [`IsoProblem`]s, for the frame-pose memo.
 static NEXT_PROBLEM_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
@@ -1059,7 +1073,7 @@ impl Problem for IsoProblem<'_> {
     /// exposure's frames have different factors) nor Method 1 (a rig frame reaches the lead
     /// camera's mounting too).
     fn derived_links(&self) -> Vec<super::lsq::DerivedLink> {
-        if self.opts.method != Method::Method2 {
+        if self.opts.method != Method::Method2 || !fold_enabled() {
             return Vec::new();
         }
         let mut observed = vec![false; self.block.images.len()];
