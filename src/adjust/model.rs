@@ -1365,6 +1365,18 @@ mod tests {
         rays.iter().map(|r| crate::geometry::intersect_rays(r).map(|v| v.0).unwrap_or(Vec3::zeros())).collect()
     }
 
+    /// The start values moved a little (rotations too), so that every term is exercised.
+    fn moved_start(block: &Block, prob: &IsoProblem) -> Params {
+        let mut x = prob.initial_params(&start_points(block, prob));
+        for (b, &d) in prob.dims.iter().enumerate() {
+            let delta: Vec<f64> = (0..d).map(|c| 1e-3 * (((b * 7 + c) * 7919 % 13) as f64 - 6.0) * 1e-2).collect();
+            let mut v = x.block(b).to_vec();
+            prob.retract(b, &mut v, &delta);
+            x.block_mut(b).copy_from_slice(&v);
+        }
+        x
+    }
+
     fn check_jacobians(method: Method, cameras: usize) {
         let block = rig_block(cameras);
         let prob = IsoProblem::new(&block, opts(method, cameras));
@@ -1372,14 +1384,7 @@ mod tests {
             .map(|c| block.observations.iter().filter(|o| block.images[o.image].camera == c).count())
             .collect();
         assert!(prob.lever_block.iter().all(Option::is_some), "every camera sees points: {per_camera:?}");
-        let mut x = prob.initial_params(&start_points(&block, &prob));
-        // Move away from the start (rotations too) so every term is exercised.
-        for (b, &d) in prob.dims.iter().enumerate() {
-            let delta: Vec<f64> = (0..d).map(|c| 1e-3 * (((b * 7 + c) * 7919 % 13) as f64 - 6.0) * 1e-2).collect();
-            let mut v = x.block(b).to_vec();
-            prob.retract(b, &mut v, &delta);
-            x.block_mut(b).copy_from_slice(&v);
-        }
+        let x = moved_start(&block, &prob);
         let mut kinds_seen = std::collections::HashSet::new();
         for (k, rb) in prob.residual_blocks().iter().enumerate() {
             kinds_seen.insert(std::mem::discriminant(&prob.kinds[k]));
@@ -1570,13 +1575,7 @@ mod tests {
         let links = prob.derived_links();
         let exposures = prob.image_block.iter().flatten().collect::<std::collections::HashSet<_>>().len();
         assert_eq!(links.len(), 2 * exposures, "a lever arm and a boresight link per exposure");
-        let mut x = prob.initial_params(&start_points(&block, &prob));
-        for (b, &d) in prob.dims.iter().enumerate() {
-            let delta: Vec<f64> = (0..d).map(|c| 1e-3 * (((b * 7 + c) * 7919 % 13) as f64 - 6.0) * 1e-2).collect();
-            let mut v = x.block(b).to_vec();
-            prob.retract(b, &mut v, &delta);
-            x.block_mut(b).copy_from_slice(&v);
-        }
+        let x = moved_start(&block, &prob);
         // J_derived = J_base · A, residual by residual.
         let mut checked = 0;
         for (k, rb) in prob.residuals.iter().enumerate() {
