@@ -454,6 +454,8 @@ struct Accumulator {
     jac: Vec<f64>,
     /// A point's `Z = W V⁻¹` (column-major like `W`): scratch reused point after point.
     z: Vec<f64>,
+    /// The fold's row panels `Y_d` ([`Solver::fold_derived`]), reused iteration after iteration.
+    fold_panels: Vec<f64>,
     /// Time this worker spent evaluating and forming `JᵀJ` blocks, and in total (ns).
     eval_ns: u64,
     busy_ns: u64,
@@ -472,6 +474,7 @@ impl Accumulator {
             r: Vec::new(),
             jac: Vec::new(),
             z: Vec::new(),
+            fold_panels: Vec::new(),
             eval_ns: 0,
             busy_ns: 0,
         }
@@ -1395,7 +1398,9 @@ impl<'p, P: Problem> Solver<'p, P> {
         for (l, link) in self.links.iter().enumerate() {
             links_of_derived[link.derived].push(l);
         }
-        let mut y = vec![0.0; panels];
+        let mut y = std::mem::take(&mut acc.fold_panels);
+        y.clear();
+        y.resize(panels, 0.0);
         // A pair's block row-major and column-major, at most 16 × 16.
         let (mut b_rm, mut b_cm) = ([0.0; 256], [0.0; 256]);
         let mut derived_columns = Vec::new();
@@ -1511,6 +1516,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                 acc.rhs[od + k] += r;
             }
         }
+        acc.fold_panels = y;
     }
 
     /// `T δ`: the reduced step in the bases' unknowns (`δ_b + Σ A δ_d` on every base, see
