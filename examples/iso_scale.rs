@@ -7,11 +7,13 @@
 //! analysis' time and one numeric factorisation's time.
 //! Per preset it prints the sizes, LM iterations, mean time per iteration and per phase, the
 //! time to convergence (the sum of the iterations), the mounting's error in units of its σ
-//! ((estimate − truth)/σ) and the process's peak resident memory so far (VmHWM). AB=1 instead
-//! solves each block REPEAT times (default 6), with Method 2's mounting folded into the
-//! exposures' rows and not, in the order on, off, off, on, on, off, ..., and prints each solve.
+//! ((estimate − truth)/σ) and the process's peak resident memory so far (VmHWM). CG_MATRIX =
+//! f32 | f64 (the iterative solver's copy of S; default f32). AB=fold (or AB=1) instead solves
+//! each block REPEAT times (default 6), with Method 2's mounting folded into the exposures'
+//! rows and not, in the order on, off, off, on, on, off, ..., and prints each solve; AB=cg_f32
+//! likewise with the CG's products from the f32 copy of S and from S itself.
 use isopipe::adjust::iso::run_iso;
-use isopipe::adjust::lsq::{Forcing, LinearSolver, Ordering};
+use isopipe::adjust::lsq::{CgMatrix, Forcing, LinearSolver, Ordering};
 use isopipe::adjust::model::Method;
 use isopipe::simulate::{simulate, BlockSpec};
 
@@ -67,6 +69,17 @@ fn main() -> anyhow::Result<()> {
         Ok("tightening") | Err(_) => Forcing::Tightening,
         Ok(o) => anyhow::bail!("FORCING={o}: expected tightening or constant"),
     };
+    let cg_matrix = match std::env::var("CG_MATRIX").as_deref() {
+        Ok("f32") | Err(_) => CgMatrix::F32,
+        Ok("f64") => CgMatrix::F64,
+        Ok(o) => anyhow::bail!("CG_MATRIX={o}: expected f32 or f64"),
+    };
+    let ab = match std::env::var("AB").as_deref() {
+        Ok("1") | Ok("fold") => Some("fold"),
+        Ok("cg_f32") => Some("cg_f32"),
+        Err(_) => None,
+        Ok(o) => anyhow::bail!("AB={o}: expected fold or cg_f32"),
+    };
     let ordering = match std::env::var("ORDERING").as_deref() {
         Ok("nested_dissection") => Ordering::NestedDissection,
         Ok("amd") | Err(_) => Ordering::Amd,
@@ -90,17 +103,21 @@ fn main() -> anyhow::Result<()> {
         o.selected_inverse = false;
         o.linear_solver = linear_solver;
         o.forcing = forcing;
+        o.cg_matrix = cg_matrix;
         o.ordering = ordering;
-        if std::env::var("AB").as_deref() == Ok("1") {
-            // The same block solved REPEAT times (default 6) in this process, with the mounting
-            // folded and not in turn: one memory layout and machine state for both.
+        if let Some(what) = ab {
+            // The same block solved REPEAT times (default 6) in this process, with the option
+            // on and off in turn: one memory layout and machine state for both.
             let repeat: usize = std::env::var("REPEAT").ok().and_then(|v| v.parse().ok()).unwrap_or(6);
             for i in 0..repeat {
-                let fold = (i % 2 == 0) == (i % 4 < 2);
-                isopipe::adjust::model::set_fold_enabled(fold);
+                let on = (i % 2 == 0) == (i % 4 < 2);
+                match what {
+                    "fold" => isopipe::adjust::model::set_fold_enabled(on),
+                    _ => o.cg_matrix = if on { CgMatrix::F32 } else { CgMatrix::F64 },
+                }
                 let r = run_iso(&block, &o)?;
                 println!(
-                    "{name}: ab run={i} fold={fold} iterations={} ms_per_iteration={:.2} lever_arm_m=[{:.6}, {:.6}, {:.6}] phases: {}",
+                    "{name}: ab run={i} {what}={on} iterations={} ms_per_iteration={:.2} lever_arm_m=[{:.6}, {:.6}, {:.6}] phases: {}",
                     r.iterations,
                     r.ms_per_iteration,
                     r.lever_arm_m[0],

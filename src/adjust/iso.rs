@@ -9,8 +9,8 @@ use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 use super::lsq::{
-    Forcing, IterationSummary, LinearSolver, Linearization, Ordering, Params, PhaseTimes, Problem, SolveError, Solver,
-    SolverOptions,
+    CgMatrix, Forcing, IterationSummary, LinearSolver, Linearization, Ordering, Params, PhaseTimes, Problem,
+    SolveError, Solver, SolverOptions,
 };
 use super::model::{IsoProblem, Method, ModelOptions, ResidualKind};
 use super::vce::{self, GroupSums, ObsGroup};
@@ -62,6 +62,8 @@ pub struct IsoOptions {
     pub linear_solver: LinearSolver,
     /// The iterative solver's forcing rule.
     pub forcing: Forcing,
+    /// The precision of the iterative solver's copy of the reduced system.
+    pub cg_matrix: CgMatrix,
     /// The direct solver's fill-reducing ordering.
     pub ordering: Ordering,
     pub verbose: bool,
@@ -131,6 +133,7 @@ impl IsoOptions {
             keep_eop_covariance: false,
             linear_solver: LinearSolver::Direct,
             forcing: Forcing::Tightening,
+            cg_matrix: CgMatrix::default(),
             ordering: Ordering::Amd,
             verbose: false,
             progress: IterationProgress::default(),
@@ -557,6 +560,7 @@ pub fn run_iso(block: &Block, opts: &IsoOptions) -> Result<IsoResult, IsoError> 
             verbose: opts.verbose,
             linear_solver: opts.linear_solver,
             forcing: opts.forcing,
+            cg_matrix: opts.cg_matrix,
             ..Default::default()
         };
         if huber.is_some() {
@@ -2333,16 +2337,21 @@ mod tests {
                 .iter()
                 .map(|p| p.as_ref().map(|p| Vec3::from(p.position_m)).unwrap_or(Vec3::zeros()))
                 .collect();
-            let solve = |linear_solver: LinearSolver, forcing: Forcing| {
+            let solve = |linear_solver: LinearSolver, forcing: Forcing, cg_matrix: CgMatrix| {
                 let mut solver = Solver::new(&prob).unwrap();
                 let mut x = prob.initial_params(&start);
-                let o = SolverOptions { linear_solver, forcing, max_iterations: 200, ..Default::default() };
+                let o = SolverOptions { linear_solver, forcing, cg_matrix, max_iterations: 200, ..Default::default() };
                 let s = solver.solve(&mut x, &o).unwrap();
                 (x, s)
             };
-            let (xd, sd) = solve(LinearSolver::Direct, Forcing::Tightening);
-            for forcing in [Forcing::Tightening, Forcing::Constant] {
-                let (xi, si) = solve(LinearSolver::IterativeSchur, forcing);
+            let (xd, sd) = solve(LinearSolver::Direct, Forcing::Tightening, CgMatrix::F64);
+            // The CG's products from the f32 copy of S (the default) and from f64.
+            for (forcing, cg_matrix) in [
+                (Forcing::Tightening, CgMatrix::F32),
+                (Forcing::Tightening, CgMatrix::F64),
+                (Forcing::Constant, CgMatrix::F32),
+            ] {
+                let (xi, si) = solve(LinearSolver::IterativeSchur, forcing, cg_matrix);
                 let cg: usize = si.iterations.iter().map(|i| i.cg_iterations).sum();
                 assert!(si.converged && sd.converged, "{preset}: {} / {}", si.termination, sd.termination);
                 assert!(cg > 0 && sd.iterations.iter().all(|i| i.cg_iterations == 0));
@@ -2361,19 +2370,22 @@ mod tests {
                     })
                     .fold(0.0f64, f64::max);
                 eprintln!(
-                    "{preset} {method:?} {forcing:?}: cost {:.12e} vs {:.12e} (rel {rel_cost:.1e}), \
+                    "{preset} {method:?} {forcing:?} {cg_matrix:?}: cost {:.12e} vs {:.12e} (rel {rel_cost:.1e}), \
                      worst parameter rel {worst:.1e}, {} vs {} LM iterations, {cg} CG iterations",
                     si.final_cost,
                     sd.final_cost,
                     si.iterations.len(),
                     sd.iterations.len()
                 );
-                assert!(rel_cost <= 1e-9, "{preset} {method:?} {forcing:?}: cost differs by {rel_cost:e}");
+                assert!(
+                    rel_cost <= 1e-9,
+                    "{preset} {method:?} {forcing:?} {cg_matrix:?}: cost differs by {rel_cost:e}"
+                );
                 // The constant forcing's last steps stay inexact, so the LM stops (at a relative
                 // cost change of 1e-10) a few 1e-6 from the minimum (measured: 2.6e-6 on `small`,
                 // Method 2); the tightening one lands within 2e-7. Hence it is the default.
                 let tol = if forcing == Forcing::Tightening { 1e-6 } else { 1e-5 };
-                assert!(worst <= tol, "{preset} {method:?} {forcing:?}: parameters differ by {worst:e}");
+                assert!(worst <= tol, "{preset} {method:?} {forcing:?} {cg_matrix:?}: parameters differ by {worst:e}");
             }
         }
         let spec = BlockSpec::preset("small").unwrap();

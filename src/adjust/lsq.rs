@@ -16,7 +16,7 @@ use std::time::Instant;
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use super::pcg::{pcg_deflated, BlockJacobi, PcgError, PcgStop, SymMatvec};
+use super::pcg::{pcg_deflated, BlockJacobi, BlockMatvec, PcgError, PcgStop, SymMatvec};
 use super::{kernels, simd};
 use crate::sparse::{CholeskyFactor, FactorError, SparseCholesky};
 
@@ -153,6 +153,23 @@ pub struct SolverOptions {
     pub forcing: Forcing,
     /// Iterative Schur: the most conjugate-gradient iterations per linear solve.
     pub max_cg_iterations: usize,
+    /// Iterative Schur: the precision of the copy of `S` the CG's products read.
+    pub cg_matrix: CgMatrix,
+}
+
+/// The entries of `S` that the iterative Schur solve's products `S·p` read. `S` is assembled
+/// in f64 either way, and the preconditioner, the gradient, the right-hand side and every
+/// sum stay in f64. With [`CgMatrix::F32`] the CG multiplies by `S̃`, `S` rounded to f32 once
+/// per iteration (relative error ≤ 2⁻²⁴ per entry): each CG iteration reads half the bytes,
+/// and a 10,000-image block's `S` (28 MB) then fits the last-level cache. CG then solves
+/// `S̃ δ = b`: the step is that of a nearby model, which LM's ratio test judges on the true
+/// cost; the gradient and so the minimum are those of the f64 problem.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CgMatrix {
+    F64,
+    #[default]
+    F32,
 }
 
 /// How the iterative Schur solve's forcing term follows the iterations.
@@ -200,6 +217,7 @@ impl Default for SolverOptions {
             eta: 0.1,
             forcing: Forcing::Tightening,
             max_cg_iterations: 500,
+            cg_matrix: CgMatrix::default(),
         }
     }
 }
@@ -433,7 +451,14 @@ pub struct Solver<'p, P: Problem> {
 struct PcgSetup {
     blocks: Vec<Vec<usize>>,
     global: Vec<usize>,
-    matvec: SymMatvec,
+    matvec: Matvec,
+}
+
+/// The CG's product with `S`: by block pairs from a copy ([`BlockMatvec`]) where `S` is made
+/// of complete blocks (always, for the solver's own pattern), else by runs of rows in place.
+enum Matvec {
+    Blocks(BlockMatvec),
+    Runs(SymMatvec),
 }
 
 /// The most global scalars the iterative solve deflates (each costs a column of `n` values and
@@ -1626,12 +1651,23 @@ impl<'p, P: Problem> Solver<'p, P> {
         residual: &mut Vec<f64>,
         eta: f64,
         max_iter: usize,
+        matrix: CgMatrix,
     ) -> Result<(usize, f64, f64), SolveError> {
         let t = Instant::now();
         if self.pcg_setup.is_none() {
             let (blocks, global) = self.pcg_layout();
             let (col_ptr, row_idx) = self.chol.pattern();
-            let matvec = SymMatvec::new(self.reduced_dim, col_ptr, row_idx, rayon::current_num_threads());
+            let dims = self.problem.param_dims();
+            let mut starts: Vec<usize> = self.reduced_offsets.clone();
+            starts.push(self.reduced_dim);
+            starts.sort_unstable();
+            let tiles = (0..self.reduced_blocks.len())
+                .all(|r| starts.binary_search(&(self.reduced_offsets[r] + dims[self.reduced_blocks[r]])).is_ok());
+            let threads = rayon::current_num_threads();
+            let matvec = match BlockMatvec::new(col_ptr, row_idx, &starts, threads).filter(|_| tiles) {
+                Some(m) => Matvec::Blocks(m),
+                None => Matvec::Runs(SymMatvec::new(self.reduced_dim, col_ptr, row_idx, threads)),
+            };
             self.pcg_setup = Some(PcgSetup { blocks, global, matvec });
         }
         let setup = self.pcg_setup.as_mut().expect("made above");
@@ -1646,14 +1682,19 @@ impl<'p, P: Problem> Solver<'p, P> {
         };
         let factor_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
-        let mv = &mut setup.matvec;
         let b = dr.to_vec();
         // The quadratic-model rule decides; the residual rule only ends a solve that is
         // accurate anyway (‖r‖ ≤ η²‖b‖): at η = 0.1 alone it stopped steps of the BAL-shaped
         // aerial blocks after 2–3 iterations, which then took 3× the LM iterations.
         let stop = PcgStop { r_tol: eta * eta, q_tol: Some(eta), max_iter };
-        let its = pcg_deflated(|p, q| mv.apply(col_ptr, values, p, q), &pre, &b, dr, residual, stop)
-            .map_err(|_| SolveError::SingularReduced { column: None })?;
+        let its = match &mut setup.matvec {
+            Matvec::Blocks(mv) => {
+                mv.load(values, matrix == CgMatrix::F32);
+                pcg_deflated(|p, q| mv.apply(p, q), &pre, &b, dr, residual, stop)
+            }
+            Matvec::Runs(mv) => pcg_deflated(|p, q| mv.apply(col_ptr, values, p, q), &pre, &b, dr, residual, stop),
+        }
+        .map_err(|_| SolveError::SingularReduced { column: None })?;
         Ok((its, factor_ms, t.elapsed().as_secs_f64() * 1e3))
     }
 
@@ -1725,7 +1766,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                         Forcing::Tightening => opts.eta.min((gmax / g0.max(f64::MIN_POSITIVE)).sqrt()),
                         Forcing::Constant => opts.eta,
                     };
-                    let res = self.pcg_solve(&mut dr, &mut cg_residual, eta, opts.max_cg_iterations);
+                    let res = self.pcg_solve(&mut dr, &mut cg_residual, eta, opts.max_cg_iterations, opts.cg_matrix);
                     res.map(|(its, f_ms, s_ms)| {
                         cg_iterations = its;
                         factorization_ms = f_ms;
@@ -1872,7 +1913,6 @@ impl<'p, P: Problem> Solver<'p, P> {
     }
 
     /// Dense copy of the reduced normal matrix (small problems: rank analysis).
-
     pub fn dense_reduced(&self, values: &[f64]) -> nalgebra::DMatrix<f64> {
         let n = self.reduced_dim;
         let mut m = nalgebra::DMatrix::zeros(n, n);

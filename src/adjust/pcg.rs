@@ -110,6 +110,424 @@ impl SymMatvec {
     }
 }
 
+/// [`SymMatvec`]'s product for a matrix made of dense blocks: the unknowns split into
+/// consecutive blocks (an image's six, a mounting's three), and every stored block pair is
+/// complete (as the reduced camera system's is: a pair is registered whole). [`Self::load`]
+/// copies the entries block pair by block pair (each pair's `d_I × d_J` values contiguous,
+/// column-major; a diagonal block whole), in f64 or rounded to f32; [`Self::apply`] then reads
+/// that copy front to back, `y_I += B x_J` and `y_J += Bᵀ x_I` in one pass over each `B`,
+/// with the pair's dimensions known at compile time for the usual ones (6×6, 3×6, 6×3).
+/// (Read in the CSC's own layout, the six columns of a block pair are six streams: at
+/// 10,000 images, 28 MB of `S`, that took twice the time of [`SymMatvec`]'s one stream.)
+pub struct BlockMatvec {
+    /// Block `b` holds scalars `starts[b]..starts[b + 1]`.
+    starts: Vec<usize>,
+    /// Per block column `J`, its row blocks below the diagonal block, in the CSC's order:
+    /// `below[below_ptr[J]..below_ptr[J + 1]]`.
+    below_ptr: Vec<usize>,
+    below: Vec<u32>,
+    /// Where block column `J`'s pairs (its diagonal block first) start in the copy.
+    packed_ptr: Vec<usize>,
+    col_ptr: Vec<usize>,
+    /// The copy: f64, or f32 where [`Self::load`] was asked for it and the entries fit.
+    packed_f64: Vec<f64>,
+    packed_f32: Vec<f32>,
+    single: bool,
+    /// Ranges of block columns of about equal entries, one per worker, each but the first into
+    /// its own buffer.
+    ranges: Vec<(usize, usize)>,
+    bufs: Vec<Vec<f64>>,
+}
+
+impl BlockMatvec {
+    /// The product's plan for the lower-triangular CSC `(col_ptr, row_idx)` over the blocks
+    /// `starts`, or `None` where the pattern is not made of complete blocks (then
+    /// [`SymMatvec`] serves).
+    pub fn new(col_ptr: &[usize], row_idx: &[usize], starts: &[usize], parts: usize) -> Option<Self> {
+        let n = *starts.last()?;
+        if starts[0] != 0
+            || starts.windows(2).any(|w| w[1] <= w[0] || w[1] - w[0] > MAX_BLOCK)
+            || col_ptr.len() != n + 1
+        {
+            return None;
+        }
+        let dim = |b: usize| starts[b + 1] - starts[b];
+        let mut block_of = vec![0u32; n];
+        for b in 0..starts.len() - 1 {
+            block_of[starts[b]..starts[b + 1]].fill(b as u32);
+        }
+        let nb = starts.len() - 1;
+        let (mut below_ptr, mut below, mut packed_ptr) = (vec![0], Vec::new(), vec![0]);
+        for jb in 0..nb {
+            // The first column of the block gives the row blocks; every column must then hold
+            // its part of the diagonal block (rows from its own on) and those blocks whole.
+            let (c0, c1) = (starts[jb], starts[jb + 1]);
+            let first = &row_idx[col_ptr[c0]..col_ptr[c0 + 1]];
+            let d = c1 - c0;
+            if first.len() < d || first[..d].iter().enumerate().any(|(k, &r)| r != c0 + k) {
+                return None;
+            }
+            let mut p = d;
+            let mut size = d * d;
+            while p < first.len() {
+                let ib = block_of[first[p]] as usize;
+                if ib <= jb {
+                    return None;
+                }
+                below.push(ib as u32);
+                p += dim(ib);
+                size += dim(ib) * d;
+            }
+            let blocks = &below[below_ptr[jb]..];
+            for j in c0..c1 {
+                let col = &row_idx[col_ptr[j]..col_ptr[j + 1]];
+                let mut want =
+                    (j..c1).chain(blocks.iter().flat_map(|&ib| starts[ib as usize]..starts[ib as usize + 1]));
+                if col.len() != c1 - j + blocks.iter().map(|&ib| dim(ib as usize)).sum::<usize>()
+                    || !col.iter().all(|&r| want.next() == Some(r))
+                {
+                    return None;
+                }
+            }
+            below_ptr.push(below.len());
+            packed_ptr.push(packed_ptr[jb] + size);
+        }
+        let parts = parts.max(1);
+        let total = packed_ptr[nb];
+        let mut ranges = Vec::with_capacity(parts);
+        let mut start = 0;
+        for k in 1..=parts {
+            let target = total * k / parts;
+            let mut end = start;
+            while end < nb && (packed_ptr[end + 1] <= target || k == parts) {
+                end += 1;
+            }
+            if end > start {
+                ranges.push((start, end));
+            }
+            start = end;
+        }
+        let bufs = ranges.iter().skip(1).map(|_| vec![0.0; n]).collect();
+        Some(Self {
+            starts: starts.to_vec(),
+            below_ptr,
+            below,
+            packed_ptr,
+            col_ptr: col_ptr.to_vec(),
+            packed_f64: Vec::new(),
+            packed_f32: Vec::new(),
+            single: false,
+            ranges,
+            bufs,
+        })
+    }
+
+    /// Copies the CSC's `values` into the block layout, rounded to f32 with `single`. Entries
+    /// below f32's normal range become zero (no subnormal products); where one lies beyond
+    /// its range the copy stays f64. Returns whether the copy is f32.
+    pub fn load(&mut self, values: &[f64], single: bool) -> bool {
+        let mut fits = single;
+        if single {
+            fits = values[..self.col_ptr[self.col_ptr.len() - 1]].iter().all(|v| v.abs() <= f32::MAX as f64);
+        }
+        self.single = fits;
+        let total = *self.packed_ptr.last().unwrap_or(&0);
+        if fits {
+            self.packed_f64 = Vec::new();
+            self.packed_f32.resize(total, 0.0);
+            let mut packed = std::mem::take(&mut self.packed_f32);
+            self.pack(values, &mut packed, |v| if v.abs() < f32::MIN_POSITIVE as f64 { 0.0 } else { v as f32 });
+            self.packed_f32 = packed;
+        } else {
+            self.packed_f32 = Vec::new();
+            self.packed_f64.resize(total, 0.0);
+            let mut packed = std::mem::take(&mut self.packed_f64);
+            self.pack(values, &mut packed, |v| v);
+            self.packed_f64 = packed;
+        }
+        fits
+    }
+
+    fn pack<T: Copy>(&self, values: &[f64], packed: &mut [T], round: impl Fn(f64) -> T) {
+        let (starts, col_ptr) = (&self.starts, &self.col_ptr);
+        for jb in 0..starts.len() - 1 {
+            let (c0, c1) = (starts[jb], starts[jb + 1]);
+            let d = c1 - c0;
+            let out = &mut packed[self.packed_ptr[jb]..self.packed_ptr[jb + 1]];
+            let below = &self.below[self.below_ptr[jb]..self.below_ptr[jb + 1]];
+            for c in 0..d {
+                let col = &values[col_ptr[c0 + c]..col_ptr[c0 + c + 1]];
+                // The diagonal block's rows c.. (and their mirror), then each block below.
+                for r in c..d {
+                    let v = round(col[r - c]);
+                    out[c * d + r] = v;
+                    out[r * d + c] = v;
+                }
+                let (mut at, mut from) = (d * d, d - c);
+                for &ib in below {
+                    let di = starts[ib as usize + 1] - starts[ib as usize];
+                    for (o, &v) in out[at + c * di..at + (c + 1) * di].iter_mut().zip(&col[from..from + di]) {
+                        *o = round(v);
+                    }
+                    at += di * d;
+                    from += di;
+                }
+            }
+        }
+    }
+
+    /// `y = A x` from the copy of the last [`Self::load`]; the products are summed in f64.
+    pub fn apply(&mut self, x: &[f64], y: &mut [f64]) {
+        let mut bufs = std::mem::take(&mut self.bufs);
+        let this = &*self;
+        let wide = crate::adjust::simd::wide_available();
+        let one = |range: (usize, usize), y: &mut [f64]| match (this.single, wide) {
+            // SAFETY: `wide_available` checked that this CPU has the features.
+            (true, true) => unsafe { this.columns_wide(range, &this.packed_f32, x, y) },
+            (false, true) => unsafe { this.columns_wide(range, &this.packed_f64, x, y) },
+            (true, false) => this.columns::<f32, false>(range, &this.packed_f32, x, y),
+            (false, false) => this.columns::<f64, false>(range, &this.packed_f64, x, y),
+        };
+        match self.ranges.len() {
+            0 => y.fill(0.0),
+            1 => one(self.ranges[0], y),
+            _ => {
+                let ranges = &self.ranges;
+                rayon::join(
+                    || one(ranges[0], y),
+                    || bufs.par_iter_mut().zip(&ranges[1..]).for_each(|(b, &r)| one(r, b)),
+                );
+                for b in &bufs {
+                    for (a, v) in y.iter_mut().zip(b) {
+                        *a += v;
+                    }
+                }
+            }
+        }
+        self.bufs = bufs;
+    }
+
+    /// [`Self::columns`] compiled for AVX2: the 6- and 3-row block pairs run four lanes wide.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 ([`crate::adjust::simd::wide_available`]).
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
+    unsafe fn columns_wide<T: Entry>(&self, range: (usize, usize), packed: &[T], x: &[f64], y: &mut [f64]) {
+        self.columns::<T, true>(range, packed, x, y)
+    }
+
+    /// `y = Σ_J A[.., J] x_J` over the block columns `J` of `range` (y zeroed first).
+    #[inline(always)]
+    fn columns<T: Entry, const WIDE: bool>(&self, (b0, b1): (usize, usize), packed: &[T], x: &[f64], y: &mut [f64]) {
+        let (starts, below_ptr, below) = (&self.starts, &self.below_ptr, &self.below);
+        y.fill(0.0);
+        for jb in b0..b1 {
+            let (c0, c1) = (starts[jb], starts[jb + 1]);
+            let d = c1 - c0;
+            let mut yj = [0.0f64; MAX_BLOCK];
+            let xj = &x[c0..c1];
+            let mut at = self.packed_ptr[jb];
+            // The diagonal block, whole.
+            let diag = &packed[at..at + d * d];
+            for c in 0..d {
+                for r in 0..d {
+                    yj[r] += diag[c * d + r].into() * xj[c];
+                }
+            }
+            at += d * d;
+            for &ib in &below[below_ptr[jb]..below_ptr[jb + 1]] {
+                let (r0, r1) = (starts[ib as usize], starts[ib as usize + 1]);
+                let di = r1 - r0;
+                let b = &packed[at..at + di * d];
+                at += di * d;
+                let (xi, yi) = (&x[r0..r1], &mut y[r0..r1]);
+                // SAFETY (WIDE): only in the copy compiled for AVX2, which runs where the CPU
+                // has it.
+                match (di, d, WIDE) {
+                    (6, 6, true) => unsafe { wide::pair::<T, 6, 6>(b, xi, xj, yi, &mut yj) },
+                    (3, 6, true) => unsafe { wide::pair::<T, 3, 6>(b, xi, xj, yi, &mut yj) },
+                    (6, 3, true) => unsafe { wide::pair::<T, 6, 3>(b, xi, xj, yi, &mut yj) },
+                    (6, 6, false) => pair::<T, 6, 6>(b, xi, xj, yi, &mut yj),
+                    (3, 6, false) => pair::<T, 3, 6>(b, xi, xj, yi, &mut yj),
+                    (6, 3, false) => pair::<T, 6, 3>(b, xi, xj, yi, &mut yj),
+                    (3, 3, _) => pair::<T, 3, 3>(b, xi, xj, yi, &mut yj),
+                    _ => {
+                        for c in 0..d {
+                            let mut dot = 0.0;
+                            for r in 0..di {
+                                let v: f64 = b[c * di + r].into();
+                                yi[r] += v * xj[c];
+                                dot += v * xi[r];
+                            }
+                            yj[c] += dot;
+                        }
+                    }
+                }
+            }
+            for c in 0..d {
+                y[c0 + c] += yj[c];
+            }
+        }
+    }
+}
+
+/// An entry type of [`BlockMatvec`]'s copy: f64, or f32 read into f64 lanes.
+pub trait Entry: Copy + Into<f64> + Sync + Send {
+    /// Four entries from `p` as f64 lanes.
+    ///
+    /// # Safety
+    /// AVX2, and `p..p + 4` readable.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn load4(p: *const Self) -> std::arch::x86_64::__m256d;
+    /// Two entries from `p` as f64 lanes.
+    ///
+    /// # Safety
+    /// AVX2, and `p..p + 2` readable.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn load2(p: *const Self) -> std::arch::x86_64::__m128d;
+}
+
+impl Entry for f64 {
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn load4(p: *const f64) -> std::arch::x86_64::__m256d {
+        // SAFETY: the caller's promise.
+        unsafe { std::arch::x86_64::_mm256_loadu_pd(p) }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn load2(p: *const f64) -> std::arch::x86_64::__m128d {
+        // SAFETY: the caller's promise.
+        unsafe { std::arch::x86_64::_mm_loadu_pd(p) }
+    }
+}
+
+impl Entry for f32 {
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn load4(p: *const f32) -> std::arch::x86_64::__m256d {
+        // SAFETY: the caller's promise.
+        unsafe { std::arch::x86_64::_mm256_cvtps_pd(std::arch::x86_64::_mm_loadu_ps(p)) }
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn load2(p: *const f32) -> std::arch::x86_64::__m128d {
+        use std::arch::x86_64::{_mm_castpd_ps, _mm_cvtps_pd, _mm_load_sd};
+        // SAFETY: the caller's promise (8 bytes: two f32).
+        unsafe { _mm_cvtps_pd(_mm_castpd_ps(_mm_load_sd(p as *const f64))) }
+    }
+}
+
+/// The widest block [`BlockMatvec`] takes (the reduced system's are 6 wide at most, a BAL
+/// camera's 9; wider blocks are left to [`SymMatvec`]).
+const MAX_BLOCK: usize = 16;
+
+/// One `DI × DJ` block pair `b` (column-major) of [`BlockMatvec`]: `y_I += B x_J`,
+/// `y_J += Bᵀ x_I`.
+#[inline(always)]
+fn pair<T: Entry, const DI: usize, const DJ: usize>(
+    b: &[T],
+    xi: &[f64],
+    xj: &[f64],
+    yi: &mut [f64],
+    yj: &mut [f64; MAX_BLOCK],
+) {
+    let b: &[T] = &b[..DI * DJ];
+    let (xi, xj): (&[f64; DI], &[f64; DJ]) = (xi.try_into().unwrap(), xj.try_into().unwrap());
+    let yi: &mut [f64; DI] = yi.try_into().unwrap();
+    for c in 0..DJ {
+        let mut dot = 0.0;
+        for r in 0..DI {
+            let v: f64 = b[c * DI + r].into();
+            yi[r] += v * xj[c];
+            dot += v * xi[r];
+        }
+        yj[c] += dot;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod wide {
+    use super::{Entry, MAX_BLOCK};
+    use std::arch::x86_64::*;
+
+    /// As [`super::pair`] for 6 or 3 rows, four lanes wide: `y_I` stays in registers over the
+    /// pair's columns, each column's dot with `x_I` is summed across its lanes. The sums run
+    /// in another order than the plain kernel's (the CG's products need not agree bit for bit
+    /// across CPUs; the assembly's do).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn pair<T: Entry, const DI: usize, const DJ: usize>(
+        b: &[T],
+        xi: &[f64],
+        xj: &[f64],
+        yi: &mut [f64],
+        yj: &mut [f64; MAX_BLOCK],
+    ) {
+        assert!(DI == 6 || DI == 3);
+        let b: &[T] = &b[..DI * DJ];
+        let (xi, xj): (&[f64; DI], &[f64; DJ]) = (xi.try_into().unwrap(), xj.try_into().unwrap());
+        let yi: &mut [f64; DI] = yi.try_into().unwrap();
+        // SAFETY: AVX2 by the caller's promise; every load and store is within the slices
+        // checked here (DI · DJ entries, DI values of x_I and y_I).
+        unsafe {
+            let p = b.as_ptr();
+            if DI == 6 {
+                let (xa, xb) = (_mm256_loadu_pd(xi.as_ptr()), _mm_loadu_pd(xi.as_ptr().add(4)));
+                let (mut ya, mut yb) = (_mm256_loadu_pd(yi.as_ptr()), _mm_loadu_pd(yi.as_ptr().add(4)));
+                for c in 0..DJ {
+                    let (va, vb) = (T::load4(p.add(c * DI)), T::load2(p.add(c * DI + 4)));
+                    let s = xj[c];
+                    ya = _mm256_add_pd(ya, _mm256_mul_pd(va, _mm256_set1_pd(s)));
+                    yb = _mm_add_pd(yb, _mm_mul_pd(vb, _mm_set1_pd(s)));
+                    let da = _mm256_mul_pd(va, xa);
+                    let d2 = _mm_add_pd(
+                        _mm_add_pd(_mm256_castpd256_pd128(da), _mm256_extractf128_pd(da, 1)),
+                        _mm_mul_pd(vb, xb),
+                    );
+                    yj[c] += _mm_cvtsd_f64(_mm_add_sd(d2, _mm_unpackhi_pd(d2, d2)));
+                }
+                _mm256_storeu_pd(yi.as_mut_ptr(), ya);
+                _mm_storeu_pd(yi.as_mut_ptr().add(4), yb);
+            } else {
+                let xa = _mm_loadu_pd(xi.as_ptr());
+                let mut ya = _mm_loadu_pd(yi.as_ptr());
+                let (x2, mut y2) = (xi[2], yi[2]);
+                for c in 0..DJ {
+                    let va = T::load2(p.add(c * DI));
+                    let v2: f64 = b[c * DI + 2].into();
+                    let s = xj[c];
+                    ya = _mm_add_pd(ya, _mm_mul_pd(va, _mm_set1_pd(s)));
+                    y2 += v2 * s;
+                    let d2 = _mm_mul_pd(va, xa);
+                    yj[c] += _mm_cvtsd_f64(_mm_add_sd(d2, _mm_unpackhi_pd(d2, d2))) + v2 * x2;
+                }
+                _mm_storeu_pd(yi.as_mut_ptr(), ya);
+                yi[2] = y2;
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+mod wide {
+    use super::{Entry, MAX_BLOCK};
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn pair<T: Entry, const DI: usize, const DJ: usize>(
+        b: &[T],
+        xi: &[f64],
+        xj: &[f64],
+        yi: &mut [f64],
+        yj: &mut [f64; MAX_BLOCK],
+    ) {
+        super::pair::<T, DI, DJ>(b, xi, xj, yi, yj)
+    }
+}
+
 /// Block-Jacobi preconditioner with the global unknowns deflated. The unknowns split into
 /// blocks (an image's pose, a free block) and a few global ones (mounting, interior
 /// orientation: coupled to every image). Written `A = [[A_c, B], [Bᵀ, G]]` with `c` the blocks'
@@ -475,6 +893,100 @@ mod tests {
                 assert!((y[i] - want[i]).abs() < 1e-10 * want.amax(), "parts {parts} row {i}");
             }
         }
+    }
+
+    /// A random symmetric matrix of complete blocks (sizes `dims`, pairs present at random,
+    /// values spread over six orders of magnitude); its lower CSC, block starts and dense copy.
+    #[allow(clippy::type_complexity)]
+    fn blocked(dims: &[usize], seed: u64) -> (Vec<usize>, Vec<usize>, Vec<f64>, Vec<usize>, nalgebra::DMatrix<f64>) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut starts = vec![0];
+        for d in dims {
+            starts.push(starts.last().unwrap() + d);
+        }
+        let (nb, n) = (dims.len(), *starts.last().unwrap());
+        let mut a = nalgebra::DMatrix::<f64>::zeros(n, n);
+        for jb in 0..nb {
+            for ib in jb..nb {
+                if ib != jb && rng.random_range(0.0..1.0) > 0.4 {
+                    continue;
+                }
+                for j in starts[jb]..starts[jb + 1] {
+                    for i in starts[ib]..starts[ib + 1] {
+                        let v = rng.random_range(-1.0..1.0) * 10f64.powi(rng.random_range(-3..3));
+                        a[(i, j)] = v;
+                        a[(j, i)] = v;
+                    }
+                }
+            }
+        }
+        let (mut cp, mut ri, mut v) = (vec![0], Vec::new(), Vec::new());
+        for j in 0..n {
+            let jb = starts.partition_point(|&s| s <= j) - 1;
+            for ib in jb..nb {
+                // A present pair is stored whole, zeros included.
+                let rows = if ib == jb { j..starts[jb + 1] } else { starts[ib]..starts[ib + 1] };
+                if ib != jb && (starts[jb]..starts[jb + 1]).all(|c| rows.clone().all(|i| a[(i, c)] == 0.0)) {
+                    continue;
+                }
+                for i in rows {
+                    ri.push(i);
+                    v.push(a[(i, j)]);
+                }
+            }
+            cp.push(ri.len());
+        }
+        (cp, ri, v, starts, a)
+    }
+
+    /// By block pairs, in f64 and in f32, wide and plain, over any split: the dense product
+    /// (f64 to rounding, f32 to its 2⁻²⁴ per entry), with every block size the solver meets
+    /// (6, 3) and others (2, 9) on the general path.
+    #[test]
+    fn the_block_product_equals_the_dense_one() {
+        let dims = [6, 6, 3, 6, 2, 6, 3, 9, 6, 6, 3, 3, 6];
+        let (cp, ri, v, starts, a) = blocked(&dims, 5);
+        let n = a.nrows();
+        let x: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).sin()).collect();
+        let want = &a * nalgebra::DVector::from_column_slice(&x);
+        // The f32 product's bound: Σ_j |a_ij x_j| · 2⁻²⁴ per row (plus the sums' rounding).
+        let abs = a.abs() * nalgebra::DVector::from_iterator(n, x.iter().map(|v| v.abs()));
+        for wide in [true, false] {
+            crate::adjust::simd::set_wide_enabled(wide);
+            for parts in [1, 2, 3, 5] {
+                let mut mv = BlockMatvec::new(&cp, &ri, &starts, parts).expect("complete blocks");
+                for single in [false, true] {
+                    assert_eq!(mv.load(&v, single), single);
+                    let mut y = vec![f64::NAN; n];
+                    mv.apply(&x, &mut y);
+                    for i in 0..n {
+                        let tol = if single { abs[i] * 1.2e-7 } else { abs[i] * 1e-14 } + 1e-15;
+                        assert!(
+                            (y[i] - want[i]).abs() <= tol,
+                            "wide {wide} parts {parts} f32 {single} row {i}: {} vs {}",
+                            y[i],
+                            want[i]
+                        );
+                    }
+                }
+            }
+        }
+        crate::adjust::simd::set_wide_enabled(true);
+        // An entry beyond f32's range keeps the copy f64, and the product right.
+        let mut big = v.clone();
+        big[0] *= 1e300;
+        let mut mv = BlockMatvec::new(&cp, &ri, &starts, 1).unwrap();
+        assert!(!mv.load(&big, true));
+        let mut y = vec![0.0; n];
+        mv.apply(&x, &mut y);
+        let mut a_big = a.clone();
+        a_big[(0, 0)] *= 1e300;
+        let want_big = &a_big * nalgebra::DVector::from_column_slice(&x);
+        assert!((y[0] - want_big[0]).abs() <= 1e-14 * want_big[0].abs());
+        // A pattern that is not made of complete blocks has no block plan.
+        let (cp, ri, _, _) = spd(12, 1);
+        assert!(BlockMatvec::new(&cp, &ri, &[0, 3, 6, 9, 12], 1).is_none());
+        assert!(BlockMatvec::new(&cp, &ri, &[0, 12], 1).is_none());
     }
 
     #[test]
