@@ -41,6 +41,12 @@ pub trait Problem: Sync {
     /// Writes the whitened residuals of block `k` to `r` and, when asked, its Jacobian: for each
     /// of its parameter blocks in order, a `dim × param_dim` row-major matrix, concatenated.
     fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>);
+    /// As [`Problem::evaluate`] with the Jacobian, for a residual with a point, where the
+    /// columns of derived blocks ([`Problem::derived_links`]) may be left zero: the assembly
+    /// reads the bases' columns alone. Called only where the problem has derived links.
+    fn evaluate_without_derived(&self, k: usize, x: &Params, r: &mut [f64], jac: &mut [f64]) {
+        self.evaluate(k, x, r, Some(jac))
+    }
     /// Moves the values of (non-eliminated) block `b` by the step `delta`, in the coordinates
     /// the Jacobians are taken in: plain addition unless the block lives on a manifold (a
     /// rotation composed with `exp(δ)`).
@@ -350,11 +356,6 @@ struct PointState {
     /// Per residual block `i`, its reduced blocks are `segs[seg_starts[i]..seg_starts[i + 1]]`.
     seg_starts: Vec<u32>,
     segs: Vec<Seg>,
-    /// Per residual block `i`, its derived blocks (folded in later, see
-    /// [`Problem::derived_links`]) as `(first column, dim, reduced offset)` in
-    /// `dsegs[dseg_starts[i]..dseg_starts[i + 1]]`: only the damping's diagonal is read there.
-    dseg_starts: Vec<u32>,
-    dsegs: Vec<(u16, u16, u32)>,
     vinv: Matrix3<f64>,
     /// `W` (local_dim × 3), column-major: `w[k · local_dim + l]` is `W[l][k]`.
     w: Vec<f64>,
@@ -422,6 +423,12 @@ pub struct Solver<'p, P: Problem> {
     jac_widths: Vec<usize>,
     /// Per pair (A ≥ B): value index of (first row, column c) for every column c of B.
     pair_col_starts: Vec<Vec<usize>>,
+    /// Per reduced block that is a base of derived links, where column `c` of its `U`'s lower
+    /// triangle starts in [`Accumulator::u`] (empty for the other blocks): an image
+    /// residual's `J_eᵀ J_e` goes there instead of into `S`, so that the derived blocks' damping
+    /// diagonal, `diag(Aᵀ U A)`, needs no derived Jacobian column.
+    u_col_starts: Vec<Vec<usize>>,
+    u_len: usize,
     pair_blocks: Vec<(usize, usize)>,
     diag_value_index: Vec<usize>,
     points: Vec<PointState>,
@@ -481,14 +488,18 @@ struct Accumulator {
     z: Vec<f64>,
     /// The fold's row panels `Y_d` ([`Solver::fold_derived`]), reused iteration after iteration.
     fold_panels: Vec<f64>,
+    /// The bases' `U = Σ J_baseᵀ J_base` over their residuals with a point, each base's lower
+    /// triangle column by column ([`Solver::u_col_starts`]).
+    u: Vec<f64>,
     /// Time this worker spent evaluating and forming `JᵀJ` blocks, and in total (ns).
     eval_ns: u64,
     busy_ns: u64,
 }
 
 impl Accumulator {
-    fn new(nnz: usize, nr: usize) -> Self {
+    fn new(nnz: usize, nr: usize, nu: usize) -> Self {
         Self {
+            u: vec![0.0; nu],
             values: vec![0.0; nnz],
             rhs: vec![0.0; nr],
             grad: vec![0.0; nr],
@@ -506,6 +517,7 @@ impl Accumulator {
     }
     fn reset(&mut self) {
         self.values.fill(0.0);
+        self.u.fill(0.0);
         self.rhs.fill(0.0);
         self.grad.fill(0.0);
         self.diag.fill(0.0);
@@ -797,7 +809,6 @@ impl<'p, P: Problem> Solver<'p, P> {
             let mut point_cols = Vec::with_capacity(res.len());
             let mut seg_starts = Vec::with_capacity(res.len() + 1);
             let mut segs = Vec::new();
-            let (mut dseg_starts, mut dsegs) = (vec![0], Vec::new());
             seg_starts.push(0);
             for &k in &res {
                 let mut col = 0;
@@ -806,8 +817,9 @@ impl<'p, P: Problem> Solver<'p, P> {
                     if point_of_block[b] == Some(p) {
                         // A residual names its point once (a second mention is not expected).
                         point_col.get_or_insert(col as u16);
-                    } else if let Some(d) = reduced_of_block[b].filter(|&d| is_derived[d]) {
-                        dsegs.push((col as u16, dims[b] as u16, reduced_offsets[d] as u32));
+                    } else if reduced_of_block[b].is_some_and(|d| is_derived[d]) {
+                        // Folded in later (`fold_derived`); its damping diagonal comes from
+                        // the base's `U` (`add_base_u`).
                     } else {
                         let r = reduced_of_block[b].expect("a block is a point or reduced");
                         let li = reduced.binary_search(&r).expect("block of the point");
@@ -823,7 +835,6 @@ impl<'p, P: Problem> Solver<'p, P> {
                 assert!(col <= u16::MAX as usize, "residual block {k} is {col} columns wide");
                 point_cols.push(point_col.expect("a residual of the point names it"));
                 seg_starts.push(segs.len() as u32);
-                dseg_starts.push(dsegs.len() as u32);
             }
             points.push(PointState {
                 reduced,
@@ -834,8 +845,6 @@ impl<'p, P: Problem> Solver<'p, P> {
                 point_cols,
                 seg_starts,
                 segs,
-                dseg_starts,
-                dsegs,
                 vinv: Matrix3::zeros(),
                 w: vec![0.0; local_dim * 3],
                 gp: Vector3::zeros(),
@@ -923,7 +932,20 @@ impl<'p, P: Problem> Solver<'p, P> {
         let chol = SparseCholesky::with_ordering(reduced_dim, col_ptr, row_idx, perm)?;
         let mut pairs_in_storage_order: Vec<usize> = (0..pair_blocks.len()).collect();
         pairs_in_storage_order.sort_unstable_by_key(|&pi| (pair_blocks[pi].1, pair_blocks[pi].0));
+        let mut u_col_starts = vec![Vec::new(); nr];
+        let mut u_len = 0;
+        for (r, l) in links_of_base.iter().enumerate() {
+            if !l.is_empty() {
+                let d = dims[reduced_blocks[r]];
+                for c in 0..d {
+                    u_col_starts[r].push(u_len);
+                    u_len += d - c;
+                }
+            }
+        }
         Ok(Self {
+            u_col_starts,
+            u_len,
             problem,
             reduced_of_block,
             point_of_block,
@@ -1014,13 +1036,17 @@ impl<'p, P: Problem> Solver<'p, P> {
     /// Evaluates one residual block with Jacobian into `acc.r`/`acc.jac`, applying the robust
     /// weight. Returns false when non-finite.
     #[inline]
-    fn eval_block(&self, k: usize, x: &Params, huber_k: Option<f64>, acc: &mut Accumulator) -> bool {
+    fn eval_block(&self, k: usize, x: &Params, huber_k: Option<f64>, acc: &mut Accumulator, bases_only: bool) -> bool {
         let rb = &self.problem.residual_blocks()[k];
         acc.r.clear();
         acc.r.resize(rb.dim, 0.0);
         acc.jac.clear();
         acc.jac.resize(rb.dim * self.jac_widths[k], 0.0);
-        self.problem.evaluate(k, x, &mut acc.r, Some(&mut acc.jac));
+        if bases_only {
+            self.problem.evaluate_without_derived(k, x, &mut acc.r, &mut acc.jac);
+        } else {
+            self.problem.evaluate(k, x, &mut acc.r, Some(&mut acc.jac));
+        }
         let s: f64 = acc.r.iter().map(|v| v * v).sum();
         // Every entry is read, with no branch per entry (a dozen to thirty values per residual).
         if !s.is_finite() || !acc.jac.iter().fold(true, |ok, v| ok & v.is_finite()) {
@@ -1068,7 +1094,7 @@ impl<'p, P: Problem> Solver<'p, P> {
         let mut v = Matrix3::<f64>::zeros();
         let mut gp = Vector3::<f64>::zeros();
         for (ri, &k) in st.residuals.iter().enumerate() {
-            if !self.eval_block(k, pass.x, pass.huber_k, acc) {
+            if !self.eval_block(k, pass.x, pass.huber_k, acc, !self.links.is_empty()) {
                 acc.bad_block = Some(k);
                 continue;
             }
@@ -1122,19 +1148,9 @@ impl<'p, P: Problem> Solver<'p, P> {
                     }
                 }
             }
-            // Derived blocks: only the damping's diagonal; their rows of S, the gradient and the
-            // right-hand side are folded in from the bases' (`fold_derived`).
-            for &(c, d, o) in &st.dsegs[st.dseg_starts[ri] as usize..st.dseg_starts[ri + 1] as usize] {
-                for i in 0..d as usize {
-                    let mut dg = 0.0;
-                    for row in 0..rbs[k].dim {
-                        let ji = jac[row * width + c as usize + i];
-                        dg += ji * ji;
-                    }
-                    acc.diag[o as usize + i] += dg;
-                }
-            }
-            // U straight into the reduced system, gradient and diagonal.
+            // U straight into the reduced system (a base's own block into `acc.u`), gradient and
+            // diagonal. Derived blocks: their rows of S, the gradient and the right-hand side are
+            // folded in from the bases' (`fold_derived`), their damping diagonal from `acc.u`.
             for s in segs {
                 let (sc, sd, sl) = (s.col as usize, s.dim as usize, s.local as usize);
                 let o = self.reduced_offsets[st.reduced[sl]];
@@ -1155,7 +1171,12 @@ impl<'p, P: Problem> Solver<'p, P> {
                     if tl > sl {
                         continue;
                     }
-                    let cs = &self.pair_col_starts[st.pairs[sl * (sl + 1) / 2 + tl]];
+                    let ucs = &self.u_col_starts[st.reduced[sl]];
+                    let (target, cs): (&mut [f64], &[usize]) = if tl == sl && !ucs.is_empty() {
+                        (&mut acc.u, ucs)
+                    } else {
+                        (&mut acc.values, &self.pair_col_starts[st.pairs[sl * (sl + 1) / 2 + tl]])
+                    };
                     if rbs[k].dim == 2 {
                         // An image residual's two rows in one pass over the pair.
                         let (r0, r1) = jac.split_at(width);
@@ -1164,10 +1185,10 @@ impl<'p, P: Problem> Solver<'p, P> {
                         let jt = [&r0[tc..tc + td], &r1[tc..tc + td]];
                         // SAFETY (WIDE): as below.
                         match (WIDE, tl == sl) {
-                            (true, true) => unsafe { kernels::wide::add_rank2_lower(&mut acc.values, cs, js, jt) },
-                            (true, false) => unsafe { kernels::wide::add_rank2(&mut acc.values, cs, js, jt) },
-                            (false, true) => kernels::add_rank2_lower(&mut acc.values, cs, js, jt),
-                            (false, false) => kernels::add_rank2(&mut acc.values, cs, js, jt),
+                            (true, true) => unsafe { kernels::wide::add_rank2_lower(target, cs, js, jt) },
+                            (true, false) => unsafe { kernels::wide::add_rank2(target, cs, js, jt) },
+                            (false, true) => kernels::add_rank2_lower(target, cs, js, jt),
+                            (false, false) => kernels::add_rank2(target, cs, js, jt),
                         }
                         continue;
                     }
@@ -1177,10 +1198,10 @@ impl<'p, P: Problem> Solver<'p, P> {
                         let jt = &jr[t.col as usize..(t.col + t.dim) as usize];
                         // SAFETY (WIDE): only the wide copy, which runs where the CPU has it.
                         match (WIDE, tl == sl) {
-                            (true, true) => unsafe { kernels::wide::add_outer_lower(&mut acc.values, cs, js, jt) },
-                            (true, false) => unsafe { kernels::wide::add_outer(&mut acc.values, cs, js, jt) },
-                            (false, true) => kernels::add_outer_lower(&mut acc.values, cs, js, jt),
-                            (false, false) => kernels::add_outer(&mut acc.values, cs, js, jt),
+                            (true, true) => unsafe { kernels::wide::add_outer_lower(target, cs, js, jt) },
+                            (true, false) => unsafe { kernels::wide::add_outer(target, cs, js, jt) },
+                            (false, true) => kernels::add_outer_lower(target, cs, js, jt),
+                            (false, false) => kernels::add_outer(target, cs, js, jt),
                         }
                     }
                 }
@@ -1269,7 +1290,7 @@ impl<'p, P: Problem> Solver<'p, P> {
         let mut accs = std::mem::take(&mut self.accs);
         accs.truncate(tasks);
         while accs.len() < tasks {
-            accs.push(Accumulator::new(nnz, nr));
+            accs.push(Accumulator::new(nnz, nr, self.u_len));
         }
         if points.is_empty() {
             accs[0].reset();
@@ -1296,6 +1317,9 @@ impl<'p, P: Problem> Solver<'p, P> {
             let first = &mut first[0];
             add_into(&mut first.values, &rest.iter().map(|a| &a.values[..]).collect::<Vec<_>>());
             for o in rest.iter() {
+                for (a, b) in first.u.iter_mut().zip(&o.u) {
+                    *a += b;
+                }
                 for (a, b) in first.rhs.iter_mut().zip(&o.rhs) {
                     *a += b;
                 }
@@ -1321,13 +1345,14 @@ impl<'p, P: Problem> Solver<'p, P> {
                 a.resize(dims[l.link.base] * dims[l.link.derived], 0.0);
                 problem.derived_factor(&l.link, x, a);
             });
+            self.add_base_u(acc);
             self.fold_derived(acc);
         }
         // Residual blocks without a point.
         for fi in 0..self.frees.len() {
             let f = &self.frees[fi];
             let k = f.residual;
-            if !self.eval_block(k, x, huber_k, acc) {
+            if !self.eval_block(k, x, huber_k, acc, false) {
                 acc.bad_block = Some(k);
                 continue;
             }
@@ -1382,6 +1407,41 @@ impl<'p, P: Problem> Solver<'p, P> {
             evaluation_ms: parallel_ms * eval_share + t_free.elapsed().as_secs_f64() * 1e3,
             schur_ms: parallel_ms * (1.0 - eval_share),
             merge_ms,
+        }
+    }
+
+    /// The bases' `U` (their residuals with a point, summed apart in `acc.u`) into their
+    /// diagonal blocks of `S`, and the derived blocks' damping diagonal from it: a residual's
+    /// derived columns are its base's times the link's factor `A`, so their `Σ diag(JᵀJ)` is
+    /// `diag(Aᵀ U A)`, summed over the links.
+    fn add_base_u(&self, acc: &mut Accumulator) {
+        let dims = self.problem.param_dims();
+        for (r, ucs) in self.u_col_starts.iter().enumerate() {
+            let (o, d) = (self.reduced_offsets[r], ucs.len());
+            for (c, &uc) in ucs.iter().enumerate() {
+                let at = self.diag_value_index[o + c];
+                for (v, u) in acc.values[at..at + d - c].iter_mut().zip(&acc.u[uc..uc + d - c]) {
+                    *v += u;
+                }
+            }
+        }
+        for (link, a) in self.links.iter().zip(&self.link_factors) {
+            let ucs = &self.u_col_starts[link.base];
+            let (db, dd) = (ucs.len(), dims[self.reduced_blocks[link.derived]]);
+            // U's (p, q) entry from its lower triangle.
+            let u = |p: usize, q: usize| if p >= q { acc.u[ucs[q] + p - q] } else { acc.u[ucs[p] + q - p] };
+            let o = self.reduced_offsets[link.derived];
+            for i in 0..dd {
+                let mut s = 0.0;
+                for p in 0..db {
+                    let mut up = 0.0;
+                    for q in 0..db {
+                        up += u(p, q) * a[q * dd + i];
+                    }
+                    s += a[p * dd + i] * up;
+                }
+                acc.diag[o + i] += s;
+            }
         }
     }
 

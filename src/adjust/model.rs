@@ -802,11 +802,13 @@ impl<'b> IsoProblem<'b> {
     fn image_residual(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
         let o = &self.block.observations[k];
         self.with_frame_pose(o.image, x, jac.is_some(), |xc, rc, parts| {
-            self.image_residual_at(k, xc, rc, parts, x, r, jac)
+            self.image_residual_at(k, xc, rc, parts, x, r, jac, true)
         })
     }
 
-    /// The image residual of observation `k` from its frame's pose (and pose parts with `jac`).
+    /// The image residual of observation `k` from its frame's pose (and pose parts with `jac`);
+    /// without `mounting_columns` the columns of the pose's parts after the exposure's (the
+    /// mounting) stay zero.
     #[allow(clippy::too_many_arguments)]
     fn image_residual_at(
         &self,
@@ -817,6 +819,7 @@ impl<'b> IsoProblem<'b> {
         x: &Params,
         r: &mut [f64],
         jac: Option<&mut [f64]>,
+        mounting_columns: bool,
     ) {
         let o = &self.block.observations[k];
         let cam_index = self.block.images[o.image].camera;
@@ -874,7 +877,9 @@ impl<'b> IsoProblem<'b> {
         put_part(0, &parts[0]);
         let mut col = 9;
         for part in &parts[1..] {
-            put_part(col, part);
+            if mounting_columns {
+                put_part(col, part);
+            }
             col += part.dim;
         }
         for a in 0..3 {
@@ -1127,6 +1132,19 @@ impl Problem for IsoProblem<'_> {
                 let n = log_so3(&(exp_so3(&r) * exp_so3(&d)));
                 values[o..o + 3].copy_from_slice(n.as_slice());
             }
+        }
+    }
+    /// The mounting's columns of an image residual are the derived ones (Method 2, see
+    /// `derived_links`): the solver takes their damping diagonal from the exposure's.
+    fn evaluate_without_derived(&self, k: usize, x: &Params, r: &mut [f64], jac: &mut [f64]) {
+        match self.kinds[k] {
+            ResidualKind::Image { obs } => {
+                let image = self.block.observations[obs].image;
+                self.with_frame_pose(image, x, true, |xc, rc, parts| {
+                    self.image_residual_at(obs, xc, rc, parts, x, r, Some(jac), false)
+                })
+            }
+            _ => self.evaluate(k, x, r, Some(jac)),
         }
     }
     fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
@@ -1454,7 +1472,7 @@ mod tests {
             let parts = pose_factors(&rc.transpose(), &parts, &prob.dims);
             let width: usize = prob.residuals[obs].params.iter().map(|&b| prob.dims[b]).sum();
             let (mut r, mut jac) = (vec![0.0; 2], vec![0.0; 2 * width]);
-            prob.image_residual_at(obs, &xc, &rc, Some(&parts), x, &mut r, Some(&mut jac));
+            prob.image_residual_at(obs, &xc, &rc, Some(&parts), x, &mut r, Some(&mut jac), true);
             (r, jac)
         };
         let xs: Vec<Vec<Params>> = (0..2)
