@@ -541,7 +541,10 @@ pub struct BlockJacobi {
     /// The blocks' scalar indices, block after block; block `k` is `perm[starts[k]..starts[k + 1]]`.
     perm: Vec<usize>,
     starts: Vec<usize>,
-    /// Per block its `d × d` lower Cholesky factor, row-major, at `factor_starts[k]`.
+    /// Per block the inverse of its `d × d` diagonal block, `L⁻ᵀ L⁻¹` from its Cholesky factor
+    /// (symmetric positive definite as computed), row-major, at `factor_starts[k]`: applying
+    /// it is one small product, with no division (the two triangular solves per block and CG
+    /// iteration took 12 divisions for a 6×6 block).
     factor_starts: Vec<usize>,
     factors: Vec<f64>,
     /// The global unknowns' scalar indices.
@@ -550,8 +553,6 @@ pub struct BlockJacobi {
     b: Vec<f64>,
     /// Lower Cholesky factor of `G` (`g × g`, row-major).
     g_factor: Vec<f64>,
-    /// The blocks' right-hand sides, gathered in `perm`'s order (scratch).
-    scratch: std::sync::Mutex<Vec<f64>>,
 }
 
 /// Where a scalar unknown sits in a [`BlockJacobi`].
@@ -622,7 +623,16 @@ impl BlockJacobi {
         let bad = split_by(&mut factors, &factor_starts)
             .into_par_iter()
             .enumerate()
-            .filter_map(|(k, m)| cholesky_pivot_failure(m, starts[k + 1] - starts[k]).map(|li| blocks[k][li]))
+            .filter_map(|(k, m)| {
+                let d = starts[k + 1] - starts[k];
+                match cholesky_pivot_failure(m, d) {
+                    Some(li) => Some(blocks[k][li]),
+                    None => {
+                        inverse_from_cholesky(m, d);
+                        None
+                    }
+                }
+            })
             .min();
         if let Some(i) = bad {
             return Err(PcgError::Preconditioner(i));
@@ -630,27 +640,46 @@ impl BlockJacobi {
         if let Some(k) = cholesky_pivot_failure(&mut g_factor, g) {
             return Err(PcgError::Preconditioner(global[k]));
         }
-        let scratch = std::sync::Mutex::new(vec![0.0; perm.len()]);
-        Ok(Self { n, perm, starts, factor_starts, factors, global: global.to_vec(), b, g_factor, scratch })
+        Ok(Self { n, perm, starts, factor_starts, factors, global: global.to_vec(), b, g_factor })
     }
 
     /// `z = A_c⁻¹ r` through the diagonal blocks, zero on the globals' rows.
     pub fn apply(&self, r: &[f64], z: &mut [f64]) {
         debug_assert_eq!(r.len(), self.n);
-        let mut buf = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
-        for (b, &i) in buf.iter_mut().zip(&self.perm) {
-            *b = r[i];
-        }
-        split_by(&mut buf, &self.starts).into_par_iter().with_min_len(64).enumerate().for_each(|(k, x)| {
-            let d = x.len();
-            triangular_solves(&self.factors[self.factor_starts[k]..self.factor_starts[k + 1]], d, x);
-        });
-        for (&i, v) in self.perm.iter().zip(buf.iter()) {
-            z[i] = *v;
+        for k in 0..self.starts.len() - 1 {
+            let idx = &self.perm[self.starts[k]..self.starts[k + 1]];
+            let inv = &self.factors[self.factor_starts[k]..self.factor_starts[k + 1]];
+            if let (Ok(idx), Ok(inv)) = (<&[usize; 6]>::try_from(idx), <&[f64; 36]>::try_from(inv)) {
+                let rb = idx.map(|i| r[i]);
+                for a in 0..6 {
+                    z[idx[a]] = (0..6).map(|c| inv[a * 6 + c] * rb[c]).sum();
+                }
+            } else {
+                let d = idx.len();
+                let (mut stack, mut heap);
+                let rb: &mut [f64] = if d <= MAX_PRE_BLOCK {
+                    stack = [0.0; MAX_PRE_BLOCK];
+                    &mut stack[..d]
+                } else {
+                    heap = vec![0.0; d];
+                    &mut heap
+                };
+                for (v, &i) in rb.iter_mut().zip(idx) {
+                    *v = r[i];
+                }
+                for a in 0..d {
+                    z[idx[a]] = dot(&inv[a * d..(a + 1) * d], rb);
+                }
+            }
         }
         for &i in &self.global {
             z[i] = 0.0;
         }
+    }
+
+    /// `B`'s rows of the blocks' scalars in `perm`'s order, for six globals.
+    fn b_rows6(&self) -> impl Iterator<Item = &[f64; 6]> + '_ {
+        self.perm.iter().map(|&i| <&[f64; 6]>::try_from(&self.b[i * 6..(i + 1) * 6]).expect("six globals"))
     }
 
     /// `v_c ← v_c − B G⁻¹ v_g`, `v_g ← 0`.
@@ -661,8 +690,15 @@ impl BlockJacobi {
         }
         let mut t: Vec<f64> = self.global.iter().map(|&i| v[i]).collect();
         triangular_solves(&self.g_factor, g, &mut t);
-        for &i in &self.perm {
-            v[i] -= dot(&self.b[i * g..(i + 1) * g], &t);
+        if let Ok(t) = <[f64; 6]>::try_from(&t[..]) {
+            // The usual six (a camera's lever arm and boresight): rows of fixed length.
+            for (&i, bi) in self.perm.iter().zip(self.b_rows6()) {
+                v[i] -= (0..6).map(|k| bi[k] * t[k]).sum::<f64>();
+            }
+        } else {
+            for &i in &self.perm {
+                v[i] -= dot(&self.b[i * g..(i + 1) * g], &t);
+            }
         }
         for &i in &self.global {
             v[i] = 0.0;
@@ -722,6 +758,33 @@ fn split_by<'a>(buf: &'a mut [f64], starts: &[usize]) -> Vec<&'a mut [f64]> {
         rest = b;
     }
     out
+}
+
+/// The widest preconditioner block gathered on the stack (wider ones on the heap).
+const MAX_PRE_BLOCK: usize = 32;
+
+/// `m ← (L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹` for the `d × d` row-major lower factor `L` in `m`, written whole
+/// (both triangles) as the Gram matrix of `L⁻¹`: symmetric, and positive definite as computed.
+fn inverse_from_cholesky(m: &mut [f64], d: usize) {
+    // L⁻¹, lower, row-major, by forward substitution on the identity's columns.
+    let mut li = vec![0.0; d * d];
+    for c in 0..d {
+        for i in c..d {
+            let mut v = if i == c { 1.0 } else { 0.0 };
+            for k in c..i {
+                v -= m[i * d + k] * li[k * d + c];
+            }
+            li[i * d + c] = v / m[i * d + i];
+        }
+    }
+    for i in 0..d {
+        for j in 0..=i {
+            // (L⁻ᵀ L⁻¹)_ij = Σ_k L⁻¹_ki L⁻¹_kj over k ≥ max(i, j) = i.
+            let v: f64 = (i..d).map(|k| li[k * d + i] * li[k * d + j]).sum();
+            m[i * d + j] = v;
+            m[j * d + i] = v;
+        }
+    }
 }
 
 /// `x ← (L Lᵀ)⁻¹ x` for the `d × d` row-major lower factor `l`.
