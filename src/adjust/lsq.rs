@@ -196,9 +196,10 @@ pub enum LinearSolver {
     /// Sparse Cholesky of `S` (symbolic analysis once).
     #[default]
     Direct,
-    /// Preconditioned conjugate gradients on the assembled `S`, block-Jacobi preconditioner
-    /// (each reduced parameter block's diagonal block of `S`, Cholesky-factored per iteration)
-    /// with the global blocks (mounting, IOP) deflated, inexact forcing.
+    /// Preconditioned conjugate gradients on the assembled `S` (its products from a block
+    /// copy, f32 by default: [`CgMatrix`]), block-Jacobi preconditioner (each reduced
+    /// parameter block's diagonal block of `S`, inverted per iteration through its Cholesky
+    /// factor) with the global blocks (mounting, IOP) deflated, inexact forcing.
     IterativeSchur,
 }
 
