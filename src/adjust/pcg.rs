@@ -29,23 +29,51 @@ pub struct SymMatvec {
     runs: Vec<(u32, u32)>,
 }
 
+/// `parts` consecutive ranges of the items `0..ptr.len() − 1` holding about equal entries,
+/// item `i` holding `ptr[i]..ptr[i + 1]` (empty ranges dropped): one per worker.
+fn even_ranges(ptr: &[usize], parts: usize) -> Vec<(usize, usize)> {
+    let (parts, n) = (parts.max(1), ptr.len() - 1);
+    let total = ptr[n];
+    let mut ranges = Vec::with_capacity(parts);
+    let mut start = 0;
+    for k in 1..=parts {
+        let target = total * k / parts;
+        let mut end = start;
+        while end < n && (ptr[end + 1] <= target || k == parts) {
+            end += 1;
+        }
+        if end > start {
+            ranges.push((start, end));
+        }
+        start = end;
+    }
+    ranges
+}
+
+/// `y = Σ` of `one` over the ranges, the first into `y`, the others into `bufs` in parallel.
+fn split_product(
+    ranges: &[(usize, usize)],
+    bufs: &mut [Vec<f64>],
+    y: &mut [f64],
+    one: impl Fn((usize, usize), &mut [f64]) + Sync,
+) {
+    match ranges.len() {
+        0 => y.fill(0.0),
+        1 => one(ranges[0], y),
+        _ => {
+            rayon::join(|| one(ranges[0], y), || bufs.par_iter_mut().zip(&ranges[1..]).for_each(|(b, &r)| one(r, b)));
+            for b in bufs.iter() {
+                for (a, v) in y.iter_mut().zip(b) {
+                    *a += v;
+                }
+            }
+        }
+    }
+}
+
 impl SymMatvec {
     pub fn new(n: usize, col_ptr: &[usize], row_idx: &[usize], parts: usize) -> Self {
-        let parts = parts.max(1);
-        let nnz = col_ptr[n];
-        let mut ranges = Vec::with_capacity(parts);
-        let mut start = 0;
-        for k in 1..=parts {
-            let target = nnz * k / parts;
-            let mut end = start;
-            while end < n && (col_ptr[end + 1] <= target || k == parts) {
-                end += 1;
-            }
-            if end > start {
-                ranges.push((start, end));
-            }
-            start = end;
-        }
+        let ranges = even_ranges(&col_ptr[..=n], parts);
         let bufs = ranges.iter().skip(1).map(|_| vec![0.0; n]).collect();
         let mut run_ptr = Vec::with_capacity(n + 1);
         let mut runs = Vec::new();
@@ -91,22 +119,7 @@ impl SymMatvec {
                 y[j] += yj;
             }
         };
-        match self.ranges.len() {
-            0 => y.fill(0.0),
-            1 => one(self.ranges[0], y),
-            _ => {
-                let ranges = &self.ranges;
-                rayon::join(
-                    || one(ranges[0], y),
-                    || self.bufs.par_iter_mut().zip(&ranges[1..]).for_each(|(b, &r)| one(r, b)),
-                );
-                for b in &self.bufs {
-                    for (a, v) in y.iter_mut().zip(b) {
-                        *a += v;
-                    }
-                }
-            }
-        }
+        split_product(&self.ranges, &mut self.bufs, y, one);
     }
 }
 
@@ -192,21 +205,7 @@ impl BlockMatvec {
             below_ptr.push(below.len());
             packed_ptr.push(packed_ptr[jb] + size);
         }
-        let parts = parts.max(1);
-        let total = packed_ptr[nb];
-        let mut ranges = Vec::with_capacity(parts);
-        let mut start = 0;
-        for k in 1..=parts {
-            let target = total * k / parts;
-            let mut end = start;
-            while end < nb && (packed_ptr[end + 1] <= target || k == parts) {
-                end += 1;
-            }
-            if end > start {
-                ranges.push((start, end));
-            }
-            start = end;
-        }
+        let ranges = even_ranges(&packed_ptr, parts);
         let bufs = ranges.iter().skip(1).map(|_| vec![0.0; n]).collect();
         Some(Self {
             starts: starts.to_vec(),
@@ -288,22 +287,7 @@ impl BlockMatvec {
             (true, false) => this.columns::<f32, false>(range, &this.packed_f32, x, y),
             (false, false) => this.columns::<f64, false>(range, &this.packed_f64, x, y),
         };
-        match self.ranges.len() {
-            0 => y.fill(0.0),
-            1 => one(self.ranges[0], y),
-            _ => {
-                let ranges = &self.ranges;
-                rayon::join(
-                    || one(ranges[0], y),
-                    || bufs.par_iter_mut().zip(&ranges[1..]).for_each(|(b, &r)| one(r, b)),
-                );
-                for b in &bufs {
-                    for (a, v) in y.iter_mut().zip(b) {
-                        *a += v;
-                    }
-                }
-            }
-        }
+        split_product(&self.ranges, &mut bufs, y, one);
         self.bufs = bufs;
     }
 
