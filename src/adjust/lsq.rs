@@ -1172,8 +1172,8 @@ impl<'p, P: Problem> Solver<'p, P> {
                     if tl > sl {
                         continue;
                     }
-                    let ucs = &self.u_col_starts[st.reduced[sl]];
-                    let (target, cs): (&mut [f64], &[usize]) = if tl == sl && !ucs.is_empty() {
+                    let ucs = if tl == sl { &self.u_col_starts[st.reduced[sl]][..] } else { &[] };
+                    let (target, cs): (&mut [f64], &[usize]) = if !ucs.is_empty() {
                         (&mut acc.u, ucs)
                     } else {
                         (&mut acc.values, &self.pair_col_starts[st.pairs[sl * (sl + 1) / 2 + tl]])
@@ -1718,14 +1718,12 @@ impl<'p, P: Problem> Solver<'p, P> {
         if self.pcg_setup.is_none() {
             let (blocks, global) = self.pcg_layout();
             let (col_ptr, row_idx) = self.chol.pattern();
-            let dims = self.problem.param_dims();
+            // The reduced blocks' scalar ranges (`BlockMatvec::new` checks the pattern on them).
             let mut starts: Vec<usize> = self.reduced_offsets.clone();
             starts.push(self.reduced_dim);
             starts.sort_unstable();
-            let tiles = (0..self.reduced_blocks.len())
-                .all(|r| starts.binary_search(&(self.reduced_offsets[r] + dims[self.reduced_blocks[r]])).is_ok());
             let threads = rayon::current_num_threads();
-            let matvec = match BlockMatvec::new(col_ptr, row_idx, &starts, threads).filter(|_| tiles) {
+            let matvec = match BlockMatvec::new(col_ptr, row_idx, &starts, threads) {
                 Some(m) => Matvec::Blocks(m),
                 None => Matvec::Runs(SymMatvec::new(self.reduced_dim, col_ptr, row_idx, threads)),
             };

@@ -799,10 +799,10 @@ impl<'b> IsoProblem<'b> {
         })
     }
 
-    fn image_residual(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
+    fn image_residual(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>, mounting_columns: bool) {
         let o = &self.block.observations[k];
         self.with_frame_pose(o.image, x, jac.is_some(), |xc, rc, parts| {
-            self.image_residual_at(k, xc, rc, parts, x, r, jac, true)
+            self.image_residual_at(k, xc, rc, parts, x, r, jac, mounting_columns)
         })
     }
 
@@ -1138,18 +1138,13 @@ impl Problem for IsoProblem<'_> {
     /// `derived_links`): the solver takes their damping diagonal from the exposure's.
     fn evaluate_without_derived(&self, k: usize, x: &Params, r: &mut [f64], jac: &mut [f64]) {
         match self.kinds[k] {
-            ResidualKind::Image { obs } => {
-                let image = self.block.observations[obs].image;
-                self.with_frame_pose(image, x, true, |xc, rc, parts| {
-                    self.image_residual_at(obs, xc, rc, parts, x, r, Some(jac), false)
-                })
-            }
+            ResidualKind::Image { obs } => self.image_residual(obs, x, r, Some(jac), false),
             _ => self.evaluate(k, x, r, Some(jac)),
         }
     }
     fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
         match self.kinds[k] {
-            ResidualKind::Image { obs } => self.image_residual(obs, x, r, jac),
+            ResidualKind::Image { obs } => self.image_residual(obs, x, r, jac, true),
             ResidualKind::PosPosition { image } => self.position_residual(image, x, r, jac),
             ResidualKind::PosAttitude { image } => self.attitude_residual(image, x, r, jac),
             ResidualKind::Control { point } => {
@@ -1527,6 +1522,7 @@ mod tests {
     fn the_wide_and_the_plain_assembly_give_the_same_bits() {
         use crate::adjust::lsq::{Solver, SolverOptions};
         use crate::adjust::simd;
+        let _switch = simd::SWITCH_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         if !simd::wide_available() {
             eprintln!("skipped: this CPU (or ISOPIPE_NO_SIMD) runs the plain copy only");
             return;

@@ -1,7 +1,8 @@
 //! Preconditioned conjugate gradients for the reduced camera system (the iterative Schur
-//! option of [`super::lsq`]): a symmetric matrix-vector product on the lower-triangular CSC
-//! that the direct path factorises, a block-Jacobi preconditioner with the global unknowns
-//! deflated, and the CG iteration with inexact forcing.
+//! option of [`super::lsq`]): symmetric matrix-vector products on the lower-triangular CSC
+//! that the direct path factorises (by block pairs from a copy, or by runs of rows in place),
+//! a block-Jacobi preconditioner with the global unknowns deflated, and the CG iteration with
+//! inexact forcing.
 
 use rayon::prelude::*;
 
@@ -225,26 +226,34 @@ impl BlockMatvec {
     /// below f32's normal range become zero (no subnormal products); where one lies beyond
     /// its range the copy stays f64. Returns whether the copy is f32.
     pub fn load(&mut self, values: &[f64], single: bool) -> bool {
-        let mut fits = single;
-        if single {
-            fits = values[..self.col_ptr[self.col_ptr.len() - 1]].iter().all(|v| v.abs() <= f32::MAX as f64);
-        }
-        self.single = fits;
         let total = *self.packed_ptr.last().unwrap_or(&0);
-        if fits {
-            self.packed_f64 = Vec::new();
+        if single {
+            // One pass: rounded as it is copied, and redone in f64 only if an entry did not fit.
+            let fits = std::cell::Cell::new(true);
             self.packed_f32.resize(total, 0.0);
             let mut packed = std::mem::take(&mut self.packed_f32);
-            self.pack(values, &mut packed, |v| if v.abs() < f32::MIN_POSITIVE as f64 { 0.0 } else { v as f32 });
+            self.pack(values, &mut packed, |v| {
+                fits.set(fits.get() & (v.abs() <= f32::MAX as f64));
+                if v.abs() < f32::MIN_POSITIVE as f64 {
+                    0.0
+                } else {
+                    v as f32
+                }
+            });
             self.packed_f32 = packed;
-        } else {
-            self.packed_f32 = Vec::new();
-            self.packed_f64.resize(total, 0.0);
-            let mut packed = std::mem::take(&mut self.packed_f64);
-            self.pack(values, &mut packed, |v| v);
-            self.packed_f64 = packed;
+            if fits.get() {
+                self.packed_f64 = Vec::new();
+                self.single = true;
+                return true;
+            }
         }
-        fits
+        self.packed_f32 = Vec::new();
+        self.packed_f64.resize(total, 0.0);
+        let mut packed = std::mem::take(&mut self.packed_f64);
+        self.pack(values, &mut packed, |v| v);
+        self.packed_f64 = packed;
+        self.single = false;
+        false
     }
 
     fn pack<T: Copy>(&self, values: &[f64], packed: &mut [T], round: impl Fn(f64) -> T) {
@@ -335,17 +344,7 @@ impl BlockMatvec {
                     (3, 6, false) => pair::<T, 3, 6>(b, xi, xj, yi, &mut yj),
                     (6, 3, false) => pair::<T, 6, 3>(b, xi, xj, yi, &mut yj),
                     (3, 3, _) => pair::<T, 3, 3>(b, xi, xj, yi, &mut yj),
-                    _ => {
-                        for c in 0..d {
-                            let mut dot = 0.0;
-                            for r in 0..di {
-                                let v: f64 = b[c * di + r].into();
-                                yi[r] += v * xj[c];
-                                dot += v * xi[r];
-                            }
-                            yj[c] += dot;
-                        }
-                    }
+                    _ => pair_dyn(b, (di, d), xi, xj, yi, &mut yj),
                 }
             }
             for c in 0..d {
@@ -416,13 +415,25 @@ fn pair<T: Entry, const DI: usize, const DJ: usize>(
     yi: &mut [f64],
     yj: &mut [f64; MAX_BLOCK],
 ) {
-    let b: &[T] = &b[..DI * DJ];
-    let (xi, xj): (&[f64; DI], &[f64; DJ]) = (xi.try_into().unwrap(), xj.try_into().unwrap());
-    let yi: &mut [f64; DI] = yi.try_into().unwrap();
-    for c in 0..DJ {
+    pair_dyn(b, (DI, DJ), xi, xj, yi, yj)
+}
+
+/// [`pair`] for dimensions `(di, dj)` known at run time only (inlined with constants, it is
+/// [`pair`]'s fixed-length code).
+#[inline(always)]
+fn pair_dyn<T: Entry>(
+    b: &[T],
+    (di, dj): (usize, usize),
+    xi: &[f64],
+    xj: &[f64],
+    yi: &mut [f64],
+    yj: &mut [f64; MAX_BLOCK],
+) {
+    let (b, xi, xj, yi) = (&b[..di * dj], &xi[..di], &xj[..dj], &mut yi[..di]);
+    for c in 0..dj {
         let mut dot = 0.0;
-        for r in 0..DI {
-            let v: f64 = b[c * DI + r].into();
+        for r in 0..di {
+            let v: f64 = b[c * di + r].into();
             yi[r] += v * xj[c];
             dot += v * xi[r];
         }
@@ -526,11 +537,11 @@ pub struct BlockJacobi {
     perm: Vec<usize>,
     starts: Vec<usize>,
     /// Per block the inverse of its `d × d` diagonal block, `L⁻ᵀ L⁻¹` from its Cholesky factor
-    /// (symmetric positive definite as computed), row-major, at `factor_starts[k]`: applying
+    /// (symmetric by construction, a Gram matrix), row-major, at `inverse_starts[k]`: applying
     /// it is one small product, with no division (the two triangular solves per block and CG
     /// iteration took 12 divisions for a 6×6 block).
-    factor_starts: Vec<usize>,
-    factors: Vec<f64>,
+    inverse_starts: Vec<usize>,
+    inverses: Vec<f64>,
     /// The global unknowns' scalar indices.
     global: Vec<usize>,
     /// `B`: one row of `g` per scalar index (zero rows at the globals).
@@ -563,14 +574,14 @@ impl BlockJacobi {
         let mut slot = vec![None; n];
         let mut perm = Vec::with_capacity(n);
         let mut starts = vec![0];
-        let mut factor_starts = vec![0];
+        let mut inverse_starts = vec![0];
         for (k, c) in blocks.iter().enumerate() {
             for (li, &i) in c.iter().enumerate() {
                 slot[i] = Some(Slot::Block(k, li));
             }
             perm.extend_from_slice(c);
             starts.push(perm.len());
-            factor_starts.push(factor_starts[k] + c.len() * c.len());
+            inverse_starts.push(inverse_starts[k] + c.len() * c.len());
         }
         for (gi, &i) in global.iter().enumerate() {
             slot[i] = Some(Slot::Global(gi));
@@ -581,7 +592,7 @@ impl BlockJacobi {
             .map(|(i, s)| s.unwrap_or_else(|| panic!("scalar unknown {i} is in no block and not global")))
             .collect();
         let g = global.len();
-        let mut factors = vec![0.0; *factor_starts.last().unwrap()];
+        let mut inverses = vec![0.0; *inverse_starts.last().unwrap()];
         let mut b = vec![0.0; n * g];
         let mut g_factor = vec![0.0; g * g];
         for j in 0..n {
@@ -590,7 +601,7 @@ impl BlockJacobi {
                 match (slot[i], slot[j]) {
                     (Slot::Block(ki, li), Slot::Block(kj, lj)) if ki == kj => {
                         let d = starts[ki + 1] - starts[ki];
-                        let f = &mut factors[factor_starts[ki]..];
+                        let f = &mut inverses[inverse_starts[ki]..];
                         f[li * d + lj] = v;
                         f[lj * d + li] = v;
                     }
@@ -604,7 +615,8 @@ impl BlockJacobi {
                 }
             }
         }
-        let bad = split_by(&mut factors, &factor_starts)
+        // Each block factored, then inverted in place.
+        let bad = split_by(&mut inverses, &inverse_starts)
             .into_par_iter()
             .enumerate()
             .filter_map(|(k, m)| {
@@ -624,7 +636,7 @@ impl BlockJacobi {
         if let Some(k) = cholesky_pivot_failure(&mut g_factor, g) {
             return Err(PcgError::Preconditioner(global[k]));
         }
-        Ok(Self { n, perm, starts, factor_starts, factors, global: global.to_vec(), b, g_factor })
+        Ok(Self { n, perm, starts, inverse_starts, inverses, global: global.to_vec(), b, g_factor })
     }
 
     /// `z = A_c⁻¹ r` through the diagonal blocks, zero on the globals' rows.
@@ -632,7 +644,7 @@ impl BlockJacobi {
         debug_assert_eq!(r.len(), self.n);
         for k in 0..self.starts.len() - 1 {
             let idx = &self.perm[self.starts[k]..self.starts[k + 1]];
-            let inv = &self.factors[self.factor_starts[k]..self.factor_starts[k + 1]];
+            let inv = &self.inverses[self.inverse_starts[k]..self.inverse_starts[k + 1]];
             if let (Ok(idx), Ok(inv)) = (<&[usize; 6]>::try_from(idx), <&[f64; 36]>::try_from(inv)) {
                 let rb = idx.map(|i| r[i]);
                 for a in 0..6 {
@@ -661,11 +673,6 @@ impl BlockJacobi {
         }
     }
 
-    /// `B`'s rows of the blocks' scalars in `perm`'s order, for six globals.
-    fn b_rows6(&self) -> impl Iterator<Item = &[f64; 6]> + '_ {
-        self.perm.iter().map(|&i| <&[f64; 6]>::try_from(&self.b[i * 6..(i + 1) * 6]).expect("six globals"))
-    }
-
     /// `v_c ← v_c − B G⁻¹ v_g`, `v_g ← 0`.
     fn fold_globals(&self, v: &mut [f64]) {
         let g = self.global.len();
@@ -676,7 +683,8 @@ impl BlockJacobi {
         triangular_solves(&self.g_factor, g, &mut t);
         if let Ok(t) = <[f64; 6]>::try_from(&t[..]) {
             // The usual six (a camera's lever arm and boresight): rows of fixed length.
-            for (&i, bi) in self.perm.iter().zip(self.b_rows6()) {
+            for &i in &self.perm {
+                let bi = <&[f64; 6]>::try_from(&self.b[i * 6..(i + 1) * 6]).expect("six globals");
                 v[i] -= (0..6).map(|k| bi[k] * t[k]).sum::<f64>();
             }
         } else {
@@ -748,7 +756,7 @@ fn split_by<'a>(buf: &'a mut [f64], starts: &[usize]) -> Vec<&'a mut [f64]> {
 const MAX_PRE_BLOCK: usize = 32;
 
 /// `m ← (L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹` for the `d × d` row-major lower factor `L` in `m`, written whole
-/// (both triangles) as the Gram matrix of `L⁻¹`: symmetric, and positive definite as computed.
+/// (both triangles) as the Gram matrix of `L⁻¹`: symmetric by construction.
 fn inverse_from_cholesky(m: &mut [f64], d: usize) {
     // L⁻¹, lower, row-major, by forward substitution on the identity's columns.
     let mut li = vec![0.0; d * d];
@@ -998,6 +1006,7 @@ mod tests {
         let want = &a * nalgebra::DVector::from_column_slice(&x);
         // The f32 product's bound: Σ_j |a_ij x_j| · 2⁻²⁴ per row (plus the sums' rounding).
         let abs = a.abs() * nalgebra::DVector::from_iterator(n, x.iter().map(|v| v.abs()));
+        let _switch = crate::adjust::simd::SWITCH_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         for wide in [true, false] {
             crate::adjust::simd::set_wide_enabled(wide);
             for parts in [1, 2, 3, 5] {

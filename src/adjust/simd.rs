@@ -22,6 +22,11 @@ pub fn set_wide_enabled(enabled: bool) {
     WIDE_DISABLED.store(!enabled, Ordering::Relaxed);
 }
 
+/// Held by every test that switches the wide copy, so that one test's switch does not run
+/// another's "plain" half wide (the tests of a binary run in parallel).
+#[cfg(test)]
+pub static SWITCH_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[cfg(target_arch = "x86_64")]
 fn cpu_has_wide() -> bool {
     std::arch::is_x86_feature_detected!("avx2")
