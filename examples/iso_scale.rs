@@ -11,7 +11,10 @@
 //! f32 | f64 (the iterative solver's copy of S; default f32). AB=fold (or AB=1) instead solves
 //! each block REPEAT times (default 6), with Method 2's mounting folded into the exposures'
 //! rows and not, in the order on, off, off, on, on, off, ..., and prints each solve; AB=cg_f32
-//! likewise with the CG's products from the f32 copy of S and from S itself.
+//! likewise with the CG's products from the f32 copy of S and from S itself. ASSEMBLY=n instead
+//! assembles the reduced system (undamped, at the DG start) and evaluates the cost n times, and
+//! prints the best and median time of each: the evaluation and Schur phases alone, short enough
+//! to run under callgrind.
 use isopipe::adjust::iso::run_iso;
 use isopipe::adjust::lsq::{CgMatrix, Forcing, LinearSolver, Ordering};
 use isopipe::adjust::model::Method;
@@ -54,6 +57,46 @@ fn fill(name: &str, block: &isopipe::block::Block, o: &isopipe::adjust::iso::Iso
             solver.factor_nnz()
         );
     }
+    Ok(())
+}
+
+/// The reduced system's assembly (undamped, at the DG start) and the cost, `n` times each;
+/// prints the best and the median time of each.
+fn assembly_only(
+    name: &str,
+    block: &isopipe::block::Block,
+    o: &isopipe::adjust::iso::IsoOptions,
+    n: usize,
+) -> anyhow::Result<()> {
+    use isopipe::adjust::lsq::Solver;
+    use isopipe::adjust::model::IsoProblem;
+    let m = o.model.mount(0);
+    let poses = isopipe::dg::poses_from_pos(block, &[(m.lever_arm_m, m.boresight_rad)]);
+    let start: Vec<isopipe::geometry::Vec3> = isopipe::dg::intersect_all(block, &block.cameras, &poses)
+        .iter()
+        .map(|p| p.as_ref().map(|p| isopipe::geometry::Vec3::from(p.position_m)).unwrap_or_default())
+        .collect();
+    let prob = IsoProblem::new(block, o.model.clone());
+    let x = prob.initial_params(&start);
+    let mut solver = Solver::new(&prob)?;
+    let (mut assembly_ms, mut cost_ms) = (Vec::new(), Vec::new());
+    for _ in 0..n {
+        let t = std::time::Instant::now();
+        solver.normal_values(&x)?;
+        assembly_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = std::time::Instant::now();
+        solver.cost(&x, None);
+        cost_ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let best_median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        (v[0], v[v.len() / 2])
+    };
+    let (a, c) = (best_median(&mut assembly_ms), best_median(&mut cost_ms));
+    println!(
+        "{name}: assembly n={n} assembly_ms best={:.1} median={:.1} cost_ms best={:.1} median={:.1}",
+        a.0, a.1, c.0, c.1
+    );
     Ok(())
 }
 
@@ -105,6 +148,10 @@ fn main() -> anyhow::Result<()> {
         o.forcing = forcing;
         o.cg_matrix = cg_matrix;
         o.ordering = ordering;
+        if let Some(n) = std::env::var("ASSEMBLY").ok().and_then(|v| v.parse::<usize>().ok()) {
+            assembly_only(&name, &block, &o, n.max(1))?;
+            continue;
+        }
         if let Some(what) = ab {
             // The same block solved REPEAT times (default 6) in this process, with the option
             // on and off in turn: one memory layout and machine state for both.

@@ -19,6 +19,16 @@ macro_rules! by_block_size {
     };
 }
 
+/// A fixed-size lower kernel's columns, unrolled: `$column::<c, D − c>` on column `c`, which
+/// starts at `values[col_starts[c]]` and holds rows `c..D`, with the `c`-th entries of `$t`.
+#[cfg(target_arch = "x86_64")]
+macro_rules! lower_columns {
+    ($column:ident, $values:expr, $col_starts:expr, $src:expr, $t:expr, $d:literal; $($c:literal),*) => {{
+        let cs: &[usize; $d] = $col_starts[..$d].try_into().expect("block columns");
+        $( $column::<$c, { $d - $c }>($values, cs[$c], $src, $t.map(|tk| tk[$c])); )*
+    }};
+}
+
 /// `S_ij −= Z_i W_jᵀ` for an off-diagonal block pair: column `c` of the pair starts at
 /// `values[col_starts[c]]` and holds the `z[k].len()` rows of block i.
 #[inline(always)]
@@ -202,30 +212,59 @@ pub mod wide {
     pub unsafe fn sub_rank3_lower(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3], w: [&[f64]; 3]) {
         // SAFETY: the caller's promise, passed on.
         unsafe {
-            by_block_size!(z[0].len(), sub_rank3_lower_fixed(values, col_starts, z, w), {
-                let d = z[0].len();
-                for (c, &start) in col_starts.iter().enumerate().take(d) {
-                    sub_column(&mut values[start..start + d - c], z, c, [w[0][c], w[1][c], w[2][c]]);
+            match z[0].len() {
+                9 => lower_columns!(sub_column_at, values, col_starts, z, w, 9; 0, 1, 2, 3, 4, 5, 6, 7, 8),
+                6 => lower_columns!(sub_column_at, values, col_starts, z, w, 6; 0, 1, 2, 3, 4, 5),
+                3 => lower_columns!(sub_column_at, values, col_starts, z, w, 3; 0, 1, 2),
+                d => {
+                    for (c, &start) in col_starts.iter().enumerate().take(d) {
+                        sub_column(&mut values[start..start + d - c], z, c, [w[0][c], w[1][c], w[2][c]]);
+                    }
                 }
-            })
+            }
         }
     }
 
+    /// Column `FIRST` of a diagonal block of a fixed size, its rows `FIRST..FIRST + N` at
+    /// `values[start..]`: [`sub_column`] at a compile-time length, so that none of a lower
+    /// kernel's columns (each one row shorter than the last) runs the run-time remainder code.
     #[target_feature(enable = "avx2")]
     #[inline]
-    unsafe fn sub_rank3_lower_fixed<const D: usize>(
+    unsafe fn sub_column_at<const FIRST: usize, const N: usize>(
         values: &mut [f64],
-        col_starts: &[usize],
+        start: usize,
         z: [&[f64]; 3],
-        w: [&[f64]; 3],
+        w: [f64; 3],
     ) {
-        let z: [&[f64; D]; 3] = z.map(|zk| zk.try_into().expect("block rows"));
-        let w: [&[f64; D]; 3] = w.map(|wk| wk.try_into().expect("block columns"));
-        let cs: &[usize; D] = col_starts[..D].try_into().expect("block columns");
-        for c in 0..D {
-            let out = &mut values[cs[c]..cs[c] + D - c];
-            // SAFETY: passed on.
-            unsafe { sub_column(out, [&z[0][..], &z[1][..], &z[2][..]], c, [w[0][c], w[1][c], w[2][c]]) };
+        let out: &mut [f64; N] = (&mut values[start..start + N]).try_into().expect("column run");
+        let z: [&[f64; N]; 3] = z.map(|zk| zk[FIRST..FIRST + N].try_into().expect("block rows"));
+        let (w0, w1, w2) = (_mm256_set1_pd(w[0]), _mm256_set1_pd(w[1]), _mm256_set1_pd(w[2]));
+        let mut r = 0;
+        while r + 4 <= N {
+            // SAFETY: r + 4 <= N, the length of every array read or written.
+            unsafe {
+                let a = _mm256_mul_pd(_mm256_loadu_pd(z[0].as_ptr().add(r)), w0);
+                let b = _mm256_mul_pd(_mm256_loadu_pd(z[1].as_ptr().add(r)), w1);
+                let c = _mm256_mul_pd(_mm256_loadu_pd(z[2].as_ptr().add(r)), w2);
+                let o = out.as_mut_ptr().add(r);
+                _mm256_storeu_pd(o, _mm256_sub_pd(_mm256_loadu_pd(o), _mm256_add_pd(_mm256_add_pd(a, b), c)));
+            }
+            r += 4;
+        }
+        if r + 2 <= N {
+            // SAFETY: r + 2 <= N, as above.
+            unsafe {
+                let (w0, w1, w2) = (_mm_set1_pd(w[0]), _mm_set1_pd(w[1]), _mm_set1_pd(w[2]));
+                let a = _mm_mul_pd(_mm_loadu_pd(z[0].as_ptr().add(r)), w0);
+                let b = _mm_mul_pd(_mm_loadu_pd(z[1].as_ptr().add(r)), w1);
+                let c = _mm_mul_pd(_mm_loadu_pd(z[2].as_ptr().add(r)), w2);
+                let o = out.as_mut_ptr().add(r);
+                _mm_storeu_pd(o, _mm_sub_pd(_mm_loadu_pd(o), _mm_add_pd(_mm_add_pd(a, b), c)));
+            }
+            r += 2;
+        }
+        if r < N {
+            out[r] -= z[0][r] * w[0] + z[1][r] * w[1] + z[2][r] * w[2];
         }
     }
 
@@ -366,30 +405,56 @@ pub mod wide {
     pub unsafe fn add_rank2_lower(values: &mut [f64], col_starts: &[usize], js: [&[f64]; 2], jt: [&[f64]; 2]) {
         // SAFETY: the caller's promise, passed on.
         unsafe {
-            by_block_size!(js[0].len(), add_rank2_lower_fixed(values, col_starts, js, jt), {
-                let d = js[0].len();
-                for (c, &start) in col_starts.iter().enumerate().take(d) {
-                    add_column2(&mut values[start..start + d - c], js, c, [jt[0][c], jt[1][c]]);
+            match js[0].len() {
+                9 => lower_columns!(add_column2_at, values, col_starts, js, jt, 9; 0, 1, 2, 3, 4, 5, 6, 7, 8),
+                6 => lower_columns!(add_column2_at, values, col_starts, js, jt, 6; 0, 1, 2, 3, 4, 5),
+                3 => lower_columns!(add_column2_at, values, col_starts, js, jt, 3; 0, 1, 2),
+                d => {
+                    for (c, &start) in col_starts.iter().enumerate().take(d) {
+                        add_column2(&mut values[start..start + d - c], js, c, [jt[0][c], jt[1][c]]);
+                    }
                 }
-            })
+            }
         }
     }
 
+    /// [`add_column2`] on column `FIRST` of a diagonal block of a fixed size (see
+    /// [`sub_column_at`]).
     #[target_feature(enable = "avx2")]
     #[inline]
-    unsafe fn add_rank2_lower_fixed<const D: usize>(
+    unsafe fn add_column2_at<const FIRST: usize, const N: usize>(
         values: &mut [f64],
-        col_starts: &[usize],
-        js: [&[f64]; 2],
-        jt: [&[f64]; 2],
+        start: usize,
+        j: [&[f64]; 2],
+        t: [f64; 2],
     ) {
-        let js: [&[f64; D]; 2] = js.map(|j| j.try_into().expect("block rows"));
-        let jt: [&[f64; D]; 2] = jt.map(|j| j.try_into().expect("block columns"));
-        let cs: &[usize; D] = col_starts[..D].try_into().expect("block columns");
-        for c in 0..D {
-            let out = &mut values[cs[c]..cs[c] + D - c];
-            // SAFETY: passed on.
-            unsafe { add_column2(out, [&js[0][..], &js[1][..]], c, [jt[0][c], jt[1][c]]) };
+        let out: &mut [f64; N] = (&mut values[start..start + N]).try_into().expect("column run");
+        let j: [&[f64; N]; 2] = j.map(|jk| jk[FIRST..FIRST + N].try_into().expect("block rows"));
+        let (a, b) = (_mm256_set1_pd(t[0]), _mm256_set1_pd(t[1]));
+        let mut r = 0;
+        while r + 4 <= N {
+            // SAFETY: r + 4 <= N, the length of every array read or written.
+            unsafe {
+                let p = _mm256_mul_pd(_mm256_loadu_pd(j[0].as_ptr().add(r)), a);
+                let q = _mm256_mul_pd(_mm256_loadu_pd(j[1].as_ptr().add(r)), b);
+                let o = out.as_mut_ptr().add(r);
+                _mm256_storeu_pd(o, _mm256_add_pd(_mm256_loadu_pd(o), _mm256_add_pd(p, q)));
+            }
+            r += 4;
+        }
+        if r + 2 <= N {
+            // SAFETY: r + 2 <= N, as above.
+            unsafe {
+                let (a, b) = (_mm_set1_pd(t[0]), _mm_set1_pd(t[1]));
+                let p = _mm_mul_pd(_mm_loadu_pd(j[0].as_ptr().add(r)), a);
+                let q = _mm_mul_pd(_mm_loadu_pd(j[1].as_ptr().add(r)), b);
+                let o = out.as_mut_ptr().add(r);
+                _mm_storeu_pd(o, _mm_add_pd(_mm_loadu_pd(o), _mm_add_pd(p, q)));
+            }
+            r += 2;
+        }
+        if r < N {
+            out[r] += j[0][r] * t[0] + j[1][r] * t[1];
         }
     }
 

@@ -348,6 +348,8 @@ struct PointState {
     /// Local offsets of those blocks in the point's dense local system.
     local_offsets: Vec<usize>,
     local_dim: usize,
+    /// The dimension every block of `reduced` has, or 0 where they differ.
+    block_dim: usize,
     /// Pair index of every (i ≥ j) combination of `reduced`, row-major lower triangle.
     pairs: Vec<usize>,
     /// Residual blocks of the point.
@@ -394,6 +396,36 @@ struct PointPass<'a> {
     first: usize,
 }
 
+/// Per block pair (or block), where each of its columns starts in a values array, as one flat
+/// table: the assembly reads a pair's starts once per point that reaches the pair, and a
+/// vector per pair would add a header and a separate allocation to each of those reads.
+struct ColumnStarts {
+    starts: Vec<usize>,
+    /// Entry `p`'s starts are `starts[at[p]..at[p + 1]]`.
+    at: Vec<usize>,
+}
+
+impl ColumnStarts {
+    /// Zeroed starts for entries of `lens` columns each.
+    fn zeroed(lens: impl Iterator<Item = usize>) -> Self {
+        let mut at = vec![0];
+        for n in lens {
+            at.push(at[at.len() - 1] + n);
+        }
+        Self { starts: vec![0; at[at.len() - 1]], at }
+    }
+    #[inline(always)]
+    fn of(&self, p: usize) -> &[usize] {
+        &self.starts[self.at[p]..self.at[p + 1]]
+    }
+    fn of_mut(&mut self, p: usize) -> &mut [usize] {
+        &mut self.starts[self.at[p]..self.at[p + 1]]
+    }
+    fn len(&self) -> usize {
+        self.at.len() - 1
+    }
+}
+
 /// A [`DerivedLink`] on reduced indices.
 struct Link {
     link: DerivedLink,
@@ -423,12 +455,12 @@ pub struct Solver<'p, P: Problem> {
     point_blocks: Vec<usize>,
     jac_widths: Vec<usize>,
     /// Per pair (A ≥ B): value index of (first row, column c) for every column c of B.
-    pair_col_starts: Vec<Vec<usize>>,
+    pair_col_starts: ColumnStarts,
     /// Per reduced block that is a base of derived links, where column `c` of its `U`'s lower
     /// triangle starts in [`Accumulator::u`] (empty for the other blocks): an image
     /// residual's `J_eᵀ J_e` goes there instead of into `S`, so that the derived blocks' damping
     /// diagonal, `diag(Aᵀ U A)`, needs no derived Jacobian column.
-    u_col_starts: Vec<Vec<usize>>,
+    u_col_starts: ColumnStarts,
     u_len: usize,
     pair_blocks: Vec<(usize, usize)>,
     diag_value_index: Vec<usize>,
@@ -837,10 +869,15 @@ impl<'p, P: Problem> Solver<'p, P> {
                 point_cols.push(point_col.expect("a residual of the point names it"));
                 seg_starts.push(segs.len() as u32);
             }
+            let block_dim = match reduced.first().map(|&r| dims[reduced_blocks[r]]) {
+                Some(d) if reduced.iter().all(|&r| dims[reduced_blocks[r]] == d) => d,
+                _ => 0,
+            };
             points.push(PointState {
                 reduced,
                 local_offsets,
                 local_dim,
+                block_dim,
                 pairs,
                 residuals: res,
                 point_cols,
@@ -887,7 +924,7 @@ impl<'p, P: Problem> Solver<'p, P> {
         for (pi, &(a, b)) in pair_blocks.iter().enumerate() {
             partners[b].push((a, pi));
         }
-        let mut pair_col_starts = vec![Vec::new(); pair_blocks.len()];
+        let mut pair_col_starts = ColumnStarts::zeroed(pair_blocks.iter().map(|&(_, b)| dims[reduced_blocks[b]]));
         let mut col_ptr = Vec::with_capacity(reduced_dim + 1);
         let mut row_idx = Vec::new();
         let mut diag_value_index = vec![0; reduced_dim];
@@ -895,14 +932,11 @@ impl<'p, P: Problem> Solver<'p, P> {
         for b in 0..nr {
             partners[b].sort_unstable();
             let db = dims[reduced_blocks[b]];
-            for &(_, pi) in &partners[b] {
-                pair_col_starts[pi] = vec![0; db];
-            }
             for c in 0..db {
                 for &(a, pi) in &partners[b] {
                     let da = dims[reduced_blocks[a]];
                     let first = if a == b { c } else { 0 };
-                    pair_col_starts[pi][c] = row_idx.len();
+                    pair_col_starts.of_mut(pi)[c] = row_idx.len();
                     if a == b {
                         diag_value_index[reduced_offsets[b] + c] = row_idx.len();
                     }
@@ -933,15 +967,14 @@ impl<'p, P: Problem> Solver<'p, P> {
         let chol = SparseCholesky::with_ordering(reduced_dim, col_ptr, row_idx, perm)?;
         let mut pairs_in_storage_order: Vec<usize> = (0..pair_blocks.len()).collect();
         pairs_in_storage_order.sort_unstable_by_key(|&pi| (pair_blocks[pi].1, pair_blocks[pi].0));
-        let mut u_col_starts = vec![Vec::new(); nr];
+        let base_dim = |r: usize| if links_of_base[r].is_empty() { 0 } else { dims[reduced_blocks[r]] };
+        let mut u_col_starts = ColumnStarts::zeroed((0..nr).map(base_dim));
         let mut u_len = 0;
-        for (r, l) in links_of_base.iter().enumerate() {
-            if !l.is_empty() {
-                let d = dims[reduced_blocks[r]];
-                for c in 0..d {
-                    u_col_starts[r].push(u_len);
-                    u_len += d - c;
-                }
+        for r in 0..nr {
+            let d = base_dim(r);
+            for c in 0..d {
+                u_col_starts.of_mut(r)[c] = u_len;
+                u_len += d - c;
             }
         }
         Ok(Self {
@@ -1012,7 +1045,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             let di = dims[self.reduced_blocks[reduced[i]]];
             for j in 0..=i {
                 let dj = dims[self.reduced_blocks[reduced[j]]];
-                let cs = &self.pair_col_starts[pairs[pi]];
+                let cs = self.pair_col_starts.of(pairs[pi]);
                 let (oi, oj) = (local_offsets[i], local_offsets[j]);
                 if i == j {
                     for c in 0..dj {
@@ -1086,7 +1119,6 @@ impl<'p, P: Problem> Solver<'p, P> {
     /// `rhs −= W V⁻¹ gp`, block pair by block pair.
     #[inline(always)]
     fn assemble_point<const WIDE: bool>(&self, pass: &PointPass, p: usize, st: &mut PointState, acc: &mut Accumulator) {
-        let dims = self.problem.param_dims();
         let rbs = self.problem.residual_blocks();
         let pblock = self.point_blocks[p];
         let t_eval = Instant::now();
@@ -1102,6 +1134,22 @@ impl<'p, P: Problem> Solver<'p, P> {
             let width = self.jac_widths[k];
             let pcol = st.point_cols[ri] as usize;
             let segs = &st.segs[st.seg_starts[ri] as usize..st.seg_starts[ri + 1] as usize];
+            if let ([s], 2) = (segs, rbs[k].dim) {
+                // The common case at compile-time sizes (see `add_image_residual`).
+                let s = *s;
+                let st_at = (&st.reduced[..], &st.pairs[..], ld);
+                match s.dim {
+                    6 => {
+                        self.add_image_residual::<6, WIDE>(&mut st.w, st_at, s, pcol, width, &mut v, &mut gp, acc);
+                        continue;
+                    }
+                    9 => {
+                        self.add_image_residual::<9, WIDE>(&mut st.w, st_at, s, pcol, width, &mut v, &mut gp, acc);
+                        continue;
+                    }
+                    _ => {}
+                }
+            }
             let (jac, res) = (&acc.jac, &acc.r);
             // V, gp and W from the point columns.
             {
@@ -1172,11 +1220,11 @@ impl<'p, P: Problem> Solver<'p, P> {
                     if tl > sl {
                         continue;
                     }
-                    let ucs = if tl == sl { &self.u_col_starts[st.reduced[sl]][..] } else { &[] };
+                    let ucs = if tl == sl { self.u_col_starts.of(st.reduced[sl]) } else { &[] };
                     let (target, cs): (&mut [f64], &[usize]) = if !ucs.is_empty() {
                         (&mut acc.u, ucs)
                     } else {
-                        (&mut acc.values, &self.pair_col_starts[st.pairs[sl * (sl + 1) / 2 + tl]])
+                        (&mut acc.values, self.pair_col_starts.of(st.pairs[sl * (sl + 1) / 2 + tl]))
                     };
                     if rbs[k].dim == 2 {
                         // An image residual's two rows in one pass over the pair.
@@ -1245,20 +1293,43 @@ impl<'p, P: Problem> Solver<'p, P> {
         let (z0, rest) = z.split_at(ld);
         let (z1, z2) = rest.split_at(ld);
         // S −= Z Wᵀ, block pair by block pair, one contiguous column segment at a time.
-        let n = st.reduced.len();
-        for li in 0..n {
+        let (zs, ws) = ([z0, z1, z2], [w0, w1, w2]);
+        match st.block_dim {
+            6 => self.schur_uniform::<6, WIDE>(&st.reduced, &st.pairs, zs, ws, &vg, acc),
+            9 => self.schur_uniform::<9, WIDE>(&st.reduced, &st.pairs, zs, ws, &vg, acc),
+            _ => self.schur_general::<WIDE>(st, zs, ws, &vg, acc),
+        }
+        acc.z = z;
+        st.vinv = vinv;
+        st.gp = gp;
+        st.dp = dp;
+    }
+
+    /// `rhs −= W V⁻¹ gp` and `S −= Z Wᵀ` of [`Solver::assemble_point`], block pair by block
+    /// pair, for blocks of any dimensions.
+    #[inline(always)]
+    fn schur_general<const WIDE: bool>(
+        &self,
+        st: &PointState,
+        z: [&[f64]; 3],
+        w: [&[f64]; 3],
+        vg: &Vector3<f64>,
+        acc: &mut Accumulator,
+    ) {
+        let dims = self.problem.param_dims();
+        for li in 0..st.reduced.len() {
             let (oi, di) = (st.local_offsets[li], dims[self.reduced_blocks[st.reduced[li]]]);
             let o = self.reduced_offsets[st.reduced[li]];
             for r in 0..di {
                 let l = oi + r;
-                acc.rhs[o + r] -= w0[l] * vg[0] + w1[l] * vg[1] + w2[l] * vg[2];
+                acc.rhs[o + r] -= w[0][l] * vg[0] + w[1][l] * vg[1] + w[2][l] * vg[2];
             }
-            let zi = [&z0[oi..oi + di], &z1[oi..oi + di], &z2[oi..oi + di]];
+            let zi = [&z[0][oi..oi + di], &z[1][oi..oi + di], &z[2][oi..oi + di]];
             for lj in 0..=li {
                 let (oj, dj) = (st.local_offsets[lj], dims[self.reduced_blocks[st.reduced[lj]]]);
-                let cs = &self.pair_col_starts[st.pairs[li * (li + 1) / 2 + lj]];
-                let wj = [&w0[oj..oj + dj], &w1[oj..oj + dj], &w2[oj..oj + dj]];
-                // SAFETY (WIDE): as above.
+                let cs = self.pair_col_starts.of(st.pairs[li * (li + 1) / 2 + lj]);
+                let wj = [&w[0][oj..oj + dj], &w[1][oj..oj + dj], &w[2][oj..oj + dj]];
+                // SAFETY (WIDE): only the wide copy of the assembly passes WIDE, where the CPU has it.
                 match (WIDE, li == lj) {
                     (true, true) => unsafe { kernels::wide::sub_rank3_lower(&mut acc.values, cs, zi, wj) },
                     (true, false) => unsafe { kernels::wide::sub_rank3(&mut acc.values, cs, zi, wj) },
@@ -1267,10 +1338,112 @@ impl<'p, P: Problem> Solver<'p, P> {
                 }
             }
         }
-        acc.z = z;
-        st.vinv = vinv;
-        st.gp = gp;
-        st.dp = dp;
+    }
+
+    /// `rhs −= W V⁻¹ gp` and `S −= Z Wᵀ` of [`Solver::assemble_point`] for a point whose
+    /// reduced blocks all have `D` scalars (ISO exposures, BAL cameras): the general loop's
+    /// operations in its order, at compile-time sizes.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn schur_uniform<const D: usize, const WIDE: bool>(
+        &self,
+        reduced: &[usize],
+        pairs: &[usize],
+        z: [&[f64]; 3],
+        w: [&[f64]; 3],
+        vg: &Vector3<f64>,
+        acc: &mut Accumulator,
+    ) {
+        let mut pi = 0;
+        for (li, &ri) in reduced.iter().enumerate() {
+            let oi = li * D;
+            let o = self.reduced_offsets[ri];
+            let rhs: &mut [f64; D] = (&mut acc.rhs[o..o + D]).try_into().expect("block rows");
+            let wi: [&[f64; D]; 3] = w.map(|wk| wk[oi..oi + D].try_into().expect("block rows"));
+            for r in 0..D {
+                rhs[r] -= wi[0][r] * vg[0] + wi[1][r] * vg[1] + wi[2][r] * vg[2];
+            }
+            let zi = z.map(|zk| &zk[oi..oi + D]);
+            for lj in 0..=li {
+                let oj = lj * D;
+                let cs = self.pair_col_starts.of(pairs[pi]);
+                pi += 1;
+                let wj = w.map(|wk| &wk[oj..oj + D]);
+                // SAFETY (WIDE): only the wide copy of the assembly passes WIDE.
+                match (WIDE, li == lj) {
+                    (true, true) => unsafe { kernels::wide::sub_rank3_lower(&mut acc.values, cs, zi, wj) },
+                    (true, false) => unsafe { kernels::wide::sub_rank3(&mut acc.values, cs, zi, wj) },
+                    (false, true) => kernels::sub_rank3_lower(&mut acc.values, cs, zi, wj),
+                    (false, false) => kernels::sub_rank3(&mut acc.values, cs, zi, wj),
+                }
+            }
+        }
+    }
+
+    /// What [`Solver::assemble_point`]'s general loops do for one residual of two rows (an
+    /// image observation) on its point and a single reduced block of `D` scalars (an ISO
+    /// exposure, its mounting folded; a BAL camera), the common case, at compile-time sizes:
+    /// `V`, `gp`, the block's rows of `W`, its gradient, damping diagonal and `U`, with the
+    /// same operations in the same order (the same bits).
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn add_image_residual<const D: usize, const WIDE: bool>(
+        &self,
+        w: &mut [f64],
+        (reduced, pairs, ld): (&[usize], &[usize], usize),
+        s: Seg,
+        pcol: usize,
+        width: usize,
+        v: &mut Matrix3<f64>,
+        gp: &mut Vector3<f64>,
+        acc: &mut Accumulator,
+    ) {
+        let (r0, r1) = acc.jac[..2 * width].split_at(width);
+        let (e0, e1) = (acc.r[0], acc.r[1]);
+        let p0: [f64; 3] = r0[pcol..pcol + 3].try_into().expect("point columns");
+        let p1: [f64; 3] = r1[pcol..pcol + 3].try_into().expect("point columns");
+        for (p, e) in [(&p0, e0), (&p1, e1)] {
+            for a in 0..3 {
+                gp[a] -= p[a] * e;
+                for b in 0..3 {
+                    v[(a, b)] += p[a] * p[b];
+                }
+            }
+        }
+        let c = s.col as usize;
+        let j0: &[f64; D] = r0[c..c + D].try_into().expect("block columns");
+        let j1: &[f64; D] = r1[c..c + D].try_into().expect("block columns");
+        let o = s.local_offset as usize;
+        for k in 0..3 {
+            let wk: &mut [f64; D] = (&mut w[k * ld + o..k * ld + o + D]).try_into().expect("W rows");
+            for i in 0..D {
+                wk[i] += j0[i] * p0[k] + j1[i] * p1[k];
+            }
+        }
+        let sl = s.local as usize;
+        let ro = self.reduced_offsets[reduced[sl]];
+        let grad: &mut [f64; D] = (&mut acc.grad[ro..ro + D]).try_into().expect("gradient");
+        let rhs: &mut [f64; D] = (&mut acc.rhs[ro..ro + D]).try_into().expect("right-hand side");
+        let diag: &mut [f64; D] = (&mut acc.diag[ro..ro + D]).try_into().expect("diagonal");
+        for i in 0..D {
+            let g = 0.0 - j0[i] * e0 - j1[i] * e1;
+            grad[i] += g;
+            rhs[i] += g;
+            diag[i] += j0[i] * j0[i] + j1[i] * j1[i];
+        }
+        let ucs = self.u_col_starts.of(reduced[sl]);
+        let (target, cs): (&mut [f64], &[usize]) = if !ucs.is_empty() {
+            (&mut acc.u, ucs)
+        } else {
+            (&mut acc.values, self.pair_col_starts.of(pairs[sl * (sl + 1) / 2 + sl]))
+        };
+        let js = [&j0[..], &j1[..]];
+        if WIDE {
+            // SAFETY: only the wide copy of the assembly passes WIDE, where the CPU has it.
+            unsafe { kernels::wide::add_rank2_lower(target, cs, js, js) }
+        } else {
+            kernels::add_rank2_lower(target, cs, js, js)
+        }
     }
 
     /// Builds the damped reduced system at `x` into `self.accs[0]`. `radius = None` means no
@@ -1417,7 +1590,8 @@ impl<'p, P: Problem> Solver<'p, P> {
     /// `diag(Aᵀ U A)`, summed over the links.
     fn add_base_u(&self, acc: &mut Accumulator) {
         let dims = self.problem.param_dims();
-        for (r, ucs) in self.u_col_starts.iter().enumerate() {
+        for r in 0..self.u_col_starts.len() {
+            let ucs = self.u_col_starts.of(r);
             let (o, d) = (self.reduced_offsets[r], ucs.len());
             for (c, &uc) in ucs.iter().enumerate() {
                 let at = self.diag_value_index[o + c];
@@ -1427,7 +1601,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             }
         }
         for (link, a) in self.links.iter().zip(&self.link_factors) {
-            let ucs = &self.u_col_starts[link.base];
+            let ucs = self.u_col_starts.of(link.base);
             let (db, dd) = (ucs.len(), dims[self.reduced_blocks[link.derived]]);
             // U's (p, q) entry from its lower triangle.
             let u = |p: usize, q: usize| if p >= q { acc.u[ucs[q] + p - q] } else { acc.u[ucs[p] + q - p] };
@@ -1506,7 +1680,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                     continue;
                 }
                 let (da, oa) = (dim(a), self.reduced_offsets[a]);
-                let cs = &self.pair_col_starts[pi];
+                let cs = self.pair_col_starts.of(pi);
                 if a != b {
                     for j in 0..db {
                         let col = &acc.values[cs[j]..cs[j] + da];
@@ -1541,7 +1715,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             for &pi in column {
                 let d = self.pair_blocks[pi].0;
                 if self.is_derived[d] {
-                    let (cs, yd) = (&self.pair_col_starts[pi], &y[panel_of[d]..]);
+                    let (cs, yd) = (self.pair_col_starts.of(pi), &y[panel_of[d]..]);
                     for j in 0..db {
                         for i in 0..dim(d) {
                             acc.values[cs[j] + i] += yd[i * n + ob + j];
@@ -1557,7 +1731,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             let dd = dim(d);
             for &pi in column {
                 let a = self.pair_blocks[pi].0;
-                let (cs, da) = (&self.pair_col_starts[pi], dim(a));
+                let (cs, da) = (self.pair_col_starts.of(pi), dim(a));
                 if !self.is_derived[a] {
                     let (yd, oa) = (&y[panel_of[d]..], self.reduced_offsets[a]);
                     for j in 0..dd {
@@ -1980,7 +2154,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             let (da, db) = (dims[self.reduced_blocks[a]], dims[self.reduced_blocks[b]]);
             let (oa, ob) = (self.reduced_offsets[a], self.reduced_offsets[b]);
             for c in 0..db {
-                let base = self.pair_col_starts[pi][c];
+                let base = self.pair_col_starts.of(pi)[c];
                 let first = if a == b { c } else { 0 };
                 for r in first..da {
                     let v = values[base + r - first];

@@ -150,12 +150,13 @@ struct PosePart {
 
 /// The factor of an observation's Jacobian on one pose block that does not depend on the
 /// point: with `d = R_cᵀ(X − X_o)`, `∂d/∂θ = [I | [d]×] · M`, `M = [−R_cᵀ·∂X_o/∂θ ; ∂ω/∂θ]`
-/// (6 × `dim`). `m_cols[c]` is column `c` of `M`.
+/// (6 × `dim`). `m_rows[q]` is row `q` of `M`, its columns past `dim` unused (rows, so that an
+/// observation's columns `g · M` are six whole-row updates the compiler vectorises).
 #[derive(Clone, Debug, PartialEq)]
 struct PoseFactor {
     block: usize,
     dim: usize,
-    m_cols: [[f64; 6]; 6],
+    m_rows: [[f64; 6]; 6],
 }
 
 /// The pose factors of a frame's pose parts, given `R_cᵀ`.
@@ -164,14 +165,14 @@ fn pose_factors(rct: &Mat3, parts: &[PosePart], dims: &[usize]) -> Vec<PoseFacto
         .iter()
         .map(|p| {
             let a = -rct * p.d_center;
-            let mut m_cols = [[0.0; 6]; 6];
-            for (c, col) in m_cols.iter_mut().enumerate() {
+            let mut m_rows = [[0.0; 6]; 6];
+            for c in 0..a.ncols() {
                 for k in 0..3 {
-                    col[k] = a[(k, c)];
-                    col[3 + k] = p.d_rotation[(k, c)];
+                    m_rows[k][c] = a[(k, c)];
+                    m_rows[3 + k][c] = p.d_rotation[(k, c)];
                 }
             }
-            PoseFactor { block: p.block, dim: dims[p.block], m_cols }
+            PoseFactor { block: p.block, dim: dims[p.block], m_rows }
         })
         .collect()
 }
@@ -863,15 +864,15 @@ impl<'b> IsoProblem<'b> {
         j0.fill(0.0);
         j1.fill(0.0);
         let mut put_part = |col: usize, f: &PoseFactor| {
-            for (c, m) in f.m_cols[..f.dim].iter().enumerate() {
-                let (mut a, mut b) = (0.0, 0.0);
-                for q in 0..6 {
-                    a += g[0][q] * m[q];
-                    b += g[1][q] * m[q];
+            let (mut a, mut b) = ([0.0; 6], [0.0; 6]);
+            for (q, m) in f.m_rows.iter().enumerate() {
+                for c in 0..6 {
+                    a[c] += g[0][q] * m[c];
+                    b[c] += g[1][q] * m[c];
                 }
-                j0[col + c] = a;
-                j1[col + c] = b;
             }
+            j0[col..col + f.dim].copy_from_slice(&a[..f.dim]);
+            j1[col..col + f.dim].copy_from_slice(&b[..f.dim]);
         };
         // The exposure's block first, the point's (∂d/∂X = R_cᵀ) at 6, then the mounting.
         put_part(0, &parts[0]);
@@ -1109,8 +1110,8 @@ impl Problem for IsoProblem<'_> {
             let base = parts.iter().find(|f| f.block == link.base).expect("the frame's exposure part");
             let derived = parts.iter().find(|f| f.block == link.derived).expect("the frame's mounting part");
             assert_eq!(base.dim, 6, "an exposure block has six unknowns");
-            let m0 = nalgebra::Matrix6::from_fn(|r, c| base.m_cols[c][r]);
-            let md = nalgebra::Matrix6::from_fn(|r, c| if c < derived.dim { derived.m_cols[c][r] } else { 0.0 });
+            let m0 = nalgebra::Matrix6::from_fn(|r, c| base.m_rows[r][c]);
+            let md = nalgebra::Matrix6::from_fn(|r, c| if c < derived.dim { derived.m_rows[r][c] } else { 0.0 });
             let dd = derived.dim;
             match m0.lu().solve(&md) {
                 Some(s) => (0..6).for_each(|r| (0..dd).for_each(|c| a[r * dd + c] = s[(r, c)])),
