@@ -27,18 +27,27 @@ fn peak_rss_mib() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
-/// Fill and factorisation time of the reduced system at the DG start, per ordering.
-fn fill(name: &str, block: &isopipe::block::Block, o: &isopipe::adjust::iso::IsoOptions) -> anyhow::Result<()> {
-    use isopipe::adjust::lsq::Solver;
-    use isopipe::adjust::model::IsoProblem;
+/// The ISO problem of `block` and its parameters at the DG start (points intersected from the
+/// POS through the nominal mounting).
+fn dg_start<'b>(
+    block: &'b isopipe::block::Block,
+    o: &isopipe::adjust::iso::IsoOptions,
+) -> (isopipe::adjust::model::IsoProblem<'b>, isopipe::adjust::lsq::Params) {
     let m = o.model.mount(0);
     let poses = isopipe::dg::poses_from_pos(block, &[(m.lever_arm_m, m.boresight_rad)]);
     let start: Vec<isopipe::geometry::Vec3> = isopipe::dg::intersect_all(block, &block.cameras, &poses)
         .iter()
         .map(|p| p.as_ref().map(|p| isopipe::geometry::Vec3::from(p.position_m)).unwrap_or_default())
         .collect();
-    let prob = IsoProblem::new(block, o.model.clone());
+    let prob = isopipe::adjust::model::IsoProblem::new(block, o.model.clone());
     let x = prob.initial_params(&start);
+    (prob, x)
+}
+
+/// Fill and factorisation time of the reduced system at the DG start, per ordering.
+fn fill(name: &str, block: &isopipe::block::Block, o: &isopipe::adjust::iso::IsoOptions) -> anyhow::Result<()> {
+    use isopipe::adjust::lsq::Solver;
+    let (prob, x) = dg_start(block, o);
     for ordering in [Ordering::Amd, Ordering::NestedDissection] {
         let t = std::time::Instant::now();
         let mut solver = Solver::with_ordering(&prob, ordering)?;
@@ -69,15 +78,7 @@ fn assembly_only(
     n: usize,
 ) -> anyhow::Result<()> {
     use isopipe::adjust::lsq::Solver;
-    use isopipe::adjust::model::IsoProblem;
-    let m = o.model.mount(0);
-    let poses = isopipe::dg::poses_from_pos(block, &[(m.lever_arm_m, m.boresight_rad)]);
-    let start: Vec<isopipe::geometry::Vec3> = isopipe::dg::intersect_all(block, &block.cameras, &poses)
-        .iter()
-        .map(|p| p.as_ref().map(|p| isopipe::geometry::Vec3::from(p.position_m)).unwrap_or_default())
-        .collect();
-    let prob = IsoProblem::new(block, o.model.clone());
-    let x = prob.initial_params(&start);
+    let (prob, x) = dg_start(block, o);
     let mut solver = Solver::new(&prob)?;
     let (mut assembly_ms, mut cost_ms) = (Vec::new(), Vec::new());
     for _ in 0..n {

@@ -642,7 +642,8 @@ mod tests {
             return;
         }
         let val = |i: usize| (i as f64 * 0.7531 + 0.1).sin() * 1e3_f64.powf(((i % 5) as f64 - 2.0) / 4.0);
-        for (di, dj) in [(9, 9), (6, 9), (9, 6), (3, 6), (6, 3), (8, 8), (4, 7), (5, 5), (1, 1)] {
+        // The diagonal sizes 9, 6 and 3 run the unrolled lower kernels, 8, 5 and 1 the general ones.
+        for (di, dj) in [(9, 9), (6, 6), (3, 3), (6, 9), (9, 6), (3, 6), (6, 3), (8, 8), (4, 7), (5, 5), (1, 1)] {
             let z: Vec<Vec<f64>> = (0..3).map(|k| (0..di).map(|r| val(r * 3 + k)).collect()).collect();
             let w: Vec<Vec<f64>> = (0..3).map(|k| (0..dj).map(|c| val(100 + c * 3 + k)).collect()).collect();
             let (zr, wr) = ([&z[0][..], &z[1], &z[2]], [&w[0][..], &w[1], &w[2]]);

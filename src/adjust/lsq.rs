@@ -708,6 +708,19 @@ fn nested_dissection(pos: &[Option<[f64; 2]>], pairs: &[(usize, usize)]) -> Vec<
     order
 }
 
+/// One block pair's `S_ij −= Z_i W_jᵀ` (a diagonal pair's lower part), by the wide kernels in the
+/// assembly's wide copy.
+#[inline(always)]
+fn sub_pair<const WIDE: bool>(values: &mut [f64], cs: &[usize], z: [&[f64]; 3], w: [&[f64]; 3], diagonal: bool) {
+    // SAFETY (WIDE): only the wide copy of the assembly passes WIDE, where the CPU has it.
+    match (WIDE, diagonal) {
+        (true, true) => unsafe { kernels::wide::sub_rank3_lower(values, cs, z, w) },
+        (true, false) => unsafe { kernels::wide::sub_rank3(values, cs, z, w) },
+        (false, true) => kernels::sub_rank3_lower(values, cs, z, w),
+        (false, false) => kernels::sub_rank3(values, cs, z, w),
+    }
+}
+
 const DIAG_MIN: f64 = 1e-6;
 const DIAG_MAX: f64 = 1e32;
 
@@ -1329,13 +1342,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                 let (oj, dj) = (st.local_offsets[lj], dims[self.reduced_blocks[st.reduced[lj]]]);
                 let cs = self.pair_col_starts.of(st.pairs[li * (li + 1) / 2 + lj]);
                 let wj = [&w[0][oj..oj + dj], &w[1][oj..oj + dj], &w[2][oj..oj + dj]];
-                // SAFETY (WIDE): only the wide copy of the assembly passes WIDE, where the CPU has it.
-                match (WIDE, li == lj) {
-                    (true, true) => unsafe { kernels::wide::sub_rank3_lower(&mut acc.values, cs, zi, wj) },
-                    (true, false) => unsafe { kernels::wide::sub_rank3(&mut acc.values, cs, zi, wj) },
-                    (false, true) => kernels::sub_rank3_lower(&mut acc.values, cs, zi, wj),
-                    (false, false) => kernels::sub_rank3(&mut acc.values, cs, zi, wj),
-                }
+                sub_pair::<WIDE>(&mut acc.values, cs, zi, wj, li == lj);
             }
         }
     }
@@ -1369,13 +1376,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                 let cs = self.pair_col_starts.of(pairs[pi]);
                 pi += 1;
                 let wj = w.map(|wk| &wk[oj..oj + D]);
-                // SAFETY (WIDE): only the wide copy of the assembly passes WIDE.
-                match (WIDE, li == lj) {
-                    (true, true) => unsafe { kernels::wide::sub_rank3_lower(&mut acc.values, cs, zi, wj) },
-                    (true, false) => unsafe { kernels::wide::sub_rank3(&mut acc.values, cs, zi, wj) },
-                    (false, true) => kernels::sub_rank3_lower(&mut acc.values, cs, zi, wj),
-                    (false, false) => kernels::sub_rank3(&mut acc.values, cs, zi, wj),
-                }
+                sub_pair::<WIDE>(&mut acc.values, cs, zi, wj, li == lj);
             }
         }
     }
