@@ -124,6 +124,13 @@ fn main() -> anyhow::Result<()> {
         Err(_) => None,
         Ok(o) => anyhow::bail!("AB={o}: expected fold or cg_f32"),
     };
+    let assembly = match std::env::var("ASSEMBLY") {
+        Err(_) => None,
+        Ok(v) => match v.parse::<usize>() {
+            Ok(n) if n > 0 => Some(n),
+            _ => anyhow::bail!("ASSEMBLY={v}: expected a count of at least 1"),
+        },
+    };
     let ordering = match std::env::var("ORDERING").as_deref() {
         Ok("nested_dissection") => Ordering::NestedDissection,
         Ok("amd") | Err(_) => Ordering::Amd,
@@ -149,8 +156,8 @@ fn main() -> anyhow::Result<()> {
         o.forcing = forcing;
         o.cg_matrix = cg_matrix;
         o.ordering = ordering;
-        if let Some(n) = std::env::var("ASSEMBLY").ok().and_then(|v| v.parse::<usize>().ok()) {
-            assembly_only(&name, &block, &o, n.max(1))?;
+        if let Some(n) = assembly {
+            assembly_only(&name, &block, &o, n)?;
             continue;
         }
         if let Some(what) = ab {

@@ -171,35 +171,8 @@ pub mod wide {
         let (w0, w1, w2, cs) = (&w[0][..dj], &w[1][..dj], &w[2][..dj], &col_starts[..dj]);
         for c in 0..dj {
             let out: &mut [f64; D] = (&mut values[cs[c]..cs[c] + D]).try_into().expect("column run");
-            let (a, b, e) = (_mm256_set1_pd(w0[c]), _mm256_set1_pd(w1[c]), _mm256_set1_pd(w2[c]));
-            let mut r = 0;
-            while r + 4 <= D {
-                // SAFETY: r + 4 <= D, the length of every array read or written.
-                unsafe {
-                    let p = _mm256_mul_pd(_mm256_loadu_pd(z[0].as_ptr().add(r)), a);
-                    let q = _mm256_mul_pd(_mm256_loadu_pd(z[1].as_ptr().add(r)), b);
-                    let t = _mm256_mul_pd(_mm256_loadu_pd(z[2].as_ptr().add(r)), e);
-                    let o = out.as_mut_ptr().add(r);
-                    _mm256_storeu_pd(o, _mm256_sub_pd(_mm256_loadu_pd(o), _mm256_add_pd(_mm256_add_pd(p, q), t)));
-                }
-                r += 4;
-            }
-            if r + 2 <= D {
-                // SAFETY: r + 2 <= D, as above; two lanes for the rows left (6 = 4 + 2, 3 = 2 + 1).
-                unsafe {
-                    let (a, b, e) = (_mm_set1_pd(w0[c]), _mm_set1_pd(w1[c]), _mm_set1_pd(w2[c]));
-                    let p = _mm_mul_pd(_mm_loadu_pd(z[0].as_ptr().add(r)), a);
-                    let q = _mm_mul_pd(_mm_loadu_pd(z[1].as_ptr().add(r)), b);
-                    let t = _mm_mul_pd(_mm_loadu_pd(z[2].as_ptr().add(r)), e);
-                    let o = out.as_mut_ptr().add(r);
-                    _mm_storeu_pd(o, _mm_sub_pd(_mm_loadu_pd(o), _mm_add_pd(_mm_add_pd(p, q), t)));
-                }
-                r += 2;
-            }
-            while r < D {
-                out[r] -= z[0][r] * w0[c] + z[1][r] * w1[c] + z[2][r] * w2[c];
-                r += 1;
-            }
+            // SAFETY: passed on.
+            unsafe { sub_column_n(out, z, [w0[c], w1[c], w2[c]]) };
         }
     }
 
@@ -225,9 +198,10 @@ pub mod wide {
         }
     }
 
-    /// Column `FIRST` of a diagonal block of a fixed size, its rows `FIRST..FIRST + N` at
-    /// `values[start..]`: [`sub_column`] at a compile-time length, so that none of a lower
-    /// kernel's columns (each one row shorter than the last) runs the run-time remainder code.
+    /// Rows `FIRST..FIRST + N` of one column of a fixed-size block, at `values[start..]`:
+    /// [`sub_column`] at a compile-time length, for the fixed-size kernels (an off-diagonal
+    /// pair's columns, `FIRST = 0`; a diagonal block's, each one row shorter than the last), so
+    /// that none runs the run-time remainder code.
     #[target_feature(enable = "avx2")]
     #[inline]
     unsafe fn sub_column_at<const FIRST: usize, const N: usize>(
@@ -238,6 +212,14 @@ pub mod wide {
     ) {
         let out: &mut [f64; N] = (&mut values[start..start + N]).try_into().expect("column run");
         let z: [&[f64; N]; 3] = z.map(|zk| zk[FIRST..FIRST + N].try_into().expect("block rows"));
+        // SAFETY: passed on.
+        unsafe { sub_column_n(out, z, w) }
+    }
+
+    /// [`sub_column`] on `N` rows, `N` fixed.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn sub_column_n<const N: usize>(out: &mut [f64; N], z: [&[f64; N]; 3], w: [f64; 3]) {
         let (w0, w1, w2) = (_mm256_set1_pd(w[0]), _mm256_set1_pd(w[1]), _mm256_set1_pd(w[2]));
         let mut r = 0;
         while r + 4 <= N {

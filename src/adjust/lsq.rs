@@ -1350,7 +1350,6 @@ impl<'p, P: Problem> Solver<'p, P> {
     /// `rhs −= W V⁻¹ gp` and `S −= Z Wᵀ` of [`Solver::assemble_point`] for a point whose
     /// reduced blocks all have `D` scalars (ISO exposures, BAL cameras): the general loop's
     /// operations in its order, at compile-time sizes.
-    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn schur_uniform<const D: usize, const WIDE: bool>(
         &self,
