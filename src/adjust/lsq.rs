@@ -38,8 +38,9 @@ pub trait Problem: Sync {
     /// Whether each parameter block is eliminated (must then have dimension 3).
     fn eliminated(&self) -> &[bool];
     fn residual_blocks(&self) -> &[ResidualBlock];
-    /// Writes the whitened residuals of block `k` to `r` and, when asked, its Jacobian: for each
-    /// of its parameter blocks in order, a `dim × param_dim` row-major matrix, concatenated.
+    /// Writes the whitened residuals of block `k` to `r` and, when asked, its Jacobian: a
+    /// `dim × width` row-major matrix (`jac` holds exactly that many values), `width` the sum
+    /// of its parameter blocks' dimensions, their columns side by side in the blocks' order.
     fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>);
     /// As [`Problem::evaluate`] with the Jacobian, for a residual with a point, where the
     /// columns of derived blocks ([`Problem::derived_links`]) may be left zero: the assembly
@@ -1082,7 +1083,7 @@ impl<'p, P: Problem> Solver<'p, P> {
 
     /// Evaluates one residual block with Jacobian into `acc.r`/`acc.jac`, applying the robust
     /// weight. Returns false when non-finite.
-    #[inline]
+    #[inline(always)]
     fn eval_block(&self, k: usize, x: &Params, huber_k: Option<f64>, acc: &mut Accumulator, bases_only: bool) -> bool {
         let rb = &self.problem.residual_blocks()[k];
         acc.r.clear();

@@ -177,6 +177,21 @@ fn pose_factors(rct: &Mat3, parts: &[PosePart], dims: &[usize]) -> Vec<PoseFacto
         .collect()
 }
 
+/// An image residual's columns `g · M` on the pose block of `f`, from `col` in its two
+/// Jacobian rows (`g`: the rows' `∂r/∂d · [I | [d]×]`).
+#[inline(always)]
+fn put_pose_part(g: &[[f64; 6]; 2], f: &PoseFactor, col: usize, j0: &mut [f64], j1: &mut [f64]) {
+    let (mut a, mut b) = ([0.0; 6], [0.0; 6]);
+    for (q, m) in f.m_rows.iter().enumerate() {
+        for c in 0..6 {
+            a[c] += g[0][q] * m[c];
+            b[c] += g[1][q] * m[c];
+        }
+    }
+    j0[col..col + f.dim].copy_from_slice(&a[..f.dim]);
+    j1[col..col + f.dim].copy_from_slice(&b[..f.dim]);
+}
+
 /// A frame's pose at some parameter values and, per pose part, its [`PoseFactor`].
 struct FramePoseMemo {
     problem: u64,
@@ -267,6 +282,33 @@ pub struct IsoProblem<'b> {
     /// This problem's identity in the frame-pose memo (unique per construction; the problem
     /// does not change after it).
     memo_id: u64,
+    /// Per observation whose camera's IOP is not adjusted, its [`MeasuredPhoto`] (the same at
+    /// every parameter value, so made once); `None` where the IOP is adjusted.
+    measured: Vec<Option<MeasuredPhoto>>,
+}
+
+/// An observation's measured photo coordinates (mm) relative to the principal point and
+/// corrected for distortion (Eq. 1's `x − x_p − Δx`), and `1/σ` in mm.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct MeasuredPhoto {
+    x_mm: f64,
+    y_mm: f64,
+    inv_sigma_mm: f64,
+}
+
+/// [`MeasuredPhoto`] of observation `o` on `cam` with the IOP vector `iop`, and the
+/// coordinates before the distortion correction (for its derivatives).
+fn measured_photo(
+    o: &crate::block::BlockObservation,
+    cam: &crate::geometry::Camera,
+    iop: &[f64; 8],
+) -> (MeasuredPhoto, (f64, f64)) {
+    let (xm, ym) =
+        crate::geometry::photo_from_pixel(cam.width_px, cam.height_px, cam.pixel_size_mm, 0.0, 0.0, o.col_px, o.row_px);
+    let (xb, yb) = (xm - iop[1], ym - iop[2]);
+    let (dx, dy) = distortion(iop, xb, yb);
+    let sigma_mm = o.sigma_px * cam.pixel_size_mm;
+    (MeasuredPhoto { x_mm: xb - dx, y_mm: yb - dy, inv_sigma_mm: 1.0 / sigma_mm }, (xb, yb))
 }
 
 impl<'b> IsoProblem<'b> {
@@ -416,7 +458,18 @@ impl<'b> IsoProblem<'b> {
             rotation_at,
             rotation_ref,
             memo_id: NEXT_PROBLEM_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+            measured: Vec::new(),
         };
+        let fixed_iop: Vec<Option<[f64; 8]>> =
+            (0..n_cam).map(|c| prob.iop_block[c].is_none().then(|| block.cameras[c].iop_vector())).collect();
+        prob.measured = block
+            .observations
+            .iter()
+            .map(|o| {
+                let c = block.images[o.image].camera;
+                fixed_iop[c].as_ref().map(|iop| measured_photo(o, &block.cameras[c], iop).0)
+            })
+            .collect();
         let mut residuals = Vec::new();
         let mut kinds = Vec::new();
         for (k, o) in block.observations.iter().enumerate() {
@@ -767,6 +820,10 @@ impl<'b> IsoProblem<'b> {
 
     /// Calls `f` with the frame's pose `(X_o, R_c)` at `x` and, with `jac`, its pose parts
     /// as `(block, −R_cᵀ·∂X_o/∂θ, ∂ω/∂θ)`, from this thread's memo where it holds them.
+    /// Inlined whole into its caller, so that the assembly's wide copy compiles the image
+    /// residual for the wide vector units too (a closure passed to the thread-local's `with`
+    /// stayed a separate, plain function).
+    #[inline(always)]
     fn with_frame_pose<T>(
         &self,
         image: usize,
@@ -774,42 +831,56 @@ impl<'b> IsoProblem<'b> {
         jac: bool,
         f: impl FnOnce(&Vec3, &Mat3, Option<&[PoseFactor]>) -> T,
     ) -> T {
-        FRAME_POSES.with(|memo| {
-            let mut memo = memo.borrow_mut();
-            if memo.is_empty() {
-                memo.resize_with(FRAME_POSE_MEMO, || None);
-            }
-            let slot = &mut memo[image % FRAME_POSE_MEMO];
-            let hit = slot.as_ref().is_some_and(|e| {
-                e.problem == self.memo_id
-                    && e.image == image
-                    && (e.parts.is_some() || !jac)
-                    && same_bits(&e.spans, &e.key, x)
-            });
-            if !hit {
-                let mut deps = vec![self.image_block[image].expect("adjusted image")];
-                deps.extend(self.pose_blocks(image));
-                let spans = deps.iter().map(|&b| (x.offsets[b], x.offsets[b + 1])).collect();
-                let key = deps.iter().flat_map(|&b| x.block(b)).map(|v| v.to_bits()).collect();
-                let (center, rotation, parts) = self.frame_pose(image, x, jac);
-                let parts = jac.then(|| pose_factors(&rotation.transpose(), &parts, &self.dims));
-                *slot = Some(FramePoseMemo { problem: self.memo_id, image, spans, key, center, rotation, parts });
-            }
-            let e = slot.as_ref().unwrap();
-            f(&e.center, &e.rotation, if jac { e.parts.as_deref() } else { None })
-        })
+        let cell: *const std::cell::RefCell<Vec<Option<FramePoseMemo>>> = FRAME_POSES.with(|m| m as *const _);
+        // SAFETY: a thread-local lives until its thread exits, and this thread is running this
+        // call; the RefCell still guards the borrow.
+        let mut memo = unsafe { &*cell }.borrow_mut();
+        if memo.is_empty() {
+            memo.resize_with(FRAME_POSE_MEMO, || None);
+        }
+        let slot = &mut memo[image % FRAME_POSE_MEMO];
+        let hit = slot.as_ref().is_some_and(|e| {
+            e.problem == self.memo_id
+                && e.image == image
+                && (e.parts.is_some() || !jac)
+                && same_bits(&e.spans, &e.key, x)
+        });
+        if !hit {
+            *slot = Some(self.frame_pose_memo(image, x, jac));
+        }
+        let e = slot.as_ref().unwrap();
+        f(&e.center, &e.rotation, if jac { e.parts.as_deref() } else { None })
     }
 
+    /// A new memo entry for the frame's pose at `x` (once per frame and parameter value).
+    #[cold]
+    #[inline(never)]
+    fn frame_pose_memo(&self, image: usize, x: &Params, jac: bool) -> FramePoseMemo {
+        let mut deps = vec![self.image_block[image].expect("adjusted image")];
+        deps.extend(self.pose_blocks(image));
+        let spans = deps.iter().map(|&b| (x.offsets[b], x.offsets[b + 1])).collect();
+        let key = deps.iter().flat_map(|&b| x.block(b)).map(|v| v.to_bits()).collect();
+        let (center, rotation, parts) = self.frame_pose(image, x, jac);
+        let parts = jac.then(|| pose_factors(&rotation.transpose(), &parts, &self.dims));
+        FramePoseMemo { problem: self.memo_id, image, spans, key, center, rotation, parts }
+    }
+
+    #[inline(always)]
     fn image_residual(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>, mounting_columns: bool) {
         let o = &self.block.observations[k];
-        self.with_frame_pose(o.image, x, jac.is_some(), |xc, rc, parts| {
-            self.image_residual_at(k, xc, rc, parts, x, r, jac, mounting_columns)
-        })
+        self.with_frame_pose(
+            o.image,
+            x,
+            jac.is_some(),
+            #[inline(always)]
+            |xc, rc, parts| self.image_residual_at(k, xc, rc, parts, x, r, jac, mounting_columns),
+        )
     }
 
     /// The image residual of observation `k` from its frame's pose (and pose parts with `jac`);
     /// without `mounting_columns` the columns of the pose's parts after the exposure's (the
     /// mounting) stay zero.
+    #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn image_residual_at(
         &self,
@@ -824,28 +895,22 @@ impl<'b> IsoProblem<'b> {
     ) {
         let o = &self.block.observations[k];
         let cam_index = self.block.images[o.image].camera;
-        let cam = &self.block.cameras[cam_index];
         let xg = x.vec3(self.point_block[o.point]);
-        let iop = self.iop(cam_index, x);
-        let c = iop[0];
         let rct = rc.transpose();
         let d = rct * (xg - xc);
-        // Measured photo coordinates, relative to the principal point, corrected (Eq. 1).
-        let (xm, ym) = crate::geometry::photo_from_pixel(
-            cam.width_px,
-            cam.height_px,
-            cam.pixel_size_mm,
-            0.0,
-            0.0,
-            o.col_px,
-            o.row_px,
-        );
-        let (xb, yb) = (xm - iop[1], ym - iop[2]);
-        let (dx, dy) = distortion(&iop, xb, yb);
-        let sigma_mm = o.sigma_px * cam.pixel_size_mm;
-        let inv = 1.0 / sigma_mm;
-        r[0] = (xb - dx + c * d[0] / d[2]) * inv;
-        r[1] = (yb - dy + c * d[1] / d[2]) * inv;
+        // Measured photo coordinates, relative to the principal point, corrected (Eq. 1): made
+        // once where the IOP is fixed, else at this IOP.
+        let (c, m, free_iop) = match self.measured[k] {
+            Some(m) => (self.block.cameras[cam_index].focal_mm, m, None),
+            None => {
+                let iop = self.iop(cam_index, x);
+                let (m, xy) = measured_photo(o, &self.block.cameras[cam_index], &iop);
+                (iop[0], m, Some((iop, xy)))
+            }
+        };
+        let inv = m.inv_sigma_mm;
+        r[0] = (m.x_mm + c * d[0] / d[2]) * inv;
+        r[1] = (m.y_mm + c * d[1] / d[2]) * inv;
         let (Some(jac), Some(parts)) = (jac, parts) else { return };
         // ∂r/∂d, then g = ∂r/∂d · [I | [d]×]: every pose block's columns are g · M.
         let iz = 1.0 / d[2];
@@ -858,28 +923,19 @@ impl<'b> IsoProblem<'b> {
             gr[4] = dr[2] * d[0] - dr[0] * d[2];
             gr[5] = dr[0] * d[1] - dr[1] * d[0];
         }
-        let width: usize = self.residuals[k].params.iter().map(|&b| self.dims[b]).sum();
+        // The Jacobian is the residual's 2 × width, row-major (Problem::evaluate).
+        let width = jac.len() / 2;
+        debug_assert_eq!(width, self.residuals[k].params.iter().map(|&b| self.dims[b]).sum::<usize>());
         let (j0, rest) = jac.split_at_mut(width);
         let j1 = &mut rest[..width];
         j0.fill(0.0);
         j1.fill(0.0);
-        let mut put_part = |col: usize, f: &PoseFactor| {
-            let (mut a, mut b) = ([0.0; 6], [0.0; 6]);
-            for (q, m) in f.m_rows.iter().enumerate() {
-                for c in 0..6 {
-                    a[c] += g[0][q] * m[c];
-                    b[c] += g[1][q] * m[c];
-                }
-            }
-            j0[col..col + f.dim].copy_from_slice(&a[..f.dim]);
-            j1[col..col + f.dim].copy_from_slice(&b[..f.dim]);
-        };
         // The exposure's block first, the point's (∂d/∂X = R_cᵀ) at 6, then the mounting.
-        put_part(0, &parts[0]);
+        put_pose_part(&g, &parts[0], 0, j0, j1);
         let mut col = 9;
         for part in &parts[1..] {
             if mounting_columns {
-                put_part(col, part);
+                put_pose_part(&g, part, col, j0, j1);
             }
             col += part.dim;
         }
@@ -887,7 +943,7 @@ impl<'b> IsoProblem<'b> {
             j0[6 + a] = dr_dd[0][0] * rct[(0, a)] + dr_dd[0][1] * rct[(1, a)] + dr_dd[0][2] * rct[(2, a)];
             j1[6 + a] = dr_dd[1][0] * rct[(0, a)] + dr_dd[1][1] * rct[(1, a)] + dr_dd[1][2] * rct[(2, a)];
         }
-        if self.iop_block[cam_index].is_some() {
+        if let Some((iop, (xb, yb))) = free_iop {
             let (dxy, dcoef) = distortion_derivatives(&iop, xb, yb);
             for (j, &kk) in self.iop_free[cam_index].iter().enumerate() {
                 let (gx, gy) = match kk {
@@ -1137,6 +1193,7 @@ impl Problem for IsoProblem<'_> {
     }
     /// The mounting's columns of an image residual are the derived ones (Method 2, see
     /// `derived_links`): the solver takes their damping diagonal from the exposure's.
+    #[inline(always)]
     fn evaluate_without_derived(&self, k: usize, x: &Params, r: &mut [f64], jac: &mut [f64]) {
         match self.kinds[k] {
             ResidualKind::Image { obs } => self.image_residual(obs, x, r, Some(jac), false),
@@ -1692,6 +1749,41 @@ mod tests {
     fn rig_jacobians_match_central_differences_with_a_side_looking_camera() {
         check_jacobians(Method::Method1, 3);
         check_jacobians(Method::Method2, 3);
+    }
+
+    /// Where the IOP is fixed, the measured photo coordinates are corrected once, when the
+    /// problem is made: its image residuals and their Jacobians on the shared blocks are then
+    /// bit for bit those of the same problem with the IOP adjusted, at the same values (a lens
+    /// with every distortion term non-zero, and a principal point offset).
+    #[test]
+    fn the_fixed_iop_correction_made_once_gives_the_adjusted_iop_bits() {
+        let block = rig_block(2);
+        let free = IsoProblem::new(&block, opts(Method::Method2, 2));
+        let mut fixed_opts = opts(Method::Method2, 2);
+        fixed_opts.mounts.iter_mut().for_each(|m| m.estimate_iop = [false; 8]);
+        let fixed = IsoProblem::new(&block, fixed_opts);
+        assert!(free.iop_block.iter().all(Option::is_some) && fixed.iop_block.iter().all(Option::is_none));
+        let start = start_points(&block, &free);
+        let (xf, xx) = (free.initial_params(&start), fixed.initial_params(&start));
+        let mut checked = 0;
+        for (k, kind) in fixed.kinds.iter().enumerate() {
+            let ResidualKind::Image { obs } = *kind else { continue };
+            let kf = free.kinds.iter().position(|q| *q == ResidualKind::Image { obs }).unwrap();
+            let width = |p: &IsoProblem, k: usize| p.residuals[k].params.iter().map(|&b| p.dims[b]).sum::<usize>();
+            let (wx, wf) = (width(&fixed, k), width(&free, kf));
+            let (mut rx, mut rf) = ([0.0; 2], [0.0; 2]);
+            let (mut jx, mut jf) = (vec![0.0; 2 * wx], vec![0.0; 2 * wf]);
+            fixed.evaluate(k, &xx, &mut rx, Some(&mut jx));
+            free.evaluate(kf, &xf, &mut rf, Some(&mut jf));
+            assert_eq!(rx.map(f64::to_bits), rf.map(f64::to_bits), "observation {obs}");
+            // The fixed problem's columns are the free one's first (the IOP's come last).
+            for row in 0..2 {
+                let (a, b) = (&jx[row * wx..(row + 1) * wx], &jf[row * wf..row * wf + wx]);
+                assert!(a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits()), "observation {obs} row {row}");
+            }
+            checked += 1;
+        }
+        assert_eq!(checked, block.observations.len());
     }
 
     #[test]
