@@ -42,6 +42,11 @@ pub trait Problem: Sync {
     /// `dim × width` row-major matrix (`jac` holds exactly that many values), `width` the sum
     /// of its parameter blocks' dimensions, their columns side by side in the blocks' order.
     fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>);
+    /// [`Problem::evaluate`] without the Jacobian, for the cost of a step (a problem may
+    /// inline its common residual here, so that the cost's wide copy compiles it wide).
+    fn residual(&self, k: usize, x: &Params, r: &mut [f64]) {
+        self.evaluate(k, x, r, None)
+    }
     /// As [`Problem::evaluate`] with the Jacobian, for a residual with a point, where the
     /// columns of derived blocks ([`Problem::derived_links`]) may be left zero: the assembly
     /// reads the bases' columns alone. Called only where the problem has derived links.
@@ -1801,24 +1806,52 @@ impl<'p, P: Problem> Solver<'p, P> {
         // (an adaptive parallel sum regroups the terms from run to run, and a last-bit change
         // of the cost can turn an LM step's acceptance).
         const CHUNK: usize = 512;
-        let rbs = self.problem.residual_blocks();
-        let partial: Vec<f64> = (0..rbs.len().div_ceil(CHUNK))
+        let n = self.problem.residual_blocks().len();
+        let wide = simd::wide_available();
+        let partial: Vec<f64> = (0..n.div_ceil(CHUNK))
             .into_par_iter()
             .map(|ci| {
-                let mut r = Vec::new();
-                let mut c = 0.0;
-                for k in ci * CHUNK..rbs.len().min((ci + 1) * CHUNK) {
-                    r.clear();
-                    r.resize(rbs[k].dim, 0.0);
-                    self.problem.evaluate(k, x, &mut r, None);
-                    let s: f64 = r.iter().map(|v| v * v).sum();
-                    c += huber(s, if rbs[k].robust { huber_k } else { None }).1;
+                let ks = ci * CHUNK..n.min((ci + 1) * CHUNK);
+                if wide {
+                    // SAFETY: `wide_available` checked that this CPU has the features.
+                    unsafe { self.cost_of_wide(ks, x, huber_k) }
+                } else {
+                    self.cost_of(ks, x, huber_k)
                 }
-                c
             })
             .collect();
         let c: f64 = partial.iter().sum();
         c.is_finite().then_some(c)
+    }
+
+    /// [`Solver::cost_of`] compiled for the wider vector units, as the assembly's wide copy
+    /// (the same operations, the same bits).
+    ///
+    /// # Safety
+    /// The CPU must have the features ([`simd::wide_available`]).
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
+    unsafe fn cost_of_wide(&self, ks: std::ops::Range<usize>, x: &Params, huber_k: Option<f64>) -> f64 {
+        self.cost_of_in(ks, x, huber_k)
+    }
+
+    fn cost_of(&self, ks: std::ops::Range<usize>, x: &Params, huber_k: Option<f64>) -> f64 {
+        self.cost_of_in(ks, x, huber_k)
+    }
+
+    /// The cost of residual blocks `ks`, summed in order.
+    #[inline(always)]
+    fn cost_of_in(&self, ks: std::ops::Range<usize>, x: &Params, huber_k: Option<f64>) -> f64 {
+        let rbs = self.problem.residual_blocks();
+        let mut r = Vec::new();
+        let mut c = 0.0;
+        for k in ks {
+            r.clear();
+            r.resize(rbs[k].dim, 0.0);
+            self.problem.residual(k, x, &mut r);
+            let s: f64 = r.iter().map(|v| v * v).sum();
+            c += huber(s, if rbs[k].robust { huber_k } else { None }).1;
+        }
+        c
     }
 
     /// Applies the reduced step `dr` and back-substitutes point steps into `x_new`.

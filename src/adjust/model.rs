@@ -1194,6 +1194,13 @@ impl Problem for IsoProblem<'_> {
     /// The mounting's columns of an image residual are the derived ones (Method 2, see
     /// `derived_links`): the solver takes their damping diagonal from the exposure's.
     #[inline(always)]
+    fn residual(&self, k: usize, x: &Params, r: &mut [f64]) {
+        match self.kinds[k] {
+            ResidualKind::Image { obs } => self.image_residual(obs, x, r, None, true),
+            _ => self.evaluate(k, x, r, None),
+        }
+    }
+    #[inline(always)]
     fn evaluate_without_derived(&self, k: usize, x: &Params, r: &mut [f64], jac: &mut [f64]) {
         match self.kinds[k] {
             ResidualKind::Image { obs } => self.image_residual(obs, x, r, Some(jac), false),
