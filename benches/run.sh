@@ -6,7 +6,8 @@
 #  4. The image front end on real frames vs pycolmap (below).
 #  5. The solver at 1k/5k/10k images and BAL problem-49-7776 at 1 thread against Ceres'
 #     Schur solvers (benches/scale.sh, benches/bal49.sh; SCALE=0 skips them, they take
-#     about 25 minutes on 2 cores).
+#     about 25 minutes on 2 cores), then the 1k -> 10k growth round by round
+#     (benches/growth.sh, 6 rounds, about 5 minutes).
 set -u
 cd "$(dirname "$0")/.."
 PEERS=../shared/peers
@@ -40,4 +41,5 @@ fi
 if [ "${SCALE:-1}" = 1 ]; then
   BIN=target/release/examples bash benches/bal49.sh
   BIN=target/release/examples CERES_ITERATIVE_MAX=${CERES_ITERATIVE_MAX:-30} bash benches/scale.sh
+  BIN=target/release/examples bash benches/growth.sh
 fi

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use isopipe::adjust::bal::BalProblem;
-use isopipe::adjust::lsq::{Forcing, LinearSolver, PhaseTimes, Solver, SolverOptions};
+use isopipe::adjust::lsq::{CgMatrix, Forcing, LinearSolver, PhaseTimes, Solver, SolverOptions};
 
 #[derive(Parser)]
 struct Args {
@@ -29,6 +29,9 @@ struct Args {
     /// The iterative solver's forcing rule: `tightening` or `constant` (Ceres' rule).
     #[arg(long, default_value = "tightening")]
     forcing: String,
+    /// The iterative solver's copy of the reduced matrix: `f32` (the default) or `f64`.
+    #[arg(long, default_value = "f32")]
+    cg_matrix: String,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -55,6 +58,11 @@ fn main() -> anyhow::Result<()> {
             "tightening" => Forcing::Tightening,
             "constant" => Forcing::Constant,
             o => anyhow::bail!("--forcing {o}: expected tightening or constant"),
+        },
+        cg_matrix: match args.cg_matrix.as_str() {
+            "f32" => CgMatrix::F32,
+            "f64" => CgMatrix::F64,
+            o => anyhow::bail!("--cg-matrix {o}: expected f32 or f64"),
         },
         ..Default::default()
     };
