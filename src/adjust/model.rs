@@ -822,7 +822,8 @@ impl<'b> IsoProblem<'b> {
     /// as `(block, −R_cᵀ·∂X_o/∂θ, ∂ω/∂θ)`, from this thread's memo where it holds them.
     /// Inlined whole into its caller, so that the assembly's wide copy compiles the image
     /// residual for the wide vector units too (a closure passed to the thread-local's `with`
-    /// stayed a separate, plain function).
+    /// stayed a separate, plain function, even marked `#[inline(always)]`: 1,008.0M against
+    /// 954.8M instructions for 4 assemblies of ISO scale1000).
     #[inline(always)]
     fn with_frame_pose<T>(
         &self,
@@ -1191,8 +1192,6 @@ impl Problem for IsoProblem<'_> {
             }
         }
     }
-    /// The mounting's columns of an image residual are the derived ones (Method 2, see
-    /// `derived_links`): the solver takes their damping diagonal from the exposure's.
     #[inline(always)]
     fn residual(&self, k: usize, x: &Params, r: &mut [f64]) {
         match self.kinds[k] {
@@ -1200,6 +1199,8 @@ impl Problem for IsoProblem<'_> {
             _ => self.evaluate(k, x, r, None),
         }
     }
+    /// The mounting's columns of an image residual are the derived ones (Method 2, see
+    /// `derived_links`): the solver takes their damping diagonal from the exposure's.
     #[inline(always)]
     fn evaluate_without_derived(&self, k: usize, x: &Params, r: &mut [f64], jac: &mut [f64]) {
         match self.kinds[k] {
