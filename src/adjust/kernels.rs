@@ -6,6 +6,37 @@
 //! common block sizes. Every copy does the same operations in the same order, so all give the
 //! same bits.
 
+/// The mounting fold's product on a base's own column block (see the solver's
+/// `fold_derived`): `t[j][k] = Σ_i a[i][k] · cols[j][i]`, that is `(Aᵀ B)ᵀ` with `B`'s columns
+/// `cols[j]` and `A` the base's factors on its six derived columns, the sum over `i` upwards.
+#[inline(always)]
+pub fn fold_six_columns(a: &[[f64; 6]; 6], cols: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
+    let mut t = [[0.0; 6]; 6];
+    for (tj, col) in t.iter_mut().zip(cols) {
+        for i in 0..6 {
+            for k in 0..6 {
+                tj[k] += a[i][k] * col[i];
+            }
+        }
+    }
+    t
+}
+
+/// The fold's product on the other block of a pair, from the second block's factors:
+/// `t[i][k] = Σ_j cols[j][i] · a[j][k]` (`B A`), the sum over `j` upwards.
+#[inline(always)]
+pub fn fold_six_rows(a: &[[f64; 6]; 6], cols: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
+    let mut t = [[0.0; 6]; 6];
+    for (aj, col) in a.iter().zip(cols) {
+        for i in 0..6 {
+            for k in 0..6 {
+                t[i][k] += col[i] * aj[k];
+            }
+        }
+    }
+    t
+}
+
 /// `$fixed::<D>(args)` for the block sizes that run fixed-length code (9: a BAL camera,
 /// 6: an exterior orientation, 3), `$general` for any other size.
 macro_rules! by_block_size {
@@ -134,9 +165,63 @@ fn add_column2(out: &mut [f64], j: [&[f64]; 2], first: usize, t: [f64; 2]) {
 #[cfg(target_arch = "x86_64")]
 pub mod wide {
     use std::arch::x86_64::{
-        _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_storeu_pd, _mm256_sub_pd, _mm_add_pd,
-        _mm_loadu_pd, _mm_mul_pd, _mm_set1_pd, _mm_storeu_pd, _mm_sub_pd,
+        __m128d, __m256d, _mm256_add_pd, _mm256_loadu_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setzero_pd,
+        _mm256_storeu_pd, _mm256_sub_pd, _mm_add_pd, _mm_loadu_pd, _mm_mul_pd, _mm_set1_pd, _mm_setzero_pd,
+        _mm_storeu_pd, _mm_sub_pd,
     };
+
+    /// As [`super::fold_six_columns`]: `A`'s rows held in registers, one column of `B`
+    /// broadcast at a time.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn fold_six_columns(a: &[[f64; 6]; 6], cols: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
+        let mut t = [[0.0; 6]; 6];
+        // SAFETY: every load and store is of a whole row of a 6-array, at 0 (4 lanes) and 4 (2).
+        unsafe {
+            let lo: [__m256d; 6] = std::array::from_fn(|i| _mm256_loadu_pd(a[i].as_ptr()));
+            let hi: [__m128d; 6] = std::array::from_fn(|i| _mm_loadu_pd(a[i].as_ptr().add(4)));
+            for (tj, col) in t.iter_mut().zip(cols) {
+                let (mut l, mut h) = (_mm256_setzero_pd(), _mm_setzero_pd());
+                for i in 0..6 {
+                    l = _mm256_add_pd(l, _mm256_mul_pd(lo[i], _mm256_set1_pd(col[i])));
+                    h = _mm_add_pd(h, _mm_mul_pd(hi[i], _mm_set1_pd(col[i])));
+                }
+                _mm256_storeu_pd(tj.as_mut_ptr(), l);
+                _mm_storeu_pd(tj.as_mut_ptr().add(4), h);
+            }
+        }
+        t
+    }
+
+    /// As [`super::fold_six_rows`]: the six rows of the result held in registers.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn fold_six_rows(a: &[[f64; 6]; 6], cols: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
+        let mut t = [[0.0; 6]; 6];
+        // SAFETY: as in `fold_six_columns`.
+        unsafe {
+            let mut l = [_mm256_setzero_pd(); 6];
+            let mut h = [_mm_setzero_pd(); 6];
+            for (aj, col) in a.iter().zip(cols) {
+                let (al, ah) = (_mm256_loadu_pd(aj.as_ptr()), _mm_loadu_pd(aj.as_ptr().add(4)));
+                for i in 0..6 {
+                    l[i] = _mm256_add_pd(l[i], _mm256_mul_pd(_mm256_set1_pd(col[i]), al));
+                    h[i] = _mm_add_pd(h[i], _mm_mul_pd(_mm_set1_pd(col[i]), ah));
+                }
+            }
+            for (ti, (l, h)) in t.iter_mut().zip(l.iter().zip(&h)) {
+                _mm256_storeu_pd(ti.as_mut_ptr(), *l);
+                _mm_storeu_pd(ti.as_mut_ptr().add(4), *h);
+            }
+        }
+        t
+    }
 
     /// As [`super::sub_rank3`]. The block sizes of the common parameter blocks (9: a BAL
     /// camera, 6: an exterior orientation, 3) run code of fixed length: the slices are checked
@@ -514,6 +599,16 @@ pub mod wide {
 pub mod wide {
     /// # Safety
     /// None needed: the plain kernel.
+    pub unsafe fn fold_six_columns(a: &[[f64; 6]; 6], cols: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
+        super::fold_six_columns(a, cols)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn fold_six_rows(a: &[[f64; 6]; 6], cols: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
+        super::fold_six_rows(a, cols)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
     pub unsafe fn sub_rank3(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3], w: [&[f64]; 3]) {
         super::sub_rank3(values, col_starts, z, w)
     }
@@ -610,6 +705,35 @@ mod tests {
                     + z[0][r] * z[1][c]
                     + (z[1][r] * z[2][c] + z[2][r] * z[0][c]);
                 assert_eq!(values[starts[c] + r - c], want, "({r},{c})");
+            }
+        }
+    }
+
+    /// The mounting fold's kernels: `(Aᵀ B)ᵀ` and `B A` against dense products summed in the
+    /// same order (so the same bits), and the AVX2 copies against the plain ones, on values
+    /// whose products and sums round.
+    #[test]
+    fn the_fold_kernels_give_the_products_in_order() {
+        let m = |seed: f64| -> [[f64; 6]; 6] {
+            std::array::from_fn(|r| std::array::from_fn(|c| ((r * 6 + c) as f64 * seed).sin() / 3.0))
+        };
+        let (a, cols) = (m(0.7), m(1.3));
+        let t = fold_six_columns(&a, &cols);
+        let u = fold_six_rows(&a, &cols);
+        for j in 0..6 {
+            for k in 0..6 {
+                // cols[j][i] is B(i, j).
+                let at_b = (0..6).fold(0.0, |s, i| s + a[i][k] * cols[j][i]);
+                assert_eq!(t[j][k], at_b, "(Aᵀ B)ᵀ ({j},{k})");
+                let b_a = (0..6).fold(0.0, |s, l| s + cols[l][j] * a[l][k]);
+                assert_eq!(u[j][k], b_a, "B A ({j},{k})");
+            }
+        }
+        if crate::adjust::simd::wide_available() {
+            // SAFETY: the CPU has the features.
+            unsafe {
+                assert_eq!(wide::fold_six_columns(&a, &cols), t);
+                assert_eq!(wide::fold_six_rows(&a, &cols), u);
             }
         }
     }

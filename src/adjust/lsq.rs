@@ -84,6 +84,15 @@ pub trait Problem: Sync {
         let _ = (link, x, a);
         unreachable!("a problem with derived links gives their factors")
     }
+    /// The factors of links that share their base and tag (consecutive in
+    /// [`Problem::derived_links`]): `a[i]` for `links[i]`, each sized already. By default one
+    /// [`Problem::derived_factor`] each; a problem whose links of one base share work may do
+    /// them together, giving the same values.
+    fn derived_factors(&self, links: &[DerivedLink], x: &Params, a: &mut [Vec<f64>]) {
+        for (link, a) in links.iter().zip(a) {
+            self.derived_factor(link, x, a);
+        }
+    }
 }
 
 /// See [`Problem::derived_links`]: `derived`'s columns are `base`'s times a factor; `tag` is
@@ -615,6 +624,14 @@ fn add_at_b(y: &mut [f64], n: usize, a: &[f64], b: &[f64], dims: (usize, usize, 
             }
         }
     }
+}
+
+/// A base's links in the fold's common shape (see [`Solver::fold_derived`]): the factors of
+/// its six derived columns side by side (`a[i][k]`: base unknown `i`, derived column `k`), and
+/// where each derived column's row starts in the fold's panels.
+struct SixFold {
+    a: [[f64; 6]; 6],
+    rows: [usize; 6],
 }
 
 /// Adds `rest[..]` to `first` element-wise, in parallel over ranges of `first`.
@@ -1520,17 +1537,43 @@ impl<'p, P: Problem> Solver<'p, P> {
         let acc = &mut accs[0];
         if !self.links.is_empty() {
             let problem = self.problem;
-            self.link_factors.par_iter_mut().zip(&self.links).for_each(|(a, l)| {
-                a.clear();
-                a.resize(dims[l.link.base] * dims[l.link.derived], 0.0);
-                problem.derived_factor(&l.link, x, a);
+            // The links of one base and tag together (one frame's lever arm and boresight).
+            let mut groups: Vec<(&[Link], &mut [Vec<f64>])> = Vec::new();
+            let (mut links, mut factors) = (&self.links[..], &mut self.link_factors[..]);
+            while !links.is_empty() {
+                let key = |l: &Link| (l.link.base, l.link.tag);
+                let n = links.iter().take_while(|l| key(l) == key(&links[0])).count();
+                let (lh, lt) = links.split_at(n);
+                let (fh, ft) = std::mem::take(&mut factors).split_at_mut(n);
+                groups.push((lh, fh));
+                (links, factors) = (lt, ft);
+            }
+            groups.into_par_iter().for_each(|(ls, fs)| {
+                for (a, l) in fs.iter_mut().zip(ls) {
+                    a.clear();
+                    a.resize(dims[l.link.base] * dims[l.link.derived], 0.0);
+                }
+                // A frame has a few links: no allocation for them.
+                let mut few = [DerivedLink { base: 0, derived: 0, tag: 0 }; 8];
+                let many: Vec<DerivedLink>;
+                let group = if ls.len() <= few.len() {
+                    for (g, l) in few.iter_mut().zip(ls) {
+                        *g = l.link;
+                    }
+                    &few[..ls.len()]
+                } else {
+                    many = ls.iter().map(|l| l.link).collect();
+                    &many[..]
+                };
+                problem.derived_factors(group, x, fs);
             });
             self.add_base_u(acc);
             self.fold_derived(acc);
         }
-        // Residual blocks without a point.
-        for fi in 0..self.frees.len() {
-            let f = &self.frees[fi];
+        // Residual blocks without a point (one scratch system for all: a block has one
+        // POS record or prior each, and there are two per image).
+        let (mut local, mut lg, mut segs) = (Vec::new(), Vec::new(), Vec::new());
+        for f in &self.frees {
             let k = f.residual;
             if !self.eval_block(k, x, huber_k, acc, false) {
                 acc.bad_block = Some(k);
@@ -1539,10 +1582,12 @@ impl<'p, P: Problem> Solver<'p, P> {
             let rb = &rbs[k];
             let width = self.jac_widths[k];
             let ld = f.local_dim;
-            let mut local = vec![0.0; ld * ld];
-            let mut lg = vec![0.0; ld];
+            local.clear();
+            local.resize(ld * ld, 0.0);
+            lg.clear();
+            lg.resize(ld, 0.0);
+            segs.clear();
             let mut col = 0;
-            let mut segs = Vec::with_capacity(rb.params.len());
             for &b in &rb.params {
                 let r = self.reduced_of_block[b].unwrap();
                 let li = f.reduced.binary_search(&r).unwrap();
@@ -1571,8 +1616,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                     acc.diag[o + c] += local[l * ld + l];
                 }
             }
-            let (reduced, lo, pairs) = (f.reduced.clone(), f.local_offsets.clone(), f.pairs.clone());
-            self.scatter(&mut acc.values, &reduced, &lo, &pairs, &local, ld);
+            self.scatter(&mut acc.values, &f.reduced, &f.local_offsets, &f.pairs, &local, ld);
         }
         if let Some(rad) = radius {
             for c in 0..nr {
@@ -1636,18 +1680,18 @@ impl<'p, P: Problem> Solver<'p, P> {
             // SAFETY: `wide_available` checked that this CPU has the features.
             unsafe { self.fold_derived_wide(acc) }
         } else {
-            self.fold_derived_in(acc)
+            self.fold_derived_in::<false>(acc)
         }
     }
 
     /// [`Solver::fold_derived`] compiled for AVX2 (no FMA: the plain copy's bits).
     #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
     unsafe fn fold_derived_wide(&self, acc: &mut Accumulator) {
-        self.fold_derived_in(acc)
+        self.fold_derived_in::<true>(acc)
     }
 
     #[inline(always)]
-    fn fold_derived_in(&self, acc: &mut Accumulator) {
+    fn fold_derived_in<const WIDE: bool>(&self, acc: &mut Accumulator) {
         let dims = self.problem.param_dims();
         let dim = |r: usize| dims[self.reduced_blocks[r]];
         let n = self.reduced_dim;
@@ -1667,6 +1711,31 @@ impl<'p, P: Problem> Solver<'p, P> {
         let mut y = std::mem::take(&mut acc.fold_panels);
         y.clear();
         y.resize(panels, 0.0);
+        // The common shape at sizes known to the compiler: a base of six unknowns whose links
+        // have six derived columns in all (an exposure and its camera's lever arm and
+        // boresight), their factors side by side and the panel row of each derived column.
+        let sixes: Vec<Option<SixFold>> = (0..self.reduced_blocks.len())
+            .map(|r| {
+                let links = &self.links_of_base[r];
+                let width: usize = links.iter().map(|&l| dim(self.links[l].derived)).sum();
+                if links.is_empty() || dim(r) != 6 || width != 6 {
+                    return None;
+                }
+                let (mut a, mut rows, mut c) = ([[0.0; 6]; 6], [0; 6], 0);
+                for &l in links {
+                    let (d, af) = (self.links[l].derived, &self.link_factors[l]);
+                    let dd = dim(d);
+                    for k in 0..dd {
+                        for (i, ai) in a.iter_mut().enumerate() {
+                            ai[c + k] = af[i * dd + k];
+                        }
+                        rows[c + k] = panel_of[d] + k * n;
+                    }
+                    c += dd;
+                }
+                Some(SixFold { a, rows })
+            })
+            .collect();
         // A pair's block row-major and column-major, at most 16 × 16.
         let (mut b_rm, mut b_cm) = ([0.0; 256], [0.0; 256]);
         let mut derived_columns = Vec::new();
@@ -1687,6 +1756,50 @@ impl<'p, P: Problem> Solver<'p, P> {
                 }
                 let (da, oa) = (dim(a), self.reduced_offsets[a]);
                 let cs = self.pair_col_starts.of(pi);
+                if let (6, 6) = (da, db) {
+                    // The block's columns, whole (the diagonal pair stores its lower part).
+                    let mut cols = [[0.0; 6]; 6];
+                    for (j, col) in cols.iter_mut().enumerate() {
+                        if a != b {
+                            col.copy_from_slice(&acc.values[cs[j]..cs[j] + 6]);
+                        } else {
+                            for i in 0..6 {
+                                col[i] = if i >= j { acc.values[cs[j] + i - j] } else { acc.values[cs[i] + j - i] };
+                            }
+                        }
+                    }
+                    let (fast_a, fast_b) = (&sixes[a], if a != b { &sixes[b] } else { &None });
+                    // SAFETY (WIDE): only the wide copy, which runs where the CPU has it.
+                    if let Some(SixFold { a: fa, rows }) = fast_a {
+                        let t = if WIDE {
+                            unsafe { kernels::wide::fold_six_columns(fa, &cols) }
+                        } else {
+                            kernels::fold_six_columns(fa, &cols)
+                        };
+                        for (j, tj) in t.iter().enumerate() {
+                            for k in 0..6 {
+                                y[rows[k] + ob + j] += tj[k];
+                            }
+                        }
+                    }
+                    if let Some(SixFold { a: fb, rows }) = fast_b {
+                        let t = if WIDE {
+                            unsafe { kernels::wide::fold_six_rows(fb, &cols) }
+                        } else {
+                            kernels::fold_six_rows(fb, &cols)
+                        };
+                        for (i, ti) in t.iter().enumerate() {
+                            for k in 0..6 {
+                                y[rows[k] + oa + i] += ti[k];
+                            }
+                        }
+                    }
+                    let slow_a = fast_a.is_none() && !self.links_of_base[a].is_empty();
+                    let slow_b = a != b && fast_b.is_none() && !self.links_of_base[b].is_empty();
+                    if !slow_a && !slow_b {
+                        continue;
+                    }
+                }
                 if a != b {
                     for j in 0..db {
                         let col = &acc.values[cs[j]..cs[j] + da];
@@ -1706,12 +1819,13 @@ impl<'p, P: Problem> Solver<'p, P> {
                         }
                     }
                 }
-                for &l in &self.links_of_base[a] {
+                let six = (da, db) == (6, 6);
+                for &l in self.links_of_base[a].iter().filter(|_| !(six && sixes[a].is_some())) {
                     let d = self.links[l].derived;
                     add_at_b(&mut y[panel_of[d] + ob..], n, &self.link_factors[l], &b_rm, (da, db, dim(d)));
                 }
                 if a != b {
-                    for &l in &self.links_of_base[b] {
+                    for &l in self.links_of_base[b].iter().filter(|_| !(six && sixes[b].is_some())) {
                         let d = self.links[l].derived;
                         add_at_b(&mut y[panel_of[d] + oa..], n, &self.link_factors[l], &b_cm, (db, da, dim(d)));
                     }

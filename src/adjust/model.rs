@@ -196,29 +196,74 @@ fn put_pose_part(g: &[[f64; 6]; 2], f: &PoseFactor, col: usize, j0: &mut [f64], 
 struct FramePoseMemo {
     problem: u64,
     image: usize,
-    /// Where the blocks the pose depends on sit in the parameter vector (`start..end`), and
-    /// the exact bits of their values.
-    spans: Vec<(usize, usize)>,
-    key: Vec<u64>,
+    /// The exact bits of every value the pose depends on; `None` where they do not fit a
+    /// [`MemoKey`] (the entry is then made again at every call: right, only slower).
+    key: Option<MemoKey>,
     center: Vec3,
     rotation: Mat3,
     parts: Option<Vec<PoseFactor>>,
 }
 
-/// Whether `x`'s values at `spans` hold exactly the bits `key` (span after span). The spans
-/// are made when the entry is, so the check reads no block offsets, and it compares every
-/// value without branching on each (a dozen values, seen once per observation).
-fn same_bits(spans: &[(usize, usize)], key: &[u64], x: &Params) -> bool {
-    let mut at = 0;
-    let mut diff = 0u64;
-    for &(s, e) in spans {
-        let (Some(v), Some(k)) = (x.values.get(s..e), key.get(at..at + (e - s))) else { return false };
-        for i in 0..v.len() {
-            diff |= v[i].to_bits() ^ k[i];
+/// Most spans and values a [`MemoKey`] holds: an exposure (6) and up to four mounting
+/// blocks (3 each; Method 1's non-lead frames depend on two cameras' mountings).
+const MEMO_SPANS: usize = 5;
+const MEMO_VALUES: usize = 24;
+
+/// Where the blocks a frame's pose depends on sit in the parameter vector (`start, len`,
+/// adjacent blocks merged into one span) and the bits of their values, span after span.
+/// Held inline, so that checking an entry (once per observation) reads no heap.
+#[derive(Clone, Copy)]
+struct MemoKey {
+    spans: [(u32, u32); MEMO_SPANS],
+    n_spans: usize,
+    bits: [u64; MEMO_VALUES],
+}
+
+impl MemoKey {
+    /// The key of the value runs `runs` (`start..end` in `x.values`), or `None` where they
+    /// do not fit.
+    fn new(runs: impl Iterator<Item = (usize, usize)>, x: &Params) -> Option<Self> {
+        let mut key = MemoKey { spans: [(0, 0); MEMO_SPANS], n_spans: 0, bits: [0; MEMO_VALUES] };
+        let mut at = 0;
+        for (s, e) in runs {
+            let v = x.values.get(s..e)?;
+            key.bits.get_mut(at..at + v.len())?.iter_mut().zip(v).for_each(|(k, v)| *k = v.to_bits());
+            at += v.len();
+            let (s32, len32) = (u32::try_from(s).ok()?, u32::try_from(e - s).ok()?);
+            match key.n_spans {
+                n if n > 0 && key.spans[n - 1].0 + key.spans[n - 1].1 == s32 => key.spans[n - 1].1 += len32,
+                n => {
+                    *key.spans.get_mut(n)? = (s32, len32);
+                    key.n_spans += 1;
+                }
+            }
         }
-        at += e - s;
+        Some(key)
     }
-    diff == 0 && at == key.len()
+
+    /// Whether `x` holds exactly this key's bits. Every value is compared without a branch
+    /// on each; a span of six (an exposure, or a lever arm next to its boresight) is
+    /// compared at its size known to the compiler.
+    #[inline(always)]
+    fn matches(&self, x: &Params) -> bool {
+        let mut at = 0;
+        let mut diff = 0u64;
+        for &(s, len) in &self.spans[..self.n_spans.min(MEMO_SPANS)] {
+            let (s, len) = (s as usize, len as usize);
+            let (Some(v), Some(k)) = (x.values.get(s..s + len), self.bits.get(at..at + len)) else { return false };
+            if let (Ok(v), Ok(k)) = (<&[f64; 6]>::try_from(v), <&[u64; 6]>::try_from(k)) {
+                for i in 0..6 {
+                    diff |= v[i].to_bits() ^ k[i];
+                }
+            } else {
+                for (v, k) in v.iter().zip(k) {
+                    diff |= v.to_bits() ^ k;
+                }
+            }
+            at += len;
+        }
+        diff == 0
+    }
 }
 
 /// Entries of the per-thread frame-pose memo (direct-mapped by image index).
@@ -844,7 +889,7 @@ impl<'b> IsoProblem<'b> {
             e.problem == self.memo_id
                 && e.image == image
                 && (e.parts.is_some() || !jac)
-                && same_bits(&e.spans, &e.key, x)
+                && e.key.as_ref().is_some_and(|k| k.matches(x))
         });
         if !hit {
             *slot = Some(self.frame_pose_memo(image, x, jac));
@@ -859,11 +904,10 @@ impl<'b> IsoProblem<'b> {
     fn frame_pose_memo(&self, image: usize, x: &Params, jac: bool) -> FramePoseMemo {
         let mut deps = vec![self.image_block[image].expect("adjusted image")];
         deps.extend(self.pose_blocks(image));
-        let spans = deps.iter().map(|&b| (x.offsets[b], x.offsets[b + 1])).collect();
-        let key = deps.iter().flat_map(|&b| x.block(b)).map(|v| v.to_bits()).collect();
+        let key = MemoKey::new(deps.iter().map(|&b| (x.offsets[b], x.offsets[b + 1])), x);
         let (center, rotation, parts) = self.frame_pose(image, x, jac);
         let parts = jac.then(|| pose_factors(&rotation.transpose(), &parts, &self.dims));
-        FramePoseMemo { problem: self.memo_id, image, spans, key, center, rotation, parts }
+        FramePoseMemo { problem: self.memo_id, image, key, center, rotation, parts }
     }
 
     #[inline(always)]
@@ -1162,18 +1206,30 @@ impl Problem for IsoProblem<'_> {
         links
     }
     fn derived_factor(&self, link: &super::lsq::DerivedLink, x: &Params, a: &mut [f64]) {
-        self.with_frame_pose(link.tag, x, true, |_, _, parts| {
+        let mut one = [a.to_vec()];
+        self.derived_factors(std::slice::from_ref(link), x, &mut one);
+        a.copy_from_slice(&one[0]);
+    }
+    /// One frame's links together: `A = M₀⁻¹ M_d` for each mounting block `d`, with one LU of
+    /// the exposure's factor `M₀` for all (each solve is the one a link alone would do, so the
+    /// factors are the same bits).
+    fn derived_factors(&self, links: &[super::lsq::DerivedLink], x: &Params, a: &mut [Vec<f64>]) {
+        let Some(first) = links.first() else { return };
+        assert!(links.iter().all(|l| (l.base, l.tag) == (first.base, first.tag)), "links of one frame's exposure");
+        self.with_frame_pose(first.tag, x, true, |_, _, parts| {
             let parts = parts.expect("asked with the Jacobian");
-            let base = parts.iter().find(|f| f.block == link.base).expect("the frame's exposure part");
-            let derived = parts.iter().find(|f| f.block == link.derived).expect("the frame's mounting part");
+            let base = parts.iter().find(|f| f.block == first.base).expect("the frame's exposure part");
             assert_eq!(base.dim, 6, "an exposure block has six unknowns");
-            let m0 = nalgebra::Matrix6::from_fn(|r, c| base.m_rows[r][c]);
-            let md = nalgebra::Matrix6::from_fn(|r, c| if c < derived.dim { derived.m_rows[r][c] } else { 0.0 });
-            let dd = derived.dim;
-            match m0.lu().solve(&md) {
-                Some(s) => (0..6).for_each(|r| (0..dd).for_each(|c| a[r * dd + c] = s[(r, c)])),
-                // Not reached for a rotation's finite parameters; NaN stops the solve.
-                None => a.fill(f64::NAN),
+            let lu = nalgebra::Matrix6::from_fn(|r, c| base.m_rows[r][c]).lu();
+            for (link, a) in links.iter().zip(a) {
+                let derived = parts.iter().find(|f| f.block == link.derived).expect("the frame's mounting part");
+                let md = nalgebra::Matrix6::from_fn(|r, c| if c < derived.dim { derived.m_rows[r][c] } else { 0.0 });
+                let dd = derived.dim;
+                match lu.solve(&md) {
+                    Some(s) => (0..6).for_each(|r| (0..dd).for_each(|c| a[r * dd + c] = s[(r, c)])),
+                    // Not reached for a rotation's finite parameters; NaN stops the solve.
+                    None => a.fill(f64::NAN),
+                }
             }
         })
     }
@@ -1578,6 +1634,40 @@ mod tests {
             }
         }
         assert!(checked > 100, "{checked}");
+    }
+
+    /// A memo key sees a change of any one value it covers, down to the bit (−0.0 against
+    /// 0.0), and nothing outside; adjacent blocks share a span; runs that do not fit give no
+    /// key (the entry is then never served).
+    #[test]
+    fn a_memo_key_sees_every_bit_of_its_values_and_only_those() {
+        let mut x = Params::new(&[6, 4, 3, 3, 2, 6]);
+        for (i, v) in x.values.iter_mut().enumerate() {
+            *v = 0.1 * i as f64 - 1.0;
+        }
+        x.values[6] = 0.0;
+        let blocks = [0usize, 2, 3, 5];
+        let runs = |x: &Params| blocks.map(|b| (x.offsets[b], x.offsets[b + 1]));
+        let key = MemoKey::new(runs(&x).into_iter(), &x).expect("18 values fit");
+        // Blocks 2 and 3 are adjacent: one span of six.
+        assert_eq!(&key.spans[..key.n_spans], &[(0, 6), (10, 6), (18, 6)]);
+        assert!(key.matches(&x));
+        let covered: Vec<usize> = blocks.iter().flat_map(|&b| x.offsets[b]..x.offsets[b + 1]).collect();
+        for i in 0..x.values.len() {
+            let mut y = x.clone();
+            y.values[i] = if y.values[i] == 0.0 { -0.0 } else { f64::from_bits(y.values[i].to_bits() ^ 1) };
+            assert_eq!(key.matches(&y), !covered.contains(&i), "value {i}");
+        }
+        let mut nan = x.clone();
+        nan.values[0] = f64::NAN;
+        assert!(!key.matches(&nan));
+        // A shorter vector holds none of the key's last span.
+        let short = Params::new(&[6, 4, 3, 3]);
+        assert!(!key.matches(&short));
+        let wide = Params::new(&[MEMO_VALUES + 1]);
+        assert!(MemoKey::new([(0, MEMO_VALUES + 1)].into_iter(), &wide).is_none());
+        let many = Params::new(&[1; 2 * MEMO_SPANS]);
+        assert!(MemoKey::new((0..MEMO_SPANS + 1).map(|i| (2 * i, 2 * i + 1)), &many).is_none());
     }
 
     /// The assembly's wide (AVX2) and plain copies give the same bits: a rig block under
