@@ -8,6 +8,7 @@
 # Usage: BASE_BIN=dir NEW_BIN=dir benches/iso_vs_ceres.sh   (each dir holds the release
 # `iso_scale` example; /tmp/isopipe_scale10000.bal.txt written by
 # `sim_to_bal scale10000 /tmp/isopipe_scale10000.bal.txt`; ../shared/peers/setup.sh once).
+# The rounds' lines go to stderr as they come; stdout ends with the per-round ratios and medians.
 set -u
 cd "$(dirname "$0")/.."
 PY=${PEERS_PY:-/tmp/isopipe-peers/bin/python}
@@ -25,7 +26,21 @@ for round in $(seq 1 "${ROUNDS:-3}"); do
     bin=$BASE_BIN; [ "$v" = new ] && bin=$NEW_BIN
     load; echo "# isopipe $v"; iso "$bin" scale10000
   done
-done
+done | tee /dev/stderr | awk '
+  # Per round: each build ms per iteration over Ceres minimizer ms per iteration, and which ran
+  # first after Ceres; then the medians over the rounds.
+  /^--- scale10000 round/ { r = $4; pos = 0 }
+  /ceres iterative_schur:/ { for (i = 1; i <= NF; i++) if ($i == "minimizer") c[r] = $(i + 1) }
+  /^# isopipe/ { v = $3; pos++ }
+  /^scale10000: images/ { match($0, /ms_per_iteration=[0-9.]+/); ms = substr($0, RSTART + 17, RLENGTH - 17)
+    ratio[v, r] = ms / c[r]; first[r] = (pos == 1) ? v : first[r]; n = r }
+  function median(v,   a, i, j, k, t) { k = 0; for (i = 1; i <= n; i++) a[++k] = ratio[v, i]
+    for (i = 1; i <= k; i++) for (j = i + 1; j <= k; j++) if (a[j] < a[i]) { t = a[i]; a[i] = a[j]; a[j] = t }
+    return (k % 2) ? a[(k + 1) / 2] : (a[k / 2] + a[k / 2 + 1]) / 2 }
+  END { printf "summary: ratio to Ceres per round (base, new; first after Ceres):\n"
+    for (i = 1; i <= n; i++) printf "  round %d: base %.3f new %.3f (%s first)\n", i, ratio["base", i], ratio["new", i], first[i]
+    for (i = 1; i <= n; i++) { if (ratio["base", i] <= 0.5) nb++; if (ratio["new", i] <= 0.5) nn++ }
+    printf "summary: median base %.3f (<= 0.5 in %d of %d), new %.3f (<= 0.5 in %d of %d)\n", median("base"), nb, n, median("new"), nn, n }'
 [ "${GROWTH:-1}" = 0 ] && exit 0
 load; echo "--- growth, new build"
 for s in scale1000 scale5000 scale10000; do iso "$NEW_BIN" $s; load; done
