@@ -441,9 +441,8 @@ impl ColumnStarts {
     }
 }
 
-/// A [`DerivedLink`] on reduced indices.
+/// A [`DerivedLink`] on reduced indices (the problem's own is in `problem_links`, same index).
 struct Link {
-    link: DerivedLink,
     base: usize,
     derived: usize,
 }
@@ -484,6 +483,8 @@ pub struct Solver<'p, P: Problem> {
     /// The problem's derived links ([`Problem::derived_links`]) on reduced indices, and each
     /// link's factor at the last assembly (`link_factors[l]`, base × derived, row-major).
     links: Vec<Link>,
+    /// The problem's [`Problem::derived_links`], in its order (`links[l]` is `problem_links[l]`).
+    problem_links: Vec<DerivedLink>,
     link_factors: Vec<Vec<f64>>,
     /// Per reduced block: the links it is the base of, and whether it is derived.
     links_of_base: Vec<Vec<usize>>,
@@ -634,6 +635,16 @@ struct SixFold {
     rows: [usize; 6],
 }
 
+/// `t` (a fold kernel's result, `t[c][k]`) into the panels: derived row `k`, column `first + c`.
+#[inline(always)]
+fn add_six_columns(y: &mut [f64], rows: &[usize; 6], first: usize, t: &[[f64; 6]; 6]) {
+    for (c, tc) in t.iter().enumerate() {
+        for k in 0..6 {
+            y[rows[k] + first + c] += tc[k];
+        }
+    }
+}
+
 /// Adds `rest[..]` to `first` element-wise, in parallel over ranges of `first`.
 fn add_into(first: &mut [f64], rest: &[&[f64]]) {
     const RANGE: usize = 1 << 14;
@@ -782,13 +793,14 @@ impl<'p, P: Problem> Solver<'p, P> {
         let mut links = Vec::new();
         let mut links_of_base = vec![Vec::new(); nr];
         let mut is_derived = vec![false; nr];
-        for link in problem.derived_links() {
+        let problem_links = problem.derived_links();
+        for &link in &problem_links {
             let (Some(base), Some(derived)) = (reduced_of_block[link.base], reduced_of_block[link.derived]) else {
                 panic!("derived link {link:?} names a block that is not reduced");
             };
             links_of_base[base].push(links.len());
             is_derived[derived] = true;
-            links.push(Link { link, base, derived });
+            links.push(Link { base, derived });
         }
         assert!(links.iter().all(|l| !is_derived[l.base]), "a derived block is the base of another link");
         // Fixed-size scratch in the assembly: at most 8 blocks per residual, 16 per block.
@@ -850,9 +862,9 @@ impl<'p, P: Problem> Solver<'p, P> {
                     }
                     for &l in reduced_of_block[b].map_or(&[][..], |r| &links_of_base[r][..]) {
                         assert!(
-                            rbs[k].params.contains(&links[l].link.derived),
+                            rbs[k].params.contains(&problem_links[l].derived),
                             "residual block {k} holds base block {b} without its derived block {}",
-                            links[l].link.derived
+                            problem_links[l].derived
                         );
                     }
                 }
@@ -1032,6 +1044,7 @@ impl<'p, P: Problem> Solver<'p, P> {
             pairs_in_storage_order,
             link_factors: vec![Vec::new(); links.len()],
             links,
+            problem_links,
             links_of_base,
             is_derived,
             chol,
@@ -1538,40 +1551,25 @@ impl<'p, P: Problem> Solver<'p, P> {
         if !self.links.is_empty() {
             let problem = self.problem;
             // The links of one base and tag together (one frame's lever arm and boresight).
-            let mut groups: Vec<(&[Link], &mut [Vec<f64>])> = Vec::new();
-            let (mut links, mut factors) = (&self.links[..], &mut self.link_factors[..]);
-            while !links.is_empty() {
-                let key = |l: &Link| (l.link.base, l.link.tag);
-                let n = links.iter().take_while(|l| key(l) == key(&links[0])).count();
-                let (lh, lt) = links.split_at(n);
-                let (fh, ft) = std::mem::take(&mut factors).split_at_mut(n);
-                groups.push((lh, fh));
-                (links, factors) = (lt, ft);
+            let mut groups: Vec<(&[DerivedLink], &mut [Vec<f64>])> = Vec::new();
+            let mut factors = &mut self.link_factors[..];
+            for group in self.problem_links.chunk_by(|p, q| (p.base, p.tag) == (q.base, q.tag)) {
+                let (head, tail) = std::mem::take(&mut factors).split_at_mut(group.len());
+                groups.push((group, head));
+                factors = tail;
             }
-            groups.into_par_iter().for_each(|(ls, fs)| {
-                for (a, l) in fs.iter_mut().zip(ls) {
+            groups.into_par_iter().for_each(|(group, fs)| {
+                for (a, l) in fs.iter_mut().zip(group) {
                     a.clear();
-                    a.resize(dims[l.link.base] * dims[l.link.derived], 0.0);
+                    a.resize(dims[l.base] * dims[l.derived], 0.0);
                 }
-                // A frame has a few links: no allocation for them.
-                let mut few = [DerivedLink { base: 0, derived: 0, tag: 0 }; 8];
-                let many: Vec<DerivedLink>;
-                let group = if ls.len() <= few.len() {
-                    for (g, l) in few.iter_mut().zip(ls) {
-                        *g = l.link;
-                    }
-                    &few[..ls.len()]
-                } else {
-                    many = ls.iter().map(|l| l.link).collect();
-                    &many[..]
-                };
                 problem.derived_factors(group, x, fs);
             });
             self.add_base_u(acc);
             self.fold_derived(acc);
         }
-        // Residual blocks without a point (one scratch system for all: a block has one
-        // POS record or prior each, and there are two per image).
+        // Residual blocks without a point (ISO: two POS records per image, and the priors),
+        // through one scratch system reused from block to block.
         let (mut local, mut lg, mut segs) = (Vec::new(), Vec::new(), Vec::new());
         for f in &self.frees {
             let k = f.residual;
@@ -1776,11 +1774,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                         } else {
                             kernels::fold_six_columns(fa, &cols)
                         };
-                        for (j, tj) in t.iter().enumerate() {
-                            for k in 0..6 {
-                                y[rows[k] + ob + j] += tj[k];
-                            }
-                        }
+                        add_six_columns(&mut y, rows, ob, &t);
                     }
                     if let Some(SixFold { a: fb, rows }) = fast_b {
                         let t = if WIDE {
@@ -1788,11 +1782,7 @@ impl<'p, P: Problem> Solver<'p, P> {
                         } else {
                             kernels::fold_six_rows(fb, &cols)
                         };
-                        for (i, ti) in t.iter().enumerate() {
-                            for k in 0..6 {
-                                y[rows[k] + oa + i] += ti[k];
-                            }
-                        }
+                        add_six_columns(&mut y, rows, oa, &t);
                     }
                     let slow_a = fast_a.is_none() && !self.links_of_base[a].is_empty();
                     let slow_b = a != b && fast_b.is_none() && !self.links_of_base[b].is_empty();
