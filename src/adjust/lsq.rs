@@ -535,7 +535,8 @@ struct Accumulator {
     jac: Vec<f64>,
     /// A point's `Z = W V⁻¹` (column-major like `W`): scratch reused point after point.
     z: Vec<f64>,
-    /// The fold's row panels `Y_d` ([`Solver::fold_derived`]), reused iteration after iteration.
+    /// The fold's panels `Y_d`, column by column ([`Solver::fold_derived`]), reused iteration after
+    /// iteration.
     fold_panels: Vec<f64>,
     /// The bases' `U = Σ J_baseᵀ J_base` over their residuals with a point, each base's lower
     /// triangle column by column ([`Solver::u_col_starts`]).
@@ -586,13 +587,14 @@ struct AssemblyTimes {
     merge_ms: f64,
 }
 
-/// `y[k·n + j] += Σ_i a[i·dd + k] · b[i·c + j]` (`Aᵀ B` into `dd` rows of stride `n`) for
-/// `(r, c, dd) = dims`: `A` is `r × dd`, `B` is `r × c`, both row-major. The exposure–mounting
-/// shape (6, 6, 3) runs with its sizes known to the compiler.
+/// `y[j·stride + k] += Σ_i a[i·dd + k] · b[i·c + j]` (`Aᵀ B` into the fold's panels: column
+/// `j` of the result at `j·stride`) for `(r, c, dd) = dims`: `A` is `r × dd`, `B` is `r × c`,
+/// both row-major. The exposure–mounting shape (6, 6, 3) runs with its sizes known to the
+/// compiler.
 #[inline(always)]
-fn add_at_b(y: &mut [f64], n: usize, a: &[f64], b: &[f64], dims: (usize, usize, usize)) {
+fn add_at_b(y: &mut [f64], stride: usize, a: &[f64], b: &[f64], dims: (usize, usize, usize)) {
     #[inline(always)]
-    fn fixed<const R: usize, const C: usize, const D: usize>(y: &mut [f64], n: usize, a: &[f64], b: &[f64]) {
+    fn fixed<const R: usize, const C: usize, const D: usize>(y: &mut [f64], stride: usize, a: &[f64], b: &[f64]) {
         let (a, b) = (&a[..R * D], &b[..R * C]);
         // Rows of A that are zero (a lever arm moves the frame's position only) are skipped.
         let live: [bool; R] = std::array::from_fn(|i| a[i * D..(i + 1) * D].iter().any(|&v| v != 0.0));
@@ -607,19 +609,19 @@ fn add_at_b(y: &mut [f64], n: usize, a: &[f64], b: &[f64], dims: (usize, usize, 
                     acc[j] += aik * b[i * C + j];
                 }
             }
-            for (y, v) in y[k * n..k * n + C].iter_mut().zip(acc) {
-                *y += v;
+            for (j, v) in acc.into_iter().enumerate() {
+                y[j * stride + k] += v;
             }
         }
     }
     match dims {
-        (6, 6, 3) => fixed::<6, 6, 3>(y, n, a, b),
+        (6, 6, 3) => fixed::<6, 6, 3>(y, stride, a, b),
         (r, c, dd) => {
             for k in 0..dd {
                 for i in 0..r {
                     let aik = a[i * dd + k];
                     for j in 0..c {
-                        y[k * n + j] += aik * b[i * c + j];
+                        y[j * stride + k] += aik * b[i * c + j];
                     }
                 }
             }
@@ -629,18 +631,22 @@ fn add_at_b(y: &mut [f64], n: usize, a: &[f64], b: &[f64], dims: (usize, usize, 
 
 /// A base's links in the fold's common shape (see [`Solver::fold_derived`]): the factors of
 /// its six derived columns side by side (`a[i][k]`: base unknown `i`, derived column `k`), and
-/// where each derived column's row starts in the fold's panels.
+/// the slot of the first in the fold's panels (the six are consecutive slots).
 struct SixFold {
     a: [[f64; 6]; 6],
-    rows: [usize; 6],
+    slot: usize,
 }
 
-/// `t` (a fold kernel's result, `t[c][k]`) into the panels: derived row `k`, column `first + c`.
+/// `t` (a fold kernel's result, `t[c][k]`) into the panels: column `first + c`, the six slots
+/// from `slot` (one run of six per column, the whole block in one run when they are all the
+/// panels' slots).
 #[inline(always)]
-fn add_six_columns(y: &mut [f64], rows: &[usize; 6], first: usize, t: &[[f64; 6]; 6]) {
+fn add_six_columns(y: &mut [f64], stride: usize, slot: usize, first: usize, t: &[[f64; 6]; 6]) {
     for (c, tc) in t.iter().enumerate() {
+        let at = (first + c) * stride + slot;
+        let out: &mut [f64; 6] = (&mut y[at..at + 6]).try_into().expect("six slots");
         for k in 0..6 {
-            y[rows[k] + first + c] += tc[k];
+            out[k] += tc[k];
         }
     }
 }
@@ -1693,25 +1699,30 @@ impl<'p, P: Problem> Solver<'p, P> {
         let dims = self.problem.param_dims();
         let dim = |r: usize| dims[self.reduced_blocks[r]];
         let n = self.reduced_dim;
-        // Y_d = Σ_f A_fdᵀ S_base[f, ·]: one dim(d) × n row panel per derived block.
-        let mut panel_of = vec![usize::MAX; self.reduced_blocks.len()];
+        // Y_d = Σ_f A_fdᵀ S_base[f, ·]: dim(d) rows of n per derived block, all of them held
+        // column by column (`slots` values per reduced column, derived block d's rows at slots
+        // `slot_of[d]..`), so that a pair's contribution is one run per column, not one per
+        // derived row.
+        let mut slot_of = vec![usize::MAX; self.reduced_blocks.len()];
         let mut links_of_derived = vec![Vec::new(); self.reduced_blocks.len()];
-        let mut panels = 0;
+        let mut slots = 0;
         for (r, &d) in self.is_derived.iter().enumerate() {
             if d {
-                panel_of[r] = panels;
-                panels += dim(r) * n;
+                slot_of[r] = slots;
+                slots += dim(r);
             }
         }
         for (l, link) in self.links.iter().enumerate() {
             links_of_derived[link.derived].push(l);
         }
+        // Y_d[i, o] (derived row i of block d, reduced column o).
+        let at = |d: usize, i: usize, o: usize| o * slots + slot_of[d] + i;
         let mut y = std::mem::take(&mut acc.fold_panels);
         y.clear();
-        y.resize(panels, 0.0);
+        y.resize(slots * n, 0.0);
         // The common shape at sizes known to the compiler: a base of six unknowns whose links
-        // have six derived columns in all (an exposure and its camera's lever arm and
-        // boresight), their factors side by side and the panel row of each derived column.
+        // have six derived columns in all, in consecutive slots (an exposure and its camera's
+        // lever arm and boresight), their factors side by side.
         let sixes: Vec<Option<SixFold>> = (0..self.reduced_blocks.len())
             .map(|r| {
                 let links = &self.links_of_base[r];
@@ -1719,19 +1730,22 @@ impl<'p, P: Problem> Solver<'p, P> {
                 if links.is_empty() || dim(r) != 6 || width != 6 {
                     return None;
                 }
-                let (mut a, mut rows, mut c) = ([[0.0; 6]; 6], [0; 6], 0);
+                let slot = slot_of[self.links[links[0]].derived];
+                let (mut a, mut c) = ([[0.0; 6]; 6], 0);
                 for &l in links {
                     let (d, af) = (self.links[l].derived, &self.link_factors[l]);
+                    if slot_of[d] != slot + c {
+                        return None;
+                    }
                     let dd = dim(d);
                     for k in 0..dd {
                         for (i, ai) in a.iter_mut().enumerate() {
                             ai[c + k] = af[i * dd + k];
                         }
-                        rows[c + k] = panel_of[d] + k * n;
                     }
                     c += dd;
                 }
-                Some(SixFold { a, rows })
+                Some(SixFold { a, slot })
             })
             .collect();
         // A pair's block row-major and column-major, at most 16 × 16.
@@ -1768,21 +1782,21 @@ impl<'p, P: Problem> Solver<'p, P> {
                     }
                     let (fast_a, fast_b) = (&sixes[a], if a != b { &sixes[b] } else { &None });
                     // SAFETY (WIDE): only the wide copy, which runs where the CPU has it.
-                    if let Some(SixFold { a: fa, rows }) = fast_a {
+                    if let Some(SixFold { a: fa, slot }) = fast_a {
                         let t = if WIDE {
                             unsafe { kernels::wide::fold_six_columns(fa, &cols) }
                         } else {
                             kernels::fold_six_columns(fa, &cols)
                         };
-                        add_six_columns(&mut y, rows, ob, &t);
+                        add_six_columns(&mut y, slots, *slot, ob, &t);
                     }
-                    if let Some(SixFold { a: fb, rows }) = fast_b {
+                    if let Some(SixFold { a: fb, slot }) = fast_b {
                         let t = if WIDE {
                             unsafe { kernels::wide::fold_six_rows(fb, &cols) }
                         } else {
                             kernels::fold_six_rows(fb, &cols)
                         };
-                        add_six_columns(&mut y, rows, oa, &t);
+                        add_six_columns(&mut y, slots, *slot, oa, &t);
                     }
                     let slow_a = fast_a.is_none() && !self.links_of_base[a].is_empty();
                     let slow_b = a != b && fast_b.is_none() && !self.links_of_base[b].is_empty();
@@ -1812,12 +1826,12 @@ impl<'p, P: Problem> Solver<'p, P> {
                 let six = (da, db) == (6, 6);
                 for &l in self.links_of_base[a].iter().filter(|_| !(six && sixes[a].is_some())) {
                     let d = self.links[l].derived;
-                    add_at_b(&mut y[panel_of[d] + ob..], n, &self.link_factors[l], &b_rm, (da, db, dim(d)));
+                    add_at_b(&mut y[at(d, 0, ob)..], slots, &self.link_factors[l], &b_rm, (da, db, dim(d)));
                 }
                 if a != b {
                     for &l in self.links_of_base[b].iter().filter(|_| !(six && sixes[b].is_some())) {
                         let d = self.links[l].derived;
-                        add_at_b(&mut y[panel_of[d] + oa..], n, &self.link_factors[l], &b_cm, (db, da, dim(d)));
+                        add_at_b(&mut y[at(d, 0, oa)..], slots, &self.link_factors[l], &b_cm, (db, da, dim(d)));
                     }
                 }
             }
@@ -1825,10 +1839,10 @@ impl<'p, P: Problem> Solver<'p, P> {
             for &pi in column {
                 let d = self.pair_blocks[pi].0;
                 if self.is_derived[d] {
-                    let (cs, yd) = (self.pair_col_starts.of(pi), &y[panel_of[d]..]);
+                    let cs = self.pair_col_starts.of(pi);
                     for j in 0..db {
                         for i in 0..dim(d) {
-                            acc.values[cs[j] + i] += yd[i * n + ob + j];
+                            acc.values[cs[j] + i] += y[at(d, i, ob + j)];
                         }
                     }
                 }
@@ -1843,22 +1857,21 @@ impl<'p, P: Problem> Solver<'p, P> {
                 let a = self.pair_blocks[pi].0;
                 let (cs, da) = (self.pair_col_starts.of(pi), dim(a));
                 if !self.is_derived[a] {
-                    let (yd, oa) = (&y[panel_of[d]..], self.reduced_offsets[a]);
+                    let oa = self.reduced_offsets[a];
                     for j in 0..dd {
                         for i in 0..da {
-                            acc.values[cs[j] + i] += yd[j * n + oa + i];
+                            acc.values[cs[j] + i] += y[at(d, j, oa + i)];
                         }
                     }
                     continue;
                 }
-                let ya = &y[panel_of[a]..];
                 let mut m = [0.0; 256];
                 for &l in &links_of_derived[d] {
                     let (f, af) = (self.links[l].base, &self.link_factors[l]);
                     let of = self.reduced_offsets[f];
                     for i in 0..da {
                         for k in 0..dim(f) {
-                            let yik = ya[i * n + of + k];
+                            let yik = y[at(a, i, of + k)];
                             for j in 0..dd {
                                 m[i * dd + j] += yik * af[k * dd + j];
                             }

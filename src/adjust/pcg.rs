@@ -548,7 +548,22 @@ pub struct BlockJacobi {
     b: Vec<f64>,
     /// Lower Cholesky factor of `G` (`g × g`, row-major).
     g_factor: Vec<f64>,
+    /// The blocks and globals in the order of their scalar indices, where every block is a run
+    /// of consecutive indices (as the reduced camera system's are): the fused passes
+    /// ([`Self::apply_dot`], [`Self::fold_globals_dot`]) walk it front to back, so their sums
+    /// run in index order, as the separate dot products do. `None` for other layouts.
+    runs: Option<Vec<Run>>,
 }
+
+/// A stretch of consecutive scalar indices of a [`BlockJacobi`]: block `block`'s, or one
+/// global's (`block == GLOBAL_RUN`).
+#[derive(Clone, Copy)]
+struct Run {
+    start: usize,
+    len: usize,
+    block: usize,
+}
+const GLOBAL_RUN: usize = usize::MAX;
 
 /// Where a scalar unknown sits in a [`BlockJacobi`].
 #[derive(Clone, Copy)]
@@ -636,7 +651,72 @@ impl BlockJacobi {
         if let Some(k) = cholesky_pivot_failure(&mut g_factor, g) {
             return Err(PcgError::Preconditioner(global[k]));
         }
-        Ok(Self { n, perm, starts, inverse_starts, inverses, global: global.to_vec(), b, g_factor })
+        let runs = index_order_runs(n, blocks, global);
+        Ok(Self { n, perm, starts, inverse_starts, inverses, global: global.to_vec(), b, g_factor, runs })
+    }
+
+    /// `z = A_c⁻¹ r` as [`Self::apply`], returning `rᵀz` summed in index order (as
+    /// `dot(r, z)`), in one pass where the blocks allow it ([`Self::runs`]): the same bits.
+    pub fn apply_dot(&self, r: &[f64], z: &mut [f64]) -> f64 {
+        let Some(runs) = &self.runs else {
+            self.apply(r, z);
+            return dot(r, z);
+        };
+        let mut rz = -0.0;
+        for &Run { start, len, block } in runs {
+            if block == GLOBAL_RUN {
+                z[start] = 0.0;
+                rz += r[start] * z[start];
+                continue;
+            }
+            let inv = &self.inverses[self.inverse_starts[block]..self.inverse_starts[block + 1]];
+            let (rb, zb) = (&r[start..start + len], &mut z[start..start + len]);
+            if let (Ok(rb), Ok(inv)) = (<&[f64; 6]>::try_from(rb), <&[f64; 36]>::try_from(inv)) {
+                for a in 0..6 {
+                    zb[a] = (0..6).map(|c| inv[a * 6 + c] * rb[c]).sum();
+                }
+            } else {
+                for a in 0..len {
+                    zb[a] = dot(&inv[a * len..(a + 1) * len], rb);
+                }
+            }
+            for (r, z) in rb.iter().zip(zb.iter()) {
+                rz += r * z;
+            }
+        }
+        rz
+    }
+
+    /// `v ← ` [`Self::fold_globals`]`(v)`, returning `pᵀv` summed in index order (as
+    /// `dot(p, v)` after it), in one pass where the blocks allow it: the same bits.
+    fn fold_globals_dot(&self, v: &mut [f64], p: &[f64]) -> f64 {
+        let g = self.global.len();
+        let Some(runs) = self.runs.as_ref().filter(|_| g > 0) else {
+            self.fold_globals(v);
+            return dot(p, v);
+        };
+        let mut t: Vec<f64> = self.global.iter().map(|&i| v[i]).collect();
+        triangular_solves(&self.g_factor, g, &mut t);
+        let six = <[f64; 6]>::try_from(&t[..]).ok();
+        let mut pv = -0.0;
+        for &Run { start, len, block } in runs {
+            if block == GLOBAL_RUN {
+                v[start] = 0.0;
+                pv += p[start] * v[start];
+                continue;
+            }
+            for i in start..start + len {
+                v[i] -= match six {
+                    Some(t) => {
+                        let bi = <&[f64; 6]>::try_from(&self.b[i * 6..(i + 1) * 6]).expect("six globals");
+                        (0..6).map(|k| bi[k] * t[k]).sum::<f64>()
+                    }
+                    None => dot(&self.b[i * g..(i + 1) * g], &t),
+                };
+                pv += p[i] * v[i];
+            }
+        }
+        pv
     }
 
     /// `z = A_c⁻¹ r` through the diagonal blocks, zero on the globals' rows.
@@ -711,16 +791,26 @@ pub fn pcg_deflated(
     stop: PcgStop,
 ) -> Result<usize, PcgError> {
     if pre.global.is_empty() {
-        return pcg(matvec, |r, z| pre.apply(r, z), b, x, r, stop);
+        return cg(
+            |p, q| {
+                matvec(p, q);
+                dot(p, q)
+            },
+            |r, z| pre.apply_dot(r, z),
+            b,
+            x,
+            r,
+            stop,
+        );
     }
     let mut bc = b.to_vec();
     pre.fold_globals(&mut bc);
-    let its = pcg(
+    let its = cg(
         |p, q| {
             matvec(p, q);
-            pre.fold_globals(q)
+            pre.fold_globals_dot(q, p)
         },
-        |r, z| pre.apply(r, z),
+        |r, z| pre.apply_dot(r, z),
         &bc,
         x,
         r,
@@ -738,6 +828,24 @@ pub fn pcg_deflated(
     r.clear();
     r.extend(b.iter().zip(&q).map(|(b, q)| b - q));
     Ok(its)
+}
+
+/// [`BlockJacobi::runs`]: the blocks and the globals ordered by their first scalar index, if
+/// every block is a run of consecutive indices; `None` otherwise.
+fn index_order_runs(n: usize, blocks: &[Vec<usize>], global: &[usize]) -> Option<Vec<Run>> {
+    let mut runs = Vec::with_capacity(blocks.len() + global.len());
+    for (k, c) in blocks.iter().enumerate() {
+        let start = *c.first()?;
+        if c.iter().enumerate().any(|(a, &i)| i != start + a) {
+            return None;
+        }
+        runs.push(Run { start, len: c.len(), block: k });
+    }
+    runs.extend(global.iter().map(|&i| Run { start: i, len: 1, block: GLOBAL_RUN }));
+    runs.sort_unstable_by_key(|r| r.start);
+    // They cover 0..n once (BlockJacobi::new's slots), so sorted they tile it.
+    debug_assert!(runs.iter().try_fold(0, |at, r| (r.start == at).then_some(at + r.len)) == Some(n));
+    Some(runs)
 }
 
 /// `buf` split into the consecutive slices `starts[k]..starts[k + 1]`.
@@ -845,6 +953,37 @@ pub fn pcg(
     r: &mut Vec<f64>,
     stop: PcgStop,
 ) -> Result<usize, PcgError> {
+    cg(
+        |p, q| {
+            matvec(p, q);
+            dot(p, q)
+        },
+        |r, z| {
+            precond(r, z);
+            dot(r, z)
+        },
+        b,
+        x,
+        r,
+        stop,
+    )
+}
+
+/// [`pcg`]'s iteration, from `product` (`q = A p`, returning `pᵀq`) and `precond` (`z = M⁻¹ r`,
+/// returning `rᵀz`), so that a caller can fuse each dot product into the pass that writes its
+/// vector. The step's updates, `‖r‖²` and the quadratic model's sum share one pass; every sum
+/// runs in index order from −0.0, as `dot` and `Iterator::sum` do, so the fused passes give
+/// the bits of separate ones. At 10,000 images the vectors are 0.5 MB each and the passes over
+/// them, the preconditioner and the globals' `B` moved about as many bytes per iteration as
+/// the product over `S` in f32.
+fn cg(
+    mut product: impl FnMut(&[f64], &mut [f64]) -> f64,
+    mut precond: impl FnMut(&[f64], &mut [f64]) -> f64,
+    b: &[f64],
+    x: &mut [f64],
+    r: &mut Vec<f64>,
+    stop: PcgStop,
+) -> Result<usize, PcgError> {
     let PcgStop { r_tol: tol, q_tol, max_iter } = stop;
     let n = b.len();
     x.fill(0.0);
@@ -856,34 +995,35 @@ pub fn pcg(
     }
     let mut z = vec![0.0; n];
     let mut q = vec![0.0; n];
-    precond(r, &mut z);
+    let mut rz = precond(r, &mut z);
     let mut p = z.clone();
-    let mut rz = dot(r, &z);
     let mut q_prev = 0.0;
     for k in 0..max_iter {
-        matvec(&p, &mut q);
-        let pq = dot(&p, &q);
+        let pq = product(&p, &mut q);
         if !(pq > 0.0 && pq.is_finite()) {
             return Err(PcgError::Breakdown(k));
         }
         let alpha = rz / pq;
+        // x += αp, r −= αq, and with them ‖r‖² and Σ x·(b + r) for the model's value.
+        let (mut rr, mut xbr) = (-0.0, -0.0);
         for i in 0..n {
             x[i] += alpha * p[i];
             r[i] -= alpha * q[i];
+            rr += r[i] * r[i];
+            xbr += x[i] * (b[i] + r[i]);
         }
-        if dot(r, r).sqrt() <= tol * bnorm {
+        if rr.sqrt() <= tol * bnorm {
             return Ok(k + 1);
         }
         if let Some(eta) = q_tol {
             // Q(x) = −½ xᵀ(b + r), since A x = b − r.
-            let q = -0.5 * x.iter().zip(b.iter().zip(r.iter())).map(|(x, (b, r))| x * (b + r)).sum::<f64>();
+            let q = -0.5 * xbr;
             if q < 0.0 && (k + 1) as f64 * (q - q_prev) / q <= eta {
                 return Ok(k + 1);
             }
             q_prev = q;
         }
-        precond(r, &mut z);
-        let rz_new = dot(r, &z);
+        let rz_new = precond(r, &mut z);
         let beta = rz_new / rz;
         rz = rz_new;
         for i in 0..n {
@@ -1130,6 +1270,110 @@ mod tests {
         let pre_g = BlockJacobi::new(n, &cp, &ri, &v, &with_g, &[]).unwrap();
         let its_g = pcg_deflated(|p, q| mv.apply(&cp, &v, p, q), &pre_g, &r, &mut x, &mut res, stop).unwrap();
         assert!(its <= its_g, "deflated {its} vs {its_g} CG iterations");
+    }
+
+    /// The CG iteration as separate passes (each dot product its own loop), as it ran before
+    /// the passes were fused: the reference for the bits of [`cg`].
+    fn separate_passes(
+        mut matvec: impl FnMut(&[f64], &mut [f64]),
+        precond: impl Fn(&[f64], &mut [f64]),
+        b: &[f64],
+        x: &mut [f64],
+        r: &mut Vec<f64>,
+        stop: PcgStop,
+    ) -> usize {
+        let n = b.len();
+        x.fill(0.0);
+        r.clear();
+        r.extend_from_slice(b);
+        let bnorm = dot(b, b).sqrt();
+        let (mut z, mut q) = (vec![0.0; n], vec![0.0; n]);
+        precond(r, &mut z);
+        let mut p = z.clone();
+        let mut rz = dot(r, &z);
+        let mut q_prev = 0.0;
+        for k in 0..stop.max_iter {
+            matvec(&p, &mut q);
+            let alpha = rz / dot(&p, &q);
+            for i in 0..n {
+                x[i] += alpha * p[i];
+                r[i] -= alpha * q[i];
+            }
+            if dot(r, r).sqrt() <= stop.r_tol * bnorm {
+                return k + 1;
+            }
+            if let Some(eta) = stop.q_tol {
+                let q = -0.5 * x.iter().zip(b.iter().zip(r.iter())).map(|(x, (b, r))| x * (b + r)).sum::<f64>();
+                if q < 0.0 && (k + 1) as f64 * (q - q_prev) / q <= eta {
+                    return k + 1;
+                }
+                q_prev = q;
+            }
+            precond(r, &mut z);
+            let rz_new = dot(r, &z);
+            let beta = rz_new / rz;
+            rz = rz_new;
+            for i in 0..n {
+                p[i] = z[i] + beta * p[i];
+            }
+        }
+        stop.max_iter
+    }
+
+    /// Blocks of consecutive indices, with globals between them and after them (six, and
+    /// three): the fused passes of [`pcg_deflated`] give the iterations, `x` and `r` of the
+    /// separate passes to the bit, with either stopping rule.
+    #[test]
+    fn the_fused_passes_give_the_bits_of_separate_ones() {
+        let n = 30;
+        let (cp, ri, v, _) = spd(n, 4);
+        let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.53).sin() + 0.2).collect();
+        let six: Vec<Vec<usize>> =
+            vec![(0..6).collect(), (6..9).collect(), (12..18).collect(), (18..24).collect(), (24..27).collect()];
+        let mut three = six.clone();
+        three.push((9..12).collect());
+        let layouts = [(six, vec![9, 10, 11, 27, 28, 29]), (three, vec![27, 28, 29])];
+        let mut mv = SymMatvec::new(n, &cp, &ri, 1);
+        for (blocks, global) in &layouts {
+            let pre = BlockJacobi::new(n, &cp, &ri, &v, blocks, global).unwrap();
+            assert!(pre.runs.is_some());
+            let mut bc = b.clone();
+            pre.fold_globals(&mut bc);
+            for q_tol in [None, Some(0.1)] {
+                let stop = PcgStop { r_tol: 1e-12, q_tol, max_iter: 300 };
+                let (mut x1, mut r1, mut x2, mut r2) = (vec![0.0; n], Vec::new(), vec![0.0; n], Vec::new());
+                let fused = cg(
+                    |p, q| {
+                        mv.apply(&cp, &v, p, q);
+                        pre.fold_globals_dot(q, p)
+                    },
+                    |r, z| pre.apply_dot(r, z),
+                    &bc,
+                    &mut x1,
+                    &mut r1,
+                    stop,
+                )
+                .unwrap();
+                let separate = separate_passes(
+                    |p, q| {
+                        mv.apply(&cp, &v, p, q);
+                        pre.fold_globals(q)
+                    },
+                    |r, z| pre.apply(r, z),
+                    &bc,
+                    &mut x2,
+                    &mut r2,
+                    stop,
+                );
+                assert!(fused > 3 && fused < 300, "{fused} iterations");
+                assert_eq!(fused, separate, "globals {global:?}, q_tol {q_tol:?}");
+                assert!(x1.iter().zip(&x2).all(|(a, b)| a.to_bits() == b.to_bits()), "x, globals {global:?}");
+                assert!(r1.iter().zip(&r2).all(|(a, b)| a.to_bits() == b.to_bits()), "r, globals {global:?}");
+            }
+        }
+        // Blocks that are not runs of consecutive indices take the separate passes.
+        let pre = BlockJacobi::new(n, &cp, &ri, &v, &[vec![0, 2], vec![1], (3..n).collect()], &[]).unwrap();
+        assert!(pre.runs.is_none());
     }
 
     #[test]
