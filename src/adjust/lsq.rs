@@ -1584,6 +1584,19 @@ impl<'p, P: Problem> Solver<'p, P> {
                 continue;
             }
             let rb = &rbs[k];
+            if let ([b], true) = (&rb.params[..], rb.dim <= 3) {
+                match dims[*b] {
+                    6 => {
+                        self.add_free_block::<6>(f, rb.dim, acc);
+                        continue;
+                    }
+                    3 => {
+                        self.add_free_block::<3>(f, rb.dim, acc);
+                        continue;
+                    }
+                    _ => {}
+                }
+            }
             let width = self.jac_widths[k];
             let ld = f.local_dim;
             local.clear();
@@ -1635,6 +1648,39 @@ impl<'p, P: Problem> Solver<'p, P> {
             evaluation_ms: parallel_ms * eval_share + t_free.elapsed().as_secs_f64() * 1e3,
             schur_ms: parallel_ms * (1.0 - eval_share),
             merge_ms,
+        }
+    }
+
+    /// What [`Solver::assemble`]'s loop over the residuals without a point does for one on a
+    /// single block of `D` unknowns with at most three rows (ISO's POS records in Method 2, the
+    /// mounting's priors; its residual and Jacobian in `acc`): its `JᵀJ`, gradient and damping
+    /// diagonal, at compile-time sizes, with the same operations in the same order (the same
+    /// bits).
+    #[inline(always)]
+    fn add_free_block<const D: usize>(&self, f: &FreeState, rows: usize, acc: &mut Accumulator) {
+        let mut local = [[0.0f64; D]; D];
+        let mut lg = [0.0f64; D];
+        for row in 0..rows {
+            let jr: &[f64; D] = acc.jac[row * D..(row + 1) * D].try_into().expect("one block's columns");
+            let e = acc.r[row];
+            for i in 0..D {
+                lg[i] -= jr[i] * e;
+                for j in 0..D {
+                    local[i][j] += jr[i] * jr[j];
+                }
+            }
+        }
+        let o = self.reduced_offsets[f.reduced[0]];
+        for c in 0..D {
+            acc.grad[o + c] += lg[c];
+            acc.rhs[o + c] += lg[c];
+            acc.diag[o + c] += local[c][c];
+        }
+        let cs = self.pair_col_starts.of(f.pairs[0]);
+        for c in 0..D {
+            for r in c..D {
+                acc.values[cs[c] + r - c] += local[r][c];
+            }
         }
     }
 

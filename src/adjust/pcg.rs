@@ -1326,7 +1326,7 @@ mod tests {
     #[test]
     fn the_fused_passes_give_the_bits_of_separate_ones() {
         let n = 30;
-        let (cp, ri, v, _) = spd(n, 4);
+        let (cp, ri, v, a) = spd(n, 4);
         let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.53).sin() + 0.2).collect();
         let six: Vec<Vec<usize>> =
             vec![(0..6).collect(), (6..9).collect(), (12..18).collect(), (18..24).collect(), (24..27).collect()];
@@ -1337,6 +1337,21 @@ mod tests {
         for (blocks, global) in &layouts {
             let pre = BlockJacobi::new(n, &cp, &ri, &v, blocks, global).unwrap();
             assert!(pre.runs.is_some());
+            // The diagonal blocks (their inverses applied) and B are the matrix's.
+            let mut z = vec![0.0; n];
+            pre.apply(&b, &mut z);
+            for blk in blocks {
+                let sub = nalgebra::DMatrix::from_fn(blk.len(), blk.len(), |i, j| a[(blk[i], blk[j])]);
+                let want = sub.cholesky().unwrap().solve(&nalgebra::DVector::from_fn(blk.len(), |i, _| b[blk[i]]));
+                for (k, &i) in blk.iter().enumerate() {
+                    assert!((z[i] - want[k]).abs() <= 1e-9 * want.amax(), "z[{i}] {} vs {}", z[i], want[k]);
+                }
+            }
+            for i in (0..n).filter(|i| !global.contains(i)) {
+                for (gi, &ig) in global.iter().enumerate() {
+                    assert_eq!(pre.b[i * global.len() + gi], a[(ig, i)], "B[{i}, {ig}]");
+                }
+            }
             let mut bc = b.clone();
             pre.fold_globals(&mut bc);
             for q_tol in [None, Some(0.1)] {
