@@ -1223,12 +1223,19 @@ impl Problem for IsoProblem<'_> {
             let lu = nalgebra::Matrix6::from_fn(|r, c| base.m_rows[r][c]).lu();
             for (link, a) in links.iter().zip(a) {
                 let derived = parts.iter().find(|f| f.block == link.derived).expect("the frame's mounting part");
-                let md = nalgebra::Matrix6::from_fn(|r, c| if c < derived.dim { derived.m_rows[r][c] } else { 0.0 });
                 let dd = derived.dim;
-                match lu.solve(&md) {
-                    Some(s) => (0..6).for_each(|r| (0..dd).for_each(|c| a[r * dd + c] = s[(r, c)])),
+                // Each column is solved on its own (the same bits with or without the others):
+                // a lever arm or boresight's three at their size, others padded to six.
+                let solved = if dd == 3 {
+                    let md = nalgebra::Matrix6x3::from_fn(|r, c| derived.m_rows[r][c]);
+                    lu.solve(&md).map(|s| (0..6).for_each(|r| (0..3).for_each(|c| a[r * 3 + c] = s[(r, c)])))
+                } else {
+                    let md = nalgebra::Matrix6::from_fn(|r, c| if c < dd { derived.m_rows[r][c] } else { 0.0 });
+                    lu.solve(&md).map(|s| (0..6).for_each(|r| (0..dd).for_each(|c| a[r * dd + c] = s[(r, c)])))
+                };
+                if solved.is_none() {
                     // Not reached for a rotation's finite parameters; NaN stops the solve.
-                    None => a.fill(f64::NAN),
+                    a.fill(f64::NAN);
                 }
             }
         })
