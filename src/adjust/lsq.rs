@@ -1678,8 +1678,8 @@ impl<'p, P: Problem> Solver<'p, P> {
         }
         let cs = self.pair_col_starts.of(f.pairs[0]);
         for c in 0..D {
-            for r in c..D {
-                acc.values[cs[c] + r - c] += local[r][c];
+            for (r, row) in local.iter().enumerate().skip(c) {
+                acc.values[cs[c] + r - c] += row[c];
             }
         }
     }
