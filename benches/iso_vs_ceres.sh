@@ -17,6 +17,7 @@ PY=${PEERS_PY:-/tmp/isopipe-peers/bin/python}
 T=${THREADS:-1}
 : "${BASE_BIN:?set BASE_BIN}" "${NEW_BIN:?set NEW_BIN}"
 load() { echo "[load $(cut -d' ' -f1-3 /proc/loadavg)]"; }
+rounds=$(mktemp)
 echo "machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2), threads=$T"
 iso() { THREADS=$T LINEAR_SOLVER=iterative_schur "$1"/iso_scale "$2" | grep -E "^$2:"; }
 for round in $(seq 1 "${ROUNDS:-3}"); do
@@ -32,7 +33,10 @@ for round in $(seq 1 "${ROUNDS:-3}"); do
     load; $PY ../shared/peers/bal_ceres.py /tmp/isopipe_scale10000.bal.txt --mode colmap --solver iterative_schur \
       --threads "$T" --iters 5 --fixed-iters | grep -E "PER ITERATION" | sed 's/^/ceres iterative_schur: /'
   fi
-done | tee /dev/stderr | awk '
+done | tee "$rounds" >&2
+# (Not `tee /dev/stderr`: opening /dev/stderr on a redirected file starts a second offset at 0, and the
+# rounds' lines and this summary then overwrite each other in the file.)
+awk '
   # Per round: each build ms per iteration over the mean of the round Ceres minimizer ms per
   # iteration, and which build ran first after Ceres; then the medians over the rounds.
   /^--- scale10000 round/ { r = $4; pos = 0; cs[r] = 0; cn[r] = 0 }
@@ -48,7 +52,8 @@ done | tee /dev/stderr | awk '
     printf "summary: ratio to Ceres per round (base, new; first after Ceres; Ceres ms per iteration):\n"
     for (i = 1; i <= n; i++) printf "  round %d: base %.3f new %.3f (%s first; Ceres %s)\n", i, ratio["base", i], ratio["new", i], first[i], cl[i]
     for (i = 1; i <= n; i++) { if (ratio["base", i] <= 0.5) nb++; if (ratio["new", i] <= 0.5) nn++ }
-    printf "summary: median base %.3f (<= 0.5 in %d of %d), new %.3f (<= 0.5 in %d of %d)\n", median("base"), nb, n, median("new"), nn, n }'
+    printf "summary: median base %.3f (<= 0.5 in %d of %d), new %.3f (<= 0.5 in %d of %d)\n", median("base"), nb, n, median("new"), nn, n }' "$rounds"
+rm -f "$rounds"
 [ "${GROWTH:-1}" = 0 ] && exit 0
 load; echo "--- growth, new build"
 for s in scale1000 scale5000 scale10000; do iso "$NEW_BIN" $s; load; done

@@ -671,15 +671,7 @@ impl BlockJacobi {
             }
             let inv = &self.inverses[self.inverse_starts[block]..self.inverse_starts[block + 1]];
             let (rb, zb) = (&r[start..start + len], &mut z[start..start + len]);
-            if let (Ok(rb), Ok(inv)) = (<&[f64; 6]>::try_from(rb), <&[f64; 36]>::try_from(inv)) {
-                for a in 0..6 {
-                    zb[a] = (0..6).map(|c| inv[a * 6 + c] * rb[c]).sum();
-                }
-            } else {
-                for a in 0..len {
-                    zb[a] = dot(&inv[a * len..(a + 1) * len], rb);
-                }
-            }
+            inverse_times(inv, rb, |a, v| zb[a] = v);
             for (r, z) in rb.iter().zip(zb.iter()) {
                 rz += r * z;
             }
@@ -697,7 +689,6 @@ impl BlockJacobi {
         };
         let mut t: Vec<f64> = self.global.iter().map(|&i| v[i]).collect();
         triangular_solves(&self.g_factor, g, &mut t);
-        let six = <[f64; 6]>::try_from(&t[..]).ok();
         let mut pv = -0.0;
         for &Run { start, len, block } in runs {
             if block == GLOBAL_RUN {
@@ -706,13 +697,7 @@ impl BlockJacobi {
                 continue;
             }
             for i in start..start + len {
-                v[i] -= match six {
-                    Some(t) => {
-                        let bi = <&[f64; 6]>::try_from(&self.b[i * 6..(i + 1) * 6]).expect("six globals");
-                        (0..6).map(|k| bi[k] * t[k]).sum::<f64>()
-                    }
-                    None => dot(&self.b[i * g..(i + 1) * g], &t),
-                };
+                v[i] -= self.b_row_times(i, &t);
                 pv += p[i] * v[i];
             }
         }
@@ -725,11 +710,8 @@ impl BlockJacobi {
         for k in 0..self.starts.len() - 1 {
             let idx = &self.perm[self.starts[k]..self.starts[k + 1]];
             let inv = &self.inverses[self.inverse_starts[k]..self.inverse_starts[k + 1]];
-            if let (Ok(idx), Ok(inv)) = (<&[usize; 6]>::try_from(idx), <&[f64; 36]>::try_from(inv)) {
-                let rb = idx.map(|i| r[i]);
-                for a in 0..6 {
-                    z[idx[a]] = (0..6).map(|c| inv[a * 6 + c] * rb[c]).sum();
-                }
+            if let Ok(idx) = <&[usize; 6]>::try_from(idx) {
+                inverse_times(inv, &idx.map(|i| r[i]), |a, v| z[idx[a]] = v);
             } else {
                 let d = idx.len();
                 let (mut stack, mut heap);
@@ -743,13 +725,24 @@ impl BlockJacobi {
                 for (v, &i) in rb.iter_mut().zip(idx) {
                     *v = r[i];
                 }
-                for a in 0..d {
-                    z[idx[a]] = dot(&inv[a * d..(a + 1) * d], rb);
-                }
+                inverse_times(inv, rb, |a, v| z[idx[a]] = v);
             }
         }
         for &i in &self.global {
             z[i] = 0.0;
+        }
+    }
+
+    /// `B_i · t`: row `i` of `B` against the globals' `t`; the usual six (a camera's lever arm
+    /// and boresight) at fixed length.
+    #[inline(always)]
+    fn b_row_times(&self, i: usize, t: &[f64]) -> f64 {
+        match <&[f64; 6]>::try_from(t) {
+            Ok(t) => {
+                let bi = <&[f64; 6]>::try_from(&self.b[i * 6..(i + 1) * 6]).expect("six globals");
+                (0..6).map(|k| bi[k] * t[k]).sum::<f64>()
+            }
+            Err(_) => dot(&self.b[i * t.len()..(i + 1) * t.len()], t),
         }
     }
 
@@ -761,16 +754,8 @@ impl BlockJacobi {
         }
         let mut t: Vec<f64> = self.global.iter().map(|&i| v[i]).collect();
         triangular_solves(&self.g_factor, g, &mut t);
-        if let Ok(t) = <[f64; 6]>::try_from(&t[..]) {
-            // The usual six (a camera's lever arm and boresight): rows of fixed length.
-            for &i in &self.perm {
-                let bi = <&[f64; 6]>::try_from(&self.b[i * 6..(i + 1) * 6]).expect("six globals");
-                v[i] -= (0..6).map(|k| bi[k] * t[k]).sum::<f64>();
-            }
-        } else {
-            for &i in &self.perm {
-                v[i] -= dot(&self.b[i * g..(i + 1) * g], &t);
-            }
+        for &i in &self.perm {
+            v[i] -= self.b_row_times(i, &t);
         }
         for &i in &self.global {
             v[i] = 0.0;
@@ -828,6 +813,23 @@ pub fn pcg_deflated(
     r.clear();
     r.extend(b.iter().zip(&q).map(|(b, q)| b - q));
     Ok(its)
+}
+
+/// `put(a, Σ_c inv[a·d + c] · rb[c])` for each row `a` of a block's `d × d` inverse (row-major),
+/// a 6 × 6 at fixed size: the one product of [`BlockJacobi::apply`] and
+/// [`BlockJacobi::apply_dot`].
+#[inline(always)]
+fn inverse_times(inv: &[f64], rb: &[f64], mut put: impl FnMut(usize, f64)) {
+    if let (Ok(rb), Ok(inv)) = (<&[f64; 6]>::try_from(rb), <&[f64; 36]>::try_from(inv)) {
+        for a in 0..6 {
+            put(a, (0..6).map(|c| inv[a * 6 + c] * rb[c]).sum());
+        }
+    } else {
+        let d = rb.len();
+        for a in 0..d {
+            put(a, dot(&inv[a * d..(a + 1) * d], rb));
+        }
+    }
 }
 
 /// [`BlockJacobi::runs`]: the blocks and the globals ordered by their first scalar index, if
