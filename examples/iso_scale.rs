@@ -11,10 +11,12 @@
 //! f32 | f64 (the iterative solver's copy of S; default f32). AB=fold (or AB=1) instead solves
 //! each block REPEAT times (default 6), with Method 2's mounting folded into the exposures'
 //! rows and not, in the order on, off, off, on, on, off, ..., and prints each solve; AB=cg_f32
-//! likewise with the CG's products from the f32 copy of S and from S itself. ASSEMBLY=n instead
+//! likewise with the CG's products from the f32 copy of S and from S itself, AB=ground_order with
+//! the points in ground order and in the problem's. ASSEMBLY=n instead
 //! assembles the reduced system (undamped, at the DG start) and evaluates the cost n times, and
 //! prints the best and median time of each: the evaluation and Schur phases alone, short enough
-//! to run under callgrind.
+//! to run under callgrind; ASSEMBLY_PAUSE_S=s then first prints a line to stderr and sleeps s
+//! seconds (time to switch on an instrumentation started with `--instr-atstart=no`).
 use isopipe::adjust::iso::run_iso;
 use isopipe::adjust::lsq::{CgMatrix, Forcing, LinearSolver, Ordering};
 use isopipe::adjust::model::Method;
@@ -80,6 +82,12 @@ fn assembly_only(
     use isopipe::adjust::lsq::Solver;
     let (prob, x) = dg_start(block, o);
     let mut solver = Solver::new(&prob)?;
+    // For a cache simulation at 10k without simulating the block under it: run valgrind with
+    // `--instr-atstart=no` and switch it on (`callgrind_control -i on`) when this line shows.
+    if let Some(s) = std::env::var("ASSEMBLY_PAUSE_S").ok().and_then(|s| s.parse::<f64>().ok()) {
+        eprintln!("{name}: solver ready, pausing {s} s before the assemblies");
+        std::thread::sleep(std::time::Duration::from_secs_f64(s));
+    }
     let (mut assembly_ms, mut cost_ms) = (Vec::new(), Vec::new());
     for _ in 0..n {
         let t = std::time::Instant::now();
@@ -121,8 +129,9 @@ fn main() -> anyhow::Result<()> {
     let ab = match std::env::var("AB").as_deref() {
         Ok("1") | Ok("fold") => Some("fold"),
         Ok("cg_f32") => Some("cg_f32"),
+        Ok("ground_order") => Some("ground_order"),
         Err(_) => None,
-        Ok(o) => anyhow::bail!("AB={o}: expected fold or cg_f32"),
+        Ok(o) => anyhow::bail!("AB={o}: expected fold, cg_f32 or ground_order"),
     };
     let assembly = match std::env::var("ASSEMBLY") {
         Err(_) => None,
@@ -168,6 +177,7 @@ fn main() -> anyhow::Result<()> {
                 let on = (i % 2 == 0) == (i % 4 < 2);
                 match what {
                     "fold" => isopipe::adjust::model::set_fold_enabled(on),
+                    "ground_order" => isopipe::adjust::lsq::set_ground_order(on),
                     _ => o.cg_matrix = if on { CgMatrix::F32 } else { CgMatrix::F64 },
                 }
                 let r = run_iso(&block, &o)?;
@@ -182,6 +192,7 @@ fn main() -> anyhow::Result<()> {
                 );
             }
             isopipe::adjust::model::set_fold_enabled(true);
+            isopipe::adjust::lsq::set_ground_order(true);
             continue;
         }
         let t = std::time::Instant::now();

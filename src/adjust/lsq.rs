@@ -748,6 +748,81 @@ fn nested_dissection(pos: &[Option<[f64; 2]>], pairs: &[(usize, usize)]) -> Vec<
     order
 }
 
+static GROUND_ORDER_OFF: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Switches the points' ground order ([`ground_order`]) off (the problem's order) or back on
+/// for the solvers made after it in this process, for side-by-side timing of one block
+/// (`AB=ground_order` in the `iso_scale` example). The results agree either way, to rounding.
+pub fn set_ground_order(enabled: bool) {
+    GROUND_ORDER_OFF.store(!enabled, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The order in which the assembly visits the points: along a Hilbert curve over the ground,
+/// each point placed at the mean of the positions ([`Problem::block_positions`]) of the blocks
+/// its residuals reach. A point's share of `S` goes to the block pairs of the frames that see
+/// it; visited in the order the points were made (row by row of ground, or track by track),
+/// the pairs touched between two visits of one frame span whole strips (at 10,000 images more
+/// than a core's 1 MB cache: a cache simulation put 3.7–4.9× the misses per observation of
+/// 1,000 images on the `S` updates). Along the curve they span a neighbourhood of the frame's
+/// footprint. `None` where no point reaches a placed block (the order is then the problem's);
+/// points that reach none go last, in their order.
+fn ground_order(positions: &[Option<[f64; 2]>], point_res: &[Vec<usize>], rbs: &[ResidualBlock]) -> Option<Vec<usize>> {
+    let place = |res: &[usize]| {
+        let (mut sum, mut n) = ([0.0; 2], 0usize);
+        for p in res.iter().flat_map(|&k| rbs[k].params.iter()).filter_map(|&b| positions.get(b).copied().flatten()) {
+            sum = [sum[0] + p[0], sum[1] + p[1]];
+            n += 1;
+        }
+        (n > 0).then(|| [sum[0] / n as f64, sum[1] / n as f64]).filter(|p| p.iter().all(|c| c.is_finite()))
+    };
+    let at: Vec<Option<[f64; 2]>> = point_res.iter().map(|res| place(res)).collect();
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in at.iter().flatten() {
+        for a in 0..2 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    if lo[0] > hi[0] {
+        return None;
+    }
+    // One square grid of 2^16 cells a side over the points' bounding box.
+    const BITS: u32 = 16;
+    let side = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(f64::MIN_POSITIVE);
+    let cell =
+        |c: f64, a: usize| (((c - lo[a]) / side * ((1u32 << BITS) - 1) as f64).round() as u32).min((1 << BITS) - 1);
+    let mut keyed: Vec<(u64, usize)> = at
+        .iter()
+        .enumerate()
+        .map(|(p, a)| (a.map_or(u64::MAX, |a| hilbert_index(cell(a[0], 0), cell(a[1], 1), BITS)), p))
+        .collect();
+    // Ties (and the unplaced points) keep the problem's order.
+    keyed.sort_unstable();
+    Some(keyed.into_iter().map(|(_, p)| p).collect())
+}
+
+/// The distance of cell `(x, y)` along the Hilbert curve over a `2^bits × 2^bits` grid
+/// (`x, y < 2^bits`): quadrant by quadrant from the coarsest, each quadrant's cells turned so
+/// that the curve through it starts where the last quadrant's ended.
+fn hilbert_index(mut x: u32, mut y: u32, bits: u32) -> u64 {
+    let n = 1u32 << bits;
+    let mut d = 0u64;
+    let mut s = n >> 1;
+    while s > 0 {
+        let (rx, ry) = (u32::from(x & s != 0), u32::from(y & s != 0));
+        d += u64::from(s) * u64::from(s) * u64::from((3 * rx) ^ ry);
+        if ry == 0 {
+            if rx == 1 {
+                x = n - 1 - x;
+                y = n - 1 - y;
+            }
+            std::mem::swap(&mut x, &mut y);
+        }
+        s >>= 1;
+    }
+    d
+}
+
 /// One block pair's `S_ij −= Z_i W_jᵀ` (a diagonal pair's lower part), by the wide kernels in the
 /// assembly's wide copy.
 #[inline(always)]
@@ -823,6 +898,20 @@ impl<'p, P: Problem> Solver<'p, P> {
             match pts.first() {
                 Some(&p) => point_res[p].push(k),
                 None => free_res.push(k),
+            }
+        }
+        // The points in ground order, where the problem places its blocks: see `ground_order`.
+        let order = if GROUND_ORDER_OFF.load(std::sync::atomic::Ordering::Relaxed) {
+            None
+        } else {
+            ground_order(&problem.block_positions(), &point_res, rbs)
+        };
+        if let Some(order) = order {
+            point_blocks = order.iter().map(|&p| point_blocks[p]).collect();
+            let mut taken: Vec<Vec<usize>> = point_res;
+            point_res = order.iter().map(|&p| std::mem::take(&mut taken[p])).collect();
+            for (p, &b) in point_blocks.iter().enumerate() {
+                point_of_block[b] = Some(p);
             }
         }
 
@@ -2259,6 +2348,15 @@ impl<'p, P: Problem> Solver<'p, P> {
                             termination = format!("step norm {step_norm:.3e} below tolerance");
                             converged = true;
                         }
+                    } else if !opts.fixed_iterations && change.abs() <= opts.function_tolerance * 0.5 * cost {
+                        // At the minimum the cost of a step differs from the current one by
+                        // rounding alone (a rotation's retraction moves its bits even for a zero
+                        // step), so rho is noise and every step is rejected until the radius
+                        // collapses. A change that small ends the solve whether or not the step
+                        // is taken, as Ceres' function tolerance does; x stays where it is.
+                        let rel = change.abs() / (0.5 * cost).max(f64::MIN_POSITIVE);
+                        termination = format!("relative cost change {rel:.3e} below tolerance (step not taken)");
+                        converged = true;
                     }
                 }
             }
@@ -2586,6 +2684,133 @@ mod tests {
         // the state handed back is that step, finite, not the start and not a NaN.
         let v = x.block(0)[0];
         assert!(v.is_finite() && (v - 10.0).abs() < 1e-3, "x = {v}");
+    }
+
+    /// `r = [x − 1, x − 3]` (minimum x = 2, cost 1) whose retraction lands 10⁻⁹ beyond every
+    /// step, as a rotation's round trip moves its bits: once at the minimum, every step changes
+    /// the cost by rounding alone.
+    struct RoundingAtTheMinimum {
+        dims: Vec<usize>,
+        elim: Vec<bool>,
+        blocks: Vec<ResidualBlock>,
+    }
+
+    impl Problem for RoundingAtTheMinimum {
+        fn param_dims(&self) -> &[usize] {
+            &self.dims
+        }
+        fn eliminated(&self) -> &[bool] {
+            &self.elim
+        }
+        fn residual_blocks(&self) -> &[ResidualBlock] {
+            &self.blocks
+        }
+        fn evaluate(&self, _k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
+            let v = x.block(0)[0];
+            r[0] = v - 1.0;
+            r[1] = v - 3.0;
+            if let Some(j) = jac {
+                j[0] = 1.0;
+                j[1] = 1.0;
+            }
+        }
+        fn retract(&self, _b: usize, values: &mut [f64], delta: &[f64]) {
+            values[0] += delta[0] + 1e-9;
+        }
+    }
+
+    #[test]
+    fn the_hilbert_index_walks_the_grid_cell_by_cell() {
+        for bits in 1..=5u32 {
+            let n = 1u32 << bits;
+            let mut at = vec![None; (n * n) as usize];
+            for x in 0..n {
+                for y in 0..n {
+                    let d = hilbert_index(x, y, bits) as usize;
+                    assert!(at[d].replace((x, y)).is_none(), "two cells at {d}");
+                }
+            }
+            // Every distance is taken once, and each step moves to a side neighbour.
+            let path: Vec<(u32, u32)> = at.into_iter().map(|c| c.unwrap()).collect();
+            for w in path.windows(2) {
+                assert_eq!(w[0].0.abs_diff(w[1].0) + w[0].1.abs_diff(w[1].1), 1, "{bits} bits: {w:?}");
+            }
+            assert_eq!(path[0], (0, 0));
+        }
+    }
+
+    #[test]
+    fn the_ground_order_groups_the_points_by_place_and_keeps_ties_in_order() {
+        // Frames (blocks 0..4) at the corners of a square; point k's single residual reaches
+        // frame `of[k]`; the last point reaches no placed block.
+        let positions: Vec<Option<[f64; 2]>> =
+            vec![Some([0.0, 0.0]), Some([0.0, 900.0]), Some([900.0, 900.0]), Some([900.0, 0.0]), None];
+        let of = [2, 0, 3, 2, 1, 0, 3, 1, 2, 4];
+        let rbs: Vec<ResidualBlock> =
+            of.iter().map(|&f| ResidualBlock { dim: 2, params: vec![f, 5], robust: false }).collect();
+        let point_res: Vec<Vec<usize>> = (0..of.len()).map(|k| vec![k]).collect();
+        let order = ground_order(&positions, &point_res, &rbs).unwrap();
+        // The corners in the curve's order (0,0), (0,900), (900,900), (900,0), each corner's
+        // points in their own order, the unplaced one last.
+        assert_eq!(order, vec![1, 5, 4, 7, 0, 3, 8, 2, 6, 9]);
+        assert!(ground_order(&[None; 6], &point_res, &rbs).is_none());
+        assert!(ground_order(&[], &point_res, &rbs).is_none());
+    }
+
+    #[test]
+    fn a_rejected_step_within_rounding_of_the_cost_ends_the_solve_as_converged() {
+        let p = RoundingAtTheMinimum {
+            dims: vec![1],
+            elim: vec![false],
+            blocks: vec![ResidualBlock { dim: 2, params: vec![0], robust: false }],
+        };
+        let mut x = Params::new(&[1]);
+        let s = Solver::new(&p).unwrap().solve(&mut x, &SolverOptions::default()).unwrap();
+        // Before, the steps after the first were all rejected (rho is noise) until the trust
+        // region collapsed, 17 iterations later, and the solve reported no convergence.
+        assert!(s.converged, "{}", s.termination);
+        assert!(s.termination.contains("step not taken"), "{}", s.termination);
+        assert!(s.iterations.len() <= 3, "{} iterations", s.iterations.len());
+        assert!((x.block(0)[0] - 2.0).abs() < 1e-8 && (s.final_cost - 1.0).abs() < 1e-12, "{x:?} {s:?}");
+        // A step rejected for a real rise of the cost does not end it: `r = x² − 4` from 0.1
+        // with an unbounded first step overshoots to x ≈ 20, and the solve goes on to x = 2.
+        let p = Quadratic {
+            dims: vec![1],
+            elim: vec![false],
+            blocks: vec![ResidualBlock { dim: 1, params: vec![0], robust: false }],
+        };
+        let mut x = Params::new(&[1]);
+        x.block_mut(0)[0] = 0.1;
+        let o = SolverOptions { initial_trust_radius: 1e16, ..Default::default() };
+        let s = Solver::new(&p).unwrap().solve(&mut x, &o).unwrap();
+        assert!(!s.iterations[0].accepted && s.iterations[0].cost_change < -1e3, "{:?}", s.iterations[0]);
+        assert!(s.converged && (x.block(0)[0] - 2.0).abs() < 1e-6, "{} at {x:?}", s.termination);
+    }
+
+    /// `r = x² − 4`.
+    struct Quadratic {
+        dims: Vec<usize>,
+        elim: Vec<bool>,
+        blocks: Vec<ResidualBlock>,
+    }
+
+    impl Problem for Quadratic {
+        fn param_dims(&self) -> &[usize] {
+            &self.dims
+        }
+        fn eliminated(&self) -> &[bool] {
+            &self.elim
+        }
+        fn residual_blocks(&self) -> &[ResidualBlock] {
+            &self.blocks
+        }
+        fn evaluate(&self, _k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
+            let v = x.block(0)[0];
+            r[0] = v * v - 4.0;
+            if let Some(j) = jac {
+                j[0] = 2.0 * v;
+            }
+        }
     }
 
     /// Two reduced blocks `a` (1-D) and `b` (2-D) with `r = [a − 1, b₀ − 2, b₁ + 3, b₀ − b₁ − 5]`
