@@ -15,8 +15,8 @@
 //! the points in ground order and in the problem's. ASSEMBLY=n instead
 //! assembles the reduced system (undamped, at the DG start) and evaluates the cost n times, and
 //! prints the best and median time of each: the evaluation and Schur phases alone, short enough
-//! to run under callgrind; ASSEMBLY_PAUSE_S=s then first prints a line to stderr and sleeps s
-//! seconds (time to switch on an instrumentation started with `--instr-atstart=no`).
+//! to run under callgrind. PAUSE_S=s first prints a line to stderr and sleeps s seconds once the
+//! block is simulated (time to switch on an instrumentation started with `--instr-atstart=no`).
 use isopipe::adjust::iso::run_iso;
 use isopipe::adjust::lsq::{CgMatrix, Forcing, LinearSolver, Ordering};
 use isopipe::adjust::model::Method;
@@ -73,6 +73,16 @@ fn fill(name: &str, block: &isopipe::block::Block, o: &isopipe::adjust::iso::Iso
 
 /// The reduced system's assembly (undamped, at the DG start) and the cost, `n` times each;
 /// prints the best and the median time of each.
+/// With PAUSE_S=s, prints a line to stderr and sleeps s seconds: for a cache simulation at 10k
+/// without simulating the block under it, run valgrind with `--instr-atstart=no` and switch it
+/// on (`callgrind_control -i on`) when the line shows.
+fn pause(name: &str) {
+    if let Some(s) = std::env::var("PAUSE_S").ok().and_then(|s| s.parse::<f64>().ok()) {
+        eprintln!("{name}: block ready, pausing {s} s");
+        std::thread::sleep(std::time::Duration::from_secs_f64(s));
+    }
+}
+
 fn assembly_only(
     name: &str,
     block: &isopipe::block::Block,
@@ -82,12 +92,7 @@ fn assembly_only(
     use isopipe::adjust::lsq::Solver;
     let (prob, x) = dg_start(block, o);
     let mut solver = Solver::new(&prob)?;
-    // For a cache simulation at 10k without simulating the block under it: run valgrind with
-    // `--instr-atstart=no` and switch it on (`callgrind_control -i on`) when this line shows.
-    if let Some(s) = std::env::var("ASSEMBLY_PAUSE_S").ok().and_then(|s| s.parse::<f64>().ok()) {
-        eprintln!("{name}: solver ready, pausing {s} s before the assemblies");
-        std::thread::sleep(std::time::Duration::from_secs_f64(s));
-    }
+    pause(name);
     let (mut assembly_ms, mut cost_ms) = (Vec::new(), Vec::new());
     for _ in 0..n {
         let t = std::time::Instant::now();
@@ -195,6 +200,7 @@ fn main() -> anyhow::Result<()> {
             isopipe::adjust::lsq::set_ground_order(true);
             continue;
         }
+        pause(&name);
         let t = std::time::Instant::now();
         let r = run_iso(&block, &o)?;
         // (estimate − truth)/σ of the lever arm and the boresight.

@@ -2641,16 +2641,24 @@ impl Linearization {
 mod tests {
     use super::*;
 
-    /// `r = x − 10`, whose Jacobian breaks down (NaN) beyond `x = 4`: a model that fails in
-    /// part of the parameter space, as a collinearity model does when a point crosses a
-    /// camera's plane.
-    struct BreaksBeyondFour {
+    /// A problem in one unknown `x`: one residual block of `rows` rows from `residual(x, r,
+    /// jac)`, and a retraction that lands `retract_bias` beyond every step.
+    struct OneUnknown {
         dims: Vec<usize>,
         elim: Vec<bool>,
         blocks: Vec<ResidualBlock>,
+        residual: fn(f64, &mut [f64], Option<&mut [f64]>),
+        retract_bias: f64,
     }
 
-    impl Problem for BreaksBeyondFour {
+    impl OneUnknown {
+        fn new(rows: usize, residual: fn(f64, &mut [f64], Option<&mut [f64]>), retract_bias: f64) -> Self {
+            let blocks = vec![ResidualBlock { dim: rows, params: vec![0], robust: false }];
+            Self { dims: vec![1], elim: vec![false], blocks, residual, retract_bias }
+        }
+    }
+
+    impl Problem for OneUnknown {
         fn param_dims(&self) -> &[usize] {
             &self.dims
         }
@@ -2661,21 +2669,28 @@ mod tests {
             &self.blocks
         }
         fn evaluate(&self, _k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
-            let v = x.block(0)[0];
-            r[0] = v - 10.0;
-            if let Some(j) = jac {
-                j[0] = if v > 4.0 { f64::NAN } else { 1.0 };
-            }
+            (self.residual)(x.block(0)[0], r, jac)
+        }
+        fn retract(&self, _b: usize, values: &mut [f64], delta: &[f64]) {
+            values[0] += delta[0] + self.retract_bias;
         }
     }
 
     #[test]
     fn a_failure_after_iterating_leaves_the_last_accepted_state() {
-        let p = BreaksBeyondFour {
-            dims: vec![1],
-            elim: vec![false],
-            blocks: vec![ResidualBlock { dim: 1, params: vec![0], robust: false }],
-        };
+        // `r = x − 10`, whose Jacobian breaks down (NaN) beyond `x = 4`: a model that fails in
+        // part of the parameter space, as a collinearity model does when a point crosses a
+        // camera's plane.
+        let p = OneUnknown::new(
+            1,
+            |v, r, jac| {
+                r[0] = v - 10.0;
+                if let Some(j) = jac {
+                    j[0] = if v > 4.0 { f64::NAN } else { 1.0 };
+                }
+            },
+            0.0,
+        );
         let mut solver = Solver::new(&p).unwrap();
         let mut x = Params::new(&[1]);
         let err = solver.solve(&mut x, &SolverOptions::default()).unwrap_err();
@@ -2684,39 +2699,6 @@ mod tests {
         // the state handed back is that step, finite, not the start and not a NaN.
         let v = x.block(0)[0];
         assert!(v.is_finite() && (v - 10.0).abs() < 1e-3, "x = {v}");
-    }
-
-    /// `r = [x − 1, x − 3]` (minimum x = 2, cost 1) whose retraction lands 10⁻⁹ beyond every
-    /// step, as a rotation's round trip moves its bits: once at the minimum, every step changes
-    /// the cost by rounding alone.
-    struct RoundingAtTheMinimum {
-        dims: Vec<usize>,
-        elim: Vec<bool>,
-        blocks: Vec<ResidualBlock>,
-    }
-
-    impl Problem for RoundingAtTheMinimum {
-        fn param_dims(&self) -> &[usize] {
-            &self.dims
-        }
-        fn eliminated(&self) -> &[bool] {
-            &self.elim
-        }
-        fn residual_blocks(&self) -> &[ResidualBlock] {
-            &self.blocks
-        }
-        fn evaluate(&self, _k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
-            let v = x.block(0)[0];
-            r[0] = v - 1.0;
-            r[1] = v - 3.0;
-            if let Some(j) = jac {
-                j[0] = 1.0;
-                j[1] = 1.0;
-            }
-        }
-        fn retract(&self, _b: usize, values: &mut [f64], delta: &[f64]) {
-            values[0] += delta[0] + 1e-9;
-        }
     }
 
     #[test]
@@ -2759,11 +2741,21 @@ mod tests {
 
     #[test]
     fn a_rejected_step_within_rounding_of_the_cost_ends_the_solve_as_converged() {
-        let p = RoundingAtTheMinimum {
-            dims: vec![1],
-            elim: vec![false],
-            blocks: vec![ResidualBlock { dim: 2, params: vec![0], robust: false }],
-        };
+        // `r = [x − 1, x − 3]` (minimum x = 2, cost 1) whose retraction lands 10⁻⁹ beyond every
+        // step, as a rotation's round trip moves its bits: once at the minimum, every step
+        // changes the cost by rounding alone.
+        let p = OneUnknown::new(
+            2,
+            |v, r, jac| {
+                r[0] = v - 1.0;
+                r[1] = v - 3.0;
+                if let Some(j) = jac {
+                    j[0] = 1.0;
+                    j[1] = 1.0;
+                }
+            },
+            1e-9,
+        );
         let mut x = Params::new(&[1]);
         let s = Solver::new(&p).unwrap().solve(&mut x, &SolverOptions::default()).unwrap();
         // Before, the steps after the first were all rejected (rho is noise) until the trust
@@ -2774,43 +2766,22 @@ mod tests {
         assert!((x.block(0)[0] - 2.0).abs() < 1e-8 && (s.final_cost - 1.0).abs() < 1e-12, "{x:?} {s:?}");
         // A step rejected for a real rise of the cost does not end it: `r = x² − 4` from 0.1
         // with an unbounded first step overshoots to x ≈ 20, and the solve goes on to x = 2.
-        let p = Quadratic {
-            dims: vec![1],
-            elim: vec![false],
-            blocks: vec![ResidualBlock { dim: 1, params: vec![0], robust: false }],
-        };
+        let p = OneUnknown::new(
+            1,
+            |v, r, jac| {
+                r[0] = v * v - 4.0;
+                if let Some(j) = jac {
+                    j[0] = 2.0 * v;
+                }
+            },
+            0.0,
+        );
         let mut x = Params::new(&[1]);
         x.block_mut(0)[0] = 0.1;
         let o = SolverOptions { initial_trust_radius: 1e16, ..Default::default() };
         let s = Solver::new(&p).unwrap().solve(&mut x, &o).unwrap();
         assert!(!s.iterations[0].accepted && s.iterations[0].cost_change < -1e3, "{:?}", s.iterations[0]);
         assert!(s.converged && (x.block(0)[0] - 2.0).abs() < 1e-6, "{} at {x:?}", s.termination);
-    }
-
-    /// `r = x² − 4`.
-    struct Quadratic {
-        dims: Vec<usize>,
-        elim: Vec<bool>,
-        blocks: Vec<ResidualBlock>,
-    }
-
-    impl Problem for Quadratic {
-        fn param_dims(&self) -> &[usize] {
-            &self.dims
-        }
-        fn eliminated(&self) -> &[bool] {
-            &self.elim
-        }
-        fn residual_blocks(&self) -> &[ResidualBlock] {
-            &self.blocks
-        }
-        fn evaluate(&self, _k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
-            let v = x.block(0)[0];
-            r[0] = v * v - 4.0;
-            if let Some(j) = jac {
-                j[0] = 2.0 * v;
-            }
-        }
     }
 
     /// Two reduced blocks `a` (1-D) and `b` (2-D) with `r = [a − 1, b₀ − 2, b₁ + 3, b₀ − b₁ − 5]`
