@@ -157,6 +157,87 @@ fn exposures(spec: &BlockSpec, rng: &mut ChaCha8Rng) -> Vec<Exposure> {
     out
 }
 
+/// Which frames can see a ground point, so that the simulator projects a point into the few
+/// frames around it, not into all of them (at 10,000 frames that was 150k × 10k projections,
+/// 90 % of a 10k benchmark's simulation). A frame whose image boundary looks down everywhere
+/// sees `g` only within `(z_c − z_g)·t` of its centre, horizontally, `t` the largest tangent
+/// of the nadir angle over the boundary's rays: the image's rays lie inside its boundary's, a
+/// distance from the nadir is largest on the boundary, and the boundary's rays are sampled
+/// with a margin for the curve of a distorted edge between samples. Frames with a boundary ray
+/// near or above the horizon are always tried. The candidates are then projected as before, in
+/// index order, so the frames that see a point and their order are those of trying every frame.
+struct FrameReach {
+    centres: crate::spatial::PointIndex2,
+    /// Per frame its centre's height and `t` (margin included), `None` where unbounded.
+    bound: Vec<Option<(f64, f64)>>,
+    unbounded: Vec<usize>,
+    highest_m: f64,
+    widest: f64,
+}
+
+impl FrameReach {
+    /// Samples per image edge, and the margin on `t` for a distorted edge between them.
+    const EDGE_SAMPLES: usize = 16;
+    const MARGIN: f64 = 1.25;
+
+    fn new(poses: &[CameraPose], cameras: &[&Camera]) -> Self {
+        let n = Self::EDGE_SAMPLES;
+        let bound: Vec<Option<(f64, f64)>> = poses
+            .iter()
+            .zip(cameras)
+            .map(|(pose, cam)| {
+                let (w, h) = (cam.width_px as f64, cam.height_px as f64);
+                let mut t = 0.0f64;
+                for k in 0..=n {
+                    let f = k as f64 / n as f64;
+                    for (c, r) in [(f * w, 0.0), (f * w, h), (0.0, f * h), (w, f * h)] {
+                        let u = cam.ray(&pose.cam_to_ground, c, r);
+                        // As for the block's extent: a ray near the horizon bounds nothing.
+                        if u[2].is_nan() || u[2] >= -0.05 {
+                            return None;
+                        }
+                        t = t.max(u.xy().norm() / -u[2]);
+                    }
+                }
+                Some((pose.center_m[2], t * Self::MARGIN))
+            })
+            .collect();
+        let unbounded = (0..poses.len()).filter(|&i| bound[i].is_none()).collect();
+        let centres: Vec<[f64; 2]> = poses
+            .iter()
+            .zip(&bound)
+            .map(|(p, b)| if b.is_some() { [p.center_m[0], p.center_m[1]] } else { [f64::NAN; 2] })
+            .collect();
+        let highest_m = bound.iter().flatten().map(|b| b.0).fold(f64::NEG_INFINITY, f64::max);
+        let widest = bound.iter().flatten().map(|b| b.1).fold(0.0, f64::max);
+        Self { centres: crate::spatial::PointIndex2::new(&centres), bound, unbounded, highest_m, widest }
+    }
+
+    /// The frames that may see `g`, ascending.
+    fn candidates(&self, g: &Vec3) -> Vec<usize> {
+        let reach = |above: f64, t: f64| above * t + 1.0;
+        let near = if self.highest_m > g[2] {
+            let r = reach(self.highest_m - g[2], self.widest);
+            self.centres.within_radius([g[0], g[1]], r)
+        } else {
+            Vec::new()
+        };
+        let mut near: Vec<usize> = near
+            .into_iter()
+            .filter(|&i| {
+                let (z, t) = self.bound[i].expect("only bounded frames are indexed");
+                let c = self.centres.points()[i];
+                z > g[2] && ((g[0] - c[0]).powi(2) + (g[1] - c[1]).powi(2)).sqrt() <= reach(z - g[2], t)
+            })
+            .collect();
+        if !self.unbounded.is_empty() {
+            near.extend_from_slice(&self.unbounded);
+            near.sort_unstable();
+        }
+        near
+    }
+}
+
 /// Simulates a block. A rig (`spec.rig`) takes a frame with every camera at each exposure;
 /// the frames of one exposure share one POS record (one event).
 pub fn simulate(spec: &BlockSpec) -> Simulated {
@@ -208,6 +289,7 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
     let nx = ((hi[0] - lo[0]) / sp).ceil() as usize;
     let ny = ((hi[1] - lo[1]) / sp).ceil() as usize;
     let noise = Normal::new(0.0, spec.image_noise_px.max(1e-300)).unwrap();
+    let reach = FrameReach::new(&poses, &frame_camera);
     let mut pts: Vec<(Vec3, Vec<(usize, f64, f64)>)> = Vec::new();
     for iy in 0..ny {
         for ix in 0..nx {
@@ -215,7 +297,8 @@ pub fn simulate(spec: &BlockSpec) -> Simulated {
             let y = lo[1] + (iy as f64 + rng.random::<f64>()) * sp;
             let g = Vec3::new(x, y, spec.terrain.height(x, y));
             let mut seen = Vec::new();
-            for (i, pose) in poses.iter().enumerate() {
+            for i in reach.candidates(&g) {
+                let pose = &poses[i];
                 let cam = frame_camera[i];
                 if let Some((c, r)) = cam.project(&pose.center_m, &pose.cam_to_ground, &g) {
                     // Keep a margin so that noise never pushes a measurement off the frame.
@@ -609,5 +692,60 @@ impl Simulated {
             s.seed,
             toml::to_string(&cfg).expect("config serialises")
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every frame that sees a ground point (tried against all frames, as before the index) is
+    /// among [`FrameReach::candidates`], on every preset's frames (nadir, oblique rigs, relief),
+    /// at random places over and around the block and at heights from below to above its
+    /// terrain.
+    #[test]
+    fn the_frames_tried_for_a_point_include_every_frame_that_sees_it() {
+        let mut seen_any = 0;
+        for name in spec::PRESETS.iter().filter(|n| !matches!(**n, "scale5000" | "scale10000")) {
+            let spec = BlockSpec::preset(name).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
+            let rig = spec.cameras();
+            let mounts: Vec<(Vec3, Mat3)> = rig
+                .iter()
+                .map(|c| (Vec3::from(c.lever_arm_m), rotation_opk(&Vec3::from(c.boresight_deg.map(f64::to_radians)))))
+                .collect();
+            let ex = exposures(&spec, &mut rng);
+            let (mut poses, mut cams) = (Vec::new(), Vec::new());
+            for e in &ex {
+                for (c, cam) in rig.iter().enumerate() {
+                    poses.push(CameraPose::from_pos(&e.pos_m, &e.body_to_ground, &mounts[c].0, &mounts[c].1));
+                    cams.push(&cam.camera);
+                }
+            }
+            let reach = FrameReach::new(&poses, &cams);
+            let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+            for p in &poses {
+                for a in 0..2 {
+                    lo[a] = lo[a].min(p.center_m[a] - 1500.0);
+                    hi[a] = hi[a].max(p.center_m[a] + 1500.0);
+                }
+            }
+            for k in 0..3000 {
+                let (x, y) = (rng.random_range(lo[0]..hi[0]), rng.random_range(lo[1]..hi[1]));
+                let dz = [0.0, -40.0, 60.0][k % 3];
+                let g = Vec3::new(x, y, spec.terrain.height(x, y) + dz);
+                let tried = reach.candidates(&g);
+                assert!(tried.windows(2).all(|w| w[0] < w[1]), "{name}: candidates not ascending");
+                for (i, (pose, cam)) in poses.iter().zip(&cams).enumerate() {
+                    if let Some((c, r)) = cam.project(&pose.center_m, &pose.cam_to_ground, &g) {
+                        if c > 0.0 && r > 0.0 && c < cam.width_px as f64 && r < cam.height_px as f64 {
+                            seen_any += 1;
+                            assert!(tried.binary_search(&i).is_ok(), "{name}: frame {i} sees {g:?} but is not tried");
+                        }
+                    }
+                }
+            }
+        }
+        assert!(seen_any > 10_000, "the places drawn were seen {seen_any} times");
     }
 }
