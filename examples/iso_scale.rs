@@ -12,7 +12,7 @@
 //! each block REPEAT times (default 6), with Method 2's mounting folded into the exposures'
 //! rows and not, in the order on, off, off, on, on, off, ..., and prints each solve; AB=cg_f32
 //! likewise with the CG's products from the f32 copy of S and from S itself, AB=ground_order with
-//! the points in ground order and in the problem's. ASSEMBLY=n instead
+//! the points in ground order and in the problem's (GROUND_ORDER=1: every solve in ground order). ASSEMBLY=n instead
 //! assembles the reduced system (undamped, at the DG start) and evaluates the cost n times, and
 //! prints the best and median time of each: the evaluation and Schur phases alone, short enough
 //! to run under callgrind. PAUSE_S=s first prints a line to stderr and sleeps s seconds once the
@@ -150,6 +150,9 @@ fn main() -> anyhow::Result<()> {
         Ok("amd") | Err(_) => Ordering::Amd,
         Ok(o) => anyhow::bail!("ORDERING={o}: expected amd or nested_dissection"),
     };
+    if std::env::var("GROUND_ORDER").as_deref() == Ok("1") {
+        isopipe::adjust::lsq::set_ground_order(true);
+    }
     rayon::ThreadPoolBuilder::new().num_threads(threads).build_global()?;
     isopipe::sparse::set_threads(threads);
     for name in std::env::args().skip(1) {
@@ -197,7 +200,7 @@ fn main() -> anyhow::Result<()> {
                 );
             }
             isopipe::adjust::model::set_fold_enabled(true);
-            isopipe::adjust::lsq::set_ground_order(true);
+            isopipe::adjust::lsq::set_ground_order(false);
             continue;
         }
         pause(&name);

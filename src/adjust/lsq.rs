@@ -748,18 +748,23 @@ fn nested_dissection(pos: &[Option<[f64; 2]>], pairs: &[(usize, usize)]) -> Vec<
     order
 }
 
-static GROUND_ORDER_OFF: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+static GROUND_ORDER_ON: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
-/// Switches the points' ground order ([`ground_order`]) off (the problem's order) or back on
-/// for the solvers made after it in this process, for side-by-side timing of one block
-/// (`AB=ground_order` in the `iso_scale` example). The results agree either way, to rounding.
+/// Switches the points' ground order ([`ground_order`]) on or back off (the problem's order,
+/// the default) for the solvers made after it in this process, for side-by-side timing of one
+/// block (`AB=ground_order` in the `iso_scale` example). The results agree either way, to
+/// rounding. Off by default: at 10k it cut the simulated cache misses of the `S` updates 4×,
+/// but on this project's machines it was not faster (the evaluation relative to the phases the
+/// order does not touch took about 15 % longer, in one process, order on and off in turn). A
+/// cache simulation does not model the prefetch that the problem's order gives the per-residual
+/// data (observations, residual blocks), which the ground order then reads out of order.
 pub fn set_ground_order(enabled: bool) {
-    GROUND_ORDER_OFF.store(!enabled, std::sync::atomic::Ordering::Relaxed);
+    GROUND_ORDER_ON.store(enabled, std::sync::atomic::Ordering::Relaxed);
 }
 
-/// The order in which the assembly visits the points: along a Hilbert curve over the ground,
-/// each point placed at the mean of the positions ([`Problem::block_positions`]) of the blocks
-/// its residuals reach. A point's share of `S` goes to the block pairs of the frames that see
+/// The order in which the assembly visits the points where asked ([`set_ground_order`]): along
+/// a Hilbert curve over the ground, each point placed at the mean of the positions
+/// ([`Problem::block_positions`]) of the blocks its residuals reach. A point's share of `S` goes to the block pairs of the frames that see
 /// it; visited in the order the points were made (row by row of ground, or track by track),
 /// the pairs touched between two visits of one frame span whole strips (at 10,000 images more
 /// than a core's 1 MB cache: a cache simulation put 3.7–4.9× the misses per observation of
@@ -900,11 +905,12 @@ impl<'p, P: Problem> Solver<'p, P> {
                 None => free_res.push(k),
             }
         }
-        // The points in ground order, where the problem places its blocks: see `ground_order`.
-        let order = if GROUND_ORDER_OFF.load(std::sync::atomic::Ordering::Relaxed) {
-            None
-        } else {
+        // The points in ground order where asked (`set_ground_order`) and the problem places
+        // its blocks: see `ground_order`.
+        let order = if GROUND_ORDER_ON.load(std::sync::atomic::Ordering::Relaxed) {
             ground_order(&problem.block_positions(), &point_res, rbs)
+        } else {
+            None
         };
         if let Some(order) = order {
             point_blocks = order.iter().map(|&p| point_blocks[p]).collect();
