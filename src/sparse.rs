@@ -9,12 +9,15 @@ use std::sync::Arc;
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::factor::LltError as DenseLltError;
+use faer::linalg::matmul::matmul;
+use faer::linalg::triangular_solve::solve_lower_triangular_in_place;
+use faer::reborrow::{Reborrow, ReborrowMut};
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky, SymbolicCholeskyRaw,
     SymmetricOrdering,
 };
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
-use faer::{Conj, MatMut, Side};
+use faer::{Accum, Conj, MatMut, MatRef, Par, Side};
 
 #[derive(Debug, thiserror::Error)]
 pub enum FactorError {
@@ -30,6 +33,68 @@ pub enum FactorError {
 pub struct SparseCholesky {
     pattern: SymbolicSparseColMat<usize>,
     symbolic: Arc<SymbolicCholesky<usize>>,
+    tree: Arc<EliminationTree>,
+}
+
+/// The factor's columns grouped in nodes (faer's supernodes, or single columns when it chose
+/// the simplicial storage) and each node's parent: the nonzeros of `L⁻¹ b` lie on the paths
+/// from the nodes of `b`'s rows to the root, so a solve with a sparse right-hand side reads
+/// only those nodes of `L`.
+struct EliminationTree {
+    /// Original index → position in the factor's order.
+    perm_inv: Vec<usize>,
+    /// Position in the factor's order → its node.
+    node_of_col: Vec<usize>,
+    /// A node's parent (a later node), `usize::MAX` at a root.
+    parent: Vec<usize>,
+}
+
+impl EliminationTree {
+    fn new(symbolic: &SymbolicCholesky<usize>, n: usize) -> Self {
+        let perm_inv = match symbolic.perm() {
+            Some(p) => p.arrays().1.to_vec(),
+            None => (0..n).collect(),
+        };
+        let (node_of_col, parent) = match symbolic.raw() {
+            SymbolicCholeskyRaw::Simplicial(s) => {
+                let (cp, ri) = (s.col_ptr(), s.row_idx());
+                // The parent of column j is its first row below the diagonal.
+                let parent = (0..n)
+                    .map(|j| ri[cp[j]..cp[j + 1]].iter().copied().filter(|&r| r > j).min().unwrap_or(usize::MAX))
+                    .collect();
+                ((0..n).collect(), parent)
+            }
+            SymbolicCholeskyRaw::Supernodal(s) => {
+                let (begin, end) = (s.supernode_begin(), s.supernode_end());
+                let mut node_of_col = vec![0; n];
+                for k in 0..s.n_supernodes() {
+                    node_of_col[begin[k]..end[k]].fill(k);
+                }
+                // The parent of a supernode holds the first row of its pattern below it.
+                let parent = (0..s.n_supernodes())
+                    .map(|k| s.supernode(k).pattern().iter().min().map_or(usize::MAX, |&r| node_of_col[r]))
+                    .collect();
+                (node_of_col, parent)
+            }
+        };
+        Self { perm_inv, node_of_col, parent }
+    }
+
+    /// The nodes on the paths from `rows`' (original indices) nodes to the root, ascending (a
+    /// node comes after all its descendants).
+    fn reach(&self, rows: &[usize]) -> Vec<usize> {
+        let mut seen = std::collections::HashSet::new();
+        let mut out = Vec::new();
+        for &r in rows {
+            let mut k = self.node_of_col[self.perm_inv[r]];
+            while k != usize::MAX && seen.insert(k) {
+                out.push(k);
+                k = self.parent[k];
+            }
+        }
+        out.sort_unstable();
+        out
+    }
 }
 
 /// A numeric factorisation `P A Pᵀ = L Lᵀ` (`P` the fill-reducing permutation of the
@@ -37,6 +102,7 @@ pub struct SparseCholesky {
 /// inversion can read `L`.
 pub struct CholeskyFactor {
     symbolic: Arc<SymbolicCholesky<usize>>,
+    tree: Arc<EliminationTree>,
     values: Vec<f64>,
     n: usize,
 }
@@ -79,7 +145,8 @@ impl SparseCholesky {
         let symbolic =
             factorize_symbolic_cholesky(pattern.as_ref(), Side::Lower, ordering, CholeskySymbolicParams::default())
                 .map_err(|e| FactorError::Other(format!("{e:?}")))?;
-        Ok(Self { pattern, symbolic: Arc::new(symbolic) })
+        let tree = Arc::new(EliminationTree::new(&symbolic, n));
+        Ok(Self { pattern, symbolic: Arc::new(symbolic), tree })
     }
 
     pub fn nnz(&self) -> usize {
@@ -107,7 +174,7 @@ impl SparseCholesky {
 
     /// Numeric factorisation of the matrix whose lower-triangle values follow the pattern.
     pub fn factorize(&self, values: &[f64]) -> Result<CholeskyFactor, FactorError> {
-        let mut f = CholeskyFactor { symbolic: self.symbolic.clone(), values: Vec::new(), n: self.dim() };
+        let mut f = CholeskyFactor::empty(self);
         self.refactorize(values, &mut f)?;
         Ok(f)
     }
@@ -147,7 +214,102 @@ impl SparseCholesky {
 impl CholeskyFactor {
     /// A factor with no values yet, for [`SparseCholesky::refactorize`].
     pub fn empty(chol: &SparseCholesky) -> Self {
-        Self { symbolic: chol.symbolic.clone(), values: Vec::new(), n: chol.dim() }
+        Self { symbolic: chol.symbolic.clone(), tree: chol.tree.clone(), values: Vec::new(), n: chol.dim() }
+    }
+
+    /// `Bᵀ A⁻¹ B` for `M` sparse columns `B` that share the rows `rows` (original indices; a
+    /// repeated row sums): `b[l][a]` is column `a`'s value in row `rows[l]`. With
+    /// `P A Pᵀ = L Lᵀ` it is `Yᵀ Y` for `L Y = P B`: one forward solve, over the nodes of `L`
+    /// on the paths from `B`'s rows to the root only (the nonzeros of `Y`), each read once for
+    /// all `M` columns; not the whole factor twice as [`CholeskyFactor::solve_many_in_place`].
+    pub fn inverse_quadratic_form<const M: usize>(&self, rows: &[usize], b: &[[f64; M]]) -> [[f64; M]; M] {
+        assert_eq!(b.len(), rows.len());
+        thread_local! {
+            // Y by the factor's positions, `M` values a position; all zero between calls.
+            static SCRATCH: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        let tree = &*self.tree;
+        let reach = tree.reach(rows);
+        let mut out = [[0.0; M]; M];
+        SCRATCH.with_borrow_mut(|scratch| {
+            if scratch.len() < self.n * M {
+                scratch.clear();
+                scratch.resize(self.n * M, 0.0);
+            }
+            let y = &mut scratch[..self.n * M];
+            for (&r, br) in rows.iter().zip(b) {
+                let p = tree.perm_inv[r] * M;
+                for a in 0..M {
+                    y[p + a] += br[a];
+                }
+            }
+            // Position `c` done: add its products, and clear it for the next call.
+            let mut take = |y: &mut [f64], c: usize| {
+                let yc: [f64; M] = std::array::from_fn(|a| y[c * M + a]);
+                for a in 0..M {
+                    for bb in 0..M {
+                        out[a][bb] += yc[a] * yc[bb];
+                    }
+                }
+                y[c * M..(c + 1) * M].fill(0.0);
+            };
+            match self.symbolic.raw() {
+                SymbolicCholeskyRaw::Simplicial(s) => {
+                    let (cp, ri) = (s.col_ptr(), s.row_idx());
+                    for &j in &reach {
+                        let range = cp[j]..cp[j + 1];
+                        let d = range.clone().find(|&p| ri[p] == j).expect("the diagonal is stored");
+                        let yj: [f64; M] = std::array::from_fn(|a| y[j * M + a] / self.values[d]);
+                        y[j * M..(j + 1) * M].copy_from_slice(&yj);
+                        for p in range {
+                            if ri[p] > j {
+                                let l = self.values[p];
+                                for a in 0..M {
+                                    y[ri[p] * M + a] -= l * yj[a];
+                                }
+                            }
+                        }
+                        take(y, j);
+                    }
+                }
+                SymbolicCholeskyRaw::Supernodal(s) => {
+                    let (begin, end, val_ptr) = (s.supernode_begin(), s.supernode_end(), s.col_ptr_for_val());
+                    let (mut x, mut below) = (Vec::new(), Vec::new());
+                    for &k in &reach {
+                        let (start, ncols) = (begin[k], end[k] - begin[k]);
+                        let pattern = s.supernode(k).pattern();
+                        let nrows = ncols + pattern.len();
+                        // Column-major nrows × ncols: the diagonal block, then the rows of the
+                        // pattern. Dense kernels: the block's triangle solved with all `M`
+                        // columns at once, the rows below by one product.
+                        let block =
+                            MatRef::from_column_major_slice(&self.values[val_ptr[k]..val_ptr[k + 1]], nrows, ncols);
+                        x.clear();
+                        x.extend(
+                            (0..M).flat_map(|a| (start..start + ncols).map(move |c| (c, a))).map(|(c, a)| y[c * M + a]),
+                        );
+                        let mut xm = MatMut::from_column_major_slice_mut(&mut x, ncols, M);
+                        solve_lower_triangular_in_place(block.subrows(0, ncols), xm.rb_mut(), Par::Seq);
+                        below.clear();
+                        below.resize(pattern.len() * M, 0.0);
+                        let bm = MatMut::from_column_major_slice_mut(&mut below, pattern.len(), M);
+                        matmul(bm, Accum::Replace, block.subrows(ncols, pattern.len()), xm.rb(), 1.0, Par::Seq);
+                        for a in 0..M {
+                            for c in 0..ncols {
+                                y[(start + c) * M + a] = x[a * ncols + c];
+                            }
+                            for (i, &r) in pattern.iter().enumerate() {
+                                y[r * M + a] -= below[a * pattern.len() + i];
+                            }
+                        }
+                        for c in start..start + ncols {
+                            take(y, c);
+                        }
+                    }
+                }
+            }
+        });
+        out
     }
 
     /// Solves `A x = b` in place.
@@ -397,6 +559,48 @@ mod tests {
             col_ptr.push(row_idx.len());
         }
         (col_ptr, row_idx, vals, dense)
+    }
+
+    /// `Bᵀ A⁻¹ B` by the forward solve over the reach equals the dense inverse's, for both of
+    /// faer's storages, AMD and a given ordering, and rows anywhere in the matrix (a leaf's, the
+    /// root's, scattered ones, one repeated), call after call on one thread (the scratch
+    /// left clean).
+    #[test]
+    fn the_inverse_quadratic_form_of_sparse_columns_equals_the_dense_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut seen = [false; 2];
+        for (n, band, extra, seed) in [(40, 1, 1, 1), (60, 2, 2, 2), (120, 12, 6, 3), (200, 30, 10, 4)] {
+            let (col_ptr, row_idx, vals, dense) = random_spd(n, band, extra, seed);
+            let inv = dense.clone().try_inverse().unwrap();
+            let rev: Vec<usize> = (0..n).rev().collect();
+            for perm in [None, Some(rev)] {
+                let chol = SparseCholesky::with_ordering(n, col_ptr.clone(), row_idx.clone(), perm).unwrap();
+                seen[chol.is_supernodal() as usize] = true;
+                let f = chol.factorize(&vals).unwrap();
+                for rows in [vec![0], vec![n - 1], vec![n / 2, 3, n - 2, 7, 3], (0..n).step_by(5).collect::<Vec<_>>()] {
+                    let m = 3;
+                    let b: Vec<[f64; 3]> =
+                        (0..rows.len()).map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0))).collect();
+                    let got = f.inverse_quadratic_form(&rows, &b);
+                    let mut bd = nalgebra::DMatrix::<f64>::zeros(n, m);
+                    for a in 0..m {
+                        for (l, &r) in rows.iter().enumerate() {
+                            bd[(r, a)] += b[l][a];
+                        }
+                    }
+                    let want = bd.transpose() * &inv * &bd;
+                    let scale = want.amax();
+                    for a in 0..m {
+                        for c in 0..m {
+                            let (g, w) = (got[a][c], want[(a, c)]);
+                            assert!((g - w).abs() < 1e-12 * scale, "n {n}, rows {rows:?}: ({a},{c}) {g} vs {w}");
+                        }
+                    }
+                }
+            }
+        }
+        assert_eq!(seen, [true, true], "simplicial and supernodal both tested");
     }
 
     /// Every selected-inverse entry equals the dense inverse's, every entry of the matrix's own

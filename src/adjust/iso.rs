@@ -2466,6 +2466,14 @@ mod tests {
                 let d = dense.entry(a, a);
                 assert!((selected.entry(a, a) - d).abs() <= 1e-10 * d, "Q[{a},{a}]");
             }
+            // Every point's covariance by the forward solve over the factor's reach (the path
+            // above the dense size) equals the dense inverse's.
+            for &b in &prob.point_block {
+                let want = solver.point_covariance_from_entries(b, &|a, c| dense.entry(a, c)).0;
+                let got = solver.point_covariance_solve(b, &lin);
+                let worst = (got - want).abs().max();
+                assert!(worst <= 1e-10 * want.abs().max(), "{method:?}: point block {b}: {got} vs {want}");
+            }
         }
     }
 }

@@ -2535,26 +2535,14 @@ impl<'p, P: Problem> Solver<'p, P> {
         (st, cols, z)
     }
 
-    /// Point covariance by three solves with the factorised reduced system:
-    /// `Q_pp = V⁻¹ + Zᵀ S⁻¹ Z` with `Z = W V⁻¹` (for large blocks, where `S⁻¹` is not dense).
+    /// Point covariance from the factorised reduced system, `Q_pp = V⁻¹ + Zᵀ S⁻¹ Z` with
+    /// `Z = W V⁻¹` (for large blocks, where `S⁻¹` is not dense): one forward solve of `Z`'s three
+    /// columns over the part of the factor they reach ([`CholeskyFactor::inverse_quadratic_form`]).
     pub fn point_covariance_solve(&self, block: usize, lin: &Linearization) -> Matrix3<f64> {
         let (st, cols, z) = self.point_columns(block);
-        let n = self.reduced_dim;
-        let mut rhs = vec![0.0; 3 * n];
-        for (l, &c) in cols.iter().enumerate() {
-            for a in 0..3 {
-                rhs[a * n + c] = z[l][a];
-            }
-        }
-        let z_cols = rhs.clone();
-        lin.factor.solve_many_in_place(&mut rhs, 3);
-        let mut q = st.vinv;
-        for a in 0..3 {
-            for b in 0..3 {
-                q[(a, b)] += cols.iter().map(|&c| z_cols[a * n + c] * rhs[b * n + c]).sum::<f64>();
-            }
-        }
-        q
+        let b: Vec<[f64; 3]> = z.iter().map(|zl| [zl[0], zl[1], zl[2]]).collect();
+        let form = lin.factor.inverse_quadratic_form(&cols, &b);
+        st.vinv + Matrix3::from_fn(|a, c| form[a][c])
     }
 
     /// Cross-covariance `Q_pc = −V⁻¹ Wᵀ Q_rr` of a point with every reduced column it touches
