@@ -7,7 +7,7 @@
 #     iteration, over Ceres' iterative Schur (its best solver there) on the block's BAL version,
 #     5 fixed iterations; Ceres runs before and after isopipe and the ratio is to their mean.
 #  2. growth: isopipe's ms per iteration per observation at 10k over that at 1k; the 1k block
-#     runs right before and right after the 10k one, and the ratio is to their mean.
+#     runs twice right before and twice right after the 10k one, and the ratio is to their mean.
 #  3. ratio49: BAL problem-49-7776, 20 fixed iterations, isopipe direct over Ceres' dense Schur
 #     (its best there), mean ms per iteration; the two alternate which runs first.
 # All at 1 thread unless THREADS is set. Usage:
@@ -38,16 +38,17 @@ echo "machine: $(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -
 for round in $(seq 1 "${ROUNDS:-10}"); do
   echo "--- round $round $(load)"
   c1=$(ceres "$BAL10K" iterative_schur 5)
-  s1=$(iso scale1000); big=$(iso scale10000); s2=$(iso scale1000)
+  s1=$(iso scale1000); s2=$(iso scale1000); big=$(iso scale10000); s3=$(iso scale1000); s4=$(iso scale1000)
   c2=$(ceres "$BAL10K" iterative_schur 5)
-  echo "$s1"; echo "$big"; echo "$s2"
+  printf '%s\n' "$s1" "$s2" "$big" "$s3" "$s4"
   if [ $((round % 2)) = 1 ]; then b=$(bal49); d=$(ceres "$BAL49" dense_schur 20)
   else d=$(ceres "$BAL49" dense_schur 20); b=$(bal49); fi
   awk -v c1="$c1" -v c2="$c2" -v m="$(echo "$big" | field ms_per_iteration)" -v n="$(echo "$big" | field observations)" \
     -v a1="$(echo "$s1" | field ms_per_iteration)" -v a2="$(echo "$s2" | field ms_per_iteration)" \
+    -v a3="$(echo "$s3" | field ms_per_iteration)" -v a4="$(echo "$s4" | field ms_per_iteration)" \
     -v n1="$(echo "$s1" | field observations)" -v b="$b" -v d="$d" 'BEGIN {
-      printf "ceres10k %.1f %.1f iso10k %.1f iso1k %.2f %.2f ceres49 %.2f iso49 %.2f\n", c1, c2, m, a1, a2, d, b
-      printf "round ratio10k %.4f growth %.4f ratio49 %.4f\n", m / ((c1 + c2) / 2), (m / n) / (((a1 + a2) / 2) / n1), b / d }'
+      printf "ceres10k %.1f %.1f iso10k %.1f iso1k %.2f %.2f %.2f %.2f ceres49 %.2f iso49 %.2f\n", c1, c2, m, a1, a2, a3, a4, d, b
+      printf "round ratio10k %.4f growth %.4f ratio49 %.4f\n", m / ((c1 + c2) / 2), (m / n) / (((a1 + a2 + a3 + a4) / 4) / n1), b / d }'
 done | tee /tmp/isopipe_targets_rounds.txt
 echo "$(load)"
 awk '

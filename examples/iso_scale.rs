@@ -17,6 +17,8 @@
 //! prints the best and median time of each: the evaluation and Schur phases alone, short enough
 //! to run under callgrind. PAUSE_S=s first prints a line to stderr and sleeps s seconds once the
 //! block is simulated (time to switch on an instrumentation started with `--instr-atstart=no`).
+//! SELECTED_INVERSE=1 computes the selected inverse after the solve, as the pipeline does by
+//! default (off here: the check and control points' covariances by forward solves).
 use isopipe::adjust::iso::run_iso;
 use isopipe::adjust::lsq::{CgMatrix, Forcing, LinearSolver, Ordering};
 use isopipe::adjust::model::Method;
@@ -168,7 +170,9 @@ fn main() -> anyhow::Result<()> {
         o.huber_sigma = None;
         o.snooping_critical = None;
         o.dense_covariance_max_dim = 0;
-        o.selected_inverse = false;
+        // The selected inverse (the pipeline's default) only with SELECTED_INVERSE=1: off, the
+        // check and control points' covariances come from forward solves.
+        o.selected_inverse = std::env::var("SELECTED_INVERSE").as_deref() == Ok("1");
         o.linear_solver = linear_solver;
         o.forcing = forcing;
         o.cg_matrix = cg_matrix;

@@ -17,7 +17,7 @@ use faer::sparse::linalg::cholesky::{
     SymmetricOrdering,
 };
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
-use faer::{Accum, Conj, MatMut, MatRef, Par, Side};
+use faer::{Accum, Conj, Mat, MatMut, MatRef, Par, Side};
 
 #[derive(Debug, thiserror::Error)]
 pub enum FactorError {
@@ -327,64 +327,100 @@ impl CholeskyFactor {
         LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(Conj::No, m, par, MemStack::new(&mut mem));
     }
 
-    /// `L` as a lower CSC matrix in the permuted order, rows sorted and the diagonal first in
-    /// every column, whichever storage (simplicial or supernodal) faer chose: supernodes are
-    /// expanded column by column.
-    fn lower_csc(&self) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
-        let n = self.n;
-        let mut col_ptr = Vec::with_capacity(n + 1);
-        let mut row_idx = Vec::new();
-        let mut vals = Vec::new();
-        col_ptr.push(0);
-        match self.symbolic.raw() {
-            SymbolicCholeskyRaw::Simplicial(s) => {
-                let (cp, ri) = (s.col_ptr(), s.row_idx());
-                for j in 0..n {
-                    let mut col: Vec<(usize, f64)> = (cp[j]..cp[j + 1]).map(|p| (ri[p], self.values[p])).collect();
-                    col.sort_unstable_by_key(|e| e.0);
-                    row_idx.extend(col.iter().map(|e| e.0));
-                    vals.extend(col.iter().map(|e| e.1));
-                    col_ptr.push(row_idx.len());
-                }
-            }
-            SymbolicCholeskyRaw::Supernodal(s) => {
-                let begin = s.supernode_begin();
-                let end = s.supernode_end();
-                let val_ptr = s.col_ptr_for_val();
-                for k in 0..s.n_supernodes() {
-                    let (start, stop) = (begin[k], end[k]);
-                    let ncols = stop - start;
-                    let pattern = s.supernode(k).pattern();
-                    let nrows = ncols + pattern.len();
-                    let block = &self.values[val_ptr[k]..val_ptr[k + 1]];
-                    for c in 0..ncols {
-                        // Column-major nrows × ncols: the diagonal block's lower part, then the
-                        // rows of the pattern below the supernode.
-                        let colv = &block[c * nrows..(c + 1) * nrows];
-                        let mut col: Vec<(usize, f64)> = (c..ncols).map(|r| (start + r, colv[r])).collect();
-                        col.extend(pattern.iter().enumerate().map(|(i, &r)| (r, colv[ncols + i])));
-                        col.sort_unstable_by_key(|e| e.0);
-                        row_idx.extend(col.iter().map(|e| e.0));
-                        vals.extend(col.iter().map(|e| e.1));
-                        col_ptr.push(row_idx.len());
-                    }
-                }
-            }
-        }
-        (col_ptr, row_idx, vals)
-    }
-
     /// The entries of `A⁻¹` inside the pattern of `L` (selected inversion).
     ///
-    /// With `Z = P A⁻¹ Pᵀ = L⁻ᵀ L⁻¹`, `Z L = L⁻ᵀ` is upper triangular with diagonal `1/L_jj`,
-    /// so column `j` of it gives, for the rows `I` of `L`'s column `j` below the diagonal,
-    /// `Z_ij = −(Σ_{k∈I} Z_ik L_kj) / L_jj` and `Z_jj = (1/L_jj − Σ_{k∈I} Z_jk L_kj) / L_jj`
-    /// (Takahashi, Fagan & Chen 1973; Erisman & Tinney 1975). Every `Z_ik` with `i, k ∈ I` lies
-    /// in the pattern of `L` (the rows of a column form a clique of the filled graph), so going
-    /// backwards over the columns needs no entry outside it. Cost: that of the factorisation.
+    /// With `Z = P A⁻¹ Pᵀ = L⁻ᵀ L⁻¹`, going backwards over the columns (Takahashi, Fagan & Chen
+    /// 1973; Erisman & Tinney 1975): for a column, or a supernode's columns `J`, with the rows
+    /// `I` of `L` below them, `Z_IJ = −Z_II U` and `Z_JJ = L_JJ⁻ᵀ L_JJ⁻¹ − Uᵀ Z_IJ` with
+    /// `U = L_IJ L_JJ⁻¹`. Every entry of `Z_II` lies in the pattern of `L` (the rows of a column
+    /// form a clique of the filled graph) and belongs to a later column, so it is known by then.
+    /// Supernodes run on dense blocks (faer's triangular solve and products); the cost is about
+    /// the factorisation's.
     pub fn selected_inverse(&self) -> SelectedInverse {
+        let perm_inv = self.tree.perm_inv.clone();
+        match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Simplicial(s) => {
+                let (col_ptr, row_idx, values) = self.simplicial_selected_inverse(s.col_ptr(), s.row_idx());
+                let nnz = values.len();
+                SelectedInverse { layout: Layout::Columns { col_ptr, row_idx }, values, perm_inv, nnz }
+            }
+            SymbolicCholeskyRaw::Supernodal(s) => {
+                let (begin, end, val_ptr) = (s.supernode_begin(), s.supernode_end(), s.col_ptr_for_val());
+                let patterns: Vec<&[usize]> = (0..s.n_supernodes()).map(|k| s.supernode(k).pattern()).collect();
+                let par = faer::get_global_parallelism();
+                let mut z = vec![0.0; self.values.len()];
+                let mut nnz = 0;
+                for k in (0..patterns.len()).rev() {
+                    let (nc, rows) = (end[k] - begin[k], patterns[k]);
+                    let np = rows.len();
+                    nnz += nc * (nc + 1) / 2 + np * nc;
+                    let l = MatRef::from_column_major_slice(&self.values[val_ptr[k]..val_ptr[k + 1]], nc + np, nc);
+                    // X = L_JJ⁻¹, U = L_IJ X.
+                    let mut x = Mat::<f64>::identity(nc, nc);
+                    solve_lower_triangular_in_place(l.subrows(0, nc), x.as_mut(), par);
+                    let mut u = Mat::<f64>::zeros(np, nc);
+                    matmul(u.as_mut(), Accum::Replace, l.subrows(nc, np), x.as_ref(), 1.0, par);
+                    // Z_II from the later supernodes' Z: the rows of I in the columns of one
+                    // supernode `t` form a run of I; the rows of I from that run on lie in
+                    // `t`'s row list (its columns, then its pattern), found by one merge.
+                    let mut zii = Mat::<f64>::zeros(np, np);
+                    let mut q0 = 0;
+                    while q0 < np {
+                        let t = self.tree.node_of_col[rows[q0]];
+                        let (tb, te) = (begin[t], end[t]);
+                        let q1 = q0 + rows[q0..].iter().take_while(|&&r| r < te).count();
+                        let t_nrows = (te - tb) + patterns[t].len();
+                        let mut at = Vec::with_capacity(np - q0);
+                        let mut p = 0;
+                        for &r in &rows[q0..] {
+                            if r < te {
+                                at.push(r - tb);
+                            } else {
+                                while patterns[t][p] < r {
+                                    p += 1;
+                                }
+                                debug_assert_eq!(patterns[t][p], r, "selected inverse outside the pattern");
+                                at.push(te - tb + p);
+                            }
+                        }
+                        for qc in q0..q1 {
+                            let col = &z[val_ptr[t] + (rows[qc] - tb) * t_nrows..];
+                            for q in qc..np {
+                                let v = col[at[q - q0]];
+                                zii[(q, qc)] = v;
+                                zii[(qc, q)] = v;
+                            }
+                        }
+                        q0 = q1;
+                    }
+                    // Z_IJ = −Z_II U, Z_JJ = Xᵀ X − Uᵀ Z_IJ, into the supernode's block (the
+                    // diagonal block held whole, both triangles).
+                    let (mut zjj, mut zij) =
+                        MatMut::from_column_major_slice_mut(&mut z[val_ptr[k]..val_ptr[k + 1]], nc + np, nc).split_at_row_mut(nc);
+                    matmul(zij.rb_mut(), Accum::Replace, zii.as_ref(), u.as_ref(), -1.0, par);
+                    matmul(zjj.rb_mut(), Accum::Replace, x.transpose(), x.as_ref(), 1.0, par);
+                    matmul(zjj.rb_mut(), Accum::Add, u.transpose(), zij.rb(), -1.0, par);
+                }
+                let layout = Layout::Supernodes { symbolic: self.symbolic.clone(), tree: self.tree.clone() };
+                SelectedInverse { layout, values: z, perm_inv, nnz }
+            }
+        }
+    }
+
+    /// The column-by-column recurrence on faer's simplicial storage: `Z_ij = −(Σ_{k∈I} Z_ik
+    /// L_kj) / L_jj`, `Z_jj = (1/L_jj − Σ_{k∈I} Z_jk L_kj) / L_jj`. Returns `Z` as a lower CSC
+    /// matrix, rows sorted and the diagonal first in every column.
+    fn simplicial_selected_inverse(&self, cp: &[usize], ri: &[usize]) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
         let n = self.n;
-        let (col_ptr, row_idx, l) = self.lower_csc();
+        let (mut col_ptr, mut row_idx, mut l) = (Vec::with_capacity(n + 1), Vec::new(), Vec::new());
+        col_ptr.push(0);
+        for j in 0..n {
+            let mut col: Vec<(usize, f64)> = (cp[j]..cp[j + 1]).map(|p| (ri[p], self.values[p])).collect();
+            col.sort_unstable_by_key(|e| e.0);
+            row_idx.extend(col.iter().map(|e| e.0));
+            l.extend(col.iter().map(|e| e.1));
+            col_ptr.push(row_idx.len());
+        }
         let mut z = vec![0.0; l.len()];
         let mut acc: Vec<f64> = Vec::new();
         for j in (0..n).rev() {
@@ -422,22 +458,27 @@ impl CholeskyFactor {
             }
             z[s] = diag / ljj;
         }
-        let perm_inv = match self.symbolic.perm() {
-            Some(p) => p.arrays().1.to_vec(),
-            None => (0..n).collect(),
-        };
-        SelectedInverse { col_ptr, row_idx, values: z, perm_inv }
+        (col_ptr, row_idx, z)
     }
 }
 
 /// Entries of a symmetric positive-definite matrix's inverse in the pattern of its Cholesky
 /// factor, addressed in the matrix's original order.
 pub struct SelectedInverse {
-    col_ptr: Vec<usize>,
-    row_idx: Vec<usize>,
+    layout: Layout,
     values: Vec<f64>,
     /// Original index → position in the factor's order.
     perm_inv: Vec<usize>,
+    /// Entries held in the lower triangle (those of `L`).
+    nnz: usize,
+}
+
+/// Where an entry of a [`SelectedInverse`] sits: as `L`'s entries in faer's storage.
+enum Layout {
+    /// A lower CSC matrix, rows sorted.
+    Columns { col_ptr: Vec<usize>, row_idx: Vec<usize> },
+    /// Per supernode a column-major block: its columns' rows, then its pattern's.
+    Supernodes { symbolic: Arc<SymbolicCholesky<usize>>, tree: Arc<EliminationTree> },
 }
 
 impl SelectedInverse {
@@ -445,13 +486,26 @@ impl SelectedInverse {
     pub fn get(&self, a: usize, b: usize) -> Option<f64> {
         let (pa, pb) = (self.perm_inv[a], self.perm_inv[b]);
         let (r, c) = if pa >= pb { (pa, pb) } else { (pb, pa) };
-        let rows = &self.row_idx[self.col_ptr[c]..self.col_ptr[c + 1]];
-        rows.binary_search(&r).ok().map(|i| self.values[self.col_ptr[c] + i])
+        match &self.layout {
+            Layout::Columns { col_ptr, row_idx } => {
+                let rows = &row_idx[col_ptr[c]..col_ptr[c + 1]];
+                rows.binary_search(&r).ok().map(|i| self.values[col_ptr[c] + i])
+            }
+            Layout::Supernodes { symbolic, tree } => {
+                let SymbolicCholeskyRaw::Supernodal(s) = symbolic.raw() else { unreachable!("a supernodal layout") };
+                let k = tree.node_of_col[c];
+                let (begin, end) = (s.supernode_begin()[k], s.supernode_end()[k]);
+                let pattern = s.supernode(k).pattern();
+                let nrows = end - begin + pattern.len();
+                let at = if r < end { Some(r - begin) } else { pattern.binary_search(&r).ok().map(|i| end - begin + i) };
+                at.map(|i| self.values[s.col_ptr_for_val()[k] + (c - begin) * nrows + i])
+            }
+        }
     }
 
-    /// Number of stored entries (those of `L`).
+    /// Number of entries held in the lower triangle (those of `L`).
     pub fn nnz(&self) -> usize {
-        self.values.len()
+        self.nnz
     }
 }
 

@@ -1632,9 +1632,10 @@ fn redundancy_numbers(prob: &IsoProblem, solver: &Solver<IsoProblem>, cov: &Cov,
         let mut q = DMatrix::<f64>::zeros(width, width);
         if exact {
             for i in 0..width {
-                for j in 0..width {
+                for j in i..width {
                     if let (Some(a), Some(b)) = (cols[i], cols[j]) {
                         q[(i, j)] = cov.entry(a, b);
+                        q[(j, i)] = q[(i, j)];
                     }
                 }
             }

@@ -2577,10 +2577,16 @@ impl<'p, P: Problem> Solver<'p, P> {
     ) -> (Matrix3<f64>, Vec<(usize, Vector3<f64>)>) {
         let (st, cols, z) = self.point_columns(block);
         // y_i = Σ_l Q_rr[c_i, c_l] z_l: then Q_pc[c_i] = −y_i and Q_pp = V⁻¹ + Σ_i z_i y_iᵀ.
-        let ys: Vec<Vector3<f64>> = cols
-            .iter()
-            .map(|&ci| cols.iter().zip(&z).fold(Vector3::zeros(), |acc, (&cl, zl)| acc + zl * q(ci, cl)))
-            .collect();
+        // Each entry asked for once (Q_rr is symmetric): the lookups are the cost at size.
+        let mut ys = vec![Vector3::zeros(); cols.len()];
+        for (i, &ci) in cols.iter().enumerate() {
+            ys[i] += z[i] * q(ci, ci);
+            for (l, &cl) in cols.iter().enumerate().skip(i + 1) {
+                let v = q(ci, cl);
+                ys[i] += z[l] * v;
+                ys[l] += z[i] * v;
+            }
+        }
         let mut qpp = st.vinv;
         for (zi, yi) in z.iter().zip(&ys) {
             qpp += zi * yi.transpose();
