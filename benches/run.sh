@@ -8,6 +8,8 @@
 #     Schur solvers (benches/scale.sh, benches/bal49.sh; SCALE=0 skips them, they take
 #     about 25 minutes on 2 cores), then the 1k -> 10k growth round by round
 #     (benches/growth.sh, 6 rounds, about 5 minutes).
+#  6. TARGETS=1: the three wall-time targets together with median intervals (benches/targets.sh,
+#     ROUNDS rounds, default 16, about a minute each).
 set -u
 cd "$(dirname "$0")/.."
 PEERS=../shared/peers
@@ -42,4 +44,8 @@ if [ "${SCALE:-1}" = 1 ]; then
   BIN=target/release/examples bash benches/bal49.sh
   BIN=target/release/examples CERES_ITERATIVE_MAX=${CERES_ITERATIVE_MAX:-30} bash benches/scale.sh
   BIN=target/release/examples bash benches/growth.sh
+fi
+if [ "${TARGETS:-0}" = 1 ] && [ -x "$PY" ]; then
+  [ -f /tmp/isopipe_scale10000.bal.txt ] || target/release/examples/sim_to_bal scale10000 /tmp/isopipe_scale10000.bal.txt
+  BIN=target/release/examples ROUNDS=${ROUNDS:-16} bash benches/targets.sh
 fi

@@ -396,7 +396,8 @@ impl CholeskyFactor {
                     // Z_IJ = −Z_II U, Z_JJ = Xᵀ X − Uᵀ Z_IJ, into the supernode's block (the
                     // diagonal block held whole, both triangles).
                     let (mut zjj, mut zij) =
-                        MatMut::from_column_major_slice_mut(&mut z[val_ptr[k]..val_ptr[k + 1]], nc + np, nc).split_at_row_mut(nc);
+                        MatMut::from_column_major_slice_mut(&mut z[val_ptr[k]..val_ptr[k + 1]], nc + np, nc)
+                            .split_at_row_mut(nc);
                     matmul(zij.rb_mut(), Accum::Replace, zii.as_ref(), u.as_ref(), -1.0, par);
                     matmul(zjj.rb_mut(), Accum::Replace, x.transpose(), x.as_ref(), 1.0, par);
                     matmul(zjj.rb_mut(), Accum::Add, u.transpose(), zij.rb(), -1.0, par);
@@ -497,7 +498,8 @@ impl SelectedInverse {
                 let (begin, end) = (s.supernode_begin()[k], s.supernode_end()[k]);
                 let pattern = s.supernode(k).pattern();
                 let nrows = end - begin + pattern.len();
-                let at = if r < end { Some(r - begin) } else { pattern.binary_search(&r).ok().map(|i| end - begin + i) };
+                let at =
+                    if r < end { Some(r - begin) } else { pattern.binary_search(&r).ok().map(|i| end - begin + i) };
                 at.map(|i| self.values[s.col_ptr_for_val()[k] + (c - begin) * nrows + i])
             }
         }
