@@ -12,7 +12,8 @@
 //! each block REPEAT times (default 6), with Method 2's mounting folded into the exposures'
 //! rows and not, in the order on, off, off, on, on, off, ..., and prints each solve; AB=cg_f32
 //! likewise with the CG's products from the f32 copy of S and from S itself, AB=ground_order with
-//! the points in ground order and in the problem's (GROUND_ORDER=1: every solve in ground order). ASSEMBLY=n instead
+//! the points in ground order and in the problem's; outside AB, GROUND_ORDER=1 solves in ground
+//! order. ASSEMBLY=n instead
 //! assembles the reduced system (undamped, at the DG start) and evaluates the cost n times, and
 //! prints the best and median time of each: the evaluation and Schur phases alone, short enough
 //! to run under callgrind. PAUSE_S=s first prints a line to stderr and sleeps s seconds once the

@@ -337,12 +337,12 @@ impl CholeskyFactor {
     /// Supernodes run on dense blocks (faer's triangular solve and products); the cost is about
     /// the factorisation's.
     pub fn selected_inverse(&self) -> SelectedInverse {
-        let perm_inv = self.tree.perm_inv.clone();
+        let tree = self.tree.clone();
         match self.symbolic.raw() {
             SymbolicCholeskyRaw::Simplicial(s) => {
                 let (col_ptr, row_idx, values) = self.simplicial_selected_inverse(s.col_ptr(), s.row_idx());
                 let nnz = values.len();
-                SelectedInverse { layout: Layout::Columns { col_ptr, row_idx }, values, perm_inv, nnz }
+                SelectedInverse { layout: Layout::Columns { col_ptr, row_idx }, values, tree, nnz }
             }
             SymbolicCholeskyRaw::Supernodal(s) => {
                 let (begin, end, val_ptr) = (s.supernode_begin(), s.supernode_end(), s.col_ptr_for_val());
@@ -362,7 +362,8 @@ impl CholeskyFactor {
                     matmul(u.as_mut(), Accum::Replace, l.subrows(nc, np), x.as_ref(), 1.0, par);
                     // Z_II from the later supernodes' Z: the rows of I in the columns of one
                     // supernode `t` form a run of I; the rows of I from that run on lie in
-                    // `t`'s row list (its columns, then its pattern), found by one merge.
+                    // `t`'s row list (its columns, then its pattern), found by one merge
+                    // (faer keeps the patterns sorted: its own factorisation bisects them).
                     let mut zii = Mat::<f64>::zeros(np, np);
                     let mut q0 = 0;
                     while q0 < np {
@@ -402,8 +403,8 @@ impl CholeskyFactor {
                     matmul(zjj.rb_mut(), Accum::Replace, x.transpose(), x.as_ref(), 1.0, par);
                     matmul(zjj.rb_mut(), Accum::Add, u.transpose(), zij.rb(), -1.0, par);
                 }
-                let layout = Layout::Supernodes { symbolic: self.symbolic.clone(), tree: self.tree.clone() };
-                SelectedInverse { layout, values: z, perm_inv, nnz }
+                let layout = Layout::Supernodes { symbolic: self.symbolic.clone() };
+                SelectedInverse { layout, values: z, tree, nnz }
             }
         }
     }
@@ -468,8 +469,8 @@ impl CholeskyFactor {
 pub struct SelectedInverse {
     layout: Layout,
     values: Vec<f64>,
-    /// Original index → position in the factor's order.
-    perm_inv: Vec<usize>,
+    /// The factor's order and its supernodes.
+    tree: Arc<EliminationTree>,
     /// Entries held in the lower triangle (those of `L`).
     nnz: usize,
 }
@@ -479,22 +480,22 @@ enum Layout {
     /// A lower CSC matrix, rows sorted.
     Columns { col_ptr: Vec<usize>, row_idx: Vec<usize> },
     /// Per supernode a column-major block: its columns' rows, then its pattern's.
-    Supernodes { symbolic: Arc<SymbolicCholesky<usize>>, tree: Arc<EliminationTree> },
+    Supernodes { symbolic: Arc<SymbolicCholesky<usize>> },
 }
 
 impl SelectedInverse {
     /// `(A⁻¹)_ab`, or `None` when it lies outside the factor's pattern (not computed).
     pub fn get(&self, a: usize, b: usize) -> Option<f64> {
-        let (pa, pb) = (self.perm_inv[a], self.perm_inv[b]);
+        let (pa, pb) = (self.tree.perm_inv[a], self.tree.perm_inv[b]);
         let (r, c) = if pa >= pb { (pa, pb) } else { (pb, pa) };
         match &self.layout {
             Layout::Columns { col_ptr, row_idx } => {
                 let rows = &row_idx[col_ptr[c]..col_ptr[c + 1]];
                 rows.binary_search(&r).ok().map(|i| self.values[col_ptr[c] + i])
             }
-            Layout::Supernodes { symbolic, tree } => {
+            Layout::Supernodes { symbolic } => {
                 let SymbolicCholeskyRaw::Supernodal(s) = symbolic.raw() else { unreachable!("a supernodal layout") };
-                let k = tree.node_of_col[c];
+                let k = self.tree.node_of_col[c];
                 let (begin, end) = (s.supernode_begin()[k], s.supernode_end()[k]);
                 let pattern = s.supernode(k).pattern();
                 let nrows = end - begin + pattern.len();
@@ -618,9 +619,9 @@ mod tests {
     }
 
     /// `Bᵀ A⁻¹ B` by the forward solve over the reach equals the dense inverse's, for both of
-    /// faer's storages, AMD and a given ordering, and rows anywhere in the matrix (a leaf's, the
-    /// root's, scattered ones, one repeated), call after call on one thread (the scratch
-    /// left clean).
+    /// faer's storages, AMD and a given ordering, and rows anywhere in the matrix (the first,
+    /// the last, scattered ones, one repeated, every fifth), call after call on one thread (the
+    /// scratch left clean).
     #[test]
     fn the_inverse_quadratic_form_of_sparse_columns_equals_the_dense_one() {
         use rand::{Rng, SeedableRng};

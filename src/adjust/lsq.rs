@@ -753,8 +753,9 @@ static GROUND_ORDER_ON: std::sync::atomic::AtomicBool = std::sync::atomic::Atomi
 /// Switches the points' ground order ([`ground_order`]) on or back off (the problem's order,
 /// the default) for the solvers made after it in this process, for side-by-side timing of one
 /// block (`AB=ground_order` in the `iso_scale` example). The results agree either way, to
-/// rounding. Off by default: at 10k it cut the simulated cache misses of the `S` updates 4×,
-/// but on this project's machines it was not faster (the evaluation relative to the phases the
+/// rounding. Off by default: in a cache simulation it kept the `S` updates' misses per
+/// observation at 10k within 1.1× of 1k's (3.7–4.9× in the problem's order), but on this
+/// project's machines it was not faster (the evaluation relative to the phases the
 /// order does not touch took about 15 % longer, in one process, order on and off in turn). A
 /// cache simulation does not model the prefetch that the problem's order gives the per-residual
 /// data (observations, residual blocks), which the ground order then reads out of order.
@@ -764,9 +765,10 @@ pub fn set_ground_order(enabled: bool) {
 
 /// The order in which the assembly visits the points where asked ([`set_ground_order`]): along
 /// a Hilbert curve over the ground, each point placed at the mean of the positions
-/// ([`Problem::block_positions`]) of the blocks its residuals reach. A point's share of `S` goes to the block pairs of the frames that see
-/// it; visited in the order the points were made (row by row of ground, or track by track),
-/// the pairs touched between two visits of one frame span whole strips (at 10,000 images more
+/// ([`Problem::block_positions`]) of the blocks its residuals reach. A point's share of `S`
+/// goes to the block pairs of the frames that see it; visited in the order the points were
+/// made (row by row of ground, or track by track), the pairs touched between two visits of one
+/// frame span whole strips (at 10,000 images more
 /// than a core's 1 MB cache: a cache simulation put 3.7–4.9× the misses per observation of
 /// 1,000 images on the `S` updates). Along the curve they span a neighbourhood of the frame's
 /// footprint. `None` where no point reaches a placed block (the order is then the problem's);
