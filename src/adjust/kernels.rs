@@ -37,6 +37,35 @@ pub fn fold_six_rows(a: &[[f64; 6]; 6], cols: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
     t
 }
 
+/// An image observation's two Jacobian rows `j0`, `j1` on one reduced block (`D` columns) and
+/// `p0`, `p1` on its point, with residuals `e0`, `e1`: the block's rows of `W` (`w[k][i] +=
+/// j0[i]·p0[k] + j1[i]·p1[k]`), its gradient and right-hand side (`g = 0 − j0·e0 − j1·e1`)
+/// and the damping diagonal (`j0² + j1²`), each entry in that order.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub fn image_rows<const D: usize>(
+    w: [&mut [f64; D]; 3],
+    grad: &mut [f64; D],
+    rhs: &mut [f64; D],
+    diag: &mut [f64; D],
+    j: [&[f64; D]; 2],
+    p: [[f64; 3]; 2],
+    e: [f64; 2],
+) {
+    let [j0, j1] = j;
+    for (k, wk) in w.into_iter().enumerate() {
+        for i in 0..D {
+            wk[i] += j0[i] * p[0][k] + j1[i] * p[1][k];
+        }
+    }
+    for i in 0..D {
+        let g = 0.0 - j0[i] * e[0] - j1[i] * e[1];
+        grad[i] += g;
+        rhs[i] += g;
+        diag[i] += j0[i] * j0[i] + j1[i] * j1[i];
+    }
+}
+
 /// `$fixed::<D>(args)` for the block sizes that run fixed-length code (9: a BAL camera,
 /// 6: an exterior orientation, 3), `$general` for any other size.
 macro_rules! by_block_size {
@@ -56,7 +85,14 @@ macro_rules! by_block_size {
 macro_rules! lower_columns {
     ($column:ident, $values:expr, $col_starts:expr, $src:expr, $t:expr, $d:literal; $($c:literal),*) => {{
         let cs: &[usize; $d] = $col_starts[..$d].try_into().expect("block columns");
-        $( $column::<$c, { $d - $c }>($values, cs[$c], $src, $t.map(|tk| tk[$c])); )*
+        let src = $src.map(|s| -> &[f64; $d] { s[..$d].try_into().expect("block rows") });
+        // Column c holds rows c..D. All runs are checked at once (no branch per column), then
+        // each column kernel gets its run unchecked.
+        let len = $values.len();
+        let fits = cs.iter().enumerate().fold(true, |ok, (c, &s)| ok & (s <= len && len - s >= $d - c));
+        assert!(fits, "a column run past the values");
+        let base = $values.as_mut_ptr();
+        $( $column::<$c, { $d - $c }, $d>(base, cs[$c], src, $t.map(|tk| tk[$c])); )*
     }};
 }
 
@@ -77,6 +113,25 @@ pub fn sub_rank3_lower(values: &mut [f64], col_starts: &[usize], z: [&[f64]; 3],
     for (c, &start) in col_starts.iter().enumerate().take(d) {
         sub_column(&mut values[start..start + d - c], z, c, [w[0][c], w[1][c], w[2][c]]);
     }
+}
+
+/// [`sub_rank3`] on an off-diagonal pair of two `D`-scalar blocks, all sizes fixed.
+#[inline(always)]
+pub fn sub_rank3_square<const D: usize>(
+    values: &mut [f64],
+    col_starts: &[usize; D],
+    z: [&[f64; D]; 3],
+    w: [&[f64; D]; 3],
+) {
+    sub_rank3(values, col_starts, z.map(|zk| &zk[..]), w.map(|wk| &wk[..]))
+}
+
+/// `out[r] −= z[0][r]·w[0] + z[1][r]·w[1] + z[2][r]·w[2]` on `N` entries: a column of a block
+/// pair's rank-3 update, and a block's share of `rhs −= W V⁻¹ gp` (`z` then `W`'s rows, `w`
+/// the point's `V⁻¹ gp`).
+#[inline(always)]
+pub fn sub_combination<const N: usize>(out: &mut [f64; N], z: [&[f64; N]; 3], w: [f64; 3]) {
+    sub_column(out, z.map(|zk| &zk[..]), 0, w)
 }
 
 /// `out[r] −= Σ_k z[k][first + r] · w[k]`: one column run, indexed so that the compiler sees
@@ -223,6 +278,74 @@ pub mod wide {
         t
     }
 
+    /// As [`super::image_rows`], four (then two, then one) entries at a time. The compiler
+    /// left the plain loops scalar (about 90 instructions per observation for `W` alone).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn image_rows<const D: usize>(
+        w: [&mut [f64; D]; 3],
+        grad: &mut [f64; D],
+        rhs: &mut [f64; D],
+        diag: &mut [f64; D],
+        j: [&[f64; D]; 2],
+        p: [[f64; 3]; 2],
+        e: [f64; 2],
+    ) {
+        let [j0, j1] = j;
+        let [w0, w1, w2] = w;
+        let mut i = 0;
+        // SAFETY: every pointer read or written is at i..i + 4 (or i + 2) <= D of a D-array.
+        unsafe {
+            let (e0, e1) = (_mm256_set1_pd(e[0]), _mm256_set1_pd(e[1]));
+            let pk: [[__m256d; 2]; 3] = std::array::from_fn(|k| [_mm256_set1_pd(p[0][k]), _mm256_set1_pd(p[1][k])]);
+            while i + 4 <= D {
+                let (a, b) = (_mm256_loadu_pd(j0.as_ptr().add(i)), _mm256_loadu_pd(j1.as_ptr().add(i)));
+                for (wk, pk) in [w0.as_mut_ptr(), w1.as_mut_ptr(), w2.as_mut_ptr()].into_iter().zip(&pk) {
+                    let o = wk.add(i);
+                    let t = _mm256_add_pd(_mm256_mul_pd(a, pk[0]), _mm256_mul_pd(b, pk[1]));
+                    _mm256_storeu_pd(o, _mm256_add_pd(_mm256_loadu_pd(o), t));
+                }
+                let g = _mm256_sub_pd(_mm256_sub_pd(_mm256_setzero_pd(), _mm256_mul_pd(a, e0)), _mm256_mul_pd(b, e1));
+                for o in [grad.as_mut_ptr().add(i), rhs.as_mut_ptr().add(i)] {
+                    _mm256_storeu_pd(o, _mm256_add_pd(_mm256_loadu_pd(o), g));
+                }
+                let o = diag.as_mut_ptr().add(i);
+                let d = _mm256_add_pd(_mm256_mul_pd(a, a), _mm256_mul_pd(b, b));
+                _mm256_storeu_pd(o, _mm256_add_pd(_mm256_loadu_pd(o), d));
+                i += 4;
+            }
+            if i + 2 <= D {
+                let (e0, e1) = (_mm_set1_pd(e[0]), _mm_set1_pd(e[1]));
+                let (a, b) = (_mm_loadu_pd(j0.as_ptr().add(i)), _mm_loadu_pd(j1.as_ptr().add(i)));
+                for (k, wk) in [w0.as_mut_ptr(), w1.as_mut_ptr(), w2.as_mut_ptr()].into_iter().enumerate() {
+                    let o = wk.add(i);
+                    let t = _mm_add_pd(_mm_mul_pd(a, _mm_set1_pd(p[0][k])), _mm_mul_pd(b, _mm_set1_pd(p[1][k])));
+                    _mm_storeu_pd(o, _mm_add_pd(_mm_loadu_pd(o), t));
+                }
+                let g = _mm_sub_pd(_mm_sub_pd(_mm_setzero_pd(), _mm_mul_pd(a, e0)), _mm_mul_pd(b, e1));
+                for o in [grad.as_mut_ptr().add(i), rhs.as_mut_ptr().add(i)] {
+                    _mm_storeu_pd(o, _mm_add_pd(_mm_loadu_pd(o), g));
+                }
+                let o = diag.as_mut_ptr().add(i);
+                _mm_storeu_pd(o, _mm_add_pd(_mm_loadu_pd(o), _mm_add_pd(_mm_mul_pd(a, a), _mm_mul_pd(b, b))));
+                i += 2;
+            }
+        }
+        for i in i..D {
+            for (k, wk) in [&mut *w0, &mut *w1, &mut *w2].into_iter().enumerate() {
+                wk[i] += j0[i] * p[0][k] + j1[i] * p[1][k];
+            }
+            let g = 0.0 - j0[i] * e[0] - j1[i] * e[1];
+            grad[i] += g;
+            rhs[i] += g;
+            diag[i] += j0[i] * j0[i] + j1[i] * j1[i];
+        }
+    }
+
     /// As [`super::sub_rank3`]. The block sizes of the common parameter blocks (9: a BAL
     /// camera, 6: an exterior orientation, 3) run code of fixed length: the slices are checked
     /// once per block pair, not once per column.
@@ -287,16 +410,56 @@ pub mod wide {
     /// [`sub_column`] at a compile-time length, for the fixed-size kernels (an off-diagonal
     /// pair's columns, `FIRST = 0`; a diagonal block's, each one row shorter than the last), so
     /// that none runs the run-time remainder code.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, and `base + start .. base + start + N` must lie in one slice the
+    /// caller holds mutably (`lower_columns!` checks it).
     #[target_feature(enable = "avx2")]
     #[inline]
-    unsafe fn sub_column_at<const FIRST: usize, const N: usize>(
-        values: &mut [f64],
+    unsafe fn sub_column_at<const FIRST: usize, const N: usize, const D: usize>(
+        base: *mut f64,
         start: usize,
-        z: [&[f64]; 3],
+        z: [&[f64; D]; 3],
         w: [f64; 3],
     ) {
-        let out: &mut [f64; N] = (&mut values[start..start + N]).try_into().expect("column run");
+        // SAFETY: the caller's promise.
+        let out = unsafe { &mut *(base.add(start) as *mut [f64; N]) };
         let z: [&[f64; N]; 3] = z.map(|zk| zk[FIRST..FIRST + N].try_into().expect("block rows"));
+        // SAFETY: passed on.
+        unsafe { sub_column_n(out, z, w) }
+    }
+
+    /// As [`super::sub_rank3_square`]: the columns unrolled, and the column runs checked
+    /// against `values` once for the pair (the largest start), not once per column (two
+    /// comparisons each, with the loop: about a fifth of the kernel's instructions).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn sub_rank3_square<const D: usize>(
+        values: &mut [f64],
+        col_starts: &[usize; D],
+        z: [&[f64; D]; 3],
+        w: [&[f64; D]; 3],
+    ) {
+        let last = col_starts.iter().fold(0, |m, &s| m.max(s));
+        assert!(last.checked_add(D).is_some_and(|end| end <= values.len()), "a column run past the values");
+        for c in 0..D {
+            // SAFETY: every start is at most `last`, and `last + D <= values.len()`.
+            let out = unsafe { &mut *(values.as_mut_ptr().add(col_starts[c]) as *mut [f64; D]) };
+            // SAFETY: passed on.
+            unsafe { sub_column_n(out, z, [w[0][c], w[1][c], w[2][c]]) };
+        }
+    }
+
+    /// As [`super::sub_combination`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn sub_combination<const N: usize>(out: &mut [f64; N], z: [&[f64; N]; 3], w: [f64; 3]) {
         // SAFETY: passed on.
         unsafe { sub_column_n(out, z, w) }
     }
@@ -487,15 +650,19 @@ pub mod wide {
 
     /// [`add_column2`] on column `FIRST` of a diagonal block of a fixed size (see
     /// [`sub_column_at`]).
+    ///
+    /// # Safety
+    /// As [`sub_column_at`].
     #[target_feature(enable = "avx2")]
     #[inline]
-    unsafe fn add_column2_at<const FIRST: usize, const N: usize>(
-        values: &mut [f64],
+    unsafe fn add_column2_at<const FIRST: usize, const N: usize, const D: usize>(
+        base: *mut f64,
         start: usize,
-        j: [&[f64]; 2],
+        j: [&[f64; D]; 2],
         t: [f64; 2],
     ) {
-        let out: &mut [f64; N] = (&mut values[start..start + N]).try_into().expect("column run");
+        // SAFETY: the caller's promise.
+        let out = unsafe { &mut *(base.add(start) as *mut [f64; N]) };
         let j: [&[f64; N]; 2] = j.map(|jk| jk[FIRST..FIRST + N].try_into().expect("block rows"));
         let (a, b) = (_mm256_set1_pd(t[0]), _mm256_set1_pd(t[1]));
         let mut r = 0;
@@ -597,6 +764,35 @@ pub mod wide {
 /// Elsewhere the wide copy runs the plain kernels.
 #[cfg(not(target_arch = "x86_64"))]
 pub mod wide {
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn sub_rank3_square<const D: usize>(
+        values: &mut [f64],
+        col_starts: &[usize; D],
+        z: [&[f64; D]; 3],
+        w: [&[f64; D]; 3],
+    ) {
+        super::sub_rank3_square(values, col_starts, z, w)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn sub_combination<const N: usize>(out: &mut [f64; N], z: [&[f64; N]; 3], w: [f64; 3]) {
+        super::sub_combination(out, z, w)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn image_rows<const D: usize>(
+        w: [&mut [f64; D]; 3],
+        grad: &mut [f64; D],
+        rhs: &mut [f64; D],
+        diag: &mut [f64; D],
+        j: [&[f64; D]; 2],
+        p: [[f64; 3]; 2],
+        e: [f64; 2],
+    ) {
+        super::image_rows(w, grad, rhs, diag, j, p, e)
+    }
     /// # Safety
     /// None needed: the plain kernel.
     pub unsafe fn fold_six_columns(a: &[[f64; 6]; 6], cols: &[[f64; 6]; 6]) -> [[f64; 6]; 6] {
@@ -741,6 +937,65 @@ mod tests {
     /// The AVX2 kernels against the plain ones, bit for bit, on values whose products and sums
     /// round (so that another order of operations would show), at the fixed and other sizes,
     /// off-diagonal and diagonal.
+    /// The image-row kernel against its definition written out, and its wide copy against it
+    /// bit for bit, at the sizes the assembly runs (6, 9) and at odd ones (3, 5, 1).
+    #[test]
+    fn the_image_row_kernel_gives_its_sums_and_the_wide_copy_its_bits() {
+        fn check<const D: usize>() {
+            let val = |i: usize| (i as f64 * 0.917 + 0.3).sin() * 1e2_f64.powf(((i % 7) as f64 - 3.0) / 3.0);
+            let j: [[f64; D]; 2] = std::array::from_fn(|r| std::array::from_fn(|i| val(r * 20 + i)));
+            let p: [[f64; 3]; 2] = std::array::from_fn(|r| std::array::from_fn(|k| val(60 + r * 3 + k)));
+            let e = [val(70), val(71)];
+            let start: Vec<[f64; D]> = (0..6).map(|b| std::array::from_fn(|i| val(80 + b * D + i))).collect();
+            let run = |wide: bool| {
+                let mut v = start.clone();
+                let [w0, w1, w2, grad, rhs, diag] = &mut v[..] else { unreachable!() };
+                if wide {
+                    // SAFETY: only called where the CPU has the features (below).
+                    unsafe { wide::image_rows([w0, w1, w2], grad, rhs, diag, [&j[0], &j[1]], p, e) }
+                } else {
+                    image_rows([w0, w1, w2], grad, rhs, diag, [&j[0], &j[1]], p, e)
+                }
+                v
+            };
+            let plain = run(false);
+            for i in 0..D {
+                for k in 0..3 {
+                    let want = start[k][i] + (j[0][i] * p[0][k] + j[1][i] * p[1][k]);
+                    assert_eq!(plain[k][i], want, "W[{k}][{i}], D = {D}");
+                }
+                let g = -(j[0][i] * e[0]) - j[1][i] * e[1];
+                assert_eq!(plain[3][i], start[3][i] + g, "gradient {i}, D = {D}");
+                assert_eq!(plain[4][i], start[4][i] + g, "right-hand side {i}, D = {D}");
+                assert_eq!(plain[5][i], start[5][i] + (j[0][i] * j[0][i] + j[1][i] * j[1][i]), "diagonal {i}");
+            }
+            if crate::adjust::simd::wide_available() {
+                let bits = |v: &[[f64; D]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&run(true)), bits(&plain), "D = {D}");
+            }
+        }
+        check::<6>();
+        check::<9>();
+        check::<3>();
+        check::<5>();
+        check::<1>();
+        // sub_combination at the block sizes, against its definition and the wide copy's bits.
+        let val = |i: usize| (i as f64 * 0.611 + 0.2).cos() * 1e2_f64.powf(((i % 5) as f64 - 2.0) / 2.0);
+        let z: [[f64; 9]; 3] = std::array::from_fn(|k| std::array::from_fn(|r| val(k * 9 + r)));
+        let (w, start): ([f64; 3], [f64; 9]) = ([val(40), val(41), val(42)], std::array::from_fn(|r| val(50 + r)));
+        let mut plain = start;
+        sub_combination(&mut plain, [&z[0], &z[1], &z[2]], w);
+        for r in 0..9 {
+            assert_eq!(plain[r], start[r] - (z[0][r] * w[0] + z[1][r] * w[1] + z[2][r] * w[2]), "row {r}");
+        }
+        if crate::adjust::simd::wide_available() {
+            let mut wide = start;
+            // SAFETY: checked that the CPU has the features.
+            unsafe { wide::sub_combination(&mut wide, [&z[0], &z[1], &z[2]], w) };
+            assert_eq!(plain.map(f64::to_bits), wide.map(f64::to_bits));
+        }
+    }
+
     #[test]
     fn the_wide_kernels_give_the_plain_bits() {
         if !crate::adjust::simd::wide_available() {
@@ -767,6 +1022,30 @@ mod tests {
             }
             let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&plain), bits(&wide), "{di}x{dj}");
+            if di == dj {
+                fn square<const D: usize>(v: &mut [f64], cs: &[usize], z: [&[f64]; 3], w: [&[f64]; 3], wide: bool) {
+                    let cs: &[usize; D] = cs.try_into().unwrap();
+                    let (z, w) = (z.map(|k| k.try_into().unwrap()), w.map(|k| k.try_into().unwrap()));
+                    if wide {
+                        // SAFETY: the caller checked that the CPU has the features.
+                        unsafe { wide::sub_rank3_square::<D>(v, cs, z, w) }
+                    } else {
+                        sub_rank3_square::<D>(v, cs, z, w)
+                    }
+                }
+                let mut by_square = [start.clone(), start.clone()];
+                for (v, is_wide) in by_square.iter_mut().zip([false, true]) {
+                    match di {
+                        9 => square::<9>(v, &starts, zr, wr, is_wide),
+                        6 => square::<6>(v, &starts, zr, wr, is_wide),
+                        3 => square::<3>(v, &starts, zr, wr, is_wide),
+                        _ => continue,
+                    }
+                    let mut general = start.clone();
+                    sub_rank3(&mut general, &starts, zr, wr);
+                    assert_eq!(bits(v), bits(&general), "{di}x{dj} square, wide {is_wide}");
+                }
+            }
             assert_ne!(bits(&plain), bits(&start), "{di}x{dj}: the kernels wrote");
             if di == dj {
                 let starts: Vec<usize> = (0..di).map(|c| 1 + c * di).collect();

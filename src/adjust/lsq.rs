@@ -48,9 +48,12 @@ pub trait Problem: Sync {
         self.evaluate(k, x, r, None)
     }
     /// As [`Problem::evaluate`] with the Jacobian, for a residual with a point, where the
-    /// columns of derived blocks ([`Problem::derived_links`]) may be left zero: the assembly
-    /// reads the bases' columns alone. Called only where the problem has derived links.
+    /// columns of derived blocks ([`Problem::derived_links`]) may be written zero: the assembly
+    /// reads the bases' columns alone. `jac` arrives holding stale values (the solver does not
+    /// clear it per residual, a call to `memset` each), so every entry must be written. Called
+    /// only where the problem has derived links.
     fn evaluate_without_derived(&self, k: usize, x: &Params, r: &mut [f64], jac: &mut [f64]) {
+        jac.fill(0.0);
         self.evaluate(k, x, r, Some(jac))
     }
     /// Moves the values of (non-eliminated) block `b` by the step `delta`, in the coordinates
@@ -136,13 +139,18 @@ impl Params {
         offsets.push(o);
         Self { values: vec![0.0; o], offsets }
     }
+    // Inlined: read per residual in the assembly's inner loop (a call each was about 1.5 % of
+    // its instructions).
+    #[inline]
     pub fn block(&self, b: usize) -> &[f64] {
         &self.values[self.offsets[b]..self.offsets[b + 1]]
     }
+    #[inline]
     pub fn block_mut(&mut self, b: usize) -> &mut [f64] {
         let (s, e) = (self.offsets[b], self.offsets[b + 1]);
         &mut self.values[s..e]
     }
+    #[inline(always)]
     pub fn vec3(&self, b: usize) -> Vector3<f64> {
         let s = self.block(b);
         Vector3::new(s[0], s[1], s[2])
@@ -1226,11 +1234,14 @@ impl<'p, P: Problem> Solver<'p, P> {
         let rb = &self.problem.residual_blocks()[k];
         acc.r.clear();
         acc.r.resize(rb.dim, 0.0);
-        acc.jac.clear();
-        acc.jac.resize(rb.dim * self.jac_widths[k], 0.0);
+        let jac_len = rb.dim * self.jac_widths[k];
         if bases_only {
+            // Writes every entry (its contract): the buffer is only sized, not cleared.
+            acc.jac.resize(jac_len, 0.0);
             self.problem.evaluate_without_derived(k, x, &mut acc.r, &mut acc.jac);
         } else {
+            acc.jac.clear();
+            acc.jac.resize(jac_len, 0.0);
             self.problem.evaluate(k, x, &mut acc.r, Some(&mut acc.jac));
         }
         let s: f64 = acc.r.iter().map(|v| v * v).sum();
@@ -1505,17 +1516,30 @@ impl<'p, P: Problem> Solver<'p, P> {
             let o = self.reduced_offsets[ri];
             let rhs: &mut [f64; D] = (&mut acc.rhs[o..o + D]).try_into().expect("block rows");
             let wi: [&[f64; D]; 3] = w.map(|wk| wk[oi..oi + D].try_into().expect("block rows"));
-            for r in 0..D {
-                rhs[r] -= wi[0][r] * vg[0] + wi[1][r] * vg[1] + wi[2][r] * vg[2];
+            let vg = [vg[0], vg[1], vg[2]];
+            if WIDE {
+                // SAFETY: only the wide copy of the assembly passes WIDE, where the CPU has it.
+                unsafe { kernels::wide::sub_combination(rhs, wi, vg) }
+            } else {
+                kernels::sub_combination(rhs, wi, vg)
             }
-            let zi = z.map(|zk| &zk[oi..oi + D]);
-            for lj in 0..=li {
+            let zi: [&[f64; D]; 3] = z.map(|zk| zk[oi..oi + D].try_into().expect("block rows"));
+            for lj in 0..li {
                 let oj = lj * D;
-                let cs = self.pair_col_starts.of(pairs[pi]);
+                let cs: &[usize; D] = self.pair_col_starts.of(pairs[pi]).try_into().expect("block columns");
                 pi += 1;
-                let wj = w.map(|wk| &wk[oj..oj + D]);
-                sub_pair::<WIDE>(&mut acc.values, cs, zi, wj, li == lj);
+                let wj: [&[f64; D]; 3] = w.map(|wk| wk[oj..oj + D].try_into().expect("block rows"));
+                if WIDE {
+                    // SAFETY: only the wide copy of the assembly passes WIDE, where the CPU has it.
+                    unsafe { kernels::wide::sub_rank3_square(&mut acc.values, cs, zi, wj) }
+                } else {
+                    kernels::sub_rank3_square(&mut acc.values, cs, zi, wj)
+                }
             }
+            // The diagonal block last (lj = li), as the pairs are listed.
+            let cs = self.pair_col_starts.of(pairs[pi]);
+            pi += 1;
+            sub_pair::<WIDE>(&mut acc.values, cs, zi.map(|zk| &zk[..]), wi.map(|wk| &wk[..]), true);
         }
     }
 
@@ -1550,25 +1574,26 @@ impl<'p, P: Problem> Solver<'p, P> {
             }
         }
         let c = s.col as usize;
-        let j0: &[f64; D] = r0[c..c + D].try_into().expect("block columns");
-        let j1: &[f64; D] = r1[c..c + D].try_into().expect("block columns");
+        // Copied out of the Jacobian buffer: as references into it, the updates of `W`, the
+        // gradient and the diagonal below compiled to scalar code (a store to them might have
+        // changed the rows, for all the compiler could tell).
+        let j0: [f64; D] = r0[c..c + D].try_into().expect("block columns");
+        let j1: [f64; D] = r1[c..c + D].try_into().expect("block columns");
         let o = s.local_offset as usize;
-        for k in 0..3 {
-            let wk: &mut [f64; D] = (&mut w[k * ld + o..k * ld + o + D]).try_into().expect("W rows");
-            for i in 0..D {
-                wk[i] += j0[i] * p0[k] + j1[i] * p1[k];
-            }
-        }
+        let (w0, rest) = w[o..].split_at_mut(ld);
+        let (w1, w2) = rest.split_at_mut(ld);
+        let wk: [&mut [f64; D]; 3] = [w0, w1, w2].map(|wk| (&mut wk[..D]).try_into().expect("W rows"));
         let sl = s.local as usize;
         let ro = self.reduced_offsets[reduced[sl]];
         let grad: &mut [f64; D] = (&mut acc.grad[ro..ro + D]).try_into().expect("gradient");
         let rhs: &mut [f64; D] = (&mut acc.rhs[ro..ro + D]).try_into().expect("right-hand side");
         let diag: &mut [f64; D] = (&mut acc.diag[ro..ro + D]).try_into().expect("diagonal");
-        for i in 0..D {
-            let g = 0.0 - j0[i] * e0 - j1[i] * e1;
-            grad[i] += g;
-            rhs[i] += g;
-            diag[i] += j0[i] * j0[i] + j1[i] * j1[i];
+        let (js, ps) = ([&j0, &j1], [p0, p1]);
+        if WIDE {
+            // SAFETY: only the wide copy of the assembly passes WIDE, where the CPU has it.
+            unsafe { kernels::wide::image_rows(wk, grad, rhs, diag, js, ps, [e0, e1]) }
+        } else {
+            kernels::image_rows(wk, grad, rhs, diag, js, ps, [e0, e1])
         }
         let ucs = self.u_col_starts.of(reduced[sl]);
         let (target, cs): (&mut [f64], &[usize]) = if !ucs.is_empty() {

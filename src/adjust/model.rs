@@ -971,10 +971,10 @@ impl<'b> IsoProblem<'b> {
         // The Jacobian is the residual's 2 × width, row-major (Problem::evaluate).
         let width = jac.len() / 2;
         debug_assert_eq!(width, self.residuals[k].params.iter().map(|&b| self.dims[b]).sum::<usize>());
+        // One clearing pass for both rows (a `memset` call each was measurable per observation).
+        jac[..2 * width].fill(0.0);
         let (j0, rest) = jac.split_at_mut(width);
         let j1 = &mut rest[..width];
-        j0.fill(0.0);
-        j1.fill(0.0);
         // The exposure's block first, the point's (∂d/∂X = R_cᵀ) at 6, then the mounting.
         put_pose_part(&g, &parts[0], 0, j0, j1);
         let mut col = 9;
@@ -1267,8 +1267,12 @@ impl Problem for IsoProblem<'_> {
     #[inline(always)]
     fn evaluate_without_derived(&self, k: usize, x: &Params, r: &mut [f64], jac: &mut [f64]) {
         match self.kinds[k] {
+            // Writes every entry of `jac`, the mounting's columns zero.
             ResidualKind::Image { obs } => self.image_residual(obs, x, r, Some(jac), false),
-            _ => self.evaluate(k, x, r, Some(jac)),
+            _ => {
+                jac.fill(0.0);
+                self.evaluate(k, x, r, Some(jac))
+            }
         }
     }
     fn evaluate(&self, k: usize, x: &Params, r: &mut [f64], jac: Option<&mut [f64]>) {
