@@ -322,9 +322,18 @@ impl BlockMatvec {
             let mut at = self.packed_ptr[jb];
             // The diagonal block, whole.
             let diag = &packed[at..at + d * d];
-            for c in 0..d {
-                for r in 0..d {
-                    yj[r] += diag[c * d + r].into() * xj[c];
+            match (d, WIDE) {
+                // SAFETY (WIDE): as for the pairs below.
+                (6, true) => unsafe { wide::diagonal6(diag, xj, &mut yj) },
+                // At a fixed size the loops unroll (at 6, run-time sizes took about 290
+                // instructions per block, a sixth of the product).
+                (6, false) => diagonal_fixed::<T, 6>(diag, xj, &mut yj),
+                _ => {
+                    for c in 0..d {
+                        for r in 0..d {
+                            yj[r] += diag[c * d + r].into() * xj[c];
+                        }
+                    }
                 }
             }
             at += d * d;
@@ -337,7 +346,7 @@ impl BlockMatvec {
                 // SAFETY (WIDE): only in the copy compiled for AVX2, which runs where the CPU
                 // has it.
                 match (di, d, WIDE) {
-                    (6, 6, true) => unsafe { wide::pair::<T, 6, 6>(b, xi, xj, yi, &mut yj) },
+                    (6, 6, true) => unsafe { wide::pair66::<T>(b, xi, xj, yi, &mut yj) },
                     (3, 6, true) => unsafe { wide::pair::<T, 3, 6>(b, xi, xj, yi, &mut yj) },
                     (6, 3, true) => unsafe { wide::pair::<T, 6, 3>(b, xi, xj, yi, &mut yj) },
                     (6, 6, false) => pair::<T, 6, 6>(b, xi, xj, yi, &mut yj),
@@ -418,6 +427,17 @@ fn pair<T: Entry, const DI: usize, const DJ: usize>(
     pair_dyn(b, (DI, DJ), xi, xj, yi, yj)
 }
 
+/// `y_J += D x_J` for a whole `D × D` diagonal block `diag` (column-major).
+#[inline(always)]
+fn diagonal_fixed<T: Entry, const D: usize>(diag: &[T], xj: &[f64], yj: &mut [f64; MAX_BLOCK]) {
+    let (diag, xj): (&[T], &[f64; D]) = (&diag[..D * D], xj.try_into().expect("block columns"));
+    for c in 0..D {
+        for r in 0..D {
+            yj[r] += diag[c * D + r].into() * xj[c];
+        }
+    }
+}
+
 /// [`pair`] for dimensions `(di, dj)` known at run time only (inlined with constants, it is
 /// [`pair`]'s fixed-length code).
 #[inline(always)]
@@ -445,6 +465,69 @@ fn pair_dyn<T: Entry>(
 mod wide {
     use super::{Entry, MAX_BLOCK};
     use std::arch::x86_64::*;
+
+    /// As [`super::diagonal_fixed`] at 6: `y_J` in registers over the block's columns.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn diagonal6<T: Entry>(diag: &[T], xj: &[f64], yj: &mut [f64; MAX_BLOCK]) {
+        let diag: &[T; 36] = diag.try_into().expect("a 6 x 6 block");
+        let xj: &[f64; 6] = xj.try_into().expect("6 columns");
+        // SAFETY: AVX2 by the caller's promise; the loads and stores are within the arrays.
+        unsafe {
+            let p = diag.as_ptr();
+            let (mut ya, mut yb) = (_mm256_loadu_pd(yj.as_ptr()), _mm_loadu_pd(yj.as_ptr().add(4)));
+            for (c, &s) in xj.iter().enumerate() {
+                let (va, vb) = (T::load4(p.add(c * 6)), T::load2(p.add(c * 6 + 4)));
+                ya = _mm256_add_pd(ya, _mm256_mul_pd(va, _mm256_set1_pd(s)));
+                yb = _mm_add_pd(yb, _mm_mul_pd(vb, _mm_set1_pd(s)));
+            }
+            _mm256_storeu_pd(yj.as_mut_ptr(), ya);
+            _mm_storeu_pd(yj.as_mut_ptr().add(4), yb);
+        }
+    }
+
+    /// [`pair`] for a 6 × 6 pair (two exterior orientations), the reduced camera system's
+    /// usual one: `y_I` in registers as there, and the six dots with `x_I` summed across lanes
+    /// together (horizontal adds, four columns to a register) instead of one column at a time,
+    /// which took about a third of the pair's instructions.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub unsafe fn pair66<T: Entry>(b: &[T], xi: &[f64], xj: &[f64], yi: &mut [f64], yj: &mut [f64; MAX_BLOCK]) {
+        let b: &[T; 36] = b[..36].try_into().expect("a 6 x 6 pair");
+        let (xi, xj): (&[f64; 6], &[f64; 6]) = (xi.try_into().expect("6 rows"), xj.try_into().expect("6 columns"));
+        let yi: &mut [f64; 6] = yi.try_into().expect("6 rows");
+        // SAFETY: AVX2 by the caller's promise; every load and store is within the arrays
+        // checked here.
+        unsafe {
+            let p = b.as_ptr();
+            let (xa, xb) = (_mm256_loadu_pd(xi.as_ptr()), _mm_loadu_pd(xi.as_ptr().add(4)));
+            let (mut ya, mut yb) = (_mm256_loadu_pd(yi.as_ptr()), _mm_loadu_pd(yi.as_ptr().add(4)));
+            // Per column, its four-lane partial dot (rows 0..4 plus rows 4..6 in the low lanes).
+            let mut d = [_mm256_setzero_pd(); 6];
+            for (c, dc) in d.iter_mut().enumerate() {
+                let (va, vb) = (T::load4(p.add(c * 6)), T::load2(p.add(c * 6 + 4)));
+                let s = xj[c];
+                ya = _mm256_add_pd(ya, _mm256_mul_pd(va, _mm256_set1_pd(s)));
+                yb = _mm_add_pd(yb, _mm_mul_pd(vb, _mm_set1_pd(s)));
+                *dc = _mm256_add_pd(_mm256_mul_pd(va, xa), _mm256_zextpd128_pd256(_mm_mul_pd(vb, xb)));
+            }
+            _mm256_storeu_pd(yi.as_mut_ptr(), ya);
+            _mm_storeu_pd(yi.as_mut_ptr().add(4), yb);
+            // hadd(d0, d1) = [d0₀+d0₁, d1₀+d1₁, d0₂+d0₃, d1₂+d1₃]; its halves added give the
+            // two columns' sums, and likewise for the other pairs of columns.
+            let (h01, h23, h45) = (_mm256_hadd_pd(d[0], d[1]), _mm256_hadd_pd(d[2], d[3]), _mm256_hadd_pd(d[4], d[5]));
+            let s0123 = _mm256_add_pd(_mm256_permute2f128_pd(h01, h23, 0x20), _mm256_permute2f128_pd(h01, h23, 0x31));
+            let s45 = _mm_add_pd(_mm256_castpd256_pd128(h45), _mm256_extractf128_pd(h45, 1));
+            _mm256_storeu_pd(yj.as_mut_ptr(), _mm256_add_pd(_mm256_loadu_pd(yj.as_ptr()), s0123));
+            _mm_storeu_pd(yj.as_mut_ptr().add(4), _mm_add_pd(_mm_loadu_pd(yj.as_ptr().add(4)), s45));
+        }
+    }
 
     /// As [`super::pair`] for 6 or 3 rows, four lanes wide: `y_I` stays in registers over the
     /// pair's columns, each column's dot with `x_I` is summed across its lanes. The sums run
@@ -512,6 +595,16 @@ mod wide {
     use super::{Entry, MAX_BLOCK};
     /// # Safety
     /// None needed: the plain kernel.
+    pub unsafe fn pair66<T: Entry>(b: &[T], xi: &[f64], xj: &[f64], yi: &mut [f64], yj: &mut [f64; MAX_BLOCK]) {
+        super::pair::<T, 6, 6>(b, xi, xj, yi, yj)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
+    pub unsafe fn diagonal6<T: Entry>(diag: &[T], xj: &[f64], yj: &mut [f64; MAX_BLOCK]) {
+        super::diagonal_fixed::<T, 6>(diag, xj, yj)
+    }
+    /// # Safety
+    /// None needed: the plain kernel.
     pub unsafe fn pair<T: Entry, const DI: usize, const DJ: usize>(
         b: &[T],
         xi: &[f64],
@@ -544,7 +637,8 @@ pub struct BlockJacobi {
     inverses: Vec<f64>,
     /// The global unknowns' scalar indices.
     global: Vec<usize>,
-    /// `B`: one row of `g` per scalar index (zero rows at the globals).
+    /// `B`, column by column: global `k`'s coupling with scalar `i` at `b[k · n + i]` (zero at
+    /// the globals' own rows). Stored so, the fold runs down the rows four lanes at a time.
     b: Vec<f64>,
     /// Lower Cholesky factor of `G` (`g × g`, row-major).
     g_factor: Vec<f64>,
@@ -625,8 +719,8 @@ impl BlockJacobi {
                         g_factor[gi * g + gj] = v;
                         g_factor[gj * g + gi] = v;
                     }
-                    (Slot::Block(..), Slot::Global(gj)) => b[i * g + gj] = v,
-                    (Slot::Global(gi), Slot::Block(..)) => b[j * g + gi] = v,
+                    (Slot::Block(..), Slot::Global(gj)) => b[gj * n + i] = v,
+                    (Slot::Global(gi), Slot::Block(..)) => b[gi * n + j] = v,
                 }
             }
         }
@@ -679,29 +773,12 @@ impl BlockJacobi {
         rz
     }
 
-    /// `v ← ` [`Self::fold_globals`]`(v)`, returning `pᵀv` summed in index order (as
-    /// `dot(p, v)` after it), in one pass where the blocks allow it: the same bits.
+    /// `v ← ` [`Self::fold_globals`]`(v)`, returning `pᵀv` summed in index order. Two passes
+    /// (the fold down the columns of `B`, then the dot): one fused pass per row took a row of
+    /// `B` at a time, six products summed across, about four times the instructions.
     fn fold_globals_dot(&self, v: &mut [f64], p: &[f64]) -> f64 {
-        let g = self.global.len();
-        let Some(runs) = self.runs.as_ref().filter(|_| g > 0) else {
-            self.fold_globals(v);
-            return dot(p, v);
-        };
-        let mut t: Vec<f64> = self.global.iter().map(|&i| v[i]).collect();
-        triangular_solves(&self.g_factor, g, &mut t);
-        let mut pv = -0.0;
-        for &Run { start, len, block } in runs {
-            if block == GLOBAL_RUN {
-                v[start] = 0.0;
-                pv += p[start] * v[start];
-                continue;
-            }
-            for i in start..start + len {
-                v[i] -= self.b_row_times(i, &t);
-                pv += p[i] * v[i];
-            }
-        }
-        pv
+        self.fold_globals(v);
+        dot(p, v)
     }
 
     /// `z = A_c⁻¹ r` through the diagonal blocks, zero on the globals' rows.
@@ -733,29 +810,28 @@ impl BlockJacobi {
         }
     }
 
-    /// `B_i · t`: row `i` of `B` against the globals' `t`; the usual six (a camera's lever arm
-    /// and boresight) at fixed length.
-    #[inline(always)]
-    fn b_row_times(&self, i: usize, t: &[f64]) -> f64 {
-        match <&[f64; 6]>::try_from(t) {
-            Ok(t) => {
-                let bi = <&[f64; 6]>::try_from(&self.b[i * 6..(i + 1) * 6]).expect("six globals");
-                (0..6).map(|k| bi[k] * t[k]).sum::<f64>()
-            }
-            Err(_) => dot(&self.b[i * t.len()..(i + 1) * t.len()], t),
-        }
-    }
-
-    /// `v_c ← v_c − B G⁻¹ v_g`, `v_g ← 0`.
+    /// `v_c ← v_c − B G⁻¹ v_g`, `v_g ← 0`. Row `i`'s `B_i · t` is summed over the globals in
+    /// their order (as a dot product from −0.0 sums), each row in its own lane; at the globals'
+    /// rows `B` is zero and `v` is then cleared.
     fn fold_globals(&self, v: &mut [f64]) {
-        let g = self.global.len();
+        let (g, n) = (self.global.len(), self.n);
         if g == 0 {
             return;
         }
         let mut t: Vec<f64> = self.global.iter().map(|&i| v[i]).collect();
         triangular_solves(&self.g_factor, g, &mut t);
-        for &i in &self.perm {
-            v[i] -= self.b_row_times(i, &t);
+        let v = &mut v[..n];
+        if let Ok(t) = <&[f64; 6]>::try_from(&t[..]) {
+            // The usual six (a camera's lever arm and boresight), at fixed length.
+            let c: [&[f64]; 6] = std::array::from_fn(|k| &self.b[k * n..(k + 1) * n]);
+            for i in 0..n {
+                v[i] -=
+                    c[0][i] * t[0] + c[1][i] * t[1] + c[2][i] * t[2] + c[3][i] * t[3] + c[4][i] * t[4] + c[5][i] * t[5];
+            }
+        } else {
+            for i in 0..n {
+                v[i] -= (0..g).map(|k| self.b[k * n + i] * t[k]).sum::<f64>();
+            }
         }
         for &i in &self.global {
             v[i] = 0.0;
@@ -821,8 +897,16 @@ pub fn pcg_deflated(
 #[inline(always)]
 fn inverse_times(inv: &[f64], rb: &[f64], mut put: impl FnMut(usize, f64)) {
     if let (Ok(rb), Ok(inv)) = (<&[f64; 6]>::try_from(rb), <&[f64; 36]>::try_from(inv)) {
-        for a in 0..6 {
-            put(a, (0..6).map(|c| inv[a * 6 + c] * rb[c]).sum());
+        // Row a's sum over c in order, taken down the columns (the inverse is symmetric to the
+        // bit, `inverse_from_cholesky`), so that the six rows run side by side in lanes.
+        let mut z: [f64; 6] = std::array::from_fn(|a| inv[a] * rb[0]);
+        for c in 1..6 {
+            for a in 0..6 {
+                z[a] += inv[c * 6 + a] * rb[c];
+            }
+        }
+        for (a, v) in z.into_iter().enumerate() {
+            put(a, v);
         }
     } else {
         let d = rb.len();
@@ -1351,7 +1435,7 @@ mod tests {
             }
             for i in (0..n).filter(|i| !global.contains(i)) {
                 for (gi, &ig) in global.iter().enumerate() {
-                    assert_eq!(pre.b[i * global.len() + gi], a[(ig, i)], "B[{i}, {ig}]");
+                    assert_eq!(pre.b[gi * n + i], a[(ig, i)], "B[{i}, {ig}]");
                 }
             }
             let mut bc = b.clone();
