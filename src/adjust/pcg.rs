@@ -829,8 +829,8 @@ impl BlockJacobi {
                     c[0][i] * t[0] + c[1][i] * t[1] + c[2][i] * t[2] + c[3][i] * t[3] + c[4][i] * t[4] + c[5][i] * t[5];
             }
         } else {
-            for i in 0..n {
-                v[i] -= (0..g).map(|k| self.b[k * n + i] * t[k]).sum::<f64>();
+            for (i, vi) in v.iter_mut().enumerate() {
+                *vi -= (0..g).map(|k| self.b[k * n + i] * t[k]).sum::<f64>();
             }
         }
         for &i in &self.global {
