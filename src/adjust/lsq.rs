@@ -139,8 +139,8 @@ impl Params {
         offsets.push(o);
         Self { values: vec![0.0; o], offsets }
     }
-    // Inlined: read per residual in the assembly's inner loop (a call each was about 1.5 % of
-    // its instructions).
+    // Inlined: read per residual in the assembly's inner loop (`vec3`, a call per observation,
+    // was about 1 % of its instructions).
     #[inline]
     pub fn block(&self, b: usize) -> &[f64] {
         &self.values[self.offsets[b]..self.offsets[b + 1]]

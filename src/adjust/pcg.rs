@@ -346,7 +346,7 @@ impl BlockMatvec {
                 // SAFETY (WIDE): only in the copy compiled for AVX2, which runs where the CPU
                 // has it.
                 match (di, d, WIDE) {
-                    (6, 6, true) => unsafe { wide::pair66::<T>(b, xi, xj, yi, &mut yj) },
+                    (6, 6, true) => unsafe { wide::pair::<T, 6, 6>(b, xi, xj, yi, &mut yj) },
                     (3, 6, true) => unsafe { wide::pair::<T, 3, 6>(b, xi, xj, yi, &mut yj) },
                     (6, 3, true) => unsafe { wide::pair::<T, 6, 3>(b, xi, xj, yi, &mut yj) },
                     (6, 6, false) => pair::<T, 6, 6>(b, xi, xj, yi, &mut yj),
@@ -489,46 +489,6 @@ mod wide {
         }
     }
 
-    /// [`pair`] for a 6 × 6 pair (two exterior orientations), the reduced camera system's
-    /// usual one: `y_I` in registers as there, and the six dots with `x_I` summed across lanes
-    /// together (horizontal adds, four columns to a register) instead of one column at a time,
-    /// which took about a third of the pair's instructions.
-    ///
-    /// # Safety
-    /// The CPU must have AVX2.
-    #[target_feature(enable = "avx2")]
-    #[inline]
-    pub unsafe fn pair66<T: Entry>(b: &[T], xi: &[f64], xj: &[f64], yi: &mut [f64], yj: &mut [f64; MAX_BLOCK]) {
-        let b: &[T; 36] = b[..36].try_into().expect("a 6 x 6 pair");
-        let (xi, xj): (&[f64; 6], &[f64; 6]) = (xi.try_into().expect("6 rows"), xj.try_into().expect("6 columns"));
-        let yi: &mut [f64; 6] = yi.try_into().expect("6 rows");
-        // SAFETY: AVX2 by the caller's promise; every load and store is within the arrays
-        // checked here.
-        unsafe {
-            let p = b.as_ptr();
-            let (xa, xb) = (_mm256_loadu_pd(xi.as_ptr()), _mm_loadu_pd(xi.as_ptr().add(4)));
-            let (mut ya, mut yb) = (_mm256_loadu_pd(yi.as_ptr()), _mm_loadu_pd(yi.as_ptr().add(4)));
-            // Per column, its four-lane partial dot (rows 0..4 plus rows 4..6 in the low lanes).
-            let mut d = [_mm256_setzero_pd(); 6];
-            for (c, dc) in d.iter_mut().enumerate() {
-                let (va, vb) = (T::load4(p.add(c * 6)), T::load2(p.add(c * 6 + 4)));
-                let s = xj[c];
-                ya = _mm256_add_pd(ya, _mm256_mul_pd(va, _mm256_set1_pd(s)));
-                yb = _mm_add_pd(yb, _mm_mul_pd(vb, _mm_set1_pd(s)));
-                *dc = _mm256_add_pd(_mm256_mul_pd(va, xa), _mm256_zextpd128_pd256(_mm_mul_pd(vb, xb)));
-            }
-            _mm256_storeu_pd(yi.as_mut_ptr(), ya);
-            _mm_storeu_pd(yi.as_mut_ptr().add(4), yb);
-            // hadd(d0, d1) = [d0₀+d0₁, d1₀+d1₁, d0₂+d0₃, d1₂+d1₃]; its halves added give the
-            // two columns' sums, and likewise for the other pairs of columns.
-            let (h01, h23, h45) = (_mm256_hadd_pd(d[0], d[1]), _mm256_hadd_pd(d[2], d[3]), _mm256_hadd_pd(d[4], d[5]));
-            let s0123 = _mm256_add_pd(_mm256_permute2f128_pd(h01, h23, 0x20), _mm256_permute2f128_pd(h01, h23, 0x31));
-            let s45 = _mm_add_pd(_mm256_castpd256_pd128(h45), _mm256_extractf128_pd(h45, 1));
-            _mm256_storeu_pd(yj.as_mut_ptr(), _mm256_add_pd(_mm256_loadu_pd(yj.as_ptr()), s0123));
-            _mm_storeu_pd(yj.as_mut_ptr().add(4), _mm_add_pd(_mm_loadu_pd(yj.as_ptr().add(4)), s45));
-        }
-    }
-
     /// As [`super::pair`] for 6 or 3 rows, four lanes wide: `y_I` stays in registers over the
     /// pair's columns, each column's dot with `x_I` is summed across its lanes. The sums run
     /// in another order than the plain kernel's (the CG's products need not agree bit for bit
@@ -595,11 +555,6 @@ mod wide {
     use super::{Entry, MAX_BLOCK};
     /// # Safety
     /// None needed: the plain kernel.
-    pub unsafe fn pair66<T: Entry>(b: &[T], xi: &[f64], xj: &[f64], yi: &mut [f64], yj: &mut [f64; MAX_BLOCK]) {
-        super::pair::<T, 6, 6>(b, xi, xj, yi, yj)
-    }
-    /// # Safety
-    /// None needed: the plain kernel.
     pub unsafe fn diagonal6<T: Entry>(diag: &[T], xj: &[f64], yj: &mut [f64; MAX_BLOCK]) {
         super::diagonal_fixed::<T, 6>(diag, xj, yj)
     }
@@ -643,9 +598,9 @@ pub struct BlockJacobi {
     /// Lower Cholesky factor of `G` (`g × g`, row-major).
     g_factor: Vec<f64>,
     /// The blocks and globals in the order of their scalar indices, where every block is a run
-    /// of consecutive indices (as the reduced camera system's are): the fused passes
-    /// ([`Self::apply_dot`], [`Self::fold_globals_dot`]) walk it front to back, so their sums
-    /// run in index order, as the separate dot products do. `None` for other layouts.
+    /// of consecutive indices (as the reduced camera system's are): the fused pass
+    /// [`Self::apply_dot`] walks it front to back, so its sum runs in index order, as the
+    /// separate dot product does. `None` for other layouts.
     runs: Option<Vec<Run>>,
 }
 
@@ -774,8 +729,8 @@ impl BlockJacobi {
     }
 
     /// `v ← ` [`Self::fold_globals`]`(v)`, returning `pᵀv` summed in index order. Two passes
-    /// (the fold down the columns of `B`, then the dot): one fused pass per row took a row of
-    /// `B` at a time, six products summed across, about four times the instructions.
+    /// (the fold down the columns of `B`, then the dot): the one fused pass it replaces took a
+    /// row of `B` at a time, six products summed across, about twice the instructions of both.
     fn fold_globals_dot(&self, v: &mut [f64], p: &[f64]) -> f64 {
         self.fold_globals(v);
         dot(p, v)
@@ -1407,8 +1362,9 @@ mod tests {
     }
 
     /// Blocks of consecutive indices, with globals between them and after them (six, and
-    /// three): the fused passes of [`pcg_deflated`] give the iterations, `x` and `r` of the
-    /// separate passes to the bit, with either stopping rule.
+    /// three): the fused passes of [`pcg_deflated`] (the preconditioner's with its dot; the
+    /// globals' fold is now two passes itself) give the iterations, `x` and `r` of the separate
+    /// passes to the bit, with either stopping rule.
     #[test]
     fn the_fused_passes_give_the_bits_of_separate_ones() {
         let n = 30;
